@@ -1,0 +1,1 @@
+"""ABS ECU: the device under test (multiple-model adaptive slip control)."""

@@ -1,0 +1,109 @@
+"""The ECU's calibration: what the controller knows of the vehicle, and every gain of the paper's controller.
+
+ACS and ACM are built from one :class:`ControllerConfig`, so every common gain is shared and the comparison is
+fair; ACS simply ignores the model bank and the estimator.  Values may be overridden from a TOML table (section
+``[controller]`` of a scenario or a file of its own) through :func:`load_controller_config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+from ecu.typed_config import from_mapping, load_toml, param
+
+
+@dataclasses.dataclass(frozen=True)
+class VehicleCalibration:
+    """Quarter-car data the ECU is calibrated with (may differ from the true vehicle on purpose)."""
+
+    mass_kg: float = param(273.0, gt=0, unit="kg", source="CommonRoad vehicle 2 (BMW 320i) 1093 kg / 4")
+    wheel_inertia_kgm2: float = param(1.7, gt=0, unit="kg m^2", source="CommonRoad vehicle 2")
+    wheel_radius_m: float = param(0.344, gt=0, unit="m", source="CommonRoad vehicle 2")
+    gravity_mps2: float = param(9.81, gt=0, unit="m/s^2", source="standard gravity")
+
+    @property
+    def normal_load_n(self) -> float:
+        """F_z = m g, the paper's quarter-car form."""
+        return self.mass_kg * self.gravity_mps2
+
+
+@dataclasses.dataclass(frozen=True)
+class TyreShape:
+    """Magic Formula shape the ECU assumes: mu = theta * g(lambda), g = sin(C atan(B l - E (B l - atan(B l)))).
+
+    D is the unknown theta = mu_H (the paper's Assumption 2: f linear in theta).  B, C, E: dry tarmac,
+    MathWorks "Tire-Road Interaction (Magic Formula)" (FACTS.md).
+    """
+
+    b: float = param(10.0, gt=0, source="MathWorks MF dry tarmac B")
+    c: float = param(1.9, gt=0, source="MathWorks MF dry tarmac C")
+    e: float = param(0.97, le=1.0, source="MathWorks MF dry tarmac E")
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    """Gains of the adaptive controller, eqs. (12)-(14), (34)-(35) and the switching estimator (37)-(42).
+
+    The error is e = lambda_d - lambda (paper, eq. 6); n = 1, so P, Q, Gamma, Lambda are scalars.
+    """
+
+    period_s: float = param(1e-3, gt=0, le=0.05, unit="s", source="issue: fixed control period 1 ms")
+    target_slip: float = param(0.2, gt=0, lt=1, source="paper sec. 4: maintain slip 0.2")
+    lambda_1: float = param(40.0, gt=0, unit="1/s", source="tuned here: error pole, well below actuator 1/tau=100")
+    q: float = param(1.0, gt=0, source="Lyapunov eq. (18) Q; P = Q / (2 lambda_1) for n = 1")
+    gamma: float = param(60.0, gt=0, source="tuned here: adaptation gain, shared by ACS and ACM")
+    theta_max: float = param(1.2, gt=0, source="M_theta of the projection (34)-(35): above any road's mu_H")
+    theta_min: float = param(0.05, ge=0, source="physical floor of mu_H; projection set [theta_min, M_theta]")
+    theta_init: float = param(0.9, gt=0, source="nominal dry road, the first model of the paper's Fig. 8")
+    v_c: float = param(0.0018, gt=0, source="supervisory threshold V_c: |e| > 0.3 at P = 1/80")
+    d_m: float = param(0.0, ge=0, unit="1/s", source="disturbance bound d_m of (14)")
+    models: tuple[float, ...] = param((0.2, 0.5, 0.7, 0.9), source="paper sec. 4: mu^i = {0.2, 0.5, 0.7, 0.9}")
+    filter_a: float = param(100.0, gt=0, unit="rad/s", source="tuned here: H(s) = a/(s+a) of (37), 16 Hz")
+    window_s: float = param(0.05, gt=0, unit="s", source="tuned here: LS window T of (40)")
+    delta: float = param(0.0005, gt=0, source="tuned here: switching margin delta of (42)")
+    excitation_min: float = param(1e-4, gt=0, unit="s^-1", source="tuned here: min integral of zeta^2 over T before V estimates are trusted")
+    torque_max_nm: float = param(2000.0, gt=0, unit="N m", source="MathWorks sldemo_absbrake PBmax*Kf ~ 2034 N m")
+    actuator_tau_s: float = param(0.01, ge=0, unit="s", source="ECU's model of its hydraulic lag; MathWorks TB = 0.01 s")
+    adaptation_min_speed_mps: float = param(3.0, ge=0, unit="m/s",
+                                            source="below it theta_hat and the model are frozen: a 48-tooth ring gives an edge only every ~20 ms at 2 m/s")
+    abs_min_speed_mps: float = param(1.0, gt=0, unit="m/s", source="ABS hands back to the driver below walking pace")
+    slip_speed_floor_mps: float = param(0.1, gt=0, unit="m/s", source="denominator floor so slip stays defined near standstill")
+    vehicle: VehicleCalibration = dataclasses.field(default_factory=VehicleCalibration)
+    tyre: TyreShape = dataclasses.field(default_factory=TyreShape)
+
+    def __post_init__(self) -> None:
+        if self.theta_min >= self.theta_max:
+            raise ValueError(f"theta_min: < theta_max ({self.theta_max})")
+        if not self.theta_min <= self.theta_init <= self.theta_max:
+            raise ValueError(f"theta_init: within [theta_min, theta_max] = [{self.theta_min}, {self.theta_max}]")
+        if not self.models:
+            raise ValueError("models: at least one fixed model")
+        for m in self.models:
+            if not (self.theta_min <= m <= self.theta_max) or not math.isfinite(m):
+                raise ValueError(f"models: every model within [theta_min, theta_max], got {m}")
+        if self.window_s < 2 * self.period_s:
+            raise ValueError(f"window_s: at least two control periods ({2 * self.period_s} s)")
+
+    @property
+    def p(self) -> float:
+        """P solving Lambda^T P + P Lambda = -Q with Lambda = -lambda_1 (eq. 18, n = 1)."""
+        return self.q / (2.0 * self.lambda_1)
+
+    @property
+    def window_samples(self) -> int:
+        """Length of the LS window T in control periods."""
+        return max(2, round(self.window_s / self.period_s))
+
+
+def load_controller_config(table: Mapping[str, Any] | None = None, *, source: str = "<controller>") -> ControllerConfig:
+    """Build a ControllerConfig from a TOML table (None: the defaults)."""
+    return from_mapping(ControllerConfig, table or {}, source=source)
+
+
+def load_controller_file(path: str | Path) -> ControllerConfig:
+    """Read a controller TOML file (its top level, or its ``[controller]`` table)."""
+    data = load_toml(path)
+    return load_controller_config(data.get("controller", data), source=str(path))

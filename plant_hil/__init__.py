@@ -1,0 +1,1 @@
+"""The HIL rig: vehicle, roads, runners, bus server, dashboard, reports."""

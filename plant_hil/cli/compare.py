@@ -1,0 +1,54 @@
+"""`abs-hil compare SCENARIO.toml`: ACS and ACM on the same scenario, printed as the paper's Table 1."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from plant_hil.cli.simulate import write_run
+from plant_hil.figures import compare_figure
+from plant_hil.offline import simulate
+from plant_hil.results import write_summary
+from plant_hil.scenario import load_scenario
+
+
+def register(sub) -> None:
+    p = sub.add_parser("compare", help="ACS vs ACM on one scenario: Table 1 (IAE_ACS, IAE_ACM, PI)")
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>-compare)")
+    p.set_defaults(func=run)
+
+
+def performance_index(iae_acs: float, iae_acm: float) -> float:
+    """PI = (IAE_ACS - IAE_ACM) / IAE_ACS * 100 % (Table 1)."""
+    return (iae_acs - iae_acm) / iae_acs * 100.0
+
+
+def table1(scenario_name: str, window: list[float], iae_acs: float, iae_acm: float) -> str:
+    pi = performance_index(iae_acs, iae_acm)
+    lines = [f"Table 1 ({scenario_name}): performance comparison between ACS and ACM",
+             f"{'Interval':<22}{'IAE_ACS':>10}{'IAE_ACM':>10}{'PI (%)':>10}",
+             f"{'t in [%g, %g]' % tuple(window):<22}{iae_acs:>10.4f}{iae_acm:>10.4f}{pi:>10.2f}"]
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    scenario = load_scenario(args.scenario)
+    out = args.out or Path("runs") / f"{scenario.name}-compare"
+    runs = {}
+    for kind in ("acs", "acm"):
+        res = simulate(scenario, kind)
+        write_run(out / kind, res)
+        runs[kind] = (res.trace, res.summary)
+    acs, acm = runs["acs"][1], runs["acm"][1]
+    pi = performance_index(acs["iae"], acm["iae"])
+    write_summary(out, {"scenario": scenario.name, "iae_acs": acs["iae"], "iae_acm": acm["iae"], "pi_percent": pi,
+                        "iae_window_s": acs["iae_window_s"], "switches_acm": acm["switches"],
+                        "stop_distance_m": {"acs": acs["stop_distance_m"], "acm": acm["stop_distance_m"]},
+                        "stop_time_s": {"acs": acs["stop_time_s"], "acm": acm["stop_time_s"]},
+                        "gains": acm["gains"]}, name="table1.json")
+    compare_figure(out / "compare.png", runs)
+    print(table1(scenario.name, acs["iae_window_s"], acs["iae"], acm["iae"]))
+    print(f"stop distance: ACS {acs['stop_distance_m']:.2f} m, ACM {acm['stop_distance_m']:.2f} m; "
+          f"ACM switches (t s, model): {[(round(t, 3), j) for t, j in acm['switches']]}")
+    print(f"-> {out}/ (table1.json, compare.png, acs/, acm/)")
+    return 0

@@ -1,0 +1,40 @@
+"""`abs-hil simulate SCENARIO.toml --controller acs|acm --out DIR`: offline run, no bus."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from plant_hil.figures import run_figures
+from plant_hil.offline import CONTROLLERS, simulate
+from plant_hil.results import write_summary, write_trace
+from plant_hil.scenario import load_scenario
+
+
+def register(sub) -> None:
+    p = sub.add_parser("simulate", help="offline run of one controller on a scenario (no bus)")
+    p.add_argument("scenario", type=Path, help="scenario TOML file (see scenarios/)")
+    p.add_argument("--controller", choices=CONTROLLERS, default="acm", help="acs: single model; acm: multiple models")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>-<controller>)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(func=run)
+
+
+def write_run(out: Path, result, figures: bool = True) -> None:
+    """summary.json, trace.csv and the figures of one run into ``out``."""
+    write_summary(out, result.summary)
+    write_trace(out, result.trace)
+    if figures:
+        run_figures(out, result.trace, result.summary)
+
+
+def run(args) -> int:
+    scenario = load_scenario(args.scenario)
+    out = args.out or Path("runs") / f"{scenario.name}-{args.controller}"
+    result = simulate(scenario, args.controller)
+    write_run(out, result, figures=not args.no_figures)
+    s = result.summary
+    stop = f"{s['stop_time_s']:.3f} s, {s['stop_distance_m']:.2f} m" if s["stop_time_s"] is not None else "did not stop"
+    print(f"{scenario.name} {args.controller.upper()}: IAE {s['iae']:.4f} over {s['iae_window_s']}, stop {stop}, "
+          f"{len(s['switches'])} switches, {s['real_time_factor']:.0f}x real time -> {out}", file=sys.stdout)
+    return 0
