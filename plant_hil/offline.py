@@ -9,18 +9,17 @@ quantisation) to reproduce what a bus does to the numbers.
 from __future__ import annotations
 
 import time
-from array import array
 from dataclasses import dataclass, field
-from math import isfinite
 from typing import Callable, Protocol
 
 import numpy as np
 
 from ecu.config import ControllerConfig
 from ecu.core.controller import AbsController, EcuMode
+from ecu.measurement import EcuTrace
 from ecu.typed_config import to_dict
+from plant_hil.rig_vehicle import VehicleSim
 from plant_hil.scenario import Scenario
-from plant_hil.vehicle import QuarterCar, WheelSpeedSensor
 
 
 class Link(Protocol):
@@ -46,7 +45,8 @@ def trace_columns(n_models: int) -> list[str]:
     return (["time_s", "slip", "slip_target", "slip_ecu", "mu_hat", "mu_true", "theta_ls", "V_adaptive"]
             + [f"V_model_{i}" for i in range(1, n_models + 1)]
             + ["active_model", "torque_cmd_nm", "torque_applied_nm", "u_a_nm", "u_s_nm", "wheel_speed_radps",
-               "wheel_linear_speed_mps", "vehicle_speed_mps", "distance_m", "abs_active", "ecu_mode"])
+               "wheel_linear_speed_mps", "vehicle_speed_mps", "distance_m", "abs_active", "ecu_mode",
+               "fallback_active"])
 
 
 @dataclass
@@ -65,7 +65,37 @@ def integrate_iae(time_s: np.ndarray, slip: np.ndarray, target: float, active: n
     return float(np.sum(np.abs(target - slip[mask])) * period_s)
 
 
-def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], car: QuarterCar,
+def merge_traces(plant: dict[str, np.ndarray], ecu: dict[str, np.ndarray], target_slip: float,
+                 n_models: int, by_time: bool = False) -> dict[str, np.ndarray]:
+    """One trace.csv from the vehicle's rows and the ECU's cycles.
+
+    Lockstep and offline runs have one ECU cycle per vehicle period (row k = cycle k); real-time runs
+    (``by_time``) take for each vehicle period the ECU's latest cycle at or before it.
+    """
+    n = len(plant["time_s"])
+    if by_time and len(ecu["time_s"]):
+        idx = np.searchsorted(ecu["time_s"], plant["time_s"], side="right") - 1
+        valid = idx >= 0
+        idx = np.clip(idx, 0, len(ecu["time_s"]) - 1)
+    else:
+        m = min(n, len(ecu["time_s"]))
+        idx = np.minimum(np.arange(n), max(m - 1, 0))
+        valid = np.arange(n) < m
+    out = {}
+    for name in trace_columns(n_models):
+        if name == "slip_target":
+            out[name] = np.full(n, target_slip)
+        elif name in plant:
+            out[name] = plant[name]
+        elif name == "slip_ecu":
+            out[name] = np.where(valid, ecu["slip_ecu"][idx], np.nan) if len(ecu["time_s"]) else np.full(n, np.nan)
+        else:
+            src = ecu[name] if len(ecu["time_s"]) else np.full(1, np.nan)
+            out[name] = np.where(valid, src[idx] if len(ecu["time_s"]) else np.nan, np.nan)
+    return out
+
+
+def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], outcome: dict,
               switch_events: list[dict], wall_s: float) -> dict:
     """The summary.json content of a run (same for offline and bus runs)."""
     cfg = scenario.controller
@@ -78,9 +108,9 @@ def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], car: 
         "controller": kind,
         "iae": iae,
         "iae_window_s": [0.0, scenario.run.window_s],
-        "stop_time_s": car.stop_time_s if isfinite(car.stop_time_s) else None,
-        "stop_distance_m": car.distance_m if car.stopped else None,
-        "final_speed_mps": car.speed_mps,
+        "stop_time_s": outcome["stop_time_s"],
+        "stop_distance_m": outcome["stop_distance_m"],
+        "final_speed_mps": outcome["final_speed_mps"],
         "abs_last_active_s": float(trace["time_s"][active[-1]]) if len(active) else None,
         "switches": [[ev["time_s"], ev["to"]] for ev in switch_events],
         "switch_events": switch_events,
@@ -101,78 +131,30 @@ def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], car: 
 def simulate(scenario: Scenario, kind: str = "acm", *, link: Link | None = None,
              progress: Callable[[float], None] | None = None) -> RunResult:
     """Run ``scenario`` with controller ``kind`` ('acs'/'acm') until the vehicle stops or max_time_s."""
-    run = scenario.run
     cfg = scenario.controller
-    dt = run.control_period_s
     ctrl = make_controller(kind, cfg)
-    car = QuarterCar(scenario.vehicle, scenario.actuator, dt, run.plant_substeps, run.initial_speed_mps)
-    sensor = WheelSpeedSensor(scenario.sensor)
-    road = scenario.road
-    shapes = [seg.shape for seg in road.segments]
-    demand = scenario.driver.brake_demand_nm
-    n_max = int(round(run.max_time_s / dt)) + 1
-    names = trace_columns(len(cfg.models))
-    cols = {n: array("d", bytes(8 * n_max)) for n in names}
-    c_t, c_slip, c_tgt, c_slip_ecu = cols["time_s"], cols["slip"], cols["slip_target"], cols["slip_ecu"]
-    c_muh, c_mut, c_tls = cols["mu_hat"], cols["mu_true"], cols["theta_ls"]
-    c_v = [cols["V_adaptive"]] + [cols[f"V_model_{i}"] for i in range(1, len(cfg.models) + 1)]
-    c_am, c_tc, c_ta = cols["active_model"], cols["torque_cmd_nm"], cols["torque_applied_nm"]
-    c_ua, c_us, c_w, c_wl = cols["u_a_nm"], cols["u_s_nm"], cols["wheel_speed_radps"], cols["wheel_linear_speed_mps"]
-    c_vv, c_x, c_act, c_mode = cols["vehicle_speed_mps"], cols["distance_m"], cols["abs_active"], cols["ecu_mode"]
-    r = scenario.vehicle.wheel_radius_m
-    target = cfg.target_slip
-    seg_i = 0
-    switch_events: list[dict] = []
-    n_models = len(c_v)
-    active_mode = EcuMode.ACTIVE
-    t0 = time.perf_counter()
-    k = 0
+    veh = VehicleSim(scenario)
+    ecu_trace = EcuTrace(len(cfg.models), veh.max_periods)
+    dt = veh.period_s
+    active = EcuMode.ACTIVE
     progress_every = max(1, int(1.0 / dt))
-    while k < n_max and not car.stopped:
-        t = k * dt
-        seg_i = road.index_at(t, car.distance_m, seg_i)
-        sh = shapes[seg_i]
-        w_meas, v_meas = sensor.measure(car)
+    measure, apply, record, update = veh.measure, veh.apply, ecu_trace.record, ctrl.update
+    t0 = time.perf_counter()
+    while not veh.finished:
+        t = veh.time_s
+        w, v, demand = measure()
         if link is None:
-            torque = ctrl.update(w_meas, v_meas, demand)
-            applied_cmd = torque
+            torque = update(w, v, demand)
         else:
-            w_l, v_l, d_l = link.to_ecu(w_meas, v_meas, demand)
-            torque = ctrl.update(w_l, v_l, d_l)
-            applied_cmd = link.to_plant(torque)
-        if ctrl.switched_to:
-            switch_events.append({"time_s": t, "from": _prev_model(switch_events),
-                                  "to": ctrl.switched_to, "delta_v": ctrl.switch_delta_v})
-        c_t[k] = t
-        c_slip[k] = car.slip_now()
-        c_tgt[k] = target
-        c_slip_ecu[k] = ctrl.slip
-        c_muh[k] = ctrl.mu_hat
-        c_mut[k] = sh.d
-        c_tls[k] = ctrl.theta_ls
-        ve = ctrl.v_est
-        for i in range(n_models):
-            c_v[i][k] = ve[i]
-        c_am[k] = ctrl.active_model
-        c_tc[k] = torque
-        c_ta[k] = car.actuator.torque_nm
-        c_ua[k] = ctrl.u_a
-        c_us[k] = ctrl.u_s
-        c_w[k] = car.wheel_speed_radps
-        c_wl[k] = car.wheel_speed_radps * r
-        c_vv[k] = car.speed_mps
-        c_x[k] = car.distance_m
-        c_act[k] = 1.0 if ctrl.mode == active_mode else 0.0
-        c_mode[k] = float(ctrl.mode)
-        car.advance(applied_cmd, sh.b, sh.c, sh.d, sh.e)
-        k += 1
-        if progress is not None and k % progress_every == 0:
-            progress(k * dt)
+            torque = link.to_plant(update(*link.to_ecu(w, v, demand)))
+        record(t, ctrl)
+        mode = ctrl.mode
+        apply(torque, mode == active, mode)
+        if progress is not None and veh.k % progress_every == 0:
+            progress(veh.time_s)
     wall = time.perf_counter() - t0
-    trace = {n: np.frombuffer(cols[n], dtype=np.float64, count=k).copy() for n in names}
-    summary = summarize(scenario, kind, trace, car, switch_events, wall)
-    return RunResult(trace=trace, summary=summary, switch_events=switch_events)
+    trace = merge_traces(veh.trace(), ecu_trace.columns(), cfg.target_slip, len(cfg.models))
+    summary = summarize(scenario, kind, trace, veh.outcome(), ecu_trace.switch_events, wall)
+    return RunResult(trace=trace, summary=summary, switch_events=ecu_trace.switch_events)
 
 
-def _prev_model(events: list[dict]) -> int:
-    return events[-1]["to"] if events else 0

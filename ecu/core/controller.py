@@ -77,6 +77,7 @@ class AbsController:
         self.phi = 0.0
         self.u_a = 0.0
         self.u_s = 0.0
+        self.clipped = False
         self.torque_cmd_nm = 0.0
         self.torque_est_nm = 0.0
         self.theta_ls = nan
@@ -85,6 +86,12 @@ class AbsController:
             self.v_est[i] = nan
         if self._estimator is not None:
             self._estimator.reset()
+
+    def sample_gap(self) -> None:
+        """The next update does not follow the last one by exactly one period (lost or late sensor frames):
+        the estimator must not difference across the gap (eq. 37 assumes one period between samples)."""
+        if self._estimator is not None:
+            self._estimator.gap()
 
     def update(self, wheel_speed_radps: float, vehicle_speed_mps: float, brake_demand_nm: float) -> float:
         """One control period: measured wheel speed (rad/s), reference speed (m/s), driver demand (N m).
@@ -147,12 +154,18 @@ class AbsController:
         self.u_a = u_a
         self.u_s = u_s
         u = u_a + u_s
+        clipped = True
         if u < 0.0:
             u = 0.0
         elif u > limit:
             u = limit
+        else:
+            clipped = False
         self.torque_cmd_nm = u
-        if adapting:
-                self.theta_hat = project(theta, adaptation_rate(e, phi, self._p, self._gamma), self._dt,
+        self.clipped = clipped
+        # Anti-windup: (32) assumes the plant receives u_a + u_s; while the torque is clipped it does not, and
+        # adapting then would attribute the saturation's effect to the road.
+        if adapting and not clipped:
+            self.theta_hat = project(theta, adaptation_rate(e, phi, self._p, self._gamma), self._dt,
                                      self._tmin, self._tmax)
         return u

@@ -59,6 +59,10 @@ class ParameterErrorEstimator:
         self.excitation = 0.0
         self.theta_ls = nan
 
+    def gap(self) -> None:
+        """Samples were lost: the next one starts a new difference (the window and filters are kept)."""
+        self._has_prev = False
+
     def update(self, slip: float, phi: float, bu: float) -> None:
         """Add the sample of this period: slip (-), phi (1/s), b*u (1/s, u the torque applied over it)."""
         if self._has_prev:

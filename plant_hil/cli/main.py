@@ -4,20 +4,30 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import pkgutil
 import sys
 
 from ecu.typed_config import ConfigError
 
-# Subcommand modules, each with register(subparsers); listed so `abs-hil --help` shows them all.
-SUBCOMMANDS = ("simulate", "compare", "bench")
-DEFAULT_ARGV = ["compare", "scenarios/paper.toml"]
+# Every module of this package with a register(subparsers) is a subcommand (cantools' subparsers layout).
+FIRST = ("run", "simulate", "compare")  # shown first in --help
+DEFAULT_ARGV = ["run", "scenarios/paper.toml"]
+
+
+def subcommands() -> list[str]:
+    import plant_hil.cli as pkg
+
+    names = [m.name for m in pkgutil.iter_modules(pkg.__path__) if m.name != "main" and not m.name.startswith("_")]
+    return sorted(names, key=lambda n: (FIRST.index(n) if n in FIRST else len(FIRST), n))
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="abs-hil", description="ABS ECU emulator: HIL rig, offline runs, reports.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in SUBCOMMANDS:
-        importlib.import_module(f"plant_hil.cli.{name}").register(sub)
+    for name in subcommands():
+        module = importlib.import_module(f"plant_hil.cli.{name}")
+        if hasattr(module, "register"):
+            module.register(sub)
     return parser
 
 

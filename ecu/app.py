@@ -1,0 +1,156 @@
+"""The ECU application: frames in, frames out, one cycle at a time. No clock, no bus, no files.
+
+``on_frame`` validates every received frame (codec + E2E + counter + range) and keeps the valid sensor samples
+of this cycle; ``cycle`` runs the controller once per fresh sample (so the discrete-time controller sees the
+sensor's own rate), supervises the sensor (``ecu.safety``) and returns the frames to send: BrakeCmd every
+cycle; EcuStatus, EcuModelDebug and EcuTiming at their DBC cycle times.  The runtime (``ecu.runtime``) owns
+time and the bus.
+"""
+
+from __future__ import annotations
+
+from ecu.comms import codec, dbc
+from ecu.config import ControllerConfig
+from ecu.core.controller import AbsController, EcuMode
+from ecu.measurement import EcuTrace
+from ecu.safety import SafetyConfig, SensorSupervisor
+
+_WHEEL = "WheelSpeed"
+
+
+class EcuApplication:
+    """One ABS ECU: controller ``kind`` ('acs' | 'acm'), its calibration and its safety settings."""
+
+    def __init__(self, config: ControllerConfig, kind: str, safety: SafetyConfig | None = None,
+                 trace_capacity: int = 0):
+        if kind not in ("acs", "acm"):
+            raise ValueError(f"controller: expected 'acs' or 'acm', got {kind!r}")
+        self.config = config
+        self.kind = kind
+        self.safety = safety or SafetyConfig()
+        self.ctrl = AbsController(config, multiple_models=(kind == "acm"))
+        self.supervisor = SensorSupervisor(self.safety)
+        self.receiver = codec.Receiver([_WHEEL])
+        self.trace = EcuTrace(len(config.models), trace_capacity) if trace_capacity else None
+        period = config.period_s
+        self._status_every = max(1, round(dbc.cycle_time_s("EcuStatus") / period))
+        self._debug_every = max(1, round(dbc.cycle_time_s("EcuModelDebug") / period))
+        self._timing_every = max(1, round(dbc.cycle_time_s("EcuTiming") / period))
+        self._n_v = len(config.models) + 1
+        self._pending: list[codec.WheelSpeed] = []
+        self._max_samples = self.safety.max_samples_per_cycle
+        self.cycle_count = 0
+        self.samples = 0  # valid sensor samples used by the controller
+        self.sensor_invalid = 0  # CRC-valid frames whose SensorStatus said "invalid"
+        self.dropped_burst = 0  # valid samples beyond max_samples_per_cycle in one cycle (oldest dropped)
+        self.overruns = 0
+        self._last_counter: int | None = None
+        self._tx_counter = 0
+        self._debug_index = 0
+        self._demand_nm = 0.0
+        self._torque_nm = 0.0
+        self._mode = EcuMode.PASSIVE
+        self._win_late = self._win_exec = self._win_period = 0
+        self._sample_index = 0
+        self.sample_time_s = 0.0  # ECU time of the last sample: sensor periods since the first (alive counter)
+
+    # ------------------------------------------------------------------ rx
+    def on_frame(self, msg) -> None:
+        """Validate one received frame; valid WheelSpeed samples queue for this cycle. Never raises."""
+        res = self.receiver.decode(msg)
+        if type(res) is codec.WheelSpeed:
+            if not res.sensor_valid:
+                self.sensor_invalid += 1
+                return
+            self._pending.append(res)
+
+    # ------------------------------------------------------------------ cycle
+    def cycle(self, lateness_ns: int = 0, exec_ns: int = 0, period_ns: int = 0) -> list:
+        """One ECU cycle; timing figures are the previous cycle's (the runtime knows them after the fact)."""
+        pending = self._pending
+        valid = bool(pending)
+        if len(pending) > self._max_samples:
+            self.dropped_burst += len(pending) - self._max_samples
+            del pending[:len(pending) - self._max_samples]
+            self.ctrl.sample_gap()
+        failsafe = self.supervisor.step(valid)
+        ctrl = self.ctrl
+        for s in pending:
+            last = self._last_counter
+            # Sensor periods since the last sample, from the alive counter (lost frames show as a jump).
+            step = 0 if last is None else (s.alive_counter - last) % 16 or 16
+            if step != 1 and last is not None:
+                ctrl.sample_gap()
+            self._last_counter = s.alive_counter
+            self._sample_index += step
+            self.sample_time_s = self._sample_index * self.config.period_s
+            self._demand_nm = s.brake_demand_nm
+            if failsafe:
+                ctrl.sample_gap()
+                continue
+            self._torque_nm = ctrl.update(s.wheel_speed_radps, s.vehicle_speed_mps, s.brake_demand_nm)
+            self.samples += 1
+            if self.trace is not None:
+                self.trace.record(self.sample_time_s, ctrl)
+        pending.clear()
+        if failsafe:
+            self._mode = EcuMode.FAILSAFE
+            self._torque_nm = self._demand_nm
+        elif valid:
+            self._mode = ctrl.mode
+        # else: no fresh sample this cycle -> hold the last command (zero-order hold)
+
+        out = [codec.encode_brake_cmd(self._torque_nm, self._mode == EcuMode.ACTIVE, int(self._mode),
+                                      self._tx_counter)]
+        self._tx_counter = (self._tx_counter + 1) & 0x0F
+        k = self.cycle_count
+        if lateness_ns > self._win_late:
+            self._win_late = lateness_ns
+        if exec_ns > self._win_exec:
+            self._win_exec = exec_ns
+        if period_ns > self._win_period:
+            self._win_period = period_ns
+        if k % self._status_every == 0:
+            out.append(self._status_frame())
+        if k % self._debug_every == 0:
+            out.append(self._debug_frame())
+        if k % self._timing_every == 0:
+            out.append(codec.encode_ecu_timing(self._win_late / 1e3, self._win_exec / 1e3, self._win_period / 1e3,
+                                               k))
+            self._win_late = self._win_exec = self._win_period = 0
+        self.cycle_count = k + 1
+        return out
+
+    def _status_frame(self):
+        ctrl = self.ctrl
+        flags = codec.FaultFlag.NONE
+        if self.supervisor.failsafe:
+            flags |= codec.FaultFlag.SENSOR_TIMEOUT
+        if self.receiver.rejected:
+            flags |= codec.FaultFlag.BAD_FRAMES
+        if self.overruns:
+            flags |= codec.FaultFlag.OVERRUN
+        return codec.encode_ecu_status(ctrl.slip, self.config.target_slip, ctrl.mu_hat, ctrl.active_model,
+                                       int(self._mode), int(flags), self.overruns, self.receiver.rejected)
+
+    def _debug_frame(self):
+        i = self._debug_index
+        self._debug_index = (i + 1) % self._n_v
+        v = self.ctrl.v_est[i]
+        theta_ls = self.ctrl.theta_ls
+        ref = self.ctrl.mu_hat if i == 0 else self.config.models[i - 1]
+        err = theta_ls - ref
+        # NaN (estimator not excited) is sent as 0 with V = 0: the DBC range has no "unknown"; the dashboard
+        # reads V only where EcuStatus says the ECU is active.
+        return codec.encode_ecu_model_debug(i, v if v == v else 0.0, err if err == err else 0.0)
+
+    # ------------------------------------------------------------------ reporting
+    def counters(self) -> dict:
+        """What was received, rejected (by cause) and used; for timing.json / the soak report."""
+        rc = self.receiver.reject_counts
+        return {"cycles": self.cycle_count, "samples_used": self.samples, "accepted_frames": self.receiver.accepted,
+                "rejected_frames": self.receiver.rejected,
+                "rejected_by_cause": {r.name: rc[r] for r in codec.RejectReason if rc[r]},
+                "sensor_invalid": self.sensor_invalid, "dropped_in_burst": self.dropped_burst,
+                "failsafe_entered": self.supervisor.entered, "failsafe_recovered": self.supervisor.recovered,
+                "overruns": self.overruns}

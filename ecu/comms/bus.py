@@ -1,0 +1,304 @@
+"""One bus factory for the ECU and the vehicle, chosen by name like python-can's own configuration.
+
+Spec strings (``open_bus(spec)``):
+
+* ``remote`` -- cross-process bus through a python-can-remote server on loopback (the default on machines
+  without kernel CAN); URL from ``$ABS_REMOTE_URL``, else ``ws://127.0.0.1:54701/`` (can_remote's default port);
+* ``remote:ws://127.0.0.1:PORT/`` -- the same with an explicit URL (``ws://`` may be left out);
+* ``socketcan:vcan0`` -- kernel SocketCAN (``socketcan`` alone means ``vcan0``);
+* ``virtual:NAME`` -- python-can's in-process bus (``virtual`` alone means ``virtual:abs``), single process only.
+
+With ``spec=None``, in this order: ``$CAN_INTERFACE`` / ``$CAN_CHANNEL`` (python-can's variables; channel
+defaults as above), then ``$ABS_REMOTE_URL`` (implies remote: whoever set it started a server), then
+``socketcan:vcan0`` if ``/sys/class/net/vcan0`` exists, else ``remote``.
+
+Remote URLs must point at loopback (127.0.0.0/8, ::1, localhost): nothing here sends traffic off the machine.
+
+Remote-bus specifics (python-can-remote 0.3.0): each client gets its own python-can ``virtual`` bus inside the
+server, so ``receive_own_messages`` and ``can_filters`` are applied there, at connect time; ``set_filters()``
+afterwards would be silently ignored by can_remote, so this factory's remote bus raises instead. The handshake
+and ``shutdown()`` are bounded here (can_remote waits forever for both).
+"""
+
+from __future__ import annotations
+
+import base64
+import ipaddress
+import os
+import socket
+import time
+from dataclasses import dataclass
+from http.client import HTTPConnection
+from pathlib import Path
+from typing import Mapping
+from urllib.parse import urlparse
+
+import can
+from can.exceptions import CanInitializationError, CanOperationError
+from can_remote.client import RemoteBus as _RemoteBus
+from can_remote.client import RemoteClientProtocol as _RemoteClientProtocol
+from can_remote.protocol import RemoteError as _RemoteError
+from can_remote.websocket import WebSocket as _WebSocket
+from can_remote.websocket import WebsocketClosed as _WebsocketClosed
+from can_remote.websocket import get_accept_key as _get_accept_key
+
+INTERFACES = ("remote", "socketcan", "virtual")
+ENV_REMOTE_URL = "ABS_REMOTE_URL"
+ENV_CAN_INTERFACE = "CAN_INTERFACE"
+ENV_CAN_CHANNEL = "CAN_CHANNEL"
+DEFAULT_REMOTE_PORT = 54701  # can_remote.DEFAULT_PORT
+DEFAULT_REMOTE_URL = f"ws://127.0.0.1:{DEFAULT_REMOTE_PORT}/"
+DEFAULT_SOCKETCAN_CHANNEL = "vcan0"
+DEFAULT_VIRTUAL_CHANNEL = "abs"
+SYS_CLASS_NET = Path("/sys/class/net")
+
+
+class BusUnavailableError(CanInitializationError):
+    """The requested bus cannot be opened; the message says which one and what to do."""
+
+
+@dataclass(frozen=True)
+class BusSpec:
+    interface: str  # one of INTERFACES
+    channel: str  # URL for remote, interface name for socketcan, queue name for virtual
+    source: str = "argument"  # where the choice came from, for error messages
+
+    def __str__(self) -> str:
+        return f"{self.interface}:{self.channel}"
+
+
+def _env(env: Mapping[str, str] | None) -> Mapping[str, str]:
+    return os.environ if env is None else env
+
+
+def normalise_remote_url(url: str) -> str:
+    """``ws://host:port/path`` from ``url`` (``ws://`` optional); host must be loopback, port explicit."""
+    raw = url.strip()
+    if "://" not in raw:
+        raw = "ws://" + raw
+    parsed = urlparse(raw)
+    if parsed.scheme != "ws":
+        raise ValueError(f"remote bus URL {url!r}: only ws:// on loopback is supported")
+    host = parsed.hostname or ""
+    try:
+        port = parsed.port
+    except ValueError:
+        port = None
+    if port is None:
+        raise ValueError(f"remote bus URL {url!r}: needs an explicit port, e.g. ws://127.0.0.1:{DEFAULT_REMOTE_PORT}/")
+    if not _is_loopback(host):
+        raise ValueError(f"remote bus URL {url!r}: host {host!r} is not loopback (127.0.0.1, ::1, localhost)")
+    netloc = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    return f"ws://{netloc}{parsed.path or '/'}"
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _default_channel(interface: str, env: Mapping[str, str]) -> str:
+    if interface == "remote":
+        return env.get(ENV_REMOTE_URL, "").strip() or DEFAULT_REMOTE_URL
+    if interface == "socketcan":
+        return DEFAULT_SOCKETCAN_CHANNEL
+    return DEFAULT_VIRTUAL_CHANNEL
+
+
+def _make_spec(interface: str, channel: str, source: str, env: Mapping[str, str]) -> BusSpec:
+    interface = interface.strip().lower()
+    if interface not in INTERFACES:
+        raise ValueError(
+            f"unsupported CAN interface {interface!r} (from {source}); use one of {', '.join(INTERFACES)}"
+        )
+    channel = channel.strip() or _default_channel(interface, env)
+    if interface == "remote":
+        try:
+            channel = normalise_remote_url(channel)
+        except ValueError as exc:
+            raise ValueError(f"{exc} (from {source})") from None
+    return BusSpec(interface, channel, source)
+
+
+def parse_bus_spec(spec: str, env: Mapping[str, str] | None = None) -> BusSpec:
+    """Parse ``interface[:channel]``; a missing channel takes the interface's default (see module doc)."""
+    env = _env(env)
+    interface, _, channel = spec.strip().partition(":")
+    if not interface:
+        raise ValueError(f"empty CAN bus spec {spec!r}; expected e.g. remote, socketcan:vcan0, virtual:abs")
+    return _make_spec(interface, channel, f"bus spec {spec!r}", env)
+
+
+def resolve_bus_spec(spec: str | None = None, env: Mapping[str, str] | None = None,
+                     sys_class_net: Path = SYS_CLASS_NET) -> BusSpec:
+    """The bus to open: ``spec`` if given, else environment, else the machine's default (see module doc)."""
+    env = _env(env)
+    if spec:
+        return parse_bus_spec(spec, env)
+    iface = env.get(ENV_CAN_INTERFACE, "").strip()
+    if iface:
+        return _make_spec(iface, env.get(ENV_CAN_CHANNEL, ""), f"${ENV_CAN_INTERFACE}={iface!r}", env)
+    url = env.get(ENV_REMOTE_URL, "").strip()
+    if url:
+        return _make_spec("remote", url, f"${ENV_REMOTE_URL}", env)
+    if (sys_class_net / DEFAULT_SOCKETCAN_CHANNEL).exists():
+        return BusSpec("socketcan", DEFAULT_SOCKETCAN_CHANNEL, f"default ({sys_class_net}/vcan0 exists)")
+    return BusSpec("remote", DEFAULT_REMOTE_URL, f"default (no {sys_class_net}/vcan0)")
+
+
+def open_bus(spec: str | None = None, *, receive_own_messages: bool = False, can_filters=None,
+             connect_timeout_s: float = 5.0) -> can.BusABC:
+    """Open the bus named by ``spec`` (see ``resolve_bus_spec``). Filters are applied at creation.
+
+    Raises ``BusUnavailableError`` (a ``can.CanInitializationError``) naming the bus and the fix.
+    """
+    bus_spec = resolve_bus_spec(spec)
+    filters = list(can_filters) if can_filters else None
+    if bus_spec.interface == "remote":
+        return RemoteLoopbackBus(bus_spec.channel, receive_own_messages=receive_own_messages,
+                                 can_filters=filters, connect_timeout_s=connect_timeout_s)
+    if bus_spec.interface == "socketcan":
+        return _open_socketcan(bus_spec, receive_own_messages, filters)
+    return can.Bus(interface="virtual", channel=bus_spec.channel, receive_own_messages=receive_own_messages,
+                   can_filters=filters)
+
+
+def _open_socketcan(spec: BusSpec, receive_own_messages: bool, filters) -> can.BusABC:
+    how = ("create it with: sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && "
+           "sudo ip link set up vcan0; or use the remote bus (CAN_INTERFACE=remote)")
+    if not (SYS_CLASS_NET / spec.channel).exists():
+        raise BusUnavailableError(f"socketcan:{spec.channel} (from {spec.source}): no network interface "
+                                  f"{SYS_CLASS_NET / spec.channel}; {how}")
+    try:
+        return can.Bus(interface="socketcan", channel=spec.channel, receive_own_messages=receive_own_messages,
+                       can_filters=filters)
+    except (OSError, CanInitializationError) as exc:
+        raise BusUnavailableError(f"socketcan:{spec.channel} (from {spec.source}) failed to open: {exc}; "
+                                  f"{how}") from exc
+
+
+# ---------------------------------------------------------------------------------------------- remote
+def server_hint(url: str) -> str:
+    port = urlparse(url).port or DEFAULT_REMOTE_PORT
+    return (f"start one with `python -m plant_hil.bus_server --port {port}` (or `python -m can_remote "
+            f"--interface virtual --channel abs --host 127.0.0.1 --port {port}`), or point "
+            f"${ENV_REMOTE_URL} / the bus spec at the running server")
+
+
+_PROTOCOLS = ["can.binary+json.v1", "can.json.v1"]
+
+
+class _BoundedWebSocket(_WebSocket):
+    """can_remote's client websocket with a bounded connect + HTTP upgrade (the original waits forever)."""
+
+    def __init__(self, url: str, timeout_s: float) -> None:
+        self._timeout_s = timeout_s
+        super().__init__(url, _PROTOCOLS)
+
+    def connect(self, protocols, headers=None, ssl_context=None):  # same steps as can_remote 0.3.0
+        o = urlparse(self.url)
+        conn = HTTPConnection(o.netloc, timeout=self._timeout_s)
+        key = base64.b64encode(os.urandom(16)).decode()
+        hdrs = dict(headers or {})
+        hdrs.update({"User-Agent": f"python-can/{can.__version__} (abs ecu.comms)", "Upgrade": "WebSocket",
+                     "Connection": "Upgrade", "Sec-WebSocket-Key": key, "Sec-WebSocket-Version": "13",
+                     "Sec-WebSocket-Protocol": ",".join(protocols)})
+        try:
+            conn.request("GET", o.path or "/", headers=hdrs)
+            res = conn.getresponse()
+        except BaseException:
+            conn.close()
+            raise
+        ok = (res.status == 101 and (res.getheader("Upgrade") or "").lower() == "websocket"
+              and res.getheader("Sec-WebSocket-Accept") == _get_accept_key(key)
+              and res.getheader("Sec-WebSocket-Protocol") in protocols)
+        if not ok or conn.sock is None:
+            conn.close()
+            raise BusUnavailableError(f"{self.url} answered HTTP {res.status} {res.reason} instead of a "
+                                      f"python-can-remote websocket upgrade: is another service on that port?")
+        self.protocol = res.getheader("Sec-WebSocket-Protocol")
+        self.socket = conn.sock
+        self.socket.settimeout(None)  # frames are read after select(); blocking from here on
+
+
+class RemoteLoopbackBus(_RemoteBus):
+    """python-can-remote client with bounded connect/shutdown, clear errors and creation-time filters."""
+
+    def __init__(self, url: str, *, receive_own_messages: bool = False, can_filters=None,
+                 connect_timeout_s: float = 5.0, shutdown_timeout_s: float = 2.0) -> None:
+        url = normalise_remote_url(url)
+        self._shutdown_timeout_s = shutdown_timeout_s
+        self._filters_fixed = False
+        try:
+            websocket = _BoundedWebSocket(url, connect_timeout_s)
+        except ConnectionRefusedError as exc:
+            raise BusUnavailableError(f"remote CAN bus: connection to {url} refused (no server listening); "
+                                      f"{server_hint(url)}") from exc
+        except (socket.timeout, TimeoutError) as exc:
+            raise BusUnavailableError(f"remote CAN bus: {url} did not complete the websocket handshake within "
+                                      f"{connect_timeout_s} s") from exc
+        except OSError as exc:
+            raise BusUnavailableError(f"remote CAN bus: cannot connect to {url}: {exc}; {server_hint(url)}") from exc
+        config = {"receive_own_messages": bool(receive_own_messages), "can_filters": can_filters}
+        try:
+            # Sends the bus request; waits at most 5 s for the server's answer (can_remote's own bound).
+            self.remote_protocol = _RemoteClientProtocol(config, websocket)
+        except BaseException as exc:
+            websocket.socket.close()
+            if isinstance(exc, (_RemoteError, _WebsocketClosed, OSError)):
+                raise BusUnavailableError(f"remote CAN bus at {url} refused the bus request: {exc}") from exc
+            raise
+        self.socket = websocket.socket
+        self.channel_info = self.remote_protocol.channel_info
+        self.channel = url
+        self.url = url
+        can.BusABC.__init__(self, url)
+        self._filters_fixed = True
+
+    def set_filters(self, filters=None) -> None:
+        if self._filters_fixed:
+            raise NotImplementedError(
+                "the remote bus applies filters in the server at connect time: pass can_filters= to open_bus()"
+            )
+        super().set_filters(filters)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        try:
+            return super().recv(timeout)
+        except (_WebsocketClosed, OSError) as exc:
+            raise CanOperationError(f"remote CAN bus {self.url}: connection lost ({exc})") from exc
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        try:
+            self.remote_protocol.send_msg(msg)
+        except OSError as exc:
+            raise CanOperationError(f"remote CAN bus {self.url}: send failed ({exc})") from exc
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        try:
+            try:
+                self.remote_protocol.close()  # websocket CLOSE + half-close; the server answers CLOSE
+            except OSError:
+                pass
+            deadline = time.monotonic() + self._shutdown_timeout_s
+            while (remaining := deadline - time.monotonic()) > 0:
+                try:
+                    self.remote_protocol.recv(min(remaining, 0.2))  # drain queued frames until CLOSE/EOF
+                except _WebsocketClosed:
+                    break
+                except _RemoteError:
+                    continue
+                except (OSError, ValueError):
+                    break
+        finally:
+            try:
+                self.socket.close()
+            except OSError:
+                pass
+            can.BusABC.shutdown(self)

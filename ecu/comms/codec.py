@@ -1,0 +1,490 @@
+"""The only place frames are built and parsed.
+
+Encoders take plain floats/ints (SI units, names as in the DBC) and return a ``can.Message``; they encode with
+cantools ``Message.encode`` from the DBC, then apply E2E profile 2 (``e2e.protect``). Policy on values:
+
+* non-finite (NaN, inf) anything: ``ValueError`` naming the frame and signal;
+* physical (scaled) values: saturated to the DBC ``[min, max]`` (what a COM layer does with a range);
+* enumerations (``EcuMode``, ``ActiveModel``, ``ModelIndex``): must be in range, else ``ValueError``;
+* rolling counts and alive counters: any non-negative int, reduced modulo ``2**length`` of the signal.
+
+Decoders never raise: they return the decoded values (a NamedTuple named like the frame) or a ``RejectReason``.
+Checks, in AUTOSAR order: ID, frame type, DLC, CRC, alive counter (only with a ``CounterTracker``), cantools
+decode, finiteness, DBC range. A ``CounterTracker`` follows every CRC-valid frame.
+
+All tables are built on first use from the DBC in use (``dbc.dbc_path()``); ``reset_cache()`` rebuilds them.
+Measured encode + decode cost: see ``bench/bus_latency.py`` (about 5 us of each is the pure-Python crccheck CRC).
+"""
+
+from __future__ import annotations
+
+import enum
+from math import isfinite
+from typing import Iterable, NamedTuple
+
+import can
+
+from . import dbc, e2e
+
+
+class RejectReason(enum.IntEnum):
+    """Why a received frame was not accepted. Starts at 1 so that no reason is falsy."""
+
+    UNKNOWN_ID = 1
+    BAD_DLC = 2
+    BAD_CRC = 3
+    COUNTER_REPEATED = 4
+    COUNTER_SKIPPED = 5
+    OUT_OF_RANGE = 6
+    NON_FINITE = 7
+    DECODE_ERROR = 8
+
+
+class EcuMode(enum.IntEnum):
+    """``EcuMode`` value table of the DBC (checked against it by tests/test_dbc_contract.py)."""
+
+    PASSIVE = 0
+    ACTIVE = 1
+    FAIL_SAFE = 2
+
+
+class FaultFlag(enum.IntFlag):
+    """Bits of ``EcuStatus.FaultFlags`` (DBC value table and comment)."""
+
+    NONE = 0
+    SENSOR_TIMEOUT = 1
+    BAD_FRAMES = 2
+    OVERRUN = 4
+
+
+#: ``ActiveModel`` / ``ModelIndex`` value meaning "adaptive estimate" (1..4 are the fixed models of the bank).
+ADAPTIVE_MODEL = 0
+
+
+# ---------------------------------------------------------------------------------------------------- values
+class WheelSpeed(NamedTuple):
+    wheel_speed_radps: float
+    vehicle_speed_mps: float
+    brake_demand_nm: float
+    sensor_valid: bool
+    alive_counter: int
+
+
+class BrakeCmd(NamedTuple):
+    brake_torque_cmd_nm: float
+    abs_active: bool
+    ecu_mode: EcuMode
+    alive_counter: int
+
+
+class EcuStatus(NamedTuple):
+    slip: float
+    slip_target: float
+    mu_hat: float
+    active_model: int
+    ecu_mode: EcuMode
+    fault_flags: FaultFlag
+    loop_overruns: int
+    rejected_frames: int
+
+
+class EcuModelDebug(NamedTuple):
+    model_index: int
+    v_est: float
+    theta_err_est: float
+
+
+class EcuTiming(NamedTuple):
+    wake_lateness_max_us: int
+    exec_time_max_us: int
+    period_max_us: int
+    cycle_count: int
+
+
+class PlantTruth(NamedTuple):
+    sim_time_s: float
+    stop_distance_m: float
+    mu_true: float
+    slip_true: float
+    torque_applied_nm: float
+    fallback_active: bool
+
+
+Decoded = WheelSpeed | BrakeCmd | EcuStatus | EcuModelDebug | EcuTiming | PlantTruth
+
+# Encoding policy per signal (see module docstring).
+_PHYS, _BOOL, _ENUM, _ROLL = "phys", "bool", "enum", "roll"
+
+# Python field -> DBC signal, policy, decoded type. Field order = NamedTuple order = encoder argument order.
+_LAYOUT: dict[str, tuple[type, tuple[tuple[str, str, str, object], ...]]] = {
+    "WheelSpeed": (WheelSpeed, (
+        ("wheel_speed_radps", "WheelSpeed_radps", _PHYS, None),
+        ("vehicle_speed_mps", "VehicleSpeed_mps", _PHYS, None),
+        ("brake_demand_nm", "BrakeDemand_Nm", _PHYS, None),
+        ("sensor_valid", "SensorStatus", _BOOL, bool),
+        ("alive_counter", e2e.COUNTER_SIGNAL, _ROLL, None),
+    )),
+    "BrakeCmd": (BrakeCmd, (
+        ("brake_torque_cmd_nm", "BrakeTorqueCmd_Nm", _PHYS, None),
+        ("abs_active", "AbsActive", _BOOL, bool),
+        ("ecu_mode", "EcuMode", _ENUM, EcuMode),
+        ("alive_counter", e2e.COUNTER_SIGNAL, _ROLL, None),
+    )),
+    "EcuStatus": (EcuStatus, (
+        ("slip", "Slip", _PHYS, None),
+        ("slip_target", "SlipTarget", _PHYS, None),
+        ("mu_hat", "MuHat", _PHYS, None),
+        ("active_model", "ActiveModel", _ENUM, None),
+        ("ecu_mode", "EcuMode", _ENUM, EcuMode),
+        ("fault_flags", "FaultFlags", _ENUM, FaultFlag),
+        ("loop_overruns", "LoopOverruns", _ROLL, None),
+        ("rejected_frames", "RejectedFrames", _ROLL, None),
+    )),
+    "EcuModelDebug": (EcuModelDebug, (
+        ("model_index", "ModelIndex", _ENUM, None),
+        ("v_est", "V_est", _PHYS, None),
+        ("theta_err_est", "ThetaErr_est", _PHYS, None),
+    )),
+    "EcuTiming": (EcuTiming, (
+        ("wake_lateness_max_us", "WakeLatenessMax_us", _PHYS, None),
+        ("exec_time_max_us", "ExecTimeMax_us", _PHYS, None),
+        ("period_max_us", "PeriodMax_us", _PHYS, None),
+        ("cycle_count", "CycleCount", _ROLL, None),
+    )),
+    "PlantTruth": (PlantTruth, (
+        ("sim_time_s", "SimTime_s", _PHYS, None),
+        ("stop_distance_m", "StopDistance_m", _PHYS, None),
+        ("mu_true", "MuTrue", _PHYS, None),
+        ("slip_true", "SlipTrue", _PHYS, None),
+        ("torque_applied_nm", "TorqueApplied_Nm", _PHYS, None),
+        ("fallback_active", "FallbackActive", _BOOL, bool),
+    )),
+}
+
+
+# ---------------------------------------------------------------------------------------------- counters
+class CounterTracker:
+    """Alive-counter check of one receiver for one frame (AUTOSAR profile 2 state machine, simplified).
+
+    First frame: accepted. delta = (counter - last) mod modulus; 0 -> COUNTER_REPEATED (state kept);
+    1..max_delta -> accepted (delta - 1 frames counted as lost); > max_delta -> COUNTER_SKIPPED, and the
+    tracker resynchronises on this counter so the next in-sequence frame is accepted again.
+    """
+
+    __slots__ = ("max_delta", "modulus", "last", "accepted", "lost", "repeated", "skipped")
+
+    def __init__(self, max_delta: int = 2, modulus: int = 16) -> None:
+        if not 1 <= max_delta < modulus:
+            raise ValueError(f"max_delta must be in 1..{modulus - 1}, got {max_delta}")
+        self.max_delta = max_delta
+        self.modulus = modulus
+        self.last: int | None = None
+        self.accepted = self.lost = self.repeated = self.skipped = 0
+
+    @classmethod
+    def for_frame(cls, name: str, max_delta: int | None = None) -> "CounterTracker":
+        """Tracker with the frame's DBC ``E2EMaxDeltaCounter`` (unless given) and counter modulus."""
+        cfg = e2e.config(name)
+        if cfg is None:
+            raise ValueError(f"frame {name!r} carries no alive counter (no E2EProfile in the DBC)")
+        return cls(cfg.max_delta_counter if max_delta is None else max_delta, cfg.counter_modulus)
+
+    def check(self, counter: int) -> RejectReason | None:
+        """None if ``counter`` is acceptable, else the reject reason. Updates the state."""
+        last = self.last
+        if last is None:
+            self.last = counter
+            self.accepted += 1
+            return None
+        delta = (counter - last) % self.modulus
+        if delta == 0:
+            self.repeated += 1
+            return RejectReason.COUNTER_REPEATED
+        self.last = counter
+        if delta > self.max_delta:
+            self.skipped += 1
+            return RejectReason.COUNTER_SKIPPED
+        self.lost += delta - 1
+        self.accepted += 1
+        return None
+
+    def reset(self) -> None:
+        """Forget the last counter (e.g. after a reception timeout): the next frame is accepted as the first."""
+        self.last = None
+
+
+# ---------------------------------------------------------------------------------------------- frames
+class FrameCodec:
+    """Encoder/decoder of one DBC frame; built from the DBC by ``frame_codec(name)``."""
+
+    __slots__ = ("name", "message", "frame_id", "length", "e2e", "fields", "tuple_cls",
+                 "_buf", "_enc", "_dec", "_encode_fn", "_decode_fn")
+
+    def __init__(self, name: str) -> None:
+        tuple_cls, layout = _LAYOUT[name]
+        msg = dbc.message(name)
+        signals = {s.name: s for s in msg.signals}
+        self.name = name
+        self.message = msg
+        self.frame_id = msg.frame_id
+        self.length = msg.length
+        self.e2e = e2e.config(name)
+        self.tuple_cls = tuple_cls
+        self.fields = tuple(f for f, *_ in layout)
+        missing = [sig for _, sig, _, _ in layout if sig not in signals]
+        extra = set(signals) - {sig for _, sig, _, _ in layout} - {e2e.CRC_SIGNAL}
+        if missing or extra:
+            raise dbc.DbcError(
+                f"frame {name} in {dbc.dbc_path()}: codec expects signals "
+                f"{[sig for _, sig, _, _ in layout]}; missing {missing}, unexpected {sorted(extra)}"
+            )
+        # Preallocated signal dict, reused by every encode of this frame.
+        self._buf = {sig: 0 for sig in signals}
+        enc, dec = [], []
+        for field, sig_name, kind, conv in layout:
+            s = signals[sig_name]
+            lo = s.minimum if s.minimum is not None else -float("inf")
+            hi = s.maximum if s.maximum is not None else float("inf")
+            enc.append((field, sig_name, kind, lo, hi, 1 << s.length))
+            tol = abs(s.scale) * 1e-6  # same tolerance cantools applies to its own range check
+            dec.append((sig_name, lo - tol, hi + tol, conv, s.is_float))
+        self._enc = tuple(enc)
+        self._dec = tuple(dec)
+        self._encode_fn = msg.encode
+        self._decode_fn = msg.decode
+
+    # ---- encode
+    def encode(self, values: tuple) -> can.Message:
+        """Encode field values (in ``fields`` order) into a ready-to-send ``can.Message``.
+
+        Reuses one signal dict per frame: do not encode the same frame from two threads at once.
+        """
+        if len(values) != len(self._enc):
+            raise TypeError(f"{self.name}: expected {len(self._enc)} values {self.fields}, got {len(values)}")
+        buf = self._buf
+        for (field, sig, kind, lo, hi, mod), v in zip(self._enc, values):
+            if kind is _PHYS:
+                if not isfinite(v):
+                    raise ValueError(f"{self.name}.{sig} ({field}): expected a finite number, got {v!r}")
+                if v < lo:
+                    v = lo
+                elif v > hi:
+                    v = hi
+            elif kind is _BOOL:
+                v = 1 if v else 0
+            else:
+                if not isfinite(v) or v != int(v):
+                    raise ValueError(f"{self.name}.{sig} ({field}): expected an integer, got {v!r}")
+                v = int(v)
+                if kind is _ROLL:
+                    if v < 0:
+                        raise ValueError(f"{self.name}.{sig} ({field}): expected a count >= 0, got {v}")
+                    v %= mod
+                elif not lo <= v <= hi:
+                    raise ValueError(f"{self.name}.{sig} ({field}): expected {lo:g}..{hi:g}, got {v}")
+            buf[sig] = v
+        payload = self._encode_fn(buf, scaling=True, padding=False, strict=False)  # range handled above
+        if self.e2e is not None:
+            payload = e2e.protect(self.e2e, payload)
+        return can.Message(arbitration_id=self.frame_id, is_extended_id=False, is_rx=False, dlc=self.length,
+                           data=payload)
+
+    # ---- decode
+    def decode(self, msg: can.Message, tracker: CounterTracker | None = None) -> Decoded | RejectReason:
+        """Decoded values, or why the frame is rejected. Never raises."""
+        try:
+            if msg.arbitration_id != self.frame_id or msg.is_extended_id:
+                return RejectReason.UNKNOWN_ID
+            if msg.is_remote_frame or msg.is_error_frame:
+                return RejectReason.DECODE_ERROR
+            data = msg.data
+            if msg.dlc != self.length or len(data) != self.length:
+                return RejectReason.BAD_DLC
+            cfg = self.e2e
+            if cfg is not None:
+                if not e2e.check(cfg, data):
+                    return RejectReason.BAD_CRC
+                if tracker is not None:
+                    reason = tracker.check(data[1] & 0x0F)
+                    if reason is not None:
+                        return reason
+            try:
+                decoded = self._decode_fn(bytes(data), decode_choices=False, scaling=True,
+                                          allow_truncated=False, allow_excess=False)
+            except Exception:
+                return RejectReason.DECODE_ERROR
+            out = []
+            for sig, lo, hi, conv, is_float in self._dec:
+                v = decoded[sig]
+                if is_float and not isfinite(v):
+                    return RejectReason.NON_FINITE
+                if v < lo or v > hi:
+                    return RejectReason.OUT_OF_RANGE
+                out.append(v if conv is None else conv(v))
+            return self.tuple_cls._make(out)
+        except Exception:  # anything malformed (e.g. not a can.Message): reject, never raise
+            return RejectReason.DECODE_ERROR
+
+
+_CODECS: dict[str, FrameCodec] | None = None
+_BY_ID: dict[int, FrameCodec] = {}
+
+
+def _codecs() -> dict[str, FrameCodec]:
+    global _CODECS, _BY_ID
+    if _CODECS is None:
+        # Frames of the DBC without a layout here decode as UNKNOWN_ID (tests/test_dbc_contract.py insists
+        # there are none); a frame with a layout but missing from the DBC is an error.
+        codecs = {n: FrameCodec(n) for n in _LAYOUT}
+        _BY_ID = {c.frame_id: c for c in codecs.values()}
+        _CODECS = codecs
+    return _CODECS
+
+
+def reset_cache() -> None:
+    """Forget the loaded DBC and codec tables (after changing ``$ABS_DBC``)."""
+    global _CODECS, _BY_ID
+    _CODECS, _BY_ID = None, {}
+    dbc._load.cache_clear()
+    e2e._config.cache_clear()
+
+
+def frame_codec(name: str) -> FrameCodec:
+    """The codec of frame ``name``."""
+    try:
+        return _codecs()[name]
+    except KeyError:
+        raise ValueError(f"unknown frame {name!r}; frames: {', '.join(_codecs())}") from None
+
+
+def frame_names() -> tuple[str, ...]:
+    return tuple(_codecs())
+
+
+# ---------------------------------------------------------------------------------------------- encoders
+def encode_wheel_speed(wheel_speed_radps: float, vehicle_speed_mps: float, brake_demand_nm: float,
+                       sensor_valid: bool, alive_counter: int) -> can.Message:
+    """WheelSpeed frame (PLANT -> ECU, 1 ms). Speeds in rad/s and m/s, demand in N m."""
+    c = _CODECS["WheelSpeed"] if _CODECS is not None else frame_codec("WheelSpeed")
+    return c.encode((wheel_speed_radps, vehicle_speed_mps, brake_demand_nm, sensor_valid, alive_counter))
+
+
+def encode_brake_cmd(brake_torque_cmd_nm: float, abs_active: bool, ecu_mode: int,
+                     alive_counter: int) -> can.Message:
+    """BrakeCmd frame (ECU -> PLANT, 1 ms). Torque in N m; ``ecu_mode`` an ``EcuMode``."""
+    c = _CODECS["BrakeCmd"] if _CODECS is not None else frame_codec("BrakeCmd")
+    return c.encode((brake_torque_cmd_nm, abs_active, ecu_mode, alive_counter))
+
+
+def encode_ecu_status(slip: float, slip_target: float, mu_hat: float, active_model: int, ecu_mode: int,
+                      fault_flags: int, loop_overruns: int, rejected_frames: int) -> can.Message:
+    """EcuStatus frame (10 ms). Counts are rolling (taken modulo 256)."""
+    c = _CODECS["EcuStatus"] if _CODECS is not None else frame_codec("EcuStatus")
+    return c.encode((slip, slip_target, mu_hat, active_model, ecu_mode, fault_flags, loop_overruns,
+                     rejected_frames))
+
+
+def encode_ecu_model_debug(model_index: int, v_est: float, theta_err_est: float) -> can.Message:
+    """EcuModelDebug frame (10 ms, one ModelIndex 0..4 per frame, rotating)."""
+    c = _CODECS["EcuModelDebug"] if _CODECS is not None else frame_codec("EcuModelDebug")
+    return c.encode((model_index, v_est, theta_err_est))
+
+
+def encode_ecu_timing(wake_lateness_max_us: float, exec_time_max_us: float, period_max_us: float,
+                      cycle_count: int) -> can.Message:
+    """EcuTiming frame (10 ms). Times in us (saturate at the DBC max), cycle count rolling."""
+    c = _CODECS["EcuTiming"] if _CODECS is not None else frame_codec("EcuTiming")
+    return c.encode((wake_lateness_max_us, exec_time_max_us, period_max_us, cycle_count))
+
+
+def encode_plant_truth(sim_time_s: float, stop_distance_m: float, mu_true: float, slip_true: float,
+                       torque_applied_nm: float, fallback_active: bool) -> can.Message:
+    """PlantTruth frame (PLANT -> all, 10 ms, display grade)."""
+    c = _CODECS["PlantTruth"] if _CODECS is not None else frame_codec("PlantTruth")
+    return c.encode((sim_time_s, stop_distance_m, mu_true, slip_true, torque_applied_nm, fallback_active))
+
+
+# ---------------------------------------------------------------------------------------------- decoders
+def decode_wheel_speed(msg: can.Message, tracker: CounterTracker | None = None) -> WheelSpeed | RejectReason:
+    c = _CODECS["WheelSpeed"] if _CODECS is not None else frame_codec("WheelSpeed")
+    return c.decode(msg, tracker)
+
+
+def decode_brake_cmd(msg: can.Message, tracker: CounterTracker | None = None) -> BrakeCmd | RejectReason:
+    c = _CODECS["BrakeCmd"] if _CODECS is not None else frame_codec("BrakeCmd")
+    return c.decode(msg, tracker)
+
+
+def decode_ecu_status(msg: can.Message) -> EcuStatus | RejectReason:
+    c = _CODECS["EcuStatus"] if _CODECS is not None else frame_codec("EcuStatus")
+    return c.decode(msg)
+
+
+def decode_ecu_model_debug(msg: can.Message) -> EcuModelDebug | RejectReason:
+    c = _CODECS["EcuModelDebug"] if _CODECS is not None else frame_codec("EcuModelDebug")
+    return c.decode(msg)
+
+
+def decode_ecu_timing(msg: can.Message) -> EcuTiming | RejectReason:
+    c = _CODECS["EcuTiming"] if _CODECS is not None else frame_codec("EcuTiming")
+    return c.decode(msg)
+
+
+def decode_plant_truth(msg: can.Message) -> PlantTruth | RejectReason:
+    c = _CODECS["PlantTruth"] if _CODECS is not None else frame_codec("PlantTruth")
+    return c.decode(msg)
+
+
+def decode(msg: can.Message, trackers: dict[str, CounterTracker] | None = None) -> Decoded | RejectReason:
+    """Decode any contract frame, dispatching on its ID. ``trackers``: frame name -> CounterTracker."""
+    if _CODECS is None:
+        _codecs()
+    try:
+        c = _BY_ID.get(msg.arbitration_id)
+    except Exception:
+        return RejectReason.DECODE_ERROR
+    if c is None:
+        return RejectReason.UNKNOWN_ID
+    return c.decode(msg, trackers.get(c.name) if trackers else None)
+
+
+class Receiver:
+    """Decode state of one receiving process: a CounterTracker per E2E frame and reject statistics.
+
+    ``frames`` limits what is accepted (others -> UNKNOWN_ID), e.g. ``Receiver(["WheelSpeed"])`` in the ECU.
+    """
+
+    def __init__(self, frames: Iterable[str] | None = None, max_delta: int | None = None) -> None:
+        codecs = _codecs()
+        names = tuple(frames) if frames is not None else tuple(codecs)
+        for n in names:
+            frame_codec(n)
+        self._by_id = {codecs[n].frame_id: codecs[n] for n in names}
+        self.trackers: dict[str, CounterTracker] = {
+            n: CounterTracker.for_frame(n, max_delta) for n in names if codecs[n].e2e is not None
+        }
+        self._tracker_by_id = {codecs[n].frame_id: self.trackers.get(n) for n in names}
+        self.accepted = 0
+        self.rejected = 0
+        #: reject count per reason, indexed by ``RejectReason`` value (index 0 unused)
+        self.reject_counts = [0] * (max(RejectReason) + 1)
+
+    def decode(self, msg: can.Message) -> Decoded | RejectReason:
+        try:
+            fid = msg.arbitration_id
+            c = self._by_id.get(fid)
+        except Exception:
+            c, fid = None, None
+        result = c.decode(msg, self._tracker_by_id[fid]) if c is not None else (
+            RejectReason.UNKNOWN_ID if fid is not None else RejectReason.DECODE_ERROR)
+        if type(result) is RejectReason:
+            self.rejected += 1
+            self.reject_counts[result] += 1
+        else:
+            self.accepted += 1
+        return result
+
+    def reset_counters(self) -> None:
+        """Resynchronise every alive-counter check (e.g. after a reception timeout)."""
+        for t in self.trackers.values():
+            t.reset()

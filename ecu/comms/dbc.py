@@ -1,0 +1,203 @@
+"""The bus contract: locate, load (once) and query ``dbc/abs.dbc``.
+
+Everything about a frame (ID, layout, scale, range, cycle time, E2E data IDs) comes from the DBC; code asks this
+module by frame name and never hard-codes an ID or a byte offset.
+
+Lookup order for the file: ``$ABS_DBC`` if set, else ``<repo>/dbc/abs.dbc`` found relative to this file.
+
+``python -m ecu.comms.dbc`` prints the frame table and the worst-case bus load.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cantools
+from cantools.database.can import Database, Message
+
+#: Environment variable that overrides the DBC location.
+ENV_DBC = "ABS_DBC"
+#: ecu/comms/dbc.py -> parents[2] is the repository root.
+DEFAULT_DBC_PATH = Path(__file__).resolve().parents[2] / "dbc" / "abs.dbc"
+#: Bit rate used for the bus-load figure when the DBC has no ``Baudrate`` attribute (chassis CAN is 500 kbit/s).
+DEFAULT_BITRATE_BPS = 500_000
+
+
+class DbcError(RuntimeError):
+    """The bus contract is missing, unreadable or lacks something the code relies on."""
+
+
+def dbc_path() -> Path:
+    """Path of the DBC in use: ``$ABS_DBC`` if set (non-empty), else ``<repo>/dbc/abs.dbc``."""
+    override = os.environ.get(ENV_DBC, "").strip()
+    return Path(override).expanduser().resolve() if override else DEFAULT_DBC_PATH
+
+
+@functools.lru_cache(maxsize=4)
+def _load(path: Path) -> Database:
+    if not path.is_file():
+        origin = f"${ENV_DBC}" if os.environ.get(ENV_DBC, "").strip() else "the default location"
+        raise DbcError(
+            f"CAN database not found: {path} (from {origin}). "
+            f"Set {ENV_DBC}=/path/to/abs.dbc or restore dbc/abs.dbc in the repository."
+        )
+    try:
+        return cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    except Exception as exc:  # cantools raises several unrelated types for a bad file
+        raise DbcError(f"cannot parse CAN database {path}: {exc}") from exc
+
+
+def load_db() -> Database:
+    """The parsed DBC (cantools ``Database``), loaded once per path and cached."""
+    return _load(dbc_path())
+
+
+def message(name: str) -> Message:
+    """The cantools message object for frame ``name`` (e.g. ``"WheelSpeed"``)."""
+    db = load_db()
+    try:
+        return db.get_message_by_name(name)
+    except KeyError:
+        known = ", ".join(m.name for m in db.messages)
+        raise DbcError(f"frame {name!r} is not in {dbc_path()} (frames: {known})") from None
+
+
+def messages() -> dict[str, Message]:
+    """All frames of the contract by name, in DBC order."""
+    return {m.name: m for m in load_db().messages}
+
+
+def frame_id(name: str) -> int:
+    """Arbitration ID of frame ``name``."""
+    return message(name).frame_id
+
+
+def cycle_time_s(name: str) -> float:
+    """Transmission period of frame ``name`` in seconds, from its ``GenMsgCycleTime`` attribute (ms)."""
+    msg = message(name)
+    if not msg.cycle_time:
+        raise DbcError(f"frame {name!r} (0x{msg.frame_id:03X}) has no GenMsgCycleTime attribute in {dbc_path()}")
+    return msg.cycle_time / 1000.0
+
+
+def cycle_times_s() -> dict[str, float]:
+    """``{frame name: period in s}`` for every frame."""
+    return {name: cycle_time_s(name) for name in messages()}
+
+
+def message_attribute(name: str, attribute: str, default=None):
+    """Value of the DBC message attribute ``attribute`` (``BA_ ... BO_``) of frame ``name``, else its default."""
+    msg = message(name)
+    attrs = msg.dbc.attributes if msg.dbc is not None else {}
+    if attribute in attrs:
+        return attrs[attribute].value
+    definitions = load_db().dbc.attribute_definitions if load_db().dbc is not None else {}
+    if attribute in definitions and definitions[attribute].default_value is not None:
+        return definitions[attribute].default_value
+    return default
+
+
+def bitrate_bps() -> int:
+    """Nominal bit rate of the bus, from the database ``Baudrate`` attribute."""
+    buses = load_db().buses
+    if buses and buses[0].baudrate:
+        return int(buses[0].baudrate)
+    return DEFAULT_BITRATE_BPS
+
+
+def can_filters(*names: str) -> list[dict]:
+    """python-can ``can_filters`` that pass exactly the frames ``names`` (11-bit IDs)."""
+    return [{"can_id": frame_id(n), "can_mask": 0x7FF, "extended": False} for n in names]
+
+
+def frame_bits_worst_case(data_bytes: int, extended_id: bool = False) -> int:
+    """Worst-case length on the wire of a classic CAN data frame, in bits, including the 3-bit interframe space.
+
+    C = g + 8 s + 13 + floor((g + 8 s - 1) / 4), g = 34 (11-bit ID) or 54 (29-bit ID), s = data bytes:
+    the stuff-bit bound of Davis, Burns, Bril, Lukkien, "Controller Area Network (CAN) schedulability analysis:
+    refuted, revisited and revised", Real-Time Systems 35 (2007), eq. (15). 8 bytes, 11-bit ID: 135 bits.
+    """
+    if not 0 <= data_bytes <= 8:
+        raise ValueError(f"classic CAN carries 0..8 data bytes, got {data_bytes}")
+    g = 54 if extended_id else 34
+    return g + 8 * data_bytes + 13 + (g + 8 * data_bytes - 1) // 4
+
+
+@dataclass(frozen=True)
+class FrameLoad:
+    name: str
+    frame_id: int
+    period_s: float
+    bits: int  # worst-case bits per frame
+    bits_per_s: float
+
+
+@dataclass(frozen=True)
+class BusLoad:
+    bitrate_bps: int
+    frames: tuple[FrameLoad, ...]
+
+    @property
+    def bits_per_s(self) -> float:
+        return sum(f.bits_per_s for f in self.frames)
+
+    @property
+    def load(self) -> float:
+        """Worst-case utilisation, 0..1 (can exceed 1: then the schedule is infeasible)."""
+        return self.bits_per_s / self.bitrate_bps
+
+
+def bus_load(bitrate: int | None = None) -> BusLoad:
+    """Worst-case bus load of the contract: every frame at its DBC cycle time, worst-case bit stuffing."""
+    rate = bitrate or bitrate_bps()
+    frames = []
+    for name, msg in messages().items():
+        period = cycle_time_s(name)
+        bits = frame_bits_worst_case(msg.length, msg.is_extended_frame)
+        frames.append(FrameLoad(name, msg.frame_id, period, bits, bits / period))
+    return BusLoad(rate, tuple(sorted(frames, key=lambda f: f.frame_id)))
+
+
+def format_frame_table() -> str:
+    """Human-readable table: ID, name, cycle, sender, signals (unit, scale, range)."""
+    lines = []
+    for msg in sorted(load_db().messages, key=lambda m: m.frame_id):
+        lines.append(
+            f"0x{msg.frame_id:03X} {msg.name:<14} {msg.cycle_time:>3} ms  {msg.length} B  "
+            f"{','.join(msg.senders)} -> {','.join(sorted(msg.receivers))}"
+        )
+        for sig in msg.signals:
+            kind = "float32" if sig.is_float else f"{sig.length} bit{'s' if sig.length > 1 else ''}"
+            mux = f" (mux {min(sig.multiplexer_ids)}..{max(sig.multiplexer_ids)})" if sig.multiplexer_ids else ""
+            mux = " (multiplexer)" if sig.is_multiplexer else mux
+            lines.append(
+                f"      {sig.name:<20} @{sig.start:<2} {kind:<8} scale {sig.scale:<8g} offset {sig.offset:<5g} "
+                f"[{sig.minimum:g} .. {sig.maximum:g}] {sig.unit or ''}{mux}"
+            )
+    return "\n".join(lines)
+
+
+def format_bus_load(load: BusLoad | None = None) -> str:
+    load = load or bus_load()
+    lines = [f"worst-case bus load at {load.bitrate_bps / 1000:g} kbit/s (11-bit IDs, worst-case stuffing):"]
+    for f in load.frames:
+        lines.append(
+            f"  0x{f.frame_id:03X} {f.name:<14} every {f.period_s * 1e3:g} ms x {f.bits} bit = "
+            f"{f.bits_per_s / 1000:7.1f} kbit/s ({100 * f.bits_per_s / load.bitrate_bps:5.1f} %)"
+        )
+    lines.append(f"  total {load.bits_per_s / 1000:.1f} kbit/s = {100 * load.load:.1f} %")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    print(f"DBC: {dbc_path()}")
+    print(format_frame_table())
+    print()
+    print(format_bus_load())
+
+
+if __name__ == "__main__":
+    main()

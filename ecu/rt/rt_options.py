@@ -1,0 +1,269 @@
+"""Best-effort real-time settings for the ECU process: CPU affinity, SCHED_FIFO, mlockall, GC freeze.
+
+Each setting is tried only when asked for, and its outcome is reported (granted, or refused with the errno
+name and text); nothing here raises because a setting was refused, since an unprivileged CI runner or a
+container without CAP_SYS_NICE / CAP_IPC_LOCK must still run the ECU, only with worse jitter, and the
+timing report must say so.
+
+Scope: affinity and the scheduling policy apply to the *calling thread* (pid 0 = the caller on Linux), so call
+``apply_rt_options`` from the thread that runs the loop, before starting it. ``mlockall`` and the GC are
+process-wide.
+
+Measured on the project's shared 2-core VM (reference/FACTS.md): with SCHED_FIFO + affinity +
+gc.freeze()/gc.disable() + mlockall a 1 kHz time.sleep loop wakes p50 34 / p99 87-170 us late; the spin
+margin of ``FixedRateLoop(mode="precise")`` is what gets single-digit microseconds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import errno as _errno
+import gc
+import os
+from dataclasses import asdict, dataclass, field
+from typing import Iterator, Optional
+
+__all__ = ["OptionOutcome", "RtReport", "apply_rt_options", "restore", "rt_options"]
+
+# <sys/mman.h> on Linux (all architectures Python supports here).
+MCL_CURRENT = 1
+MCL_FUTURE = 2
+
+_POLICY_NAMES = {
+    getattr(os, name): name
+    for name in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+    if hasattr(os, name)
+}
+
+
+@dataclass(frozen=True)
+class OptionOutcome:
+    """Outcome of one setting.
+
+    requested: the caller asked for it. granted: it is in effect. value: what was asked (CPU number, FIFO
+    priority, mlockall flags) or None. error: "ENAME: strerror text" when refused, else None.
+    """
+
+    requested: bool
+    granted: bool
+    value: Optional[int] = None
+    error: Optional[str] = None
+
+    @property
+    def refused(self) -> bool:
+        return self.requested and not self.granted
+
+
+_NOT_REQUESTED = OptionOutcome(requested=False, granted=False)
+
+
+@dataclass(frozen=True)
+class RtReport:
+    """What apply_rt_options did, plus the state needed to undo it (see restore()).
+
+    policy / priority: the calling thread's scheduling policy name and priority read back afterwards.
+    prev_*: state before the call, used by restore(); not part of to_dict()'s "options" block.
+    """
+
+    affinity: OptionOutcome = _NOT_REQUESTED
+    fifo: OptionOutcome = _NOT_REQUESTED
+    mlockall: OptionOutcome = _NOT_REQUESTED
+    gc_freeze: OptionOutcome = _NOT_REQUESTED
+    policy: str = "unknown"
+    priority: int = 0
+    cpus: tuple = ()
+    prev_affinity: Optional[tuple] = field(default=None, repr=False)
+    prev_policy: Optional[int] = field(default=None, repr=False)
+    prev_priority: int = field(default=0, repr=False)
+    prev_gc_enabled: bool = field(default=True, repr=False)
+
+    @property
+    def all_granted(self) -> bool:
+        """True when every requested setting was granted."""
+        return not any(o.refused for o in (self.affinity, self.fifo, self.mlockall, self.gc_freeze))
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary for timing.json."""
+        return {
+            "policy": self.policy,
+            "priority": self.priority,
+            "cpus": list(self.cpus),
+            "all_granted": self.all_granted,
+            "options": {
+                "affinity": asdict(self.affinity),
+                "sched_fifo": asdict(self.fifo),
+                "mlockall": asdict(self.mlockall),
+                "gc_freeze": asdict(self.gc_freeze),
+            },
+        }
+
+
+def _errno_text(exc: BaseException) -> str:
+    code = getattr(exc, "errno", None)
+    if code:
+        return f"{_errno.errorcode.get(code, str(code))}: {os.strerror(code)}"
+    return f"{type(exc).__name__}: {exc}"
+
+
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(None, use_errno=True)
+
+
+def _mlockall(flags: int) -> int:
+    """mlockall(flags) through libc; returns 0 or the errno. Module-level so tests can replace it."""
+    libc = _libc()
+    if libc.mlockall(ctypes.c_int(flags)) != 0:
+        return ctypes.get_errno() or _errno.EPERM
+    return 0
+
+
+def _munlockall() -> int:
+    libc = _libc()
+    if libc.munlockall() != 0:
+        return ctypes.get_errno() or _errno.EPERM
+    return 0
+
+
+def _current_policy() -> tuple[str, int]:
+    try:
+        pol = os.sched_getscheduler(0)
+        prio = os.sched_getparam(0).sched_priority
+        return _POLICY_NAMES.get(pol, str(pol)), prio
+    except (OSError, AttributeError) as exc:
+        return f"unknown ({_errno_text(exc)})", 0
+
+
+def apply_rt_options(
+    cpu: Optional[int],
+    fifo_priority: Optional[int],
+    lock_memory: bool,
+    freeze_gc: bool,
+) -> RtReport:
+    """Try each requested real-time setting and report what was granted. Never raises for a refusal.
+
+    Args:
+        cpu: pin the calling thread to this CPU (os.sched_setaffinity), or None to leave affinity alone.
+        fifo_priority: SCHED_FIFO priority 1..99 for the calling thread (os.sched_setscheduler), or None.
+        lock_memory: mlockall(MCL_CURRENT | MCL_FUTURE) via ctypes, so page faults cannot stall a cycle.
+            Needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK; with MCL_FUTURE later allocations beyond
+            the limit fail, so only use it in the ECU process.
+        freeze_gc: gc.collect(), gc.freeze() (existing objects leave the collector's generations) and
+            gc.disable(), so no collection pause lands in a cycle. Always granted.
+
+    Returns:
+        RtReport; pass it to restore() (or use the rt_options() context manager) to undo.
+    """
+    prev_policy: Optional[int]
+    try:
+        prev_policy = os.sched_getscheduler(0)
+        prev_priority = os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        prev_policy, prev_priority = None, 0
+    try:
+        prev_affinity: Optional[tuple] = tuple(sorted(os.sched_getaffinity(0)))
+    except (OSError, AttributeError):
+        prev_affinity = None
+    prev_gc_enabled = gc.isenabled()
+
+    affinity = _NOT_REQUESTED
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {int(cpu)})
+            affinity = OptionOutcome(True, True, int(cpu))
+        except (OSError, ValueError, OverflowError, AttributeError) as exc:
+            affinity = OptionOutcome(True, False, cpu, _errno_text(exc))
+
+    fifo = _NOT_REQUESTED
+    if fifo_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(fifo_priority)))
+            fifo = OptionOutcome(True, True, int(fifo_priority))
+        except (OSError, ValueError, OverflowError, AttributeError) as exc:
+            fifo = OptionOutcome(True, False, fifo_priority, _errno_text(exc))
+
+    mlock = _NOT_REQUESTED
+    if lock_memory:
+        flags = MCL_CURRENT | MCL_FUTURE
+        try:
+            err = _mlockall(flags)
+        except (OSError, AttributeError) as exc:  # no libc / no symbol
+            mlock = OptionOutcome(True, False, flags, _errno_text(exc))
+        else:
+            if err:
+                mlock = OptionOutcome(True, False, flags, f"{_errno.errorcode.get(err, str(err))}: {os.strerror(err)}")
+            else:
+                mlock = OptionOutcome(True, True, flags)
+
+    gc_out = _NOT_REQUESTED
+    if freeze_gc:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        gc_out = OptionOutcome(True, True)
+
+    policy, priority = _current_policy()
+    try:
+        cpus = tuple(sorted(os.sched_getaffinity(0)))
+    except (OSError, AttributeError):
+        cpus = ()
+    return RtReport(
+        affinity=affinity,
+        fifo=fifo,
+        mlockall=mlock,
+        gc_freeze=gc_out,
+        policy=policy,
+        priority=priority,
+        cpus=cpus,
+        prev_affinity=prev_affinity,
+        prev_policy=prev_policy,
+        prev_priority=prev_priority,
+        prev_gc_enabled=prev_gc_enabled,
+    )
+
+
+def restore(report: RtReport) -> dict:
+    """Undo what ``report`` says was granted (calling thread for policy/affinity). Never raises.
+
+    Returns {setting: None or "ENAME: text"} for each setting it tried to undo.
+    """
+    errors: dict = {}
+    if report.gc_freeze.granted:
+        gc.unfreeze()
+        if report.prev_gc_enabled:
+            gc.enable()
+        errors["gc_freeze"] = None
+    if report.mlockall.granted:
+        try:
+            err = _munlockall()
+            errors["mlockall"] = None if not err else f"{_errno.errorcode.get(err, str(err))}: {os.strerror(err)}"
+        except (OSError, AttributeError) as exc:
+            errors["mlockall"] = _errno_text(exc)
+    if report.fifo.granted and report.prev_policy is not None:
+        try:
+            os.sched_setscheduler(0, report.prev_policy, os.sched_param(report.prev_priority))
+            errors["sched_fifo"] = None
+        except (OSError, ValueError) as exc:
+            errors["sched_fifo"] = _errno_text(exc)
+    if report.affinity.granted and report.prev_affinity:
+        try:
+            os.sched_setaffinity(0, set(report.prev_affinity))
+            errors["affinity"] = None
+        except (OSError, ValueError) as exc:
+            errors["affinity"] = _errno_text(exc)
+    return errors
+
+
+@contextlib.contextmanager
+def rt_options(
+    cpu: Optional[int] = None,
+    fifo_priority: Optional[int] = None,
+    lock_memory: bool = False,
+    freeze_gc: bool = False,
+) -> Iterator[RtReport]:
+    """Context manager: apply_rt_options(...) on entry, restore() on exit (also on exceptions)."""
+    report = apply_rt_options(cpu, fifo_priority, lock_memory, freeze_gc)
+    try:
+        yield report
+    finally:
+        restore(report)

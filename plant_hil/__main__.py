@@ -1,0 +1,118 @@
+"""`abs-plant` / `python -m plant_hil`: the vehicle as a process on the CAN bus.
+
+Writes to --out on completion: plant_trace.csv (one row per control period), plant_report.json (outcome,
+frames, fallback, sensor-to-command latency), plant_loop.npz (real time: per-cycle lateness/execution/period).
+Exit codes: 0 finished (vehicle stopped or max time), 1 stopped early by a signal, 2 bad input, 3 bus lost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ecu.comms import dbc
+from ecu.comms.bus import open_bus
+from ecu.comms.codec import RejectReason
+from ecu.measurement import write_columns_csv
+from ecu.process_guard import StopFlag, die_with_parent
+from ecu.typed_config import ConfigError
+from plant_hil.scenario import load_scenario
+from plant_hil.vehicle_node import VehicleNode
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="abs-plant", description="quarter-car vehicle process on the CAN bus")
+    p.add_argument("scenario", type=Path, help="scenario TOML")
+    p.add_argument("--bus", default=None, help="remote[:URL] | socketcan[:vcan0] | virtual[:NAME]")
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--command-timeout-ms", type=float, default=5.0,
+                   help="no valid BrakeCmd for this long (simulated) -> conventional braking")
+    p.add_argument("--lockstep-timeout-s", type=float, default=2.0,
+                   help="lockstep: wall time to wait for the ECU's answer before falling back")
+    p.add_argument("--preroll-s", type=float, default=0.05, help="real time: cruising before braking starts")
+    p.add_argument("--loop", choices=("sleep", "precise"), default="sleep")
+    p.add_argument("--ready-file", type=Path, default=None)
+    return p
+
+
+def write_plant_outputs(out: Path, node: VehicleNode, outcome: str, *, mode: str, wall_s: float, record=None,
+                        preroll_s: float = 0.0) -> None:
+    """plant_trace.csv, plant_report.json, latency_ns.npy and (real time) plant_loop.npz into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    st = node.stats
+    write_columns_csv(out / "plant_trace.csv", node.veh.trace())
+    lat = np.asarray(st.latency_ns, dtype=np.int64)
+    rc = node.receiver.reject_counts
+    report = {"scenario": node.scenario.name, "mode": mode, "outcome": outcome, "error": st.error,
+              "wall_s": wall_s, "vehicle": node.veh.outcome(),
+              "frames": {"wheel_speed_sent": st.sent_wheel, "truth_sent": st.sent_truth,
+                         "commands_used": st.commands_used, "command_rx_accepted": node.receiver.accepted,
+                         "command_rx_rejected": node.receiver.rejected,
+                         "command_rejected_by_cause": {r.name: rc[r] for r in RejectReason if rc[r]}},
+              "fallback_periods": st.fallback_periods, "caught_up_periods": st.caught_up_periods, "first_fallback_s": st.first_fallback_s,
+              "preroll_s": preroll_s,
+              "latency_us": {"count": int(lat.size),
+                             "p50": float(np.percentile(lat, 50)) / 1e3 if lat.size else None,
+                             "p99": float(np.percentile(lat, 99)) / 1e3 if lat.size else None,
+                             "max": float(lat.max()) / 1e3 if lat.size else None},
+              "loop": record.counts() if record is not None else None}
+    (out / "plant_report.json").write_text(json.dumps(report, indent=2) + "\n")
+    if lat.size:
+        np.save(out / "latency_ns.npy", lat)
+    if record is not None:
+        np.savez(out / "plant_loop.npz", lateness_ns=record.lateness_ns, execution_ns=record.execution_ns,
+                 period_ns=record.actual_period_ns)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    die_with_parent()
+    stop = StopFlag()
+    try:
+        scenario = load_scenario(args.scenario)
+    except ConfigError as exc:
+        print(f"abs-plant: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        bus = open_bus(args.bus, can_filters=dbc.can_filters("BrakeCmd"))
+    except Exception as exc:
+        print(f"abs-plant: error: cannot open bus: {exc}", file=sys.stderr)
+        return 3
+    if args.ready_file:
+        args.ready_file.write_text(str(time.time()))
+    node = VehicleNode(scenario, bus, command_timeout_s=args.command_timeout_ms * 1e-3,
+                       lockstep_timeout_s=args.lockstep_timeout_s)
+    t0 = time.monotonic()
+    record = None
+    try:
+        if args.mode == "lockstep":
+            try:
+                outcome = node.run_lockstep(stop)
+            except Exception as exc:  # can.CanError, OSError, ConnectionError: the bus failed mid-run
+                node.stats.error = f"{type(exc).__name__}: {exc}"
+                outcome = "bus_lost"
+        else:
+            outcome, record = node.run_realtime(stop, preroll_s=args.preroll_s, mode=args.loop)
+    finally:
+        try:
+            bus.shutdown()
+        except Exception:
+            pass
+    wall = time.monotonic() - t0
+    if args.out:
+        write_plant_outputs(args.out, node, outcome, mode=args.mode, wall_s=wall, record=record,
+                            preroll_s=args.preroll_s if args.mode == "realtime" else 0.0)
+    if outcome == "bus_lost":
+        print(f"abs-plant: error: bus lost: {node.stats.error}", file=sys.stderr)
+        return 3
+    return 0 if outcome == "finished" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

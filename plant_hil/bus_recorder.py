@@ -1,0 +1,67 @@
+"""`python -m plant_hil.bus_recorder`: records every frame on the bus with python-can's own writers.
+
+Writes the run's bus log as Vector ASC (``bus.asc``) and candump (``bus.log``) at once; both are line-based
+text, so a log cut short by a crash is readable up to its last line.  Stops on SIGTERM/SIGINT or --duration-s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import can
+
+from ecu.comms.bus import open_bus
+from ecu.process_guard import StopFlag, die_with_parent
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="abs-bus-recorder")
+    p.add_argument("--bus", default=None)
+    p.add_argument("--out", type=Path, required=True, help="folder for bus.asc and bus.log")
+    p.add_argument("--duration-s", type=float, default=600.0)
+    p.add_argument("--ready-file", type=Path, default=None)
+    args = p.parse_args(argv)
+    die_with_parent()
+    stop = StopFlag()
+    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        bus = open_bus(args.bus)
+    except Exception as exc:
+        print(f"abs-bus-recorder: error: cannot open bus: {exc}", file=sys.stderr)
+        return 3
+    writers = [can.ASCWriter(args.out / "bus.asc"), can.CanutilsLogWriter(args.out / "bus.log", channel="can0")]
+    if args.ready_file:
+        args.ready_file.write_text(str(time.time()))
+    end = time.monotonic() + args.duration_s
+    n = 0
+    code = 0
+    try:
+        while not stop() and time.monotonic() < end:
+            msg = bus.recv(0.1)
+            if msg is None:
+                continue
+            for w in writers:
+                w.on_message_received(msg)
+            n += 1
+            if n % 1000 == 0:
+                for w in writers:
+                    w.file.flush()
+    except (can.CanError, OSError, ConnectionError) as exc:
+        print(f"abs-bus-recorder: error: bus lost after {n} frames: {exc}", file=sys.stderr)
+        code = 3
+    finally:
+        for w in writers:
+            w.stop()
+        try:
+            bus.shutdown()
+        except Exception:
+            pass
+    print(f"abs-bus-recorder: {n} frames -> {args.out}/bus.asc, bus.log", file=sys.stderr)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,507 @@
+"""Rerun recording of a braking run: what brake engineers watch live or replay.
+
+The one place that maps data-contract column names (``trace.csv`` header, bus-decoded signals) to Rerun entity
+paths and series styles is :data:`SERIES` below; the layout in :mod:`plant_hil.dashboard.blueprint` and the tests
+read it from here.
+
+Never import this module in the ECU process: ``rr.log`` costs ~30 us a call and Rerun's logging thread stalls a
+1 kHz loop through the GIL (shared/reference/FACTS.md, "Rerun 0.41"). The dashboard is its own process and logs in
+batches of >= 100 ms with ``send_columns``.
+
+Network rules (Rerun 0.41 defaults are unsafe here): every listener this module starts is bound to 127.0.0.1,
+analytics are switched off through Rerun's own config knob before anything starts (see
+:func:`ensure_analytics_disabled`), and no viewer is spawned without a display (``rr.spawn`` without one hangs
+~11 s and drops data).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+from urllib.parse import quote, urlparse
+
+import numpy as np
+import rerun as rr
+
+#: Timeline every sample is logged on: ECU time since the run started, as a duration.
+TIMELINE = "ecu_time"
+
+#: Fixed-model bank of the controller (mu_H of models 1..4; model 0 is the adaptive estimate). Source: the data
+#: contract's summary.json ``model_bank_mu``.
+MODEL_BANK_MU: tuple[float, ...] = (0.2, 0.5, 0.7, 0.9)
+
+#: How long close() waits for buffered data to reach its sinks.
+FLUSH_TIMEOUT_S = 10.0
+#: How long a viewer/server subprocess may take to open its port before we give up on it.
+STARTUP_TIMEOUT_S = 20.0
+
+
+@dataclass(frozen=True)
+class Series:
+    """One plotted signal: where it lives in the recording and how it is drawn."""
+
+    path: str  # entity path
+    label: str  # legend name
+    rgb: tuple[int, int, int]
+    step: bool = False  # discrete signal: draw as a step (StepAfter) series
+    width: float = 1.5  # line width in UI points
+
+
+# Palette: Okabe-Ito (colour-blind safe) plus greys for references.
+_BLUE, _ORANGE, _GREEN, _VERMILION = (0, 114, 178), (230, 159, 0), (0, 158, 115), (213, 94, 0)
+_SKY, _PURPLE, _YELLOW, _GREY = (86, 180, 233), (204, 121, 167), (240, 228, 66), (150, 150, 150)
+
+#: Data-contract column -> series. Columns absent from a run are simply not logged.
+SERIES: dict[str, Series] = {
+    "slip": Series("/slip/actual", "slip λ", _BLUE),
+    "slip_target": Series("/slip/target", "slip target λ*", _ORANGE, width=2.5),
+    "mu_hat": Series("/mu/estimate", "μ̂ (estimate)", _BLUE, width=2.0),
+    "mu_true": Series("/mu/true", "true μ_H", _VERMILION, width=2.0),
+    "V_adaptive": Series("/lyapunov/adaptive", "V̂ adaptive (model 0)", _BLUE, width=2.0),
+    "V_model_1": Series("/lyapunov/model_1", "V̂ model 1 (μ_H 0.2)", _SKY),
+    "V_model_2": Series("/lyapunov/model_2", "V̂ model 2 (μ_H 0.5)", _GREEN),
+    "V_model_3": Series("/lyapunov/model_3", "V̂ model 3 (μ_H 0.7)", _ORANGE),
+    "V_model_4": Series("/lyapunov/model_4", "V̂ model 4 (μ_H 0.9)", _PURPLE),
+    "active_model": Series("/switching/active_model", "active model (0 = adaptive)", _VERMILION, step=True, width=2.0),
+    "torque_cmd_nm": Series("/torque/commanded", "commanded [N m]", _ORANGE),
+    "torque_applied_nm": Series("/torque/applied", "applied [N m]", _BLUE, width=2.0),
+    "wheel_linear_speed_mps": Series("/speed/wheel_linear", "wheel ω·r [m/s]", _BLUE),
+    "vehicle_speed_mps": Series("/speed/vehicle", "vehicle v [m/s]", _VERMILION, width=2.0),
+    "wheel_speed_radps": Series("/aux/wheel_speed_radps", "wheel ω [rad/s]", _SKY),
+    "distance_m": Series("/aux/distance_m", "distance [m]", _GREY),
+    "wake_lateness_us": Series("/timing/wake_lateness", "wake lateness [µs]", _ORANGE),
+    "exec_time_us": Series("/timing/exec_time", "execution time [µs]", _BLUE),
+    "abs_active": Series("/flags/abs_active", "ABS active", _GREEN, step=True, width=2.0),
+    "ecu_mode": Series("/flags/ecu_mode", "ECU mode (0 passive, 1 active, 2 fail-safe)", _VERMILION, step=True,
+                       width=2.0),
+    # Extra trace.csv columns of the offline runner (plant_hil/offline.py trace_columns).
+    "slip_ecu": Series("/slip/ecu", "slip seen by the ECU", _SKY),
+    "theta_ls": Series("/aux/theta_ls", "θ LS estimate", _GREY),
+    "u_a_nm": Series("/aux/u_a_nm", "u_a (adaptive part) [N m]", _GREY),
+    "u_s_nm": Series("/aux/u_s_nm", "u_s (switching part) [N m]", _GREY),
+    "fallback_active": Series("/flags/fallback_active", "plant fallback braking", _GREY, step=True),
+    # Bus-only signals (dbc/abs.dbc), logged by bus_listener; the trace.csv contract does not have them.
+    "slip_true": Series("/slip/true", "true slip (plant)", _GREEN),
+    "brake_demand_nm": Series("/torque/driver_demand", "driver demand [N m]", _GREY),
+    "wake_lateness_max_us": Series("/timing/wake_lateness_max", "wake lateness, max of 10 cycles [µs]", _ORANGE),
+    "exec_time_max_us": Series("/timing/exec_time_max", "execution time, max of 10 cycles [µs]", _BLUE),
+    "period_max_us": Series("/aux/period_max_us", "period, max of 10 cycles [µs]", _GREY),
+    "loop_overruns": Series("/counters/loop_overruns", "loop overruns (rolling, mod 256)", _VERMILION, step=True),
+    "rejected_frames": Series("/counters/rejected_frames", "frames rejected by the ECU (rolling, mod 256)",
+                              _ORANGE, step=True),
+    "dash_rejected_frames": Series("/counters/dash_rejected_frames", "frames rejected by the dashboard", _GREY,
+                                   step=True),
+    "plant_time_s": Series("/aux/plant_time_s", "plant simulation time [s]", _GREY),
+    # Fault/mode bits (0/1). Other "flag_*" columns get a default style (series_for_column).
+    "flag_sensor_timeout": Series("/flags/sensor_timeout", "fault: sensor timeout", _SKY, step=True),
+    "flag_bad_frames": Series("/flags/bad_frames", "fault: bad frames", _PURPLE, step=True),
+    "flag_overrun": Series("/flags/overrun", "fault: loop overrun", _YELLOW, step=True),
+    "flag_sensor_invalid": Series("/flags/sensor_invalid", "wheel-speed sensor invalid", _ORANGE, step=True),
+    **{f"theta_err_model_{i}": Series(f"/aux/theta_err/model_{i}", f"θ̃ estimate, model {i}", _GREY)
+       for i in range(5)},
+}
+
+#: Reference lines of the model bank in the mu plot: one entity per fixed model.
+BANK_PATH_FMT = "/mu/bank/model_{index}"
+#: Switching events (TextLog + machine-readable from/to/delta_v on the same entity).
+SWITCH_EVENTS_PATH = "/switching/events"
+#: Extra columns whose names start with this prefix are treated as mode/fault flags: "flag_x" -> /flags/x.
+FLAG_PREFIX = "flag_"
+
+_VIEWER_MODES = (None, "serve", "spawn")
+
+
+def model_name(index: int, bank_mu: Sequence[float] = MODEL_BANK_MU) -> str:
+    """Human name of controller model ``index`` (0 adaptive, 1..4 fixed bank)."""
+    index = int(index)
+    if index == 0:
+        return "adaptive"
+    if 1 <= index <= len(bank_mu):
+        return f"M{index} (μ_H {bank_mu[index - 1]:g})"
+    return f"model {index}"
+
+
+def bank_series(bank_mu: Sequence[float] = MODEL_BANK_MU) -> dict[int, Series]:
+    """Reference-line series of the fixed models, keyed by model index 1..N."""
+    return {
+        i: Series(BANK_PATH_FMT.format(index=i), f"bank μ_H {mu:g}", _GREY, width=0.75)
+        for i, mu in enumerate(bank_mu, start=1)
+    }
+
+
+def series_for_column(name: str) -> Series | None:
+    """Series for a column name (contract column, or ``flag_*`` extra flag); None if the column is not plotted."""
+    s = SERIES.get(name)
+    if s is not None:
+        return s
+    if name.startswith(FLAG_PREFIX) and len(name) > len(FLAG_PREFIX):
+        flag = name[len(FLAG_PREFIX):]
+        return Series(f"/flags/{flag}", flag.replace("_", " "), _YELLOW, step=True)
+    return None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Environment: rerun binary, analytics, display, ports
+
+
+def rerun_executable() -> str:
+    """Path of the ``rerun`` CLI binary shipped in the rerun-sdk wheel (falls back to PATH)."""
+    try:
+        import rerun_cli  # the wheel's package that holds the native binary
+
+        exe = Path(rerun_cli.__file__).with_name("rerun")
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
+    exe = shutil.which("rerun")
+    if exe is None:
+        raise FileNotFoundError("rerun CLI not found: install rerun-sdk==0.41.0 (it ships the viewer binary)")
+    return exe
+
+
+def _analytics_config_path() -> Path:
+    # Rerun stores it at directories::ProjectDirs("rerun").config_dir()/analytics.json (`rerun analytics config`).
+    if sys.platform == "darwin":
+        return Path.home() / "Library" / "Application Support" / "rerun" / "analytics.json"
+    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(base) / "rerun" / "analytics.json"
+
+
+def analytics_disabled() -> bool:
+    """True when Rerun's analytics config says ``analytics_enabled: false``."""
+    try:
+        cfg = json.loads(_analytics_config_path().read_text())
+    except (OSError, ValueError):
+        return False
+    return cfg.get("analytics_enabled") is False
+
+
+def ensure_analytics_disabled(timeout_s: float = 20.0) -> bool:
+    """Switch Rerun's usage analytics off, idempotently; return True when they are off.
+
+    Rerun 0.41 has no environment variable that turns analytics off (``FORCE_RERUN_ANALYTICS`` only forces them
+    on; ``CI`` being set disables them as a side effect). The knob is ``analytics_enabled`` in Rerun's config file,
+    written by ``rerun analytics disable``; the SDK, the native viewer and ``--serve-web`` all read it. The web
+    viewer running in a browser keeps its own switch in the browser's local storage, which this cannot reach.
+    """
+    if os.environ.pop("FORCE_RERUN_ANALYTICS", None) is not None:
+        print("dashboard: removed FORCE_RERUN_ANALYTICS from the environment (analytics stay off)", file=sys.stderr)
+    if analytics_disabled():
+        return True
+    try:
+        subprocess.run([rerun_executable(), "analytics", "disable"], stdin=subprocess.DEVNULL,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=timeout_s, check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        print(f"dashboard: could not run `rerun analytics disable` ({exc})", file=sys.stderr)
+    ok = analytics_disabled()
+    if not ok:
+        print(f"dashboard: WARNING Rerun analytics may be on: {_analytics_config_path()} does not say "
+              "analytics_enabled=false; run `rerun analytics disable`", file=sys.stderr)
+    return ok
+
+
+#: Where rerun subprocesses' own HTTP(S) requests go: a loopback port nothing listens on (the discard port), so
+#: they fail at once without a DNS query. The native viewer asks api.github.com for a newer release at start-up
+#: and has no switch for it (seen with strace here; HTTPS_PROXY is honoured by its HTTP client).
+DEAD_PROXY = "http://127.0.0.1:9"
+_PROXY_VARS = ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY", "all_proxy")
+_NO_PROXY = "127.0.0.1,localhost,::1"
+
+
+def subprocess_env() -> dict[str, str]:
+    """Environment for rerun subprocesses: no forced analytics, every non-loopback HTTP(S) request dead-ended."""
+    env = dict(os.environ)
+    env.pop("FORCE_RERUN_ANALYTICS", None)
+    env.update({k: DEAD_PROXY for k in _PROXY_VARS})
+    env["NO_PROXY"] = env["no_proxy"] = _NO_PROXY
+    return env
+
+
+def display_available() -> bool:
+    """True when a native window can be opened (X11 or Wayland display set)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def free_loopback_port() -> int:
+    """A TCP port free on 127.0.0.1 right now (racy by nature; good enough for a local dashboard)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen | None = None) -> bool:
+    """Wait (bounded) until 127.0.0.1:port accepts a TCP connection; False on timeout or if ``proc`` exited."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            return False
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.1)
+    return False
+
+
+def grpc_url(port: int) -> str:
+    return f"rerun+http://127.0.0.1:{port}/proxy"
+
+
+def web_viewer_url(web_port: int, grpc_port: int) -> str:
+    return f"http://127.0.0.1:{web_port}/?url={quote(grpc_url(grpc_port), safe='')}"
+
+
+def start_rerun_process(args: Sequence[str], port: int, what: str,
+                        timeout_s: float = STARTUP_TIMEOUT_S) -> subprocess.Popen | None:
+    """Start ``rerun ARGS`` and wait (bounded) for it to listen on 127.0.0.1:port; None (and a message) if not."""
+    cmd = [rerun_executable(), *args]
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=subprocess_env())
+    if wait_for_port(port, timeout_s, proc):
+        return proc
+    stop_process(proc)
+    print(f"dashboard: {what} did not come up on 127.0.0.1:{port} within {timeout_s:.0f} s "
+          f"(command: {' '.join(cmd)}); continuing without it", file=sys.stderr)
+    return None
+
+
+def stop_process(proc: subprocess.Popen | None, timeout_s: float = 5.0) -> None:
+    """Terminate a subprocess we started, bounded: SIGTERM, then SIGKILL."""
+    if proc is None or proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=timeout_s)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+
+
+class DashboardRecorder:
+    """A Rerun recording of one braking run, always saved to ``rrd_path`` with the default dashboard blueprint.
+
+    ``viewer``:
+      * ``None``: file only.
+      * ``"serve"``: also stream to a local ``rerun --serve-web`` (gRPC proxy + web viewer, both bound to
+        127.0.0.1); the URL to open is printed and available as :attr:`viewer_url`. Stopped by :meth:`close`.
+      * ``"spawn"``: also stream to a native viewer, started only when a display exists (otherwise a message and
+        file only). Its gRPC server is bound to 127.0.0.1; the window stays open after :meth:`close`.
+      * a ``rerun+http://host:port/proxy`` URL: also stream to that viewer/server.
+
+    Use as a context manager or call :meth:`close` (flushes, bounded by :data:`FLUSH_TIMEOUT_S`).
+    """
+
+    def __init__(self, app_id: str, recording_id: str, rrd_path: str | os.PathLike[str],
+                 viewer: str | None = None, *, model_bank_mu: Sequence[float] = MODEL_BANK_MU,
+                 blueprint: rr.blueprint.Blueprint | None = None, web_port: int | None = None,
+                 grpc_port: int | None = None) -> None:
+        if viewer not in _VIEWER_MODES and not _is_grpc_url(viewer):
+            raise ValueError(f"viewer={viewer!r}: expected None, 'serve', 'spawn' or a rerun+http://HOST:PORT/proxy "
+                             "URL")
+        ensure_analytics_disabled()
+        self.rrd_path = Path(rrd_path)
+        self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
+        self.model_bank_mu = tuple(float(m) for m in model_bank_mu)
+        self.viewer_url: str | None = None  # what a person opens (web URL or gRPC URL)
+        self._server: subprocess.Popen | None = None  # owned: stopped on close()
+        self.viewer_process: subprocess.Popen | None = None  # spawned native viewer: not stopped on close()
+        self._closed = False
+        self._styled: set[str] = set()
+        self._warned: set[str] = set()
+        self._bank_t_end: float | None = None  # latest time the bank reference lines reach
+        self._bank = bank_series(self.model_bank_mu)
+        self.n_switches = 0
+
+        if blueprint is None:
+            from plant_hil.dashboard.blueprint import build_blueprint  # lazy: blueprint imports this module
+
+            blueprint = build_blueprint(self.model_bank_mu)
+        self.blueprint = blueprint
+
+        self.rec = rr.RecordingStream(app_id, recording_id=recording_id)
+        sinks: list = [rr.FileSink(str(self.rrd_path))]
+        target = self._start_viewer(viewer, web_port, grpc_port)
+        if target is not None:
+            sinks.append(rr.GrpcSink(target))
+        self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
+        self._log_static_styles()
+
+    # -- viewer plumbing ------------------------------------------------------------------------------------------
+
+    def _start_viewer(self, viewer: str | None, web_port: int | None, grpc_port: int | None) -> str | None:
+        if viewer is None:
+            return None
+        if viewer == "serve":
+            gport = grpc_port or free_loopback_port()
+            wport = web_port or free_loopback_port()
+            # `--serve-web` hosts the gRPC proxy and the web viewer; `--bind` applies to both (checked with ss).
+            self._server = start_rerun_process(
+                ["--serve-web", "--bind", "127.0.0.1", "--port", str(gport), "--web-viewer-port", str(wport)],
+                wport, "rerun web viewer")
+            if self._server is None or not wait_for_port(gport, STARTUP_TIMEOUT_S, self._server):
+                stop_process(self._server)
+                self._server = None
+                return None
+            self.viewer_url = web_viewer_url(wport, gport)
+            print(f"dashboard: web viewer at {self.viewer_url}  (recording also saved to {self.rrd_path})",
+                  file=sys.stderr)
+            return grpc_url(gport)
+        if viewer == "spawn":
+            if not display_available():
+                print("dashboard: no display (DISPLAY/WAYLAND_DISPLAY unset): not spawning a viewer; recording to "
+                      f"{self.rrd_path} only (open it later with `rerun {self.rrd_path}`, or use viewer='serve')",
+                      file=sys.stderr)
+                return None
+            gport = grpc_port or free_loopback_port()
+            # Not owned after start: the engineer closes the window. Detached from our stdin/stdout.
+            proc = start_rerun_process(["--bind", "127.0.0.1", "--port", str(gport), "--expect-data-soon"], gport,
+                                       "native rerun viewer")
+            if proc is None:
+                return None
+            self.viewer_process = proc
+            self.viewer_url = grpc_url(gport)
+            return self.viewer_url
+        # explicit URL
+        host = urlparse(viewer.replace("rerun+", "", 1)).hostname or ""
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            print(f"dashboard: note: streaming to non-loopback viewer {viewer}", file=sys.stderr)
+        self.viewer_url = viewer
+        return viewer
+
+    # -- logging --------------------------------------------------------------------------------------------------
+
+    def _style(self, s: Series) -> None:
+        if s.path in self._styled:
+            return
+        kwargs = {}
+        if s.step:
+            # Exact values when zoomed out: averaging a step signal draws intermediate levels that never existed.
+            kwargs["interpolation_mode"] = "StepAfter"
+            kwargs["aggregation_policy"] = "Off"
+        self.rec.log(s.path, rr.SeriesLines(colors=[s.rgb], names=[s.label], widths=[s.width], **kwargs),
+                     static=True)
+        self._styled.add(s.path)
+
+    def _log_static_styles(self) -> None:
+        # Data series are styled on first use (log_columns), so a recording holds no style-only entities.
+        for s in self._bank.values():
+            self._style(s)
+
+    def log_columns(self, time_s: np.ndarray, columns: Mapping[str, np.ndarray]) -> None:
+        """Log a batch of control-cycle samples: one ``send_columns`` per column on timeline ``ecu_time``.
+
+        ``time_s``: ECU time of each sample [s] (duration since the run started). ``columns``: data-contract
+        column name -> values, each the length of ``time_s`` (NaN allowed: a gap in the plot). Columns without a
+        series (:func:`series_for_column`) are skipped with one warning each. Also extends the model-bank
+        reference lines: a point at the first batch's start, then one whenever a batch ends later than before.
+        Call with batches of >= 100 ms of samples; per call cost is ~tens of us per column.
+        """
+        self._check_open()
+        t = np.asarray(time_s, dtype=np.float64).reshape(-1)
+        n = t.shape[0]
+        if n == 0:
+            return
+        if not np.all(np.isfinite(t)):
+            raise ValueError("log_columns: time_s has NaN/inf values; ECU time must be finite")
+        index = _time_index(t)
+        for name, values in columns.items():
+            s = series_for_column(name)
+            if s is None:
+                if name not in self._warned and name != "time_s":
+                    self._warned.add(name)
+                    warnings.warn(f"dashboard: column {name!r} has no entity in recorder.SERIES: not logged",
+                                  stacklevel=2)
+                continue
+            v = np.asarray(values, dtype=np.float64).reshape(-1)
+            if v.shape[0] != n:
+                raise ValueError(f"log_columns: column {name!r} has {v.shape[0]} values, time_s has {n}")
+            self._style(s)
+            self.rec.send_columns(s.path, indexes=index, columns=rr.Scalars.columns(scalars=v))
+        # Model bank reference lines: constant, so a point at the start and one per new latest time suffice.
+        t_end = float(t.max())
+        if self._bank_t_end is None:
+            t_bank = np.array([float(t.min()), t_end])
+        elif t_end > self._bank_t_end:
+            t_bank = np.array([t_end])
+        else:
+            return
+        self._bank_t_end = t_end
+        bank_index = _time_index(t_bank)
+        for i, s in self._bank.items():
+            mu = self.model_bank_mu[i - 1]
+            self.rec.send_columns(s.path, indexes=bank_index,
+                                  columns=rr.Scalars.columns(scalars=np.full(t_bank.shape, mu)))
+
+    def log_switch(self, time_s: float, from_idx: int, to_idx: int, delta_v: float) -> None:
+        """Log one switching event at ECU time ``time_s`` [s]: model ``from_idx`` -> ``to_idx``, with the
+        Lyapunov-estimate difference ``delta_v`` that triggered it (NaN if unknown)."""
+        self.log_switches([(time_s, from_idx, to_idx, delta_v)])
+
+    def log_switches(self, events: Sequence[tuple[float, int, int, float]]) -> None:
+        """Log several switching events ``(time_s, from_idx, to_idx, delta_v)`` in one batch."""
+        self._check_open()
+        if len(events) == 0:
+            return
+        t = np.array([float(e[0]) for e in events])
+        frm = np.array([int(e[1]) for e in events], dtype=np.int64)
+        to = np.array([int(e[2]) for e in events], dtype=np.int64)
+        dv = np.array([float(e[3]) if e[3] is not None else math.nan for e in events])
+        texts = [self.format_switch(*e) for e in zip(t, frm, to, dv)]
+        self.rec.send_columns(
+            SWITCH_EVENTS_PATH, indexes=_time_index(t),
+            columns=[*rr.TextLog.columns(text=texts, level=["INFO"] * len(texts)),
+                     *rr.AnyValues.columns(from_model=frm, to_model=to, delta_v=dv)])
+        self.n_switches += len(events)
+
+    def format_switch(self, time_s: float, from_idx: int, to_idx: int, delta_v: float) -> str:
+        """The event log line (the time is the row's ``ecu_time``): from, to, Delta V."""
+        dv = "n/a" if not math.isfinite(delta_v) else f"{delta_v:+.4g}"
+        return f"{model_name(from_idx, self.model_bank_mu)} -> {model_name(to_idx, self.model_bank_mu)}  ΔV={dv}"
+
+    # -- lifecycle ------------------------------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("DashboardRecorder is closed")
+
+    def close(self) -> None:
+        """Flush everything to the .rrd (and viewer), bounded by FLUSH_TIMEOUT_S; stop a server we own."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        finally:
+            self.rec.disconnect()
+            stop_process(self._server)
+            self._server = None
+
+    def __enter__(self) -> "DashboardRecorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _time_index(time_s: np.ndarray) -> list:
+    """ecu_time index column. Rounded to whole ns here: Rerun truncates float seconds (1.025 s -> 1.024999999 s)."""
+    ns = np.round(np.asarray(time_s, dtype=np.float64) * 1e9).astype(np.int64)
+    return [rr.TimeColumn(TIMELINE, duration=ns.astype("timedelta64[ns]"))]
+
+
+def _is_grpc_url(viewer: object) -> bool:
+    return isinstance(viewer, str) and viewer.startswith(("rerun://", "rerun+http://", "rerun+https://"))

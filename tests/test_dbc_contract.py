@@ -1,0 +1,198 @@
+"""The bus contract (dbc/abs.dbc) against what the vehicle and the ECU need."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import pytest
+
+from ecu.comms import codec, dbc, e2e
+
+# Vehicle figures the contract must carry (reference/FACTS.md: CommonRoad vehicle 2, MathWorks limits).
+V0_MPS = 40.0
+WHEEL_RADIUS_M = 0.344
+BRAKE_LIMIT_NM = 2000.0
+G_MPS2 = 9.81
+MU_MIN_BANK = 0.2  # smallest road of the model bank {0.2, 0.5, 0.7, 0.9}
+
+CONTROL_FRAMES = ("WheelSpeed", "BrakeCmd")
+EXPECTED_FRAMES = {"WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth"}
+UNIT_BY_SUFFIX = {"_radps": "rad/s", "_mps": "m/s", "_Nm": "Nm", "_us": "us", "_s": "s", "_m": "m"}
+
+
+@pytest.fixture(scope="module")
+def db():
+    return dbc.load_db()
+
+
+def sig(frame: str, name: str):
+    return dbc.message(frame).get_signal_by_name(name)
+
+
+def test_frames_and_nodes(db):
+    assert {m.name for m in db.messages} == EXPECTED_FRAMES
+    assert set(codec.frame_names()) == EXPECTED_FRAMES, "every DBC frame needs a codec layout"
+    assert {n.name for n in db.nodes} == {"ECU", "PLANT", "DASH", "FAULT"}
+    assert dbc.message("WheelSpeed").senders == ["PLANT"] and "ECU" in dbc.message("WheelSpeed").receivers
+    assert dbc.message("BrakeCmd").senders == ["ECU"] and "PLANT" in dbc.message("BrakeCmd").receivers
+    assert dbc.message("PlantTruth").senders == ["PLANT"]
+    for name in ("EcuStatus", "EcuModelDebug", "EcuTiming"):
+        assert dbc.message(name).senders == ["ECU"]
+        assert {"PLANT", "DASH"} <= dbc.message(name).receivers
+
+
+def test_classic_can_8_bytes_11_bit(db):
+    for m in db.messages:
+        assert not m.is_extended_frame and not m.is_fd, m.name
+        assert m.length == 8, m.name
+        assert 0 <= m.frame_id <= 0x7FF, m.name
+        assert m.comment, f"{m.name} has no comment"
+
+
+def test_every_frame_has_a_cycle_time(db):
+    for m in db.messages:
+        assert m.cycle_time and m.cycle_time > 0, f"{m.name}: no GenMsgCycleTime"
+        assert m.send_type == "Cyclic", m.name
+    assert dbc.cycle_time_s("WheelSpeed") == dbc.cycle_time_s("BrakeCmd") == 0.001
+    for name in EXPECTED_FRAMES - set(CONTROL_FRAMES):
+        assert dbc.cycle_time_s(name) == 0.010, name
+
+
+def test_control_frames_have_the_lowest_ids(db):
+    control = max(dbc.frame_id(n) for n in CONTROL_FRAMES)
+    others = min(m.frame_id for m in db.messages if m.name not in CONTROL_FRAMES)
+    assert control < others
+    # Rig-only truth must never out-prioritise anything the ECU sends.
+    assert dbc.frame_id("PlantTruth") == max(m.frame_id for m in db.messages)
+
+
+def test_units_on_physical_signals(db):
+    for m in db.messages:
+        for s in m.signals:
+            physical = s.is_float or s.scale != 1 or s.offset != 0
+            if physical:
+                assert s.unit, f"{m.name}.{s.name}: physical signal without unit"
+            for suffix, unit in UNIT_BY_SUFFIX.items():
+                if s.name.endswith(suffix):
+                    assert s.unit == unit, f"{m.name}.{s.name}: unit {s.unit!r}, name says {unit!r}"
+                    break
+
+
+def raw_span(s):
+    """Physical values the raw field can hold."""
+    if s.is_float:
+        return -3.4e38, 3.4e38
+    lo_raw, hi_raw = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
+    a, b = lo_raw * s.scale + s.offset, hi_raw * s.scale + s.offset
+    return min(a, b), max(a, b)
+
+
+def test_declared_ranges_fit_their_bit_fields(db):
+    for m in db.messages:
+        for s in m.signals:
+            assert s.minimum is not None and s.maximum is not None, f"{m.name}.{s.name}: no [min|max]"
+            lo, hi = raw_span(s)
+            assert lo - 1e-9 <= s.minimum < s.maximum <= hi + 1e-9, f"{m.name}.{s.name}: [{s.minimum}|{s.maximum}] vs {lo}..{hi}"
+
+
+def covers(frame, name, lo, hi, resolution=None):
+    s = sig(frame, name)
+    assert s.minimum <= lo and s.maximum >= hi, f"{frame}.{name} [{s.minimum}|{s.maximum}] must cover {lo}..{hi}"
+    if resolution is not None:
+        assert s.scale <= resolution + 1e-12, f"{frame}.{name}: resolution {s.scale} > {resolution}"
+
+
+def test_ranges_cover_the_vehicle():
+    covers("WheelSpeed", "VehicleSpeed_mps", 0, max(70.0, V0_MPS), 0.002)
+    covers("WheelSpeed", "WheelSpeed_radps", 0, max(250.0, V0_MPS / WHEEL_RADIUS_M), 0.005)
+    covers("WheelSpeed", "BrakeDemand_Nm", 0, 4000, 0.1)
+    covers("BrakeCmd", "BrakeTorqueCmd_Nm", 0, 4000, 0.1)
+    covers("PlantTruth", "TorqueApplied_Nm", 0, BRAKE_LIMIT_NM)
+    covers("PlantTruth", "SimTime_s", 0, 600, 0.001)
+    # Stop from v0 on the slipperiest road of the bank: v0^2 / (2 mu g) = 408 m.
+    covers("PlantTruth", "StopDistance_m", 0, max(500.0, V0_MPS**2 / (2 * MU_MIN_BANK * G_MPS2)), 0.01)
+    covers("EcuStatus", "Slip", -0.5, 1.2, 1e-3)
+    covers("EcuStatus", "SlipTarget", 0, 1.0, 1e-3)
+    covers("EcuStatus", "MuHat", 0, 1.5)
+    covers("PlantTruth", "MuTrue", 0, 1.5)
+    covers("PlantTruth", "SlipTrue", -0.5, 1.2)
+    covers("EcuModelDebug", "ThetaErr_est", -2, 2)
+    covers("EcuStatus", "ActiveModel", 0, 4)
+    covers("EcuModelDebug", "ModelIndex", 0, 4)
+
+
+def test_v_est_has_the_dynamic_range():
+    s = sig("EcuModelDebug", "V_est")
+    if s.is_float:
+        assert s.length == 32
+        float32_spacing_at_10 = 2.0 ** (math.floor(math.log2(10.0)) - 23)  # 9.5e-7
+        assert float32_spacing_at_10 <= 1e-6
+    else:
+        covers("EcuModelDebug", "V_est", 0, 10, 1e-6)
+    mux = {x.name: x for x in dbc.message("EcuModelDebug").signals}
+    assert mux["ModelIndex"].is_multiplexer
+    assert mux["V_est"].multiplexer_ids == [0, 1, 2, 3, 4]
+    assert mux["ThetaErr_est"].multiplexer_ids == [0, 1, 2, 3, 4]
+
+
+def test_enums_match_the_value_tables():
+    for frame in ("BrakeCmd", "EcuStatus"):
+        choices = {int(v): str(n) for v, n in sig(frame, "EcuMode").choices.items()}
+        assert choices == {m.value: m.name.title().replace("_", "") for m in codec.EcuMode}, frame
+    flags = {int(v): str(n) for v, n in sig("EcuStatus", "FaultFlags").choices.items()}
+    members = codec.FaultFlag.__members__.values()
+    assert flags == {f.value: f.name.title().replace("_", "") for f in members}
+    assert sig("EcuStatus", "FaultFlags").length == sum(1 for f in members if f.value)  # one bit per flag
+    assert str(sig("EcuStatus", "ActiveModel").choices[codec.ADAPTIVE_MODEL]) == "Adaptive"
+
+
+def test_e2e_profile_2_on_the_control_frames():
+    assert set(e2e.protected_frames()) == set(CONTROL_FRAMES)
+    ids = []
+    for name in CONTROL_FRAMES:
+        cfg = e2e.config(name)
+        assert cfg.profile == "P02" and len(cfg.data_ids) == 16 and cfg.counter_modulus == 16
+        assert 1 <= cfg.max_delta_counter < 16
+        ids.append(set(cfg.data_ids))
+    assert not ids[0] & ids[1], "data IDs shared between frames: a BrakeCmd payload could pass as WheelSpeed"
+
+
+def test_worst_case_frame_length_and_bus_load(capsys):
+    assert dbc.frame_bits_worst_case(8) == 135
+    assert dbc.frame_bits_worst_case(0) == 34 + 13 + 8
+    assert dbc.frame_bits_worst_case(8, extended_id=True) == 160
+    load = dbc.bus_load(500_000)
+    expected = sum(135 / dbc.cycle_time_s(n) for n in EXPECTED_FRAMES) / 500_000
+    assert load.load == pytest.approx(expected)
+    assert load.load < 0.70, "the schedule leaves too little headroom at 500 kbit/s"
+    assert dbc.bitrate_bps() == 500_000
+    print(dbc.format_bus_load(load))
+    assert "total" in capsys.readouterr().out
+
+
+def test_cantools_cli_parses_the_file():
+    out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(dbc.dbc_path())],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "WheelSpeed" in out.stdout and "Cycle time:     1 ms" in out.stdout
+
+
+def test_missing_dbc_names_the_path(monkeypatch, tmp_path):
+    missing = tmp_path / "nope.dbc"
+    monkeypatch.setenv(dbc.ENV_DBC, str(missing))
+    with pytest.raises(dbc.DbcError, match="nope.dbc") as info:
+        dbc.load_db()
+    assert dbc.ENV_DBC in str(info.value)
+
+
+def test_dbc_override(monkeypatch, tmp_path):
+    copy = tmp_path / "copy.dbc"
+    copy.write_text(dbc.DEFAULT_DBC_PATH.read_text().replace('BA_ "GenMsgCycleTime" BO_ 1792 10;',
+                                                              'BA_ "GenMsgCycleTime" BO_ 1792 20;'))
+    monkeypatch.setenv(dbc.ENV_DBC, str(copy))
+    assert dbc.dbc_path() == copy.resolve()
+    assert dbc.cycle_time_s("PlantTruth") == 0.020
+    monkeypatch.delenv(dbc.ENV_DBC)
+    assert dbc.cycle_time_s("PlantTruth") == 0.010
