@@ -58,6 +58,7 @@ def run_figures(out_dir: Path, trace: dict[str, np.ndarray], summary: dict) -> l
             ax.semilogy(t, trace[n], lw=0.9, label=n if mu is None else f"{n} (mu {mu})")
         ax.set_xlabel("time (s)")
         ax.set_ylabel("estimated V2 (41)")
+        ax.set_ylim(bottom=1e-12)  # below this the estimate is exact to rounding: nothing to read
         ax.set_title(f"{kind}: estimated Lyapunov values (paper Fig. 7)")
         ax.legend(loc="upper right", fontsize=8)
         paths.append(_save(fig, out_dir / "lyapunov.png"))

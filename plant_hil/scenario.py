@@ -104,9 +104,20 @@ def scenario_from_mapping(data: Mapping[str, Any], *, source: str) -> Scenario:
     return from_mapping(Scenario, data, source=source)
 
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def resolve_scenario_path(path: str | Path) -> Path:
+    """``path`` as given if it exists, else relative to the repository (so `abs-hil` works from any folder)."""
+    path = Path(path)
+    if not path.exists() and not path.is_absolute() and (REPO_ROOT / path).exists():
+        return REPO_ROOT / path
+    return path
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file (ConfigError on any problem)."""
-    path = Path(path)
+    path = resolve_scenario_path(path)
     data = load_toml(path)
     if "name" not in data:
         data["name"] = path.stem
