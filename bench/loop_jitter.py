@@ -17,6 +17,12 @@ Usage:
   .venv/bin/python bench/loop_jitter.py --duration-s 3 --configs sleep_1k,precise_rt_5k \
       --out /tmp/timing.json --png-dir /tmp/jitter
 
+With ``--hil [SCENARIO]`` each configuration is instead the whole rig in real time (``abs-hil jitter``: the
+ECU process against the vehicle process on the python-can-remote bus, default scenario ice, ABS regulating), each
+followed by cyclictest at the same period and policy; the table adds the ECU's CPU and the end-to-end latency:
+
+  .venv/bin/python bench/loop_jitter.py --hil --duration-s 10 --png-dir /tmp/jitter-hil    # ~2 min
+
 Every run is bounded: our loop by its deadline count, cyclictest by a subprocess timeout.
 Figures depend on the machine and its load; the JSON carries the machine context.
 """
@@ -127,6 +133,46 @@ def _ratio(a, b) -> str:
     return f"{a / b:6.2f}"
 
 
+def run_hil(names, args) -> int:
+    """Each configuration through `abs-hil jitter` (ECU against the vehicle, real time), then cyclictest."""
+    import tempfile
+
+    from plant_hil.jitter.hil import JitterOptions, run_jitter
+
+    root = args.png_dir or Path(tempfile.mkdtemp(prefix="jitter-hil-"))
+    print("# HIL: ECU process vs vehicle process on the remote bus, scenario "
+          f"{args.hil}, {args.duration_s:g} s each; cyclictest after each run; shared VM: tails vary run to run")
+    print(f"# {'config':<15}{'policy':>12}{'p50':>8}{'p99':>8}{'max':>9}  | cyclictest {'p50':>6}{'p99':>8}{'max':>9}"
+          f"  | ratio {'p50':>5}{'p99':>6}{'max':>7}  | CPU %  miss %  | e2e p50  p99 (us)")
+    results = []
+    for name in names:
+        cfg = CONFIGS[name]
+        thr_us = args.miss_threshold_frac * cfg.period_s * 1e6
+        opts = JitterOptions(scenario_path=Path(args.hil), out=root / name, rate_hz=1.0 / cfg.period_s,
+                             seconds=args.duration_s, policy="fifo" if cfg.rt else "other", loop=cfg.mode,
+                             precise_margin_us=cfg.margin_s * 1e6, miss_threshold_us=thr_us,
+                             cyclictest=not args.no_cyclictest, priority=args.fifo_priority, cpu=args.cpu,
+                             figures=args.png_dir is not None, progress=False)
+        doc = run_jitter(opts)
+        results.append({"name": name, "jitter": doc})
+        e = doc["ecu"]
+        lat = e["lateness"]
+        th = (doc.get("cyclictest") or {}).get("summary") or {}
+        r = doc.get("ratio_to_cyclictest") or {}
+        e2e = (doc.get("end_to_end") or {}).get("end_to_end_arrival") or {}
+        print(f"  {name:<15}{doc['policy_granted']:>12}{_us(lat['p50_ns'])} {_us(lat['p99_ns'])} {_us(lat['max_ns'])}  |"
+              f"           {_us(th.get('p50_ns'))} {_us(th.get('p99_ns'))} {_us(th.get('max_ns'))}  |"
+              f"       {_ratio(lat['p50_ns'], th.get('p50_ns'))}{_ratio(lat['p99_ns'], th.get('p99_ns'))}"
+              f"{_ratio(lat['max_ns'], th.get('max_ns'))}  | {100 * e['cpu_fraction']:5.1f} {100 * e['miss_rate']:6.2f}  |"
+              f" {_us(e2e.get('p50_ns'))} {_us(e2e.get('p99_ns'))}")
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"hil": True, "duration_s": args.duration_s, "results": results}, indent=2))
+        print(f"# wrote {args.out}")
+    print(f"# run folders: {root}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--duration-s", type=float, default=10.0, help="seconds per configuration (default 10)")
@@ -139,6 +185,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-cyclictest", action="store_true", help="skip the cyclictest baseline")
     ap.add_argument("--out", type=Path, default=None, help="write timing JSON here")
     ap.add_argument("--png-dir", type=Path, default=None, help="write lateness histograms here")
+    ap.add_argument("--hil", nargs="?", const="scenarios/ice.toml", default=None, metavar="SCENARIO",
+                    help="run each configuration as the whole rig (abs-hil jitter) on SCENARIO (default ice)")
     args = ap.parse_args(argv)
 
     names = [s.strip() for s in args.configs.split(",") if s.strip()]
@@ -147,6 +195,8 @@ def main(argv=None) -> int:
         ap.error(f"unknown config(s) {unknown}; expected some of {list(CONFIGS)}")
     if not 0 < args.duration_s <= 3600:
         ap.error(f"--duration-s must be in (0, 3600], got {args.duration_s}")
+    if args.hil is not None:
+        return run_hil(names, args)
     cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
     work_ns = round(args.work_us * 1000)
 

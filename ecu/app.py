@@ -36,6 +36,15 @@ class EcuApplication:
         self._status_every = max(1, round(dbc.cycle_time_s("EcuStatus") / period))
         self._debug_every = max(1, round(dbc.cycle_time_s("EcuModelDebug") / period))
         self._timing_every = max(1, round(dbc.cycle_time_s("EcuTiming") / period))
+        self._rxdiag_every = max(1, round(dbc.cycle_time_s("EcuRxDiag") / period))
+        # Switch events: queued in the cycle of the switch, sent at most once per DBC cycle time (min interval);
+        # a bounded ring, preallocated: (cycle, from, to, delta_v) per slot.
+        self._event_every = max(1, round(dbc.cycle_time_s("EcuSwitchEvent") / period))
+        self._events = [[0, 0, 0, 0.0] for _ in range(8)]
+        self._events_head = self._events_n = 0
+        self._events_dropped = 0
+        self._switch_count = 0
+        self._last_event_k = -self._event_every
         self._n_v = len(config.models) + 1
         self._pending: list[codec.WheelSpeed] = []
         self._max_samples = self.safety.max_samples_per_cycle
@@ -52,6 +61,7 @@ class EcuApplication:
         self._mode = EcuMode.PASSIVE
         self._win_late = self._win_exec = self._win_period = 0
         self._sample_index = 0
+        self._rejected_at_status = 0  # receiver.rejected when the last EcuStatus was built
         self.sample_time_s = 0.0  # ECU time of the last sample: sensor periods since the first (alive counter)
 
     # ------------------------------------------------------------------ rx
@@ -88,8 +98,11 @@ class EcuApplication:
             if failsafe:
                 ctrl.sample_gap()
                 continue
+            from_model = ctrl.active_model
             self._torque_nm = ctrl.update(s.wheel_speed_radps, s.vehicle_speed_mps, s.brake_demand_nm)
             self.samples += 1
+            if ctrl.switched_to:
+                self._queue_switch(from_model, ctrl.switched_to, ctrl.switch_delta_v)
             if self.trace is not None:
                 self.trace.record(self.sample_time_s, ctrl)
         pending.clear()
@@ -100,8 +113,9 @@ class EcuApplication:
             self._mode = ctrl.mode
         # else: no fresh sample this cycle -> hold the last command (zero-order hold)
 
+        echo = self._last_counter  # the newest sensor frame this command was computed from (latency echo)
         out = [codec.encode_brake_cmd(self._torque_nm, self._mode == EcuMode.ACTIVE, int(self._mode),
-                                      self._tx_counter)]
+                                      self._tx_counter, echo or 0, echo is not None)]
         self._tx_counter = (self._tx_counter + 1) & 0x0F
         k = self.cycle_count
         if lateness_ns > self._win_late:
@@ -114,6 +128,15 @@ class EcuApplication:
             out.append(self._status_frame())
         if k % self._debug_every == 0:
             out.append(self._debug_frame())
+        if self._events_n and k - self._last_event_k >= self._event_every:
+            ev = self._events[self._events_head]
+            self._events_head = (self._events_head + 1) % len(self._events)
+            self._events_n -= 1
+            self._switch_count += 1
+            out.append(codec.encode_ecu_switch_event(ev[0], ev[1], ev[2], self._switch_count, ev[3]))
+            self._last_event_k = k
+        if k % self._rxdiag_every == 0:
+            out.append(codec.encode_ecu_rx_diag(*self.receiver.reject_counts[1:]))
         if k % self._timing_every == 0:
             out.append(codec.encode_ecu_timing(self._win_late / 1e3, self._win_exec / 1e3, self._win_period / 1e3,
                                                k))
@@ -121,13 +144,29 @@ class EcuApplication:
         self.cycle_count = k + 1
         return out
 
+    def _queue_switch(self, from_model: int, to_model: int, delta_v: float) -> None:
+        """Queue an EcuSwitchEvent of this cycle; with the ring full the oldest is dropped (counted; the
+        receiver sees a SwitchCount gap)."""
+        ring = self._events
+        if self._events_n == len(ring):
+            self._events_head = (self._events_head + 1) % len(ring)
+            self._events_n -= 1
+            self._events_dropped += 1
+            self._switch_count += 1
+        slot = ring[(self._events_head + self._events_n) % len(ring)]
+        slot[0], slot[1], slot[2] = self.cycle_count, from_model, to_model
+        slot[3] = delta_v if delta_v == delta_v else 0.0
+        self._events_n += 1
+
     def _status_frame(self):
         ctrl = self.ctrl
         flags = codec.FaultFlag.NONE
         if self.supervisor.failsafe:
             flags |= codec.FaultFlag.SENSOR_TIMEOUT
-        if self.receiver.rejected:
+        rejected = self.receiver.rejected
+        if rejected != self._rejected_at_status:  # DBC: rejected frames seen in this status window
             flags |= codec.FaultFlag.BAD_FRAMES
+            self._rejected_at_status = rejected
         if self.overruns:
             flags |= codec.FaultFlag.OVERRUN
         return codec.encode_ecu_status(ctrl.slip, self.config.target_slip, ctrl.mu_hat, ctrl.active_model,
@@ -153,4 +192,7 @@ class EcuApplication:
                 "rejected_by_cause": {r.name: rc[r] for r in codec.RejectReason if rc[r]},
                 "sensor_invalid": self.sensor_invalid, "dropped_in_burst": self.dropped_burst,
                 "failsafe_entered": self.supervisor.entered, "failsafe_recovered": self.supervisor.recovered,
-                "overruns": self.overruns}
+                "overruns": self.overruns,
+                # alive-counter check per frame: frames skipped over inside max delta (lost), repeats, jumps
+                "counter_tracker": {n: {"accepted": t.accepted, "lost": t.lost, "repeated": t.repeated,
+                                        "skipped": t.skipped} for n, t in self.receiver.trackers.items()}}

@@ -1,10 +1,19 @@
 """Sensor supervision: when the ECU may regulate, and when it must fall back to conventional braking.
 
-State machine (one step per ECU cycle)::
+State machine (one step per ECU cycle; "valid" = at least one WheelSpeed frame that passed every check of
+``ecu.comms.codec`` this cycle and says SensorStatus = Valid)::
 
-    WAITING --(first valid WheelSpeed)--> NORMAL      (power-up: passive, no warning, until the sensor speaks)
-    NORMAL --(no valid WheelSpeed for more than timeout_cycles)--> FAILSAFE
-    FAILSAFE --(recovery_cycles consecutive cycles with a valid WheelSpeed)--> NORMAL
+    WAITING --(first valid cycle)--> NORMAL                       power-up: passive, no warning, until the
+                                                                  sensor speaks
+    NORMAL --(more than sensor_timeout_cycles cycles in a row     ABS passive, driver demand passed through,
+              without a valid sample)--> FAILSAFE                 EcuMode FailSafe, FaultFlags.SensorTimeout
+    FAILSAFE --(recovery_cycles valid cycles, none of the gaps    hysteresis: a sensor that comes back must
+                between them longer than recovery_gap_cycles)     stay back before the ABS regulates again
+                --> NORMAL
+
+A gap of up to ``recovery_gap_cycles`` empty cycles does not restart the recovery count: the sensor and the
+ECU run on different clocks, so a frame that lands just after the ECU's read shows as one empty cycle followed
+by one with two frames (phase jitter), which is not a loss. A longer gap does restart it.
 
 In FAILSAFE the ECU commands EcuMode FailSafe, AbsActive 0 and passes the last valid driver demand through;
 the vehicle then brakes conventionally from its own driver demand, as a car does with its ABS unit passive.
@@ -13,8 +22,15 @@ the vehicle then brakes conventionally from its own driver demand, as a car does
 from __future__ import annotations
 
 import dataclasses
+import enum
 
 from ecu.typed_config import param
+
+
+class SupervisorState(enum.IntEnum):
+    WAITING = 0
+    NORMAL = 1
+    FAILSAFE = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,23 +40,39 @@ class SafetyConfig:
     sensor_timeout_cycles: int = param(10, ge=1, le=1000,
                                        source="10 ms of lost 1 ms WheelSpeed frames: the wheel-slip time constant")
     recovery_cycles: int = param(20, ge=1, le=10000, source="20 ms of valid frames before regulating again (hysteresis)")
+    recovery_gap_cycles: int = param(2, ge=0, le=100,
+                                     source="the alive counter's max delta (DBC E2EMaxDeltaCounter 2): phase "
+                                            "jitter of up to 2 periods between sensor and ECU is not a loss")
     max_samples_per_cycle: int = param(4, ge=1, le=64, source="bound on the work one cycle does on a burst of frames")
+
+    def __post_init__(self) -> None:
+        if self.recovery_gap_cycles >= self.sensor_timeout_cycles:
+            raise ValueError(f"recovery_gap_cycles: < sensor_timeout_cycles ({self.sensor_timeout_cycles}), "
+                             f"else a gap that trips the fail-safe would not restart the recovery")
 
 
 class SensorSupervisor:
-    """Counts cycles with and without a valid sensor sample and decides NORMAL / FAILSAFE."""
+    """Counts cycles with and without a valid sensor sample and decides WAITING / NORMAL / FAILSAFE."""
 
-    __slots__ = ("_timeout", "_recovery", "missing", "valid_run", "failsafe", "entered", "recovered", "started")
+    __slots__ = ("_timeout", "_recovery", "_gap", "missing", "valid_run", "failsafe", "entered", "recovered",
+                 "started")
 
     def __init__(self, config: SafetyConfig):
         self._timeout = config.sensor_timeout_cycles
         self._recovery = config.recovery_cycles
-        self.missing = 0
-        self.valid_run = 0
+        self._gap = config.recovery_gap_cycles
+        self.missing = 0  # cycles in a row without a valid sample
+        self.valid_run = 0  # valid cycles since the last gap longer than recovery_gap_cycles
         self.failsafe = False
         self.entered = 0
         self.recovered = 0
         self.started = False
+
+    @property
+    def state(self) -> SupervisorState:
+        if self.failsafe:
+            return SupervisorState.FAILSAFE
+        return SupervisorState.NORMAL if self.started else SupervisorState.WAITING
 
     def step(self, valid_sample: bool) -> bool:
         """Advance one cycle; True while in FAILSAFE."""
@@ -52,9 +84,11 @@ class SensorSupervisor:
                 self.failsafe = False
                 self.recovered += 1
         else:
-            self.valid_run = 0
             self.missing += 1
+            if self.missing > self._gap:
+                self.valid_run = 0
             if self.started and not self.failsafe and self.missing > self._timeout:
                 self.failsafe = True
                 self.entered += 1
+                self.valid_run = 0
         return self.failsafe

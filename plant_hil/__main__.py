@@ -1,7 +1,10 @@
 """`abs-plant` / `python -m plant_hil`: the vehicle as a process on the CAN bus.
 
 Writes to --out on completion: plant_trace.csv (one row per control period), plant_report.json (outcome,
-frames, fallback, sensor-to-command latency), plant_loop.npz (real time: per-cycle lateness/execution/period).
+frames, fallback, end-to-end latency, link-fault counters), latency.npz (per WheelSpeed frame: produced / wire /
+arrival / applied times and period indices, see plant_hil.jitter.latency), plant_loop.npz (real time: per-cycle
+lateness/execution/period). ``--link-faults FILE.toml`` puts the delay/jitter/drop model of
+plant_hil.link_faults on the sensor and command paths (the vehicle is the rig's fault-insertion unit).
 Exit codes: 0 finished (vehicle stopped or max time), 1 stopped early by a signal, 2 bad input, 3 bus lost.
 """
 
@@ -21,6 +24,8 @@ from ecu.comms.codec import RejectReason
 from ecu.measurement import write_columns_csv
 from ecu.process_guard import StopFlag, die_with_parent
 from ecu.typed_config import ConfigError
+from plant_hil.jitter.latency import latency_report
+from plant_hil.link_faults import load_link_faults
 from plant_hil.scenario import load_scenario
 from plant_hil.vehicle_node import VehicleNode
 
@@ -37,34 +42,44 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep: wall time to wait for the ECU's answer before falling back")
     p.add_argument("--preroll-s", type=float, default=0.05, help="real time: cruising before braking starts")
     p.add_argument("--loop", choices=("sleep", "precise"), default="sleep")
+    p.add_argument("--link-faults", type=Path, default=None,
+                   help="TOML with [sensor_path] / [command_path] delay, jitter, drop (plant_hil.link_faults)")
     p.add_argument("--ready-file", type=Path, default=None)
     return p
 
 
 def write_plant_outputs(out: Path, node: VehicleNode, outcome: str, *, mode: str, wall_s: float, record=None,
                         preroll_s: float = 0.0) -> None:
-    """plant_trace.csv, plant_report.json, latency_ns.npy and (real time) plant_loop.npz into ``out``."""
+    """plant_trace.csv, plant_report.json, latency.npz and (real time) plant_loop.npz into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     st = node.stats
     write_columns_csv(out / "plant_trace.csv", node.veh.trace())
-    lat = np.asarray(st.latency_ns, dtype=np.int64)
+    arrays = node.latency_arrays()
+    e2e = latency_report(arrays, node.period_ns)
+    arr = e2e["end_to_end_arrival"]
     rc = node.receiver.reject_counts
     report = {"scenario": node.scenario.name, "mode": mode, "outcome": outcome, "error": st.error,
               "wall_s": wall_s, "vehicle": node.veh.outcome(),
-              "frames": {"wheel_speed_sent": st.sent_wheel, "truth_sent": st.sent_truth,
+              "frames": {"wheel_speed_produced": st.produced_wheel, "wheel_speed_sent": st.sent_wheel,
+                         "truth_sent": st.sent_truth,
                          "commands_used": st.commands_used, "command_rx_accepted": node.receiver.accepted,
                          "command_rx_rejected": node.receiver.rejected,
-                         "command_rejected_by_cause": {r.name: rc[r] for r in RejectReason if rc[r]}},
+                         "command_rejected_by_cause": {r.name: rc[r] for r in RejectReason if rc[r]},
+                         "answers": st.answers, "echo_repeats": st.echo_repeats, "no_echo": st.no_echo,
+                         "echo_unmatched": st.echo_unmatched, "rx_timestamp_missing": st.rx_timestamp_missing},
               "fallback_periods": st.fallback_periods, "caught_up_periods": st.caught_up_periods, "first_fallback_s": st.first_fallback_s,
               "preroll_s": preroll_s,
-              "latency_us": {"count": int(lat.size),
-                             "p50": float(np.percentile(lat, 50)) / 1e3 if lat.size else None,
-                             "p99": float(np.percentile(lat, 99)) / 1e3 if lat.size else None,
-                             "max": float(lat.max()) / 1e3 if lat.size else None},
+              # Kept for timing.json's sensor_to_command_latency_us: now the echo-matched end-to-end figure.
+              "latency_us": {"definition": e2e["definitions"]["end_to_end_arrival"], "count": arr["count"],
+                             "p50": arr["p50_ns"] / 1e3 if arr["count"] else None,
+                             "p99": arr["p99_ns"] / 1e3 if arr["count"] else None,
+                             "max": arr["max_ns"] / 1e3 if arr["count"] else None},
+              "end_to_end": e2e,
+              "link_faults": node.links.stats() if node.links is not None else (
+                  node.link_config.to_dict() if node.link_config is not None else None),
               "loop": record.counts() if record is not None else None}
     (out / "plant_report.json").write_text(json.dumps(report, indent=2) + "\n")
-    if lat.size:
-        np.save(out / "latency_ns.npy", lat)
+    np.savez(out / "latency.npz", **arrays)
     if record is not None:
         np.savez(out / "plant_loop.npz", lateness_ns=record.lateness_ns, execution_ns=record.execution_ns,
                  period_ns=record.actual_period_ns)
@@ -80,6 +95,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"abs-plant: error: {exc}", file=sys.stderr)
         return 2
     try:
+        faults = load_link_faults(args.link_faults) if args.link_faults is not None else None
+    except ConfigError as exc:
+        print(f"abs-plant: error: {exc}", file=sys.stderr)
+        return 2
+    try:
         bus = open_bus(args.bus, can_filters=dbc.can_filters("BrakeCmd"))
     except Exception as exc:
         print(f"abs-plant: error: cannot open bus: {exc}", file=sys.stderr)
@@ -87,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.ready_file:
         args.ready_file.write_text(str(time.time()))
     node = VehicleNode(scenario, bus, command_timeout_s=args.command_timeout_ms * 1e-3,
-                       lockstep_timeout_s=args.lockstep_timeout_s)
+                       lockstep_timeout_s=args.lockstep_timeout_s, link_faults=faults)
     t0 = time.monotonic()
     record = None
     try:

@@ -42,7 +42,13 @@ def run_inprocess(scenario: Scenario, opts) -> dict:
     th = threading.Thread(target=ecu_thread, name="ecu", daemon=True)
     t0 = time.monotonic()
     th.start()
-    node = VehicleNode(scenario, plant_bus)
+    link_faults = None
+    args = list(opts.extra_plant_args)
+    if "--link-faults" in args:
+        from plant_hil.link_faults import load_link_faults
+
+        link_faults = load_link_faults(args[args.index("--link-faults") + 1])
+    node = VehicleNode(scenario, plant_bus, link_faults=link_faults)
     try:
         outcome = node.run_lockstep(lambda: False)
     finally:

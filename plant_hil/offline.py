@@ -149,7 +149,8 @@ def simulate(scenario: Scenario, kind: str = "acm", *, link: Link | None = None,
             torque = link.to_plant(update(*link.to_ecu(w, v, demand)))
         record(t, ctrl)
         mode = ctrl.mode
-        apply(torque, mode == active, mode)
+        # As on the bus: an ECU that is not modulating leaves the driver's demand through to the wheel.
+        apply(torque if mode == active else demand, mode == active, mode)
         if progress is not None and veh.k % progress_every == 0:
             progress(veh.time_s)
     wall = time.perf_counter() - t0

@@ -9,21 +9,54 @@ integrates one period, and sends the WheelSpeed frame its sensor reads, plus Pla
 * lockstep: the vehicle sends WheelSpeed k and waits for the ECU's next BrakeCmd before integrating period k,
   so the run is deterministic and equal to the offline runner's with the DBC link.  If no command comes
   within ``lockstep_timeout_s`` (the ECU died), it falls back to conventional braking and stops waiting.
+
+The rig is also the fault-insertion unit for timing (``plant_hil.link_faults``): with ``link_faults`` every
+WheelSpeed frame passes the sensor path (delay / jitter / drop) before it goes on the bus, every BrakeCmd
+received passes the command path before the vehicle takes it into force.  In lockstep the delays are whole
+periods on simulated time (exact); the vehicle then waits for as many answers as it put frames on the bus.  In
+real time the sensor path runs on the vehicle's cycle deadlines (a delay is rounded up to whole periods: the
+vehicle only acts once per period) and the command path on each command's bus receive time (it takes effect at
+the first vehicle cycle at or after receive time + delay).
+
+End-to-end latency, per WheelSpeed frame (``latency_arrays``): BrakeCmd carries ``SensorCounterEcho``, the alive
+counter of the sensor frame it was computed from; the first command naming a frame answers it.  Times on
+CLOCK_MONOTONIC (ns): ``produced`` (the vehicle's send call, before the sensor path), ``wire`` (put on the bus,
+after it), ``arrival`` (the answer's receive timestamp from python-can -- wall clock, converted -- plus the
+command-path delay drawn for it), ``applied`` (the vehicle cycle that took it into force).  Matching is by a
+4-bit counter: a command is attributed to the newest frame with its echo that was on the wire before the command
+was on the bus, so an ECU answering a frame more than 16 frames older than that is timed against the newer one
+(understated); the injected command-path delay never causes aliasing (the echo is resolved on arrival).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from array import array
+from dataclasses import dataclass
 
 import can
+import numpy as np
 
 from ecu.comms import codec, dbc
 from ecu.rt.fixed_rate_loop import FixedRateLoop, LoopRecord
+from plant_hil.link_faults import LinkFaults, LinkFaultsConfig
 from plant_hil.rig_vehicle import VehicleSim
 from plant_hil.scenario import Scenario
 
 FAILSAFE = int(codec.EcuMode.FAIL_SAFE)
+_NONE = -1  # "not yet" in the per-frame latency arrays
+
+
+def wall_minus_monotonic_ns(tries: int = 5) -> int:
+    """CLOCK_REALTIME - CLOCK_MONOTONIC, ns: the tightest of a few bracketed readings (error < the bracket)."""
+    best, offset = None, 0
+    for _ in range(tries):
+        a = time.monotonic_ns()
+        w = time.time_ns()
+        b = time.monotonic_ns()
+        if best is None or b - a < best:
+            best, offset = b - a, w - (a + b) // 2
+    return offset
 
 
 @dataclass
@@ -32,44 +65,124 @@ class NodeStats:
 
     sent_wheel: int = 0
     sent_truth: int = 0
+    produced_wheel: int = 0
     commands_used: int = 0
     fallback_periods: int = 0
     caught_up_periods: int = 0
     first_fallback_s: float | None = None
-    latency_ns: list = field(default_factory=list)
+    answers: int = 0  # commands that answered a sensor frame for the first time
+    echo_repeats: int = 0  # valid commands naming a frame already answered (ECU held its command)
+    echo_unmatched: int = 0  # valid echo naming no frame that was on the wire before the command was on the bus
+    no_echo: int = 0  # valid commands without an echo (ECU had no sample yet)
+    rx_timestamp_missing: int = 0  # commands whose bus gave no receive timestamp (pickup time used)
     error: str = ""
     outcome: str = ""
 
 
 class VehicleNode:
-    """The vehicle on the bus. ``bus`` must deliver BrakeCmd frames (filters set by the caller)."""
+    """The vehicle on the bus. ``bus`` must deliver BrakeCmd frames (filters set by the caller).
+
+    ``link_faults``: timing faults on the sensor and command paths (None: a perfect link, the frames go straight
+    to and from the bus).
+    """
 
     def __init__(self, scenario: Scenario, bus: can.BusABC, *, command_timeout_s: float = 0.005,
-                 lockstep_timeout_s: float = 2.0):
+                 lockstep_timeout_s: float = 2.0, link_faults: LinkFaultsConfig | None = None):
         self.scenario = scenario
         self.bus = bus
         self.veh = VehicleSim(scenario)
         self.receiver = codec.Receiver(["BrakeCmd"])
         self.period_s = scenario.run.control_period_s
+        self.period_ns = round(self.period_s * 1e9)
         self.command_timeout_s = command_timeout_s
         self.lockstep_timeout_s = lockstep_timeout_s
+        self.link_config = link_faults
+        self.links: LinkFaults | None = None
         self.stats = NodeStats()
         self._truth_every = max(1, round(dbc.cycle_time_s("PlantTruth") / self.period_s))
         self._counter = 0
         self._cmd: codec.BrakeCmd | None = None
         self._cmd_time_s = -1e9  # sim time of the last valid command
-        self._sent_ns = [0] * 16  # send time of WheelSpeed by alive counter, for the latency figure
         self._lock_free_running = False
+        self._wall_off_ns = wall_minus_monotonic_ns()
+        self._clock = time.monotonic_ns
+        self._sim_now_ns = 0  # lockstep: the paths run on simulated time
+        self._cycle_deadline_ns = 0  # real time: the current cycle's absolute deadline (sensor path time base)
+        self._lockstep = False
+        self._last_wired = -1
+        self._brake_codec = codec.frame_codec("BrakeCmd")
+        self._brake_id = self._brake_codec.frame_id
+        self._alloc(self.veh.max_periods + 16)
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _alloc(self, frames: int) -> None:
+        """Preallocate the per-frame latency record (one slot per WheelSpeed frame produced)."""
+        self._cap = frames
+        blank = array("q", [_NONE]) * frames
+        self._produced_ns = array("q", blank)
+        self._wire_ns = array("q", blank)
+        self._arrival_ns = array("q", blank)
+        self._applied_ns = array("q", blank)
+        self._k_produced = array("q", blank)
+        self._k_applied = array("q", blank)
+
+    def _setup_links(self, lockstep: bool) -> None:
+        self._lockstep = lockstep
+        if self.link_config is not None and not self.link_config.is_identity:
+            self.links = LinkFaults(self.link_config, quantum_ns=self.period_ns if lockstep else None,
+                                    capacity=self._cap)
+        else:
+            self.links = None
+
+    def _path_now(self) -> int:
+        return self._sim_now_ns if self._lockstep else self._clock()
+
+    def latency_arrays(self) -> dict[str, np.ndarray]:
+        """Per WheelSpeed frame produced (index = frame sequence number), int64; -1 where it never happened.
+
+        produced_ns / wire_ns / arrival_ns / applied_ns: CLOCK_MONOTONIC, see the module docstring;
+        k_produced / k_applied: vehicle period index at production and when its answer took effect.
+        """
+        n = min(self.stats.produced_wheel, self._cap)
+        view = lambda a: np.frombuffer(a, dtype=np.int64)[:n].copy()  # noqa: E731
+        return {"produced_ns": view(self._produced_ns), "wire_ns": view(self._wire_ns),
+                "arrival_ns": view(self._arrival_ns), "applied_ns": view(self._applied_ns),
+                "k_produced": view(self._k_produced), "k_applied": view(self._k_applied)}
 
     # ------------------------------------------------------------------ frames
-    def _send_wheel(self, demand_override: float | None = None) -> None:
+    def _send_wheel(self, demand_override: float | None = None) -> int:
+        """Produce this period's WheelSpeed frame; returns how many frames went on the bus now (link faults)."""
         w, v, d = self.veh.measure()
         if demand_override is not None:
             d = demand_override
         msg = codec.encode_wheel_speed(w, v, d, True, self._counter)
-        self._sent_ns[self._counter] = time.monotonic_ns()
-        self.bus.send(msg)
         self._counter = (self._counter + 1) & 0x0F
+        st = self.stats
+        seq = st.produced_wheel
+        st.produced_wheel = seq + 1
+        if seq < self._cap:
+            self._produced_ns[seq] = self._clock()
+            self._k_produced[seq] = self.veh.k
+        path = self.links.sensor if self.links is not None else None
+        if path is None:
+            self._wire(msg, seq)
+            return 1
+        # Lockstep: simulated time. Real time: this cycle's deadline, so a delay of n periods is released exactly
+        # n cycles later (the vehicle acts once per period; other delays are rounded up to its next cycle).
+        now = self._sim_now_ns if self._lockstep else self._cycle_deadline_ns
+        path.push((msg, seq), now)
+        sent = 0
+        for (m, s), _, _ in path.pop_ready(now):
+            self._wire(m, s)
+            sent += 1
+        return sent
+
+    def _wire(self, msg: can.Message, seq: int) -> None:
+        if seq < self._cap:
+            self._wire_ns[seq] = self._clock()
+        if seq > self._last_wired:
+            self._last_wired = seq
+        self.bus.send(msg)
         self.stats.sent_wheel += 1
 
     def _send_truth(self, fallback: bool) -> None:
@@ -79,21 +192,91 @@ class VehicleNode:
                                                car.actuator.torque_nm, fallback))
         self.stats.sent_truth += 1
 
-    def _take(self, msg: can.Message) -> bool:
+    def _rx_ns(self, msg: can.Message, now_ns: int) -> int:
+        """The frame's bus receive time on CLOCK_MONOTONIC (python-can's wall-clock timestamp, converted)."""
+        ts = getattr(msg, "timestamp", 0.0)
+        if not ts:
+            self.stats.rx_timestamp_missing += 1
+            return now_ns
+        return round(ts * 1e9) - self._wall_off_ns
+
+    def _resolve_echo(self, echo: int, rx_ns: int) -> int:
+        """Sequence number of the frame a command names: the newest frame with alive counter ``echo`` that was on
+        the wire before the command was on the bus (``rx_ns``); -1 if there is none.
+
+        The rx bound matters after a stall: by the time the vehicle drains a command it may have sent 16 more
+        frames, and the newest one with that counter would then postdate the command.
+        """
+        seq = self._last_wired - ((self._last_wired - echo) & 0x0F)
+        wire = self._wire_ns
+        for _ in range(64):  # bounded: 1024 frames back
+            if seq < 0:
+                return -1
+            if seq >= self._cap:
+                return seq  # beyond the record: counted, not timed
+            w = wire[seq]
+            if 0 <= w <= rx_ns:
+                return seq
+            seq -= 16
+        return -1
+
+    def _receive(self, msg: can.Message) -> bool:
+        """A frame from the bus: through the command path (if faulty) into force. True if a valid command took
+        effect now."""
+        now = self._clock()
+        rx = self._rx_ns(msg, now)
+        path = self.links.command if self.links is not None else None
+        if path is None:
+            return self._take(msg, rx, None)
+        # The echo is resolved on arrival at the rig, before the path's delay, so that the 4-bit counter only
+        # has to span the ECU's response time, not the injected delays.
+        peek = self._brake_codec.decode(msg)  # no counter check: that is the receiver's, after the path
+        seq = self._resolve_echo(peek.sensor_counter_echo, rx) if (
+            type(peek) is codec.BrakeCmd and peek.sensor_echo_valid) else None
+        path.push((msg, rx, seq), self._sim_now_ns if self._lockstep else rx)
+        return self._release_commands() > 0
+
+    def _release_commands(self) -> int:
+        path = self.links.command if self.links is not None else None
+        if path is None:
+            return 0
+        taken = 0
+        for (msg, rx, seq), _, d in path.pop_ready(self._path_now()):
+            taken += self._take(msg, rx + d, seq)
+        return taken
+
+    def _take(self, msg: can.Message, arrival_ns: int, seq: int | None) -> bool:
+        """Validate a command and put it in force; the first command naming a sensor frame answers it."""
         res = self.receiver.decode(msg)
-        if type(res) is codec.BrakeCmd:
-            self._cmd = res
-            self._cmd_time_s = self.veh.time_s
+        if type(res) is not codec.BrakeCmd:
+            return False
+        self._cmd = res
+        self._cmd_time_s = self.veh.time_s
+        st = self.stats
+        if not res.sensor_echo_valid:
+            st.no_echo += 1
             return True
-        return False
+        if seq is None:
+            seq = self._resolve_echo(res.sensor_counter_echo, arrival_ns)
+        if seq < 0:
+            st.echo_unmatched += 1
+        elif seq < self._cap and self._k_applied[seq] == _NONE:
+            self._arrival_ns[seq] = arrival_ns
+            self._applied_ns[seq] = self._clock()
+            self._k_applied[seq] = self.veh.k
+            st.answers += 1
+        else:
+            st.echo_repeats += 1
+        return True
 
     def _drain(self, limit: int = 64) -> None:
         recv = self.bus.recv
         for _ in range(limit):
             msg = recv(0.0)
             if msg is None:
-                return
-            self._take(msg)
+                break
+            self._receive(msg)
+        self._release_commands()
 
     def _apply(self) -> None:
         """Integrate one period with the command in force, or conventional braking."""
@@ -105,7 +288,10 @@ class VehicleNode:
             torque, abs_active, mode = veh.brake_demand_nm, False, FAILSAFE if cmd is not None else 0
         else:
             fb = False
-            torque, abs_active, mode = cmd.brake_torque_cmd_nm, cmd.abs_active, int(cmd.ecu_mode)
+            abs_active, mode = cmd.abs_active, int(cmd.ecu_mode)
+            # An ECU that is not modulating leaves the driver's pressure through (open inlet valves): passive
+            # or still waiting for its first sensor frame, the wheel gets the driver's demand.
+            torque = cmd.brake_torque_cmd_nm if abs_active else veh.brake_demand_nm
             self.stats.commands_used += 1
         if fb:
             self.stats.fallback_periods += 1
@@ -117,64 +303,83 @@ class VehicleNode:
 
     # ------------------------------------------------------------------ loops
     def run_lockstep(self, stop) -> str:
-        """Send, wait for the answer, integrate; until the vehicle stops. Returns the outcome."""
+        """Send, wait for the answers, integrate; until the vehicle stops. Returns the outcome."""
+        self._setup_links(lockstep=True)
         veh = self.veh
         recv = self.bus.recv
         timeout = self.lockstep_timeout_s
         while not veh.finished:
             if stop():
                 return "stopped"
-            self._send_wheel()
+            self._sim_now_ns = veh.k * self.period_ns
+            self._release_commands()  # delayed commands due this period
+            sent = self._send_wheel()
             if self._lock_free_running:
                 self._drain()
-            else:
+            elif sent:
+                # One answer per frame put on the bus (the ECU cycles once per WheelSpeed frame).
                 deadline = time.monotonic() + timeout
-                got = False
-                while not got:
+                answers = 0
+                while answers < sent:
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
                     msg = recv(left)
                     if msg is None:
                         break
-                    got = self._take(msg)
-                    if got:
-                        self.stats.latency_ns.append(time.monotonic_ns() - self._sent_ns[(self._counter - 1) & 0x0F])
-                if not got:
+                    if msg.arbitration_id == self._brake_id and self._answer(msg):
+                        answers += 1
+                if answers < sent:
                     # The ECU did not answer in wall time: conventional braking from here on, without waiting.
                     self._lock_free_running = True
                     self._cmd_time_s = -1e9
             self._apply()
         return "finished"
 
+    def _answer(self, msg: can.Message) -> bool:
+        """Lockstep: a BrakeCmd from the bus; True if it is a valid answer (whether or not a delay holds it)."""
+        path = self.links.command if self.links is not None else None
+        if path is None:
+            return self._take(msg, self._rx_ns(msg, self._clock()), None)
+        valid = type(self._brake_codec.decode(msg)) is codec.BrakeCmd  # the frame, not yet its counter
+        self._receive(msg)
+        return valid
+
     def run_realtime(self, stop, preroll_s: float = 0.05, mode: str = "sleep") -> tuple[str, LoopRecord]:
         """Wall-clock paced run; returns the outcome and the loop's timing record."""
         n_pre = int(round(preroll_s / self.period_s))
-        n = n_pre + self.veh.max_periods + 1
+        # Slots to spare (the run ends when the vehicle does): stalls skip deadlines, and a catch-up integrates at
+        # most max_catch_up periods at once, so an overloaded vehicle needs more slots than periods.
+        n = 2 * (n_pre + self.veh.max_periods + 1) + 1000
+        self._alloc(n + 16)
+        self._setup_links(lockstep=False)
         loop = FixedRateLoop(self.period_s, n, mode=mode)
         state = {"pre": n_pre, "prev_k": -1}
         max_catch_up = 50  # periods integrated in one cycle after a stall (bounded work)
 
         def cycle(k: int, deadline_ns: int) -> bool:
+            self._cycle_deadline_ns = deadline_ns
             try:
-                if state["pre"] > 0:
+                if k < state["pre"]:
                     # Cruising before braking starts: the car is not integrated, the sensor frames flow.
                     self._drain()
                     self._send_wheel(demand_override=0.0)
-                    state["pre"] -= 1
                     state["prev_k"] = k
                     return not stop()
                 # After skipped deadlines (a stall), integrate the missed periods too, so simulated time keeps
                 # pace with the wall clock; the ECU sees the gap as lost WheelSpeed frames.
                 steps = k - state["prev_k"] if state["prev_k"] >= 0 else 1
                 state["prev_k"] = k
-                self._drain_with_latency()
+                self._drain()
                 for _ in range(min(max(steps, 1), max_catch_up)):
                     self._apply()
                     if self.veh.finished:
                         return False
                 if steps > 1:
                     self.stats.caught_up_periods += steps - 1
+                    # The alive counter counts sensor periods: the periods integrated without a frame show as
+                    # lost frames to the ECU (E2E: a jump beyond max delta is rejected once, then resynced).
+                    self._counter = (self._counter + min(steps, max_catch_up) - 1) & 0x0F
                 self._send_wheel()
             except (can.CanError, OSError, ConnectionError) as exc:
                 self.stats.error = f"{type(exc).__name__}: {exc}"
@@ -185,13 +390,3 @@ class VehicleNode:
         if self.stats.error:
             return "bus_lost", record
         return ("finished" if self.veh.finished else "stopped"), record
-
-    def _drain_with_latency(self, limit: int = 64) -> None:
-        recv = self.bus.recv
-        for _ in range(limit):
-            msg = recv(0.0)
-            if msg is None:
-                return
-            if self._take(msg):
-                # Latency from the newest WheelSpeed sent before this command to its arrival here.
-                self.stats.latency_ns.append(time.monotonic_ns() - self._sent_ns[(self._counter - 1) & 0x0F])

@@ -98,17 +98,17 @@ def test_cantools_decodes_the_candump_log(lockstep_remote):
 
 
 def test_run_leaves_no_process_and_no_port(lockstep_remote):
+    """No process of this run (its output folder is in every child's command line) survives it."""
     out, _ = lockstep_remote
-    log = (out / "bus_server.log").read_text(errors="replace") if (out / "bus_server.log").exists() else ""
-    port = None
-    for tok in log.split():
-        if tok.startswith("127.0.0.1:"):
-            port = int(tok.split(":")[1].strip("/,"))
-    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
-    assert "plant_hil.bus_recorder" not in ps and "-m ecu --bus" not in ps
-    if port:
+    ps = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    mine = [line for line in ps.splitlines() if str(out) in line and "pytest" not in line]
+    assert not mine, mine
+    server_log = (out / "bus_server.log").read_text(errors="replace")
+    ports = {int(tok.rsplit(":", 1)[1].strip("/,")) for tok in server_log.split()
+             if tok.startswith(("127.0.0.1:", "ws://127.0.0.1:")) and tok.rsplit(":", 1)[1].strip("/,").isdigit()}
+    for port in ports:
         with socket.socket() as s:
-            assert s.connect_ex(("127.0.0.1", port)) != 0
+            assert s.connect_ex(("127.0.0.1", port)) != 0, f"port {port} still bound"
 
 
 def test_realtime_smoke_on_remote(repo, tmp_path):

@@ -22,6 +22,8 @@ ENCODERS = {
     "EcuModelDebug": codec.encode_ecu_model_debug,
     "EcuTiming": codec.encode_ecu_timing,
     "PlantTruth": codec.encode_plant_truth,
+    "EcuSwitchEvent": codec.encode_ecu_switch_event,
+    "EcuRxDiag": codec.encode_ecu_rx_diag,
 }
 DECODERS = {
     "WheelSpeed": codec.decode_wheel_speed,
@@ -30,6 +32,8 @@ DECODERS = {
     "EcuModelDebug": codec.decode_ecu_model_debug,
     "EcuTiming": codec.decode_ecu_timing,
     "PlantTruth": codec.decode_plant_truth,
+    "EcuSwitchEvent": codec.decode_ecu_switch_event,
+    "EcuRxDiag": codec.decode_ecu_rx_diag,
 }
 TYPICAL = {
     "WheelSpeed": (110.5, 38.2, 1500.0, True, 5),
@@ -38,6 +42,8 @@ TYPICAL = {
     "EcuModelDebug": (3, 1.25e-4, -0.42),
     "EcuTiming": (37, 12, 1004, 4321),
     "PlantTruth": (6.85, 151.23, 0.2, 0.12, 1200, False),
+    "EcuSwitchEvent": (8150, 2, 1, 11, -5.2e-4),
+    "EcuRxDiag": (0, 3, 250, 1, 7, 0, 0, 2),
 }
 
 
@@ -220,7 +226,8 @@ def test_out_of_range_non_finite_and_decode_error():
     raw[6:8] = b"\xff\xff"  # BrakeDemand raw 65535 = 6553.5 N m > 4000
     assert codec.decode_wheel_speed(with_valid_crc("WheelSpeed", raw)) is R.OUT_OF_RANGE
     bc = dbc.message("BrakeCmd")
-    raw = bc.encode({"CRC": 0, "AliveCounter": 1, "AbsActive": 0, "EcuMode": 3, "BrakeTorqueCmd_Nm": 0}, strict=False)
+    raw = bc.encode({"CRC": 0, "AliveCounter": 1, "AbsActive": 0, "EcuMode": 3, "BrakeTorqueCmd_Nm": 0,
+                    "SensorCounterEcho": 0, "SensorEchoValid": 0}, strict=False)
     assert codec.decode_brake_cmd(with_valid_crc("BrakeCmd", raw)) is R.OUT_OF_RANGE
     dbg = dbc.message("EcuModelDebug")
     for bad in (math.nan, math.inf):

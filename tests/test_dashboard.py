@@ -235,8 +235,9 @@ def test_spawn_without_display_falls_back_to_file_without_hanging(tmp_path, monk
 # --------------------------------------------------------------------------------------------------------------
 # Bus listener: replay of a bus log written with the contract's own encoders
 
-BUS_MS = 600  # 0.6 s of bus traffic
+BUS_MS = 600  # 0.6 s of bus traffic, one ECU cycle per ms
 START_CYCLE = 8150  # the ECU's 13-bit cycle count wraps 42 ms into the log
+PREROLL_MS = 30  # braking (plant time 0) starts 30 cycles into the log: the axis must read time since then
 SWITCH_MS = ((250, 2), (450, 3))  # (ms into the log, new active model), from model 0
 V_EST = {i: 0.1 * (i + 1) for i in range(5)}
 
@@ -249,26 +250,40 @@ def _active_at(k: int) -> int:
     return a
 
 
-def write_bus_log(path: Path, t0: float = 1_700_000_000.0) -> None:
-    """1 ms frames (WheelSpeed, BrakeCmd) and 10 ms frames (EcuStatus before EcuTiming, EcuModelDebug
-    rotating 0..4, PlantTruth), timestamps exact."""
+def write_bus_log(path: Path, t0: float = 1_700_000_000.0, *, preroll_ms: int = PREROLL_MS,
+                  jitter_s: float = 0.0, drop_brake_cmd: tuple[int, ...] = (),
+                  stall: tuple[int, int] | None = None) -> None:
+    """The frames of a lockstep run, in its order: per ms WheelSpeed, BrakeCmd, and every 10 ms EcuStatus,
+    EcuModelDebug (rotating 0..4), EcuTiming, then PlantTruth (from braking start on: plant time 0 at
+    ``preroll_ms``). Receive times: k ms plus a small in-cycle offset plus up to ``jitter_s`` of noise;
+    ``stall=(k, ms)``: from cycle k on, everything is ``ms`` later (a real-time ECU that skipped ``ms`` deadlines:
+    its cycle count goes on where it was)."""
     import can
 
     from ecu.comms import codec
 
+    rng = np.random.default_rng(3)
     with can.Logger(str(path)) as log:
         for k in range(BUS_MS):
-            t = t0 + k * 1e-3
-            msgs = [codec.encode_wheel_speed(100.0, 40.0 - k * 0.01, 2000.0, True, k),
-                    codec.encode_brake_cmd(800.0 + k, k >= 20, 1, k)]
+            msgs = [codec.encode_wheel_speed(100.0, 40.0 - k * 0.01, 2000.0 if k >= preroll_ms else 0.0, True, k)]
+            if k not in drop_brake_cmd:
+                msgs.append(codec.encode_brake_cmd(800.0 + k, k >= 20, 1, k))
             if k % 10 == 0:
                 msgs += [codec.encode_ecu_status(0.15, 0.18, 0.9, _active_at(k), 1, 0, 0, 0),
-                         codec.encode_ecu_timing(30, 40, 1000, START_CYCLE + k),
                          codec.encode_ecu_model_debug((k // 10) % 5, V_EST[(k // 10) % 5], 0.01),
-                         codec.encode_plant_truth(k * 1e-3, k * 0.04, 0.9, 0.16, 790.0, False)]
-            for m in msgs:
-                m.timestamp = t
+                         codec.encode_ecu_timing(30, 40, 1000, START_CYCLE + k)]
+                if k >= preroll_ms:
+                    msgs.append(codec.encode_plant_truth((k - preroll_ms) * 1e-3, k * 0.04, 0.9, 0.16, 790.0,
+                                                         False))
+            late = stall[1] * 1e-3 if stall is not None and k >= stall[0] else 0.0
+            for n, m in enumerate(msgs):
+                m.timestamp = t0 + k * 1e-3 + late + n * 50e-6 + float(rng.uniform(0, jitter_s))
                 log.on_message_received(m)
+
+
+def n_bus_frames(drop: int = 0) -> int:
+    n10 = BUS_MS // 10
+    return 2 * BUS_MS - drop + 3 * n10 + (BUS_MS - PREROLL_MS) // 10
 
 
 @pytest.fixture(scope="module")
@@ -276,7 +291,7 @@ def bus_replay(tmp_path_factory):
     from plant_hil.dashboard import bus_listener
 
     d = tmp_path_factory.mktemp("bus")
-    write_bus_log(d / "bus.blf")
+    write_bus_log(d / "bus.blf", jitter_s=40e-6)
     rrd, listener = bus_listener.replay_log(d / "bus.blf", wheel_radius_m=0.3)
     return {"rrd": rrd, "listener": listener, "read": Rrd(rrd)}
 
@@ -285,14 +300,15 @@ def test_bus_replay_decodes_every_frame(bus_replay):
     lst = bus_replay["listener"]
     assert bus_replay["rrd"].name == "bus.rrd"
     assert lst.rejected == 0 and lst.other_ids == 0
-    assert lst.frames == 2 * BUS_MS + 4 * (BUS_MS // 10)
+    assert lst.frames == n_bus_frames()
 
 
 def test_bus_replay_sample_counts_per_entity(bus_replay):
     r = bus_replay["read"]
     n10 = BUS_MS // 10
-    expected = {"slip": n10, "mu_hat": n10, "active_model": n10, "ecu_mode": n10, "mu_true": n10,
-                "torque_applied_nm": n10, "wake_lateness_max_us": n10, "exec_time_max_us": n10,
+    n_truth = (BUS_MS - PREROLL_MS) // 10
+    expected = {"slip": n10, "mu_hat": n10, "active_model": n10, "ecu_mode": n10, "mu_true": n_truth,
+                "torque_applied_nm": n_truth, "wake_lateness_max_us": n10, "exec_time_max_us": n10,
                 "torque_cmd_nm": BUS_MS, "abs_active": BUS_MS, "vehicle_speed_mps": BUS_MS,
                 "wheel_linear_speed_mps": BUS_MS, "V_adaptive": n10 // 5,
                 **{f"V_model_{i}": n10 // 5 for i in range(1, 5)}}
@@ -301,28 +317,137 @@ def test_bus_replay_sample_counts_per_entity(bus_replay):
     assert r.rows[series_for_column("flag_overrun").path] == n10
 
 
-def test_bus_replay_uses_unwrapped_ecu_time(bus_replay):
+def test_bus_replay_time_axis_is_time_since_braking_started(bus_replay):
+    """ECU frames sit on their exact cycle (through the 8191 -> 0 wrap, despite receive jitter), counted from
+    the cycle at which the plant's time was 0."""
     r = bus_replay["read"]
-    t_ns, _ = r.scalars(SERIES["slip"].path)
-    expect = [round((START_CYCLE + k) * 1e6) for k in range(0, BUS_MS, 10)]  # 1 ms per cycle, in ns
-    assert list(t_ns) == expect  # continuous through the 8191 -> 0 wrap
-    t_ns, v = r.scalars(SERIES["wheel_linear_speed_mps"].path)
-    assert abs(t_ns[1] - (START_CYCLE + 1) * 1e6) < 1e3  # 1 ms frames placed by the EcuTiming offset
+    assert bus_replay["listener"].origin_s == pytest.approx((START_CYCLE + PREROLL_MS) * 1e-3)
+    cycles_ns = lambda ks: [round((k - PREROLL_MS) * 1e6) for k in ks]  # noqa: E731
+    for col in ("slip", "wake_lateness_max_us", "V_adaptive"):
+        t_ns, _ = r.scalars(SERIES[col].path)
+        step = 50 if col == "V_adaptive" else 10
+        assert list(t_ns) == cycles_ns(range(0, BUS_MS, step)), col
+    t_ns, _ = r.scalars(SERIES["torque_cmd_nm"].path)
+    assert list(t_ns) == cycles_ns(range(BUS_MS))
+    t_ns, v = r.scalars(SERIES["wheel_linear_speed_mps"].path)  # plant frames: by receive time
+    assert np.all(np.abs(t_ns - np.array(cycles_ns(range(BUS_MS)))) < 0.2e6)  # just before the cycle's command
     assert v[0] == pytest.approx(100.0 * 0.3)
+    t_ns, sim = r.scalars(SERIES["plant_time_s"].path)
+    assert np.all(np.abs(t_ns / 1e9 - sim) < 0.5e-3)  # plant time and the axis agree
 
 
 def test_bus_replay_switch_events(bus_replay):
+    """Without EcuSwitchEvent frames: from ActiveModel changes, at the status frame; Delta V unknown."""
     r = bus_replay["read"]
     assert r.rows[SWITCH_EVENTS_PATH] == len(SWITCH_MS)
     t_ns, frm = r.column(SWITCH_EVENTS_PATH, "from_model")
     _, to = r.column(SWITCH_EVENTS_PATH, "to_model")
     _, dv = r.column(SWITCH_EVENTS_PATH, "delta_v")
+    _, exact = r.column(SWITCH_EVENTS_PATH, "delta_v_exact")
+    _, text = r.column(SWITCH_EVENTS_PATH, "TextLog:text")
     prev = 0
     for k, (ms, new) in enumerate(SWITCH_MS):
-        assert t_ns[k] == round((START_CYCLE + ms) * 1e6)
+        assert t_ns[k] == round((ms - PREROLL_MS) * 1e6)
         assert (frm[k][0], to[k][0]) == (prev, new)
-        assert dv[k][0] == pytest.approx(V_EST[new] - V_EST[prev], rel=1e-6)
+        assert math.isnan(dv[k][0]) and exact[k] == [False] and "ΔV=n/a" in text[k][0]
         prev = new
+
+
+def test_bus_replay_drops_samples_long_before_braking(tmp_path):
+    """An ECU idling 300 ms before the vehicle starts: only the last KEEP_BEFORE_BRAKING_S of it is logged."""
+    from plant_hil.dashboard import bus_listener
+
+    write_bus_log(tmp_path / "bus.log", preroll_ms=300)
+    rrd, lst = bus_listener.replay_log(tmp_path / "bus.log")
+    t_ns, _ = Rrd(rrd).scalars(SERIES["torque_cmd_nm"].path)
+    keep_ms = round(bus_listener.KEEP_BEFORE_BRAKING_S * 1e3)
+    assert t_ns[0] == -keep_ms * 1_000_000 and len(t_ns) == BUS_MS - 300 + keep_ms
+    assert lst.batcher.dropped_samples > 0
+
+
+def test_bus_replay_keeps_exact_cycles_when_brake_commands_are_lost(tmp_path):
+    from plant_hil.dashboard import bus_listener
+
+    write_bus_log(tmp_path / "bus.log", drop_brake_cmd=(123, 124, 125))
+    rrd, lst = bus_listener.replay_log(tmp_path / "bus.log")
+    assert lst.rejected == 1  # the alive-counter check rejects the frame after the gap (and resynchronises)
+    r = Rrd(rrd)
+    assert r.rows[SERIES["torque_cmd_nm"].path] == BUS_MS - 4
+    t_ns, _ = r.scalars(SERIES["torque_cmd_nm"].path)
+    expect = [round((k - PREROLL_MS) * 1e6) for k in range(BUS_MS) if k not in (123, 124, 125, 126)]
+    assert list(t_ns) == expect
+    t_ns, _ = r.scalars(SERIES["slip"].path)
+    assert list(t_ns) == [round((k - PREROLL_MS) * 1e6) for k in range(0, BUS_MS, 10)]
+    assert lst.clock.reanchored == 0
+
+
+def test_bus_replay_counts_the_deadlines_a_real_time_ecu_skipped(tmp_path):
+    """After a 40 ms stall the ECU's cycle count is 40 behind its clock: the axis must not fall behind."""
+    from plant_hil.dashboard import bus_listener
+
+    write_bus_log(tmp_path / "bus.log", jitter_s=40e-6, stall=(200, 40))
+    rrd, lst = bus_listener.replay_log(tmp_path / "bus.log")
+    assert lst.clock.realtime and lst.clock.skipped == 40
+    t_ns, _ = Rrd(rrd).scalars(SERIES["slip"].path)
+    ks = list(range(0, BUS_MS, 10))
+    late_ms = [0 if k < 200 else 40 for k in ks]
+    window_ms = 10 * bus_listener.EcuClock.SKIP_WINDOW  # how long the listener needs to tell a stall
+    for k, late, t in zip(ks, late_ms, t_ns):
+        if not 200 <= k < 200 + window_ms:
+            assert t == round((k - PREROLL_MS + late) * 1e6), k
+
+
+def test_bus_replay_without_plant_truth_uses_ecu_time(tmp_path):
+    from plant_hil.dashboard import bus_listener
+
+    write_bus_log(tmp_path / "bus.log", preroll_ms=BUS_MS)  # the vehicle never starts braking
+    rrd, lst = bus_listener.replay_log(tmp_path / "bus.log")
+    assert lst.origin_s == 0.0 and "no PlantTruth" in lst.origin_source
+    t_ns, _ = Rrd(rrd).scalars(SERIES["slip"].path)
+    assert t_ns[0] == START_CYCLE * 1_000_000
+
+
+@pytest.mark.skipif("EcuSwitchEvent" not in __import__("ecu.comms.codec", fromlist=["x"]).frame_names(),
+                    reason="the DBC has no EcuSwitchEvent frame (switch events come from EcuStatus)")
+def test_bus_replay_uses_switch_event_frames(tmp_path):
+    """With EcuSwitchEvent frames: exact cycle, from/to and Delta V, even for two switches within 10 ms and a
+    switch back to the model already active (which ActiveModel changes cannot show)."""
+    import can
+
+    from ecu.comms import codec
+    from plant_hil.dashboard import bus_listener
+
+    events = {105: (0, 3, -1e-3), 108: (3, 2, -2e-3), 300: (2, 2, -3e-3)}  # cycle: from, to, Delta V
+    sent_at = {105: 105, 108: 115, 300: 300}  # the ECU sends at most one per 10 ms: the second one goes later
+    path = tmp_path / "bus.log"
+    with can.Logger(str(path)) as log:
+        active = 0
+        for k in range(BUS_MS):
+            msgs = [codec.encode_wheel_speed(100.0, 40.0, 2000.0, True, k), codec.encode_brake_cmd(800.0, 1, 1, k)]
+            if k in events:
+                active = events[k][1]
+            for c, at in sent_at.items():
+                if at == k:
+                    frm, to, dv = events[c]
+                    msgs.append(codec.encode_ecu_switch_event(c, frm, to, sorted(events).index(c) + 1, dv))
+            if k % 10 == 0:
+                msgs += [codec.encode_ecu_status(0.15, 0.18, 0.9, active, 1, 0, 0, 0),
+                         codec.encode_ecu_timing(30, 40, 1000, k),
+                         codec.encode_plant_truth(k * 1e-3, 0.0, 0.9, 0.16, 790.0, False)]
+            for n, m in enumerate(msgs):
+                m.timestamp = 1_700_000_000.0 + k * 1e-3 + n * 50e-6
+                log.on_message_received(m)
+    rrd, lst = bus_listener.replay_log(path)
+    assert lst.event_frames == 3
+    r = Rrd(rrd)
+    t_ns, frm = r.column(SWITCH_EVENTS_PATH, "from_model")
+    _, to = r.column(SWITCH_EVENTS_PATH, "to_model")
+    _, dv = r.column(SWITCH_EVENTS_PATH, "delta_v")
+    _, exact = r.column(SWITCH_EVENTS_PATH, "delta_v_exact")
+    assert list(t_ns) == [k * 1_000_000 for k in events]
+    assert [(a[0], b[0]) for a, b in zip(frm, to)] == [(f, t) for f, t, _ in events.values()]
+    assert [x[0] for x in dv] == pytest.approx([d for *_, d in events.values()], rel=1e-6)
+    assert all(x == [True] for x in exact)
 
 
 def test_bus_batches_span_at_least_100_ms_of_ecu_time():
@@ -359,5 +484,18 @@ def test_bus_replay_reads_other_log_formats(tmp_path, suffix):
 
     write_bus_log(tmp_path / f"bus{suffix}")
     rrd, lst = bus_listener.replay_log(tmp_path / f"bus{suffix}", tmp_path / "x.rrd")
-    assert lst.rejected == 0 and lst.frames == 2 * BUS_MS + 4 * (BUS_MS // 10)
+    assert lst.rejected == 0 and lst.frames == n_bus_frames()
     assert Rrd(rrd).rows[SERIES["slip"].path] == BUS_MS // 10
+
+
+def test_viewer_url_with_nobody_listening_falls_back_to_file(tmp_path, capsys):
+    from plant_hil.dashboard.recorder import free_loopback_port
+
+    url = f"rerun+http://127.0.0.1:{free_loopback_port()}/proxy"  # free: nothing listens there
+    t0 = time.monotonic()
+    with DashboardRecorder("abs_hil", "noviewer", tmp_path / "nv.rrd", viewer=url) as dash:
+        assert dash.viewer_url is None
+        dash.log_columns(np.arange(3) * 1e-3, {"slip": np.zeros(3)})
+    assert time.monotonic() - t0 < 8.0
+    assert "no viewer at" in capsys.readouterr().err
+    assert Rrd(tmp_path / "nv.rrd").rows[SERIES["slip"].path] == 3

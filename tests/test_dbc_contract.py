@@ -18,7 +18,10 @@ G_MPS2 = 9.81
 MU_MIN_BANK = 0.2  # smallest road of the model bank {0.2, 0.5, 0.7, 0.9}
 
 CONTROL_FRAMES = ("WheelSpeed", "BrakeCmd")
-EXPECTED_FRAMES = {"WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth"}
+EXPECTED_FRAMES = {"WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth",
+                   "EcuSwitchEvent", "EcuRxDiag"}
+DIAG_FRAMES = {"EcuRxDiag": 0.100}  # slow diagnostics
+EVENT_FRAMES = {"EcuSwitchEvent"}  # sent on event; GenMsgCycleTime is their minimum interval
 UNIT_BY_SUFFIX = {"_radps": "rad/s", "_mps": "m/s", "_Nm": "Nm", "_us": "us", "_s": "s", "_m": "m"}
 
 
@@ -38,7 +41,7 @@ def test_frames_and_nodes(db):
     assert dbc.message("WheelSpeed").senders == ["PLANT"] and "ECU" in dbc.message("WheelSpeed").receivers
     assert dbc.message("BrakeCmd").senders == ["ECU"] and "PLANT" in dbc.message("BrakeCmd").receivers
     assert dbc.message("PlantTruth").senders == ["PLANT"]
-    for name in ("EcuStatus", "EcuModelDebug", "EcuTiming"):
+    for name in ("EcuStatus", "EcuModelDebug", "EcuTiming", "EcuSwitchEvent", "EcuRxDiag"):
         assert dbc.message(name).senders == ["ECU"]
         assert {"PLANT", "DASH"} <= dbc.message(name).receivers
 
@@ -54,10 +57,12 @@ def test_classic_can_8_bytes_11_bit(db):
 def test_every_frame_has_a_cycle_time(db):
     for m in db.messages:
         assert m.cycle_time and m.cycle_time > 0, f"{m.name}: no GenMsgCycleTime"
-        assert m.send_type == "Cyclic", m.name
+        assert m.send_type == ("OnEvent" if m.name in EVENT_FRAMES else "Cyclic"), m.name
     assert dbc.cycle_time_s("WheelSpeed") == dbc.cycle_time_s("BrakeCmd") == 0.001
-    for name in EXPECTED_FRAMES - set(CONTROL_FRAMES):
+    for name in EXPECTED_FRAMES - set(CONTROL_FRAMES) - set(DIAG_FRAMES):
         assert dbc.cycle_time_s(name) == 0.010, name
+    for name, cycle_s in DIAG_FRAMES.items():
+        assert dbc.cycle_time_s(name) == cycle_s, name
 
 
 def test_control_frames_have_the_lowest_ids(db):

@@ -75,6 +75,10 @@ class BrakeCmd(NamedTuple):
     abs_active: bool
     ecu_mode: EcuMode
     alive_counter: int
+    #: AliveCounter of the WheelSpeed frame the command was computed from (end-to-end latency measurement)
+    sensor_counter_echo: int = 0
+    #: False until the ECU has used a valid WheelSpeed frame (the echo then names nothing)
+    sensor_echo_valid: bool = False
 
 
 class EcuStatus(NamedTuple):
@@ -110,7 +114,28 @@ class PlantTruth(NamedTuple):
     fallback_active: bool
 
 
-Decoded = WheelSpeed | BrakeCmd | EcuStatus | EcuModelDebug | EcuTiming | PlantTruth
+class EcuSwitchEvent(NamedTuple):
+    cycle_count: int
+    from_model: int
+    to_model: int
+    switch_count: int
+    delta_v: float
+
+
+class EcuRxDiag(NamedTuple):
+    """Rejected frames by cause (rolling counts mod 256), in RejectReason order."""
+
+    unknown_id: int
+    bad_dlc: int
+    bad_crc: int
+    counter_repeated: int
+    counter_skipped: int
+    out_of_range: int
+    non_finite: int
+    decode_error: int
+
+
+Decoded = WheelSpeed | BrakeCmd | EcuStatus | EcuModelDebug | EcuTiming | PlantTruth | EcuSwitchEvent | EcuRxDiag
 
 # Encoding policy per signal (see module docstring).
 _PHYS, _BOOL, _ENUM, _ROLL = "phys", "bool", "enum", "roll"
@@ -129,6 +154,8 @@ _LAYOUT: dict[str, tuple[type, tuple[tuple[str, str, str, object], ...]]] = {
         ("abs_active", "AbsActive", _BOOL, bool),
         ("ecu_mode", "EcuMode", _ENUM, EcuMode),
         ("alive_counter", e2e.COUNTER_SIGNAL, _ROLL, None),
+        ("sensor_counter_echo", "SensorCounterEcho", _ROLL, None),
+        ("sensor_echo_valid", "SensorEchoValid", _BOOL, bool),
     )),
     "EcuStatus": (EcuStatus, (
         ("slip", "Slip", _PHYS, None),
@@ -150,6 +177,23 @@ _LAYOUT: dict[str, tuple[type, tuple[tuple[str, str, str, object], ...]]] = {
         ("exec_time_max_us", "ExecTimeMax_us", _PHYS, None),
         ("period_max_us", "PeriodMax_us", _PHYS, None),
         ("cycle_count", "CycleCount", _ROLL, None),
+    )),
+    "EcuSwitchEvent": (EcuSwitchEvent, (
+        ("cycle_count", "CycleCount", _ROLL, None),
+        ("from_model", "FromModel", _ENUM, None),
+        ("to_model", "ToModel", _ENUM, None),
+        ("switch_count", "SwitchCount", _ROLL, None),
+        ("delta_v", "DeltaV", _PHYS, None),
+    )),
+    "EcuRxDiag": (EcuRxDiag, (
+        ("unknown_id", "RxUnknownId", _ROLL, None),
+        ("bad_dlc", "RxBadDlc", _ROLL, None),
+        ("bad_crc", "RxBadCrc", _ROLL, None),
+        ("counter_repeated", "RxCounterRepeated", _ROLL, None),
+        ("counter_skipped", "RxCounterSkipped", _ROLL, None),
+        ("out_of_range", "RxOutOfRange", _ROLL, None),
+        ("non_finite", "RxNonFinite", _ROLL, None),
+        ("decode_error", "RxDecodeError", _ROLL, None),
     )),
     "PlantTruth": (PlantTruth, (
         ("sim_time_s", "SimTime_s", _PHYS, None),
@@ -370,10 +414,16 @@ def encode_wheel_speed(wheel_speed_radps: float, vehicle_speed_mps: float, brake
 
 
 def encode_brake_cmd(brake_torque_cmd_nm: float, abs_active: bool, ecu_mode: int,
-                     alive_counter: int) -> can.Message:
-    """BrakeCmd frame (ECU -> PLANT, 1 ms). Torque in N m; ``ecu_mode`` an ``EcuMode``."""
+                     alive_counter: int, sensor_counter_echo: int = 0,
+                     sensor_echo_valid: bool = False) -> can.Message:
+    """BrakeCmd frame (ECU -> PLANT, 1 ms). Torque in N m; ``ecu_mode`` an ``EcuMode``.
+
+    ``sensor_counter_echo``: AliveCounter of the WheelSpeed frame the command answers (taken modulo 16), with
+    ``sensor_echo_valid`` True once there is one; the vehicle matches it to its send time (end-to-end latency).
+    """
     c = _CODECS["BrakeCmd"] if _CODECS is not None else frame_codec("BrakeCmd")
-    return c.encode((brake_torque_cmd_nm, abs_active, ecu_mode, alive_counter))
+    return c.encode((brake_torque_cmd_nm, abs_active, ecu_mode, alive_counter, sensor_counter_echo,
+                     sensor_echo_valid))
 
 
 def encode_ecu_status(slip: float, slip_target: float, mu_hat: float, active_model: int, ecu_mode: int,
@@ -395,6 +445,20 @@ def encode_ecu_timing(wake_lateness_max_us: float, exec_time_max_us: float, peri
     """EcuTiming frame (10 ms). Times in us (saturate at the DBC max), cycle count rolling."""
     c = _CODECS["EcuTiming"] if _CODECS is not None else frame_codec("EcuTiming")
     return c.encode((wake_lateness_max_us, exec_time_max_us, period_max_us, cycle_count))
+
+
+def encode_ecu_switch_event(cycle_count: int, from_model: int, to_model: int, switch_count: int,
+                            delta_v: float) -> can.Message:
+    """EcuSwitchEvent frame (on event, at most every 10 ms): the switch of ECU cycle ``cycle_count`` from model
+    ``from_model`` to ``to_model`` with ``delta_v`` = V_2j - V_20. Cycle and switch counts are rolling."""
+    c = _CODECS["EcuSwitchEvent"] if _CODECS is not None else frame_codec("EcuSwitchEvent")
+    return c.encode((cycle_count, from_model, to_model, switch_count, delta_v))
+
+
+def encode_ecu_rx_diag(*counts: int) -> can.Message:
+    """EcuRxDiag frame (100 ms): rejected frames per RejectReason, in enum order (8 counts, rolling mod 256)."""
+    c = _CODECS["EcuRxDiag"] if _CODECS is not None else frame_codec("EcuRxDiag")
+    return c.encode(counts)
 
 
 def encode_plant_truth(sim_time_s: float, stop_distance_m: float, mu_true: float, slip_true: float,
@@ -427,6 +491,16 @@ def decode_ecu_model_debug(msg: can.Message) -> EcuModelDebug | RejectReason:
 
 def decode_ecu_timing(msg: can.Message) -> EcuTiming | RejectReason:
     c = _CODECS["EcuTiming"] if _CODECS is not None else frame_codec("EcuTiming")
+    return c.decode(msg)
+
+
+def decode_ecu_switch_event(msg: can.Message) -> EcuSwitchEvent | RejectReason:
+    c = _CODECS["EcuSwitchEvent"] if _CODECS is not None else frame_codec("EcuSwitchEvent")
+    return c.decode(msg)
+
+
+def decode_ecu_rx_diag(msg: can.Message) -> EcuRxDiag | RejectReason:
+    c = _CODECS["EcuRxDiag"] if _CODECS is not None else frame_codec("EcuRxDiag")
     return c.decode(msg)
 
 

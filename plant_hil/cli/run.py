@@ -37,16 +37,23 @@ def register(sub) -> None:
     p.add_argument("--viewer", default=None, help="with --dashboard: serve (web viewer on 127.0.0.1) | spawn | URL")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--timeout-s", type=float, default=None, help="bound on the whole run (default from max_time_s)")
+    p.add_argument("--faults", type=Path, default=None, metavar="FILE.toml",
+                   help="fault file: injector node (babble, corrupted copies), path faults for the vehicle, "
+                        "scheduled events (kill/restart the ECU, stop the bus server); see scenarios/faults/")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from plant_hil.scenario import resolve_scenario_path
+
+    args.scenario = resolve_scenario_path(args.scenario)
     bus = args.bus or default_bus()
     out = args.out or Path("runs") / f"{args.scenario.stem}-{args.mode}"
     opts = RunOptions(scenario_path=args.scenario, out=out, controller=args.controller, bus=bus, mode=args.mode,
                       record=not args.no_record, rt=args.rt, loop=args.loop, precise_margin_us=args.precise_margin_us,
                       figures=not args.no_figures, timeout_s=args.timeout_s,
-                      dashboard=args.dashboard or args.viewer is not None, viewer=args.viewer)
+                      dashboard=args.dashboard or args.viewer is not None, viewer=args.viewer,
+                      faults=resolve_scenario_path(args.faults) if args.faults is not None else None)
     try:
         s = run_bus(opts)
     except RunError as exc:
@@ -57,5 +64,28 @@ def run(args) -> int:
     print(f"{s['scenario']} {args.controller.upper()} on {bus} ({args.mode}): IAE {s['iae']:.4f} over "
           f"{s['iae_window_s']}, {stop}, {len(s['switches'])} switches, fallback periods {s['fallback_periods']}, "
           f"{s['real_time_factor']:.2f}x real time")
+    if "faults" in s:
+        print_fault_summary(s["faults"])
     print(f"-> {out}/ (summary.json, trace.csv, timing.json, bus.asc, bus.log, figures)")
     return 0
+
+
+def print_fault_summary(f: dict) -> None:
+    """One line per event and per side's rejects (the details are in summary.json's "faults")."""
+    print(f"faults from {f['file']}:")
+    for ev in f.get("events") or []:
+        sim = f"sim {ev['sim_s']:.3f} s" if ev.get("sim_s") is not None else "sim ?"
+        print(f"  {ev['action']} planned at {ev['at_s']} s, fired at {ev['fired_s']:.3f} s ({sim})")
+    for k in f.get("ecu_kills") or []:
+        if k.get("fallback_after_last_command_s") is not None:
+            print(f"  vehicle: conventional braking from {k['first_fallback_s']:.3f} s, "
+                  f"{k['fallback_after_last_command_s'] * 1e3:.1f} ms after the last ECU command in force")
+    if f.get("bus_stop"):
+        for name, e in f["bus_stop"]["nodes"].items():
+            print(f"  bus stop: {name} exit {e['exit_code']} after "
+                  f"{e['exit_after_s'] if e['exit_after_s'] is None else round(e['exit_after_s'], 3)} s")
+    for ev in f.get("not_fired") or []:
+        print(f"  warning: {ev['action']} at {ev['at_s']} s never fired (the run ended first)")
+    if f.get("injector_sent"):
+        print(f"  injector sent {f['injector_sent']}")
+    print(f"  ECU rejected {f.get('ecu_rejected_by_cause')}; vehicle rejected {f.get('vehicle_rejected_by_cause')}")

@@ -29,7 +29,7 @@ TIME_SERIES_VIEWS: tuple[tuple[str, str], ...] = (
     ("Active model (0 adaptive, 1..4 bank)", SERIES["active_model"].path),
     ("Brake torque: commanded vs applied [N m]", _parent("torque_cmd_nm")),
     ("Wheel linear speed vs vehicle speed [m/s]", _parent("vehicle_speed_mps")),
-    ("ECU loop: wake lateness, execution time [µs]", _parent("exec_time_us")),
+    ("ECU loop: wake lateness, execution time [µs] (real time only)", _parent("exec_time_us")),
     ("Mode / fault flags", _parent("ecu_mode")),
 )
 SWITCH_LOG_VIEW_NAME = "Switching events (time, from -> to, ΔV)"

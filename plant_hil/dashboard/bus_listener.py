@@ -2,27 +2,49 @@
 
 Runs as its own process and only listens; nothing here is ever imported by the ECU (rerun would stall its loop).
 
-    python -m plant_hil.dashboard.bus_listener --bus remote:ws://127.0.0.1:PORT/ --rrd runs/x/dashboard_bus.rrd \
+    python -m plant_hil.dashboard.bus_listener --bus remote:ws://127.0.0.1:PORT/ --rrd runs/x/dashboard.rrd \
         --viewer serve
-    python -m plant_hil.dashboard.bus_listener --from-log runs/x/bus.blf        # replay: .blf, .asc, .log
+    python -m plant_hil.dashboard.bus_listener --from-log runs/x/bus.log        # replay: .blf, .asc, .log
+
+(``abs-hil dashboard`` is the same with the project's CLI conventions.)
 
 Frames (``dbc/abs.dbc``, decoded by ``ecu.comms.codec``): EcuStatus, EcuModelDebug, EcuTiming, PlantTruth,
-BrakeCmd, and WheelSpeed (the wheel/vehicle speed plot). Time axis: the ECU's time. Each EcuTiming frame carries
-the ECU's cycle count (13 bits, wraps every 8.192 s at 1 ms); unwrapped and multiplied by the control period (the
-BrakeCmd cycle time of the DBC) it is the ECU time of that frame. Every other frame gets its receive timestamp plus
-the receive-to-ECU offset of the latest EcuTiming frame. Frames seen before the first EcuTiming wait for it (at
-most ``SYNC_WAIT_S`` of receive time; then receive time since the first frame is used, and said so).
+BrakeCmd, WheelSpeed, and EcuSwitchEvent when the DBC has it.
+
+Time axis: "time since braking started" on the ECU's clock, like summary.json.
+
+* ECU frames are placed on their exact ECU cycle. The ECU sends one BrakeCmd per cycle, first in the cycle, with
+  a 4-bit alive counter; EcuTiming carries the cycle count (13 bits) of its cycle. So a BrakeCmd is at cycle
+  ``previous + counter delta``, re-anchored by every EcuTiming, and EcuStatus / EcuModelDebug / EcuTiming /
+  EcuSwitchEvent belong to the cycle of the BrakeCmd before them. ECU time = cycle x control period (the
+  BrakeCmd cycle time of the DBC). Wraps (counter, cycle count) are resolved with the receive time.
+* Plant frames (WheelSpeed, PlantTruth) are placed by receive time after the latest ECU cycle.
+* Braking starts at plant time 0: PlantTruth.SimTime_s is the vehicle's time since braking started, so
+  ``origin = ECU time(PlantTruth) - SimTime_s`` (median of the first ``ORIGIN_FRAMES`` frames, rounded to a
+  period). In lockstep runs the ECU's cycle count is the sensor-sample index, so the axis equals summary.json's
+  exactly; in real-time runs (vehicle pre-roll, ECU started first) it agrees to about a period. Samples from
+  more than ``KEEP_BEFORE_BRAKING_S`` before braking (the ECU idling before the vehicle starts) are dropped.
+  Nothing is logged until the origin is known; with no PlantTruth within ``ORIGIN_WAIT_S`` of ECU time the
+  raw ECU time is used (and said so).
 
 Samples go to the recorder in batches spanning >= ``MIN_BATCH_S`` of ECU time (one ``send_columns`` per column).
-Switching events are detected from EcuStatus.ActiveModel changes; ΔV = V̂_to - V̂_from from the latest
-EcuModelDebug values (each model refreshes every 50 ms), NaN while a model has not been reported yet.
+
+Switching events: from EcuSwitchEvent frames when the ECU sends them (the switch's own cycle count, from, to
+and Delta V as the controller computed it; rate-limited to one per 10 ms by the ECU, so they may come late but
+are dated exactly). Otherwise from changes of EcuStatus.ActiveModel: the time is that of the first status
+frame showing the new model (at most one status period late), Delta V is unknown (the EcuModelDebug values are
+up to 50 ms old, useless at a switch), and two switches within one status period, or a switch back to the model
+already active, are not seen.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import signal
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -34,77 +56,199 @@ import numpy as np
 from ecu.comms import codec, dbc
 from plant_hil.dashboard.recorder import DashboardRecorder
 
+#: Name of the optional switching-event frame (sent by the ECU in the cycle of each switch).
+SWITCH_EVENT_FRAME = "EcuSwitchEvent"
 #: Frames the dashboard decodes (all of them are in dbc/abs.dbc).
-LISTENED_FRAMES: tuple[str, ...] = ("WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming",
-                                    "PlantTruth")
+BASE_FRAMES: tuple[str, ...] = ("WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth")
 #: Minimum ECU-time span of one batch handed to the recorder [s] (FACTS.md: >= 100 ms batches).
 MIN_BATCH_S = 0.1
 #: How long (receive time) frames wait for the first EcuTiming before falling back to receive time [s].
 SYNC_WAIT_S = 0.5
 #: Live mode: flush what is buffered when the bus has been quiet this long (wall time) [s].
 IDLE_FLUSH_S = 0.3
+#: PlantTruth frames whose (ECU time - SimTime) median gives the braking-start origin.
+ORIGIN_FRAMES = 5
+#: Without PlantTruth for this much buffered ECU time, plot raw ECU time [s].
+ORIGIN_WAIT_S = 10.0
+#: Samples older than this before braking started are not logged [s] (covers the vehicle's 50 ms pre-roll).
+KEEP_BEFORE_BRAKING_S = 0.1
+#: After SIGINT/SIGTERM, keep reading frames already on their way until the bus is quiet this long [s] ...
+STOP_DRAIN_QUIET_S = 0.2
+#: ... but at most this long [s].
+STOP_DRAIN_MAX_S = 2.0
+#: File next to the recording that holds the viewer URL (for `abs-hil run` to print).
+VIEWER_URL_FILE = "dashboard_url.txt"
+#: Niceness the live listener adds to itself: under CFS the ECU (nice 0) then wins the CPU whenever it wakes
+#: on a busy machine, and the dashboard (~15 % of a core decoding ~2.4k frames/s with cantools) takes what is left.
+DEFAULT_NICE = 10
+#: Live listener's figures (frames, batches, time origin, its own CPU time), next to the recording.
+STATS_FILE = "dashboard_stats.json"
+
+_ECU_FRAME_TYPES = (codec.EcuStatus, codec.EcuModelDebug)
+
+
+RX_DIAG_FRAME = "EcuRxDiag"
+
+
+def listened_frames() -> tuple[str, ...]:
+    """Frames the dashboard decodes: the base set, plus EcuSwitchEvent / EcuRxDiag when the DBC and codec have them."""
+    extra = tuple(n for n in (SWITCH_EVENT_FRAME, RX_DIAG_FRAME)
+                  if n in dbc.messages() and n in codec.frame_names())
+    return BASE_FRAMES + extra
+
+
+def _unwrap(delta_mod: int, modulus: int, expected: float) -> int:
+    """Steps between two counter readings: ``delta_mod`` (counter difference modulo ``modulus``) plus the whole
+    wraps that ``expected`` (steps estimated from receive time) says were missed."""
+    return delta_mod + modulus * max(0, round((expected - delta_mod) / modulus))
 
 
 class EcuClock:
-    """ECU time from EcuTiming.CycleCount (unwrapped) times the control period; see the module docstring."""
+    """ECU time of every frame, from BrakeCmd alive counters and EcuTiming cycle counts (module docstring).
 
-    def __init__(self, period_s: float, modulus: int) -> None:
+    Lockstep runs (EcuTiming.PeriodMax_us = 0: the ECU has no wall clock) use the cycle count as is. In real-time
+    runs the ECU skips deadlines after an overrun, and its cycle count (executed cycles) falls behind its clock;
+    the skipped cycles are found from the frames' timestamps (sent time on the remote bus): the offset
+    ``timestamp - cycle x period`` grows by a period per skipped cycle, while latency spikes raise it only for a
+    moment. So the ECU time is ``(cycle + skipped) x period`` with ``skipped`` the rise of the smallest offset
+    over the last ``SKIP_WINDOW`` EcuTiming frames above the smallest offset ever seen (never decreasing).
+    """
+
+    #: EcuTiming frames (10 ms each) over which the smallest timestamp offset is taken (real time).
+    SKIP_WINDOW = 5
+
+    def __init__(self, period_s: float, cycle_modulus: int, counter_modulus: int = 16) -> None:
         self.period_s = period_s
-        self.modulus = modulus
-        self.cycles: int | None = None  # unwrapped cycle count of the last EcuTiming frame
-        self._last_cc = 0
-        self._last_rx = 0.0
-        # Reference pair (receive time, ECU time) of the latest EcuTiming frame. Kept as a pair, not an offset:
-        # t_ref + (rx - rx_ref) is exact for nearby receive times (~1.7e9 s epoch floats), rx + offset is not.
-        self._rx_ref: float | None = None
-        self._t_ref = 0.0
-        self.fallback = False
+        self.cycle_modulus = cycle_modulus
+        self.counter_modulus = counter_modulus
+        self.cycle: int | None = None  # unwrapped ECU cycle of the latest BrakeCmd / EcuTiming
+        self.skipped = 0  # real time: deadlines the ECU skipped so far (estimated)
+        self.realtime: bool | None = None  # from EcuTiming.PeriodMax_us (0 in lockstep)
+        self._counter: int | None = None  # alive counter of the latest BrakeCmd
+        self._rx: float = 0.0  # receive time of the latest ECU cycle's first frame
+        self._timing_cc: int | None = None  # last EcuTiming cycle count (13 bits) and its unwrapped cycle
+        self._timing_cycle = 0
+        self._timing_rx = 0.0
+        self._offsets: list[float] = []  # real time: timestamp - cycle x period of the last EcuTiming frames
+        self._offset_min = math.inf
+        self.fallback = False  # receive time since the first frame (no EcuTiming seen)
+        self.reanchored = 0  # EcuTiming disagreed with the BrakeCmd counters (lost frames)
 
     @property
     def synced(self) -> bool:
-        return self._rx_ref is not None
+        return self.cycle is not None
 
-    def on_timing(self, cycle_count: int, rx_s: float) -> float:
-        """ECU time [s] of an EcuTiming frame received at ``rx_s``; makes it the reference for other frames."""
-        if self.cycles is None or self.fallback:
-            # The first count is taken as is: a listener started after the first wrap (8.192 s) sees the run's
-            # time modulo 8.192 s. Receive time is used to count the wraps of later gaps.
-            self.cycles = int(cycle_count)
-            self.fallback = False
+    def t(self, rx_s: float) -> float:
+        """ECU time [s] of an ECU frame received at ``rx_s``: its cycle's (receive time in fallback)."""
+        if self.fallback:
+            return self.at(rx_s)
+        return (self.cycle + self.skipped) * self.period_s  # type: ignore[operator]
+
+    def t_of_cycle_count(self, cycle_count: int, rx_s: float) -> float:
+        """ECU time [s] of the recent cycle (at or before the current one) whose 13-bit count is ``cycle_count``
+        (EcuSwitchEvent dates its switch so)."""
+        if self.fallback:
+            return self.at(rx_s)
+        cycle = self.cycle - (self.cycle - int(cycle_count)) % self.cycle_modulus  # type: ignore[operator]
+        return (cycle + self.skipped) * self.period_s
+
+    def preset(self, cycle: int, counter: int | None, rx_s: float) -> None:
+        """Start at ``cycle`` (replaying frames received before the first EcuTiming)."""
+        self.cycle, self._counter, self._rx, self.fallback = cycle, counter, rx_s, False
+
+    def on_brake_cmd(self, counter: int, rx_s: float) -> float:
+        """ECU time [s] of a BrakeCmd (the first frame of each ECU cycle); requires ``synced``."""
+        if self.fallback:
+            return self.at(rx_s)
+        if self._counter is None:
+            step = 1
         else:
-            delta = (int(cycle_count) - self._last_cc) % self.modulus
-            expected = (rx_s - self._last_rx) / self.period_s
-            wraps = max(0, round((expected - delta) / self.modulus))
-            self.cycles += delta + wraps * self.modulus
-        self._last_cc, self._last_rx = int(cycle_count), rx_s
-        t = self.cycles * self.period_s
-        self._rx_ref, self._t_ref = rx_s, t
-        return t
+            # No receive-time wrap guess here: the counter counts executed cycles, and neither a lockstep ECU
+            # (wall time unrelated) nor a real-time one (stalls skip deadlines, not counts) keeps them in step
+            # with the clock. 16 lost commands in a row would misplace at most the 10 cycles to the next
+            # EcuTiming, which re-anchors.
+            step = (counter - self._counter) % self.counter_modulus or self.counter_modulus
+        self.cycle += step  # type: ignore[operator]
+        self._counter, self._rx = counter, rx_s
+        return self.t(rx_s)
+
+    def on_timing(self, cycle_count: int, period_max_us: float, rx_s: float) -> float:
+        """ECU time [s] of an EcuTiming frame; it anchors the current cycle (same cycle as the BrakeCmd before)."""
+        cc = int(cycle_count)
+        if self._timing_cc is None or self.fallback:
+            # The first count is taken as is: a listener started after the first wrap (8.192 s) sees the ECU's
+            # cycle modulo 8192; the braking-start origin (PlantTruth) makes the axis right anyway.
+            cycle = cc
+        else:
+            expected = (rx_s - self._timing_rx) / self.period_s
+            cycle = self._timing_cycle + _unwrap((cc - self._timing_cc) % self.cycle_modulus, self.cycle_modulus,
+                                                 expected)
+        self._timing_cc, self._timing_cycle, self._timing_rx = cc, cycle, rx_s
+        if self.fallback or self.cycle is None:
+            self._counter = None  # no BrakeCmd counter to step from yet
+            self._rx = rx_s
+        elif self.cycle != cycle:
+            self.reanchored += 1
+            self._rx = rx_s
+        # else: same cycle as the BrakeCmd before it; its receive time stays the cycle's reference (the first
+        # frame of the cycle, so plant frames are placed from the cycle's start).
+        self.cycle, self.fallback = cycle, False
+        if period_max_us > 0:
+            self.realtime = True
+            off = self._rx - cycle * self.period_s
+            self._offset_min = min(self._offset_min, off)
+            self._offsets.append(off)
+            del self._offsets[:-self.SKIP_WINDOW]
+            if len(self._offsets) == self.SKIP_WINDOW:
+                rise = round((min(self._offsets) - self._offset_min) / self.period_s)
+                self.skipped = max(self.skipped, rise)
+        elif self.realtime is None:
+            self.realtime = False
+        return self.t(rx_s)
 
     def at(self, rx_s: float) -> float:
-        """ECU time [s] of a frame received at ``rx_s`` (requires ``synced``)."""
+        """ECU time [s] of a plant frame received at ``rx_s``: after the latest ECU cycle, by receive time.
+
+        In lockstep the wall clock says nothing about ECU time, so the offset is capped below one period: a
+        plant frame lies between the ECU cycle before it and the next.
+        """
+        if self.fallback:
+            return round(self._fb_t0 + (rx_s - self._fb_rx0), 6)
+        dt = rx_s - self._rx
+        if not self.realtime:
+            dt = min(max(dt, -0.999 * self.period_s), 0.999 * self.period_s)
         # Rounded to 1 us: epoch-based float timestamps resolve ~0.24 us, receive jitter is far larger anyway.
-        return round(self._t_ref + (rx_s - self._rx_ref), 6)  # type: ignore[operator]
+        return round((self.cycle + self.skipped) * self.period_s + dt, 6)  # type: ignore[operator]
 
     def fall_back(self, first_rx_s: float) -> None:
         """No EcuTiming: use receive time since the first frame (replaced as soon as EcuTiming shows up)."""
-        self._rx_ref, self._t_ref = first_rx_s, 0.0
         self.fallback = True
+        self._fb_t0, self._fb_rx0 = 0.0, first_rx_s
+        if self.cycle is None:
+            self.cycle = 0
 
 
 class Batcher:
-    """Column buffers per frame group, handed to the recorder when they span >= ``min_batch_s`` of ECU time."""
+    """Column buffers per frame group, handed to the recorder when they span >= ``min_batch_s`` of ECU time.
+
+    Times are buffered as given (raw ECU time); :meth:`flush` logs ``t - origin_s`` and drops samples earlier
+    than ``keep_from_s`` (both set by the listener once braking start is known).
+    """
 
     def __init__(self, sink: Any, min_batch_s: float = MIN_BATCH_S) -> None:
         if min_batch_s < MIN_BATCH_S:
             raise ValueError(f"min_batch_s={min_batch_s}: batches must span >= {MIN_BATCH_S} s (FACTS.md)")
-        self.sink = sink  # DashboardRecorder-like: log_columns(time_s, columns), log_switches(events)
+        self.sink = sink  # DashboardRecorder-like: log_columns(time_s, columns), log_switches(events, ...)
         self.min_batch_s = min_batch_s
+        self.origin_s = 0.0
+        self.keep_from_s = -math.inf  # relative to the origin
         self._groups: dict[str, tuple[list[float], dict[str, list[float]]]] = {}
         self._switches: list[tuple[float, int, int, float]] = []
+        self._switches_exact: list[bool] = []
         self._t_first: float | None = None
         self._t_last: float | None = None
         self.flushes = 0
+        self.dropped_samples = 0  # before keep_from_s
 
     def add(self, group: str, t: float, values: dict[str, float]) -> None:
         ts, cols = self._groups.get(group) or self._groups.setdefault(group, ([], {k: [] for k in values}))
@@ -113,8 +257,9 @@ class Batcher:
             cols[k].append(v)
         self._span(t)
 
-    def add_switch(self, t: float, from_idx: int, to_idx: int, delta_v: float) -> None:
+    def add_switch(self, t: float, from_idx: int, to_idx: int, delta_v: float, exact: bool = True) -> None:
         self._switches.append((t, from_idx, to_idx, delta_v))
+        self._switches_exact.append(exact)
         self._span(t)
 
     def _span(self, t: float) -> None:
@@ -123,20 +268,44 @@ class Batcher:
         if self._t_last is None or t > self._t_last:
             self._t_last = t
 
+    @property
+    def span_s(self) -> float:
+        return 0.0 if self._t_first is None else self._t_last - self._t_first  # type: ignore[operator]
+
+    @property
+    def empty(self) -> bool:
+        return self._t_first is None
+
+    @property
+    def t_last(self) -> float | None:
+        return self._t_last
+
     def due(self) -> bool:
-        return self._t_first is not None and self._t_last - self._t_first >= self.min_batch_s  # type: ignore
+        return self._t_first is not None and self.span_s >= self.min_batch_s
 
     def flush(self) -> None:
-        """Hand every buffered sample to the sink now."""
+        """Hand every buffered sample to the sink now (times relative to ``origin_s``)."""
+        origin, keep = self.origin_s, self.keep_from_s
         for ts, cols in self._groups.values():
             if ts:
-                self.sink.log_columns(np.array(ts), {k: np.array(v, dtype=np.float64) for k, v in cols.items()})
+                t = np.array(ts) - origin
+                sel = t >= keep
+                n_drop = int(t.shape[0] - np.count_nonzero(sel))
+                if n_drop:
+                    self.dropped_samples += n_drop
+                if n_drop < t.shape[0]:
+                    self.sink.log_columns(np.round(t[sel], 9), {k: np.array(v, dtype=np.float64)[sel]
+                                                                for k, v in cols.items()})
                 ts.clear()
                 for v in cols.values():
                     v.clear()
         if self._switches:
-            self.sink.log_switches(self._switches)
-            self._switches = []
+            ev = [(round(e[0] - origin, 9), *e[1:]) for e in self._switches]
+            keep_ev = [i for i, e in enumerate(ev) if e[0] >= keep]
+            if keep_ev:
+                self.sink.log_switches([ev[i] for i in keep_ev],
+                                       exact=[self._switches_exact[i] for i in keep_ev])
+            self._switches, self._switches_exact = [], []
         if self._t_first is not None:
             self.flushes += 1
         self._t_first = self._t_last = None
@@ -147,7 +316,8 @@ class BusListener:
 
     def __init__(self, sink: Any, *, wheel_radius_m: float, min_batch_s: float = MIN_BATCH_S,
                  log: Callable[[str], None] | None = None) -> None:
-        self.receiver = codec.Receiver(LISTENED_FRAMES)
+        self.frame_names = listened_frames()
+        self.receiver = codec.Receiver(self.frame_names)
         self.clock = EcuClock(dbc.cycle_time_s("BrakeCmd"), 1 << dbc.message("EcuTiming").get_signal_by_name(
             "CycleCount").length)
         self.batcher = Batcher(sink, min_batch_s)
@@ -156,14 +326,24 @@ class BusListener:
         self._pending: list[tuple[float, Any]] = []
         self._first_rx: float | None = None
         self._active: int | None = None
-        self._v_latest: dict[int, float] = {}
+        self._origin_offsets: list[float] = []
+        self.origin_s: float | None = None  # ECU time at which braking started
+        self.origin_source = ""  # "PlantTruth" | "ECU time (no PlantTruth)"
+        self.event_frames = 0  # EcuSwitchEvent frames seen: when > 0, status-change detection is off
+        self.cpu_s: float | None = None  # live: the listener process's CPU time and wall time [s]
+        self.wall_s: float | None = None
         self.frames = 0
         self.other_ids = 0  # frames of IDs the dashboard does not listen to
         self.rejected = 0
-        self._handlers = {
+        self._handlers: dict[type, Callable[[Any, float], None]] = {
             codec.WheelSpeed: self._wheel_speed, codec.BrakeCmd: self._brake_cmd, codec.EcuStatus: self._status,
             codec.EcuModelDebug: self._model_debug, codec.EcuTiming: self._timing, codec.PlantTruth: self._truth,
         }
+        event_type = getattr(codec, SWITCH_EVENT_FRAME, None)
+        if SWITCH_EVENT_FRAME in self.frame_names and event_type is not None:
+            self._handlers[event_type] = self._switch_event
+        if RX_DIAG_FRAME in self.frame_names:
+            self._handlers[codec.EcuRxDiag] = self._rx_diag
 
     # -- per frame ------------------------------------------------------------------------------------------------
 
@@ -180,13 +360,10 @@ class BusListener:
         rx = float(msg.timestamp)
         if self._first_rx is None:
             self._first_rx = rx
-        if isinstance(r, codec.EcuTiming):
-            t = self.clock.on_timing(r.cycle_count, rx)
-            self._timing(t, r)
-            if self._pending:
-                self._drain_pending()
-        elif self.clock.synced:
-            self._handlers[type(r)](self.clock.at(rx), r)
+        if self.clock.synced and not (self.clock.fallback and isinstance(r, codec.EcuTiming)):
+            self._dispatch(r, rx)
+        elif isinstance(r, codec.EcuTiming):
+            self._sync(r, rx)
         else:
             self._pending.append((rx, r))
             if rx - self._first_rx > SYNC_WAIT_S:
@@ -194,33 +371,78 @@ class BusListener:
                           "since the first frame until one arrives")
                 self.clock.fall_back(self._first_rx)
                 self._drain_pending()
-        if self.batcher.due():
-            self.flush()
+        self._maybe_flush()
+
+    def _dispatch(self, r: Any, rx: float) -> None:
+        self._handlers[type(r)](r, rx)
+
+    def _sync(self, timing: codec.EcuTiming, rx: float) -> None:
+        """First EcuTiming: place the frames received before it (at most a cycle's worth), then go on."""
+        bcs = [r for _, r in self._pending if isinstance(r, codec.BrakeCmd)]
+        cc = int(timing.cycle_count)
+        if bcs:
+            # The last BrakeCmd before EcuTiming is of the same cycle; earlier ones are counter steps back.
+            m = self.clock.counter_modulus
+            first = bcs[0].alive_counter
+            back = (bcs[-1].alive_counter - first) % m
+            rx0 = next(t for t, r in self._pending if isinstance(r, codec.BrakeCmd))
+            # One cycle before the first BrakeCmd, which then steps onto cc - back.
+            self.clock.preset(cc - back - 1, (first - 1) % m, rx0 - self.clock.period_s)
+        else:
+            self.clock.preset(cc, None, rx)
+        self._drain_pending()
+        self._dispatch(timing, rx)
 
     def _drain_pending(self) -> None:
         pending, self._pending = self._pending, []
         for rx, r in pending:
-            self._handlers[type(r)](self.clock.at(rx), r)
+            self._dispatch(r, rx)
+
+    def _maybe_flush(self) -> None:
+        if self.origin_s is None:
+            if self.batcher.span_s > ORIGIN_WAIT_S:
+                self._set_origin(0.0, "ECU time (no PlantTruth)")
+                self._log(f"bus_listener: no PlantTruth frame within {ORIGIN_WAIT_S:g} s of ECU time: the time "
+                          "axis is the ECU's own time, not time since braking started")
+            else:
+                return
+        if self.batcher.due():
+            self.flush()
+
+    def _set_origin(self, origin_s: float, source: str) -> None:
+        self.origin_s = origin_s
+        self.origin_source = source
+        self.batcher.origin_s = origin_s
+        self.batcher.keep_from_s = -KEEP_BEFORE_BRAKING_S if source == "PlantTruth" else -math.inf
 
     def flush(self) -> None:
-        self.batcher.add("dash", self._last_t(), {"dash_rejected_frames": float(self.rejected)})
+        """Log everything buffered (requires a known origin; :meth:`close` settles it)."""
+        t_last = self.batcher.t_last
+        if t_last is not None:
+            self.batcher.add("dash", t_last, {"dash_rejected_frames": float(self.rejected)})
         self.batcher.flush()
-
-    def _last_t(self) -> float:
-        return self.batcher._t_last if self.batcher._t_last is not None else 0.0
 
     def close(self) -> None:
         """Flush everything still buffered (frames still waiting for EcuTiming use the fallback time base)."""
         if self._pending and self._first_rx is not None:
             self.clock.fall_back(self._first_rx)
             self._drain_pending()
-        if self.batcher._t_first is not None:
+        if self.origin_s is None:
+            if self._origin_offsets:
+                self._set_origin(self._median_origin(), "PlantTruth")
+            else:
+                self._set_origin(0.0, "ECU time (no PlantTruth)")
+        if not self.batcher.empty:
             self.flush()
+
+    def _median_origin(self) -> float:
+        p = self.clock.period_s
+        return round(statistics.median(self._origin_offsets) / p) * p
 
     # -- frame -> columns ---------------------------------------------------------------------------------------
 
-    def _wheel_speed(self, t: float, r: codec.WheelSpeed) -> None:
-        self.batcher.add("WheelSpeed", t, {
+    def _wheel_speed(self, r: codec.WheelSpeed, rx: float) -> None:
+        self.batcher.add("WheelSpeed", self.clock.at(rx), {
             "wheel_speed_radps": r.wheel_speed_radps,
             "wheel_linear_speed_mps": r.wheel_speed_radps * self.wheel_radius_m,
             "vehicle_speed_mps": r.vehicle_speed_mps,
@@ -228,11 +450,13 @@ class BusListener:
             "flag_sensor_invalid": 0.0 if r.sensor_valid else 1.0,
         })
 
-    def _brake_cmd(self, t: float, r: codec.BrakeCmd) -> None:
+    def _brake_cmd(self, r: codec.BrakeCmd, rx: float) -> None:
+        t = self.clock.on_brake_cmd(r.alive_counter, rx)
         self.batcher.add("BrakeCmd", t, {"torque_cmd_nm": r.brake_torque_cmd_nm,
                                          "abs_active": 1.0 if r.abs_active else 0.0})
 
-    def _status(self, t: float, r: codec.EcuStatus) -> None:
+    def _status(self, r: codec.EcuStatus, rx: float) -> None:
+        t = self.clock.t(rx)
         flags = codec.FaultFlag(r.fault_flags)
         self.batcher.add("EcuStatus", t, {
             "slip": r.slip, "slip_target": r.slip_target, "mu_hat": r.mu_hat,
@@ -243,28 +467,58 @@ class BusListener:
             "loop_overruns": float(r.loop_overruns), "rejected_frames": float(r.rejected_frames),
         })
         active = int(r.active_model)
-        if self._active is not None and active != self._active:
-            dv = self._v_latest.get(active, math.nan) - self._v_latest.get(self._active, math.nan)
-            self.batcher.add_switch(t, self._active, active, dv)
+        if self.event_frames == 0 and self._active is not None and active != self._active:
+            # Delta V (eq. 42: V_2j - V_20 at the switch) is not on the bus without EcuSwitchEvent: the debug
+            # frames' values are up to 50 ms old, and the V_j change fastest right when the ECU switches (tried:
+            # even the sign came out wrong). So: unknown.
+            self.batcher.add_switch(t, self._active, active, math.nan, exact=False)
         self._active = active
 
-    def _model_debug(self, t: float, r: codec.EcuModelDebug) -> None:
-        i = int(r.model_index)
-        self._v_latest[i] = float(r.v_est)
-        v_col = "V_adaptive" if i == codec.ADAPTIVE_MODEL else f"V_model_{i}"
-        self.batcher.add(f"EcuModelDebug/{i}", t, {v_col: r.v_est, f"theta_err_model_{i}": r.theta_err_est})
+    def _switch_event(self, r: Any, rx: float) -> None:
+        self.event_frames += 1
+        self.batcher.add_switch(self.clock.t_of_cycle_count(r.cycle_count, rx), int(r.from_model),
+                                int(r.to_model), float(r.delta_v), exact=True)
+        self._active = int(r.to_model)
 
-    def _timing(self, t: float, r: codec.EcuTiming) -> None:
+    def _model_debug(self, r: codec.EcuModelDebug, rx: float) -> None:
+        i = int(r.model_index)
+        v_col = "V_adaptive" if i == codec.ADAPTIVE_MODEL else f"V_model_{i}"
+        self.batcher.add(f"EcuModelDebug/{i}", self.clock.t(rx), {v_col: r.v_est,
+                                                                 f"theta_err_model_{i}": r.theta_err_est})
+
+    def _timing(self, r: codec.EcuTiming, rx: float) -> None:
+        t = self.clock.on_timing(r.cycle_count, r.period_max_us, rx)
         self.batcher.add("EcuTiming", t, {"wake_lateness_max_us": float(r.wake_lateness_max_us),
                                           "exec_time_max_us": float(r.exec_time_max_us),
                                           "period_max_us": float(r.period_max_us)})
 
-    def _truth(self, t: float, r: codec.PlantTruth) -> None:
+    def _rx_diag(self, r: codec.EcuRxDiag, rx: float) -> None:
+        """The ECU's rejected frames by cause (rolling counts), one series per cause."""
+        self.batcher.add("EcuRxDiag", self.clock.t(rx), {f"rx_{name}": float(v) for name, v in r._asdict().items()})
+
+    def _truth(self, r: codec.PlantTruth, rx: float) -> None:
+        # Lockstep: the vehicle sends PlantTruth of period k after the ECU's command of cycle k, so the cycle
+        # is its exact ECU time (and origin = cycle - SimTime exactly). Real time: by timestamp.
+        t = self.clock.at(rx) if self.clock.realtime else self.clock.t(rx)
+        if self.origin_s is None and not self.clock.fallback:
+            self._origin_offsets.append(t - r.sim_time_s)
+            if len(self._origin_offsets) >= ORIGIN_FRAMES:
+                self._set_origin(self._median_origin(), "PlantTruth")
         self.batcher.add("PlantTruth", t, {
             "plant_time_s": r.sim_time_s, "distance_m": r.stop_distance_m, "mu_true": r.mu_true,
             "slip_true": r.slip_true, "torque_applied_nm": r.torque_applied_nm,
             "fallback_active": 1.0 if r.fallback_active else 0.0,
         })
+
+    def stats(self) -> str:
+        """One line for the log: frames, rejects, batches, time base."""
+        origin = "unknown" if self.origin_s is None else f"{self.origin_s:.3f} s of ECU time ({self.origin_source})"
+        events = (f"{self.event_frames} EcuSwitchEvent frames" if self.event_frames
+                  else "switches from EcuStatus.ActiveModel changes")
+        cpu = "" if self.cpu_s is None else f", CPU {self.cpu_s:.2f} s over {self.wall_s:.2f} s"
+        return (f"{self.frames} frames decoded, {self.rejected} rejected, {self.other_ids} other IDs, "
+                f"{self.batcher.flushes} batches, braking started at {origin}, {events}, "
+                f"{self.batcher.dropped_samples} samples before braking not logged{cpu}")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -301,8 +555,16 @@ def replay_log(log_path: str | Path, rrd_path: str | Path | None = None, *, view
 def listen(bus_spec: str | None, rrd_path: str | Path, *, viewer: str | None = None,
            recording_id: str | None = None, duration_s: float | None = None,
            wheel_radius_m: float | None = None, min_batch_s: float = MIN_BATCH_S,
-           ready_file: Path | None = None) -> BusListener:
-    """Listen on the live bus (``ecu.comms.bus.open_bus`` spec) until SIGINT/SIGTERM or ``duration_s``."""
+           ready_file: Path | None = None, nice: int = DEFAULT_NICE) -> BusListener:
+    """Listen on the live bus (``ecu.comms.bus.open_bus`` spec) until SIGINT/SIGTERM or ``duration_s``.
+
+    The process lowers its own priority by ``nice`` first (see ``DEFAULT_NICE``); the viewer subprocesses it
+    starts inherit it.
+
+    The viewer (if any) is up before ``ready_file`` is written, so a runner that waits for it loses no data;
+    its URL is also written to ``VIEWER_URL_FILE`` next to the recording. On stop, frames still on their way are
+    read (bounded by ``STOP_DRAIN_MAX_S``) before the recording is closed.
+    """
     from ecu.comms import bus as ecu_bus
 
     stop = {"now": False}
@@ -310,13 +572,22 @@ def listen(bus_spec: str | None, rrd_path: str | Path, *, viewer: str | None = N
     def _stop(*_: object) -> None:
         stop["now"] = True
 
-    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    bus = ecu_bus.open_bus(bus_spec, can_filters=dbc.can_filters(*LISTENED_FRAMES))
-    if ready_file is not None:
-        Path(ready_file).write_text("ready")
+    rrd_path = Path(rrd_path)
+    url_file = rrd_path.parent / VIEWER_URL_FILE
+    url_file.unlink(missing_ok=True)
     rid = recording_id or time.strftime("bus_%Y%m%d_%H%M%S")
+    if nice > 0:
+        os.nice(nice)
+    cpu0, wall0 = time.process_time(), time.monotonic()
+    # Bus first (a wrong spec fails before anything is started or written); frames queue until we read them.
+    bus = ecu_bus.open_bus(bus_spec, can_filters=dbc.can_filters(*listened_frames()))
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with DashboardRecorder("abs_hil_bus", rid, rrd_path, viewer=viewer) as dash:
+            if dash.viewer_url:
+                url_file.write_text(dash.viewer_url + "\n")
+            if ready_file is not None:
+                Path(ready_file).write_text("ready")
             listener = BusListener(dash, wheel_radius_m=wheel_radius_m or _default_wheel_radius_m(),
                                    min_batch_s=min_batch_s)
             deadline = None if duration_s is None else time.monotonic() + duration_s
@@ -327,13 +598,29 @@ def listen(bus_spec: str | None, rrd_path: str | Path, *, viewer: str | None = N
                 if msg is not None:
                     listener.handle(msg)
                     last_rx = now
-                elif now - last_rx > IDLE_FLUSH_S and listener.batcher._t_first is not None:
+                elif (now - last_rx > IDLE_FLUSH_S and not listener.batcher.empty
+                      and listener.origin_s is not None):
                     listener.flush()  # quiet bus: show what we have
+            # Frames already sent when we were told to stop belong to the run: read them (bounded).
+            drain_end = time.monotonic() + STOP_DRAIN_MAX_S
+            while time.monotonic() < drain_end:
+                msg = bus.recv(timeout=STOP_DRAIN_QUIET_S)
+                if msg is None:
+                    break
+                listener.handle(msg)
             listener.close()
     finally:
         bus.shutdown()
         for s, h in old.items():
             signal.signal(s, h)
+    listener.cpu_s, listener.wall_s = time.process_time() - cpu0, time.monotonic() - wall0
+    (rrd_path.parent / STATS_FILE).write_text(json.dumps({
+        "frames": listener.frames, "rejected": listener.rejected, "batches": listener.batcher.flushes,
+        "origin_s": listener.origin_s, "origin_source": listener.origin_source,
+        "switch_event_frames": listener.event_frames, "cpu_s": round(listener.cpu_s, 3),
+        "wall_s": round(listener.wall_s, 3), "cpu_fraction": round(listener.cpu_s / max(listener.wall_s, 1e-9), 4),
+        "niceness": os.getpriority(os.PRIO_PROCESS, 0),
+    }, indent=2))
     return listener
 
 
@@ -350,6 +637,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--wheel-radius-m", type=float, default=None, help="for wheel linear speed (default: rig's)")
     p.add_argument("--batch-s", type=float, default=MIN_BATCH_S, help=f"ECU-time span of a batch (>= {MIN_BATCH_S})")
     p.add_argument("--ready-file", type=Path, default=None, help="live: touched once the bus is open")
+    p.add_argument("--nice", type=int, default=DEFAULT_NICE, help=f"live: lower own priority (default {DEFAULT_NICE})")
     a = p.parse_args(argv)
     viewer = None if a.viewer == "none" else a.viewer
     if a.from_log is not None:
@@ -357,10 +645,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                               wheel_radius_m=a.wheel_radius_m, min_batch_s=a.batch_s)
     else:
         rrd = a.rrd or Path("dashboard_bus.rrd")
-        lst = listen(a.bus, rrd, viewer=viewer, recording_id=a.recording_id, duration_s=a.duration,
-                     wheel_radius_m=a.wheel_radius_m, min_batch_s=a.batch_s, ready_file=a.ready_file)
-    print(f"bus_listener: {lst.frames} frames decoded, {lst.rejected} rejected, {lst.other_ids} other IDs, "
-          f"{lst.batcher.flushes} batches -> {rrd}", file=sys.stderr)
+        try:
+            lst = listen(a.bus, rrd, viewer=viewer, recording_id=a.recording_id, duration_s=a.duration,
+                         wheel_radius_m=a.wheel_radius_m, min_batch_s=a.batch_s, ready_file=a.ready_file,
+                         nice=a.nice)
+        except (can.CanError, OSError, ConnectionError) as exc:  # the recording so far is saved by listen()
+            print(f"bus_listener: error: bus lost: {exc} (recording so far -> {rrd})", file=sys.stderr)
+            return 3
+    print(f"bus_listener: {lst.stats()} -> {rrd}", file=sys.stderr)
     return 0
 
 

@@ -6,7 +6,7 @@ A run folder holds ``trace.csv`` (one row per 1 ms control cycle, data-contract 
 ``write_synthetic_run`` makes a small plausible run folder for tests and screenshots until the offline runner's
 output is available; it is not a simulation.
 
-Usage: ``python -m plant_hil.dashboard.from_trace DIR [--view auto|native|serve|none] [--synthetic]``
+Usage: ``python -m plant_hil.dashboard.from_trace DIR [--view auto|spawn|serve|none] [--synthetic]``
 """
 
 from __future__ import annotations
@@ -127,48 +127,62 @@ def build_recording(run_dir: str | os.PathLike[str], out_path: str | os.PathLike
     return out
 
 
-def view_run(run_dir: str | os.PathLike[str], mode: str = "auto", *, rebuild: bool = False,
-             serve_for_s: float | None = None) -> int:
-    """Open ``DIR/dashboard.rrd`` (built first if missing, stale or ``rebuild``): ``abs-hil view DIR``.
+#: Recording built from trace.csv when the run folder already has a (bus) dashboard.rrd.
+TRACE_RRD_FILE = "dashboard_trace.rrd"
+VIEW_MODES = ("auto", "spawn", "serve", "none")
 
-    ``mode``: ``native`` runs ``rerun DIR/dashboard.rrd`` (needs a display), ``serve`` hosts it on a web viewer
-    bound to 127.0.0.1 and prints the URL, ``auto`` picks native when a display exists, ``none`` only builds.
-    Serving lasts until Ctrl-C, or ``serve_for_s`` seconds. Returns a process exit code.
+
+def ensure_recording(run_dir: str | os.PathLike[str], *, from_trace: bool = False) -> tuple[Path, str]:
+    """The recording to open for a run folder, built from ``trace.csv`` where needed: (path, how it was found).
+
+    ``DIR/dashboard.rrd`` (written live by the bus dashboard, or built here earlier) is opened as is; a run
+    without one (an offline ``abs-hil simulate`` run) gets it built from ``trace.csv``. ``from_trace`` always
+    (re)builds from ``trace.csv``, into ``DIR/dashboard_trace.rrd`` if ``DIR/dashboard.rrd`` exists (a bus
+    recording is never overwritten). Raises FileNotFoundError when there is nothing to open or build from.
     """
     run_dir = Path(run_dir)
-    rrd = run_dir / RRD_FILE
-    trace = run_dir / TRACE_FILE
-    if rebuild or not rrd.exists() or (trace.exists() and trace.stat().st_mtime > rrd.stat().st_mtime):
-        if not trace.exists():
-            print(f"abs-hil view: {trace} not found (and no {rrd}): is {run_dir} a run folder?", file=sys.stderr)
-            return 2
-        build_recording(run_dir)
-        print(f"abs-hil view: wrote {rrd}", file=sys.stderr)
+    rrd, trace = run_dir / RRD_FILE, run_dir / TRACE_FILE
+    if rrd.exists() and not from_trace:
+        return rrd, "recording"
+    if not trace.exists():
+        raise FileNotFoundError(f"{run_dir}: no {RRD_FILE} and no {TRACE_FILE}: is it a run folder "
+                                "(abs-hil run / abs-hil simulate --out DIR)?")
+    out = run_dir / (TRACE_RRD_FILE if rrd.exists() else RRD_FILE)
+    build_recording(run_dir, out)
+    return out, f"built from {TRACE_FILE}"
+
+
+def open_recording(rrd: str | os.PathLike[str], mode: str = "auto", *, serve_for_s: float | None = None,
+                   say=None) -> int:
+    """Show a recording: ``spawn`` a native viewer (needs a display; returns when its window closes), ``serve``
+    it on a web viewer bound to 127.0.0.1 (URL printed; until Ctrl-C or ``serve_for_s``), ``auto`` picks
+    spawn when a display exists, ``none`` does nothing. Returns a process exit code."""
+    say = say or (lambda m: print(m, file=sys.stderr))
+    if mode not in VIEW_MODES:
+        raise ValueError(f"mode={mode!r}: expected one of {', '.join(VIEW_MODES)}")
+    rrd = Path(rrd)
     if mode == "none":
         return 0
     _rec.ensure_analytics_disabled()
     if mode == "auto":
-        mode = "native" if _rec.display_available() else "serve"
+        mode = "spawn" if _rec.display_available() else "serve"
         if mode == "serve":
-            print("abs-hil view: no display (DISPLAY/WAYLAND_DISPLAY unset): serving a web viewer instead",
-                  file=sys.stderr)
+            say("no display (DISPLAY/WAYLAND_DISPLAY unset): serving a web viewer instead")
     exe = _rec.rerun_executable()
-    if mode == "native":
+    if mode == "spawn":
         if not _rec.display_available():
-            print("abs-hil view: --view native needs a display; use --view serve", file=sys.stderr)
+            say("--viewer spawn needs a display (DISPLAY/WAYLAND_DISPLAY unset); use --viewer serve")
             return 2
         # The viewer's own gRPC server must not listen on all interfaces.
         port = _rec.free_loopback_port()
         return subprocess.call([exe, "--bind", "127.0.0.1", "--port", str(port), str(rrd)],
-                               env=_rec.subprocess_env())
-    if mode != "serve":
-        raise ValueError(f"mode={mode!r}: expected auto, native, serve or none")
+                               stdin=subprocess.DEVNULL, env=_rec.subprocess_env())
     gport, wport = _rec.free_loopback_port(), _rec.free_loopback_port()
     proc = _rec.start_rerun_process(["--serve-web", "--bind", "127.0.0.1", "--port", str(gport),
                                      "--web-viewer-port", str(wport), str(rrd)], wport, "rerun web viewer")
     if proc is None:
         return 1
-    print(f"abs-hil view: open {_rec.web_viewer_url(wport, gport)}  (Ctrl-C to stop)", file=sys.stderr)
+    print(f"open {_rec.web_viewer_url(wport, gport)}  (Ctrl-C to stop)", flush=True)
     try:
         deadline = None if serve_for_s is None else time.monotonic() + serve_for_s
         while proc.poll() is None and (deadline is None or time.monotonic() < deadline):
@@ -178,6 +192,19 @@ def view_run(run_dir: str | os.PathLike[str], mode: str = "auto", *, rebuild: bo
     finally:
         _rec.stop_process(proc)
     return 0
+
+
+def view_run(run_dir: str | os.PathLike[str], mode: str = "auto", *, rebuild: bool = False,
+             serve_for_s: float | None = None) -> int:
+    """``abs-hil view DIR``: :func:`ensure_recording` then :func:`open_recording`."""
+    try:
+        rrd, how = ensure_recording(run_dir, from_trace=rebuild)
+    except FileNotFoundError as exc:
+        print(f"abs-hil view: {exc}", file=sys.stderr)
+        return 2
+    print(f"abs-hil view: {rrd} ({how})", file=sys.stderr)
+    return open_recording(rrd, mode, serve_for_s=serve_for_s,
+                          say=lambda m: print(f"abs-hil view: {m}", file=sys.stderr))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -266,8 +293,8 @@ def write_synthetic_run(run_dir: str | os.PathLike[str], *, duration_s: float = 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m plant_hil.dashboard.from_trace", description=__doc__.split("\n")[0])
     p.add_argument("run_dir", type=Path)
-    p.add_argument("--view", choices=("auto", "native", "serve", "none"), default="none")
-    p.add_argument("--rebuild", action="store_true", help="rebuild dashboard.rrd even if up to date")
+    p.add_argument("--view", choices=VIEW_MODES, default="none")
+    p.add_argument("--rebuild", action="store_true", help="rebuild the recording from trace.csv")
     p.add_argument("--synthetic", action="store_true", help="first write a synthetic run into RUN_DIR")
     p.add_argument("--serve-for", type=float, default=None, metavar="S", help="stop serving after S seconds")
     a = p.parse_args(argv)

@@ -102,6 +102,11 @@ SERIES: dict[str, Series] = {
     "dash_rejected_frames": Series("/counters/dash_rejected_frames", "frames rejected by the dashboard", _GREY,
                                    step=True),
     "plant_time_s": Series("/aux/plant_time_s", "plant simulation time [s]", _GREY),
+    # EcuRxDiag: the ECU's rejected frames by cause (rolling, mod 256)
+    **{f"rx_{cause}": Series(f"/counters/rx/{cause}", f"ECU rejected: {cause.replace('_', ' ')} (mod 256)", _GREY,
+                             step=True)
+       for cause in ("unknown_id", "bad_dlc", "bad_crc", "counter_repeated", "counter_skipped", "out_of_range",
+                     "non_finite", "decode_error")},
     # Fault/mode bits (0/1). Other "flag_*" columns get a default style (series_for_column).
     "flag_sensor_timeout": Series("/flags/sensor_timeout", "fault: sensor timeout", _SKY, step=True),
     "flag_bad_frames": Series("/flags/bad_frames", "fault: bad frames", _PURPLE, step=True),
@@ -375,10 +380,19 @@ class DashboardRecorder:
             self.viewer_process = proc
             self.viewer_url = grpc_url(gport)
             return self.viewer_url
-        # explicit URL
-        host = urlparse(viewer.replace("rerun+", "", 1)).hostname or ""
+        # explicit URL: a viewer (or server) someone started. Nobody listening -> file only, said so (a gRPC sink
+        # to nowhere would make close() wait out its flush timeout and fail).
+        parsed = urlparse(viewer.replace("rerun+", "", 1))
+        host = parsed.hostname or ""
         if host not in ("127.0.0.1", "localhost", "::1"):
             print(f"dashboard: note: streaming to non-loopback viewer {viewer}", file=sys.stderr)
+        port = parsed.port or 9876
+        try:
+            with socket.create_connection((host, port), timeout=2.0):
+                pass
+        except OSError as exc:
+            print(f"dashboard: no viewer at {viewer} ({exc}): recording to {self.rrd_path} only", file=sys.stderr)
+            return None
         self.viewer_url = viewer
         return viewer
 
@@ -446,31 +460,44 @@ class DashboardRecorder:
             self.rec.send_columns(s.path, indexes=bank_index,
                                   columns=rr.Scalars.columns(scalars=np.full(t_bank.shape, mu)))
 
-    def log_switch(self, time_s: float, from_idx: int, to_idx: int, delta_v: float) -> None:
-        """Log one switching event at ECU time ``time_s`` [s]: model ``from_idx`` -> ``to_idx``, with the
-        Lyapunov-estimate difference ``delta_v`` that triggered it (NaN if unknown)."""
-        self.log_switches([(time_s, from_idx, to_idx, delta_v)])
+    def log_switch(self, time_s: float, from_idx: int, to_idx: int, delta_v: float, exact: bool = True) -> None:
+        """Log one switching event at time ``time_s`` [s]: model ``from_idx`` -> ``to_idx``, with the
+        Lyapunov-estimate difference ``delta_v`` = V_2j - V_20 that triggered it (NaN if unknown; ``exact``
+        False when it is an estimate, e.g. from 50 ms-old debug frames)."""
+        self.log_switches([(time_s, from_idx, to_idx, delta_v)], exact=[exact])
 
-    def log_switches(self, events: Sequence[tuple[float, int, int, float]]) -> None:
-        """Log several switching events ``(time_s, from_idx, to_idx, delta_v)`` in one batch."""
+    def log_switches(self, events: Sequence[tuple[float, int, int, float]],
+                     exact: Sequence[bool] | None = None) -> None:
+        """Log several switching events ``(time_s, from_idx, to_idx, delta_v)`` in one batch.
+
+        Entity :data:`SWITCH_EVENTS_PATH`: a TextLog line per event plus ``from_model``, ``to_model``,
+        ``delta_v`` and ``delta_v_exact`` (AnyValues) on the same rows.
+        """
         self._check_open()
         if len(events) == 0:
             return
+        if exact is None:
+            exact = [True] * len(events)
+        if len(exact) != len(events):
+            raise ValueError(f"log_switches: {len(exact)} exact flags for {len(events)} events")
         t = np.array([float(e[0]) for e in events])
         frm = np.array([int(e[1]) for e in events], dtype=np.int64)
         to = np.array([int(e[2]) for e in events], dtype=np.int64)
         dv = np.array([float(e[3]) if e[3] is not None else math.nan for e in events])
-        texts = [self.format_switch(*e) for e in zip(t, frm, to, dv)]
+        ex = np.array([bool(x) for x in exact])
+        texts = [self.format_switch(*e) for e in zip(t, frm, to, dv, ex)]
         self.rec.send_columns(
             SWITCH_EVENTS_PATH, indexes=_time_index(t),
             columns=[*rr.TextLog.columns(text=texts, level=["INFO"] * len(texts)),
-                     *rr.AnyValues.columns(from_model=frm, to_model=to, delta_v=dv)])
+                     *rr.AnyValues.columns(from_model=frm, to_model=to, delta_v=dv, delta_v_exact=ex)])
         self.n_switches += len(events)
 
-    def format_switch(self, time_s: float, from_idx: int, to_idx: int, delta_v: float) -> str:
-        """The event log line (the time is the row's ``ecu_time``): from, to, Delta V."""
+    def format_switch(self, time_s: float, from_idx: int, to_idx: int, delta_v: float, exact: bool = True) -> str:
+        """The event log line (the time is the row's timeline value): from, to, Delta V ("≈" if estimated)."""
         dv = "n/a" if not math.isfinite(delta_v) else f"{delta_v:+.4g}"
-        return f"{model_name(from_idx, self.model_bank_mu)} -> {model_name(to_idx, self.model_bank_mu)}  ΔV={dv}"
+        eq = "=" if exact or dv == "n/a" else "≈"
+        return (f"{model_name(from_idx, self.model_bank_mu)} -> {model_name(to_idx, self.model_bank_mu)}  "
+                f"ΔV{eq}{dv}")
 
     # -- lifecycle ------------------------------------------------------------------------------------------------
 
@@ -485,6 +512,9 @@ class DashboardRecorder:
         self._closed = True
         try:
             self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError as exc:  # a viewer that went away mid-run: the file sink has what was logged
+            print(f"dashboard: {exc} (viewer {self.viewer_url} gone?); recording kept in {self.rrd_path}",
+                  file=sys.stderr)
         finally:
             self.rec.disconnect()
             stop_process(self._server)

@@ -1,0 +1,11 @@
+"""Fault injection for the HIL rig: fault files, the injector node, and the runner's scheduled events.
+
+* :mod:`plant_hil.faults.config` -- the fault-file format and its validation (ConfigError -> exit 2);
+* :mod:`plant_hil.faults.mutate` -- faulty frames made from genuine ones (pure functions);
+* :mod:`plant_hil.faults.injector` -- the injector node (`python -m plant_hil.faults.injector`);
+* :mod:`plant_hil.faults.events` -- the scheduled events (kill/restart the ECU, stop the bus server).
+"""
+
+from plant_hil.faults.config import FaultPlan, load_fault_plan, plan_from_mapping
+
+__all__ = ["FaultPlan", "load_fault_plan", "plan_from_mapping"]

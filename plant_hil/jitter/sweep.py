@@ -1,0 +1,171 @@
+"""The control cost of timing: braking figures against an injected loop latency (``abs-hil sweep-latency``).
+
+For each controller and each latency L (ms), the scenario runs in **lockstep** with ``plant_hil.link_faults``
+delaying the chosen path by L (a fixed delay: exactly round(L / period) periods), so the only thing that changes
+between points is the dead time in the loop: no wall clock, no machine noise, the same numbers on any machine.
+The result: IAE (paper Table 1 measure) and stopping distance against L, for ACS and ACM, in one figure.
+
+Where the delay goes (``path``): ``command`` (BrakeCmd held by the rig before it takes effect; default),
+``sensor`` (WheelSpeed held before it reaches the ECU) or ``split`` (half each, rounded to periods). For a pure
+delay the loop sees the same dead time either way; the paths differ at the start (no sensor frame yet vs no
+command yet: conventional braking until the first command arrives, as a real car brakes before the ABS acts).
+
+Backends: ``remote`` (two processes on the python-can-remote bus through ``plant_hil.runner.run``; the reference)
+or ``offline`` (``plant_hil.offline.simulate`` with ``FaultyLink``: seconds instead of minutes, approximate --
+see FaultyLink's docstring).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Sequence
+
+__all__ = ["SweepPoint", "split_delay_ms", "faults_mapping", "run_sweep", "sweep_figure", "PATHS"]
+
+PATHS = ("command", "sensor", "split")
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepPoint:
+    controller: str
+    latency_ms: float
+    sensor_delay_ms: float
+    command_delay_ms: float
+    iae: float
+    stop_distance_m: float | None
+    stop_time_s: float | None
+    fallback_periods: int | None
+    measured_periods: dict | None  # lockstep end-to-end in periods (min/p50/max) as the vehicle recorded it
+    expected_periods: int
+    run_dir: str | None
+
+
+def split_delay_ms(latency_ms: float, path: str, period_s: float) -> tuple[float, float]:
+    """(sensor, command) delays in ms for a total ``latency_ms`` on ``path``; split puts the extra period on the
+    command side when the total is an odd number of periods."""
+    if path == "command":
+        return 0.0, latency_ms
+    if path == "sensor":
+        return latency_ms, 0.0
+    if path != "split":
+        raise ValueError(f"path: one of {PATHS} (got {path!r})")
+    n = _periods(latency_ms, period_s)
+    s = n // 2
+    return s * period_s * 1e3, (n - s) * period_s * 1e3
+
+
+def _periods(delay_ms: float, period_s: float) -> int:
+    from plant_hil.link_faults import delay_periods
+
+    return delay_periods(round(delay_ms * 1e6), round(period_s * 1e9))
+
+
+def faults_mapping(sensor_ms: float, command_ms: float) -> dict:
+    """The link-fault TOML tables for fixed delays (empty tables are perfect paths)."""
+    return {"sensor_path": {"delay_ms": float(sensor_ms)} if sensor_ms else {},
+            "command_path": {"delay_ms": float(command_ms)} if command_ms else {}}
+
+
+def _write_faults(path: Path, mapping: dict) -> Path:
+    lines = ["# abs-hil sweep-latency: fixed delays (plant_hil.link_faults)"]
+    for table, vals in mapping.items():
+        lines.append(f"[{table}]")
+        lines += [f"{k} = {v!r}" for k, v in vals.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, controllers=("acs", "acm"),
+              path: str = "command", backend: str = "remote", progress=None) -> dict:
+    """Run every (controller, latency) point; writes sweep.json and latency_sweep.png into ``out``."""
+    from plant_hil.link_faults import link_faults_from_mapping
+    from plant_hil.scenario import load_scenario, resolve_scenario_path
+
+    scenario_path = resolve_scenario_path(scenario_path)
+    scenario = load_scenario(scenario_path)
+    period_s = scenario.run.control_period_s
+    out.mkdir(parents=True, exist_ok=True)
+    say = progress or (lambda m: None)
+    points: list[SweepPoint] = []
+    for kind in controllers:
+        for lat in latencies_ms:
+            s_ms, c_ms = split_delay_ms(lat, path, period_s)
+            mapping = faults_mapping(s_ms, c_ms)
+            cfg = link_faults_from_mapping(mapping, source=f"sweep {lat:g} ms")
+            expected = _periods(s_ms, period_s) + _periods(c_ms, period_s)
+            run_dir = out / f"{kind}_{lat:g}ms"
+            if backend == "offline":
+                from plant_hil.link_faults import FaultyLink
+                from plant_hil.offline import simulate
+
+                res = simulate(scenario, kind, link=FaultyLink(cfg, period_s,
+                                                               fallback_torque_nm=scenario.driver.brake_demand_nm))
+                summary, measured, rdir = res.summary, None, None
+                fallback = None
+            elif backend == "remote":
+                from plant_hil.runner import RunOptions, run
+
+                run_dir.mkdir(parents=True, exist_ok=True)
+                extra = [] if cfg.is_identity else ["--link-faults", str(_write_faults(run_dir / "link_faults.toml",
+                                                                                        mapping))]
+                summary = run(RunOptions(scenario_path=scenario_path, out=run_dir, controller=kind, bus="remote",
+                                         mode="lockstep", record=False, figures=False, progress=False,
+                                         extra_plant_args=extra))
+                rep = json.loads((run_dir / "plant" / "plant_report.json").read_text())
+                per = rep["end_to_end"]["periods"]
+                measured = {"count": per["count"], "min": per["min_ns"], "p50": per["p50_ns"], "max": per["max_ns"]}
+                if per["count"] and not (per["min_ns"] == per["max_ns"] == expected):
+                    raise RuntimeError(f"{run_dir}: injected {lat:g} ms should delay every answer by exactly "
+                                       f"{expected} periods; the vehicle measured {measured}")
+                fallback, rdir = summary.get("fallback_periods"), str(run_dir)
+            else:
+                raise ValueError(f"backend: 'remote' or 'offline' (got {backend!r}); the in-process virtual bus "
+                                 "does not pass --link-faults to its vehicle yet")
+            p = SweepPoint(kind, float(lat), s_ms, c_ms, summary["iae"], summary["stop_distance_m"],
+                           summary["stop_time_s"], fallback, measured, expected, rdir)
+            points.append(p)
+            say(f"{kind.upper()} {lat:>5g} ms (sensor {s_ms:g} + command {c_ms:g}; {expected} periods"
+                + (f", measured {measured['min']}..{measured['max']}" if measured else "")
+                + f"): IAE {p.iae:.4f}, stop {p.stop_distance_m if p.stop_distance_m is None else round(p.stop_distance_m, 2)} m")
+    doc = {"scenario": scenario.name, "scenario_path": str(scenario_path), "period_s": period_s, "path": path,
+           "backend": backend, "mode": "lockstep" if backend == "remote" else "offline",
+           "latencies_ms": list(map(float, latencies_ms)), "points": [dataclasses.asdict(p) for p in points]}
+    (out / "sweep.json").write_text(json.dumps(doc, indent=2) + "\n")
+    sweep_figure(doc, out / "latency_sweep.png")
+    return doc
+
+
+def sweep_figure(doc: dict, path: Path) -> Path:
+    """IAE and stopping distance against injected latency, one line per controller (Agg canvas, no pyplot)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    styles = {"acs": ("tab:orange", "o", "ACS (single adaptive model)"), "acm": ("tab:blue", "s", "ACM (multiple models)")}
+    for kind in sorted({p["controller"] for p in doc["points"]}):
+        pts = sorted((p for p in doc["points"] if p["controller"] == kind), key=lambda p: p["latency_ms"])
+        color, marker, label = styles.get(kind, ("k", "x", kind))
+        x = [p["latency_ms"] for p in pts]
+        ax1.plot(x, [p["iae"] for p in pts], marker=marker, color=color, label=label)
+        ax2.plot(x, [p["stop_distance_m"] if p["stop_distance_m"] is not None else float("nan") for p in pts],
+                 marker=marker, color=color, label=label)
+    ax1.set_xlabel("injected loop latency [ms]")
+    ax1.set_ylabel("IAE of slip [s]")
+    ax1.set_title("Slip tracking error (paper Table 1 measure)")
+    ax2.set_xlabel("injected loop latency [ms]")
+    ax2.set_ylabel("stopping distance [m]")
+    ax2.set_title("Stopping distance")
+    for ax in (ax1, ax2):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Control cost of timing: {doc['scenario']}, {doc['mode']}, delay on the {doc['path']} path "
+                 f"({doc['period_s'] * 1e3:g} ms period)", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png")
+    return path
