@@ -51,6 +51,7 @@ class RunOptions:
     miss_threshold_us: float | None = None  # default: half a period
     figures: bool = True
     timeout_s: float | None = None
+    ready_timeout_s: float = 20.0  # per child, to open the bus; a TCG guest under load needs minutes
     dashboard: bool = False
     viewer: str | None = None  # None | "serve" | "spawn" | a viewer URL
     extra_nodes: list[tuple[str, list[str]]] = field(default_factory=list)  # (name, argv after python)
@@ -194,18 +195,19 @@ def run(opts: RunOptions) -> dict:
         node_duration = str(_timeout_for(scenario, opts) + 30)
         if opts.record:
             procs.start("recorder", ["-m", "plant_hil.bus_recorder", "--bus", spec, "--out", str(out),
-                                     "--duration-s", node_duration])
+                                     "--duration-s", node_duration], ready_timeout_s=opts.ready_timeout_s)
         if opts.dashboard:
             procs.start("dashboard", ["-m", "plant_hil.dashboard.bus_listener", "--bus", spec,
                                       "--rrd", str(out / "dashboard.rrd"), "--viewer", opts.viewer or "none",
                                       "--recording-id", f"{scenario.name}-{opts.controller}-{opts.mode}",
-                                      "--wheel-radius-m", str(scenario.vehicle.wheel_radius_m)], ready_timeout_s=60.0)
+                                      "--wheel-radius-m", str(scenario.vehicle.wheel_radius_m)],
+                        ready_timeout_s=max(60.0, opts.ready_timeout_s))
             say(f"dashboard: Rerun recording -> {out / 'dashboard.rrd'}" + (f" (viewer: {opts.viewer})" if opts.viewer else ""))
             url_file = out / "dashboard_url.txt"
             if url_file.exists():
                 say(f"dashboard: open {url_file.read_text().strip()}")
         for name, argv in opts.extra_nodes:
-            procs.start(name, [a.replace("{bus}", spec) for a in argv])
+            procs.start(name, [a.replace("{bus}", spec) for a in argv], ready_timeout_s=opts.ready_timeout_s)
         if plan is not None and plan.injects:
             wheel_id = dbc.frame_id("WheelSpeed")
             copies_wheel = (any(c.frame == "WheelSpeed" for c in plan.corrupt)
@@ -215,7 +217,7 @@ def run(opts: RunOptions) -> dict:
                     "WheelSpeed copies add ECU cycles and answers; use --realtime for injector faults")
             inj = procs.start("injector", ["-m", "plant_hil.faults.injector", "--bus", spec, "--faults",
                                            str(opts.faults), "--out", str(out / "injector"),
-                                           "--duration-s", node_duration])
+                                           "--duration-s", node_duration], ready_timeout_s=opts.ready_timeout_s)
             say(f"faults: injector node (pid {inj.proc.pid}) from {opts.faults}")
         ecu_args = ["-m", "ecu", "--bus", spec, "--mode", opts.mode, "--controller", opts.controller,
                     "--config", str(opts.scenario_path), "--out", str(out / "ecu"),
@@ -224,12 +226,13 @@ def run(opts: RunOptions) -> dict:
         if opts.rt:
             ecu_args.append("--rt")
         ecu_args += opts.extra_ecu_args
-        ecu = procs.start("ecu", ecu_args)
+        ecu = procs.start("ecu", ecu_args, ready_timeout_s=opts.ready_timeout_s)
         say(f"ecu: {opts.controller.upper()} in {opts.mode} (pid {ecu.proc.pid}); vehicle: {scenario.name}")
         if plan is not None and plan.events:
             clock = RunClock(plan.clock, spec)
         plant = procs.start("plant", ["-m", "plant_hil", str(opts.scenario_path), "--bus", spec, "--mode", opts.mode,
-                                      "--out", str(out / "plant"), "--loop", opts.loop] + plant_args)
+                                      "--out", str(out / "plant"), "--loop", opts.loop] + plant_args,
+                            ready_timeout_s=opts.ready_timeout_s)
         if clock is not None:
             clock.start_wall()
         sched = _Schedule(plan, procs, ecu, ecu_args, server, clock, say) if plan is not None else None

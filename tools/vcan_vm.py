@@ -504,8 +504,14 @@ def build_initramfs(busybox: bytes, modules: Sequence[tuple[str, bytes]], init_s
 def qemu_command(
     qemu: str, kernel: Path, initrd: Path, rw_dir: Path, console_log: Path, mem: str = DEFAULT_MEM
 ) -> list[str]:
-    """The qemu command line: TCG (KVM here is a PVM backend that cannot boot a normal guest), 1 vCPU, no NIC."""
-    append = "console=ttyS0 quiet loglevel=3 panic=-1"
+    """The qemu command line: TCG (KVM here is a PVM backend that cannot boot a normal guest), 1 vCPU, no NIC.
+
+    ``mitigations=off``: the guest's Spectre mitigations (retpolines, usercopy barriers) defeat TCG's block
+    chaining on every kernel entry; without them Python imports over 9p take about half as long (measured here:
+    `import numpy, can, cantools` 5.7-6.1 s vs 12.6-16.7 s). The guest is a throwaway with one user and no
+    network: there is nothing for them to protect.
+    """
+    append = "console=ttyS0 quiet loglevel=3 panic=-1 mitigations=off"
     return [
         qemu, "-accel", "tcg", "-cpu", "max", "-M", "pc", "-m", mem, "-smp", "1",
         "-nodefaults", "-no-user-config", "-no-reboot", "-nic", "none", "-display", "none", "-monitor", "none",
