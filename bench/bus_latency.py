@@ -186,11 +186,13 @@ def bench_raw(exchanges: int, warmup: int) -> dict:
 def bench_codec(n: int = 20000) -> dict:
     args = {
         "WheelSpeed": (110.5, 38.2, 1500.0, True, 5),
-        "BrakeCmd": (987.6, True, codec.EcuMode.ACTIVE, 9),
+        "BrakeCmd": (987.6, True, codec.EcuMode.ACTIVE, 9, 4, True),
         "EcuStatus": (0.153, 0.18, 0.87, 2, codec.EcuMode.ACTIVE, 0, 12, 3),
         "EcuModelDebug": (3, 1.25e-4, -0.42),
         "EcuTiming": (37, 12, 1004, 4321),
         "PlantTruth": (6.85, 151.23, 0.2, 0.12, 1200, False),
+        "EcuSwitchEvent": (8150, 2, 1, 11, -5.2e-4),
+        "EcuRxDiag": (0, 3, 250, 1, 7, 0, 0, 2),
     }
     out = {}
     for name, values in args.items():

@@ -158,7 +158,6 @@ def run_hil(names, args) -> int:
         e = doc["ecu"]
         lat = e["lateness"]
         th = (doc.get("cyclictest") or {}).get("summary") or {}
-        r = doc.get("ratio_to_cyclictest") or {}
         e2e = (doc.get("end_to_end") or {}).get("end_to_end_arrival") or {}
         print(f"  {name:<15}{doc['policy_granted']:>12}{_us(lat['p50_ns'])} {_us(lat['p99_ns'])} {_us(lat['max_ns'])}  |"
               f"           {_us(th.get('p50_ns'))} {_us(th.get('p99_ns'))} {_us(th.get('max_ns'))}  |"

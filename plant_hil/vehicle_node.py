@@ -125,6 +125,7 @@ class VehicleNode:
         self._applied_ns = array("q", blank)
         self._k_produced = array("q", blank)
         self._k_applied = array("q", blank)
+        self._ctr_of_seq = array("b", [-1]) * frames  # alive counter each produced frame carried
 
     def _setup_links(self, lockstep: bool) -> None:
         self._lockstep = lockstep
@@ -155,12 +156,14 @@ class VehicleNode:
         w, v, d = self.veh.measure()
         if demand_override is not None:
             d = demand_override
-        msg = codec.encode_wheel_speed(w, v, d, True, self._counter)
-        self._counter = (self._counter + 1) & 0x0F
+        counter = self._counter
+        msg = codec.encode_wheel_speed(w, v, d, True, counter)
+        self._counter = (counter + 1) & 0x0F
         st = self.stats
         seq = st.produced_wheel
         st.produced_wheel = seq + 1
         if seq < self._cap:
+            self._ctr_of_seq[seq] = counter
             self._produced_ns[seq] = self._clock()
             self._k_produced[seq] = self.veh.k
         path = self.links.sensor if self.links is not None else None
@@ -207,17 +210,20 @@ class VehicleNode:
         The rx bound matters after a stall: by the time the vehicle drains a command it may have sent 16 more
         frames, and the newest one with that counter would then postdate the command.
         """
-        seq = self._last_wired - ((self._last_wired - echo) & 0x0F)
-        wire = self._wire_ns
-        for _ in range(64):  # bounded: 1024 frames back
+        # The alive counter counts sensor periods, and periods integrated after a stall send no frame, so the
+        # counter is not the sequence number mod 16: look the counter up, newest frame first (bounded).
+        wire, ctr = self._wire_ns, self._ctr_of_seq
+        seq = min(self._last_wired, self._cap - 1)
+        if self._last_wired >= self._cap:
+            return self._last_wired  # beyond the record: counted, not timed
+        for _ in range(256):
             if seq < 0:
                 return -1
-            if seq >= self._cap:
-                return seq  # beyond the record: counted, not timed
-            w = wire[seq]
-            if 0 <= w <= rx_ns:
-                return seq
-            seq -= 16
+            if ctr[seq] == echo:
+                w = wire[seq]
+                if 0 <= w <= rx_ns:
+                    return seq
+            seq -= 1
         return -1
 
     def _receive(self, msg: can.Message) -> bool:

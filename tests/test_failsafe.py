@@ -4,7 +4,6 @@ conventional braking when the ECU dies (kill -9 mid-stop, restart), and every no
 from __future__ import annotations
 
 import json
-import os
 import random
 import socket
 import subprocess
@@ -24,6 +23,7 @@ from ecu.typed_config import ConfigError, from_mapping
 from plant_hil.faults import mutate
 from plant_hil.results import read_trace
 from plant_hil.runner import RunOptions, run
+from proc_util import alive
 
 REPO = Path(__file__).resolve().parents[1]
 FAULTS = REPO / "scenarios" / "faults"
@@ -254,15 +254,6 @@ def test_ecu_restart_brings_abs_back(tmp_path):
 
 
 # ---------------------------------------------------------------------------------- the bus server dies
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = subprocess.run(["ps", "-o", "stat=", "-p", str(pid)], capture_output=True, text=True).stdout.strip()
-    return bool(stat) and not stat.startswith("Z")
-
-
 @pytest.mark.parametrize("sig", ["KILL", "TERM"])
 @pytest.mark.parametrize("mode", ["realtime", "lockstep"])
 def test_bus_server_death_every_node_reports_and_exits_nonzero(tmp_path, sig, mode):
@@ -280,7 +271,7 @@ def test_bus_server_death_every_node_reports_and_exits_nonzero(tmp_path, sig, mo
     assert s["plant_outcome"] == "bus_lost" and s["ecu_outcome"] == "bus_lost"
     # no orphan: every process of the run is gone, and nothing listens on the server's port any more
     pids = [p["pid"] for p in s["faults"]["ecu_instances"]] + [s["faults"]["events"][0]["pid"]]
-    assert not any(_alive(p) for p in pids)
+    assert not any(alive(p) for p in pids)
     port = None
     log = (tmp_path / "run" / "bus_server.log").read_text(errors="replace")
     for tok in log.replace("'", " ").split():

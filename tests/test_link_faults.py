@@ -252,9 +252,23 @@ def test_echo_names_the_newest_matching_frame_on_the_wire_before_the_command():
     node = VehicleNode(_short_scenario(), bus=None)
     for i in range(40):  # frames 0..39 on the wire at 1000 * i ns; counter = i % 16
         node._wire_ns[i] = 1000 * i
+        node._ctr_of_seq[i] = i % 16
     node._last_wired = 39
     assert node._resolve_echo(5, 37_000) == 37
     assert node._resolve_echo(5, 36_999) == 21
     assert node._resolve_echo(5, 4_999) == -1
     node._wire_ns[21] = -1  # dropped on the sensor path: never on the wire
     assert node._resolve_echo(5, 30_000) == 5
+
+
+def test_echo_follows_the_counter_across_a_stall():
+    """The counter counts sensor periods: after a catch-up it jumps, and the echo must still find its frame."""
+    node = VehicleNode(_short_scenario(), bus=None)
+    counters = [0, 1, 2, 3, 9, 10, 11]  # a stall integrated periods 4..8 without frames
+    for i, c in enumerate(counters):
+        node._wire_ns[i] = 1000 * i
+        node._ctr_of_seq[i] = c
+    node._last_wired = len(counters) - 1
+    assert node._resolve_echo(9, 10_000) == 4
+    assert node._resolve_echo(11, 10_000) == 6
+    assert node._resolve_echo(5, 10_000) == -1  # no frame carried counter 5

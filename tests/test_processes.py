@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
 import time
+from proc_util import alive
 
 
 def _children_of(pid: int) -> list[int]:
@@ -17,16 +17,6 @@ def _children_of(pid: int) -> list[int]:
         if len(parts) == 2 and int(parts[1]) == pid:
             kids.append(int(parts[0]))
     return kids
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie counts as gone
-    stat = subprocess.run(["ps", "-o", "stat=", "-p", str(pid)], capture_output=True, text=True).stdout.strip()
-    return bool(stat) and not stat.startswith("Z")
 
 
 def test_ecu_process_never_imports_rerun():
@@ -57,5 +47,5 @@ def test_ctrl_c_stops_every_process(repo, tmp_path):
         raise AssertionError("abs-hil run did not stop within 30 s of Ctrl-C")
     assert proc.returncode != 0
     time.sleep(0.5)
-    left = [k for k in kids if _alive(k)]
+    left = [k for k in kids if alive(k)]
     assert not left, f"processes left after Ctrl-C: {left}"

@@ -36,9 +36,9 @@ can = pytest.importorskip("can")
 from ecu.comms import codec, dbc  # noqa: E402
 from plant_hil.dbc_link import DbcLink  # noqa: E402
 from plant_hil.offline import simulate  # noqa: E402
-from plant_hil import runner  # noqa: E402
 from plant_hil.runner import RunOptions, run  # noqa: E402
 from plant_hil.scenario import load_scenario  # noqa: E402
+from proc_util import wait_idle
 
 CHANNEL = "vcan0"
 HAS_VCAN = Path(f"/sys/class/net/{CHANNEL}").exists()
@@ -96,25 +96,6 @@ def _tail(path: Path, n: int = 2000) -> str:
         return path.read_text(errors="replace")[-n:]
     except OSError:
         return "(no output)"
-
-
-def _cpu_ticks(pid: int) -> tuple[str, int]:
-    """(state, utime + stime) from /proc/PID/stat."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return fields[0], int(fields[11]) + int(fields[12])
-
-
-def _wait_idle(proc: subprocess.Popen, timeout_s: float) -> bool:
-    """True once `proc` sleeps and burns no CPU over two samples: it has drained its socket and waits in recv."""
-    deadline = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.3)
-        now = _cpu_ticks(proc.pid)
-        if last is not None and now[0] == "S" and now == last:
-            return True
-        last = now
-    return False
 
 
 def _stop_child(proc: subprocess.Popen, sig: int = signal.SIGINT, timeout_s: float = 60.0) -> int:
@@ -188,7 +169,7 @@ def lockstep_on_vcan(tmp_path_factory, short_scenario_path) -> LoggedRun:
             except Exception as exc:  # RunError and friends: reported by the tests below
                 error = f"{type(exc).__name__}: {exc}"
             # SIGINT makes can.logger stop and flush; frames still queued in its socket would be lost.
-            _wait_idle(logger, timeout_s=120.0)
+            wait_idle(logger, timeout_s=120.0)
     finally:
         rc = _stop_child(logger)
     return LoggedRun(out, summary, error, log, rc, _tail(lo_out), _tail(lo_err))
@@ -302,7 +283,7 @@ def _bad_crc_probe(scenario_path: Path, out: Path) -> EcuProbe:
 
         def exchange(send) -> None:
             """Send one frame, then wait for the BrakeCmd the lockstep ECU answers every WheelSpeed with."""
-            nonlocal replies, status_before, status_after, bad_sent
+            nonlocal replies, status_before, status_after
             send()
             end = time.monotonic() + FRAME_TIMEOUT_S
             while time.monotonic() < end:

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+from proc_util import wait_idle
 
 can = pytest.importorskip("can")
 
@@ -177,25 +178,6 @@ def test_bus_in_a_subprocess_exchanges_100_frames_each_way_in_order(tmp_path: Pa
         parent.shutdown()
 
 
-def _cpu_ticks(pid: int) -> tuple[str, int]:
-    """(state, utime + stime) from /proc/PID/stat."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return fields[0], int(fields[11]) + int(fields[12])
-
-
-def _wait_idle(proc: subprocess.Popen, timeout_s: float) -> bool:
-    """True once `proc` sleeps and burns no CPU over two samples: it has drained its socket and waits in recv."""
-    deadline = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.3)
-        now = _cpu_ticks(proc.pid)
-        if last is not None and now[0] == "S" and now == last:
-            return True
-        last = now
-    return False
-
-
 def test_can_logger_records_frames_and_logreader_reads_them_back(tmp_path: Path) -> None:
     log = tmp_path / "vcan0.log"
     out, err = tmp_path / "logger.out", tmp_path / "logger.err"
@@ -221,7 +203,7 @@ def test_can_logger_records_frames_and_logreader_reads_them_back(tmp_path: Path)
             sender.send(m, timeout=5.0)
         # SIGINT makes can.logger stop and flush; frames still queued in its socket would be lost, so wait until
         # it has gone idle.
-        assert _wait_idle(logger, timeout_s=60.0), "can.logger did not go idle"
+        assert wait_idle(logger, timeout_s=60.0), "can.logger did not go idle"
         logger.send_signal(signal.SIGINT)
         rc = logger.wait(timeout=60.0)
         assert rc == 0, f"can.logger exit {rc}: {err.read_text()[-2000:]}"
