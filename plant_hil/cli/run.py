@@ -63,7 +63,8 @@ def run(args) -> int:
             else "did not stop")
     print(f"{s['scenario']} {args.controller.upper()} on {bus} ({args.mode}): IAE {s['iae']:.4f} over "
           f"{s['iae_window_s']}, {stop}, {len(s['switches'])} switches, fallback periods {s['fallback_periods']}, "
-          f"{s['real_time_factor']:.2f}x real time")
+          + (f"{s['real_time_factor']:.2f}x real time" if args.mode == "lockstep" else
+             f"wall {s['wall_time_s']:.1f} s with process start-up"))
     if "faults" in s:
         print_fault_summary(s["faults"])
     print(f"-> {out}/ (summary.json, trace.csv, timing.json, bus.asc, bus.log, figures)")
