@@ -17,7 +17,7 @@ from pathlib import Path
 
 from ecu.app import EcuApplication
 from ecu.comms import dbc
-from ecu.comms.bus import open_bus
+from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.config import load_controller_config
 from ecu.measurement import write_columns_csv
 from ecu.process_guard import StopFlag, die_with_parent
@@ -114,10 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             outcome = run_realtime(app, bus, duration_s=args.duration_s, stop=stop, mode=args.loop,
                                    precise_margin_s=args.precise_margin_us * 1e-6)
     finally:
-        try:
-            bus.shutdown()
-        except Exception:
-            pass
+        shutdown_quietly(bus)
     wall = time.monotonic() - t0
     if args.out:
         write_ecu_outputs(args.out, app, outcome, mode=args.mode, bus=str(args.bus), wall_s=wall,

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ecu.comms import dbc
-from ecu.comms.bus import open_bus
+from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.comms.codec import RejectReason
 from ecu.measurement import write_columns_csv
 from ecu.process_guard import StopFlag, die_with_parent
@@ -120,10 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             outcome, record = node.run_realtime(stop, preroll_s=args.preroll_s, mode=args.loop)
     finally:
-        try:
-            bus.shutdown()
-        except Exception:
-            pass
+        shutdown_quietly(bus)
     wall = time.monotonic() - t0
     if args.out:
         write_plant_outputs(args.out, node, outcome, mode=args.mode, wall_s=wall, record=record,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import can
 
-from ecu.comms.bus import open_bus
+from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.process_guard import StopFlag, die_with_parent
 
 
@@ -55,10 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for w in writers:
             w.stop()
-        try:
-            bus.shutdown()
-        except Exception:
-            pass
+        shutdown_quietly(bus)
     print(f"abs-bus-recorder: {n} frames -> {args.out}/bus.asc, bus.log", file=sys.stderr)
     return code
 

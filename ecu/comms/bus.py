@@ -302,3 +302,11 @@ class RemoteLoopbackBus(_RemoteBus):
             except OSError:
                 pass
             can.BusABC.shutdown(self)
+
+
+def shutdown_quietly(bus: can.BusABC) -> None:
+    """Shut ``bus`` down at the end of a run; a bus that is already gone (server killed) is not an error here."""
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001 - the run's outcome has been decided; the bus loss is reported by the caller
+        pass

@@ -263,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"abs-fault-injector: note: {len(plan.events)} scheduled event(s) in {plan.source} are executed by "
               f"`abs-hil run --faults`, not by this node", file=sys.stderr)
     inj = Injector(plan)
-    from ecu.comms.bus import open_bus
+    from ecu.comms.bus import open_bus, shutdown_quietly
 
     try:
         bus = open_bus(args.bus, can_filters=dbc.can_filters(*inj.listen_frames()))
@@ -276,10 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         outcome, error = run(bus, inj, stop=stop, duration_s=args.duration_s)
     finally:
-        try:
-            bus.shutdown()
-        except Exception:
-            pass
+        shutdown_quietly(bus)
     rep = inj.report()
     rep.update({"outcome": outcome, "error": error, "wall_s": time.monotonic() - t0})
     if args.out:
