@@ -1,0 +1,149 @@
+"""One sweep point: a pure function of its resolved config (scenario table, link faults, controller, link).
+
+``run_task`` is what a Dask worker executes; it never raises for a bad point: the row carries the error and the
+sweep goes on. Every field of a row but ``wall_time_s`` depends only on the task, so a point gives the same row
+on any worker, in any order, serially or on a cluster.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import traceback
+from typing import Any
+
+import numpy as np
+
+# The metric columns of a row, in order, with their Arrow types (store.py builds the schema from these).
+METRICS: tuple[tuple[str, str], ...] = (
+    ("iae", "float64"),
+    ("iae_window_s", "float64"),
+    ("iae_acs_twin", "float64"),
+    ("pi_percent", "float64"),
+    ("stop_distance_m", "float64"),
+    ("stop_time_s", "float64"),
+    ("limit_stop_distance_m", "float64"),
+    ("stop_distance_ratio_to_limit", "float64"),
+    ("final_speed_mps", "float64"),
+    ("switch_count", "int64"),
+    ("fallback_periods", "int64"),
+    ("steps", "int64"),
+    ("simulated_s", "float64"),
+    ("wall_time_s", "float64"),
+    ("error", "string"),
+)
+# Columns that describe the point (axis value columns, named by their paths, come after these).
+KEYS: tuple[tuple[str, str], ...] = (
+    ("point_hash", "string"),
+    ("twin_hash", "string"),
+    ("index", "int64"),
+    ("base", "string"),
+    ("road_class", "string"),
+    ("controller", "string"),
+    ("link", "string"),
+    ("is_twin", "bool"),
+)
+# Not a function of the point (where and how fast it ran): left out of determinism comparisons.
+NONDETERMINISTIC = ("wall_time_s",)
+
+
+@dataclasses.dataclass(frozen=True)
+class PointTask:
+    """Everything a worker needs; ``scenario`` is the fully resolved table (every default explicit)."""
+
+    hash: str
+    twin_hash: str | None
+    index: int
+    base: str
+    road_class: str
+    controller: str
+    link: str  # offline | dbc
+    is_twin: bool
+    values: tuple[tuple[str, Any], ...]
+    scenario: dict
+    link_faults: dict | None
+
+
+def make_link(task: PointTask, scenario) -> Any:
+    """None (offline), DbcLink (the bus's quantisation), or FaultyLink (injected delay / jitter / drop)."""
+    if task.link_faults is not None:
+        from plant_hil.link_faults import FaultyLink, link_faults_from_mapping
+
+        cfg = link_faults_from_mapping(task.link_faults, source=f"point {task.hash[:12]}")
+        return FaultyLink(cfg, scenario.run.control_period_s, fallback_torque_nm=scenario.driver.brake_demand_nm,
+                          inner="dbc" if task.link == "dbc" else None)
+    if task.link == "dbc":
+        from plant_hil.dbc_link import DbcLink
+
+        return DbcLink()
+    return None
+
+
+def _base_row(task: PointTask) -> dict:
+    row = {"point_hash": task.hash, "twin_hash": task.twin_hash, "index": task.index, "base": task.base,
+           "road_class": task.road_class, "controller": task.controller, "link": task.link, "is_twin": task.is_twin}
+    row.update({name: None for name, _ in METRICS})
+    for path, value in task.values:
+        row[path] = value
+    row["config_json"] = config_json(task)
+    return row
+
+
+def config_json(task: PointTask) -> str:
+    """The resolved config as canonical JSON (what the hash is taken of, minus the schema number)."""
+    return json.dumps({"scenario": task.scenario, "link_faults": task.link_faults, "controller": task.controller,
+                       "link": task.link}, sort_keys=True, separators=(",", ":"))
+
+
+def run_task(task: PointTask) -> dict:
+    """Run one point offline and return its row (errors become the row's ``error``)."""
+    from plant_hil.offline import simulate
+    from plant_hil.physical_limit import limit_report
+    from plant_hil.scenario import scenario_from_mapping
+
+    row = _base_row(task)
+    t0 = time.perf_counter()
+    try:
+        scenario = scenario_from_mapping(task.scenario, source=f"point {task.hash[:12]}")
+        result = simulate(scenario, task.controller, link=make_link(task, scenario))
+        s = result.summary
+        lim = limit_report(scenario, s["stop_distance_m"])
+        row.update({
+            "iae": float(s["iae"]),
+            "iae_window_s": float(s["iae_window_s"][1]),
+            "stop_distance_m": s["stop_distance_m"],
+            "stop_time_s": s["stop_time_s"],
+            "limit_stop_distance_m": lim["limit_stop_distance_m"],
+            "stop_distance_ratio_to_limit": lim["stop_distance_ratio_to_limit"],
+            "final_speed_mps": float(s["final_speed_mps"]),
+            "switch_count": len(s["switches"]),
+            "fallback_periods": int(np.count_nonzero(result.trace["fallback_active"] > 0.5)),
+            "steps": int(s["steps"]),
+            "simulated_s": float(s["simulated_s"]),
+        })
+    except Exception as exc:  # noqa: BLE001 - a failed point is a row, the sweep goes on
+        tb = traceback.extract_tb(exc.__traceback__)
+        where = f" at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno}" if tb else ""
+        row["error"] = f"{type(exc).__name__}: {exc}{where}"
+    row["wall_time_s"] = time.perf_counter() - t0
+    return row
+
+
+def run_batch(tasks: list[PointTask]) -> list[dict]:
+    """Several points in one Dask task (fewer, larger tasks when points are short)."""
+    return [run_task(t) for t in tasks]
+
+
+def error_row(task: PointTask, error: str) -> dict:
+    """The row of a point that never returned (e.g. it killed its worker every time it was tried)."""
+    row = _base_row(task)
+    row["error"] = error
+    return row
+
+
+def performance_index(iae_acs: float | None, iae_acm: float | None) -> float | None:
+    """PI = (IAE_ACS - IAE_ACM) / IAE_ACS * 100 % (paper Table 1); None if either is missing or IAE_ACS is 0."""
+    if iae_acs is None or iae_acm is None or not iae_acs > 0:
+        return None
+    return (iae_acs - iae_acm) / iae_acs * 100.0
