@@ -28,6 +28,7 @@ class SweepRun:
 
     total: int  # points in the spec (twins included)
     skipped: int  # already stored
+    duplicates: int  # grid cells whose resolved config another cell already has (same hash: run once)
     ran: int  # rows stored by this invocation
     failed: int  # of those, rows with an error
     wall_s: float
@@ -119,7 +120,7 @@ def auto_batch(todo: int, threads: int) -> int:
 
 def run_sweep(spec: SweepSpec, out: Path, *, client=None, serial: bool = False, progress: bool = True,
               batch: int | None = None, on_row: Callable[[dict], None] | None = None, workers: list[str] | None = None,
-              say: Callable[[str], None] = lambda m: None, flush_s: float = 2.0) -> SweepRun:
+              flush_s: float = 2.0, points: list[Point] | None = None) -> SweepRun:
     """Run every point of ``spec`` not yet stored in ``out``; ``client`` is a distributed.Client unless serial.
 
     ``workers`` restricts the tasks to those worker addresses (e.g. one worker of a cluster).
@@ -127,14 +128,14 @@ def run_sweep(spec: SweepSpec, out: Path, *, client=None, serial: bool = False, 
     out = Path(out)
     store = ResultStore(out, schema_for(spec), flush_s=flush_s)
     stored = store.stored()
-    points = list(expand(spec))
+    points = list(expand(spec)) if points is None else points
     total = len(points)
     assert total == count_points(spec)
-    todo = [p for p in points if p.hash not in stored]
-    # One point per hash even if two grid cells resolve to the same config (e.g. an axis that changes nothing).
+    # One point per hash even if two grid cells resolve to the same config (e.g. a jitter seed with no jitter).
     seen: set[str] = set()
-    todo = [p for p in todo if not (p.hash in seen or seen.add(p.hash))]
-    skipped = total - len(todo)
+    distinct = [p for p in points if not (p.hash in seen or seen.add(p.hash))]
+    todo = [p for p in distinct if p.hash not in stored]
+    skipped = len(distinct) - len(todo)
     sink = RowSink(store, stored, on_row)
     bar = _bar(len(todo), progress)
     t0 = time.perf_counter()
@@ -158,7 +159,7 @@ def run_sweep(spec: SweepSpec, out: Path, *, client=None, serial: bool = False, 
         sink.close()
         bar.close()
     wall = time.perf_counter() - t0
-    return SweepRun(total=total, skipped=skipped, ran=sink.count, failed=sink.failed, wall_s=wall,
+    return SweepRun(total=total, skipped=skipped, duplicates=total - len(distinct), ran=sink.count, failed=sink.failed, wall_s=wall,
                     workers=threads, dashboard=dashboard, batch=b)
 
 
