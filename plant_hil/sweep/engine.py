@@ -95,11 +95,14 @@ class RowSink:
         if self.on_row is not None:
             self.on_row(row)
 
-    def close(self) -> None:
-        for rows in self.pending.values():  # twin failed in a way that left no row: PI unknown
-            for row in rows:
-                self._fill(row)
-                self._write(row)
+    def close(self, complete: bool = True) -> None:
+        """Store what is buffered. ACM rows still waiting for their twin are stored (PI unknown) only when the
+        sweep completed; after an interruption they are dropped and run again on resume, twin and all."""
+        if complete:
+            for rows in self.pending.values():
+                for row in rows:
+                    self._fill(row)
+                    self._write(row)
         self.pending.clear()
         self.store.close()
 
@@ -141,6 +144,7 @@ def run_sweep(spec: SweepSpec, out: Path, *, client=None, serial: bool = False, 
     t0 = time.perf_counter()
     dashboard = None
     threads = 1
+    complete = False
     try:
         if serial or client is None:
             from plant_hil.sweep.point import run_task
@@ -155,8 +159,9 @@ def run_sweep(spec: SweepSpec, out: Path, *, client=None, serial: bool = False, 
             threads = sum(nthreads[w] for w in workers) if workers else sum(nthreads.values())
             b = batch or auto_batch(len(todo), threads)
             _run_dask(client, spec, todo, b, threads, sink, bar, workers)
+        complete = True
     finally:
-        sink.close()
+        sink.close(complete)
         bar.close()
     wall = time.perf_counter() - t0
     return SweepRun(total=total, skipped=skipped, duplicates=total - len(distinct), ran=sink.count, failed=sink.failed, wall_s=wall,

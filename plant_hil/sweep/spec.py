@@ -224,7 +224,7 @@ def _base(b: Any, i: int, source: str, base_dir: Path) -> Base:
     sets = b.get("set", {})
     if not isinstance(sets, dict):
         raise ConfigError(source, f"{where}.set", "a table of \"path\" = value", sets)
-    raw, link_raw = apply_values(raw, {}, sets.items(), source=source, where=f"{where}.set")
+    raw, link_raw = apply_values(raw, {}, sets.items(), source=source, where=f"{where}.set.")
     # The base alone must be a valid scenario: errors then point at the base, not at every point.
     _resolve(raw, link_raw, source=f"{source} ({where}: {path})")
     return Base(path=path, name=name, road_class=klass, raw=raw, link_raw=link_raw)
@@ -379,7 +379,7 @@ def apply_values(raw: dict, link_raw: dict, values, *, source: str, where: str) 
             else:
                 set_path(raw, path, value)
         except PathError as exc:
-            raise ConfigError(source, f"{where} {path}", str(exc)) from None
+            raise ConfigError(source, f"{where}{path}", str(exc)) from None
     return raw, link_raw
 
 
@@ -407,9 +407,10 @@ def point_hash(resolved: dict, link_faults: dict | None, controller: str, link: 
 def resolve_point(spec: SweepSpec, base: int, values) -> tuple[dict, dict | None]:
     """(resolved scenario, resolved link faults) of base ``base`` with axis ``values``; ConfigError if invalid."""
     b = spec.bases[base]
-    desc = ", ".join(f"{p} = {v!r}" for p, v in values)
-    src = f"{spec.source} (base {b.name}{': ' + desc if desc else ''})"
-    raw, link_raw = apply_values(b.raw, b.link_raw, values, source=src, where="axis")
+    axis_of = {p: i for i, a in enumerate(spec.axes) for p in a.paths}
+    desc = ", ".join(f"axis[{axis_of.get(p, '?')}] {p} = {v!r}" for p, v in values)
+    src = f"{spec.source} (base[{base}] {b.name}{': ' + desc if desc else ''})"
+    raw, link_raw = apply_values(b.raw, b.link_raw, values, source=src, where="")
     return _resolve(raw, link_raw, source=src)
 
 
