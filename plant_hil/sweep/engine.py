@@ -107,13 +107,22 @@ class RowSink:
         self.store.close()
 
 
+PROFILE_WORKERS = os.environ.get("ABS_HIL_SWEEP_PROFILE", "0") == "1"
+
+
 def local_cluster(n_workers: int | None = None, *, quiet: bool = True):
     """A LocalCluster of processes on 127.0.0.1 (one single-threaded worker per core), dashboard on a free port."""
+    import dask
     from distributed import LocalCluster
 
     n = n_workers or os.cpu_count() or 1
-    return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", scheduler_port=0,
-                        dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR if quiet else logging.WARNING)
+    # The worker's statistical profiler samples every thread's stack every 10 ms, taking the GIL from a point
+    # that is pure Python; off unless ABS_HIL_SWEEP_PROFILE=1 (the dashboard works without it, minus its
+    # profile page). Not measured apart from the noise of this shared machine yet.
+    with dask.config.set({"distributed.worker.profile.enabled": PROFILE_WORKERS}):
+        return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", scheduler_port=0,
+                            dashboard_address="127.0.0.1:0",
+                            silence_logs=logging.ERROR if quiet else logging.WARNING)
 
 
 def auto_batch(todo: int, threads: int) -> int:

@@ -1,0 +1,118 @@
+"""Sweep throughput on Dask: points/s with 1 and 2 workers, scaling efficiency, per-point overhead, and an
+N-point sweep of the paper scenario against N x one run's time / cores.
+
+    .venv/bin/python bench/sweep_scaling.py                 # the issue's figures: 1000 points
+    .venv/bin/python bench/sweep_scaling.py --points 200    # short (a shared, loaded machine)
+
+The points are the paper scenario itself (ACS and ACM; each grid cell differs only in run.max_time_s between
+20.000 and 20.999 s, which the ~7 s stop never reaches, so every point is distinct by content but runs exactly
+the paper's stop). "One run" is ``simulate(paper)`` in this process, warm, median of --repeat-one runs each.
+Workers are warmed up (imports, one small run) before timing. Per-point overhead = (sweep wall x workers / points
+- the points' own mean run time) / that run time: scheduling, serialisation, the Parquet store and the client.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def one_run_s(kind: str, repeat: int) -> float:
+    from plant_hil.offline import simulate
+    from plant_hil.scenario import load_scenario
+
+    scen = load_scenario(ROOT / "scenarios" / "paper.toml")
+    simulate(scen, kind)  # warm
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        simulate(scen, kind)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def spec_for(points: int):
+    from plant_hil.sweep.spec import spec_from_mapping
+
+    cells = max(1, points // 2)
+    return spec_from_mapping({
+        "name": f"bench{points}", "controllers": ["acs", "acm"],
+        "base": [{"scenario": str(ROOT / "scenarios" / "paper.toml")}],
+        "axis": [{"path": "run.max_time_s", "values": [20.0 + i * 1e-3 for i in range(cells)]}],
+        "report": {"worst": 0}}, source="bench", base_dir=ROOT)
+
+
+def _warm() -> int:
+    from plant_hil.sweep.point import run_batch  # noqa: F401  (imports the offline stack)
+    from plant_hil.offline import simulate
+    from plant_hil.scenario import scenario_from_mapping
+
+    simulate(scenario_from_mapping({"run": {"initial_speed_mps": 5.0}}, source="warm"), "acm")
+    return os.getpid()
+
+
+def sweep_on(n_workers: int, points: int, batch: int | None) -> dict:
+    from plant_hil.sweep.engine import connect, run_sweep
+    from plant_hil.sweep.store import read_table
+
+    client, cluster = connect(None, n_workers)
+    try:
+        client.wait_for_workers(n_workers, timeout=120)
+        client.run(_warm)
+        spec = spec_for(points)
+        with tempfile.TemporaryDirectory(prefix="abs-sweep-bench-") as tmp:
+            res = run_sweep(spec, Path(tmp), client=client, progress=False, batch=batch)
+            t = read_table(Path(tmp))
+            own = t.column("wall_time_s").to_pylist()
+            errors = sum(e is not None for e in t.column("error").to_pylist())
+    finally:
+        client.close()
+        cluster.close()
+    mean_own = statistics.fmean(own)
+    per_point_wall = res.wall_s * n_workers / res.ran
+    return {"workers": n_workers, "points": res.ran, "errors": errors, "wall_s": res.wall_s,
+            "pps": res.points_per_s, "batch": res.batch, "mean_point_s": mean_own,
+            "overhead": (per_point_wall - mean_own) / mean_own}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--points", type=int, default=1000, help="points per sweep (default 1000)")
+    ap.add_argument("--repeat-one", type=int, default=5, help="runs of the single-run reference (median)")
+    ap.add_argument("--batch", type=int, default=None, help="points per Dask task (default: automatic)")
+    a = ap.parse_args()
+    cores = os.cpu_count() or 1
+    load = os.getloadavg()
+    print(f"machine: {cores} cores, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}")
+    t_acs, t_acm = one_run_s("acs", a.repeat_one), one_run_s("acm", a.repeat_one)
+    t_one = (t_acs + t_acm) / 2
+    print(f"one paper run in this process (warm, median of {a.repeat_one}): ACS {t_acs * 1e3:.1f} ms, "
+          f"ACM {t_acm * 1e3:.1f} ms, mean {t_one * 1e3:.1f} ms")
+    results = []
+    for n in (1, 2):
+        r = sweep_on(n, a.points, a.batch)
+        results.append(r)
+        print(f"{n} worker(s): {r['points']} points ({r['errors']} errors) in {r['wall_s']:.2f} s = "
+              f"{r['pps']:.2f} points/s (batch {r['batch']}); a point's own run {r['mean_point_s'] * 1e3:.1f} ms, "
+              f"per-point overhead {r['overhead'] * 100:+.1f} % of it")
+    one, two = results
+    eff = two["pps"] / (2 * one["pps"])
+    ideal = a.points * t_one / min(cores, 2)
+    print(f"scaling efficiency at 2 workers: {eff * 100:.1f} % (target >= 85 %)")
+    print(f"per-point overhead: {one['overhead'] * 100:.1f} % (1 worker), {two['overhead'] * 100:.1f} % (2 workers) "
+          f"of the point's run time (target <= 10 %)")
+    print(f"{two['points']}-point paper sweep on 2 workers: {two['wall_s']:.2f} s; {a.points} x one run / "
+          f"{min(cores, 2)} cores = {ideal:.2f} s; ratio {two['wall_s'] / ideal:.3f} (target <= 1.2)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
