@@ -270,3 +270,26 @@ def test_failed_point_is_a_row_and_the_rest_go_on(tmp_path, monkeypatch):
     assert res.ran == 3 and res.failed == 1
     assert [r["error"] is None for r in rows] == [True, False, True]
     assert "FloatingPointError: boom" in rows[1]["error"] and rows[1]["iae"] is None
+
+
+def test_sweep_latency_offline_is_the_sweep_engine_and_equals_a_faulty_link_run(tmp_path):
+    """`abs-hil sweep-latency --backend offline` runs through plant_hil.sweep; same numbers as FaultyLink runs."""
+    import tomllib
+
+    from plant_hil.jitter.sweep import faults_mapping, run_sweep as latency_sweep, split_delay_ms
+    from plant_hil.link_faults import FaultyLink, link_faults_from_mapping
+    from plant_hil.sweep.tomlw import dumps
+
+    raw = tomllib.loads(Path(PAPER).read_text())
+    raw["run"].update({"initial_speed_mps": 8.0, "max_time_s": 2.0, "window_s": 2.0})
+    scen_path = tmp_path / "short.toml"
+    scen_path.write_text(dumps(raw))
+    doc = latency_sweep(scen_path, [0.0, 3.0], tmp_path / "out", controllers=("acm",), path="split",
+                        backend="offline")
+    assert read_table(tmp_path / "out").num_rows == 4  # 2 latencies x (ACM + its ACS twin), stored as a sweep
+    scenario = load_scenario(scen_path)
+    for p in doc["points"]:
+        s_ms, c_ms = split_delay_ms(p["latency_ms"], "split", 1e-3)
+        cfg = link_faults_from_mapping(faults_mapping(s_ms, c_ms))
+        ref = simulate(scenario, "acm", link=FaultyLink(cfg, 1e-3, fallback_torque_nm=scenario.driver.brake_demand_nm))
+        assert (p["iae"], p["stop_distance_m"]) == (ref.summary["iae"], ref.summary["stop_distance_m"])

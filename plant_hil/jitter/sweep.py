@@ -10,9 +10,10 @@ Where the delay goes (``path``): ``command`` (BrakeCmd held by the rig before it
 delay the loop sees the same dead time either way; the paths differ at the start (no sensor frame yet vs no
 command yet: conventional braking until the first command arrives, as a real car brakes before the ABS acts).
 
-Backends: ``remote`` (two processes on the python-can-remote bus through ``plant_hil.runner.run``; the reference)
-or ``offline`` (``plant_hil.offline.simulate`` with ``FaultyLink``: seconds instead of minutes, approximate --
-see FaultyLink's docstring).
+Backends: ``remote`` (two processes on the python-can-remote bus through ``plant_hil.runner.run``; the reference;
+not a sweep point: each one starts a bus server and two processes) or ``offline``, a thin wrapper over
+``abs-hil sweep`` (``plant_hil.sweep``, link ``dbc``: ``FaultyLink`` through the DBC, seconds instead of minutes,
+approximate -- see FaultyLink's docstring; the points are stored in OUT/points/ like any sweep's).
 """
 
 from __future__ import annotations
@@ -89,6 +90,8 @@ def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, 
     out.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda m: None)
     points: list[SweepPoint] = []
+    offline_rows = _offline_rows(scenario_path, latencies_ms, out, controllers, path, period_s) \
+        if backend == "offline" else {}
     for kind in controllers:
         for lat in latencies_ms:
             s_ms, c_ms = split_delay_ms(lat, path, period_s)
@@ -97,12 +100,10 @@ def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, 
             expected = _periods(s_ms, period_s) + _periods(c_ms, period_s)
             run_dir = out / f"{kind}_{lat:g}ms"
             if backend == "offline":
-                from plant_hil.link_faults import FaultyLink
-                from plant_hil.offline import simulate
-
-                res = simulate(scenario, kind, link=FaultyLink(cfg, period_s,
-                                                               fallback_torque_nm=scenario.driver.brake_demand_nm))
-                summary, measured, rdir = res.summary, None, None
+                row = offline_rows[(kind, s_ms, c_ms)]
+                if row["error"]:
+                    raise RuntimeError(f"{kind} {lat:g} ms: {row['error']}")
+                summary, measured, rdir = row, None, None
                 fallback = None
             elif backend == "remote":
                 from plant_hil.runner import RunOptions, run
@@ -135,6 +136,32 @@ def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, 
     (out / "sweep.json").write_text(json.dumps(doc, indent=2) + "\n")
     sweep_figure(doc, out / "latency_sweep.png")
     return doc
+
+
+def latency_spec(scenario_path: Path, latencies_ms: Sequence[float], controllers, path: str, period_s: float):
+    """The sweep spec (``abs-hil sweep``) of an offline latency sweep: a zipped axis of (sensor, command) delays,
+    values through the DBC (``sweeps/latency.toml`` is the default one as a file)."""
+    from plant_hil.sweep.spec import spec_from_mapping
+
+    rows = [list(split_delay_ms(lat, path, period_s)) for lat in latencies_ms]
+    rows = [r for i, r in enumerate(rows) if r not in rows[:i]]
+    return spec_from_mapping({
+        "name": f"{Path(scenario_path).stem}-latency", "controllers": list(controllers), "link": "dbc",
+        "base": [{"scenario": str(scenario_path)}],
+        "axis": [{"paths": ["link.sensor_path.delay_ms", "link.command_path.delay_ms"], "values": rows}],
+        "report": {"worst": 0}}, source=f"sweep-latency {scenario_path}", base_dir=Path(scenario_path).parent)
+
+
+def _offline_rows(scenario_path, latencies_ms, out: Path, controllers, path: str, period_s: float) -> dict:
+    """Run the offline latency points through the sweep engine (serial; stored in out/points/, so a re-run
+    resumes); (controller, sensor ms, command ms) -> row."""
+    from plant_hil.sweep.engine import run_sweep
+    from plant_hil.sweep.store import read_table
+
+    spec = latency_spec(scenario_path, latencies_ms, controllers, path, period_s)
+    run_sweep(spec, out, serial=True, progress=False)
+    rows = read_table(out).to_pylist()
+    return {(r["controller"], r["link.sensor_path.delay_ms"], r["link.command_path.delay_ms"]): r for r in rows}
 
 
 def sweep_figure(doc: dict, path: Path) -> Path:
