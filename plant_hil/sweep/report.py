@@ -31,8 +31,9 @@ def _figure(w: float, h: float):
     return fig
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
+def _save(fig, path: Path, layout: bool = True) -> Path:
+    if layout:
+        fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png")
     return path
@@ -129,10 +130,11 @@ def heatmap_figure(spec: SweepSpec, rows: list[dict], metric: str, path: Path) -
                 if isinstance(dx, (int, float)) and isinstance(dy, (int, float)) \
                         and xs[0] <= dx <= xs[-1] and ys[0] <= dy <= ys[-1]:
                     ax.plot(np.interp(dx, xs, range(len(xs))), np.interp(dy, ys, range(len(ys))), "*", ms=14,
-                            mec="k", mfc="w", label=f"today: {dx:g}, {dy:g}")
-                    ax.legend(fontsize=6, loc="upper right")
+                            mec="k", mfc="w")
+                    ax.set_title(f"{cls}: {c.upper()}  (\u2605 today: {dx:g}, {dy:g})", fontsize=9)
     fig.suptitle(f"{spec.name}: {LABELS.get(metric, metric)} (mean over the other axes)", fontsize=10)
-    return _save(fig, path)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    return _save(fig, path, layout=False)
 
 
 def line_figure(spec: SweepSpec, rows: list[dict], path: Path) -> Path | None:
@@ -176,7 +178,16 @@ def worst_rows(spec: SweepSpec, rows: list[dict], k: int | None = None) -> list[
             return math.inf
         return -v if m in LOWER_IS_WORSE else v
 
-    return sorted(ok, key=lambda r: (-badness(r), r["index"]))[:k]
+    out, seen = [], set()
+    for r in sorted(ok, key=lambda r: (-badness(r), r["index"])):
+        # one file per distinct outcome: e.g. ACS cells that differ only in an ACM-only gain are the same stop
+        sig = (r["road_class"], r["controller"], r["iae"], r["stop_distance_m"])
+        if sig not in seen:
+            seen.add(sig)
+            out.append(r)
+        if len(out) == k:
+            break
+    return out
 
 
 def write_point(row: dict, folder: Path, stem: str) -> dict:
