@@ -293,3 +293,15 @@ def test_sweep_latency_offline_is_the_sweep_engine_and_equals_a_faulty_link_run(
         cfg = link_faults_from_mapping(faults_mapping(s_ms, c_ms))
         ref = simulate(scenario, "acm", link=FaultyLink(cfg, 1e-3, fallback_torque_nm=scenario.driver.brake_demand_nm))
         assert (p["iae"], p["stop_distance_m"]) == (ref.summary["iae"], ref.summary["stop_distance_m"])
+
+
+def test_stored_points_of_other_code_are_not_reused(tmp_path, capsys, monkeypatch):
+    import plant_hil.sweep.spec as spec_mod
+
+    spec_path = write_spec(tmp_path, '[[axis]]\npath = "controller.gamma"\nvalues = [50.0]\n')
+    out = tmp_path / "out"
+    argv = ["sweep", str(spec_path), "--out", str(out), "--serial", "--no-progress", "--no-report"]
+    assert main(argv) == 0
+    monkeypatch.setattr(spec_mod, "_code", "0123456789abcdef")  # as if ecu/ had changed since
+    assert main(argv) == 2
+    assert "computed by other code" in capsys.readouterr().err

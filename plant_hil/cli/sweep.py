@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from plant_hil.sweep.spec import LINKS, count_points, expand, load_spec
+from plant_hil.sweep.spec import LINKS, code_fingerprint, count_points, expand, load_spec
 
 
 def register(sub) -> None:
@@ -90,7 +90,7 @@ def run(args) -> int:
     print(f"{res.ran} points run ({res.failed} failed), {res.skipped} already stored{dup}; {res.wall_s:.1f} s, "
           f"{res.points_per_s:.1f} points/s on {res.workers} worker thread(s), batch {res.batch} -> {out}/points/",
           flush=True)
-    doc = {"spec": str(args.spec), "name": spec.name, "description": spec.description, "points": n,
+    doc = {"spec": str(args.spec), "name": spec.name, "code": code_fingerprint(), "description": spec.description, "points": n,
            "link": spec.link, "axes": [{"paths": list(a.paths), "kind": a.kind, "n": len(a.rows)} for a in spec.axes],
            "bases": [{"scenario": str(b.path), "class": b.road_class} for b in spec.bases],
            "last_run": {"ran": res.ran, "failed": res.failed, "skipped": res.skipped, "duplicates": res.duplicates, "wall_s": res.wall_s,
@@ -98,7 +98,7 @@ def run(args) -> int:
                         "scheduler": args.scheduler or ("serial" if args.serial else "LocalCluster"),
                         "dashboard": res.dashboard}}
     if not args.no_report:
-        table = read_table(out)
+        table = read_table(out, hashes={p.hash for p in points})  # rows of this spec (an edited spec may leave others)
         rep = write_report(spec, out, table)
         doc.update(rep)
         doc["stored_rows"] = table.num_rows

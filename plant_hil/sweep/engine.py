@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 from plant_hil.sweep.point import PointTask, error_row, performance_index, run_batch
-from plant_hil.sweep.spec import Point, SweepSpec, count_points, expand, resolve_point
+from plant_hil.sweep.spec import Point, SweepSpec, code_fingerprint, count_points, expand, resolve_point
 from plant_hil.sweep.store import ResultStore, axis_type, build_schema
 
 
@@ -46,7 +46,7 @@ def schema_for(spec: SweepSpec):
     for a in spec.axes:
         for j, p in enumerate(a.paths):
             cols[p] = axis_type(row[j] for row in a.rows)
-    return build_schema(cols, spec.name)
+    return build_schema(cols, spec.name, code_fingerprint())
 
 
 def tasks_for(spec: SweepSpec, points: list[Point]) -> Iterator[PointTask]:

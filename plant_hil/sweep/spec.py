@@ -44,7 +44,8 @@ which put an injected delay / jitter / drop between vehicle and ECU (``FaultyLin
 
 The points are the Cartesian product of the axes, for every base and controller. Each is resolved into a full
 scenario table (every default explicit) and validated exactly as ``abs-hil run`` would; a point's identity is
-the SHA-256 of that resolved table, its controller and its link (the content hash the store resumes by).
+the SHA-256 of that resolved table, its controller, its link and the code that computes it (the content hash the
+store resumes by; ``code_fingerprint``).
 """
 
 from __future__ import annotations
@@ -398,9 +399,33 @@ def _resolve(raw: dict, link_raw: dict, *, source: str) -> tuple[dict, dict | No
     return to_dict(scenario), lf
 
 
+# What a point computes also depends on the code that computes it: the controller, the vehicle, the links.
+_CODE_DIRS = ("ecu", "plant_hil")
+_CODE_SKIP = ("plant_hil/cli/", "plant_hil/dashboard/", "plant_hil/jitter/", "plant_hil/faults/",
+              "plant_hil/sweep/engine.py", "plant_hil/sweep/report.py", "plant_hil/sweep/store.py",
+              "plant_hil/sweep/tomlw.py", "plant_hil/sweep/spec.py")
+_code: str | None = None
+
+
+def code_fingerprint() -> str:
+    """SHA-256 (16 hex digits) of the Python sources a point's numbers can depend on (``ecu/``, ``plant_hil/``
+    without the CLI, dashboard and the sweep's own plumbing): stored rows of other code are never reused."""
+    global _code
+    if _code is None:
+        h = hashlib.sha256()
+        for d in _CODE_DIRS:
+            for f in sorted((REPO_ROOT / d).rglob("*.py")):
+                rel = f.relative_to(REPO_ROOT).as_posix()
+                if rel.startswith(_CODE_SKIP):
+                    continue
+                h.update(rel.encode() + b"\0" + f.read_bytes() + b"\0")
+        _code = h.hexdigest()[:16]
+    return _code
+
+
 def point_hash(resolved: dict, link_faults: dict | None, controller: str, link: str) -> str:
-    doc = {"schema": POINT_SCHEMA, "scenario": resolved, "link_faults": link_faults, "controller": controller,
-           "link": link}
+    doc = {"schema": POINT_SCHEMA, "code": code_fingerprint(), "scenario": resolved, "link_faults": link_faults,
+           "controller": controller, "link": link}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
@@ -454,5 +479,5 @@ def defaults_at(spec: SweepSpec, base: int, path: str) -> Any:
     return get_path(resolved, path)
 
 
-__all__ = ["Axis", "Base", "LINKS", "Point", "SweepSpec", "count_points", "defaults_at", "expand", "load_spec",
+__all__ = ["Axis", "Base", "LINKS", "Point", "SweepSpec", "code_fingerprint", "count_points", "defaults_at", "expand", "load_spec",
            "point_hash", "resolve_point", "spec_from_mapping"]

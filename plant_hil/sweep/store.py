@@ -37,12 +37,12 @@ def axis_type(values: Iterable[Any]) -> pa.DataType:
     return pa.large_string()  # mixed: stored as JSON text
 
 
-def build_schema(axis_columns: dict[str, pa.DataType], spec_name: str) -> pa.Schema:
+def build_schema(axis_columns: dict[str, pa.DataType], spec_name: str, code: str = "") -> pa.Schema:
     fields = [pa.field(n, getattr(pa, t)() if t != "bool" else pa.bool_()) for n, t in KEYS]
     fields += [pa.field(n, t) for n, t in axis_columns.items()]
     fields += [pa.field(n, getattr(pa, t)()) for n, t in METRICS]
     fields.append(pa.field("config_json", pa.string()))
-    return pa.schema(fields, metadata={"abs_hil_sweep": spec_name})
+    return pa.schema(fields, metadata={"abs_hil_sweep": spec_name, "abs_hil_code": code})
 
 
 class ResultStore:
@@ -66,6 +66,12 @@ class ResultStore:
         if not files:
             return
         old = pq.read_schema(files[0])
+        old_code = (old.metadata or {}).get(b"abs_hil_code", b"").decode()
+        new_code = (self.schema.metadata or {}).get(b"abs_hil_code", b"").decode()
+        if old_code != new_code:
+            raise ValueError(f"{self.dir}: holds points computed by other code (fingerprint {old_code or '?'}, "
+                             f"now {new_code}: ecu/ or plant_hil/ changed since); its rows would not be this "
+                             "code's results: use another --out or remove it")
         if old.remove_metadata() != self.schema.remove_metadata():
             have = [f.name for f in old]
             want = [f.name for f in self.schema]
@@ -113,11 +119,16 @@ class ResultStore:
         self.flush()
 
 
-def read_table(out: Path) -> pa.Table:
-    """Every stored row of the sweep in ``out``, sorted by point index (the canonical order of the table)."""
+def read_table(out: Path, hashes: set[str] | None = None) -> pa.Table:
+    """Every stored row of the sweep in ``out`` (only ``hashes`` if given), sorted by point index."""
     d = Path(out) / POINTS_DIR
     files = sorted(p for p in d.glob("*.parquet") if not p.name.startswith((".", "_")))
     if not files:
         raise FileNotFoundError(f"{d}: no stored points")
     schema = pq.read_schema(files[0])
-    return ds.dataset(files, format="parquet", schema=schema).to_table().sort_by("index")
+    table = ds.dataset(files, format="parquet", schema=schema).to_table()
+    if hashes is not None:
+        import pyarrow.compute as pc
+
+        table = table.filter(pc.is_in(table.column("point_hash"), value_set=pa.array(sorted(hashes))))
+    return table.sort_by("index")
