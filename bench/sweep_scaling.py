@@ -9,6 +9,8 @@ The points are the paper scenario itself (ACS and ACM; each grid cell differs on
 the paper's stop). "One run" is ``simulate(paper)`` in this process, warm, median of --repeat-one runs each.
 Workers are warmed up (imports, one small run) before timing. Per-point overhead = (sweep wall x workers / points
 - the points' own mean run time) / that run time: scheduling, serialisation, the Parquet store and the client.
+On a loaded machine wall times say more about the other load than about the sweep, so the CPU seconds of the
+whole process tree (client, scheduler, workers) are printed next to the points' own CPU and N x one run's CPU.
 """
 
 from __future__ import annotations
@@ -25,18 +27,36 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def one_run_s(kind: str, repeat: int) -> float:
+def one_run_s(kind: str, repeat: int) -> tuple[float, float]:
+    """(wall s, CPU s) of one warm paper run in this process, medians of ``repeat``."""
     from plant_hil.offline import simulate
     from plant_hil.scenario import load_scenario
 
     scen = load_scenario(ROOT / "scenarios" / "paper.toml")
     simulate(scen, kind)  # warm
-    times = []
+    walls, cpus = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         simulate(scen, kind)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.thread_time() - c0)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def tree_cpu_s() -> float:
+    """CPU seconds (user + system) used so far by this process and all its children (scheduler, nannies and
+    workers of the LocalCluster live here or below)."""
+    import psutil
+
+    me = psutil.Process()
+    total = 0.0
+    for p in [me] + me.children(recursive=True):
+        try:
+            t = p.cpu_times()
+            total += t.user + t.system
+        except psutil.Error:
+            pass
+    return total
 
 
 def spec_for(points: int):
@@ -69,9 +89,12 @@ def sweep_on(n_workers: int, points: int, batch: int | None) -> dict:
         client.run(_warm)
         spec = spec_for(points)
         with tempfile.TemporaryDirectory(prefix="abs-sweep-bench-") as tmp:
+            cpu0 = tree_cpu_s()
             res = run_sweep(spec, Path(tmp), client=client, progress=False, batch=batch)
+            cpu = tree_cpu_s() - cpu0
             t = read_table(Path(tmp))
             own = t.column("wall_time_s").to_pylist()
+            own_cpu = t.column("cpu_time_s").to_pylist()
             errors = sum(e is not None for e in t.column("error").to_pylist())
     finally:
         client.close()
@@ -80,7 +103,8 @@ def sweep_on(n_workers: int, points: int, batch: int | None) -> dict:
     per_point_wall = res.wall_s * n_workers / res.ran
     return {"workers": n_workers, "points": res.ran, "errors": errors, "wall_s": res.wall_s,
             "pps": res.points_per_s, "batch": res.batch, "mean_point_s": mean_own,
-            "overhead": (per_point_wall - mean_own) / mean_own}
+            "overhead": (per_point_wall - mean_own) / mean_own,
+            "cpu_s": cpu, "points_cpu_s": sum(own_cpu), "mean_point_cpu_s": statistics.fmean(own_cpu)}
 
 
 def main() -> int:
@@ -92,17 +116,19 @@ def main() -> int:
     cores = os.cpu_count() or 1
     load = os.getloadavg()
     print(f"machine: {cores} cores, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f}")
-    t_acs, t_acm = one_run_s("acs", a.repeat_one), one_run_s("acm", a.repeat_one)
-    t_one = (t_acs + t_acm) / 2
+    (t_acs, c_acs), (t_acm, c_acm) = one_run_s("acs", a.repeat_one), one_run_s("acm", a.repeat_one)
+    t_one, c_one = (t_acs + t_acm) / 2, (c_acs + c_acm) / 2
     print(f"one paper run in this process (warm, median of {a.repeat_one}): ACS {t_acs * 1e3:.1f} ms, "
-          f"ACM {t_acm * 1e3:.1f} ms, mean {t_one * 1e3:.1f} ms")
+          f"ACM {t_acm * 1e3:.1f} ms, mean {t_one * 1e3:.1f} ms wall; CPU {c_one * 1e3:.1f} ms")
     results = []
     for n in (1, 2):
         r = sweep_on(n, a.points, a.batch)
         results.append(r)
         print(f"{n} worker(s): {r['points']} points ({r['errors']} errors) in {r['wall_s']:.2f} s = "
               f"{r['pps']:.2f} points/s (batch {r['batch']}); a point's own run {r['mean_point_s'] * 1e3:.1f} ms, "
-              f"per-point overhead {r['overhead'] * 100:+.1f} % of it")
+              f"per-point overhead {r['overhead'] * 100:+.1f} % of it; CPU: points {r['points_cpu_s']:.2f} s "
+              f"(mean {r['mean_point_cpu_s'] * 1e3:.1f} ms), all processes {r['cpu_s']:.2f} s "
+              f"(+{(r['cpu_s'] / r['points_cpu_s'] - 1) * 100:.1f} %: scheduler, client, store, workers' loops)")
     one, two = results
     eff = two["pps"] / (2 * one["pps"])
     ideal = a.points * t_one / min(cores, 2)
@@ -111,6 +137,8 @@ def main() -> int:
           f"of the point's run time (target <= 10 %)")
     print(f"{two['points']}-point paper sweep on 2 workers: {two['wall_s']:.2f} s; {a.points} x one run / "
           f"{min(cores, 2)} cores = {ideal:.2f} s; ratio {two['wall_s'] / ideal:.3f} (target <= 1.2)")
+    print(f"  the same in CPU (independent of other load): all processes {two['cpu_s']:.2f} s against {a.points} x "
+          f"one run's CPU {a.points * c_one:.2f} s; ratio {two['cpu_s'] / (a.points * c_one):.3f}")
     return 0
 
 

@@ -31,6 +31,7 @@ METRICS: tuple[tuple[str, str], ...] = (
     ("steps", "int64"),
     ("simulated_s", "float64"),
     ("wall_time_s", "float64"),
+    ("cpu_time_s", "float64"),
     ("error", "string"),
 )
 # Columns that describe the point (axis value columns, named by their paths, come after these).
@@ -45,7 +46,7 @@ KEYS: tuple[tuple[str, str], ...] = (
     ("is_twin", "bool"),
 )
 # Not a function of the point (where and how fast it ran): left out of determinism comparisons.
-NONDETERMINISTIC = ("wall_time_s",)
+NONDETERMINISTIC = ("wall_time_s", "cpu_time_s")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,7 +104,7 @@ def run_task(task: PointTask) -> dict:
     from plant_hil.scenario import scenario_from_mapping
 
     row = _base_row(task)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     try:
         scenario = scenario_from_mapping(task.scenario, source=f"point {task.hash[:12]}")
         result = simulate(scenario, task.controller, link=make_link(task, scenario))
@@ -127,6 +128,7 @@ def run_task(task: PointTask) -> dict:
         where = f" at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno}" if tb else ""
         row["error"] = f"{type(exc).__name__}: {exc}{where}"
     row["wall_time_s"] = time.perf_counter() - t0
+    row["cpu_time_s"] = time.thread_time() - c0  # this thread's CPU: what the point cost, whatever the load
     return row
 
 

@@ -117,7 +117,7 @@ def heatmap_figure(spec: SweepSpec, rows: list[dict], metric: str, path: Path) -
             if len(xs) * len(ys) <= 64:
                 for (a, b), _ in acc.items():
                     val = grid[a, b]
-                    ax.text(b, a, "no stop" if not np.isfinite(val) else f"{val:.3g}", ha="center", va="center",
+                    ax.text(b, a, "no stop" if not np.isfinite(val) else f"{val:.4g}", ha="center", va="center",
                             fontsize=6, color="w" if np.isfinite(val) and val > (vmin + vmax) / 2 else "k")
             ax.set_xticks(range(len(xs)), [f"{v:g}" if isinstance(v, float) else str(v) for v in xs], fontsize=7,
                           rotation=45)
