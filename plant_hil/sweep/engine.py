@@ -17,7 +17,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Callable, Iterator
 
-from plant_hil.sweep.point import PointTask, error_row, performance_index, run_batch
+from plant_hil.sweep.point import PointTask, error_row, full_row, performance_index, run_batch
 from plant_hil.sweep.spec import Point, SweepSpec, code_fingerprint, count_points, expand, resolve_point
 from plant_hil.sweep.store import ResultStore, axis_type, build_schema
 
@@ -108,6 +108,11 @@ class RowSink:
 
 
 PROFILE_WORKERS = os.environ.get("ABS_HIL_SWEEP_PROFILE", "0") == "1"
+# Housekeeping of every Dask process, slowed down: an idle 2-worker LocalCluster used 0.67 s of CPU per 10 s with
+# the defaults (event-loop health tick every 20 ms, system monitor every 500 ms, memory monitor every 100 ms) and
+# 0.20 s with these (measured here on 2026-12-16); on 2 cores that tax comes out of the points.
+QUIET_LOOPS = {"distributed.admin.tick.interval": "200ms", "distributed.admin.system-monitor.interval": "2s",
+               "distributed.worker.memory.monitor-interval": "1s"}
 
 
 def local_cluster(n_workers: int | None = None, *, quiet: bool = True):
@@ -119,7 +124,7 @@ def local_cluster(n_workers: int | None = None, *, quiet: bool = True):
     # The worker's statistical profiler samples every thread's stack every 10 ms, taking the GIL from a point
     # that is pure Python; off unless ABS_HIL_SWEEP_PROFILE=1 (the dashboard works without it, minus its
     # profile page). Not measured apart from the noise of this shared machine yet.
-    with dask.config.set({"distributed.worker.profile.enabled": PROFILE_WORKERS}):
+    with dask.config.set({"distributed.worker.profile.enabled": PROFILE_WORKERS, **QUIET_LOOPS}):
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", scheduler_port=0,
                             dashboard_address="127.0.0.1:0",
                             silence_logs=logging.ERROR if quiet else logging.WARNING)
@@ -217,7 +222,7 @@ def _run_dask(client, spec, todo, batch, threads, sink, bar, workers) -> None:
             # scheduler's allowed failures. The points become error rows; the rest of the sweep goes on.
             rows = [error_row(t, f"{type(result).__name__}: {result}") for t in chunk]
         else:
-            rows = result
+            rows = [full_row(t, m) for t, m in zip(chunk, result)]
         fut.release()
         for row in rows:
             sink.put(row)

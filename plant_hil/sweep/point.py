@@ -99,11 +99,19 @@ def config_json(task: PointTask) -> str:
 
 def run_task(task: PointTask) -> dict:
     """Run one point offline and return its row (errors become the row's ``error``)."""
+    row = _base_row(task)
+    row.update(run_metrics(task))
+    return row
+
+
+def run_metrics(task: PointTask) -> dict:
+    """Run one point offline: the metric columns of its row (what a worker sends back; the client, which has
+    the task, adds the columns that describe the point)."""
     from plant_hil.offline import simulate
     from plant_hil.physical_limit import limit_report
     from plant_hil.scenario import scenario_from_mapping
 
-    row = _base_row(task)
+    row = {name: None for name, _ in METRICS}
     t0, c0 = time.perf_counter(), time.thread_time()
     try:
         scenario = scenario_from_mapping(task.scenario, source=f"point {task.hash[:12]}")
@@ -133,8 +141,15 @@ def run_task(task: PointTask) -> dict:
 
 
 def run_batch(tasks: list[PointTask]) -> list[dict]:
-    """Several points in one Dask task (fewer, larger tasks when points are short)."""
-    return [run_task(t) for t in tasks]
+    """Several points in one Dask task (fewer, larger tasks when points are short): their metric columns."""
+    return [run_metrics(t) for t in tasks]
+
+
+def full_row(task: PointTask, metrics: dict) -> dict:
+    """The row of ``task`` from the metrics a worker returned."""
+    row = _base_row(task)
+    row.update(metrics)
+    return row
 
 
 def error_row(task: PointTask, error: str) -> dict:
