@@ -8,6 +8,7 @@ out-of-range values with a :class:`ConfigError` that names the file, the dotted 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 import types
@@ -91,6 +92,13 @@ def _convert(tp: Any, value: Any, meta: typing.Mapping[str, Any], source: str, p
     raise TypeError(f"unsupported config type {tp!r} at {path}")
 
 
+@functools.lru_cache(maxsize=None)
+def _type_hints(cls: type) -> dict[str, Any]:
+    """typing.get_type_hints, once per class: it evaluates the string annotations on every call, which was 70 %
+    of validating a scenario (a sweep validates one per point)."""
+    return typing.get_type_hints(cls)
+
+
 def from_mapping(cls: type[T], data: typing.Mapping[str, Any], *, source: str = "<config>", prefix: str = "") -> T:
     """Build the frozen dataclass ``cls`` from ``data`` (a TOML table), validating every field.
 
@@ -98,7 +106,7 @@ def from_mapping(cls: type[T], data: typing.Mapping[str, Any], *, source: str = 
     """
     if not isinstance(data, typing.Mapping):
         raise ConfigError(source, prefix.rstrip(".") or "<root>", "a table", data)
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = [k for k in data if k not in fields]
     if unknown:
