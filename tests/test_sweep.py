@@ -190,6 +190,10 @@ def test_same_table_serially_and_on_1_and_2_workers(tmp_path, cluster):
     ref = deterministic(read_table(tmp_path / "serial"))
     assert deterministic(read_table(tmp_path / "w1")).equals(ref)
     assert deterministic(read_table(tmp_path / "w2")).equals(ref)
+    # the CLI on a running scheduler (--scheduler tcp://HOST:PORT), as on a cluster of other machines
+    assert main(["sweep", spec.source, "--out", str(tmp_path / "cli"), "--scheduler", cluster.scheduler.address,
+                 "--no-progress", "--no-report"]) == 0
+    assert deterministic(read_table(tmp_path / "cli")).equals(ref)
 
 
 def _slow_spec(tmp_path: Path, name: str) -> Path:
@@ -305,3 +309,36 @@ def test_stored_points_of_other_code_are_not_reused(tmp_path, capsys, monkeypatc
     monkeypatch.setattr(spec_mod, "_code", "0123456789abcdef")  # as if ecu/ had changed since
     assert main(argv) == 2
     assert "computed by other code" in capsys.readouterr().err
+
+
+def test_sweep_killed_with_sigkill_resumes_complete(tmp_path):
+    """kill -9 of `abs-hil sweep` mid-run leaves only whole Parquet files; the re-run stores only the rest."""
+    import subprocess
+    import sys
+
+    spec_path = write_spec(tmp_path, """
+[[axis]]
+path = "controller.gamma"
+range = [20.0, 118.0]
+step = 2.0
+""", extra='[report]\nworst = 0\n')
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "plant_hil.cli.main", "sweep", str(spec_path), "--out", str(out), "--serial",
+            "--no-progress", "--no-report", "--flush-s", "0.1"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None and not list((out / "points").glob("part-*")):
+            time.sleep(0.01)
+        proc.kill()
+    finally:
+        proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL, "the sweep finished before it could be killed: make it longer"
+    stored = read_table(out).column("point_hash").to_pylist()
+    assert 0 < len(stored) < 100
+    spec = load_spec(spec_path)
+    ran: list[str] = []
+    res = run_sweep(spec, out, serial=True, progress=False, on_row=lambda r: ran.append(r["point_hash"]))
+    assert res.skipped == len(stored) and not set(ran) & set(stored)
+    hashes = read_table(out).column("point_hash").to_pylist()
+    assert len(hashes) == len(set(hashes)) == 100

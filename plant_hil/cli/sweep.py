@@ -32,6 +32,7 @@ def register(sub) -> None:
     p.add_argument("--batch", type=int, default=None, help="points per Dask task (default: automatic, 1..16)")
     p.add_argument("--max-points", type=int, default=2_000_000, help="refuse specs with more points (default 2e6)")
     p.add_argument("--dry-run", action="store_true", help="validate every point, print the count, run nothing")
+    p.add_argument("--flush-s", type=float, default=2.0, help="store finished rows at least this often (default 2 s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-report", action="store_true", help="no figures or worst points at the end")
     p.set_defaults(func=run)
@@ -53,6 +54,8 @@ def run(args) -> int:
         return _err(f"{args.spec}: {n} points, more than --max-points {args.max_points}")
     if args.workers is not None and args.workers < 1:
         return _err(f"--workers: an integer >= 1 (got {args.workers})")
+    if not args.flush_s >= 0:
+        return _err(f"--flush-s: seconds >= 0 (got {args.flush_s})")
     if args.batch is not None and args.batch < 1:
         return _err(f"--batch: an integer >= 1 (got {args.batch})")
     t0 = time.perf_counter()
@@ -74,7 +77,7 @@ def run(args) -> int:
                   flush=True)
         try:
             res = run_sweep(spec, out, client=client, serial=args.serial, progress=not args.no_progress,
-                            batch=args.batch, points=points)
+                            batch=args.batch, points=points, flush_s=args.flush_s)
         except ValueError as exc:  # the out folder holds another sweep's table
             return _err(str(exc))
     finally:
