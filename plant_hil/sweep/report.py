@@ -80,6 +80,43 @@ def _axis_values(rows: list[dict], path: str) -> list[Any]:
         return sorted(vals, key=str)
 
 
+MAX_CELLS = 16  # distinct values an axis may have before the heatmap bins it (sampled axes)
+BINS = 12
+
+
+class _Cells:
+    """Heatmap cells of one axis: its distinct values, or BINS equal bins when there are many (random / LHS)."""
+
+    def __init__(self, values: list[Any]) -> None:
+        self.numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+        self.binned = self.numeric and len(values) > MAX_CELLS
+        if self.binned:
+            self.lo, self.hi = float(values[0]), float(values[-1])
+            w = (self.hi - self.lo) / BINS
+            self.labels = [f"{self.lo + (k + 0.5) * w:.3g}" for k in range(BINS)]
+        else:
+            self.values = values
+            self.where = {v: k for k, v in enumerate(values)}
+            self.labels = [f"{v:g}" if isinstance(v, float) else str(v) for v in values]
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def index(self, v: Any) -> int:
+        if self.binned:
+            return min(BINS - 1, int((float(v) - self.lo) / (self.hi - self.lo) * BINS))
+        return self.where[v]
+
+    def position(self, v: Any) -> float | None:
+        """Where a value sits on the cell axis (fractional), or None if outside / not numeric."""
+        if not self.numeric or not isinstance(v, (int, float)) or isinstance(v, bool):
+            return None
+        if self.binned:
+            return (v - self.lo) / (self.hi - self.lo) * BINS - 0.5 if self.lo <= v <= self.hi else None
+        vals = self.values
+        return float(np.interp(v, vals, range(len(vals)))) if vals[0] <= v <= vals[-1] else None
+
+
 def heatmap_figure(spec: SweepSpec, rows: list[dict], metric: str, path: Path) -> Path | None:
     """Mean of ``metric`` over the other axes on the (x, y) grid of ``spec.heatmap``; road classes x controllers.
 
@@ -91,11 +128,10 @@ def heatmap_figure(spec: SweepSpec, rows: list[dict], metric: str, path: Path) -
     ok = [r for r in rows if r["error"] is None]
     if not ok:
         return None
-    xs, ys = _axis_values(ok, xp), _axis_values(ok, yp)
+    xs, ys = _Cells(_axis_values(ok, xp)), _Cells(_axis_values(ok, yp))
     classes = _classes(ok)
     ctrls = [c for c in ("acs", "acm") if any(r["controller"] == c for r in ok)]
     fig = _figure(4.6 * len(ctrls) + 0.6, 3.6 * len(classes) + 0.4)
-    numeric = all(isinstance(v, (int, float)) for v in xs + ys)
     for i, cls in enumerate(classes):
         base = next(b for b, bb in enumerate(spec.bases) if bb.road_class == cls)
         for j, c in enumerate(ctrls):
@@ -119,19 +155,16 @@ def heatmap_figure(spec: SweepSpec, rows: list[dict], metric: str, path: Path) -
                     val = grid[a, b]
                     ax.text(b, a, "no stop" if not np.isfinite(val) else f"{val:.4g}", ha="center", va="center",
                             fontsize=6, color="w" if np.isfinite(val) and val > (vmin + vmax) / 2 else "k")
-            ax.set_xticks(range(len(xs)), [f"{v:g}" if isinstance(v, float) else str(v) for v in xs], fontsize=7,
-                          rotation=45)
-            ax.set_yticks(range(len(ys)), [f"{v:g}" if isinstance(v, float) else str(v) for v in ys], fontsize=7)
-            ax.set_xlabel(xp, fontsize=8)
-            ax.set_ylabel(yp, fontsize=8)
+            ax.set_xticks(range(len(xs)), xs.labels, fontsize=7, rotation=45)
+            ax.set_yticks(range(len(ys)), ys.labels, fontsize=7)
+            ax.set_xlabel(xp + (" (binned)" if xs.binned else ""), fontsize=8)
+            ax.set_ylabel(yp + (" (binned)" if ys.binned else ""), fontsize=8)
             ax.set_title(f"{cls}: {c.upper()}", fontsize=9)
-            if numeric:
-                dx, dy = defaults_at(spec, base, xp), defaults_at(spec, base, yp)
-                if isinstance(dx, (int, float)) and isinstance(dy, (int, float)) \
-                        and xs[0] <= dx <= xs[-1] and ys[0] <= dy <= ys[-1]:
-                    ax.plot(np.interp(dx, xs, range(len(xs))), np.interp(dy, ys, range(len(ys))), "*", ms=14,
-                            mec="k", mfc="w")
-                    ax.set_title(f"{cls}: {c.upper()}  (\u2605 today: {dx:g}, {dy:g})", fontsize=9)
+            dx, dy = defaults_at(spec, base, xp), defaults_at(spec, base, yp)
+            px, py = xs.position(dx), ys.position(dy)
+            if px is not None and py is not None:
+                ax.plot(px, py, "*", ms=14, mec="k", mfc="w")
+                ax.set_title(f"{cls}: {c.upper()}  (\u2605 today: {dx:g}, {dy:g})", fontsize=9)
     fig.suptitle(f"{spec.name}: {LABELS.get(metric, metric)} (mean over the other axes)", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
     return _save(fig, path, layout=False)
@@ -139,10 +172,11 @@ def heatmap_figure(spec: SweepSpec, rows: list[dict], metric: str, path: Path) -
 
 def line_figure(spec: SweepSpec, rows: list[dict], path: Path) -> Path | None:
     """IAE and stopping distance against the one axis that varies (mean over the others), per class and controller."""
-    varying = [a.paths[0] for a in spec.axes if len(a.rows) > 1]
+    varying = [a for a in spec.axes if len(a.rows) > 1]
     if len(varying) != 1:
         return None
-    xp = varying[0]
+    xp = varying[0].paths[0]
+    style = "none" if varying[0].kind in ("random", "lhs") else "-"  # samples: points, not a line
     ok = [r for r in rows if r["error"] is None and isinstance(r.get(xp), (int, float))]
     if not ok:
         return None
@@ -156,7 +190,7 @@ def line_figure(spec: SweepSpec, rows: list[dict], path: Path) -> Path | None:
                 continue
             for ax, metric in zip(axes, ("iae", "stop_distance_m")):
                 ys = [np.mean([math.nan if r[metric] is None else r[metric] for r in sel if r[xp] == x]) for x in xs]
-                ax.plot(xs, ys, marker=marker, label=f"{cls} {c.upper()}")
+                ax.plot(xs, ys, marker=marker, ls=style, ms=4 if style == "none" else 6, label=f"{cls} {c.upper()}")
     for ax, metric in zip(axes, ("iae", "stop_distance_m")):
         ax.set_xlabel(xp)
         ax.set_ylabel(LABELS[metric])
