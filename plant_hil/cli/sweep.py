@@ -80,6 +80,10 @@ def run(args) -> int:
                             batch=args.batch, points=points, flush_s=args.flush_s)
         except ValueError as exc:  # the out folder holds another sweep's table
             return _err(str(exc))
+        except KeyboardInterrupt:
+            print(f"abs-hil sweep: interrupted; the finished points are stored in {out}/points/: run the same "
+                  "command again to resume", file=sys.stderr, flush=True)
+            raise
     finally:
         if client is not None:
             client.close()
