@@ -31,7 +31,7 @@ class EcuApplication:
         self.ctrl = AbsController(config, multiple_models=(kind == "acm"))
         self.supervisor = SensorSupervisor(self.safety)
         self.receiver = codec.Receiver([_WHEEL])
-        self.trace = EcuTrace(len(config.models), trace_capacity) if trace_capacity else None
+        self.trace = EcuTrace(len(self.ctrl.model_mu), trace_capacity) if trace_capacity else None
         period = config.period_s
         self._status_every = max(1, round(dbc.cycle_time_s("EcuStatus") / period))
         self._debug_every = max(1, round(dbc.cycle_time_s("EcuModelDebug") / period))

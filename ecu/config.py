@@ -44,6 +44,36 @@ class TyreShape:
 
 
 @dataclasses.dataclass(frozen=True)
+class SurfaceModel:
+    """One surface of the bank of ``slip_target = "peak"``: a Magic Formula shape and the peaks it may have.
+
+    Every (shape, peak) pair is one fixed model of the multiple-model bank: mu = theta g_s(lambda), theta = the
+    peak.  Shapes: MathWorks "Tire-Road Interaction (Magic Formula)" table (FACTS.md); peaks: a spread around
+    each surface's nominal D, so the switching identifies the surface and its grip.
+    """
+
+    name: str = param("dry")
+    b: float = param(10.0, gt=0)
+    c: float = param(1.9, gt=0)
+    e: float = param(0.97, le=1.0)
+    peaks: tuple[float, ...] = param((0.9,), source="peak friction D of each model of this surface")
+
+    def __post_init__(self) -> None:
+        if not self.peaks:
+            raise ValueError("peaks: at least one peak per surface")
+
+
+DEFAULT_SURFACES = (
+    SurfaceModel("dry", 10.0, 1.9, 0.97, (0.5, 0.7, 0.9, 1.1)),
+    SurfaceModel("wet", 12.0, 2.3, 1.0, (0.5, 0.65, 0.82)),
+    SurfaceModel("snow", 5.0, 2.0, 1.0, (0.2, 0.35)),
+    SurfaceModel("ice", 4.0, 2.0, 1.0, (0.05, 0.15)),
+)
+
+SLIP_TARGETS = ("fixed", "peak")
+
+
+@dataclasses.dataclass(frozen=True)
 class ControllerConfig:
     """Gains of the adaptive controller, eqs. (12)-(14), (34)-(35) and the switching estimator (37)-(42).
 
@@ -58,13 +88,31 @@ class ControllerConfig:
     theta_max: float = param(1.2, gt=0, source="M_theta of the projection (34)-(35): above any road's mu_H")
     theta_min: float = param(0.05, ge=0, source="physical floor of mu_H; projection set [theta_min, M_theta]")
     theta_init: float = param(0.9, gt=0, source="nominal dry road, the first model of the paper's Fig. 8")
-    v_c: float = param(0.0018, gt=0, source="supervisory threshold V_c: |e| > 0.3 at P = 1/80")
+    v_c: float = param(5.625e-4, gt=0,
+                       source="supervisory threshold V_c = P e_s^2 / 2 with e_s = 0.3, P = 1/80: u_s acts for |e| > 0.3")
     d_m: float = param(0.0, ge=0, unit="1/s", source="disturbance bound d_m of (14)")
     models: tuple[float, ...] = param((0.2, 0.5, 0.7, 0.9), source="paper sec. 4: mu^i = {0.2, 0.5, 0.7, 0.9}")
     filter_a: float = param(100.0, gt=0, unit="rad/s", source="tuned here: H(s) = a/(s+a) of (37), 16 Hz")
     window_s: float = param(0.05, gt=0, unit="s", source="tuned here: LS window T of (40)")
-    delta: float = param(0.0005, gt=0, source="tuned here: switching margin delta of (42)")
+    delta: float = param(1e-4, gt=0,
+                         source="switching margin delta of (42); must stay below (model spacing)^2 / (2 Gamma) = 3.3e-4")
     excitation_min: float = param(1e-4, gt=0, unit="s^-1", source="tuned here: min integral of zeta^2 over T before V estimates are trusted")
+    switch_dwell_s: float = param(0.05, ge=0, unit="s",
+                                  source="no second switch within one window T of a switch: the window then holds only data after it")
+    ls_spread_max: float = param(0.05, gt=0,
+                                 source="the paper's 'if the estimation converges': RMS misfit of the best model over T, in mu units")
+    ls_bias_max: float = param(0.05, gt=0,
+                               source="bound on the LS bias from the torque the ECU does not know (delay, onset), mu units")
+    ls_theta_margin: float = param(0.3, ge=0,
+                                   source="theta_LS farther than this outside [theta_min, theta_max] is not a road: ignored")
+    actuator_delay_s: float = param(0.0, ge=0, le=0.02, unit="s",
+                                    source="nominal transport delay of the command; 0 offline and in lockstep")
+    command_delay_max_s: float = param(0.002, ge=0, le=0.02, unit="s",
+                                       source="bound on the command's transport delay (real time on this rig: 1-2 periods)")
+    slip_target: str = param("fixed", source='"fixed": the paper\'s target_slip; "peak": the identified surface\'s peak slip')
+    peak_slip_fraction: float = param(1.0, gt=0.5, le=1.0,
+                                      source="slip target = this fraction of the identified surface's peak slip")
+    surfaces: tuple[SurfaceModel, ...] = param(DEFAULT_SURFACES, source="bank of slip_target = 'peak' (MathWorks shapes)")
     torque_max_nm: float = param(2000.0, gt=0, unit="N m", source="MathWorks sldemo_absbrake PBmax*Kf ~ 2034 N m")
     actuator_tau_s: float = param(0.01, ge=0, unit="s", source="ECU's model of its hydraulic lag; MathWorks TB = 0.01 s")
     adaptation_min_speed_mps: float = param(3.0, ge=0, unit="m/s",
@@ -86,6 +134,61 @@ class ControllerConfig:
                 raise ValueError(f"models: every model within [theta_min, theta_max], got {m}")
         if self.window_s < 2 * self.period_s:
             raise ValueError(f"window_s: at least two control periods ({2 * self.period_s} s)")
+        if self.slip_target not in SLIP_TARGETS:
+            raise ValueError(f"slip_target: one of {SLIP_TARGETS}, got {self.slip_target!r}")
+        if self.actuator_delay_s > self.command_delay_max_s + 1e-12:
+            raise ValueError(f"actuator_delay_s: at most command_delay_max_s ({self.command_delay_max_s} s)")
+        if self.slip_target == "peak":
+            if not self.surfaces:
+                raise ValueError("surfaces: at least one surface for slip_target = 'peak'")
+            for s in self.surfaces:
+                for m in s.peaks:
+                    if not (self.theta_min <= m <= self.theta_max) or not math.isfinite(m):
+                        raise ValueError(f"surfaces: every peak within [theta_min, theta_max], got {m} ({s.name})")
+
+    def _mus_by_shape(self) -> list[tuple[float, ...]]:
+        if self.slip_target == "peak":
+            return [s.peaks for s in self.surfaces]
+        return [tuple(self.models)]
+
+    @property
+    def delta_max(self) -> float:
+        """Largest delta with which (42) can still fire between every two neighbouring models of one shape.
+
+        With theta_LS on model j and theta_hat on model i, V_20 - V_2j = (m_j - m_i)^2 / (2 Gamma): for
+        delta >= that the switch i -> j never fires (with delta = 0.0005, Gamma = 60 the 0.7 -> 0.9 switch could
+        not).  A delta above this is legal (it disables those switches), and ``delta_max`` says so.
+        """
+        best = math.inf
+        for mus in self._mus_by_shape():
+            ms = sorted(mus)
+            for a, b in zip(ms, ms[1:]):
+                best = min(best, (b - a) ** 2 / (2.0 * self.gamma))
+        return best
+
+    @property
+    def bank(self) -> tuple[tuple[int, float], ...]:
+        """The fixed models as (shape index, mu): shape 0 = ``tyre`` in "fixed" mode, ``surfaces[i]`` in "peak"."""
+        if self.slip_target == "peak":
+            return tuple((i, m) for i, s in enumerate(self.surfaces) for m in s.peaks)
+        return tuple((0, m) for m in self.models)
+
+    @property
+    def shapes(self) -> tuple[tuple[float, float, float], ...]:
+        """(B, C, E) of each regressor: the ECU's ``tyre`` in "fixed" mode, every surface in "peak"."""
+        if self.slip_target == "peak":
+            return tuple((s.b, s.c, s.e) for s in self.surfaces)
+        return ((self.tyre.b, self.tyre.c, self.tyre.e),)
+
+    @property
+    def n_models(self) -> int:
+        """Number of fixed models in the bank (V columns of the trace)."""
+        return len(self.bank)
+
+    @property
+    def supervisor_error(self) -> float:
+        """|e| above which u_s acts: V1 = P e^2 / 2 > V_c  <=>  |e| > sqrt(2 V_c / P)."""
+        return math.sqrt(2.0 * self.v_c / self.p)
 
     @property
     def p(self) -> float:

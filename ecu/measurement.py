@@ -13,7 +13,13 @@ def ecu_columns(n_models: int) -> list[str]:
     """Columns the ECU records per cycle; names shared with trace.csv."""
     return (["time_s", "slip_ecu", "mu_hat", "theta_ls", "V_adaptive"]
             + [f"V_model_{i}" for i in range(1, n_models + 1)]
-            + ["active_model", "torque_cmd_nm", "u_a_nm", "u_s_nm", "ecu_mode_internal"])
+            + ["active_model", "torque_cmd_nm", "u_a_nm", "u_s_nm", "ecu_mode_internal"]
+            + EXTRA_COLUMNS)
+
+
+# What the switch saw: the controller's slip target, the surface (shape) in force, whether (42) was allowed to act
+# (trusted data), the LS misfit and bias bound of that shape, and the modelled applied torque.
+EXTRA_COLUMNS = ["slip_target", "surface", "ls_trusted", "ls_spread", "ls_bias", "torque_est_nm"]
 
 
 class EcuTrace:
@@ -48,6 +54,12 @@ class EcuTrace:
         c[j + 2][k] = ctrl.u_a
         c[j + 3][k] = ctrl.u_s
         c[j + 4][k] = float(ctrl.mode)
+        c[j + 5][k] = ctrl.slip_target
+        c[j + 6][k] = ctrl.shape
+        c[j + 7][k] = 1.0 if ctrl.ls_trusted else 0.0
+        c[j + 8][k] = ctrl.ls_spread
+        c[j + 9][k] = ctrl.ls_bias
+        c[j + 10][k] = ctrl.torque_est_nm
         if ctrl.switched_to:
             self.switch_events.append({"time_s": time_s, "from": self._last_model, "to": ctrl.switched_to,
                                        "delta_v": ctrl.switch_delta_v})

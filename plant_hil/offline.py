@@ -46,7 +46,7 @@ def trace_columns(n_models: int) -> list[str]:
             + [f"V_model_{i}" for i in range(1, n_models + 1)]
             + ["active_model", "torque_cmd_nm", "torque_applied_nm", "u_a_nm", "u_s_nm", "wheel_speed_radps",
                "wheel_linear_speed_mps", "vehicle_speed_mps", "distance_m", "abs_active", "ecu_mode",
-               "fallback_active"])
+               "fallback_active", "surface", "ls_trusted", "ls_spread", "ls_bias", "torque_est_nm"])
 
 
 @dataclass
@@ -58,9 +58,13 @@ class RunResult:
     switch_events: list[dict] = field(default_factory=list)
 
 
-def integrate_iae(time_s: np.ndarray, slip: np.ndarray, target: float, active: np.ndarray, window_s: float,
+def integrate_iae(time_s: np.ndarray, slip: np.ndarray, target, active: np.ndarray, window_s: float,
                   period_s: float) -> float:
-    """IAE = integral of |lambda_d - lambda| dt over [0, window] while the ABS regulates (Table 1)."""
+    """IAE = integral of |lambda_d - lambda| dt over [0, window] while the ABS regulates (Table 1).
+
+    ``target`` is the slip target: a number, or per period (``slip_target = "peak"`` moves it)."""
+    if not np.isscalar(target):
+        target = np.asarray(target)[(time_s < window_s - 1e-12) & (active > 0.5)]
     mask = (time_s < window_s - 1e-12) & (active > 0.5)
     return float(np.sum(np.abs(target - slip[mask])) * period_s)
 
@@ -84,11 +88,17 @@ def merge_traces(plant: dict[str, np.ndarray], ecu: dict[str, np.ndarray], targe
     out = {}
     for name in trace_columns(n_models):
         if name == "slip_target":
-            out[name] = np.full(n, target_slip)
+            if len(ecu["time_s"]) and "slip_target" in ecu:
+                # the controller's own target (moves with the identified surface); before its first cycle, the fixed one
+                out[name] = np.where(valid, ecu["slip_target"][idx], target_slip)
+            else:
+                out[name] = np.full(n, target_slip)
         elif name in plant:
             out[name] = plant[name]
         elif name == "slip_ecu":
             out[name] = np.where(valid, ecu["slip_ecu"][idx], np.nan) if len(ecu["time_s"]) else np.full(n, np.nan)
+        elif name not in ecu and len(ecu["time_s"]):
+            out[name] = np.full(n, np.nan)  # an ECU trace of an older layout
         else:
             src = ecu[name] if len(ecu["time_s"]) else np.full(1, np.nan)
             out[name] = np.where(valid, src[idx] if len(ecu["time_s"]) else np.nan, np.nan)
@@ -100,7 +110,8 @@ def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], outco
     """The summary.json content of a run (same for offline and bus runs)."""
     cfg = scenario.controller
     dt = scenario.run.control_period_s
-    iae = integrate_iae(trace["time_s"], trace["slip"], cfg.target_slip, trace["abs_active"], scenario.run.window_s, dt)
+    iae = integrate_iae(trace["time_s"], trace["slip"], trace.get("slip_target", cfg.target_slip), trace["abs_active"],
+                        scenario.run.window_s, dt)
     sim_s = float(trace["time_s"][-1] + dt) if len(trace["time_s"]) else 0.0
     active = np.nonzero(trace["abs_active"] > 0.5)[0]
     return {
@@ -114,7 +125,10 @@ def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], outco
         "abs_last_active_s": float(trace["time_s"][active[-1]]) if len(active) else None,
         "switches": [[ev["time_s"], ev["to"]] for ev in switch_events],
         "switch_events": switch_events,
-        "model_bank_mu": list(cfg.models),
+        "model_bank_mu": [m for _, m in cfg.bank] if kind == "acm" else list(cfg.models),
+        "model_bank_surface": ([cfg.surfaces[s].name for s, _ in cfg.bank] if cfg.slip_target == "peak" and kind == "acm"
+                               else None),
+        "slip_target_mode": cfg.slip_target,
         "control_period_s": dt,
         "plant_substeps": scenario.run.plant_substeps,
         "steps": int(len(trace["time_s"])),
@@ -134,7 +148,8 @@ def simulate(scenario: Scenario, kind: str = "acm", *, link: Link | None = None,
     cfg = scenario.controller
     ctrl = make_controller(kind, cfg)
     veh = VehicleSim(scenario)
-    ecu_trace = EcuTrace(len(cfg.models), veh.max_periods)
+    n_models = len(ctrl.model_mu)
+    ecu_trace = EcuTrace(n_models, veh.max_periods)
     dt = veh.period_s
     active = EcuMode.ACTIVE
     progress_every = max(1, int(1.0 / dt))
@@ -154,7 +169,7 @@ def simulate(scenario: Scenario, kind: str = "acm", *, link: Link | None = None,
         if progress is not None and veh.k % progress_every == 0:
             progress(veh.time_s)
     wall = time.perf_counter() - t0
-    trace = merge_traces(veh.trace(), ecu_trace.columns(), cfg.target_slip, len(cfg.models))
+    trace = merge_traces(veh.trace(), ecu_trace.columns(), cfg.target_slip, n_models)
     summary = summarize(scenario, kind, trace, veh.outcome(), ecu_trace.switch_events, wall)
     return RunResult(trace=trace, summary=summary, switch_events=ecu_trace.switch_events)
 

@@ -88,22 +88,28 @@ def test_select_model_applies_42_with_margin():
     assert select_model([0.10, 0.11, 0.12, 0.13, 0.14], delta) == 0
 
 
-def test_switches_happen_only_when_42_holds(paper_runs):
+def test_switches_happen_only_when_42_holds_on_trusted_data(paper_runs):
+    """A switch happens exactly where (42) holds, the data are trusted and no switch happened within the dwell."""
     res = paper_runs["acm"]
     tr = res.trace
     delta = CFG.delta
     v_names = ["V_adaptive"] + [f"V_model_{i}" for i in range(1, 5)]
-    switch_times = {round(ev["time_s"], 9) for ev in res.switch_events}
+    switch_times = sorted(round(ev["time_s"], 9) for ev in res.switch_events)
     assert switch_times, "the paper scenario must switch"
-    checked = 0
+    checked = blocked = 0
     for k in range(len(tr["time_s"])):
         vals = [tr[n][k] for n in v_names]
         if not all(math.isfinite(x) for x in vals) or tr["abs_active"][k] < 0.5:
             continue
+        t = round(tr["time_s"][k], 9)
+        in_dwell = any(0 < t - ts <= CFG.switch_dwell_s + 1e-9 for ts in switch_times)
         holds = min(vals[1:]) - vals[0] < -delta
-        assert holds == (round(tr["time_s"][k], 9) in switch_times), tr["time_s"][k]
+        if holds and not (tr["ls_trusted"][k] > 0.5 and not in_dwell):
+            blocked += 1
+        assert (holds and tr["ls_trusted"][k] > 0.5 and not in_dwell) == (t in switch_times), t
         checked += 1
     assert checked > 5000
+    assert blocked > 0, "the data tests must have held back at least one premature switch"
     for ev in res.switch_events:
         assert ev["delta_v"] < -delta
 

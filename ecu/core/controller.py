@@ -12,8 +12,8 @@ from math import exp, nan
 
 from ecu.config import ControllerConfig
 from ecu.core.adaptive_law import adaptation_rate, adaptive_control, project, supervisory_control
-from ecu.core.lyapunov_switching import ParameterErrorEstimator, lyapunov_estimates, select_model
-from ecu.core.slip_model import input_gain, mf_shape, regressor
+from ecu.core.lyapunov_switching import ParameterErrorEstimator, select_model
+from ecu.core.slip_model import input_gain, mf_shape, peak_slip, regressor
 
 
 class EcuMode(IntEnum):
@@ -40,7 +40,7 @@ class AbsController:
         c = config
         veh = c.vehicle
         self._dt = c.period_s
-        self._lam_d = c.target_slip
+        self._peak = multiple_models and c.slip_target == "peak"
         self._l1 = c.lambda_1
         self._p = c.p
         self._gamma = c.gamma
@@ -48,11 +48,29 @@ class AbsController:
         self._tmax = c.theta_max
         self._vc = c.v_c
         self._dm = c.d_m
-        self._models = tuple(c.models)
+        # Shapes (B, C, E) of the regressors and the bank as (shape, mu).  ACS and "fixed": the ECU's tyre shape.
+        if self._peak:
+            self._shapes = c.shapes
+            bank = c.bank
+        else:
+            self._shapes = ((c.tyre.b, c.tyre.c, c.tyre.e),)
+            bank = tuple((0, m) for m in c.models)
+        self._bank_shape = tuple(s for s, _ in bank)
+        self._models = tuple(m for _, m in bank)
+        self._shape_targets = tuple(c.peak_slip_fraction * peak_slip(*sh) for sh in self._shapes)
         self._delta = c.delta
         self._exc_min = c.excitation_min
+        self._spread2_max = c.ls_spread_max * c.ls_spread_max
+        self._bias_max = c.ls_bias_max
+        self._ls_lo = c.theta_min - c.ls_theta_margin
+        self._ls_hi = c.theta_max + c.ls_theta_margin
+        self._dwell = int(round(c.switch_dwell_s / c.period_s))
         self._torque_max = c.torque_max_nm
         self._beta = 1.0 if c.actuator_tau_s == 0.0 else 1.0 - exp(-c.period_s / c.actuator_tau_s)
+        # Actuator model with transport delay: lag state for every delay 0..d_max periods (the spread is the bound
+        # on what the ECU does not know of the applied torque); the nominal delay d_nom gives the estimate.
+        self._d_nom = int(round(c.actuator_delay_s / c.period_s))
+        self._d_max = max(self._d_nom, int(round(c.command_delay_max_s / c.period_s)))
         self._v_min = c.abs_min_speed_mps
         self._v_adapt = c.adaptation_min_speed_mps
         self._v_floor = c.slip_speed_floor_mps
@@ -60,8 +78,13 @@ class AbsController:
         self._m = veh.mass_kg
         self._j = veh.wheel_inertia_kgm2
         self._r = veh.wheel_radius_m
-        self._tb, self._tc, self._te = c.tyre.b, c.tyre.c, c.tyre.e
-        self._estimator = ParameterErrorEstimator(c.period_s, c.filter_a, c.window_samples) if multiple_models else None
+        n_sh = len(self._shapes)
+        self._estimator = (ParameterErrorEstimator(c.period_s, c.filter_a, c.window_samples, n_sh)
+                           if multiple_models else None)
+        self._phis = [0.0] * n_sh
+        self._allowed = [True] * (1 + len(self._models))
+        self._cmd_hist = [0.0] * (self._d_max + 1)
+        self._lag = [0.0] * (self._d_max + 1)
         self.v_est = [nan] * (1 + len(self._models))
         self.reset()
 
@@ -70,6 +93,8 @@ class AbsController:
         self.theta_hat = self.config.theta_init
         self.mu_hat = self.theta_hat
         self.active_model = 0
+        self.shape = 0
+        self.slip_target = self._shape_targets[0] if self._peak else self.config.target_slip
         self.switched_to = 0
         self.switch_delta_v = 0.0
         self.slip = 0.0
@@ -80,12 +105,31 @@ class AbsController:
         self.clipped = False
         self.torque_cmd_nm = 0.0
         self.torque_est_nm = 0.0
+        self.torque_unc_nm = 0.0
         self.theta_ls = nan
+        self.ls_trusted = False
+        self.ls_spread = nan
+        self.ls_bias = nan
+        self.rejected_inputs = 0
         self.mode = EcuMode.PASSIVE
+        self._dwell_left = 0
+        for i in range(len(self._cmd_hist)):
+            self._cmd_hist[i] = 0.0
+            self._lag[i] = 0.0
         for i in range(len(self.v_est)):
             self.v_est[i] = nan
         if self._estimator is not None:
             self._estimator.reset()
+
+    @property
+    def model_mu(self) -> tuple[float, ...]:
+        """mu of each bank model (index j - 1 for model j)."""
+        return self._models
+
+    @property
+    def model_shape(self) -> tuple[int, ...]:
+        """Shape index of each bank model."""
+        return self._bank_shape
 
     def sample_gap(self) -> None:
         """The next update does not follow the last one by exactly one period (lost or late sensor frames):
@@ -93,31 +137,75 @@ class AbsController:
         if self._estimator is not None:
             self._estimator.gap()
 
+    def _actuator_model(self) -> float:
+        """Advance the lag of every delay 0..d_max by one period; returns the nominal torque, sets the spread.
+
+        The command of k periods ago is ``_cmd_hist[k - 1]`` (hist[0] is the last one computed).  In PASSIVE
+        the ECU's command is the driver's demand, which is what the vehicle applies while no active command has
+        arrived: so the delay line holds the right torque through the onset without a special case.
+        """
+        hist = self._cmd_hist
+        for i in range(len(hist) - 1, 0, -1):
+            hist[i] = hist[i - 1]
+        hist[0] = self.torque_cmd_nm
+        beta = self._beta
+        lag = self._lag
+        lo = hi = None
+        for d in range(len(lag)):
+            t = lag[d] + beta * (hist[d] - lag[d])
+            lag[d] = t
+            if lo is None or t < lo:
+                lo = t
+            if hi is None or t > hi:
+                hi = t
+        self.torque_unc_nm = hi - lo
+        return lag[self._d_nom]
+
     def update(self, wheel_speed_radps: float, vehicle_speed_mps: float, brake_demand_nm: float) -> float:
         """One control period: measured wheel speed (rad/s), reference speed (m/s), driver demand (N m).
 
-        Returns the brake torque command in N m, within [0, min(demand, torque_max)].
+        Returns the brake torque command in N m, within [0, min(demand, torque_max)].  A non-finite input is a
+        lost sample: no state moves, the estimator starts a new difference, and the last command is held (within
+        the demand when that is finite).
         """
+        if not (wheel_speed_radps - wheel_speed_radps == 0.0 and vehicle_speed_mps - vehicle_speed_mps == 0.0
+                and brake_demand_nm - brake_demand_nm == 0.0):
+            self.rejected_inputs += 1
+            self.sample_gap()
+            u = self.torque_cmd_nm
+            if brake_demand_nm == brake_demand_nm and u > brake_demand_nm:
+                u = brake_demand_nm if brake_demand_nm > 0.0 else 0.0
+            return u
         r = self._r
         v = vehicle_speed_mps
         v_den = v if v > self._v_floor else self._v_floor
         slip = (v - wheel_speed_radps * r) / v_den
         self.slip = slip
-        # Torque applied over the period that just ended, from the ECU's model of its actuator.
-        t_est = self.torque_est_nm + self._beta * (self.torque_cmd_nm - self.torque_est_nm)
+        # Torque applied over the period that just ended, from the ECU's model of its actuator and transport.
+        t_est = self._actuator_model()
         self.torque_est_nm = t_est
         limit = brake_demand_nm if brake_demand_nm < self._torque_max else self._torque_max
         if limit < 0.0:
             limit = 0.0
         self.switched_to = 0
 
-        g = mf_shape(slip, self._tb, self._tc, self._te)
-        phi = regressor(slip, v_den, g, self._fz, self._m, self._j, r)
         b = input_gain(v_den, self._j, r)
-        self.phi = phi
         est = self._estimator
+        shapes = self._shapes
+        phis = self._phis
+        fz, m, jw = self._fz, self._m, self._j
+        if self._peak:
+            for s in range(len(shapes)):
+                sb, sc, se = shapes[s]
+                phis[s] = regressor(slip, v_den, mf_shape(slip, sb, sc, se), fz, m, jw, r)
+            phi = phis[self.shape]
+        else:
+            sb, sc, se = shapes[0]
+            phi = regressor(slip, v_den, mf_shape(slip, sb, sc, se), fz, m, jw, r)
+            phis[0] = phi
+        self.phi = phi
         if est is not None:
-            est.update(slip, phi, b * t_est)
+            est.update_shapes(slip, phis, b * t_est, b * self.torque_unc_nm)
 
         if v < self._v_min or limit <= 0.0:
             self.mode = EcuMode.PASSIVE
@@ -128,25 +216,13 @@ class AbsController:
             return limit
 
         self.mode = EcuMode.ACTIVE
-        e = self._lam_d - slip
-        self.error = e
         adapting = v >= self._v_adapt
         if est is not None:
-            v_est = self.v_est
-            if adapting and est.excitation >= self._exc_min:
-                self.theta_ls = est.theta_ls
-                lyapunov_estimates(e, self.theta_hat, est.theta_ls, self._models, self._p, self._gamma, v_est)
-                j = select_model(v_est, self._delta)
-                if j:
-                    self.switch_delta_v = v_est[j] - v_est[0]
-                    self.theta_hat = self._models[j - 1]
-                    self.active_model = j
-                    self.switched_to = j
-            else:
-                self.theta_ls = nan
-                for i in range(len(v_est)):
-                    v_est[i] = nan
+            self._switching(est, adapting, self.slip_target - slip)
+            phi = self.phi  # the regressor of the model in force (a switch may change the shape)
 
+        e = self.slip_target - slip
+        self.error = e
         theta = self.theta_hat
         self.mu_hat = theta
         u_a = adaptive_control(e, phi, b, theta, self._l1)
@@ -159,8 +235,10 @@ class AbsController:
             u = 0.0
         elif u > limit:
             u = limit
-        else:
+        elif u == u:
             clipped = False
+        else:  # cannot happen with finite inputs; never send NaN to the brake
+            u = limit
         self.torque_cmd_nm = u
         self.clipped = clipped
         # Anti-windup: (32) assumes the plant receives u_a + u_s; while the torque is clipped it does not, and
@@ -169,3 +247,57 @@ class AbsController:
             self.theta_hat = project(theta, adaptation_rate(e, phi, self._p, self._gamma), self._dt,
                                      self._tmin, self._tmax)
         return u
+
+    def _switching(self, est: ParameterErrorEstimator, adapting: bool, e: float) -> None:
+        """(41)-(42) on trusted data only (see :mod:`ecu.core.lyapunov_switching`): full window, consistent
+        fit, bounded bias, theta_LS near the projection set, and no switch within the dwell after one."""
+        v_est = self.v_est
+        if self._dwell_left > 0:
+            self._dwell_left -= 1
+        if not (adapting and est.window_full):
+            self.theta_ls = self.ls_spread = self.ls_bias = nan
+            self.ls_trusted = False
+            for i in range(len(v_est)):
+                v_est[i] = nan
+            return
+        th_all, r_all = est.theta_all, est.resid_all
+        s0 = self.shape
+        self.theta_ls = th_all[s0]
+        self.ls_spread = est.spread(s0)
+        self.ls_bias = est.bias_all[s0]
+        ve = 0.5 * self._p * e * e
+        k = 0.5 / self._gamma
+        d = th_all[s0] - self.theta_hat
+        v_est[0] = ve + k * (d * d + r_all[s0])
+        models, mshape, allowed = self._models, self._bank_shape, self._allowed
+        best_r = None
+        for s in range(len(th_all)):
+            th = th_all[s]
+            ok = (est.exc_all[s] >= self._exc_min and est.bias_all[s] <= self._bias_max
+                  and self._ls_lo <= th <= self._ls_hi)
+            if ok and (best_r is None or r_all[s] < best_r):
+                best_r = r_all[s]
+        for i in range(len(models)):
+            s = mshape[i]
+            th = th_all[s]
+            d = th - models[i]
+            v_est[i + 1] = ve + k * (d * d + r_all[s])
+            allowed[i + 1] = (est.exc_all[s] >= self._exc_min and est.bias_all[s] <= self._bias_max
+                              and self._ls_lo <= th <= self._ls_hi)
+        trusted = best_r is not None and best_r <= self._spread2_max
+        self.ls_trusted = trusted
+        if not trusted or self._dwell_left > 0:
+            return
+        j = select_model(v_est, self._delta, allowed)
+        if j:
+            self.switch_delta_v = v_est[j] - v_est[0]
+            self.theta_hat = models[j - 1]
+            self.active_model = j
+            self.switched_to = j
+            self._dwell_left = self._dwell
+            s = mshape[j - 1]
+            if s != self.shape:
+                self.shape = s
+                self.phi = self._phis[s]
+            if self._peak:
+                self.slip_target = self._shape_targets[s]

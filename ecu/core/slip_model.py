@@ -34,7 +34,7 @@ target); then e > 0 and phi < 0 make theta_hat' > 0: the estimate rises towards 
 
 from __future__ import annotations
 
-from math import atan, sin
+from math import atan, pi, sin, tan
 
 
 def mf_shape(slip: float, b: float, c: float, e: float) -> float:
@@ -58,3 +58,30 @@ def input_gain(speed_mps: float, wheel_inertia_kgm2: float, wheel_radius_m: floa
 def slip_of(wheel_speed_radps: float, speed_mps: float, wheel_radius_m: float, speed_floor_mps: float) -> float:
     """Longitudinal slip (v - w r) / v, with the denominator floored so it stays defined near standstill."""
     return (speed_mps - wheel_speed_radps * wheel_radius_m) / max(speed_mps, speed_floor_mps)
+
+
+def peak_slip(b: float, c: float, e: float) -> float:
+    """Slip at the peak of g(lambda) = sin(C atan(phi)), phi = B l - E (B l - atan(B l)), for 0 < lambda <= 1.
+
+    For E <= 1, phi is increasing in lambda (dphi/dl = B (1 - E) + E B / (1 + (B l)^2) > 0), so g peaks where
+    C atan(phi) = pi / 2, i.e. phi = tan(pi / (2 C)); found by bisection.  With C <= 1 the curve never turns over
+    below lambda = 1: the peak is at 1.  Called at configuration time, not in the loop.
+    """
+    if c <= 1.0:
+        return 1.0
+    target = tan(pi / (2.0 * c))
+
+    def inner(lam: float) -> float:
+        bl = b * lam
+        return bl - e * (bl - atan(bl))
+
+    if inner(1.0) <= target:
+        return 1.0
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if inner(mid) < target:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
