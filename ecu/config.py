@@ -64,7 +64,7 @@ class SurfaceModel:
 
 
 DEFAULT_SURFACES = (
-    SurfaceModel("dry", 10.0, 1.9, 0.97, (0.5, 0.7, 0.9, 1.1)),
+    SurfaceModel("dry", 10.0, 1.9, 0.97, (0.2, 0.35, 0.5, 0.7, 0.9, 1.1)),
     SurfaceModel("wet", 12.0, 2.3, 1.0, (0.5, 0.65, 0.82)),
     SurfaceModel("snow", 5.0, 2.0, 1.0, (0.2, 0.35)),
     SurfaceModel("ice", 4.0, 2.0, 1.0, (0.05, 0.15)),
@@ -112,6 +112,9 @@ class ControllerConfig:
     slip_target: str = param("fixed", source='"fixed": the paper\'s target_slip; "peak": the identified surface\'s peak slip')
     peak_slip_fraction: float = param(1.0, gt=0.5, le=1.0,
                                       source="slip target = this fraction of the identified surface's peak slip")
+    shape_misfit_min: float = param(0.005, gt=0,
+                                    source="tuned here: a shape stays in the running while its mean square misfit is within "
+                                           "4x the best one's + this^2 (RMS, mu units)")
     surfaces: tuple[SurfaceModel, ...] = param(DEFAULT_SURFACES, source="bank of slip_target = 'peak' (MathWorks shapes)")
     torque_max_nm: float = param(2000.0, gt=0, unit="N m", source="MathWorks sldemo_absbrake PBmax*Kf ~ 2034 N m")
     actuator_tau_s: float = param(0.01, ge=0, unit="s", source="ECU's model of its hydraulic lag; MathWorks TB = 0.01 s")

@@ -83,6 +83,9 @@ class AbsController:
                            if multiple_models else None)
         self._phis = [0.0] * n_sh
         self._allowed = [True] * (1 + len(self._models))
+        self._shape_ok = [False] * n_sh
+        self._shape_in = [False] * n_sh
+        self._shape_r_tol = c.shape_misfit_min ** 2
         self._cmd_hist = [0.0] * (self._d_max + 1)
         self._lag = [0.0] * (self._d_max + 1)
         self.v_est = [nan] * (1 + len(self._models))
@@ -270,25 +273,45 @@ class AbsController:
         d = th_all[s0] - self.theta_hat
         v_est[0] = ve + k * (d * d + r_all[s0])
         models, mshape, allowed = self._models, self._bank_shape, self._allowed
-        best_r = None
+        exc, bias = est.exc_all, est.bias_all
+        ok, inn = self._shape_ok, self._shape_in
+        # Excitation and the bias bound are tests of the data (one per window, the worst shape's); the range test
+        # is per shape (theta_LS of a shape far outside the projection set says that shape is not the road).
+        data_ok = True
+        for s in range(len(th_all)):
+            if not (exc[s] >= self._exc_min and bias[s] <= self._bias_max):
+                data_ok = False
         for s in range(len(th_all)):
             th = th_all[s]
-            ok = (est.exc_all[s] >= self._exc_min and est.bias_all[s] <= self._bias_max
-                  and self._ls_lo <= th <= self._ls_hi)
-            if ok and (best_r is None or r_all[s] < best_r):
-                best_r = r_all[s]
+            ok[s] = data_ok and self._ls_lo <= th <= self._ls_hi
+        # Shapes in the running ("peak"): those that explain the window about as well as the best one (mean square
+        # misfit within 4x of the best plus a tolerance).  With one shape this is (41)-(42) unchanged.  If the
+        # shape in force drops out, the surface has changed: switch to the best model in the running.
         for i in range(len(models)):
             s = mshape[i]
-            th = th_all[s]
-            d = th - models[i]
+            d = th_all[s] - models[i]
             v_est[i + 1] = ve + k * (d * d + r_all[s])
-            allowed[i + 1] = (est.exc_all[s] >= self._exc_min and est.bias_all[s] <= self._bias_max
-                              and self._ls_lo <= th <= self._ls_hi)
-        trusted = best_r is not None and best_r <= self._spread2_max
+        best = -1
+        for s in range(len(th_all)):
+            if ok[s] and (best < 0 or r_all[s] < r_all[best]):
+                best = s
+        if best < 0:
+            self.ls_trusted = False
+            return
+        r_cut = 4.0 * r_all[best] + self._shape_r_tol
+        for s in range(len(th_all)):
+            inn[s] = ok[s] and r_all[s] <= r_cut
+        for i in range(len(models)):
+            allowed[i + 1] = inn[mshape[i]]
+        target_shape = s0 if inn[s0] else best
+        trusted = ok[target_shape] and r_all[target_shape] <= self._spread2_max
         self.ls_trusted = trusted
         if not trusted or self._dwell_left > 0:
             return
-        j = select_model(v_est, self._delta, allowed)
+        if target_shape != s0:
+            j = select_model(v_est, -1e300, allowed)  # the surface changed: its best model, whatever V_20 says
+        else:
+            j = select_model(v_est, self._delta, allowed)
         if j:
             self.switch_delta_v = v_est[j] - v_est[0]
             self.theta_hat = models[j - 1]
