@@ -40,11 +40,16 @@ def run_figures(out_dir: Path, trace: dict[str, np.ndarray], summary: dict) -> l
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(t, trace["mu_true"], "k", lw=2, label="true road mu_H")
     ax.plot(t, trace["mu_hat"], label="mu-hat (used)")
-    if np.isfinite(trace["theta_ls"]).any():
-        ax.plot(t, trace["theta_ls"], alpha=0.5, lw=0.8, label="LS estimate (40)")
-    for m in summary.get("model_bank_mu", []):
+    lo, hi = 0.0, 1.3
+    ls = trace["theta_ls"]
+    if np.isfinite(ls).any():
+        ax.plot(t, ls, alpha=0.5, lw=0.8, label="LS estimate (40) of the shape in force")
+        # the y range holds every LS value (negative ones included: they are what the data tests reject)
+        lo = min(lo, float(np.nanmin(ls)) - 0.05)
+        hi = max(hi, float(np.nanmax(ls)) + 0.05)
+    for m in sorted(set(summary.get("model_bank_mu", []))):
         ax.axhline(m, color="grey", ls=":", lw=0.8)
-    ax.set_ylim(0, 1.3)
+    ax.set_ylim(lo, hi)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("peak friction")
     ax.set_title(f"{kind}: friction estimate (paper Figs. 4/6)")
@@ -63,13 +68,22 @@ def run_figures(out_dir: Path, trace: dict[str, np.ndarray], summary: dict) -> l
         ax.legend(loc="upper right", fontsize=8)
         paths.append(_save(fig, out_dir / "lyapunov.png"))
 
-    fig, ax = plt.subplots(figsize=(8, 3))
-    ax.step(t, trace["active_model"], where="post")
-    ax.set_yticks(range(0, len(summary.get("model_bank_mu", [])) + 1))
+    bank = summary.get("model_bank_mu", [])
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    ax.step(t, model_mu(trace["active_model"], trace["mu_hat"], bank), where="post",
+            label="mu of the model switched to (0: the adapted estimate)")
+    ax.plot(t, trace["mu_true"], "k", lw=1.5, alpha=0.6, label="true road mu_H")
+    for m in sorted(set(bank)):
+        ax.axhline(m, color="grey", ls=":", lw=0.8)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("model index")
+    ax.set_ylabel("model mu_H")
     ax.set_title(f"{kind}: switching sequence (paper Fig. 8), {len(summary.get('switches', []))} switches")
+    ax.legend(loc="upper right", fontsize=8)
     paths.append(_save(fig, out_dir / "switching.png"))
+
+    road = summary.get("road")
+    if road:
+        paths.extend(_road_figures(out_dir, trace, summary, road, kind))
 
     fig, ax = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
     ax[0].plot(t, trace["torque_cmd_nm"], lw=0.8, label="commanded")
@@ -82,6 +96,106 @@ def run_figures(out_dir: Path, trace: dict[str, np.ndarray], summary: dict) -> l
     ax[1].set_xlabel("time (s)")
     ax[1].legend(loc="upper right")
     paths.append(_save(fig, out_dir / "torque_speed.png"))
+    return paths
+
+
+def model_mu(active_model: np.ndarray, mu_hat: np.ndarray, bank: list[float]) -> np.ndarray:
+    """Per period the mu of the bank model last switched to (model index j -> bank[j - 1]); where no model has
+    been switched to yet (index 0: the adapted estimate from theta_init), the estimate in use."""
+    out = np.array(mu_hat, dtype=float, copy=True)
+    idx = np.nan_to_num(active_model, nan=0.0).astype(int)
+    for j, m in enumerate(bank, start=1):
+        out[idx == j] = m
+    return out
+
+
+def true_segment(trace: dict[str, np.ndarray], road: dict) -> np.ndarray:
+    """Index of the road segment under the wheel each period (by time or by travelled distance)."""
+    pos = trace["time_s"] if road["by"] == "time" else trace["distance_m"]
+    starts = np.array([s["start"] for s in road["segments"]])
+    return np.searchsorted(starts, pos + 1e-12, side="right") - 1
+
+
+def limit_trajectory(road: dict, dt: float = 1e-3, max_s: float = 600.0) -> tuple[np.ndarray, np.ndarray]:
+    """(time, distance) of the physical-limit vehicle: deceleration mu_peak(segment) g from t = 0 to standstill."""
+    segs = road["segments"]
+    starts = [s["start"] for s in segs]
+    g = road["gravity_mps2"]
+    v, x, t = road["initial_speed_mps"], 0.0, 0.0
+    ts, xs = [0.0], [0.0]
+    i = 0
+    while v > 0.0 and t < max_s:
+        pos = t if road["by"] == "time" else x
+        while i + 1 < len(segs) and starts[i + 1] <= pos:
+            i += 1
+        a = segs[i]["mu_peak"] * g
+        h = min(dt, v / a)
+        x += v * h - 0.5 * a * h * h
+        v -= a * h
+        t += h
+        ts.append(t)
+        xs.append(x)
+    return np.array(ts), np.array(xs)
+
+
+def _road_figures(out_dir: Path, trace: dict[str, np.ndarray], summary: dict, road: dict, kind: str) -> list[Path]:
+    """Slip target vs the true surface's peak slip; identified vs true surface; distance vs the physical limit."""
+    t = trace["time_s"]
+    seg = np.clip(true_segment(trace, road), 0, len(road["segments"]) - 1)
+    peak_slip = np.array([s["peak_slip"] for s in road["segments"]])[seg]
+    paths = []
+    active = trace["abs_active"] > 0.5
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    ax.plot(t, np.where(active, trace["slip_target"], np.nan), label=f"slip target ({summary.get('slip_target_mode', 'fixed')})")
+    ax.plot(t, peak_slip, "k--", lw=1, label="slip at the true surface's peak")
+    ax.plot(t, trace["slip"], lw=0.6, alpha=0.5, label="slip (true)")
+    ax.set_ylim(-0.02, max(0.5, float(np.nanmax(peak_slip)) + 0.05))
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("slip (-)")
+    ax.set_title(f"{kind}: slip target vs time")
+    ax.legend(loc="upper right", fontsize=8)
+    paths.append(_save(fig, out_dir / "slip_target.png"))
+
+    names = summary.get("model_bank_surface")
+    if names:
+        surfaces = list(dict.fromkeys(names))
+        true_names = [road["segments"][k]["surface"] for k in seg]
+        for n in true_names:
+            if n not in surfaces:
+                surfaces.append(n)
+        code = {n: i for i, n in enumerate(surfaces)}
+        idx = np.nan_to_num(trace["active_model"], nan=0.0).astype(int)
+        ident = np.array([code[names[j - 1]] if j > 0 else np.nan for j in idx], dtype=float)
+        if "surface" in trace and np.isfinite(trace["surface"]).any():
+            # the shape in force (also before the first switch: the bank's first surface)
+            shape_names = list(dict.fromkeys(names))
+            ident = np.array([code[shape_names[int(s)]] if np.isfinite(s) else np.nan for s in trace["surface"]])
+        fig, ax = plt.subplots(figsize=(8, 3.2))
+        ax.step(t, [code[n] for n in true_names], where="post", color="k", lw=2, alpha=0.5, label="true surface")
+        ax.step(t, ident, where="post", label="identified surface (shape in force)")
+        ax.set_yticks(range(len(surfaces)))
+        ax.set_yticklabels(surfaces)
+        ax.set_xlabel("time (s)")
+        ax.set_title(f"{kind}: identified surface vs true surface")
+        ax.legend(loc="upper right", fontsize=8)
+        paths.append(_save(fig, out_dir / "surface.png"))
+
+    lt, lx = limit_trajectory(road)
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    ax.plot(t, trace["distance_m"], label=f"{kind} run")
+    ax.plot(lt, lx, "k--", label="physical limit (peak friction all the way)")
+    lim = summary.get("limit_stop_distance_m")
+    stop = summary.get("stop_distance_m")
+    if lim is not None:
+        ax.axhline(lim, color="k", lw=0.6, ls=":")
+    title = f"{kind}: stopping distance vs the limit"
+    if stop is not None and lim:
+        title += f": {stop:.2f} m = {stop / lim:.4f} x {lim:.2f} m"
+    ax.set_title(title)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("distance (m)")
+    ax.legend(loc="lower right", fontsize=8)
+    paths.append(_save(fig, out_dir / "stop_limit.png"))
     return paths
 
 

@@ -18,6 +18,7 @@ from ecu.config import ControllerConfig
 from ecu.core.controller import AbsController, EcuMode
 from ecu.measurement import EcuTrace
 from ecu.typed_config import to_dict
+from plant_hil.physical_limit import limit_report, peak_friction
 from plant_hil.rig_vehicle import VehicleSim
 from plant_hil.scenario import Scenario
 
@@ -105,6 +106,16 @@ def merge_traces(plant: dict[str, np.ndarray], ecu: dict[str, np.ndarray], targe
     return out
 
 
+def road_summary(scenario: Scenario) -> dict:
+    """The road as the figures need it: per segment its start, surface, peak friction and the slip of that peak."""
+    segs = []
+    for seg in scenario.road.segments:
+        mu_max, slip_max = peak_friction(seg.shape)
+        segs.append({"start": seg.start, "surface": seg.surface, "mu_peak": mu_max, "peak_slip": slip_max})
+    return {"by": scenario.road.by, "segments": segs, "initial_speed_mps": scenario.run.initial_speed_mps,
+            "gravity_mps2": scenario.vehicle.gravity_mps2}
+
+
 def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], outcome: dict,
               switch_events: list[dict], wall_s: float) -> dict:
     """The summary.json content of a run (same for offline and bus runs)."""
@@ -121,9 +132,12 @@ def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], outco
         "iae_window_s": [0.0, scenario.run.window_s],
         "stop_time_s": outcome["stop_time_s"],
         "stop_distance_m": outcome["stop_distance_m"],
+        # the physical limit: each segment's peak friction all the way (plant_hil.physical_limit)
+        **limit_report(scenario, outcome["stop_distance_m"]),
         "final_speed_mps": outcome["final_speed_mps"],
         "abs_last_active_s": float(trace["time_s"][active[-1]]) if len(active) else None,
         "switches": [[ev["time_s"], ev["to"]] for ev in switch_events],
+        "road": road_summary(scenario),
         "switch_events": switch_events,
         "model_bank_mu": [m for _, m in cfg.bank] if kind == "acm" else list(cfg.models),
         "model_bank_surface": ([cfg.surfaces[s].name for s, _ in cfg.bank] if cfg.slip_target == "peak" and kind == "acm"

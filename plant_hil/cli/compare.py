@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
+from plant_hil.cli._out import check_out_dir, dist_text, stop_text
 from plant_hil.cli.simulate import write_run
 from plant_hil.figures import compare_figure
 from plant_hil.offline import simulate
@@ -34,6 +36,10 @@ def table1(scenario_name: str, window: list[float], iae_acs: float, iae_acm: flo
 def run(args) -> int:
     scenario = load_scenario(args.scenario)
     out = args.out or Path("runs") / f"{scenario.name}-compare"
+    problem = check_out_dir(out)
+    if problem:
+        print(f"abs-hil compare: error: {problem}", file=sys.stderr)
+        return 2
     runs = {}
     for kind in ("acs", "acm"):
         res = simulate(scenario, kind)
@@ -45,10 +51,23 @@ def run(args) -> int:
                         "iae_window_s": acs["iae_window_s"], "switches_acm": acm["switches"],
                         "stop_distance_m": {"acs": acs["stop_distance_m"], "acm": acm["stop_distance_m"]},
                         "stop_time_s": {"acs": acs["stop_time_s"], "acm": acm["stop_time_s"]},
+                        "limit_stop_distance_m": acm["limit_stop_distance_m"],
+                        "stop_distance_ratio_to_limit": {"acs": acs["stop_distance_ratio_to_limit"],
+                                                         "acm": acm["stop_distance_ratio_to_limit"]},
+                        "slip_target_mode": acm["slip_target_mode"],
                         "gains": acm["gains"]}, name="table1.json")
     compare_figure(out / "compare.png", runs)
     print(table1(scenario.name, acs["iae_window_s"], acs["iae"], acm["iae"]))
-    print(f"stop distance: ACS {acs['stop_distance_m']:.2f} m, ACM {acm['stop_distance_m']:.2f} m; "
+    print(f"stop distance: ACS {dist_text(acs['stop_distance_m'])}, ACM {dist_text(acm['stop_distance_m'])}, "
+          f"physical limit {acm['limit_stop_distance_m']:.2f} m; "
           f"ACM switches (t s, model): {[(round(t, 3), j) for t, j in acm['switches']]}")
+    for kind, s in (("ACS", acs), ("ACM", acm)):
+        print(f"  {kind}: {stop_text(s)}")
     print(f"-> {out}/ (table1.json, compare.png, acs/, acm/)")
+    no_stop = [k.upper() for k, (_, s) in runs.items() if s["stop_distance_m"] is None]
+    if no_stop:
+        print(f"abs-hil compare: error: {args.scenario}: run.max_time_s = {scenario.run.max_time_s:g} s: the vehicle "
+              f"did not stop within it ({', '.join(no_stop)}), so the stops cannot be compared; expected a "
+              f"max_time_s long enough for a stop", file=sys.stderr)
+        return 2
     return 0

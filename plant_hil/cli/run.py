@@ -61,6 +61,10 @@ def run(args) -> int:
         return 1
     stop = (f"stopped in {s['stop_time_s']:.3f} s / {s['stop_distance_m']:.2f} m" if s["stop_time_s"] is not None
             else "did not stop")
+    if s.get("limit_stop_distance_m") is not None:  # the physical limit (plant_hil.physical_limit)
+        ratio = s.get("stop_distance_ratio_to_limit")
+        stop += (f" = {ratio:.4f} x the physical limit {s['limit_stop_distance_m']:.2f} m" if ratio is not None
+                 else f" (physical limit {s['limit_stop_distance_m']:.2f} m)")
     print(f"{s['scenario']} {args.controller.upper()} on {bus} ({args.mode}): IAE {s['iae']:.4f} over "
           f"{s['iae_window_s']}, {stop}, {len(s['switches'])} switches, fallback periods {s['fallback_periods']}, "
           + (f"{s['real_time_factor']:.2f}x real time" if args.mode == "lockstep" else

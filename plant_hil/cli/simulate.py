@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from plant_hil.cli._out import check_out_dir, stop_text
 from plant_hil.figures import run_figures
 from plant_hil.offline import CONTROLLERS, simulate
 from plant_hil.results import write_summary, write_trace
@@ -31,10 +32,14 @@ def write_run(out: Path, result, figures: bool = True) -> None:
 def run(args) -> int:
     scenario = load_scenario(args.scenario)
     out = args.out or Path("runs") / f"{scenario.name}-{args.controller}"
+    problem = check_out_dir(out)
+    if problem:
+        print(f"abs-hil simulate: error: {problem}", file=sys.stderr)
+        return 2
     result = simulate(scenario, args.controller)
     write_run(out, result, figures=not args.no_figures)
     s = result.summary
-    stop = f"{s['stop_time_s']:.3f} s, {s['stop_distance_m']:.2f} m" if s["stop_time_s"] is not None else "did not stop"
-    print(f"{scenario.name} {args.controller.upper()}: IAE {s['iae']:.4f} over {s['iae_window_s']}, stop {stop}, "
-          f"{len(s['switches'])} switches, {s['real_time_factor']:.0f}x real time -> {out}", file=sys.stdout)
+    rtf = f"{s['real_time_factor']:.0f}x real time" if s["real_time_factor"] is not None else ""
+    print(f"{scenario.name} {args.controller.upper()}: IAE {s['iae']:.4f} over {s['iae_window_s']}, {stop_text(s)}, "
+          f"{len(s['switches'])} switches, {rtf} -> {out}", file=sys.stdout)
     return 0
