@@ -112,9 +112,11 @@ class ControllerConfig:
     slip_target: str = param("fixed", source='"fixed": the paper\'s target_slip; "peak": the identified surface\'s peak slip')
     peak_slip_fraction: float = param(1.0, gt=0.5, le=1.0,
                                       source="slip target = this fraction of the identified surface's peak slip")
-    shape_misfit_min: float = param(0.005, gt=0,
+    shape_misfit_min: float = param(0.002, gt=0,
                                     source="tuned here: a shape stays in the running while its mean square misfit is within "
                                            "4x the best one's + this^2 (RMS, mu units)")
+    probe_slip_min: float = param(0.03, gt=0,
+                                  source="tuned here: after a surface switch, probe the peak slip of a running shape this far off")
     surfaces: tuple[SurfaceModel, ...] = param(DEFAULT_SURFACES, source="bank of slip_target = 'peak' (MathWorks shapes)")
     torque_max_nm: float = param(2000.0, gt=0, unit="N m", source="MathWorks sldemo_absbrake PBmax*Kf ~ 2034 N m")
     actuator_tau_s: float = param(0.01, ge=0, unit="s", source="ECU's model of its hydraulic lag; MathWorks TB = 0.01 s")

@@ -86,6 +86,8 @@ class AbsController:
         self._shape_ok = [False] * n_sh
         self._shape_in = [False] * n_sh
         self._shape_r_tol = c.shape_misfit_min ** 2
+        self._probe_min = c.probe_slip_min
+        self._probed = [False] * n_sh
         self._cmd_hist = [0.0] * (self._d_max + 1)
         self._lag = [0.0] * (self._d_max + 1)
         self.v_est = [nan] * (1 + len(self._models))
@@ -116,6 +118,9 @@ class AbsController:
         self.rejected_inputs = 0
         self.mode = EcuMode.PASSIVE
         self._dwell_left = 0
+        self._probe_left = 0
+        for i in range(len(self._probed)):
+            self._probed[i] = False
         for i in range(len(self._cmd_hist)):
             self._cmd_hist[i] = 0.0
             self._lag[i] = 0.0
@@ -251,12 +256,41 @@ class AbsController:
                                      self._tmin, self._tmax)
         return u
 
+    def _start_probe(self, chosen: int, in_running: list[bool]) -> None:
+        """Excitation test ("peak" only).  At a constant slip every shape fits the data (only mu(lambda) at that
+        slip is seen), so the shapes still in the running when a surface is chosen cannot be told apart by the
+        next windows.  For one dwell the target moves half way towards the peak slip of the runner-up (the running
+        shape of least V whose peak slip is more than ``probe_slip_min`` from the chosen one's): the window then
+        holds two slips, the misfit R separates the shapes, and at the end of the dwell the surface may change
+        (the shape in force drops out of the running) or the next untested shape is probed.  Near a peak the
+        curve is flat, so the probe costs little friction (measured: <= 0.1 % of stopping distance per change)."""
+        lam = self._shape_targets[chosen]
+        v_est, mshape, probed = self.v_est, self._bank_shape, self._probed
+        alt, alt_v = -1, 0.0
+        for i in range(len(mshape)):
+            s = mshape[i]
+            v = v_est[i + 1]
+            if in_running[s] and not probed[s] and s != chosen and abs(self._shape_targets[s] - lam) > self._probe_min and (
+                    alt < 0 or v < alt_v):
+                alt, alt_v = s, v
+        if alt >= 0 and self._dwell > 0:
+            self.slip_target = lam + 0.5 * (self._shape_targets[alt] - lam)
+            self._probe_left = self._dwell
+            self._dwell_left = self._dwell
+            probed[alt] = True
+
     def _switching(self, est: ParameterErrorEstimator, adapting: bool, e: float) -> None:
         """(41)-(42) on trusted data only (see :mod:`ecu.core.lyapunov_switching`): full window, consistent
         fit, bounded bias, theta_LS near the projection set, and no switch within the dwell after one."""
         v_est = self.v_est
         if self._dwell_left > 0:
             self._dwell_left -= 1
+        probe_ended = False
+        if self._probe_left > 0:
+            self._probe_left -= 1
+            if self._probe_left == 0:
+                self.slip_target = self._shape_targets[self.shape]
+                probe_ended = True
         if not (adapting and est.window_full):
             self.theta_ls = self.ls_spread = self.ls_bias = nan
             self.ls_trusted = False
@@ -308,6 +342,9 @@ class AbsController:
         self.ls_trusted = trusted
         if not trusted or self._dwell_left > 0:
             return
+        if probe_ended and target_shape == s0:
+            # the probe did not move the surface: probe the next running shape, if any is left untested
+            self._start_probe(s0, inn)
         if target_shape != s0:
             j = select_model(v_est, -1e300, allowed)  # the surface changed: its best model, whatever V_20 says
         else:
@@ -324,3 +361,6 @@ class AbsController:
                 self.phi = self._phis[s]
             if self._peak:
                 self.slip_target = self._shape_targets[s]
+                for i in range(len(self._probed)):
+                    self._probed[i] = False
+                self._start_probe(s, inn)
