@@ -87,6 +87,7 @@ class AbsController:
         self._shape_in = [False] * n_sh
         self._shape_r_tol = c.shape_misfit_min ** 2
         self._probe_min = c.probe_slip_min
+        self._shape_spread2_max = c.shape_spread_max ** 2
         self._probed = [False] * n_sh
         self._cmd_hist = [0.0] * (self._d_max + 1)
         self._lag = [0.0] * (self._d_max + 1)
@@ -335,12 +336,17 @@ class AbsController:
         r_cut = 4.0 * r_all[best] + self._shape_r_tol
         for s in range(len(th_all)):
             inn[s] = ok[s] and r_all[s] <= r_cut
-        for i in range(len(models)):
-            allowed[i + 1] = inn[mshape[i]]
         target_shape = s0 if inn[s0] else best
+        # "peak": switch only on a clean window (best misfit within ``shape_spread_max``): a window that still holds
+        # the transient of a road change (the filter H remembers ~3/a = 30 ms beyond T) fits several shapes loosely
+        # and a shape chosen on it is often the wrong one (a wet 0.82 for a dry 0.9 while the slip recovers).
+        clean = r_all[best] <= self._shape_spread2_max
+        for i in range(len(models)):
+            s = mshape[i]
+            allowed[i + 1] = inn[s]
         trusted = ok[target_shape] and r_all[target_shape] <= self._spread2_max
         self.ls_trusted = trusted
-        if not trusted or self._dwell_left > 0:
+        if not trusted or self._dwell_left > 0 or (self._peak and not clean):
             return
         if probe_ended and target_shape == s0:
             # the probe did not move the surface: probe the next running shape, if any is left untested
