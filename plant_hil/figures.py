@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
@@ -40,13 +41,10 @@ def run_figures(out_dir: Path, trace: dict[str, np.ndarray], summary: dict) -> l
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(t, trace["mu_true"], "k", lw=2, label="true road mu_H")
     ax.plot(t, trace["mu_hat"], label="mu-hat (used)")
-    lo, hi = 0.0, 1.3
     ls = trace["theta_ls"]
     if np.isfinite(ls).any():
         ax.plot(t, ls, alpha=0.5, lw=0.8, label="LS estimate (40) of the shape in force")
-        # the y range holds every LS value (negative ones included: they are what the data tests reject)
-        lo = min(lo, float(np.nanmin(ls)) - 0.05)
-        hi = max(hi, float(np.nanmax(ls)) + 0.05)
+    lo, hi = mu_axis_limits(trace)
     for m in sorted(set(summary.get("model_bank_mu", []))):
         ax.axhline(m, color="grey", ls=":", lw=0.8)
     ax.set_ylim(lo, hi)
@@ -99,6 +97,17 @@ def run_figures(out_dir: Path, trace: dict[str, np.ndarray], summary: dict) -> l
     return paths
 
 
+def mu_axis_limits(trace: dict[str, np.ndarray]) -> tuple[float, float]:
+    """y range of mu.png: [0, 1.3] widened to hold every LS value (negative ones included: they are what the
+    data tests reject, and a clipped axis hid them)."""
+    lo, hi = 0.0, 1.3
+    ls = trace["theta_ls"]
+    if np.isfinite(ls).any():
+        lo = min(lo, float(np.nanmin(ls)) - 0.05)
+        hi = max(hi, float(np.nanmax(ls)) + 0.05)
+    return lo, hi
+
+
 def model_mu(active_model: np.ndarray, mu_hat: np.ndarray, bank: list[float]) -> np.ndarray:
     """Per period the mu of the bank model last switched to (model index j -> bank[j - 1]); where no model has
     been switched to yet (index 0: the adapted estimate from theta_init), the estimate in use."""
@@ -130,6 +139,13 @@ def limit_trajectory(road: dict, dt: float = 1e-3, max_s: float = 600.0) -> tupl
             i += 1
         a = segs[i]["mu_peak"] * g
         h = min(dt, v / a)
+        if i + 1 < len(segs):  # end the step on the segment boundary, so the curve is exact per piece
+            if road["by"] == "time":
+                h = min(h, max(starts[i + 1] - t, 1e-12))
+            else:
+                dx = starts[i + 1] - x
+                if v * v >= 2.0 * a * dx:
+                    h = min(h, max((v - math.sqrt(v * v - 2.0 * a * dx)) / a, 1e-12))
         x += v * h - 0.5 * a * h * h
         v -= a * h
         t += h

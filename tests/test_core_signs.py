@@ -100,3 +100,62 @@ def test_v2_nonincreasing_along_acs_run_exact_model():
     assert v2_prev < 0.5 * v2_first
     # No persistent excitation is assumed, so only a move towards theta* is owed, not convergence.
     assert abs(ctrl.theta_hat - theta_true) < 0.5 * abs(cfg.theta_init - theta_true)
+
+
+# --- Models with their own regressors (slip_target = "peak"): the argument holds for each surface's shape -------
+
+from ecu.config import DEFAULT_SURFACES, TyreShape  # noqa: E402
+
+
+@pytest.mark.parametrize("surface", DEFAULT_SURFACES, ids=[s.name for s in DEFAULT_SURFACES])
+def test_v2_bound_holds_for_every_shape_of_the_bank(surface):
+    """For model i = (shape s, theta_i) the plant class is lambda' = phi_s theta + b u; V2 of (29) in that
+    shape's coordinates obeys dV2/dt <= -(Q/2) e^2 with phi_s in (13), (14) and (32), and phi_s <= 0."""
+    rng = random.Random(11)
+    sb, sc, se = surface.b, surface.c, surface.e
+    for _ in range(5000):
+        slip, v = rng.uniform(0.0, 1.0), rng.uniform(2.0, 60.0)
+        th, th_true = rng.uniform(CFG.theta_min, CFG.theta_max), rng.uniform(CFG.theta_min, CFG.theta_max)
+        g = mf_shape(slip, sb, sc, se)
+        assert g >= -1e-12
+        phi = regressor(slip, v, g, VEH.normal_load_n, VEH.mass_kg, VEH.wheel_inertia_kgm2, VEH.wheel_radius_m)
+        assert phi <= 1e-12
+        b = input_gain(v, VEH.wheel_inertia_kgm2, VEH.wheel_radius_m)
+        e = CFG.target_slip - slip
+        u_a = adaptive_control(e, phi, b, th, CFG.lambda_1)
+        u_s = supervisory_control(e, u_a, phi, b, CFG.p, CFG.v_c, CFG.lambda_1, CFG.theta_max, CFG.d_m)
+        e_dot = -(phi * th_true + b * (u_a + u_s))
+        dv = CFG.p * e * e_dot - (th_true - th) * adaptation_rate(e, phi, CFG.p, CFG.gamma) / CFG.gamma
+        bound = -0.5 * CFG.q * e * e
+        assert dv <= bound + 1e-9 * (1 + abs(bound)), (surface.name, slip, v, th, th_true)
+
+
+@pytest.mark.parametrize("surface", DEFAULT_SURFACES, ids=[s.name for s in DEFAULT_SURFACES])
+def test_v2_nonincreasing_along_a_run_in_each_shape(surface):
+    """The controller's own law with the shape's regressor, on the exact plant of that shape: V2 never rises."""
+    dt = 1e-5
+    cfg = dataclasses.replace(CFG, period_s=dt, window_s=1e-3, torque_max_nm=1e9, actuator_tau_s=0.0,
+                              command_delay_max_s=0.0, theta_init=0.6, abs_min_speed_mps=0.5,
+                              adaptation_min_speed_mps=0.5, tyre=TyreShape(surface.b, surface.c, surface.e))
+    ctrl = AbsController(cfg, multiple_models=False)
+    theta_true = max(CFG.theta_min, surface.peaks[0])
+    slip, v = 0.05, 30.0
+    r = VEH.wheel_radius_m
+    v2_prev = v2_first = None
+    max_rise = 0.0
+    for _ in range(50_000):
+        th_before = ctrl.theta_hat
+        torque = ctrl.update((1.0 - slip) * v / r, v, 1e9)
+        assert 0.0 < torque < 1e9
+        e = cfg.target_slip - slip
+        v2 = 0.5 * cfg.p * e * e + (theta_true - th_before) ** 2 / (2 * cfg.gamma)
+        if v2_prev is not None:
+            max_rise = max(max_rise, v2 - v2_prev)
+        v2_first = v2 if v2_first is None else v2_first
+        v2_prev = v2
+        g = mf_shape(slip, surface.b, surface.c, surface.e)
+        phi = regressor(slip, v, g, VEH.normal_load_n, VEH.mass_kg, VEH.wheel_inertia_kgm2, r)
+        slip += dt * (phi * theta_true + input_gain(v, VEH.wheel_inertia_kgm2, r) * torque)
+        v -= dt * VEH.gravity_mps2 * theta_true * g
+    assert max_rise <= 1e-7 * v2_first, (max_rise, v2_first)
+    assert v2_prev < 0.5 * v2_first
