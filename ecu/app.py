@@ -45,7 +45,7 @@ class EcuApplication:
         self._events_dropped = 0
         self._switch_count = 0
         self._last_event_k = -self._event_every
-        self._n_v = len(config.models) + 1
+        self._n_v = min(len(self.ctrl.model_mu), 4) + 1  # EcuModelDebug.ModelIndex is 0..4
         self._pending: list[codec.WheelSpeed] = []
         self._max_samples = self.safety.max_samples_per_cycle
         self.cycle_count = 0
@@ -154,6 +154,11 @@ class EcuApplication:
             self._events_dropped += 1
             self._switch_count += 1
         slot = ring[(self._events_head + self._events_n) % len(ring)]
+        ctrl = self.ctrl
+        if ctrl.config.slip_target == "peak" and ctrl.multiple_models:  # on the bus: surfaces, as in EcuStatus
+            shapes = ctrl.model_shape
+            from_model = min(shapes[from_model - 1] + 1, 4) if from_model else 0
+            to_model = min(shapes[to_model - 1] + 1, 4) if to_model else 0
         slot[0], slot[1], slot[2] = self.cycle_count, from_model, to_model
         slot[3] = delta_v if delta_v == delta_v else 0.0
         self._events_n += 1
@@ -169,7 +174,13 @@ class EcuApplication:
             self._rejected_at_status = rejected
         if self.overruns:
             flags |= codec.FaultFlag.OVERRUN
-        return codec.encode_ecu_status(ctrl.slip, self.config.target_slip, ctrl.mu_hat, ctrl.active_model,
+        # slip_target = "peak": the target follows the identified surface, and ActiveModel (0..4 on the bus) carries
+        # that surface, 1 + its index in [controller] surfaces (0 before the first switch); the full bank index
+        # is in the ECU trace and the switch events.
+        model = ctrl.active_model
+        if ctrl.config.slip_target == "peak" and ctrl.multiple_models and model:
+            model = min(ctrl.shape + 1, 4)
+        return codec.encode_ecu_status(ctrl.slip, ctrl.slip_target, ctrl.mu_hat, model,
                                        int(self._mode), int(flags), self.overruns, self.receiver.rejected)
 
     def _debug_frame(self):
@@ -177,7 +188,7 @@ class EcuApplication:
         self._debug_index = (i + 1) % self._n_v
         v = self.ctrl.v_est[i]
         theta_ls = self.ctrl.theta_ls
-        ref = self.ctrl.mu_hat if i == 0 else self.config.models[i - 1]
+        ref = self.ctrl.mu_hat if i == 0 else self.ctrl.model_mu[i - 1]
         err = theta_ls - ref
         # NaN (estimator not excited) is sent as 0 with V = 0: the DBC range has no "unknown"; the dashboard
         # reads V only where EcuStatus says the ECU is active.
