@@ -8,7 +8,7 @@ Pure: numbers in, numbers out.  One call of :meth:`AbsController.update` is one 
 from __future__ import annotations
 
 from enum import IntEnum
-from math import exp, nan
+from math import exp, nan, sqrt
 
 from ecu.config import ControllerConfig
 from ecu.core.adaptive_law import adaptation_rate, adaptive_control, project, supervisory_control
@@ -154,18 +154,19 @@ class AbsController:
         arrived: so the delay line holds the right torque through the onset without a special case.
         """
         hist = self._cmd_hist
-        for i in range(len(hist) - 1, 0, -1):
-            hist[i] = hist[i - 1]
-        hist[0] = self.torque_cmd_nm
+        hist.pop()
+        hist.insert(0, self.torque_cmd_nm)
         beta = self._beta
         lag = self._lag
-        lo = hi = None
-        for d in range(len(lag)):
+        t = lag[0] + beta * (hist[0] - lag[0])
+        lag[0] = t
+        lo = hi = t
+        for d in range(1, len(lag)):
             t = lag[d] + beta * (hist[d] - lag[d])
             lag[d] = t
-            if lo is None or t < lo:
+            if t < lo:
                 lo = t
-            if hi is None or t > hi:
+            elif t > hi:
                 hi = t
         self.torque_unc_nm = hi - lo
         return lag[self._d_nom]
@@ -214,7 +215,10 @@ class AbsController:
             phis[0] = phi
         self.phi = phi
         if est is not None:
-            est.update_shapes(slip, phis, b * t_est, b * self.torque_unc_nm)
+            if self._peak:
+                est.update_shapes(slip, phis, b * t_est, b * self.torque_unc_nm)
+            else:
+                est.update(slip, phi, b * t_est, b * self.torque_unc_nm)
 
         if v < self._v_min or limit <= 0.0:
             self.mode = EcuMode.PASSIVE
@@ -280,6 +284,41 @@ class AbsController:
             self._dwell_left = self._dwell
             probed[alt] = True
 
+    def _switching_one_shape(self, est: ParameterErrorEstimator, e: float) -> None:
+        """:meth:`_switching` with one regressor (ACM "fixed", the paper's case): R is common to all models and
+        cancels in V_2i - V_20, so this is (41)-(42) on trusted data; same result, a third of the cost."""
+        th = est.theta_all[0]
+        r = est.resid_all[0]
+        bias = est.bias_all[0]
+        self.theta_ls = th
+        self.ls_spread = sqrt(r)
+        self.ls_bias = bias
+        v_est = self.v_est
+        k = 0.5 / self._gamma
+        vr = 0.5 * self._p * e * e + k * r
+        d = th - self.theta_hat
+        v0 = vr + k * d * d
+        v_est[0] = v0
+        best = 0
+        best_v = 0.0
+        i = 1
+        for m in self._models:
+            d = th - m
+            v = vr + k * d * d
+            v_est[i] = v
+            if best == 0 or v < best_v:
+                best, best_v = i, v
+            i += 1
+        trusted = (est.excitation >= self._exc_min and bias <= self._bias_max and self._ls_lo <= th <= self._ls_hi
+                   and r <= self._spread2_max)
+        self.ls_trusted = trusted
+        if trusted and self._dwell_left == 0 and best_v - v0 < -self._delta:
+            self.switch_delta_v = best_v - v0
+            self.theta_hat = self._models[best - 1]
+            self.active_model = best
+            self.switched_to = best
+            self._dwell_left = self._dwell
+
     def _switching(self, est: ParameterErrorEstimator, adapting: bool, e: float) -> None:
         """(41)-(42) on trusted data only (see :mod:`ecu.core.lyapunov_switching`): full window, consistent
         fit, bounded bias, theta_LS near the projection set, and no switch within the dwell after one."""
@@ -299,6 +338,9 @@ class AbsController:
                 v_est[i] = nan
             return
         th_all, r_all = est.theta_all, est.resid_all
+        if not self._peak:
+            self._switching_one_shape(est, e)
+            return
         s0 = self.shape
         self.theta_ls = th_all[s0]
         self.ls_spread = est.spread(s0)

@@ -125,9 +125,62 @@ class ParameterErrorEstimator:
     def update(self, slip: float, phi: float, bu: float, bu_unc: float = 0.0) -> None:
         """One shape: add the sample of this period: slip (-), phi (1/s), b*u (1/s, u the torque modelled as
         applied), b*|dT| (1/s, bound on the torque error of that model)."""
-        one = self._one
-        one[0] = phi
-        self.update_shapes(slip, one, bu, bu_unc)
+        if self._k != 1:
+            one = self._one
+            one[0] = phi
+            self.update_shapes(slip, one, bu, bu_unc)
+            return
+        # one shape (the paper's case): update_shapes unrolled, same arithmetic in the same order
+        if self._has_prev:
+            a = self._alpha
+            b1 = 1.0 - a
+            zf = a * self._zf + b1 * ((slip - self._slip_prev) / self._dt - 0.5 * (bu + self._bu_prev))
+            uf = a * self._uf + b1 * 0.5 * (bu_unc + self._unc_prev)
+            self._zf = zf
+            self._uf = uf
+            i = self._idx
+            zetaf = self._zetaf
+            zeta = a * zetaf[0] + b1 * 0.5 * (phi + self._phi_prev[0])
+            zetaf[0] = zeta
+            zz = zeta * zeta
+            zy = zeta * zf
+            zu = (zeta if zeta >= 0.0 else -zeta) * uf
+            rz, ry, ru = self._zz[0], self._zy[0], self._zu[0]
+            sz, sy, su = self._sum_zz, self._sum_zy, self._sum_zu
+            sz[0] += zz - rz[i]
+            sy[0] += zy - ry[i]
+            su[0] += zu - ru[i]
+            rz[i] = zz
+            ry[i] = zy
+            ru[i] = zu
+            yy = zf * zf
+            self._sum_yy += yy - self._yy[i]
+            self._yy[i] = yy
+            i += 1
+            self._idx = 0 if i == self._n else i
+            if self._count < self._n:
+                self._count += 1
+            self._pushes += 1
+            if self._pushes >= _RESUM_EVERY:
+                self._resum()
+            szz = sz[0]
+            exc = szz * self._dt
+            self.exc_all[0] = exc
+            self.excitation = exc
+            if szz > 0.0:
+                th = sy[0] / szz
+                r = (self._sum_yy - sy[0] * th) / szz
+                self.theta_all[0] = th
+                self.theta_ls = th
+                self.resid_all[0] = r if r > 0.0 else 0.0
+                self.bias_all[0] = su[0] / szz
+            else:
+                self.theta_all[0] = self.resid_all[0] = self.bias_all[0] = self.theta_ls = nan
+        self._has_prev = True
+        self._slip_prev = slip
+        self._bu_prev = bu
+        self._unc_prev = bu_unc
+        self._phi_prev[0] = phi
 
     def update_shapes(self, slip: float, phis: list[float], bu: float, bu_unc: float = 0.0) -> None:
         """As :meth:`update` with one regressor per shape (``phis[s]``)."""
