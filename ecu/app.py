@@ -48,6 +48,7 @@ class EcuApplication:
         self._n_v = min(len(self.ctrl.model_mu), 4) + 1  # EcuModelDebug.ModelIndex is 0..4
         self._pending: list[codec.WheelSpeed] = []
         self._max_samples = self.safety.max_samples_per_cycle
+        self._stall_samples = 1 + round(config.command_delay_max_s / config.period_s)
         self.cycle_count = 0
         self.samples = 0  # valid sensor samples used by the controller
         self.sensor_invalid = 0  # CRC-valid frames whose SensorStatus said "invalid"
@@ -79,6 +80,8 @@ class EcuApplication:
         """One ECU cycle; timing figures are the previous cycle's (the runtime knows them after the fact)."""
         pending = self._pending
         valid = bool(pending)
+        if len(pending) > self._stall_samples:
+            self.ctrl.torque_unknown()  # stalled beyond the delay the actuator model bounds: applied torque unknown
         if len(pending) > self._max_samples:
             self.dropped_burst += len(pending) - self._max_samples
             del pending[:len(pending) - self._max_samples]

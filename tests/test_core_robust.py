@@ -217,3 +217,27 @@ def test_switch_from_0_7_up_to_0_9_fires():
     assert 1.5 < sw[1][0] < 1.6, sw
     old = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, delta=0.0005))
     assert [j for _, j in simulate(old, "acm").summary["switches"]] == []
+
+
+def test_an_ecu_stall_makes_the_estimator_forget_its_window():
+    """A burst of samples in one cycle means the ECU sent no command for that long: beyond command_delay_max
+    the vehicle held a stale command or fell back to the driver, so the window is dropped (the real-time run
+    under load switched to the 0.9 model 40 ms early, on the 0.2 road, after such stalls)."""
+    from ecu.app import EcuApplication
+    from ecu.comms import codec
+
+    app = EcuApplication(CFG, "acm")
+    r = VEH.wheel_radius_m
+    k = 0
+    for _ in range(120):  # one sample per cycle: the window fills
+        slip = 0.15 + 0.03 * math.sin(0.1 * k)
+        app.on_frame(codec.encode_wheel_speed((1 - slip) * 30.0 / r, 30.0, 2000.0, True, k & 0x0F))
+        app.cycle()
+        k += 1
+    est = app.ctrl._estimator
+    assert est.window_full
+    for _ in range(2 + round(CFG.command_delay_max_s / CFG.period_s)):  # a stall: these arrive in one cycle
+        app.on_frame(codec.encode_wheel_speed((1 - 0.15) * 30.0 / r, 30.0, 2000.0, True, k & 0x0F))
+        k += 1
+    app.cycle()
+    assert not est.window_full

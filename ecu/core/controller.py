@@ -146,6 +146,14 @@ class AbsController:
         if self._estimator is not None:
             self._estimator.gap()
 
+    def torque_unknown(self) -> None:
+        """The torque applied over the last periods is not what the ECU's model says (the ECU stalled longer than
+        ``command_delay_max_s``: the vehicle held a stale command or fell back to the driver's demand).  No
+        bound on dT holds over those periods, so the estimator forgets its window: (42) waits for a full window
+        of data after the stall."""
+        if self._estimator is not None:
+            self._estimator.reset()
+
     def _actuator_model(self) -> float:
         """Advance the lag of every delay 0..d_max by one period; returns the nominal torque, sets the spread.
 
