@@ -31,7 +31,11 @@ class AbsController:
     (lambda_d - lambda), ``mu_hat`` (theta_hat used for this command; ``theta_hat`` is already the next one), ``theta_ls`` (LS estimate, NaN until
     excited), ``v_est`` (list: V_20 then V_2i per model, NaN when not available), ``active_model`` (0 = adapted
     from theta_init, j = last bank model switched to), ``switched_to`` (j this period, else 0; ``switch_delta_v`` = V_2j - V_20 of that switch), ``u_a``/``u_s``
-    (N m), ``torque_cmd_nm``, ``torque_est_nm`` (modelled applied torque), ``mode``.
+    (N m), ``torque_cmd_nm``, ``torque_est_nm`` (modelled applied torque), ``torque_unc_nm`` (bound on its error
+    from the transport delay), ``mode``; ``slip_target`` (the paper's ``target_slip``, or with
+    ``slip_target = "peak"`` the identified surface's peak slip), ``shape`` (index of the regressor's shape in
+    force), ``ls_trusted`` / ``ls_spread`` / ``ls_bias`` (the data tests of (42), see
+    :mod:`ecu.core.lyapunov_switching`), ``rejected_inputs`` (non-finite samples ignored).
     """
 
     def __init__(self, config: ControllerConfig, multiple_models: bool):
