@@ -90,7 +90,7 @@ def expected_rows(bus_run) -> dict[str, int]:
 def test_run_is_lockstep_and_switches(bus_run):
     s = bus_run["summary"]
     assert s["run_mode"] == "lockstep" and s["fallback_periods"] == 0
-    assert len(s["switch_events"]) >= 3, "the compressed paper road must make the controller switch"
+    assert len(s["switch_events"]) >= 2, "the compressed paper road must make the controller switch (once per change)"
     assert bus_run["ecu"]["counters"]["cycles"] == bus_run["plant"]["frames"]["wheel_speed_sent"] == s["steps"]
 
 

@@ -2,7 +2,10 @@
 
 Pure: numbers in, numbers out.  One call of :meth:`AbsController.update` is one control period (config
 ``period_s``); the caller owns the clock.  ACS and ACM run the same code and gains; ACM adds the estimator of
-:mod:`ecu.core.lyapunov_switching` and the reset of theta_hat by (42).
+:mod:`ecu.core.lyapunov_switching` and the reset of theta_hat by (42), on trusted data only (full window,
+consistent fit, bounded bias from the torque the ECU does not know, theta_LS near the projection set, dwell).
+With ``slip_target = "peak"`` the bank holds (shape, peak) models with their own regressors, the switch
+identifies the surface and the slip target follows its peak slip (derivation in the estimator's module).
 """
 
 from __future__ import annotations
