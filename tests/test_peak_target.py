@@ -70,3 +70,23 @@ def test_acm_beats_acs_beyond_the_paper(name):
     """Rapid alternation (0.4 s segments), mixed shapes, peaks off the bank, tone-ring sensing with noise."""
     pi = performance_index(run(name, "acs", "fixed")["iae"], run(name, "acm", "fixed")["iae"])
     assert pi >= 50.0, pi
+
+
+def test_peak_bank_fits_the_bus_frames():
+    """The 13-model bank of "peak" does not fit the DBC's 0..4 model fields: EcuStatus and EcuSwitchEvent carry
+    the surface (1 + its index) instead, EcuModelDebug the first four models; nothing raises."""
+    from ecu.app import EcuApplication
+    from ecu.comms import codec
+
+    cfg = dataclasses.replace(ControllerConfig(), slip_target="peak")
+    app = EcuApplication(cfg, "acm")
+    ctrl = app.ctrl
+    ice = len(ctrl.model_mu)  # last model: ice 0.15
+    ctrl.active_model, ctrl.shape = ice, ctrl.model_shape[ice - 1]
+    st = codec.decode_ecu_status(app._status_frame())
+    assert st.active_model == 4 and st.slip_target == pytest.approx(ctrl.slip_target, abs=1e-4)
+    app._queue_switch(0, ice, -0.01)
+    ring = app._events[app._events_head]
+    assert ring[1:3] == [0, 4]
+    for i in range(8):
+        app._debug_frame()
