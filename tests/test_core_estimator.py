@@ -31,9 +31,9 @@ def test_projection_stays_in_set_and_never_moves_away_from_theta_star(theta, rat
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(st.floats(min_value=0.0, max_value=400.0), st.floats(min_value=0.0, max_value=80.0),
                           st.floats(min_value=0.0, max_value=4000.0)), min_size=1, max_size=300),
-       st.booleans())
-def test_adversarial_inputs_keep_theta_bounded_and_torque_legal(inputs, acm):
-    ctrl = AbsController(CFG, multiple_models=acm)
+       st.booleans(), st.booleans())
+def test_adversarial_inputs_keep_theta_bounded_and_torque_legal(inputs, acm, peak):
+    ctrl = AbsController(dataclasses.replace(CFG, slip_target="peak") if peak else CFG, multiple_models=acm)
     for w, v, demand in inputs:
         torque = ctrl.update(w, v, demand)
         assert abs(ctrl.theta_hat) <= CFG.theta_max
