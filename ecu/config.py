@@ -117,6 +117,8 @@ class ControllerConfig:
                                            "4x the best one's + this^2 (RMS, mu units)")
     shape_spread_max: float = param(0.01, gt=0,
                                     source="tuned here: a surface (shape) change needs a window the best shape fits within this RMS")
+    noisy_fallback_s: float = param(0.3, gt=0, unit="s",
+                                    source="tuned here: 'peak' falls back to the fixed target after this long without a clean window (noise)")
     probe_slip_min: float = param(0.03, gt=0,
                                   source="tuned here: after a surface switch, probe the peak slip of a running shape this far off")
     surfaces: tuple[SurfaceModel, ...] = param(DEFAULT_SURFACES, source="bank of slip_target = 'peak' (MathWorks shapes)")

@@ -43,8 +43,9 @@ def test_peak_brakes_near_the_physical_limit(name, bound):
 
 
 @pytest.mark.parametrize("name", ["dry", "wet", "snow", "ice", "split_distance", "offbank_shapes", "alternating",
-                                  "mixed_time", "paper", "paper_offbank"])
+                                  "mixed_time", "paper", "paper_offbank", "paper_sensor", "alternating_sensor"])
 def test_peak_is_never_more_than_half_a_percent_worse_than_fixed(name):
+    """Including tone-ring sensing with noise, where no window is clean and "peak" falls back to "fixed"."""
     peak, fixed = run(name, "acm", "peak"), run(name, "acm", "fixed")
     assert peak["stop_distance_m"] <= 1.005 * fixed["stop_distance_m"], (peak["stop_distance_m"],
                                                                          fixed["stop_distance_m"])
@@ -56,6 +57,17 @@ def test_peak_identifies_the_uniform_surface_with_one_switch(name):
     assert len(s["switches"]) == 1
     j = s["switches"][0][1]
     assert s["model_bank_surface"][j - 1] == name
+
+
+def test_peak_falls_back_to_the_fixed_target_when_noise_hides_the_surface():
+    from plant_hil.offline import simulate as sim
+
+    sc = load_scenario(REPO_ROOT / "scenarios" / "paper_sensor.toml")
+    sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, slip_target="peak"))
+    tr = sim(sc, "acm").trace
+    t = tr["time_s"]
+    late = (t > 2.0) & (t < 3.9) & (tr["abs_active"] > 0.5)
+    assert (tr["slip_target"][late] == sc.controller.target_slip).mean() > 0.9
 
 
 def test_fixed_mode_keeps_the_paper_target():

@@ -95,6 +95,7 @@ class AbsController:
         self._shape_r_tol = c.shape_misfit_min ** 2
         self._probe_min = c.probe_slip_min
         self._shape_spread2_max = c.shape_spread_max ** 2
+        self._unclean_max = int(round(c.noisy_fallback_s / c.period_s))
         self._probed = [False] * n_sh
         self._cmd_hist = [0.0] * (self._d_max + 1)
         self._lag = [0.0] * (self._d_max + 1)
@@ -127,6 +128,9 @@ class AbsController:
         self.mode = EcuMode.PASSIVE
         self._dwell_left = 0
         self._probe_left = 0
+        self._unclean = 0
+        self._clean_run = 0
+        self._fallback = False
         for i in range(len(self._probed)):
             self._probed[i] = False
         for i in range(len(self._cmd_hist)):
@@ -403,7 +407,36 @@ class AbsController:
             allowed[i + 1] = inn[s]
         trusted = ok[target_shape] and r_all[target_shape] <= self._spread2_max
         self.ls_trusted = trusted
-        if not trusted or self._dwell_left > 0 or (self._peak and not clean):
+        # Sensor noise can keep every window from being clean: after ``noisy_fallback_s`` of trusted windows without
+        # a clean one the surface cannot be identified, and the ECU falls back to the "fixed" behaviour (the paper's
+        # target, (42) among the models of the shape in force) until a clean window returns.
+        if clean:
+            self._unclean = 0
+            self._clean_run += 1
+            if self._fallback and self._clean_run >= self._dwell:  # a window's worth of clean data: identify again
+                self._fallback = False
+                self.slip_target = self._shape_targets[self.shape]
+        elif trusted:
+            self._clean_run = 0
+            self._unclean += 1
+            if self._unclean > self._unclean_max and not self._fallback:
+                self._fallback = True
+                self._probe_left = 0
+                self.slip_target = self.config.target_slip
+        if not trusted or self._dwell_left > 0:
+            return
+        if not clean:
+            if not self._fallback:
+                return
+            for i in range(len(models)):
+                allowed[i + 1] = mshape[i] == s0
+            j = select_model(v_est, self._delta, allowed)
+            if j:
+                self.switch_delta_v = v_est[j] - v_est[0]
+                self.theta_hat = models[j - 1]
+                self.active_model = j
+                self.switched_to = j
+                self._dwell_left = self._dwell
             return
         if probe_ended and target_shape == s0:
             # the probe did not move the surface: probe the next running shape, if any is left untested
