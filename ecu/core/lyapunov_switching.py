@@ -31,7 +31,9 @@ cannot explain.  For the model whose shape is the road's, R = 0 (noise-free) and
 (theta* - theta_i)^2; every model keeps the paper's Lyapunov argument in its own regressor (the signs of
 :mod:`ecu.core.slip_model` hold for any shape with g >= 0 on 0 <= lambda <= 1).  The departure from the paper: V
 of a model whose shape is not the road's is not the Lyapunov function of the closed loop, only an upper estimate
-of its misfit, so (46) holds across shapes only for switches to the road's shape.
+of its misfit, so (46) holds across shapes only for switches to the road's shape.  How the controller decides
+the surface from these numbers (shapes "in the running", clean windows, the excitation probe, the fallback to the
+fixed target under noise) is in :class:`ecu.core.controller.AbsController` (``_switching``, ``_start_probe``).
 
 Which data may move the switch (the paper's "if the estimation converges").  (42) is evaluated only when:
 
