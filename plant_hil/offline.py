@@ -18,6 +18,7 @@ from ecu.config import ControllerConfig
 from ecu.core.controller import AbsController, EcuMode
 from ecu.measurement import EcuTrace
 from ecu.typed_config import to_dict
+from plant_hil.physical_limit import limit_report, peak_friction
 from plant_hil.rig_vehicle import VehicleSim
 from plant_hil.scenario import Scenario
 
@@ -46,7 +47,7 @@ def trace_columns(n_models: int) -> list[str]:
             + [f"V_model_{i}" for i in range(1, n_models + 1)]
             + ["active_model", "torque_cmd_nm", "torque_applied_nm", "u_a_nm", "u_s_nm", "wheel_speed_radps",
                "wheel_linear_speed_mps", "vehicle_speed_mps", "distance_m", "abs_active", "ecu_mode",
-               "fallback_active"])
+               "fallback_active", "surface", "ls_trusted", "ls_spread", "ls_bias", "torque_est_nm"])
 
 
 @dataclass
@@ -58,9 +59,13 @@ class RunResult:
     switch_events: list[dict] = field(default_factory=list)
 
 
-def integrate_iae(time_s: np.ndarray, slip: np.ndarray, target: float, active: np.ndarray, window_s: float,
+def integrate_iae(time_s: np.ndarray, slip: np.ndarray, target, active: np.ndarray, window_s: float,
                   period_s: float) -> float:
-    """IAE = integral of |lambda_d - lambda| dt over [0, window] while the ABS regulates (Table 1)."""
+    """IAE = integral of |lambda_d - lambda| dt over [0, window] while the ABS regulates (Table 1).
+
+    ``target`` is the slip target: a number, or per period (``slip_target = "peak"`` moves it)."""
+    if not np.isscalar(target):
+        target = np.asarray(target)[(time_s < window_s - 1e-12) & (active > 0.5)]
     mask = (time_s < window_s - 1e-12) & (active > 0.5)
     return float(np.sum(np.abs(target - slip[mask])) * period_s)
 
@@ -84,15 +89,31 @@ def merge_traces(plant: dict[str, np.ndarray], ecu: dict[str, np.ndarray], targe
     out = {}
     for name in trace_columns(n_models):
         if name == "slip_target":
-            out[name] = np.full(n, target_slip)
+            if len(ecu["time_s"]) and "slip_target" in ecu:
+                # the controller's own target (moves with the identified surface); before its first cycle, the fixed one
+                out[name] = np.where(valid, ecu["slip_target"][idx], target_slip)
+            else:
+                out[name] = np.full(n, target_slip)
         elif name in plant:
             out[name] = plant[name]
         elif name == "slip_ecu":
             out[name] = np.where(valid, ecu["slip_ecu"][idx], np.nan) if len(ecu["time_s"]) else np.full(n, np.nan)
+        elif name not in ecu and len(ecu["time_s"]):
+            out[name] = np.full(n, np.nan)  # an ECU trace of an older layout
         else:
             src = ecu[name] if len(ecu["time_s"]) else np.full(1, np.nan)
             out[name] = np.where(valid, src[idx] if len(ecu["time_s"]) else np.nan, np.nan)
     return out
+
+
+def road_summary(scenario: Scenario) -> dict:
+    """The road as the figures need it: per segment its start, surface, peak friction and the slip of that peak."""
+    segs = []
+    for seg in scenario.road.segments:
+        mu_max, slip_max = peak_friction(seg.shape)
+        segs.append({"start": seg.start, "surface": seg.surface, "mu_peak": mu_max, "peak_slip": slip_max})
+    return {"by": scenario.road.by, "segments": segs, "initial_speed_mps": scenario.run.initial_speed_mps,
+            "gravity_mps2": scenario.vehicle.gravity_mps2}
 
 
 def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], outcome: dict,
@@ -100,7 +121,8 @@ def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], outco
     """The summary.json content of a run (same for offline and bus runs)."""
     cfg = scenario.controller
     dt = scenario.run.control_period_s
-    iae = integrate_iae(trace["time_s"], trace["slip"], cfg.target_slip, trace["abs_active"], scenario.run.window_s, dt)
+    iae = integrate_iae(trace["time_s"], trace["slip"], trace.get("slip_target", cfg.target_slip), trace["abs_active"],
+                        scenario.run.window_s, dt)
     sim_s = float(trace["time_s"][-1] + dt) if len(trace["time_s"]) else 0.0
     active = np.nonzero(trace["abs_active"] > 0.5)[0]
     return {
@@ -110,11 +132,17 @@ def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], outco
         "iae_window_s": [0.0, scenario.run.window_s],
         "stop_time_s": outcome["stop_time_s"],
         "stop_distance_m": outcome["stop_distance_m"],
+        # the physical limit: each segment's peak friction all the way (plant_hil.physical_limit)
+        **limit_report(scenario, outcome["stop_distance_m"]),
         "final_speed_mps": outcome["final_speed_mps"],
         "abs_last_active_s": float(trace["time_s"][active[-1]]) if len(active) else None,
         "switches": [[ev["time_s"], ev["to"]] for ev in switch_events],
+        "road": road_summary(scenario),
         "switch_events": switch_events,
-        "model_bank_mu": list(cfg.models),
+        "model_bank_mu": [m for _, m in cfg.bank] if kind == "acm" else list(cfg.models),
+        "model_bank_surface": ([cfg.surfaces[s].name for s, _ in cfg.bank] if cfg.slip_target == "peak" and kind == "acm"
+                               else None),
+        "slip_target_mode": cfg.slip_target,
         "control_period_s": dt,
         "plant_substeps": scenario.run.plant_substeps,
         "steps": int(len(trace["time_s"])),
@@ -134,7 +162,8 @@ def simulate(scenario: Scenario, kind: str = "acm", *, link: Link | None = None,
     cfg = scenario.controller
     ctrl = make_controller(kind, cfg)
     veh = VehicleSim(scenario)
-    ecu_trace = EcuTrace(len(cfg.models), veh.max_periods)
+    n_models = len(ctrl.model_mu)
+    ecu_trace = EcuTrace(n_models, veh.max_periods)
     dt = veh.period_s
     active = EcuMode.ACTIVE
     progress_every = max(1, int(1.0 / dt))
@@ -154,7 +183,7 @@ def simulate(scenario: Scenario, kind: str = "acm", *, link: Link | None = None,
         if progress is not None and veh.k % progress_every == 0:
             progress(veh.time_s)
     wall = time.perf_counter() - t0
-    trace = merge_traces(veh.trace(), ecu_trace.columns(), cfg.target_slip, len(cfg.models))
+    trace = merge_traces(veh.trace(), ecu_trace.columns(), cfg.target_slip, n_models)
     summary = summarize(scenario, kind, trace, veh.outcome(), ecu_trace.switch_events, wall)
     return RunResult(trace=trace, summary=summary, switch_events=ecu_trace.switch_events)
 
