@@ -3,7 +3,9 @@
 Reads WheelSpeed, writes BrakeCmd (+ status, model debug, timing), in real time at a fixed rate or in lockstep
 with the vehicle. On stop (SIGTERM/SIGINT, duration, idle) it writes its measurement to --out:
 ecu_trace.csv (one row per sensor sample), ecu_report.json (counters, switching events, RT options granted,
-loop counts), ecu_loop.npz (per-cycle lateness / execution / period, ns; real time only).
+loop counts), ecu_loop.npz (per-cycle lateness / execution / period, ns; real time only). While it runs,
+ecu_trace.stream holds the same trace as it is recorded (a memory-mapped file: after kill -9 it is readable up to
+the last cycle, ``ecu.measurement.read_stream``).
 Exit codes: 0 stopped normally, 2 bad arguments or configuration, 3 bus lost.
 """
 
@@ -20,6 +22,9 @@ from ecu.comms import dbc
 from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.config import load_controller_config
 from ecu.measurement import write_columns_csv
+
+#: The ECU's trace as it is recorded (a memory-mapped file, readable after kill -9).
+STREAM_NAME = "ecu_trace.stream"
 from ecu.process_guard import StopFlag, die_with_parent
 from ecu.runtime import run_lockstep, run_realtime
 from ecu.safety import SafetyConfig
@@ -90,7 +95,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"abs-ecu: error: {exc}", file=sys.stderr)
         return 2
     capacity = int(args.duration_s / ctrl_cfg.period_s) + 16 if args.out else 0
-    app = EcuApplication(ctrl_cfg, args.controller, safety, trace_capacity=capacity)
+    stream = None
+    if args.out:  # the trace goes to disk as it is recorded: what survives kill -9 (ecu.measurement.read_stream)
+        args.out.mkdir(parents=True, exist_ok=True)
+        stream = args.out / STREAM_NAME
+    app = EcuApplication(ctrl_cfg, args.controller, safety, trace_capacity=capacity, trace_stream=stream)
     rt_report = None
     if args.rt:
         import os

@@ -13,7 +13,8 @@ from ecu.comms import codec, dbc
 from ecu.config import ControllerConfig
 from ecu.core.controller import AbsController, EcuMode
 from ecu.measurement import EcuTrace
-from ecu.safety import SafetyConfig, SensorSupervisor
+from ecu.rx_guard import GuardedReceiver
+from ecu.safety import SafetyConfig, SensorSupervisor, wheel_speed_plausibility
 
 _WHEEL = "WheelSpeed"
 
@@ -22,7 +23,7 @@ class EcuApplication:
     """One ABS ECU: controller ``kind`` ('acs' | 'acm'), its calibration and its safety settings."""
 
     def __init__(self, config: ControllerConfig, kind: str, safety: SafetyConfig | None = None,
-                 trace_capacity: int = 0):
+                 trace_capacity: int = 0, trace_stream=None):
         if kind not in ("acs", "acm"):
             raise ValueError(f"controller: expected 'acs' or 'acm', got {kind!r}")
         self.config = config
@@ -30,8 +31,11 @@ class EcuApplication:
         self.safety = safety or SafetyConfig()
         self.ctrl = AbsController(config, multiple_models=(kind == "acm"))
         self.supervisor = SensorSupervisor(self.safety)
-        self.receiver = codec.Receiver([_WHEEL])
-        self.trace = EcuTrace(len(config.models), trace_capacity) if trace_capacity else None
+        # Rejected frames move nothing, not even the counter check (issue 14; ecu.rx_guard).
+        self.receiver = GuardedReceiver([_WHEEL], resync_frames=self.safety.resync_frames,
+                                        plausibility={_WHEEL: wheel_speed_plausibility(self.safety)})
+        # trace_stream: a file the trace is mapped to as it is recorded (readable after kill -9).
+        self.trace = EcuTrace(len(config.models), trace_capacity, stream_path=trace_stream) if trace_capacity else None
         period = config.period_s
         self._status_every = max(1, round(dbc.cycle_time_s("EcuStatus") / period))
         self._debug_every = max(1, round(dbc.cycle_time_s("EcuModelDebug") / period))
@@ -186,13 +190,14 @@ class EcuApplication:
     # ------------------------------------------------------------------ reporting
     def counters(self) -> dict:
         """What was received, rejected (by cause) and used; for timing.json / the soak report."""
-        rc = self.receiver.reject_counts
         return {"cycles": self.cycle_count, "samples_used": self.samples, "accepted_frames": self.receiver.accepted,
                 "rejected_frames": self.receiver.rejected,
-                "rejected_by_cause": {r.name: rc[r] for r in codec.RejectReason if rc[r]},
+                "rejected_by_cause": self.receiver.rejected_by_cause(),
                 "sensor_invalid": self.sensor_invalid, "dropped_in_burst": self.dropped_burst,
                 "failsafe_entered": self.supervisor.entered, "failsafe_recovered": self.supervisor.recovered,
                 "overruns": self.overruns,
-                # alive-counter check per frame: frames skipped over inside max delta (lost), repeats, jumps
+                # alive-counter check per frame: frames skipped over inside max delta (lost), repeats, jumps,
+                # resynchronisations onto a new sequence (ecu.rx_guard)
                 "counter_tracker": {n: {"accepted": t.accepted, "lost": t.lost, "repeated": t.repeated,
-                                        "skipped": t.skipped} for n, t in self.receiver.trackers.items()}}
+                                        "skipped": t.skipped, "resyncs": getattr(t, "resyncs", 0)}
+                                    for n, t in self.receiver.trackers.items()}}

@@ -1,8 +1,7 @@
-"""The ECU's own measurement of each cycle (what an XCP DAQ list would give), preallocated, dumped after a run."""
+"""The ECU's own measurement of each cycle (what an XCP DAQ list would give), preallocated; dumped after a run, and
+with ``stream_path`` mapped to a file as it is recorded, so that a killed ECU leaves its trace to its last cycle."""
 
 from __future__ import annotations
-
-from array import array
 
 import numpy as np
 
@@ -16,47 +15,129 @@ def ecu_columns(n_models: int) -> list[str]:
             + ["active_model", "torque_cmd_nm", "u_a_nm", "u_s_nm", "ecu_mode_internal"])
 
 
-class EcuTrace:
-    """Per-cycle controller state in preallocated float64 arrays (``capacity`` cycles at most)."""
+#: Columns the stream holds beyond ``ecu_columns``: the switch of that cycle (0 = none) and its delta V.
+STREAM_EXTRA = ["switched_to", "switch_delta_v"]
+_MAGIC = b"ABSECUTRACE1\n"
+_HEADER_BYTES = 4096  # magic, JSON header, then the row count (int64) at _COUNT_AT; rows from _HEADER_BYTES
+_COUNT_AT = _HEADER_BYTES - 8
 
-    def __init__(self, n_models: int, capacity: int):
+
+class EcuTrace:
+    """Per-cycle controller state in a preallocated row-major float64 buffer (``capacity`` cycles at most).
+
+    ``stream_path``: the buffer is a shared memory map of that file, so every recorded cycle is in the page
+    cache the moment it is written -- no syscall in the loop, and the file survives ``kill -9`` of the ECU
+    readable up to its last cycle (``read_stream``). The row count is stored after the row it counts.
+    """
+
+    def __init__(self, n_models: int, capacity: int, stream_path=None):
         self.names = ecu_columns(n_models)
         self.capacity = capacity
-        self._cols = [array("d", bytes(8 * capacity)) for _ in self.names]
-        self._v = self._cols[4:5 + n_models]
+        self._ncol = ncol = len(self.names) + len(STREAM_EXTRA)
         self._n_v = n_models + 1
         self.n = 0
         self.switch_events: list[dict] = []
         self._last_model = 0
+        self.stream_path = stream_path
+        self._mm = None
+        if stream_path is None:
+            self._rows = memoryview(bytearray(8 * ncol * capacity)).cast("d")
+            self._count = memoryview(bytearray(8)).cast("q")
+        else:
+            import json
+            import mmap
+            import os
+
+            header = json.dumps({"columns": self.names + STREAM_EXTRA, "capacity": capacity}).encode()
+            if len(_MAGIC) + len(header) + 1 > _COUNT_AT:
+                raise ValueError(f"trace stream header too long ({len(header)} bytes)")
+            size = _HEADER_BYTES + 8 * ncol * capacity
+            fd = os.open(stream_path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+            try:
+                os.ftruncate(fd, size)  # sparse: pages are allocated as rows are written
+                os.pwrite(fd, _MAGIC + header + b"\n", 0)
+                self._mm = mmap.mmap(fd, size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+            finally:
+                os.close(fd)
+            view = memoryview(self._mm)
+            self._count = view[_COUNT_AT:_HEADER_BYTES].cast("q")
+            self._rows = view[_HEADER_BYTES:].cast("d")
 
     def record(self, time_s: float, ctrl: AbsController) -> None:
         """Append one cycle (no-op once full, so a long run never grows memory in the loop)."""
         k = self.n
         if k >= self.capacity:
             return
-        c = self._cols
-        c[0][k] = time_s
-        c[1][k] = ctrl.slip
-        c[2][k] = ctrl.mu_hat
-        c[3][k] = ctrl.theta_ls
+        r = self._rows
+        i = k * self._ncol
+        r[i] = time_s
+        r[i + 1] = ctrl.slip
+        r[i + 2] = ctrl.mu_hat
+        r[i + 3] = ctrl.theta_ls
         ve = ctrl.v_est
-        for i in range(self._n_v):
-            self._v[i][k] = ve[i]
-        j = 5 + self._n_v - 1
-        c[j][k] = ctrl.active_model
-        c[j + 1][k] = ctrl.torque_cmd_nm
-        c[j + 2][k] = ctrl.u_a
-        c[j + 3][k] = ctrl.u_s
-        c[j + 4][k] = float(ctrl.mode)
-        if ctrl.switched_to:
-            self.switch_events.append({"time_s": time_s, "from": self._last_model, "to": ctrl.switched_to,
-                                       "delta_v": ctrl.switch_delta_v})
-            self._last_model = ctrl.switched_to
+        j = i + 4
+        for m in range(self._n_v):
+            r[j + m] = ve[m]
+        j += self._n_v
+        r[j] = ctrl.active_model
+        r[j + 1] = ctrl.torque_cmd_nm
+        r[j + 2] = ctrl.u_a
+        r[j + 3] = ctrl.u_s
+        r[j + 4] = float(ctrl.mode)
+        to = ctrl.switched_to
+        if to:
+            r[j + 5] = to
+            dv = ctrl.switch_delta_v
+            r[j + 6] = dv
+            self.switch_events.append({"time_s": time_s, "from": self._last_model, "to": to, "delta_v": dv})
+            self._last_model = to
+        else:
+            r[j + 5] = 0.0
+            r[j + 6] = 0.0
         self.n = k + 1
+        self._count[0] = k + 1  # after the row: a reader never sees a row that is not complete
 
     def columns(self) -> dict[str, np.ndarray]:
-        """The recorded cycles as numpy arrays by column name."""
-        return {n: np.frombuffer(c, dtype=np.float64, count=self.n).copy() for n, c in zip(self.names, self._cols)}
+        """The recorded cycles as numpy arrays by column name (``ecu_columns``)."""
+        a = np.frombuffer(self._rows, dtype=np.float64, count=self.n * self._ncol).reshape(self.n, self._ncol)
+        return {name: a[:, i].copy() for i, name in enumerate(self.names)}
+
+    def close(self) -> None:
+        """Flush the stream to its file (the page cache has it already; this is for a clean exit)."""
+        if self._mm is not None:
+            self._count.release()
+            self._rows.release()
+            self._mm.flush()
+            self._mm.close()
+            self._mm = None
+
+
+def read_stream(path) -> tuple[dict[str, np.ndarray], list[dict]]:
+    """Read an ECU trace stream (``EcuTrace(stream_path=...)``), complete or cut short by ``kill -9``.
+
+    Returns the ``ecu_columns`` by name (rows up to the last one recorded) and the switch events in the form of
+    ``EcuTrace.switch_events``.
+    """
+    import json
+
+    with open(path, "rb") as fh:
+        head = fh.read(_HEADER_BYTES)
+        if not head.startswith(_MAGIC) or len(head) < _HEADER_BYTES:
+            raise ValueError(f"{path}: not an ECU trace stream (magic {_MAGIC!r} expected)")
+        meta = json.loads(head[len(_MAGIC):head.index(b"\n", len(_MAGIC))])
+        names = meta["columns"]
+        n = int(np.frombuffer(head[_COUNT_AT:_HEADER_BYTES], dtype=np.int64)[0])
+        n = max(0, min(n, meta["capacity"]))
+        data = np.frombuffer(fh.read(8 * len(names) * n), dtype=np.float64)
+    n = len(data) // len(names)
+    a = data[:n * len(names)].reshape(n, len(names))
+    cols = {name: a[:, i].copy() for i, name in enumerate(names)}
+    events, last = [], 0
+    to, dv = cols.pop("switched_to"), cols.pop("switch_delta_v")
+    for i in np.nonzero(to)[0]:
+        events.append({"time_s": float(cols["time_s"][i]), "from": last, "to": int(to[i]), "delta_v": float(dv[i])})
+        last = int(to[i])
+    return cols, events
 
 
 def write_columns_csv(path, columns: dict[str, np.ndarray]) -> None:

@@ -2,8 +2,11 @@
 
 * ``run_realtime``: read -> update -> write at a fixed rate on absolute deadlines (``ecu.rt.FixedRateLoop``),
   draining received frames without blocking, overruns detected and skipped, per-cycle timing recorded.
-* ``run_lockstep``: one cycle per received WheelSpeed frame, on simulated time: deterministic and as fast as
-  the bus goes.
+* ``run_lockstep``: one cycle per *accepted* WheelSpeed frame, on simulated time: deterministic and as fast as
+  the bus goes. A rejected frame (a fault injector's copy, a babbling node) is counted and nothing else: it
+  runs no cycle and sends no answer, so it can neither add ECU time nor put an extra BrakeCmd in front of the
+  vehicle (issue 14: every copy used to add a cycle and an answer, and the vehicle took that answer for the
+  next period's, one period of lag more per copy).
 
 No rerun import, no helper thread: nothing competes with the loop for the GIL.
 """
@@ -16,7 +19,6 @@ from dataclasses import dataclass
 import can
 
 from ecu.app import EcuApplication
-from ecu.comms import dbc
 from ecu.rt.fixed_rate_loop import FixedRateLoop, LoopRecord
 
 
@@ -81,10 +83,14 @@ def run_realtime(app: EcuApplication, bus: can.BusABC, *, duration_s: float, sto
 
 def run_lockstep(app: EcuApplication, bus: can.BusABC, *, stop, idle_timeout_s: float = 30.0,
                  poll_s: float = 0.05) -> RunOutcome:
-    """One ECU cycle per WheelSpeed frame received (valid or not), until stopped or idle for too long."""
-    wheel_id = dbc.frame_id("WheelSpeed")
+    """One ECU cycle per WheelSpeed frame the receive check accepts, until stopped or idle for too long.
+
+    The vehicle (``plant_hil.vehicle_node``) sends frame k and waits for the command naming it
+    (SensorCounterEcho); the frames it puts on the bus are the only ones the ECU accepts, one cycle each.
+    """
     idle_since = time.monotonic()
     recv, send = bus.recv, bus.send
+    rx = app.receiver
     try:
         while not stop():
             msg = recv(poll_s)
@@ -93,8 +99,9 @@ def run_lockstep(app: EcuApplication, bus: can.BusABC, *, stop, idle_timeout_s: 
                     return RunOutcome("idle")
                 continue
             idle_since = time.monotonic()
+            accepted = rx.accepted
             app.on_frame(msg)
-            if msg.arbitration_id == wheel_id:
+            if rx.accepted != accepted:
                 for out in app.cycle():
                     send(out)
     except (can.CanError, OSError, ConnectionError) as exc:

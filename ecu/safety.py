@@ -15,6 +15,10 @@ A gap of up to ``recovery_gap_cycles`` empty cycles does not restart the recover
 ECU run on different clocks, so a frame that lands just after the ECU's read shows as one empty cycle followed
 by one with two frames (phase jitter), which is not a loss. A longer gap does restart it.
 
+Before any of this a frame must pass the receive check (``ecu.rx_guard.GuardedReceiver``): E2E, DBC range,
+and plausibility against the last accepted frame (``wheel_speed_plausibility``); a rejected frame moves
+nothing, not even the alive-counter check.
+
 In FAILSAFE the ECU commands EcuMode FailSafe, AbsActive 0 and passes the last valid driver demand through;
 the vehicle then brakes conventionally from its own driver demand, as a car does with its ABS unit passive.
 """
@@ -44,11 +48,36 @@ class SafetyConfig:
                                      source="the alive counter's max delta (DBC E2EMaxDeltaCounter 2): phase "
                                             "jitter of up to 2 periods between sensor and ECU is not a loss")
     max_samples_per_cycle: int = param(4, ge=1, le=64, source="bound on the work one cycle does on a burst of frames")
+    resync_frames: int = param(3, ge=2, le=15,
+                               source="the receive check follows a sender's new alive-counter sequence after 3 "
+                                      "frames in sequence (a replay or a forged counter is one frame; see "
+                                      "ecu.rx_guard)")
+    max_wheel_step_radps: float = param(20.0, gt=0, le=1000.0, unit="rad/s",
+                                        source="plausibility per sensor period: 10x this quarter car's fastest "
+                                               "wheel deceleration ((2000 N m + mu Fz r) / J ~ 1.7 rad/s per ms)")
+    max_speed_step_mps: float = param(1.0, gt=0, le=100.0, unit="m/s",
+                                      source="plausibility per sensor period: 1000 m/s^2 at 1 kHz, ~70x mu g")
 
     def __post_init__(self) -> None:
         if self.recovery_gap_cycles >= self.sensor_timeout_cycles:
             raise ValueError(f"recovery_gap_cycles: < sensor_timeout_cycles ({self.sensor_timeout_cycles}), "
                              f"else a gap that trips the fail-safe would not restart the recovery")
+
+
+def wheel_speed_plausibility(config: SafetyConfig):
+    """Check of a WheelSpeed frame against the last accepted one, ``periods`` sensor periods earlier.
+
+    Rejects what no wheel can do (a jump of more than ``max_wheel_step_radps`` / ``max_speed_step_mps`` per
+    period): a babbling node's random payload that passes the 8-bit CRC (1 in 256) and lands in the counter
+    window is then still refused, with a margin of 10x and more for every real stop. The brake demand is not
+    checked (a driver may stamp on the pedal).
+    """
+    w_step, v_step = config.max_wheel_step_radps, config.max_speed_step_mps
+
+    def plausible(prev, new, periods: int) -> bool:
+        return (abs(new[0] - prev[0]) <= w_step * periods and abs(new[1] - prev[1]) <= v_step * periods)
+
+    return plausible
 
 
 class SensorSupervisor:

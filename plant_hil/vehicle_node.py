@@ -6,9 +6,17 @@ integrates one period, and sends the WheelSpeed frame its sensor reads, plus Pla
 
 * real time: paced by ``FixedRateLoop`` on wall-clock time; a short pre-roll (cruising, no brake demand) lets
   the ECU's command stream start before braking does;
-* lockstep: the vehicle sends WheelSpeed k and waits for the ECU's next BrakeCmd before integrating period k,
-  so the run is deterministic and equal to the offline runner's with the DBC link.  If no command comes
-  within ``lockstep_timeout_s`` (the ECU died), it falls back to conventional braking and stops waiting.
+* lockstep: the vehicle sends WheelSpeed k and waits for the ECU's BrakeCmd *naming frame k*
+  (SensorCounterEcho) before integrating period k, so the run is deterministic and equal to the offline
+  runner's with the DBC link.  Waiting for "the next valid BrakeCmd" is not enough once other nodes are on the
+  bus (issue 14): a fault injector's copies used to make the ECU answer twice, and the vehicle then took the
+  second answer for the next period's -- one period of lag more per copy.  The ECU runs one cycle per frame
+  its receive check accepts (``ecu.runtime.run_lockstep``); the vehicle runs the same check
+  (``ecu.rx_guard.SequenceTracker``) over the frames it puts on the wire and waits only for those, so a frame
+  the ECU must reject (a counter jump after dropped frames) costs no wait.  The answer is the first command
+  the vehicle's own check accepts whose echo is not behind frame k's counter (an ECU that took a forged frame
+  with a counter ahead -- E2E cannot tell -- answers "ahead").  If no answer comes within
+  ``lockstep_timeout_s`` (the ECU died), it falls back to conventional braking and stops waiting.
 
 The rig is also the fault-insertion unit for timing (``plant_hil.link_faults``): with ``link_faults`` every
 WheelSpeed frame passes the sensor path (delay / jitter / drop) before it goes on the bus, every BrakeCmd
@@ -39,6 +47,8 @@ import numpy as np
 
 from ecu.comms import codec, dbc
 from ecu.rt.fixed_rate_loop import FixedRateLoop, LoopRecord
+from ecu.rx_guard import GuardedReceiver, SequenceTracker
+from ecu.safety import SafetyConfig
 from plant_hil.link_faults import LinkFaults, LinkFaultsConfig
 from plant_hil.rig_vehicle import VehicleSim
 from plant_hil.scenario import Scenario
@@ -87,11 +97,19 @@ class VehicleNode:
     """
 
     def __init__(self, scenario: Scenario, bus: can.BusABC, *, command_timeout_s: float = 0.005,
-                 lockstep_timeout_s: float = 2.0, link_faults: LinkFaultsConfig | None = None):
+                 lockstep_timeout_s: float = 2.0, link_faults: LinkFaultsConfig | None = None,
+                 ecu_resync_frames: int = SafetyConfig().resync_frames):
         self.scenario = scenario
         self.bus = bus
         self.veh = VehicleSim(scenario)
-        self.receiver = codec.Receiver(["BrakeCmd"])
+        # Rejected commands (an injector's copies, replays) move nothing, not even the counter check.
+        self.receiver = GuardedReceiver(["BrakeCmd"])
+        # Lockstep: which of our WheelSpeed frames the ECU's receive check accepts (the same rules), and the
+        # newest one the ECU must answer; the newest echo of a command our own check accepted on arrival.
+        self._ecu_view = SequenceTracker.for_frame("WheelSpeed", resync_frames=ecu_resync_frames)
+        self._await_ctr: int | None = None
+        self._rx_echo: int | None = None
+        self._arrival_rx = GuardedReceiver(["BrakeCmd"])  # lockstep with a command path: the check on arrival
         self.period_s = scenario.run.control_period_s
         self.period_ns = round(self.period_s * 1e9)
         self.command_timeout_s = command_timeout_s
@@ -185,6 +203,10 @@ class VehicleNode:
             self._wire_ns[seq] = self._clock()
         if seq > self._last_wired:
             self._last_wired = seq
+        if self._lockstep:
+            ctr = self._ctr_of_seq[seq] if seq < self._cap else msg.data[1] & 0x0F
+            if self._ecu_view.check(ctr) is None:
+                self._await_ctr = ctr  # the ECU accepts this frame: it runs a cycle and answers it
         self.bus.send(msg)
         self.stats.sent_wheel += 1
 
@@ -319,37 +341,47 @@ class VehicleNode:
                 return "stopped"
             self._sim_now_ns = veh.k * self.period_ns
             self._release_commands()  # delayed commands due this period
-            sent = self._send_wheel()
+            self._await_ctr = None
+            self._send_wheel()
             if self._lock_free_running:
                 self._drain()
-            elif sent:
-                # One answer per frame put on the bus (the ECU cycles once per WheelSpeed frame).
+            elif self._await_ctr is not None and not self._answered():
+                # Wait for the ECU's answer to the newest frame it accepts (see the module docstring).
                 deadline = time.monotonic() + timeout
-                answers = 0
-                while answers < sent:
+                while True:
                     left = deadline - time.monotonic()
-                    if left <= 0:
-                        break
-                    msg = recv(left)
+                    msg = recv(left) if left > 0 else None
                     if msg is None:
+                        # The ECU did not answer in wall time: conventional braking from here on, without waiting.
+                        self._lock_free_running = True
+                        self._cmd_time_s = -1e9
                         break
-                    if msg.arbitration_id == self._brake_id and self._answer(msg):
-                        answers += 1
-                if answers < sent:
-                    # The ECU did not answer in wall time: conventional braking from here on, without waiting.
-                    self._lock_free_running = True
-                    self._cmd_time_s = -1e9
+                    if msg.arbitration_id == self._brake_id:
+                        self._answer(msg)
+                        if self._answered():
+                            break
             self._apply()
         return "finished"
 
-    def _answer(self, msg: can.Message) -> bool:
-        """Lockstep: a BrakeCmd from the bus; True if it is a valid answer (whether or not a delay holds it)."""
+    def _answered(self) -> bool:
+        """Lockstep: a command naming the awaited frame (or a frame ahead of it) has arrived."""
+        echo = self._rx_echo
+        return echo is not None and (echo - self._await_ctr) % 16 < 8
+
+    def _answer(self, msg: can.Message) -> None:
+        """Lockstep: a BrakeCmd from the bus; notes its echo if our check accepts it on arrival (a delay on the
+        command path may still hold it back)."""
         path = self.links.command if self.links is not None else None
         if path is None:
-            return self._take(msg, self._rx_ns(msg, self._clock()), None)
-        valid = type(self._brake_codec.decode(msg)) is codec.BrakeCmd  # the frame, not yet its counter
+            if self._take(msg, self._rx_ns(msg, self._clock()), None):
+                cmd = self._cmd
+                if cmd.sensor_echo_valid:
+                    self._rx_echo = cmd.sensor_counter_echo
+            return
+        res = self._arrival_rx.decode(msg)
+        if type(res) is codec.BrakeCmd and res.sensor_echo_valid:
+            self._rx_echo = res.sensor_counter_echo
         self._receive(msg)
-        return valid
 
     def run_realtime(self, stop, preroll_s: float = 0.05, mode: str = "sleep") -> tuple[str, LoopRecord]:
         """Wall-clock paced run; returns the outcome and the loop's timing record."""

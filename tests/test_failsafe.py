@@ -137,10 +137,13 @@ def test_sensor_loss_puts_the_ecu_in_failsafe_within_the_configured_cycles_and_b
         c, _ = _cycle(app)
         back.append(c.ecu_mode is EcuMode.FAIL_SAFE)
     first_ok = back.index(False)
-    assert first_ok == safety.recovery_cycles  # the skipped counter after the gap rejects the first frame
+    # the counter jumped over the gap: the check follows the new sequence after resync_frames frames in it
+    # (ecu.rx_guard), so the first resync_frames - 1 frames are rejected, then recovery_cycles valid cycles
+    n_skipped = safety.resync_frames - 1
+    assert first_ok == safety.recovery_cycles + n_skipped - 1
     assert not any(back[first_ok:])
     assert app.counters()["failsafe_entered"] == 1 and app.counters()["failsafe_recovered"] == 1
-    assert app.counters()["rejected_by_cause"] == {"BAD_CRC": 1, "COUNTER_SKIPPED": 1}
+    assert app.counters()["rejected_by_cause"] == {"BAD_CRC": 1, "COUNTER_SKIPPED": n_skipped}
 
 
 def test_bad_frames_flag_marks_the_status_window_with_rejects():

@@ -1,0 +1,203 @@
+"""Receive check whose state only accepted frames move: rejected, duplicated or replayed frames never cost a
+genuine one.
+
+``codec.Receiver`` checks in AUTOSAR order and lets every CRC-valid frame move its alive-counter state: a frame
+rejected for its range after the counter check has already advanced the counter (the genuine frame with that
+counter is then COUNTER_REPEATED), and a frame more than max delta off resynchronises the check at once (the
+next genuine frame is then COUNTER_SKIPPED). With a fault injector on the bus every such copy therefore also
+threw away one genuine frame, and a burst of them several in a row (issue 14). ``GuardedReceiver`` has the same
+attributes and verdicts but decides in this order:
+
+1. ID, frame type, DLC, CRC, cantools decode, finiteness, DBC range (``FrameCodec.decode`` without a tracker);
+2. the alive counter (``SequenceTracker``): repeated (delta 0) or out of sequence (delta > max delta) is
+   rejected *without moving the state*; the check follows a new sequence only once ``resync_frames`` frames
+   in sequence with each other came with no frame of the current sequence in between (a sender that really
+   jumped -- restart, stall -- keeps counting; a replay or a forged counter is one frame);
+3. an optional plausibility check against the last accepted frame (``ecu.safety.wheel_speed_plausibility``):
+   a frame the physics cannot produce is rejected (counted as OUT_OF_RANGE on the bus, and as ``implausible``).
+
+Only then is the frame accepted and the counter committed. What E2E profile 2 cannot tell from a genuine frame
+stays possible: a CRC-valid copy whose counter lands 1..max delta ahead (``stuck_counter`` by chance, a replay
+of 16 n - 1 or 16 n - 2 frames, which ``plant_hil.faults.config`` refuses), or ``resync_frames`` forged frames in
+sequence with each other between two genuine ones.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Iterable
+
+from ecu.comms import codec, e2e
+from ecu.comms.codec import RejectReason
+
+_REPEATED = RejectReason.COUNTER_REPEATED
+_SKIPPED = RejectReason.COUNTER_SKIPPED
+_OUT_OF_RANGE = RejectReason.OUT_OF_RANGE
+_UNKNOWN_ID = RejectReason.UNKNOWN_ID
+_DECODE_ERROR = RejectReason.DECODE_ERROR
+
+#: plausibility(previous accepted values, new values, sensor periods between them) -> True if possible
+Plausibility = Callable[[tuple, tuple, int], bool]
+
+
+class SequenceTracker:
+    """Alive-counter check that only accepted frames move (stats named as ``codec.CounterTracker``'s).
+
+    ``verdict(counter)`` -> (None, periods) if the frame may be accepted, else (reason, 0); no state change.
+    ``accept(counter, periods)`` commits an accepted frame; ``reject(counter, reason)`` records a rejected one
+    (a frame out of sequence starts or extends the candidate sequence a resync needs).
+    """
+
+    __slots__ = ("max_delta", "modulus", "resync_frames", "last", "chain_last", "chain_len", "accepted", "lost",
+                 "repeated", "skipped", "resyncs")
+
+    def __init__(self, max_delta: int = 2, modulus: int = 16, resync_frames: int = 3) -> None:
+        if not 1 <= max_delta < modulus // 2:
+            raise ValueError(f"max_delta: 1..{modulus // 2 - 1}, got {max_delta}")
+        if resync_frames < 2:
+            raise ValueError(f"resync_frames: >= 2 (1 would follow every single forged counter), got {resync_frames}")
+        self.max_delta = max_delta
+        self.modulus = modulus
+        self.resync_frames = resync_frames
+        self.last: int | None = None
+        self.chain_last: int | None = None
+        self.chain_len = 0
+        self.accepted = self.lost = self.repeated = self.skipped = self.resyncs = 0
+
+    @classmethod
+    def for_frame(cls, name: str, max_delta: int | None = None, resync_frames: int = 3) -> "SequenceTracker":
+        cfg = e2e.config(name)
+        if cfg is None:
+            raise ValueError(f"frame {name!r} carries no alive counter (no E2EProfile in the DBC)")
+        return cls(cfg.max_delta_counter if max_delta is None else max_delta, cfg.counter_modulus, resync_frames)
+
+    def verdict(self, counter: int) -> tuple[RejectReason | None, int]:
+        last = self.last
+        if last is None:
+            return None, 1
+        m = self.modulus
+        d = (counter - last) % m
+        if d == 0:
+            return _REPEATED, 0
+        if d <= self.max_delta:
+            return None, d
+        c = self.chain_last
+        if c is not None and self.chain_len + 1 >= self.resync_frames:
+            dc = (counter - c) % m
+            if 1 <= dc <= self.max_delta:
+                return None, dc  # the sender really moved on: follow it
+        return _SKIPPED, 0
+
+    def accept(self, counter: int, periods: int) -> None:
+        last = self.last
+        if last is not None:
+            d = (counter - last) % self.modulus
+            if d <= self.max_delta:
+                self.lost += d - 1
+            else:
+                self.resyncs += 1
+                self.lost += periods - 1
+        self.last = counter
+        self.chain_last = None
+        self.chain_len = 0
+        self.accepted += 1
+
+    def reject(self, counter: int, reason: RejectReason) -> None:
+        if reason is _REPEATED:
+            self.repeated += 1
+            return
+        self.skipped += 1
+        c = self.chain_last
+        if c is not None and 1 <= (counter - c) % self.modulus <= self.max_delta:
+            self.chain_len += 1
+        else:
+            self.chain_len = 1
+        self.chain_last = counter
+
+    def check(self, counter: int) -> RejectReason | None:
+        """``codec.CounterTracker.check`` semantics on this tracker's rules (verdict + commit in one)."""
+        reason, periods = self.verdict(counter)
+        if reason is None:
+            self.accept(counter, periods)
+        else:
+            self.reject(counter, reason)
+        return reason
+
+    def reset(self) -> None:
+        """Forget the sequence (after a reception timeout): the next frame is accepted as the first."""
+        self.last = self.chain_last = None
+        self.chain_len = 0
+
+
+class GuardedReceiver:
+    """Drop-in for ``codec.Receiver`` (``decode``, ``accepted``, ``rejected``, ``reject_counts``, ``trackers``,
+    ``reset_counters``) with the decision order of the module docstring.
+
+    ``plausibility``: frame name -> check of a new frame against the last accepted one of that frame.
+    """
+
+    def __init__(self, frames: Iterable[str], max_delta: int | None = None, resync_frames: int = 3,
+                 plausibility: dict[str, Plausibility] | None = None) -> None:
+        names = tuple(frames)
+        codecs = {n: codec.frame_codec(n) for n in names}
+        self._by_id = {c.frame_id: c for c in codecs.values()}
+        self.trackers: dict[str, SequenceTracker] = {
+            n: SequenceTracker.for_frame(n, max_delta, resync_frames) for n, c in codecs.items() if c.e2e is not None}
+        self._tracker_by_id = {c.frame_id: self.trackers.get(n) for n, c in codecs.items()}
+        plausibility = plausibility or {}
+        self._plaus_by_id = {codecs[n].frame_id: f for n, f in plausibility.items()}
+        self._last_values: dict[int, tuple] = {}
+        self.accepted = 0
+        self.rejected = 0
+        self.implausible = 0  # also counted as OUT_OF_RANGE (the DBC's EcuRxDiag has no slot of its own)
+        self.reject_counts = [0] * (max(RejectReason) + 1)
+
+    def _reject(self, reason: RejectReason) -> RejectReason:
+        self.rejected += 1
+        self.reject_counts[reason] += 1
+        return reason
+
+    def decode(self, msg):
+        try:
+            fid = msg.arbitration_id
+            c = self._by_id.get(fid)
+        except Exception:
+            return self._reject(_DECODE_ERROR)
+        if c is None:
+            return self._reject(_UNKNOWN_ID)
+        res = c.decode(msg)
+        if type(res) is RejectReason:
+            return self._reject(res)
+        tracker = self._tracker_by_id[fid]
+        if tracker is None:
+            self.accepted += 1
+            return res
+        counter = res.alive_counter
+        reason, periods = tracker.verdict(counter)
+        if reason is not None:
+            tracker.reject(counter, reason)
+            return self._reject(reason)
+        check = self._plaus_by_id.get(fid)
+        if check is not None:
+            prev = self._last_values.get(fid)
+            resync = tracker.last is not None and (counter - tracker.last) % tracker.modulus > tracker.max_delta
+            # After a resync the sender was away for an unknown time: nothing to compare with.
+            if prev is not None and not resync and not check(prev, res, periods):
+                self.implausible += 1
+                return self._reject(_OUT_OF_RANGE)
+            self._last_values[fid] = res
+        tracker.accept(counter, periods)
+        self.accepted += 1
+        return res
+
+    def rejected_by_cause(self) -> dict[str, int]:
+        """Reject counts by cause name (OUT_OF_RANGE includes the implausible ones, also given alone)."""
+        rc = self.reject_counts
+        out = {r.name: rc[r] for r in RejectReason if rc[r]}
+        if self.implausible:
+            out["IMPLAUSIBLE"] = self.implausible
+        return out
+
+    def reset_counters(self) -> None:
+        for t in self.trackers.values():
+            t.reset()
+        self._last_values.clear()
