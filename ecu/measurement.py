@@ -103,13 +103,17 @@ class EcuTrace:
         return {name: a[:, i].copy() for i, name in enumerate(self.names)}
 
     def close(self) -> None:
-        """Flush the stream to its file (the page cache has it already; this is for a clean exit)."""
+        """Clean exit: unmap the stream and cut the file to the rows recorded (it was sized for ``capacity``,
+        sparse). The trace is then no longer recorded; ``columns()`` must come before."""
         if self._mm is not None:
+            import os
+
             self._count.release()
             self._rows.release()
             self._mm.flush()
             self._mm.close()
             self._mm = None
+            os.truncate(self.stream_path, _HEADER_BYTES + 8 * self._ncol * self.n)
 
 
 def read_stream(path) -> tuple[dict[str, np.ndarray], list[dict]]:

@@ -44,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loop", choices=("sleep", "precise"), default="sleep")
     p.add_argument("--link-faults", type=Path, default=None,
                    help="TOML with [sensor_path] / [command_path] delay, jitter, drop (plant_hil.link_faults)")
+    p.add_argument("--faults", type=Path, default=None,
+                   help="lockstep: a fault file whose injector runs in the vehicle's loop on simulated time "
+                        "(plant_hil.faults); its report goes to --injector-out")
+    p.add_argument("--injector-out", type=Path, default=None, help="folder for injector_report.json (--faults)")
     p.add_argument("--ready-file", type=Path, default=None)
     return p
 
@@ -99,6 +103,20 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"abs-plant: error: {exc}", file=sys.stderr)
         return 2
+    injector = None
+    if args.faults is not None:
+        from plant_hil.faults.config import load_fault_plan
+        from plant_hil.faults.injector import Injector
+
+        if args.mode != "lockstep":
+            print("abs-plant: error: --faults: only with --mode lockstep (in real time the injector is a node of "
+                  "its own: python -m plant_hil.faults.injector)", file=sys.stderr)
+            return 2
+        try:
+            injector = Injector(load_fault_plan(args.faults))
+        except ConfigError as exc:
+            print(f"abs-plant: error: {exc}", file=sys.stderr)
+            return 2
     try:
         bus = open_bus(args.bus, can_filters=dbc.can_filters("BrakeCmd"))
     except Exception as exc:
@@ -107,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.ready_file:
         args.ready_file.write_text(str(time.time()))
     node = VehicleNode(scenario, bus, command_timeout_s=args.command_timeout_ms * 1e-3,
-                       lockstep_timeout_s=args.lockstep_timeout_s, link_faults=faults)
+                       lockstep_timeout_s=args.lockstep_timeout_s, link_faults=faults, injector=injector)
     t0 = time.monotonic()
     record = None
     try:
@@ -122,6 +140,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         shutdown_quietly(bus)
     wall = time.monotonic() - t0
+    if injector is not None and args.injector_out is not None:
+        rep = injector.report()
+        rep.update({"outcome": outcome, "error": node.stats.error, "wall_s": wall, "in_vehicle_loop": True})
+        args.injector_out.mkdir(parents=True, exist_ok=True)
+        (args.injector_out / "injector_report.json").write_text(json.dumps(rep, indent=2) + "\n")
     if args.out:
         write_plant_outputs(args.out, node, outcome, mode=args.mode, wall_s=wall, record=record,
                             preroll_s=args.preroll_s if args.mode == "realtime" else 0.0)

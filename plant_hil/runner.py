@@ -21,7 +21,6 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from ecu.comms import dbc
 from ecu.typed_config import ConfigError
 from plant_hil.bus_server import BusServer
 from plant_hil.faults.events import EventRecord, RunClock
@@ -208,13 +207,13 @@ def run(opts: RunOptions) -> dict:
                 say(f"dashboard: open {url_file.read_text().strip()}")
         for name, argv in opts.extra_nodes:
             procs.start(name, [a.replace("{bus}", spec) for a in argv], ready_timeout_s=opts.ready_timeout_s)
-        if plan is not None and plan.injects:
-            wheel_id = dbc.frame_id("WheelSpeed")
-            copies_wheel = (any(c.frame == "WheelSpeed" for c in plan.corrupt)
-                            or any(b.frame == "WheelSpeed" or b.id == wheel_id for b in plan.babble))
-            if opts.mode == "lockstep" and copies_wheel:
-                say("faults: warning: in lockstep the ECU runs one cycle per WheelSpeed-ID frame, so injected "
-                    "WheelSpeed copies add ECU cycles and answers; use --realtime for injector faults")
+        if plan is not None and plan.injects and opts.mode == "lockstep":
+            # Lockstep: the injector runs in the vehicle's loop on simulated time (plant_hil.vehicle_node): its
+            # copies follow their genuine frame at once, as the file says, and the run is repeatable. A separate
+            # node lags under load, and a late copy is a different fault (issue 14).
+            plant_args += ["--faults", str(opts.faults), "--injector-out", str(out / "injector")]
+            say(f"faults: injector in the vehicle's lockstep loop, from {opts.faults}")
+        elif plan is not None and plan.injects:
             inj = procs.start("injector", ["-m", "plant_hil.faults.injector", "--bus", spec, "--faults",
                                            str(opts.faults), "--out", str(out / "injector"),
                                            "--duration-s", node_duration], ready_timeout_s=opts.ready_timeout_s)
@@ -427,26 +426,31 @@ def _finish_fault_log(plan, out: Path, log: dict) -> dict:
 def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float, faults: dict | None = None) -> dict:
     """Merge the nodes' measurements into summary.json, trace.csv, timing.json and the figures.
 
-    With a fault file (``faults``: the runner's fault log) the ECU may be missing (killed for good: no report)
-    or restarted (its trace starts at its own time 0): then the ECU columns of trace.csv are left empty.
+    What is said about the ECU comes from what survives kill -9 (``plant_hil.ecu_record``): its report at a
+    clean exit, else the trace it streamed to disk up to its last cycle (switches cut to those the bus log
+    shows), else the bus log's EcuSwitchEvents; ``summary["ecu_record"]["source"]`` names it. After a restart
+    the ECU's files are the last instance's: the ECU columns of trace.csv are left empty, switches come from
+    the bus log.
     """
+    from plant_hil.ecu_record import ecu_record
+
     plant_report = json.loads((out / "plant" / "plant_report.json").read_text())
-    ecu_path = out / "ecu" / "ecu_report.json"
     restarted = bool(faults and len(faults.get("ecu_instances", [])) > 1)
-    if ecu_path.exists():
-        ecu_report = json.loads(ecu_path.read_text())
+    cfg = scenario.controller
+    # What the ECU did, from what survives kill -9 (plant_hil.ecu_record): its report, else its streamed trace
+    # (+ the bus log's switch events), else the bus log.
+    rec = ecu_record(out / "ecu", out / "bus.log" if opts.record else None, cfg.period_s, restarted=restarted)
+    if rec["report"] is not None:
+        ecu_report = rec["report"]
     elif faults is not None:
         ecu_report = {"outcome": "killed", "error": "", "switch_events": [], "counters": None, "loop": None}
     else:
-        raise RunError(f"ECU wrote no report ({ecu_path})")
+        raise RunError(f"ECU wrote no report ({out / 'ecu' / 'ecu_report.json'})")
     plant_tr = read_trace(out / "plant", "plant_trace.csv")
-    has_trace = (out / "ecu" / "ecu_trace.csv").exists() and not restarted
-    ecu_tr = read_trace(out / "ecu", "ecu_trace.csv") if has_trace else {"time_s": np.empty(0)}
-    if not has_trace:
-        ecu_report = dict(ecu_report, switch_events=[])
+    ecu_tr = dict(rec["trace"]) if rec["trace"] is not None else {"time_s": np.empty(0)}
+    bus_times = rec["source"] == "bus_log"  # already simulated time since braking began
     preroll = plant_report.get("preroll_s", 0.0)
-    cfg = scenario.controller
-    switch_events = [dict(ev, time_s=ev["time_s"] - preroll) for ev in ecu_report["switch_events"]]
+    switch_events = [dict(ev, time_s=ev["time_s"] - (0.0 if bus_times else preroll)) for ev in rec["switch_events"]]
     if len(ecu_tr.get("time_s", [])):
         ecu_tr["time_s"] = ecu_tr["time_s"] - preroll
         keep = ecu_tr["time_s"] > -1e-9
@@ -456,7 +460,8 @@ def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float,
     summary = summarize(scenario, opts.controller, trace, plant_report["vehicle"], switch_events, wall_s)
     summary.update({"run_mode": opts.mode, "bus": opts.bus, "fallback_periods": plant_report["fallback_periods"],
                     "first_fallback_s": plant_report["first_fallback_s"],
-                    "ecu_outcome": ecu_report["outcome"], "plant_outcome": plant_report["outcome"]})
+                    "ecu_outcome": ecu_report["outcome"], "plant_outcome": plant_report["outcome"],
+                    "ecu_record": {k: v for k, v in rec.items() if k not in ("report", "trace", "switch_events")}})
     if faults is not None:
         summary["faults"] = _fault_summary(faults, plant_report, plant_tr, ecu_report,
                                            out / "bus.log" if opts.record else None, cfg.period_s, out / "plant")

@@ -14,8 +14,9 @@ integrates one period, and sends the WheelSpeed frame its sensor reads, plus Pla
   its receive check accepts (``ecu.runtime.run_lockstep``); the vehicle runs the same check
   (``ecu.rx_guard.SequenceTracker``) over the frames it puts on the wire and waits only for those, so a frame
   the ECU must reject (a counter jump after dropped frames) costs no wait.  The answer is the first command
-  the vehicle's own check accepts whose echo is not behind frame k's counter (an ECU that took a forged frame
-  with a counter ahead -- E2E cannot tell -- answers "ahead").  If no answer comes within
+  whose echo is not behind frame k's counter (an ECU that took a forged frame with a counter ahead -- E2E
+  cannot tell -- answers "ahead").  With a fault file the injector runs in this loop, on simulated time
+  (``_inject``).  If no answer comes within
   ``lockstep_timeout_s`` (the ECU died), it falls back to conventional braking and stops waiting.
 
 The rig is also the fault-insertion unit for timing (``plant_hil.link_faults``): with ``link_faults`` every
@@ -98,7 +99,7 @@ class VehicleNode:
 
     def __init__(self, scenario: Scenario, bus: can.BusABC, *, command_timeout_s: float = 0.005,
                  lockstep_timeout_s: float = 2.0, link_faults: LinkFaultsConfig | None = None,
-                 ecu_resync_frames: int = SafetyConfig().resync_frames):
+                 ecu_resync_frames: int = SafetyConfig().resync_frames, injector=None):
         self.scenario = scenario
         self.bus = bus
         self.veh = VehicleSim(scenario)
@@ -109,12 +110,14 @@ class VehicleNode:
         self._ecu_view = SequenceTracker.for_frame("WheelSpeed", resync_frames=ecu_resync_frames)
         self._await_ctr: int | None = None
         self._rx_echo: int | None = None
-        self._arrival_rx = GuardedReceiver(["BrakeCmd"])  # lockstep with a command path: the check on arrival
         self.period_s = scenario.run.control_period_s
         self.period_ns = round(self.period_s * 1e9)
         self.command_timeout_s = command_timeout_s
         self.lockstep_timeout_s = lockstep_timeout_s
         self.link_config = link_faults
+        # Lockstep: the fault injector runs in the rig's loop (plant_hil.faults.injector.Injector), on simulated
+        # time, so that its copies follow their genuine frame at once (see _inject).
+        self.injector = injector
         self.links: LinkFaults | None = None
         self.stats = NodeStats()
         self._truth_every = max(1, round(dbc.cycle_time_s("PlantTruth") / self.period_s))
@@ -144,6 +147,7 @@ class VehicleNode:
         self._k_produced = array("q", blank)
         self._k_applied = array("q", blank)
         self._ctr_of_seq = array("b", [-1]) * frames  # alive counter each produced frame carried
+        self._payload = array("q", blank)  # the 8 bytes each produced frame carried (little endian, signed)
 
     def _setup_links(self, lockstep: bool) -> None:
         self._lockstep = lockstep
@@ -160,13 +164,15 @@ class VehicleNode:
         """Per WheelSpeed frame produced (index = frame sequence number), int64; -1 where it never happened.
 
         produced_ns / wire_ns / arrival_ns / applied_ns: CLOCK_MONOTONIC, see the module docstring;
-        k_produced / k_applied: vehicle period index at production and when its answer took effect.
+        k_produced / k_applied: vehicle period index at production and when its answer took effect;
+        payload: the frame's 8 data bytes as a little-endian int64 (what a receiver may accept as genuine).
         """
         n = min(self.stats.produced_wheel, self._cap)
         view = lambda a: np.frombuffer(a, dtype=np.int64)[:n].copy()  # noqa: E731
         return {"produced_ns": view(self._produced_ns), "wire_ns": view(self._wire_ns),
                 "arrival_ns": view(self._arrival_ns), "applied_ns": view(self._applied_ns),
-                "k_produced": view(self._k_produced), "k_applied": view(self._k_applied)}
+                "k_produced": view(self._k_produced), "k_applied": view(self._k_applied),
+                "payload": view(self._payload)}
 
     # ------------------------------------------------------------------ frames
     def _send_wheel(self, demand_override: float | None = None) -> int:
@@ -184,6 +190,7 @@ class VehicleNode:
             self._ctr_of_seq[seq] = counter
             self._produced_ns[seq] = self._clock()
             self._k_produced[seq] = self.veh.k
+            self._payload[seq] = int.from_bytes(msg.data, "little", signed=True)
         path = self.links.sensor if self.links is not None else None
         if path is None:
             self._wire(msg, seq)
@@ -209,13 +216,29 @@ class VehicleNode:
                 self._await_ctr = ctr  # the ECU accepts this frame: it runs a cycle and answers it
         self.bus.send(msg)
         self.stats.sent_wheel += 1
+        if self.injector is not None:
+            for bad in self._inject(msg):
+                self.bus.send(bad)
 
     def _send_truth(self, fallback: bool) -> None:
         veh = self.veh
         car = veh.car
-        self.bus.send(codec.encode_plant_truth(veh.time_s, car.distance_m, veh.mu_true, car.slip_now(),
-                                               car.actuator.torque_nm, fallback))
+        msg = codec.encode_plant_truth(veh.time_s, car.distance_m, veh.mu_true, car.slip_now(),
+                                       car.actuator.torque_nm, fallback)
+        self.bus.send(msg)
         self.stats.sent_truth += 1
+        if self.injector is not None:
+            self._inject(msg)  # the injector's simulated clock
+
+    def _inject(self, msg: can.Message) -> list:
+        """Lockstep fault injection: the copies the injector makes of ``msg``, on simulated time.
+
+        As a separate node the injector lags under load, and a copy that arrives frames late is no longer the
+        fault its file describes: a skip_counter copy (counter + 5) delivered 3-4 frames late lands inside the
+        receiver's counter window and is accepted as genuine; the order also varied from run to run (issue 14).
+        In the rig's loop every copy follows its genuine frame at once and the run is repeatable.
+        """
+        return self.injector.on_frame(msg, self._sim_now_ns * 1e-9)
 
     def _rx_ns(self, msg: can.Message, now_ns: int) -> int:
         """The frame's bus receive time on CLOCK_MONOTONIC (python-can's wall-clock timestamp, converted)."""
@@ -342,6 +365,11 @@ class VehicleNode:
             self._sim_now_ns = veh.k * self.period_ns
             self._release_commands()  # delayed commands due this period
             self._await_ctr = None
+            if self.injector is not None:
+                for bad in self.injector.babble_due(self._sim_now_ns * 1e-9):  # babble on simulated time
+                    self.bus.send(bad)
+                    if bad.arbitration_id == self._brake_id:
+                        self._answer(bad, inject=False)  # our own receiver hears it too
             self._send_wheel()
             if self._lock_free_running:
                 self._drain()
@@ -368,20 +396,29 @@ class VehicleNode:
         echo = self._rx_echo
         return echo is not None and (echo - self._await_ctr) % 16 < 8
 
-    def _answer(self, msg: can.Message) -> None:
-        """Lockstep: a BrakeCmd from the bus; notes its echo if our check accepts it on arrival (a delay on the
-        command path may still hold it back)."""
+    def _answer(self, msg: can.Message, inject: bool = True) -> None:
+        """Lockstep: a BrakeCmd from the bus: notes its echo, then takes it (or puts it on the command path).
+
+        The echo is read from any frame that passes CRC, DLC and range, before the counter check: only the ECU
+        can make a command naming a frame newer than every command so far (a copy carries an old one), while a
+        copy E2E cannot tell from a genuine command (stuck_counter, by chance) may take the genuine answer's
+        counter and get it rejected. The newest echo is kept, so an old copy never moves it back.
+        """
+        res = self._brake_codec.decode(msg)
+        if type(res) is codec.BrakeCmd and res.sensor_echo_valid:
+            echo, cur = res.sensor_counter_echo, self._rx_echo
+            if cur is None or (echo - cur) % 16 < 8:
+                self._rx_echo = echo
         path = self.links.command if self.links is not None else None
         if path is None:
-            if self._take(msg, self._rx_ns(msg, self._clock()), None):
-                cmd = self._cmd
-                if cmd.sensor_echo_valid:
-                    self._rx_echo = cmd.sensor_counter_echo
-            return
-        res = self._arrival_rx.decode(msg)
-        if type(res) is codec.BrakeCmd and res.sensor_echo_valid:
-            self._rx_echo = res.sensor_counter_echo
-        self._receive(msg)
+            self._take(msg, self._rx_ns(msg, self._clock()), None)
+        else:
+            self._receive(msg)
+        if inject and self.injector is not None:
+            # the command's copies reach our receiver right after it (and the bus, for the log)
+            for bad in self._inject(msg):
+                self.bus.send(bad)
+                self._answer(bad, inject=False)
 
     def run_realtime(self, stop, preroll_s: float = 0.05, mode: str = "sleep") -> tuple[str, LoopRecord]:
         """Wall-clock paced run; returns the outcome and the loop's timing record."""

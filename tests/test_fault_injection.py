@@ -23,6 +23,7 @@ from ecu.app import EcuApplication
 from ecu.comms import codec, dbc, e2e
 from ecu.comms.codec import RejectReason as R
 from ecu.config import ControllerConfig
+from ecu.safety import SafetyConfig
 from ecu.typed_config import ConfigError
 from plant_hil.faults import mutate
 from plant_hil.faults.config import CORRUPT_KINDS, load_fault_plan, plan_from_mapping
@@ -252,11 +253,20 @@ def _phys(data: bytes, name: str) -> float:
     return ((int.from_bytes(data, "little") >> s.start) & ((1 << s.length) - 1)) * s.scale + s.offset
 
 
+SAFETY = SafetyConfig()
+
+
 class Oracle:
-    """An independent reading of the receive rules (crccheck's CRC directly, bit arithmetic from the DBC)."""
+    """An independent reading of the ECU's receive rules (crccheck's CRC directly, bit arithmetic from the DBC;
+    the order and state rules of ecu.rx_guard: range before counter, a rejected frame moves nothing, a new
+    counter sequence is followed after resync_frames frames in sequence, plausibility against the last
+    accepted frame)."""
 
     def __init__(self):
         self.last = None
+        self.chain_last = None
+        self.chain_len = 0
+        self.prev = None
 
     def verdict(self, m) -> R | tuple:
         if not isinstance(m, can.Message):
@@ -270,18 +280,29 @@ class Oracle:
             return R.BAD_DLC
         if Crc8Autosar.calc(data[1:8] + bytes([DATA_IDS[data[1] & 0x0F]])) != data[0]:
             return R.BAD_CRC
+        values = tuple(_phys(data, n) for n in PHYS)
+        if any(v > SIG[n].maximum + 1e-9 for v, n in zip(values, PHYS)):
+            return R.OUT_OF_RANGE
         c = data[1] & 0x0F
+        steps, resync = 1, False
         if self.last is not None:
             delta = (c - self.last) % 16
             if delta == 0:
                 return R.COUNTER_REPEATED
-            self.last = c
+            steps = delta
             if delta > MAX_DELTA:
-                return R.COUNTER_SKIPPED
-        self.last = c
-        values = tuple(_phys(data, n) for n in PHYS)
-        if any(v > SIG[n].maximum + 1e-9 for v, n in zip(values, PHYS)):
-            return R.OUT_OF_RANGE
+                dc = (c - self.chain_last) % 16 if self.chain_last is not None else 0
+                if self.chain_len + 1 >= SAFETY.resync_frames and 1 <= dc <= MAX_DELTA:
+                    steps, resync = dc, True
+                else:
+                    self.chain_len = self.chain_len + 1 if 1 <= dc <= MAX_DELTA else 1
+                    self.chain_last = c
+                    return R.COUNTER_SKIPPED
+        if self.prev is not None and not resync and (
+                abs(values[0] - self.prev[0]) > SAFETY.max_wheel_step_radps * steps
+                or abs(values[1] - self.prev[1]) > SAFETY.max_speed_step_mps * steps):
+            return R.OUT_OF_RANGE  # implausible
+        self.last, self.chain_last, self.chain_len, self.prev = c, None, 0, values
         return values + (bool((data[1] >> 4) & 1),)
 
 
@@ -290,11 +311,17 @@ class Fuzzer:
 
     def __init__(self):
         self.k = 0
+        self.w, self.v = 150.0, 50.0
         self.sent: list[can.Message] = []
 
     def genuine(self, rng) -> can.Message:
-        m = codec.encode_wheel_speed(rng.uniform(0, 300), rng.uniform(0, 100), rng.uniform(0, 4000),
-                                     rng.random() < 0.9, self.k)
+        # a random walk a wheel can do (well inside the plausibility steps), now and then a jump it cannot
+        if rng.random() < 0.03:
+            self.w, self.v = rng.uniform(0, 300), rng.uniform(0, 100)
+        else:
+            self.w = min(300.0, max(0.0, self.w + rng.uniform(-5.0, 5.0)))
+            self.v = min(100.0, max(0.0, self.v + rng.uniform(-0.3, 0.3)))
+        m = codec.encode_wheel_speed(self.w, self.v, rng.uniform(0, 4000), rng.random() < 0.9, self.k)
         self.k += 1
         return m
 
@@ -385,7 +412,8 @@ def test_fuzz_volume_was_10_to_the_5():
     if FUZZ_COUNT["examples"] == 0:
         pytest.skip("fuzz test not run in this session (selected alone)")
     assert FUZZ_COUNT["frames"] >= 100_000
-    assert 0.2 < FUZZ_COUNT["accepted"] / FUZZ_COUNT["frames"] < 0.8  # both sides of the checks were exercised
+    # both sides of the checks were exercised (mutated copies use up genuine counters: the stream jumps often)
+    assert 0.1 < FUZZ_COUNT["accepted"] / FUZZ_COUNT["frames"] < 0.8
 
 
 # -------------------------------------------------------------------------------- the injector on a real bus

@@ -36,7 +36,10 @@ what was expected (``abs-hil`` exits 2 on it)::
     [sensor_path]              # path faults (drop/delay/duplicate/reorder): handed to the vehicle's
     [command_path]             # --link-faults (plant_hil.link_faults) unchanged; validated there
 
-What each corrupt kind does to the ECU's (or the vehicle's) receiver, profile 2 and max delta 2:
+What each corrupt kind does to the ECU's (or the vehicle's) receive check (``ecu.rx_guard.GuardedReceiver``:
+range before counter, and a rejected frame moves no counter state, so no copy costs a genuine frame; the
+plain ``codec.Receiver`` also rejects the genuine frame after an out_of_range, skip_counter or replay copy),
+profile 2 and max delta 2:
 
 =============  =======================================================  =====================================
 kind           the copy                                                 receiver verdict
@@ -45,14 +48,14 @@ bad_crc        genuine payload, CRC byte xor a non-zero byte            BAD_CRC
 bit_flip       genuine payload with ``bits`` random bits flipped         BAD_CRC (always for bits <= 3: CRC-8
                                                                         H2F has Hamming distance 4 here)
 wrong_dlc      genuine payload cut or zero-padded to ``dlc``             BAD_DLC
-out_of_range   next counter, valid CRC, a physical signal above its     OUT_OF_RANGE, and the genuine frame
-               DBC maximum                                              with that counter then COUNTER_REPEATED
+out_of_range   next counter, valid CRC, a physical signal above its     OUT_OF_RANGE
+               DBC maximum
 stuck_counter  genuine content, valid CRC, counter frozen at the value  COUNTER_REPEATED / _SKIPPED (or, by
                seen when the window opened                              chance, accepted: its content is real)
-skip_counter   genuine content, counter + max_delta + 3, valid CRC      COUNTER_SKIPPED, and the next genuine
-                                                                        frame too (the receiver resyncs)
-duplicate      the genuine frame again                                  COUNTER_REPEATED
-replay         the genuine frame of ``age_frames`` frames ago            COUNTER_SKIPPED (+ the next genuine)
+skip_counter   genuine content, counter + max_delta + 3, valid CRC      COUNTER_SKIPPED
+duplicate      the genuine frame again                                  COUNTER_REPEATED (or _SKIPPED if it
+                                                                        arrives after the next genuine one)
+replay         the genuine frame of ``age_frames`` frames ago            COUNTER_SKIPPED
 =============  =======================================================  =====================================
 """
 
@@ -124,7 +127,8 @@ class CorruptFault:
     probability: float = param(0.0, ge=0.0, le=1.0, source="0: use every_n")
     bits: int = param(1, ge=1, le=64, source="bit_flip: 1 bit, the classic single-event upset")
     dlc: int = param(7, ge=0, le=8, source="wrong_dlc: one byte short")
-    age_frames: int = param(3, ge=1, le=64, source="replay: beyond max delta 2, so the receiver must reject it")
+    age_frames: int = param(3, ge=1, le=64, source="replay: beyond max delta 2, so the receiver must reject it "
+                                                   "(ages 16 n - 1, 16 n - 2 are refused: E2E cannot tell them)")
     start_s: float = param(0.0, ge=0, unit="s")
     stop_s: float | None = param(None, ge=0, unit="s", source="None: until the end")
 
@@ -137,6 +141,19 @@ class CorruptFault:
                              f"{self.every_n}, probability={self.probability}")
         if self.kind == "wrong_dlc" and self.dlc == 8:
             raise ValueError("dlc: not 8 (the DBC length) for kind 'wrong_dlc', got 8")
+        if self.kind == "replay":
+            # The replayed frame's alive counter is age_frames behind mod 16: 1..max delta ahead of the newest
+            # one, it is indistinguishable from a genuine frame for E2E profile 2 (no freshness beyond the
+            # counter), so a fault that promises "rejected" cannot be built from it.
+            from ecu.comms import e2e
+
+            cfg = e2e.config(self.frame)
+            ahead = (-self.age_frames) % cfg.counter_modulus
+            if 1 <= ahead <= cfg.max_delta_counter:
+                m = cfg.counter_modulus
+                raise ValueError(f"age_frames: a replay E2E profile 2 can detect, age_frames mod {m} in "
+                                 f"0..{m - cfg.max_delta_counter - 1} (this one's counter lands {ahead} ahead, inside "
+                                 f"E2EMaxDeltaCounter {cfg.max_delta_counter}: accepted as genuine), got {self.age_frames}")
         _check_window(self.start_s, self.stop_s)
 
 
