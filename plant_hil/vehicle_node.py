@@ -106,7 +106,7 @@ class VehicleNode:
         # Rejected commands (an injector's copies, replays) move nothing, not even the counter check.
         self.receiver = GuardedReceiver(["BrakeCmd"])
         # Lockstep: which of our WheelSpeed frames the ECU's receive check accepts (the same rules), and the
-        # newest one the ECU must answer; the newest echo of a command our own check accepted on arrival.
+        # newest one the ECU must answer; the newest echo read from a command that passed CRC, DLC and range.
         self._ecu_view = SequenceTracker.for_frame("WheelSpeed", resync_frames=ecu_resync_frames)
         self._await_ctr: int | None = None
         self._rx_echo: int | None = None
