@@ -11,8 +11,10 @@ file removes the ECU (kill_ecu, kill_restart_ecu, stop_bus_server: those are pri
 the vehicle), but none that can reach a counter check. If a file falls back and its load-only variant does not,
 the cause is an interaction of the copies with the receive check, not starvation of the bus.
 
-Real time is noisy on a shared machine: the figures are printed with the machine's load average; the judgement
-is printed per file, nothing is asserted.
+Real time is noisy on a shared machine: the figures are printed with the machine's load average, and with the
+stalls of each run (vehicle periods integrated without a sensor frame; ECU deadlines skipped after an overrun):
+a fallback right after a stall is the fail-safe rule at work (sensor or commands quiet for longer than its
+timeout), not a fault file's doing. The judgement is printed per file, nothing is asserted.
 """
 
 from __future__ import annotations
@@ -93,7 +95,9 @@ def one_run(scenario: Path, faults: Path | None, out: Path) -> dict:
                        progress=False, record=False, faults=faults))
     plant = json.loads((out / "plant" / "plant_report.json").read_text())
     stall_fb = fallback_after_stalls(out / "plant")
-    return {"fallback_after_stall": stall_fb,"iae": s["iae"], "stop_m": s["stop_distance_m"], "switches": len(s["switches"]),
+    ecu_path = out / "ecu" / "ecu_report.json"  # absent if the file killed the ECU
+    loop = json.loads(ecu_path.read_text()).get("loop") if ecu_path.exists() else None
+    return {"fallback_after_stall": stall_fb, "ecu_skipped_deadlines": loop["skipped_cycles"] if loop else None,"iae": s["iae"], "stop_m": s["stop_distance_m"], "switches": len(s["switches"]),
             "fallback": s["fallback_periods"], "first_fallback_s": s["first_fallback_s"],
             "caught_up": plant["caught_up_periods"],
             "e2e_p99_us": (plant["latency_us"] or {}).get("p99")}
@@ -131,10 +135,11 @@ def main(argv=None) -> int:
                 r = one_run(args.scenario, f, tmp / f"{name}_{i}")
                 r["wall_s"] = time.monotonic() - t0
                 results.setdefault(name, []).append(r)
-                print(f"  {name} #{i + 1}: IAE {r['iae']:.4f}, stop {r['stop_m']:.2f} m, {r['switches']} switches, "
+                stop = f"{r['stop_m']:.2f} m" if r["stop_m"] is not None else "no stop"
+                print(f"  {name} #{i + 1}: IAE {r['iae']:.4f}, stop {stop}, {r['switches']} switches, "
                       f"fallback {r['fallback']} ({r['fallback_after_stall']} within 40 periods after a stall; first "
-                      f"{r['first_fallback_s']}), caught-up periods "
-                      f"{r['caught_up']}, e2e p99 {r['e2e_p99_us']} us", flush=True)
+                      f"{r['first_fallback_s']}), vehicle caught-up periods {r['caught_up']}, ECU skipped "
+                      f"deadlines {r['ecu_skipped_deadlines']}, e2e p99 {r['e2e_p99_us']} us", flush=True)
     clean = statistics.fmean(r["iae"] for r in results["clean"])
     print(f"\n| case | IAE (runs) | IAE / clean | fallback periods | verdict |\n|---|---|---|---|---|")
     for name, runs in results.items():

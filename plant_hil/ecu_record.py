@@ -30,7 +30,7 @@ def switch_events_from_bus_log(bus_log: Path, period_s: float) -> list[dict]:
     ``time_s`` is simulated time rebuilt from the log: the newest PlantTruth.SimTime_s plus one period per
     WheelSpeed frame the ECU's receive check would accept (an injector's copies are not counted), minus the
     cycles between the switch (its CycleCount) and the cycle that sent the frame (the last EcuTiming's
-    CycleCount plus the BrakeCmds since: the ECU sends one per cycle). Exact in lockstep; in real time the ECU's
+    CycleCount plus the BrakeCmds since: the ECU sends one per cycle). To a period in lockstep; in real time the ECU's
     cycles and the sensor's periods drift apart by a few, so it is good to a few ms.
     """
     ids = {n: dbc.frame_id(n) for n in ("PlantTruth", "WheelSpeed", "BrakeCmd", "EcuTiming", "EcuSwitchEvent")}
