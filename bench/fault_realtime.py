@@ -97,7 +97,8 @@ def one_run(scenario: Path, faults: Path | None, out: Path) -> dict:
     stall_fb = fallback_after_stalls(out / "plant")
     ecu_path = out / "ecu" / "ecu_report.json"  # absent if the file killed the ECU
     loop = json.loads(ecu_path.read_text()).get("loop") if ecu_path.exists() else None
-    return {"fallback_after_stall": stall_fb, "ecu_skipped_deadlines": loop["skipped_cycles"] if loop else None,"iae": s["iae"], "stop_m": s["stop_distance_m"], "switches": len(s["switches"]),
+    return {"fallback_after_stall": stall_fb, "ecu_skipped_deadlines": loop["skipped_cycles"] if loop else None,
+            "iae": s["iae"], "stop_m": s["stop_distance_m"], "switches": len(s["switches"]),
             "fallback": s["fallback_periods"], "first_fallback_s": s["first_fallback_s"],
             "caught_up": plant["caught_up_periods"],
             "e2e_p99_us": (plant["latency_us"] or {}).get("p99")}

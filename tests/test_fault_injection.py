@@ -56,6 +56,8 @@ BAD_FILES = [
     ('[[corrupt]]\nframe = "WheelSpeed"\nkind = "bit_flip"\nevery_n = 5\nbits = 0\n', "corrupt[0].bits"),
     ('[[corrupt]]\nframe = "WheelSpeed"\nkind = "wrong_dlc"\nevery_n = 5\ndlc = 8\n', "corrupt[0].dlc"),
     ('[[corrupt]]\nframe = "WheelSpeed"\nkind = "bad_crc"\nprobability = 1.5\n', "corrupt[0].probability"),
+    # a replay E2E profile 2 cannot detect: its counter lands 2 ahead, inside the max delta
+    ('[[corrupt]]\nframe = "BrakeCmd"\nkind = "replay"\nevery_n = 5\nage_frames = 14\n', "corrupt[0].age_frames"),
     ('[[corrupt]]\nframe = "WheelSpeed"\nkind = "bad_crc"\nevery_n = 2\nstart_s = 3.0\nstop_s = 1.0\n',
      "corrupt[0].stop_s"),
     ('[[babble]]\nrate_hz = 100.0\n', "babble[0].frame"),  # neither frame nor id

@@ -152,8 +152,9 @@ class CorruptFault:
             if 1 <= ahead <= cfg.max_delta_counter:
                 m = cfg.counter_modulus
                 raise ValueError(f"age_frames: a replay E2E profile 2 can detect, age_frames mod {m} in "
-                                 f"0..{m - cfg.max_delta_counter - 1} (this one's counter lands {ahead} ahead, inside "
-                                 f"E2EMaxDeltaCounter {cfg.max_delta_counter}: accepted as genuine), got {self.age_frames}")
+                                 f"0..{m - cfg.max_delta_counter - 1} (this one's counter lands {ahead} ahead, "
+                                 f"inside E2EMaxDeltaCounter {cfg.max_delta_counter}: accepted as genuine), "
+                                 f"got {self.age_frames}")
         _check_window(self.start_s, self.stop_s)
 
 
