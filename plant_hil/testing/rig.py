@@ -1,0 +1,743 @@
+"""The rig for a test: bus, ECU and the vehicle (or a stimulus node instead of it), with signal-level checks.
+
+``Rig(scenario, mode=..., bus=...)`` starts what a test needs and :meth:`Rig.close` stops all of it (processes
+terminated then killed, bus connections shut down, a bus server it started stopped), also after a failing or
+interrupted test.
+
+Lockstep (deterministic).  The vehicle (``plant="vehicle"``: ``plant_hil.vehicle_node.VehicleNode``, unchanged)
+or the stimulus node (``plant="stimulus"``: an :class:`~plant_hil.testing.interaction.InteractionLayer`) runs in
+a thread of the test process and is the lockstep's clock: it sends WheelSpeed k, waits for the ECU's answer,
+integrates period k.  Every frame passes through the rig's tap on the way (sent frames on send, the ECU's
+frames as the node reads them), stamped with the simulated time of the period it belongs to (``k * period``);
+the ECU's other frames of cycle k arrive behind its BrakeCmd and are stamped ``(k + 1) * period``.  The node
+only advances while the test waits: ``wait_for`` lets it run until the condition holds or the window ends, then
+it stops at the start of the next period.  So the same test sees the same frames at the same simulated times
+every run, and a stimulus set after a wait takes effect at a defined period (the next one), or at ``at_s``.
+
+Real time.  ECU and vehicle are processes paced by the wall clock (a stimulus node is a thread of the test
+process); the rig listens on its own bus connection and times frames by their receive time, in wall seconds
+since the rig started.  Waits are in wall time.
+
+Buses: whatever ``ecu.comms.bus.open_bus`` opens; ``None`` = the runner's default (``RunOptions.bus``).  A bus
+that needs a server (``remote`` without a URL) gets one for the rig, as ``abs-hil run`` does; ``virtual`` runs
+the ECU as a thread too (lockstep only, fastest).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import can
+
+from ecu.comms import codec, dbc
+from ecu.comms.bus import open_bus, resolve_bus_spec, shutdown_quietly
+from ecu.typed_config import load_toml
+from plant_hil.scenario import Scenario, resolve_scenario_path, scenario_from_mapping
+from plant_hil.testing import _toml
+from plant_hil.testing.interaction import InteractionLayer, PeriodicFrame
+from plant_hil.testing.monitors import CycleTimeMonitor, E2EMonitor
+from plant_hil.testing.signals import Condition, SignalStore, WindowStats, _fmt, as_condition, split_name
+
+MODES = ("lockstep", "realtime")
+PLANTS = ("vehicle", "stimulus")
+
+
+class RigError(RuntimeError):
+    """The rig could not start, a node failed, or a request cannot be met (the message says which and why)."""
+
+
+def default_bus() -> str | None:
+    """The bus `abs-hil run` uses when none is given (``RunOptions.bus``)."""
+    from plant_hil.runner import RunOptions
+
+    for f in dataclasses.fields(RunOptions):
+        if f.name == "bus":
+            return f.default
+    return None
+
+
+# ---------------------------------------------------------------------------------------------- bus host
+class BusHost:
+    """The bus the rig's nodes share: a spec for ``open_bus`` and, where the bus needs one, its server.
+
+    Follows ``abs-hil run``: ``remote`` without a URL starts a python-can-remote server on 127.0.0.1 (free
+    port); ``virtual`` gets a channel of its own; anything else (``socketcan:vcan0``, ``remote:URL``) is used as
+    it is.  A context manager; ``close()`` stops the server.
+    """
+
+    def __init__(self, spec: str | None = None, *, workdir: Path | None = None):
+        spec = spec if spec is not None else default_bus()
+        self.requested = spec
+        self.server = None
+        parsed = resolve_bus_spec(spec)
+        self.interface = parsed.interface
+        if spec == "remote":
+            from plant_hil.bus_server import BusServer
+
+            log = workdir / "bus_server.log" if workdir is not None else None
+            self.server = BusServer(log_path=log).start()
+            self.spec = f"remote:{self.server.url}"
+        elif parsed.interface == "virtual":
+            chan = (spec or "").partition(":")[2]
+            self.spec = f"virtual:{chan or 'abs-test-' + uuid.uuid4().hex[:8]}"
+        else:
+            self.spec = str(spec) if spec else str(parsed)
+
+    @property
+    def in_process(self) -> bool:
+        return self.interface == "virtual"
+
+    def close(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    def __enter__(self) -> "BusHost":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"BusHost({self.spec})"
+
+
+# ---------------------------------------------------------------------------------------------- results
+@dataclass
+class Hit:
+    """A condition seen: rig time, the values of the condition's signals then, time since the wait began."""
+
+    time_s: float
+    values: dict[str, float]
+    elapsed_s: float = 0.0
+
+    def __str__(self) -> str:
+        vals = ", ".join(f"{k} = {_fmt(v)}" for k, v in self.values.items())
+        return f"{vals} at {self.time_s:.3f} s"
+
+
+@dataclass
+class _Request:
+    start_s: float
+    end_s: float
+    end_k: int
+    cond: Condition | None
+    stats: WindowStats | None
+    hit: Hit | None = None
+    done: bool = False
+
+
+@dataclass
+class RigConfig:
+    """What a rig runs. ``ecu_overrides``: ``{"controller": {...}, "safety": {...}}`` laid over the scenario's
+    calibration for the ECU only (the vehicle keeps the scenario's); ``scenario_overrides``: laid over the
+    scenario file for both; ``stimulus``: frames the stimulus node sends, ``{frame: {signal: value}}``."""
+
+    scenario: str | Path
+    mode: str = "lockstep"
+    bus: str | None = None
+    controller: str = "acm"
+    plant: str = "vehicle"
+    scenario_overrides: Mapping[str, Any] = field(default_factory=dict)
+    ecu_overrides: Mapping[str, Any] = field(default_factory=dict)
+    stimulus: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    ready_timeout_s: float = 30.0
+    answer_timeout_s: float = 2.0  # lockstep: wall time to wait for the ECU's answer to a WheelSpeed frame
+    wall_bound_s: float = 300.0  # any single request that takes longer than this (wall) is an error
+    seed: int = 0
+
+
+class _Tap:
+    """The lockstep node's bus: every frame it sends or reads goes past the rig first."""
+
+    def __init__(self, rig: "Rig", bus: can.BusABC):
+        self.rig = rig
+        self.bus = bus
+        self._brake_id = dbc.frame_id("BrakeCmd")
+        self.channel_info = getattr(bus, "channel_info", "tap")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        rig = self.rig
+        t = rig._now_lockstep()
+        out = rig.il.rewrite(msg, t)
+        if out is None:
+            if msg.arbitration_id == rig._wheel_id and rig.config.plant == "vehicle":
+                raise RigError("WheelSpeed stopped while the vehicle runs in lockstep: the ECU cycles once per "
+                               "WheelSpeed frame, so no frame means no ECU cycle and no answer; for sensor loss in "
+                               "lockstep use wrong_crc(n), freeze_counter() or WheelSpeed.SensorStatus = 0, or "
+                               "run in real time")
+            return
+        self.bus.send(out)
+        rig._observe(out, t)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next BrakeCmd; every other frame read on the way is observed and not returned."""
+        deadline = time.monotonic() + (timeout or 0.0)
+        rig = self.rig
+        while True:
+            left = deadline - time.monotonic()
+            msg = self.bus.recv(max(left, 0.0))
+            if msg is None:
+                return None
+            rig._observe(msg, rig._now_lockstep())
+            if msg.arbitration_id == self._brake_id:
+                return msg
+            if left <= 0:
+                return None
+
+    def shutdown(self) -> None:
+        pass
+
+
+class Rig:
+    """See the module docstring.  Use as a context manager, or call :meth:`start` / :meth:`close`."""
+
+    def __init__(self, config: RigConfig, *, workdir: Path, bus_host: BusHost | None = None):
+        if config.mode not in MODES:
+            raise RigError(f"mode: one of {', '.join(MODES)}, got {config.mode!r}")
+        if config.plant not in PLANTS:
+            raise RigError(f"plant: one of {', '.join(PLANTS)}, got {config.plant!r}")
+        self.config = config
+        self.workdir = Path(workdir)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self._own_host = bus_host is None
+        self._host = bus_host
+        self.mode = config.mode
+        self.store = SignalStore()
+        self.il = InteractionLayer(seed=config.seed)
+        self.monitors: list = []
+        self.frames: list[tuple[float, can.Message]] = []  # every frame observed, in order
+        self._cv = threading.Condition()
+        self._req: _Request | None = None
+        self._closing = False
+        self._ended = ""
+        self._error: BaseException | None = None
+        self._paused = False
+        self._k = 0
+        self._sched: list[tuple[int, Any]] = []  # (period, action) applied at the start of that period
+        self._threads: list[threading.Thread] = []
+        self._buses: list[can.BusABC] = []
+        self._procs = None
+        self._ecu_stop = threading.Event()
+        self._rt_stop = threading.Event()
+        self._t0 = time.monotonic()
+        self._wheel_id = dbc.frame_id("WheelSpeed")
+        self.node = None
+        self.ecu_app = None
+        self.started = False
+
+    # ------------------------------------------------------------------ set up
+    def _load(self) -> None:
+        cfg = self.config
+        path = resolve_scenario_path(cfg.scenario)
+        data = load_toml(path)
+        data.setdefault("name", path.stem)
+        data = _toml.deep_merge(data, cfg.scenario_overrides)
+        self.scenario_path = path
+        self.scenario: Scenario = scenario_from_mapping(data, source=str(path))
+        self.period_s = self.scenario.run.control_period_s
+        self._scenario_data = data
+        ecu_doc = {"run": {"control_period_s": self.period_s},
+                   "controller": _toml.deep_merge(data.get("controller", {}), cfg.ecu_overrides.get("controller", {})),
+                   "safety": _toml.deep_merge(data.get("safety", {}), cfg.ecu_overrides.get("safety", {}))}
+        unknown = set(cfg.ecu_overrides) - {"controller", "safety"}
+        if unknown:
+            raise RigError(f"ecu_overrides: only [controller] and [safety] tables, got {sorted(unknown)}")
+        self.ecu_config_path = self.workdir / "ecu_config.toml"
+        self.ecu_config_path.write_text(_toml.dumps(ecu_doc))
+        from ecu.__main__ import load_configs
+
+        self.ecu_controller_config, self.ecu_safety = load_configs(self.ecu_config_path)  # ConfigError if bad
+
+    def start(self) -> "Rig":
+        if self.started:
+            return self
+        self.started = True
+        try:
+            self._load()
+            if self._host is None:
+                self._host = BusHost(self.config.bus, workdir=self.workdir)
+            if self._host.in_process and self.mode != "lockstep":
+                raise RigError(f"bus {self._host.spec}: the in-process virtual bus runs lockstep only; use a "
+                               f"cross-process bus (the default, or socketcan:vcan0) for real time")
+            self._start_ecu()
+            if self.mode == "lockstep":
+                self._start_lockstep()
+            else:
+                self._start_realtime()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    @property
+    def bus_spec(self) -> str:
+        return self._host.spec
+
+    def _open(self, **kw) -> can.BusABC:
+        bus = open_bus(self._host.spec, **kw)
+        self._buses.append(bus)
+        return bus
+
+    def _processes(self):
+        if self._procs is None:
+            from plant_hil.runner import ProcessSet
+
+            self._procs = ProcessSet(self.workdir)
+        return self._procs
+
+    def _start_ecu(self) -> None:
+        cfg = self.config
+        if self._host.in_process:
+            from ecu.app import EcuApplication
+            from ecu.runtime import run_lockstep
+
+            self.ecu_app = app = EcuApplication(self.ecu_controller_config, cfg.controller, self.ecu_safety)
+            bus = self._open(can_filters=dbc.can_filters("WheelSpeed"))
+            th = threading.Thread(target=run_lockstep, name="rig-ecu", daemon=True,
+                                  args=(app, bus), kwargs={"stop": self._ecu_stop.is_set, "idle_timeout_s": 3600.0,
+                                                           "poll_s": 0.01})
+            th.start()
+            self._ecu_thread = th
+            return
+        duration = self.scenario.run.max_time_s * 3 + 600
+        argv = ["-m", "ecu", "--bus", self._host.spec, "--mode", self.mode, "--controller", cfg.controller,
+                "--config", str(self.ecu_config_path), "--duration-s", str(duration), "--idle-timeout-s", "3600"]
+        try:
+            self.ecu_child = self._processes().start("ecu", argv, ready_timeout_s=cfg.ready_timeout_s)
+        except Exception as exc:
+            raise RigError(f"ECU did not start on {self._host.spec}: {exc}") from exc
+
+    def _setup_stimulus(self) -> None:
+        stim = dict(self.config.stimulus)
+        if "WheelSpeed" not in stim:
+            run = self.scenario.run
+            v = run.initial_speed_mps
+            stim = {"WheelSpeed": {"SensorStatus": 1, "VehicleSpeed_mps": v,
+                                   "WheelSpeed_radps": v / self.scenario.vehicle.wheel_radius_m,
+                                   "BrakeDemand_Nm": self.scenario.driver.brake_demand_nm}, **stim}
+        for name, values in stim.items():
+            self.il.add(name, values)
+
+    def _start_lockstep(self) -> None:
+        bus = self._open()  # every frame (the tap sorts them)
+        tap = _Tap(self, bus)
+        if self.config.plant == "vehicle":
+            from plant_hil.vehicle_node import VehicleNode
+
+            self.node = VehicleNode(self.scenario, tap, lockstep_timeout_s=self.config.answer_timeout_s)
+            target = self._vehicle_loop
+        else:
+            self._setup_stimulus()
+            self._tap = tap
+            target = self._stimulus_loop
+        th = threading.Thread(target=self._guard(target), name="rig-lockstep", daemon=True)
+        self._threads.append(th)
+        th.start()
+        # Wait until the node stands at period 0.
+        with self._cv:
+            end = time.monotonic() + self.config.ready_timeout_s
+            while not self._paused and not self._ended:
+                if time.monotonic() > end:
+                    raise RigError("lockstep node did not reach period 0")
+                self._cv.wait(0.1)
+        self._raise_node_error()
+
+    def _start_realtime(self) -> None:
+        cfg = self.config
+        listen = self._open()
+        self._t0 = time.monotonic()
+        self._t0_wall = time.time()
+        th = threading.Thread(target=self._guard(self._listen_loop), args=(listen,), name="rig-listen", daemon=True)
+        self._threads.append(th)
+        th.start()
+        if cfg.plant == "vehicle":
+            scen = self.workdir / "scenario.toml"
+            scen.write_text(_toml.dumps(self._scenario_data))
+            argv = ["-m", "plant_hil", str(scen), "--bus", self._host.spec, "--mode", "realtime",
+                    "--out", str(self.workdir / "plant")]
+            try:
+                self.plant_child = self._processes().start("plant", argv, ready_timeout_s=cfg.ready_timeout_s)
+            except Exception as exc:
+                raise RigError(f"vehicle did not start on {self._host.spec}: {exc}") from exc
+        else:
+            self._setup_stimulus()
+            send_bus = self._open()
+            lock = threading.Lock()
+
+            def on_sent(msg, t):
+                with self._cv:
+                    self._observe(msg, t)
+            th2 = threading.Thread(target=self._guard(self.il.run_realtime), name="rig-stimulus", daemon=True,
+                                   args=(lambda m: send_bus.send(m), self._rt_stop, self._t0, on_sent))
+            self._threads.append(th2)
+            th2.start()
+            del lock
+
+    def _guard(self, fn):
+        def run(*a):
+            try:
+                fn(*a)
+            except BaseException as exc:  # noqa: BLE001 - handed to the test thread
+                with self._cv:
+                    self._error = exc
+                    self._ended = self._ended or f"error: {type(exc).__name__}: {exc}"
+                    self._cv.notify_all()
+        return run
+
+    def _raise_node_error(self) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            if isinstance(err, RigError):
+                raise RigError(str(err)) from err
+            raise RigError(f"the rig's node failed: {type(err).__name__}: {err}") from err
+
+    # ------------------------------------------------------------------ lockstep node side
+    def _now_lockstep(self) -> float:
+        if self.node is not None:
+            return self.node.veh.k * self.period_s
+        return self._k * self.period_s
+
+    def _vehicle_loop(self) -> None:
+        outcome = self.node.run_lockstep(self._gate)
+        with self._cv:
+            self._ended = self._ended or (
+                f"the vehicle {'stopped' if self.node.veh.car.stopped else 'reached max_time_s'} "
+                f"at {self.node.veh.time_s:.3f} s" if outcome == "finished" else outcome)
+            self._cv.notify_all()
+
+    def _stimulus_loop(self) -> None:
+        tap = self._tap
+        n = int(round(self.scenario.run.max_time_s / self.period_s))
+        for k in range(n + 1):
+            self._k = k
+            if self._gate():
+                return
+            t = k * self.period_s
+            wheels = 0
+            for msg in self.il.due(t):
+                tap.send(msg)
+                wheels += msg.arbitration_id == self._wheel_id
+            deadline = time.monotonic() + self.config.answer_timeout_s
+            answers = 0
+            while answers < wheels:
+                left = deadline - time.monotonic()
+                if left <= 0 or tap.recv(left) is None:
+                    break
+                answers += 1
+        with self._cv:
+            self._ended = self._ended or f"the stimulus reached max_time_s at {n * self.period_s:.3f} s"
+            self._cv.notify_all()
+
+    def _gate(self) -> bool:
+        """Start of a period (node thread): scheduled stimuli, then run on or pause. True = stop."""
+        k = self.node.veh.k if self.node is not None else self._k
+        with self._cv:
+            self._k = k
+            while self._sched and self._sched[0][0] <= k:
+                self._sched.pop(0)[1]()
+            while not self._closing:
+                r = self._req
+                if r is not None and r.hit is None and k <= r.end_k:
+                    return False
+                if r is not None:
+                    r.done = True
+                    self._req = None
+                self._paused = True
+                self._cv.notify_all()
+                self._cv.wait()
+                self._paused = False
+            return True
+
+    def _observe(self, msg: can.Message, t: float) -> None:
+        """Every frame (node thread in lockstep, listener thread under the lock in real time)."""
+        self.frames.append((t, msg))
+        res = self.store.update(msg, t)
+        for m in self.monitors:
+            m.on_frame(msg, t)
+        r = self._req
+        if r is None or r.cond is None or r.hit is not None or res is None or res[0] not in r.cond.frames:
+            return
+        if t < r.start_s - 1e-12 or t > r.end_s + 1e-9:
+            return
+        vals = {s: self.store.values[s].value for s in r.cond.signals if s in self.store.values}
+        matched = r.cond(vals)
+        r.stats.add(vals, t, matched)
+        if matched:
+            r.hit = Hit(t, vals, t - r.start_s)
+            if self.mode == "realtime":
+                self._cv.notify_all()
+
+    # ------------------------------------------------------------------ real-time side
+    def _listen_loop(self, bus: can.BusABC) -> None:
+        while not self._rt_stop.is_set():
+            msg = bus.recv(0.05)
+            if msg is None:
+                continue
+            ts = msg.timestamp
+            t = (ts - self._t0_wall) if ts else (time.monotonic() - self._t0)
+            with self._cv:
+                self._observe(msg, t)
+
+    # ------------------------------------------------------------------ the test's side
+    @property
+    def now_s(self) -> float:
+        """Rig time: simulated s of the current period (lockstep), wall s since the rig started (real time)."""
+        if self.mode == "lockstep":
+            return self._k * self.period_s
+        return time.monotonic() - self._t0
+
+    @property
+    def timebase(self) -> str:
+        return "simulated time, lockstep" if self.mode == "lockstep" else "wall time, real time"
+
+    def _advance(self, duration_s: float, cond: Condition | None) -> _Request:
+        if not self.started:
+            self.start()
+        self._raise_node_error()
+        if duration_s < 0 or not math.isfinite(duration_s):
+            raise RigError(f"time window must be a finite duration >= 0 s, got {duration_s}")
+        start = self.now_s
+        end = start + duration_s
+        stats = WindowStats(cond.signals) if cond is not None else None
+        with self._cv:
+            if self.mode == "lockstep":
+                end_k = int(math.floor(end / self.period_s + 1e-9))
+                req = _Request(start, end, end_k, cond, stats)
+                if self._ended:
+                    return req
+                self._req = req
+                self._cv.notify_all()
+                bound = time.monotonic() + self.config.wall_bound_s
+                while not req.done and not self._ended:
+                    if time.monotonic() > bound:
+                        raise RigError(f"lockstep did not reach {end:.3f} s within {self.config.wall_bound_s} s "
+                                       f"wall (stuck at {self.now_s:.3f} s)")
+                    self._cv.wait(0.5)
+            else:
+                req = _Request(start, end, 0, cond, stats)
+                self._req = req
+                while req.hit is None and not self._ended:
+                    left = end - (time.monotonic() - self._t0)
+                    if left <= 0:
+                        break
+                    self._cv.wait(min(left, 0.1))
+                req.done = True
+                self._req = None
+        self._raise_node_error()
+        return req
+
+    def _ended_note(self, req: _Request) -> str:
+        if self._ended and (req.hit is None) and self.now_s < req.end_s - 1e-9:
+            return f"; the rig ended at {self.now_s:.3f} s ({self._ended})"
+        return ""
+
+    def run_for(self, duration_s: float) -> None:
+        """Let the rig run for ``duration_s`` (rig time)."""
+        req = self._advance(duration_s, None)
+        if self._ended and self.now_s < req.end_s - 1e-9:
+            raise RigError(f"run_for({duration_s}) from {req.start_s:.3f} s: the rig ended at {self.now_s:.3f} s "
+                           f"({self._ended})")
+
+    def run_until(self, time_s: float) -> None:
+        """Let the rig run until rig time ``time_s``."""
+        self.run_for(max(0.0, time_s - self.now_s))
+
+    def wait_for(self, cond, within_s: float) -> Hit:
+        """Run until ``cond`` holds, at most ``within_s``; the hit, or AssertionError naming what was seen."""
+        cond = as_condition(cond)
+        req = self._advance(within_s, cond)
+        if req.hit is None:
+            raise AssertionError(f"{cond.text}: expected within {within_s:.3f} s, window {req.start_s:.3f}.."
+                                 f"{req.end_s:.3f} s ({self.timebase}); not seen: {req.stats.describe()}"
+                                 f"{self._ended_note(req)}")
+        return req.hit
+
+    def assert_never(self, cond, for_s: float) -> None:
+        """Run for ``for_s``; AssertionError at the first frame on which ``cond`` holds."""
+        cond = as_condition(cond)
+        req = self._advance(for_s, cond)
+        if req.hit is not None:
+            raise AssertionError(f"{cond.text}: expected never during {req.start_s:.3f}..{req.end_s:.3f} s "
+                                 f"({self.timebase}); seen: {req.hit} ({req.hit.elapsed_s:.3f} s into the window)")
+        if self._ended_note(req):
+            raise AssertionError(f"{cond.text}: expected never during {req.start_s:.3f}..{req.end_s:.3f} s "
+                                 f"({self.timebase}), but the window was not completed{self._ended_note(req)}")
+        if not req.stats.frames:
+            raise AssertionError(f"{cond.text}: expected never during {req.start_s:.3f}..{req.end_s:.3f} s "
+                                 f"({self.timebase}); {req.stats.describe()}: nothing was checked")
+
+    def assert_always(self, cond, for_s: float) -> None:
+        """Run for ``for_s``; AssertionError at the first frame on which ``cond`` does not hold."""
+        cond = as_condition(cond)
+        bad = ~cond
+        req = self._advance(for_s, bad)
+        if req.hit is not None:
+            raise AssertionError(f"{cond.text}: expected always during {req.start_s:.3f}..{req.end_s:.3f} s "
+                                 f"({self.timebase}); violated: {req.hit} ({req.hit.elapsed_s:.3f} s into the "
+                                 f"window, after {req.stats.frames - 1} frames that held)")
+        if self._ended_note(req):
+            raise AssertionError(f"{cond.text}: expected always during {req.start_s:.3f}..{req.end_s:.3f} s "
+                                 f"({self.timebase}), but the window was not completed{self._ended_note(req)}")
+        if not req.stats.frames:
+            raise AssertionError(f"{cond.text}: expected always during {req.start_s:.3f}..{req.end_s:.3f} s "
+                                 f"({self.timebase}); {req.stats.describe()}: nothing was checked")
+
+    def last(self, name: str):
+        """Newest value of signal ``"Frame.Signal"`` and its rig time (a ``Sample``), or None if never seen."""
+        with self._cv:
+            return self.store.get(name)
+
+    def value(self, name: str) -> float:
+        """Newest value of a signal; AssertionError if it was never seen."""
+        s = self.last(name)
+        if s is None:
+            raise AssertionError(f"{name}: never seen on the bus up to {self.now_s:.3f} s ({self.timebase})")
+        return s.value
+
+    # ------------------------------------------------------------------ stimuli
+    def _at(self, at_s: float | None, action) -> None:
+        if at_s is None or self.mode == "realtime":
+            if at_s is not None:
+                raise RigError("at_s= schedules on simulated time: lockstep only (in real time set it when due)")
+            with self._cv:
+                action()
+            return
+        k = int(math.ceil(at_s / self.period_s - 1e-9))
+        if k < self._k:
+            raise RigError(f"at_s={at_s:.3f} s is in the past (the rig is at {self.now_s:.3f} s)")
+        with self._cv:
+            if k == self._k:
+                action()
+            else:
+                self._sched.append((k, action))
+                self._sched.sort(key=lambda x: x[0])
+
+    def frame(self, name: str) -> PeriodicFrame:
+        """The frame a test controls: one the stimulus node sends, or (vehicle) one the vehicle sends,
+        rewritten on its way to the bus: ``.set()``, ``.freeze_counter()``, ``.wrong_crc(n)``, ``.stop()``,
+        ``.jitter(s)``, ``.corrupt(kind, n)``."""
+        if name in self.il.frames:
+            return self.il.frames[name]
+        sender = dbc.message(name).senders
+        if self.config.plant == "vehicle" and "PLANT" in sender:
+            return self.il.rewriter(name)
+        raise RigError(f"{name} is sent by {', '.join(sender) or 'nobody'} in the DBC, not by this rig's "
+                       f"{'vehicle' if self.config.plant == 'vehicle' else 'stimulus node'}; add it with "
+                       f"rig.send_periodic({name!r}, values) to send it from the stimulus side")
+
+    def send_periodic(self, name: str, values: dict | None = None, **kw) -> PeriodicFrame:
+        """Send frame ``name`` from the stimulus side at its GenMsgCycleTime, counter and CRC filled in."""
+        if name == "WheelSpeed" and self.config.plant == "vehicle" and self.mode == "lockstep":
+            raise RigError("the vehicle already sends WheelSpeed; in lockstep a second sender would add ECU cycles "
+                           "(use rig.frame('WheelSpeed') to set or disturb the vehicle's)")
+        with self._cv:
+            return self.il.add(name, values, phase_s=kw.pop("phase_s", self.now_s), **kw)
+
+    def set(self, name: str, value: float, *, at_s: float | None = None) -> None:
+        """Set a stimulus signal ``"Frame.Signal"`` (physical value) from now on, or from rig time ``at_s``.
+
+        With the vehicle: ``WheelSpeed.BrakeDemand_Nm`` is the driver's pedal (the vehicle brakes with it);
+        any other signal of a frame the vehicle sends is overwritten on the wire (counter and CRC refilled).
+        With the stimulus node: the signal of the frame it sends.
+        """
+        frame, signal = split_name(name)
+        if self.node is None and self.mode == "realtime" and self.config.plant == "vehicle":
+            raise RigError("in real time the vehicle is a process of its own: signals can be set with "
+                           "plant='stimulus' or in lockstep")
+        if self.node is not None and name == "WheelSpeed.BrakeDemand_Nm":
+            veh = self.node.veh
+
+            def act(v=float(value)):
+                veh.brake_demand_nm = v
+            self._at(at_s, act)
+            return
+        pf = self.frame(frame)
+        override = pf is not self.il.frames.get(frame)
+        self._at(at_s, lambda: pf.set(signal, value, override=override))
+
+    def clear(self, name: str, *, at_s: float | None = None) -> None:
+        """Stop overriding signal ``name`` on the vehicle's frames (the genuine value passes again)."""
+        frame, signal = split_name(name)
+        pf = self.il.rewriter(frame)
+
+        def act():
+            with pf.lock:
+                pf.overrides.pop(signal, None)
+        self._at(at_s, act)
+
+    def at(self, at_s: float, action) -> None:
+        """Call ``action()`` at the start of the period of rig time ``at_s`` (lockstep: exact)."""
+        self._at(at_s, action)
+
+    # ------------------------------------------------------------------ monitors
+    def monitor_cycle_time(self, frame: str, **kw) -> CycleTimeMonitor:
+        """Count cycle-time violations of ``frame`` from now to the end of the test (see monitors)."""
+        with self._cv:
+            m = CycleTimeMonitor(frame, start_s=kw.pop("start_s", self.now_s), **kw)
+            self.monitors.append(m)
+        return m
+
+    def monitor_e2e(self, frame: str, **kw) -> E2EMonitor:
+        """Count E2E errors (CRC, counter, DLC, range) of ``frame`` from now to the end of the test."""
+        with self._cv:
+            m = E2EMonitor(frame, start_s=kw.pop("start_s", self.now_s), **kw)
+            self.monitors.append(m)
+        return m
+
+    def check_monitors(self) -> None:
+        """AssertionError listing every monitor with violations (times of the offending frames)."""
+        with self._cv:
+            end = self.now_s
+            bad = []
+            for m in self.monitors:
+                m.finish(end)
+                if not m.ok:
+                    bad.append(m.failure())
+            self._monitors_checked = True
+        if bad:
+            raise AssertionError("monitor violations up to " f"{end:.3f} s ({self.timebase}):\n  " + "\n  ".join(bad))
+
+    # ------------------------------------------------------------------ tear down
+    def pids(self) -> list[int]:
+        """Processes this rig started (ECU, vehicle, bus server)."""
+        out = [c.proc.pid for c in (self._procs.children if self._procs is not None else [])]
+        if self._own_host and self._host is not None and self._host.server is not None:
+            out.append(self._host.server.pid)
+        return [p for p in out if p]
+
+    def close(self) -> None:
+        """Stop everything this rig started. Safe to call twice, and after a failed start."""
+        with self._cv:
+            self._closing = True
+            self._cv.notify_all()
+        self._rt_stop.set()
+        for th in self._threads:
+            th.join(self.config.answer_timeout_s + 5.0)
+        self._ecu_stop.set()
+        th = getattr(self, "_ecu_thread", None)
+        if th is not None:
+            th.join(5.0)
+        if self._procs is not None:
+            self._procs.stop_all()
+        for bus in self._buses:
+            shutdown_quietly(bus)
+        self._buses.clear()
+        if self._own_host and self._host is not None:
+            self._host.close()
+
+    def __enter__(self) -> "Rig":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+__all__ = ["BusHost", "Hit", "Rig", "RigConfig", "RigError", "default_bus", "codec"]
