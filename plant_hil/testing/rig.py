@@ -46,7 +46,7 @@ from plant_hil.testing.monitors import CycleTimeMonitor, E2EMonitor
 from plant_hil.testing.signals import Condition, SignalStore, WindowStats, _fmt, as_condition, split_name
 
 MODES = ("lockstep", "realtime")
-PLANTS = ("vehicle", "stimulus")
+PLANTS = ("vehicle", "stimulus", "none")  # "none": bus and ECU only (log replay drives the ECU)
 
 
 class RigError(RuntimeError):
@@ -268,7 +268,9 @@ class Rig:
                 raise RigError(f"bus {self._host.spec}: the in-process virtual bus runs lockstep only; use a "
                                f"cross-process bus (the default, or socketcan:vcan0) for real time")
             self._start_ecu()
-            if self.mode == "lockstep":
+            if self.config.plant == "none":
+                self._t0, self._t0_wall = time.monotonic(), time.time()
+            elif self.mode == "lockstep":
                 self._start_lockstep()
             else:
                 self._start_realtime()
@@ -280,6 +282,10 @@ class Rig:
     @property
     def bus_spec(self) -> str:
         return self._host.spec
+
+    def open_bus(self, **kw) -> can.BusABC:
+        """Another connection to the rig's bus (shut down with the rig)."""
+        return self._open(**kw)
 
     def _open(self, **kw) -> can.BusABC:
         bus = open_bus(self._host.spec, **kw)

@@ -1,0 +1,77 @@
+"""`abs-hil replay LOG --config SCENARIO.toml [--lockstep|--realtime]`: a recorded log's WheelSpeed stream into
+the ECU, its BrakeCmd answers against the recorded ones (plant_hil.testing.replay).
+
+Exit codes: 0 answers within the tolerances, 1 differences (listed frame by frame), 2 bad input.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from plant_hil.testing.replay import ReplayError, Tolerances, replay, write_report
+
+
+def register(sub) -> None:
+    p = sub.add_parser("replay", help="replay a log's WheelSpeed frames into the ECU, compare its BrakeCmd answers")
+    p.add_argument("log", type=Path, help="bus log python-can reads (.log candump as `abs-hil run` writes, .asc, .blf)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="scenario / calibration TOML of the ECU build under test (default: the scenario named in the "
+                        "log folder's summary.json, else scenarios/paper.toml)")
+    p.add_argument("--ecu-override", type=Path, default=None,
+                   help="TOML with [controller] / [safety] values laid over the calibration (a changed ECU build)")
+    p.add_argument("--controller", choices=("acs", "acm"), default=None,
+                   help="default: the controller in the log folder's summary.json, else acm")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep",
+                   help="frame by frame, each answer awaited (default; deterministic)")
+    g.add_argument("--realtime", dest="mode", action="store_const", const="realtime", help="at the log's own timing")
+    p.add_argument("--bus", default=None, help="bus for the replay (default: the rig's default; virtual = in-process)")
+    p.add_argument("--torque-tol-nm", type=float, default=0.0,
+                   help="allowed |recorded - replayed| BrakeTorqueCmd_Nm (default 0: exact); other signals exact")
+    p.add_argument("--report", type=Path, default=None, help="write the comparison as JSON here")
+    p.add_argument("--show", type=int, default=20, help="differences printed at most")
+    p.set_defaults(func=run, mode="lockstep")
+
+
+def _from_summary(log: Path) -> dict:
+    f = log.parent / "summary.json"
+    try:
+        return json.loads(f.read_text()) if f.exists() else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def run(args) -> int:
+    summary = _from_summary(args.log)
+    config = args.config
+    if config is None:
+        name = summary.get("scenario")
+        cand = Path("scenarios") / f"{name}.toml" if name else None
+        from plant_hil.scenario import resolve_scenario_path
+
+        config = resolve_scenario_path(cand) if cand is not None else Path("scenarios/paper.toml")
+        if not Path(config).exists():
+            config = Path("scenarios/paper.toml")
+    controller = args.controller or summary.get("controller", "acm")
+    overrides = None
+    if args.ecu_override is not None:
+        from ecu.typed_config import load_toml
+
+        overrides = load_toml(args.ecu_override)
+    if args.torque_tol_nm < 0:
+        print(f"abs-hil: error: --torque-tol-nm: expected >= 0, got {args.torque_tol_nm}", file=sys.stderr)
+        return 2
+    try:
+        result = replay(args.log, config=config, mode=args.mode, bus=args.bus, controller=controller,
+                        ecu_overrides=overrides, tolerances=Tolerances({"BrakeTorqueCmd_Nm": args.torque_tol_nm}))
+    except ReplayError as exc:
+        print(f"abs-hil: error: {exc}", file=sys.stderr)
+        return 2
+    print(result.summary(args.show))
+    print(f"(ECU: {controller.upper()}, calibration {config}"
+          f"{' + ' + str(args.ecu_override) if args.ecu_override else ''}; {result.wall_s:.1f} s wall)")
+    if args.report is not None:
+        write_report(result, args.report)
+    return 0 if result.ok else 1
