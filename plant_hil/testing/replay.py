@@ -291,7 +291,7 @@ def _replay_realtime(rig, log: RecordedLog, settle_s: float = 0.2) -> list[can.M
 def replay(log: str | Path | RecordedLog, *, config: str | Path = "scenarios/paper.toml", mode: str = "lockstep",
            bus: str | None = None, controller: str = "acm", ecu_overrides: Mapping[str, Any] | None = None,
            tolerances: Tolerances | None = None, workdir: Path | None = None, bus_host=None,
-           answer_timeout_s: float = 2.0) -> ReplayResult:
+           answer_timeout_s: float = 2.0, ecu_build: str | None = None) -> ReplayResult:
     """Feed the log's WheelSpeed stream into an ECU calibrated by ``config`` (+ ``ecu_overrides``) and compare."""
     from plant_hil.testing.rig import Rig, RigConfig
 
@@ -304,7 +304,8 @@ def replay(log: str | Path | RecordedLog, *, config: str | Path = "scenarios/pap
         tmp = tempfile.TemporaryDirectory(prefix="abs-replay-")
         workdir = Path(tmp.name)
     cfg = RigConfig(config, mode=mode, bus=bus, controller=controller, plant="none",
-                    ecu_overrides=dict(ecu_overrides or {}), answer_timeout_s=answer_timeout_s)
+                    ecu_overrides=dict(ecu_overrides or {}), answer_timeout_s=answer_timeout_s,
+                    ecu_build=ecu_build)
     t0 = time.monotonic()
     try:
         with Rig(cfg, workdir=workdir, bus_host=bus_host) as rig:

@@ -152,6 +152,39 @@ class RigConfig:
     answer_timeout_s: float = 2.0  # lockstep: wall time to wait for the ECU's answer to a WheelSpeed frame
     wall_bound_s: float = 300.0  # any single request that takes longer than this (wall) is an error
     seed: int = 0
+    #: another ECU build: "module:Class" or "path/to/file.py:Class", an ``ecu.app.EcuApplication`` subclass
+    #: (e.g. a deliberately broken one); runs in-process, so only on the virtual bus
+    ecu_build: str | None = None
+
+
+def load_ecu_build(ref: str):
+    """The EcuApplication subclass named by ``ref`` ("module:Class" or "file.py:Class")."""
+    import importlib
+    import importlib.util
+
+    from ecu.app import EcuApplication
+
+    mod_name, _, cls_name = ref.rpartition(":")
+    if not mod_name or not cls_name:
+        raise RigError(f"ecu build {ref!r}: expected 'module:Class' or 'path/to/file.py:Class'")
+    try:
+        if mod_name.endswith(".py"):
+            path = Path(mod_name)
+            spec = importlib.util.spec_from_file_location(f"abs_ecu_build_{path.stem}", path)
+            if spec is None or not path.is_file():
+                raise RigError(f"ecu build {ref!r}: no such file {path}")
+            module = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(module)
+        else:
+            module = importlib.import_module(mod_name)
+    except RigError:
+        raise
+    except Exception as exc:
+        raise RigError(f"ecu build {ref!r}: cannot load it ({type(exc).__name__}: {exc})") from exc
+    cls = getattr(module, cls_name, None)
+    if not (isinstance(cls, type) and issubclass(cls, EcuApplication)):
+        raise RigError(f"ecu build {ref!r}: {cls_name} is not an ecu.app.EcuApplication subclass")
+    return cls
 
 
 class _Tap:
@@ -232,6 +265,7 @@ class Rig:
         self.node = None
         self.ecu_app = None
         self.started = False
+        self.closed = False
 
     # ------------------------------------------------------------------ set up
     def _load(self) -> None:
@@ -301,11 +335,15 @@ class Rig:
 
     def _start_ecu(self) -> None:
         cfg = self.config
+        if cfg.ecu_build and not self._host.in_process:
+            raise RigError(f"ecu build {cfg.ecu_build!r} runs in-process: use the virtual bus for it "
+                           f"(bus here: {self._host.spec})")
         if self._host.in_process:
             from ecu.app import EcuApplication
             from ecu.runtime import run_lockstep
 
-            self.ecu_app = app = EcuApplication(self.ecu_controller_config, cfg.controller, self.ecu_safety)
+            cls = load_ecu_build(cfg.ecu_build) if cfg.ecu_build else EcuApplication
+            self.ecu_app = app = cls(self.ecu_controller_config, cfg.controller, self.ecu_safety)
             bus = self._open(can_filters=dbc.can_filters("WheelSpeed"))
             th = threading.Thread(target=run_lockstep, name="rig-ecu", daemon=True,
                                   args=(app, bus), kwargs={"stop": self._ecu_stop.is_set, "idle_timeout_s": 3600.0,
@@ -712,6 +750,21 @@ class Rig:
             raise AssertionError("monitor violations up to " f"{end:.3f} s ({self.timebase}):\n  " + "\n  ".join(bad))
 
     # ------------------------------------------------------------------ tear down
+    def write_log(self, path: str | Path) -> Path:
+        """Every frame the rig observed as a candump log (timestamps = rig time), e.g. a reference for replay."""
+        path = Path(path)
+        w = can.CanutilsLogWriter(str(path), channel="can0")
+        try:
+            with self._cv:
+                frames = list(self.frames)
+            for t, msg in frames:
+                w.on_message_received(can.Message(timestamp=t, arbitration_id=msg.arbitration_id,
+                                                  is_extended_id=msg.is_extended_id, dlc=msg.dlc,
+                                                  data=bytes(msg.data)))
+        finally:
+            w.stop()
+        return path
+
     def pids(self) -> list[int]:
         """Processes this rig started (ECU, vehicle, bus server)."""
         out = [c.proc.pid for c in (self._procs.children if self._procs is not None else [])]
@@ -721,6 +774,7 @@ class Rig:
 
     def close(self) -> None:
         """Stop everything this rig started. Safe to call twice, and after a failed start."""
+        self.closed = True
         with self._cv:
             self._closing = True
             self._cv.notify_all()

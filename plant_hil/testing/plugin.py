@@ -1,0 +1,201 @@
+"""pytest plugin of the ABS HIL rig (entry point ``pytest11``: ``abs_hil``), active wherever the package is
+installed: a user's own test folder needs no conftest.py and no code of ours.
+
+Command line::
+
+    --abs-bus SPEC            bus for every rig (default: the rig's default, as `abs-hil run`; virtual = in-process)
+    --abs-mode MODE           lockstep (default; simulated time, deterministic) | realtime (wall time)
+    --abs-controller KIND     acm (default) | acs
+    --abs-ecu-override FILE   TOML with [controller] / [safety] laid over every ECU's calibration (a changed or
+                              deliberately broken build; the vehicle keeps the scenario's values)
+
+Fixtures:
+
+* ``abs_rig(scenario, **RigConfig fields)`` -> a started :class:`~plant_hil.testing.rig.Rig`; every rig of a
+  test is closed after it (pass or fail, also on Ctrl-C), and its monitors are checked when the test body
+  passed: violations fail the test with the offending frames' times.
+* ``abs_replay(log, **replay kwargs)`` -> :class:`~plant_hil.testing.replay.ReplayResult`, on the session's bus.
+* ``abs_bus`` (session): the bus host the rigs share (one bus server per session where the bus needs one).
+* ``abs_settings``: the options above.
+
+Markers: ``@pytest.mark.abs_bus("socketcan:vcan0")`` runs a test's rigs on that bus (with the ``vcan`` marker
+it is skipped where there is no vcan0); ``@pytest.mark.abs_mode("realtime")`` fixes the mode of a test.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+VCAN_SYS = Path("/sys/class/net/vcan0")
+
+
+@dataclasses.dataclass(frozen=True)
+class AbsSettings:
+    bus: str | None
+    mode: str
+    controller: str
+    ecu_overrides: dict
+    ecu_override_path: Path | None
+    ecu_build: str | None = None  # [ecu] build = "module:Class" in the override file: another ECU build
+
+
+def pytest_addoption(parser) -> None:
+    g = parser.getgroup("abs-hil", "ABS HIL rig (plant_hil.testing)")
+    g.addoption("--abs-bus", default=None, metavar="SPEC",
+                help="bus for the rigs: the rig's default (as `abs-hil run`), remote, socketcan:vcan0, virtual")
+    g.addoption("--abs-mode", default="lockstep", choices=("lockstep", "realtime"),
+                help="lockstep: simulated time, deterministic (default); realtime: wall time")
+    g.addoption("--abs-controller", default="acm", choices=("acs", "acm"), help="ECU controller (default acm)")
+    g.addoption("--abs-ecu-override", default=None, metavar="FILE",
+                help="TOML with [controller]/[safety] laid over every ECU's calibration")
+
+
+def pytest_configure(config) -> None:
+    config.addinivalue_line("markers", "abs_bus(spec): run this test's rigs on the given bus")
+    config.addinivalue_line("markers", "abs_mode(mode): run this test's rigs in 'lockstep' or 'realtime'")
+    config.addinivalue_line("markers", "vcan: needs a real SocketCAN vcan0 (skipped where there is none)")
+
+
+def _settings(config) -> AbsSettings:
+    path = config.getoption("--abs-ecu-override")
+    overrides = {}
+    if path:
+        from ecu.typed_config import load_toml
+
+        p = Path(path)
+        if not p.is_file():
+            raise pytest.UsageError(f"--abs-ecu-override {path}: no such file")
+        overrides = load_toml(p)
+        unknown = set(overrides) - {"controller", "safety", "ecu"}
+        if unknown:
+            raise pytest.UsageError(f"--abs-ecu-override {path}: only [controller], [safety] and [ecu] tables, "
+                                    f"got {sorted(unknown)}")
+    build = overrides.pop("ecu", {}).get("build") if overrides else None
+    if build and build.partition(":")[0].endswith(".py") and not Path(build.partition(":")[0]).is_absolute():
+        build = str((Path(path).parent / build).resolve())  # relative to the override file
+    return AbsSettings(config.getoption("--abs-bus"), config.getoption("--abs-mode"),
+                       config.getoption("--abs-controller"), overrides, Path(path) if path else None, build)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        m = item.get_closest_marker("abs_bus")
+        wants_vcan = item.get_closest_marker("vcan") is not None or (
+            m is not None and m.args and str(m.args[0]).startswith("socketcan"))
+        if wants_vcan and not VCAN_SYS.exists():
+            item.add_marker(pytest.mark.skip(reason="no vcan0 here: run it where the kernel has CAN, or in the qemu "
+                                                    "guest: tools/vcan_vm.py -- .venv/bin/python -m pytest -m vcan"))
+
+
+@pytest.fixture(scope="session")
+def abs_settings(pytestconfig) -> AbsSettings:
+    return _settings(pytestconfig)
+
+
+class _Hosts:
+    """Bus hosts of the session, one per bus spec, started on first use."""
+
+    def __init__(self, workdir: Path):
+        self.workdir = workdir
+        self.hosts = {}
+
+    def get(self, spec):
+        from plant_hil.testing.rig import BusHost
+
+        if spec not in self.hosts:
+            self.hosts[spec] = BusHost(spec, workdir=self.workdir)
+        return self.hosts[spec]
+
+    def close(self) -> None:
+        for h in self.hosts.values():
+            h.close()
+        self.hosts.clear()
+
+
+@pytest.fixture(scope="session")
+def _abs_hosts(tmp_path_factory):
+    hosts = _Hosts(tmp_path_factory.mktemp("abs-bus"))
+    try:
+        yield hosts
+    finally:
+        hosts.close()
+
+
+def _bus_for(request, settings: AbsSettings):
+    m = request.node.get_closest_marker("abs_bus")
+    return str(m.args[0]) if m is not None and m.args else settings.bus
+
+
+def _mode_for(request, settings: AbsSettings) -> str:
+    m = request.node.get_closest_marker("abs_mode")
+    return str(m.args[0]) if m is not None and m.args else settings.mode
+
+
+@pytest.fixture
+def abs_bus(request, abs_settings, _abs_hosts):
+    """The bus host this test's rigs use."""
+    return _abs_hosts.get(_bus_for(request, abs_settings))
+
+
+def _merge_overrides(settings: AbsSettings, own: dict | None) -> dict:
+    from plant_hil.testing._toml import deep_merge
+
+    return deep_merge(dict(own or {}), settings.ecu_overrides)  # the command line wins: a broken build is broken
+
+
+@pytest.fixture
+def abs_rig(request, abs_settings, abs_bus, tmp_path):
+    """Factory: ``abs_rig(scenario, **RigConfig fields)`` -> a started Rig, closed after the test."""
+    from plant_hil.testing.rig import Rig, RigConfig
+
+    rigs: list[Rig] = []
+    request.node._abs_rigs = rigs
+    mode = _mode_for(request, abs_settings)
+
+    def make(scenario, *, reference: bool = False, **kw) -> Rig:
+        """``reference=True``: the ECU as the package builds it, without --abs-ecu-override (a golden run)."""
+        kw.setdefault("mode", mode)
+        kw.setdefault("controller", abs_settings.controller)
+        if not reference:
+            kw["ecu_overrides"] = _merge_overrides(abs_settings, kw.get("ecu_overrides"))
+            kw.setdefault("ecu_build", abs_settings.ecu_build)
+        cfg = RigConfig(scenario, bus=abs_bus.requested, **kw)
+        # A second rig while one still runs gets a bus of its own (two ECUs on one bus would both answer).
+        busy = any(r.started and not r.closed for r in rigs)
+        rig = Rig(cfg, workdir=tmp_path / f"rig{len(rigs)}", bus_host=None if busy else abs_bus)
+        rigs.append(rig)
+        return rig.start()
+
+    try:
+        yield make
+    finally:
+        for rig in rigs:
+            rig.close()
+
+
+@pytest.fixture
+def abs_replay(request, abs_settings, abs_bus, tmp_path):
+    """Factory: ``abs_replay(log, config=..., tolerances=..., ...)`` -> ReplayResult on this test's bus."""
+    from plant_hil.testing.replay import replay
+
+    def run(log, **kw):
+        kw.setdefault("mode", abs_settings.mode)
+        kw.setdefault("controller", abs_settings.controller)
+        kw["ecu_overrides"] = _merge_overrides(abs_settings, kw.get("ecu_overrides"))
+        kw.setdefault("ecu_build", abs_settings.ecu_build)
+        busy = any(r.started and not r.closed for r in getattr(request.node, "_abs_rigs", ()))
+        kw.setdefault("bus", abs_bus.requested)
+        return replay(log, bus_host=None if busy else abs_bus, workdir=tmp_path / "replay", **kw)
+    return run
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item):
+    result = yield
+    for rig in getattr(item, "_abs_rigs", ()):
+        if rig.monitors and not getattr(rig, "_monitors_checked", False):
+            rig.check_monitors()
+    return result
