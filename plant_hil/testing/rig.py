@@ -542,7 +542,9 @@ class Rig:
     def timebase(self) -> str:
         return "simulated time, lockstep" if self.mode == "lockstep" else "wall time, real time"
 
-    def _advance(self, duration_s: float, cond: Condition | None) -> _Request:
+    def _advance(self, duration_s: float, cond: Condition | None, inclusive: bool = True) -> _Request:
+        """Run the rig over [now, now + duration_s] (``inclusive=False``: up to just before the period at the
+        end, so that ``run_until(t)`` leaves the rig standing at ``t``)."""
         if not self.started:
             self.start()
         self._raise_node_error()
@@ -553,7 +555,8 @@ class Rig:
         stats = WindowStats(cond.signals) if cond is not None else None
         with self._cv:
             if self.mode == "lockstep":
-                end_k = int(math.floor(end / self.period_s + 1e-9))
+                end_k = (int(math.floor(end / self.period_s + 1e-9)) if inclusive
+                         else int(math.ceil(end / self.period_s - 1e-9)) - 1)
                 req = _Request(start, end, end_k, cond, stats)
                 if self._ended:
                     return req
@@ -585,7 +588,7 @@ class Rig:
 
     def run_for(self, duration_s: float) -> None:
         """Let the rig run for ``duration_s`` (rig time)."""
-        req = self._advance(duration_s, None)
+        req = self._advance(duration_s, None, inclusive=False)
         if self._ended and self.now_s < req.end_s - 1e-9:
             raise RigError(f"run_for({duration_s}) from {req.start_s:.3f} s: the rig ended at {self.now_s:.3f} s "
                            f"({self._ended})")

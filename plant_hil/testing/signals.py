@@ -11,6 +11,7 @@ in real time (see :mod:`plant_hil.testing.rig`).
 
 from __future__ import annotations
 
+import enum
 import math
 import operator
 from dataclasses import dataclass, field
@@ -132,9 +133,10 @@ class Sig:
         self.name = name
 
     def _cmp(self, op, sym: str, value) -> Condition:
+        shown = f"{value.name} ({int(value)})" if isinstance(value, enum.Enum) else None
         value = float(value)
         name = self.name
-        return Condition(f"{name} {sym} {_fmt(value)}", (name,), lambda v: op(v[name], value))
+        return Condition(f"{name} {sym} {shown or _fmt(value)}", (name,), lambda v: op(v[name], value))
 
     def __eq__(self, value) -> Condition:  # type: ignore[override]
         return self._cmp(operator.eq, "==", value)

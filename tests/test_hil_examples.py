@@ -1,0 +1,189 @@
+"""examples/hil_tests against the ECU as built (all pass) and against deliberately broken builds (each example
+fails, with a message naming the signal, the expected condition, the time window and what was seen).
+
+The broken builds are calibrations (`tests/hil_broken/*.toml`, [controller] / [safety]) or ECU application
+subclasses (`tests/hil_broken/builds.py`, [ecu] build = ...), handed to the plugin with --abs-ecu-override; the
+examples run as a user runs them (`pytest examples/hil_tests ...`) in a subprocess, with JUnit XML.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = REPO / "examples" / "hil_tests"
+BROKEN = Path(__file__).resolve().parent / "hil_broken"
+WINDOW = r"\d+\.\d{3}\.\.\d+\.\d{3} s \(simulated time, lockstep\)"
+
+# build -> {example test: regular expressions its failure message must match}
+EXPECTED = {
+    "weak_torque_limit": {
+        "test_full_driver_pressure_on_dry_before_the_patch": [
+            r"BrakeCmd\.BrakeTorqueCmd_Nm >= 599\.5: expected always during " + WINDOW,
+            r"violated: BrakeCmd\.BrakeTorqueCmd_Nm = 400 at 0\.0\d\d s"],
+        "test_full_pressure_back_after_the_patch": [
+            r"BrakeCmd\.BrakeTorqueCmd_Nm >= 599\.5: expected within 0\.100 s, window 1\.500\.\.1\.600 s",
+            r"not seen: BrakeCmd\.BrakeTorqueCmd_Nm ranged [\d.]+\.\.400 "],
+    },
+    "target_slip": {
+        "test_modulates_within_50_ms_on_the_ice_patch": [
+            r"BrakeCmd\.BrakeTorqueCmd_Nm < 590: expected within 0\.050 s, window 0\.300\.\.0\.350 s",
+            r"not seen: BrakeCmd\.BrakeTorqueCmd_Nm was 600 throughout"],
+        "test_slip_held_near_target_on_the_patch": [
+            r"0\.15 <= EcuStatus\.Slip <= 0\.25: expected always during 0\.600\.\.1\.490 s",
+            r"violated: EcuStatus\.Slip = [\d.]+ at \d\.\d{3} s"],
+        "test_true_slip_stays_below_lock_on_the_patch": [
+            r"PlantTruth\.SlipTrue >= 0\.5: expected never during 0\.300\.\.1\.500 s",
+            r"seen: PlantTruth\.SlipTrue = 0\.[5-9]\d* at \d\.\d{3} s"],
+        "test_replayed_regression": [
+            r"BrakeCmd stream differs; \d+ frame\(s\) outside tolerance \(BrakeTorqueCmd_Nm 0\)",
+            r"frame \d+ at \d\.\d{3} s: BrakeTorqueCmd_Nm recorded [\d.]+, replayed [\d.]+"],
+    },
+    "pedal_stuck": {
+        "test_no_activation_without_braking": [
+            r"\(BrakeCmd\.AbsActive == 1\) or \(BrakeCmd\.EcuMode != PASSIVE \(0\)\): expected never during "
+            r"0\.000\.\.0\.500 s", r"seen: BrakeCmd\.AbsActive = 1, BrakeCmd\.EcuMode = 1 at 0\.000 s"],
+        "test_no_brake_torque_without_braking": [
+            r"PlantTruth\.TorqueApplied_Nm == 0: expected always during 0\.000\.\.0\.500 s",
+            r"violated: PlantTruth\.TorqueApplied_Nm = \d+ at 0\.0\d\d s"],
+    },
+    "no_failsafe": {
+        "test_failsafe_within_15_ms_of_sensor_loss": [
+            r"BrakeCmd\.EcuMode == FAIL_SAFE \(2\): expected within 0\.015 s, window 0\.200\.\.0\.215 s",
+            r"not seen: BrakeCmd\.EcuMode was 1 throughout"],
+        "test_frozen_alive_counter_fails_safe": [
+            r"BrakeCmd\.EcuMode == FAIL_SAFE \(2\): expected within 0\.015 s, window 0\.200\.\.0\.215 s",
+            r"not seen: BrakeCmd\.EcuMode was 1 throughout"],
+    },
+    "failsafe_holds_torque": {
+        "test_failsafe_brakes_conventionally": [
+            r"\(BrakeCmd\.AbsActive == 0\) and \(BrakeCmd\.BrakeTorqueCmd_Nm == 2000\): expected always during "
+            + WINDOW, r"violated: BrakeCmd\.AbsActive = 0, BrakeCmd\.BrakeTorqueCmd_Nm = [\d.]+ at 0\.2\d\d s"],
+    },
+    "slow_recovery": {
+        "test_recovery_after_the_fault_clears": [
+            r"BrakeCmd\.EcuMode == ACTIVE \(1\): expected within 0\.030 s, window " + WINDOW,
+            r"not seen: BrakeCmd\.EcuMode was 2 throughout"],
+    },
+    "hasty_recovery": {
+        "test_no_recovery_before_the_hysteresis": [
+            r"BrakeCmd\.EcuMode == FAIL_SAFE \(2\): expected always during " + WINDOW,
+            r"violated: BrakeCmd\.EcuMode = 1 at 0\.2\d\d s"],
+    },
+    "touchy_failsafe": {
+        "test_short_crc_burst_is_rejected_without_failsafe": [
+            r"BrakeCmd\.EcuMode == FAIL_SAFE \(2\): expected never during 0\.200\.\.0\.300 s",
+            r"seen: BrakeCmd\.EcuMode = 2 at 0\.20\d s"],
+    },
+    "wrong_period": {
+        "test_command_cycle_time_under_load": [
+            r"cycle time of EcuStatus \(0x300, period 10 ms, allowed 9\.000\.\.11\.000 ms\): \d+ violation\(s\)",
+            r"at 0\.\d{3} s \(interval 5\.000 ms < 9\.000 ms\)"],
+    },
+    "frozen_tx_counter": {
+        "test_ecu_frames_e2e_protected": [
+            r"E2E errors on BrakeCmd \(0x0C8\): \d+ in \d+ frames \(COUNTER_REPEATED \d+\)",
+            r"at 0\.\d{3} s \(COUNTER_REPEATED\)"],
+    },
+}
+EVERY_EXAMPLE = {
+    "test_full_driver_pressure_on_dry_before_the_patch", "test_modulates_within_50_ms_on_the_ice_patch",
+    "test_slip_held_near_target_on_the_patch", "test_true_slip_stays_below_lock_on_the_patch",
+    "test_full_pressure_back_after_the_patch", "test_no_activation_without_braking",
+    "test_no_brake_torque_without_braking", "test_failsafe_within_15_ms_of_sensor_loss",
+    "test_failsafe_brakes_conventionally", "test_recovery_after_the_fault_clears",
+    "test_no_recovery_before_the_hysteresis", "test_short_crc_burst_is_rejected_without_failsafe",
+    "test_frozen_alive_counter_fails_safe", "test_command_cycle_time_under_load", "test_ecu_frames_e2e_protected",
+    "test_replayed_regression",
+}
+
+
+def start_examples(tmp_path: Path, *args: str, select: list[str] | None = None):
+    """Start `pytest examples/hil_tests` in a subprocess (from ``tmp_path``, with JUnit XML)."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    xml = tmp_path / "junit.xml"
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(EXAMPLES), "--junitxml", str(xml),
+           "--basetemp", str(tmp_path / "base"), *args]
+    if select:
+        cmd += ["-k", " or ".join(select)]
+    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
+    log = open(tmp_path / "pytest.out", "wb")
+    return subprocess.Popen(cmd, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT, env=env), xml
+
+
+def finish_examples(proc, xml: Path, timeout_s: float = 300) -> dict[str, tuple[str, str]]:
+    """{test name: (outcome, failure text)} from the run's JUnit XML."""
+    try:
+        proc.wait(timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert xml.exists(), (xml.parent / "pytest.out").read_text()[-3000:]
+    out = {}
+    for case in ET.parse(xml).getroot().iter("testcase"):
+        name = case.get("name")
+        bad = case.find("failure")
+        if bad is None:
+            bad = case.find("error")
+        if bad is not None:
+            out[name] = (bad.tag, (bad.get("message") or "") + "\n" + (bad.text or ""))
+        elif case.find("skipped") is not None:
+            out[name] = ("skipped", "")
+        else:
+            out[name] = ("passed", "")
+    return out
+
+
+def run_examples(tmp_path: Path, *args: str, select: list[str] | None = None) -> dict[str, tuple[str, str]]:
+    return finish_examples(*start_examples(tmp_path, *args, select=select))
+
+
+@pytest.fixture(scope="module")
+def broken_runs(tmp_path_factory):
+    """Every broken build's examples, started at once (two at a time would leave a core idle while one waits)."""
+    base = tmp_path_factory.mktemp("broken")
+    started = {b: start_examples(base / b, "--abs-bus", "virtual", "--abs-ecu-override", str(BROKEN / f"{b}.toml"),
+                                 select=sorted(EXPECTED[b])) for b in sorted(EXPECTED)}
+    # and two whole-suite runs: the ECU as built, and one broken calibration
+    started["(as built)"] = start_examples(base / "as_built", "--abs-bus", "virtual")
+    started["(target_slip, all)"] = start_examples(base / "target_slip_all", "--abs-bus", "virtual",
+                                                   "--abs-ecu-override", str(BROKEN / "target_slip.toml"))
+    return {b: finish_examples(*p) for b, p in started.items()}
+
+
+def test_every_example_is_broken_by_some_build():
+    assert set().union(*EXPECTED.values()) == EVERY_EXAMPLE
+
+
+def test_examples_pass_on_the_ecu_as_built(broken_runs):
+    """Plain `pytest examples/hil_tests` from another folder (nothing but the installed plugin), virtual bus."""
+    res = broken_runs["(as built)"]
+    assert {n for n, (o, _) in res.items() if o == "passed"} == EVERY_EXAMPLE, res
+    assert {n for n, (o, _) in res.items() if o == "skipped"} == {
+        "test_vcan_modulates_on_the_ice_patch", "test_vcan_failsafe_on_sensor_loss", "test_vcan_replayed_regression"}
+
+
+@pytest.mark.parametrize("build", sorted(EXPECTED))
+def test_broken_build_fails_the_right_examples(broken_runs, build):
+    expected = EXPECTED[build]
+    res = broken_runs[build]
+    for name, patterns in expected.items():
+        outcome, text = res[name]
+        assert outcome in ("failure", "error"), f"{build}: {name} {outcome}, expected to fail"
+        for pat in patterns:
+            assert re.search(pat, text), f"{build}: {name}: {pat!r} not in:\n{text[:1500]}"
+
+
+def test_a_broken_build_fails_only_its_examples(broken_runs):
+    """The whole suite against one broken calibration: exactly the examples it breaks fail, the rest pass."""
+    res = broken_runs["(target_slip, all)"]
+    failed = {n for n, (o, _) in res.items() if o in ("failure", "error")}
+    assert failed == set(EXPECTED["target_slip"])
