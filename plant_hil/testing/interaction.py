@@ -59,6 +59,7 @@ class PeriodicFrame:
         if self.cycle_s <= 0:
             raise ValueError(f"{name}: cycle time must be > 0 s, got {self.cycle_s}")
         self._signals = {s.name: s for s in self.message.signals}
+        self.lock = threading.Lock()
         self.values: dict[str, float] = {}
         for s in self.message.signals:
             init = s.initial if s.initial is not None else 0
@@ -81,7 +82,6 @@ class PeriodicFrame:
         self._next_s = phase_s  # actual due time of the next frame
         self._last_actual_s = -1.0
         self.sent: list[SentFrame] = []
-        self.lock = threading.Lock()
 
     # ------------------------------------------------------------------ values
     def set(self, signal: str, value: float, *, override: bool = False) -> None:

@@ -90,6 +90,10 @@ class BusHost:
         else:
             self.spec = str(spec) if spec else str(parsed)
 
+    def pids(self) -> list[int]:
+        """The bus server's process, if this host started one."""
+        return [self.server.pid] if self.server is not None and self.server.pid else []
+
     @property
     def in_process(self) -> bool:
         return self.interface == "virtual"
