@@ -14,9 +14,11 @@ only advances while the test waits: ``wait_for`` lets it run until the condition
 it stops at the start of the next period.  So the same test sees the same frames at the same simulated times
 every run, and a stimulus set after a wait takes effect at a defined period (the next one), or at ``at_s``.
 
-Real time.  ECU and vehicle are processes paced by the wall clock (a stimulus node is a thread of the test
-process); the rig listens on its own bus connection and times frames by their receive time, in wall seconds
-since the rig started.  Waits are in wall time.
+Real time.  The ECU is a process paced by its own fixed-rate loop; the vehicle (a thread of the test process,
+``VehicleNode.run_realtime`` through the same tap) or the stimulus node (a thread too) is paced by the wall
+clock.  Frames are timed by their bus receive time, in wall seconds since braking started (the vehicle cruises
+50 ms first, at negative rig time); waits are in wall time.  Timing requirements then hold only as well as the
+machine keeps time.
 
 Buses: whatever ``ecu.comms.bus.open_bus`` opens; ``None`` = the runner's default (``RunOptions.bus``).  A bus
 that needs a server (``remote`` without a URL) gets one for the rig, as ``abs-hil run`` does; ``virtual`` runs
@@ -202,10 +204,10 @@ class _Tap:
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         rig = self.rig
-        t = rig._now_lockstep()
+        t = rig._now_node(None)
         out = rig.il.rewrite(msg, t)
         if out is None:
-            if msg.arbitration_id == rig._wheel_id and rig.config.plant == "vehicle":
+            if msg.arbitration_id == rig._wheel_id and rig.config.plant == "vehicle" and rig.mode == "lockstep":
                 raise RigError("WheelSpeed stopped while the vehicle runs in lockstep: the ECU cycles once per "
                                "WheelSpeed frame, so no frame means no ECU cycle and no answer; for sensor loss in "
                                "lockstep use wrong_crc(n), freeze_counter() or WheelSpeed.SensorStatus = 0, or "
@@ -215,19 +217,18 @@ class _Tap:
         rig._observe(out, t)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        """The next BrakeCmd; every other frame read on the way is observed and not returned."""
+        """The next BrakeCmd; every other frame read on the way is observed and not returned (with timeout 0:
+        whatever is queued, up to the first BrakeCmd)."""
         deadline = time.monotonic() + (timeout or 0.0)
         rig = self.rig
-        while True:
-            left = deadline - time.monotonic()
-            msg = self.bus.recv(max(left, 0.0))
+        for _ in range(1_000_000):  # bounded: a flood of other frames cannot hold the node here forever
+            msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
             if msg is None:
                 return None
-            rig._observe(msg, rig._now_lockstep())
+            rig._observe(msg, rig._now_node(msg))
             if msg.arbitration_id == self._brake_id:
                 return msg
-            if left <= 0:
-                return None
+        return None
 
     def shutdown(self) -> None:
         pass
@@ -400,34 +401,41 @@ class Rig:
 
     def _start_realtime(self) -> None:
         cfg = self.config
-        listen = self._open()
         self._t0 = time.monotonic()
         self._t0_wall = time.time()
-        th = threading.Thread(target=self._guard(self._listen_loop), args=(listen,), name="rig-listen", daemon=True)
-        self._threads.append(th)
-        th.start()
         if cfg.plant == "vehicle":
-            scen = self.workdir / "scenario.toml"
-            scen.write_text(_toml.dumps(self._scenario_data))
-            argv = ["-m", "plant_hil", str(scen), "--bus", self._host.spec, "--mode", "realtime",
-                    "--out", str(self.workdir / "plant")]
-            try:
-                self.plant_child = self._processes().start("plant", argv, ready_timeout_s=cfg.ready_timeout_s)
-            except Exception as exc:
-                raise RigError(f"vehicle did not start on {self._host.spec}: {exc}") from exc
+            # The vehicle in a thread of the test process, paced by the wall clock, through the tap (so signals
+            # can be set and disturbed on its frames); the ECU is a process of its own, as in `abs-hil run`.
+            from plant_hil.vehicle_node import VehicleNode
+
+            tap = _Tap(self, self._open())
+            self.node = VehicleNode(self.scenario, tap)
+            preroll_s = 0.05  # the vehicle cruises this long first: rig time 0 = braking starts, as simulated time
+            self._t0 += preroll_s
+            self._t0_wall += preroll_s
+
+            def run():
+                outcome, _ = self.node.run_realtime(lambda: self._closing, preroll_s=preroll_s)
+                with self._cv:
+                    self._ended = self._ended or f"the vehicle {outcome} at {self.node.veh.time_s:.3f} s (simulated)"
+                    self._cv.notify_all()
+            th = threading.Thread(target=self._guard(run), name="rig-vehicle", daemon=True)
         else:
             self._setup_stimulus()
+            listen = self._open()
+            th0 = threading.Thread(target=self._guard(self._listen_loop), args=(listen,), name="rig-listen",
+                                   daemon=True)
+            self._threads.append(th0)
+            th0.start()
             send_bus = self._open()
-            lock = threading.Lock()
 
             def on_sent(msg, t):
                 with self._cv:
                     self._observe(msg, t)
-            th2 = threading.Thread(target=self._guard(self.il.run_realtime), name="rig-stimulus", daemon=True,
-                                   args=(lambda m: send_bus.send(m), self._rt_stop, self._t0, on_sent))
-            self._threads.append(th2)
-            th2.start()
-            del lock
+            th = threading.Thread(target=self._guard(self.il.run_realtime), name="rig-stimulus", daemon=True,
+                                  args=(send_bus.send, self._rt_stop, self._t0, on_sent))
+        self._threads.append(th)
+        th.start()
 
     def _guard(self, fn):
         def run(*a):
@@ -448,10 +456,14 @@ class Rig:
             raise RigError(f"the rig's node failed: {type(err).__name__}: {err}") from err
 
     # ------------------------------------------------------------------ lockstep node side
-    def _now_lockstep(self) -> float:
-        if self.node is not None:
-            return self.node.veh.k * self.period_s
-        return self._k * self.period_s
+    def _now_node(self, msg) -> float:
+        """Rig time of a frame the node sends (msg None) or reads: simulated period (lockstep), else wall."""
+        if self.mode == "lockstep":
+            if self.node is not None:
+                return self.node.veh.k * self.period_s
+            return self._k * self.period_s
+        ts = getattr(msg, "timestamp", 0.0) if msg is not None else 0.0
+        return ts - self._t0_wall if ts else time.monotonic() - self._t0
 
     def _vehicle_loop(self) -> None:
         outcome = self.node.run_lockstep(self._gate)
@@ -505,7 +517,14 @@ class Rig:
             return True
 
     def _observe(self, msg: can.Message, t: float) -> None:
-        """Every frame (node thread in lockstep, listener thread under the lock in real time)."""
+        """Every frame (node thread in lockstep; in real time under the lock, see _observe_rt)."""
+        if self.mode == "realtime" and self.node is not None:
+            with self._cv:
+                self._observe_one(msg, t)
+            return
+        self._observe_one(msg, t)
+
+    def _observe_one(self, msg: can.Message, t: float) -> None:
         self.frames.append((t, msg))
         res = self.store.update(msg, t)
         for m in self.monitors:
@@ -532,7 +551,7 @@ class Rig:
             ts = msg.timestamp
             t = (ts - self._t0_wall) if ts else (time.monotonic() - self._t0)
             with self._cv:
-                self._observe(msg, t)
+                self._observe_one(msg, t)
 
     # ------------------------------------------------------------------ the test's side
     @property
@@ -700,9 +719,6 @@ class Rig:
         With the stimulus node: the signal of the frame it sends.
         """
         frame, signal = split_name(name)
-        if self.node is None and self.mode == "realtime" and self.config.plant == "vehicle":
-            raise RigError("in real time the vehicle is a process of its own: signals can be set with "
-                           "plant='stimulus' or in lockstep")
         if self.node is not None and name == "WheelSpeed.BrakeDemand_Nm":
             veh = self.node.veh
 

@@ -3,9 +3,9 @@
 
 import pytest
 
-import test_activation
-import test_failsafe
-import test_replay
+import test_abs_activation as test_activation
+import test_abs_failsafe as test_failsafe
+import test_abs_replay as test_replay
 
 pytestmark = [pytest.mark.vcan, pytest.mark.abs_bus("socketcan:vcan0")]
 
