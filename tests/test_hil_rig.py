@@ -312,3 +312,16 @@ def test_teardown_leaves_no_process_and_no_socket(tmp_path, how):
     assert not [p for p in rec["pids"] if alive(p)]
     still = set(bound_sockets().values()) & listening
     assert not still, f"still bound after the test: {still}"
+
+
+def test_replay_in_real_time_at_the_logs_timing(recorded_run):
+    """Real time: the frames leave at the log's own relative times; answers are paired by their counter echo
+    (functional: the ECU's asynchronous answers differ from lockstep's, so no equality is asserted)."""
+    scen, log = recorded_run
+    rec = read_log(log, by_echo=True)
+    t = time.monotonic()
+    res = replay(log, config=scen, mode="realtime")
+    wall = time.monotonic() - t
+    assert res.mode == "realtime" and res.wheel_frames == len(rec.wheel)
+    assert res.replayed_answers >= 0.5 * res.wheel_frames, res.summary(3)
+    assert wall >= rec.duration_s  # it did not go faster than the log

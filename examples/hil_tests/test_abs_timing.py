@@ -13,10 +13,11 @@ def test_command_cycle_time_under_load(abs_rig):
     """REQ-TIM-1: BrakeCmd (1 ms) and EcuStatus (10 ms) keep their cycle within 10 % while another node floods
     the bus with 5000 frames/s."""
     rig = abs_rig(SCENARIO)
-    rig.send_periodic("EcuTiming", cycle_s=0.0002)  # a babbling node (ID 0x610, counted by nobody)
+    babbler = rig.send_periodic("EcuTiming", cycle_s=0.0002)  # a babbling node on ID 0x610
     rig.monitor_cycle_time("BrakeCmd", tolerance=0.1)
     rig.monitor_cycle_time("EcuStatus", tolerance=0.1)
     rig.run_for(0.5)
+    assert len(babbler.sent) >= 2400  # the load was there: 5 frames per millisecond
     rig.check_monitors()
 
 

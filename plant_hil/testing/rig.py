@@ -382,6 +382,7 @@ class Rig:
             from plant_hil.vehicle_node import VehicleNode
 
             self.node = VehicleNode(self.scenario, tap, lockstep_timeout_s=self.config.answer_timeout_s)
+            self._vehicle_tap = tap
             target = self._vehicle_loop
         else:
             self._setup_stimulus()
@@ -420,6 +421,16 @@ class Rig:
                     self._ended = self._ended or f"the vehicle {outcome} at {self.node.veh.time_s:.3f} s (simulated)"
                     self._cv.notify_all()
             th = threading.Thread(target=self._guard(run), name="rig-vehicle", daemon=True)
+            # frames the test adds beside the vehicle (send_periodic): their own wall-clock thread
+            il_bus = self._open()
+
+            def il_sent(msg, t):
+                with self._cv:
+                    self._observe_one(msg, t)
+            th_il = threading.Thread(target=self._guard(self.il.run_realtime), name="rig-stimulus", daemon=True,
+                                     args=(il_bus.send, self._rt_stop, self._t0, il_sent))
+            self._threads.append(th_il)
+            th_il.start()
         else:
             self._setup_stimulus()
             listen = self._open()
@@ -506,6 +517,9 @@ class Rig:
             while not self._closing:
                 r = self._req
                 if r is not None and r.hit is None and k <= r.end_k:
+                    if self.node is not None and self.il.frames:
+                        for msg in self.il.due(k * self.period_s):  # frames the test added beside the vehicle
+                            self._vehicle_tap.send(msg)
                     return False
                 if r is not None:
                     r.done = True
