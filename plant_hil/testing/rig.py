@@ -154,7 +154,7 @@ class RigConfig:
     scenario_overrides: Mapping[str, Any] = field(default_factory=dict)
     ecu_overrides: Mapping[str, Any] = field(default_factory=dict)
     stimulus: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
-    ready_timeout_s: float = 30.0
+    ready_timeout_s: float = 240.0  # a bound, not a wait: Python in the TCG vcan guest starts 20-50x slower
     answer_timeout_s: float = 2.0  # lockstep: wall time to wait for the ECU's answer to a WheelSpeed frame
     wall_bound_s: float = 300.0  # any single request that takes longer than this (wall) is an error
     seed: int = 0
