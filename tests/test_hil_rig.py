@@ -13,7 +13,6 @@ import textwrap
 import time
 from pathlib import Path
 
-import can
 import pytest
 
 from ecu.comms import codec, dbc
@@ -59,6 +58,15 @@ def test_interaction_layer_fills_counter_and_crc_and_disturbs():
     truth = PeriodicFrame("PlantTruth", {"SimTime_s": 1.5})
     assert codec.decode_plant_truth(truth.build(0.0)).sim_time_s == pytest.approx(1.5)
     assert truth.cycle_s == dbc.cycle_time_s("PlantTruth")
+
+
+def test_every_dbc_frame_can_be_sent_by_the_interaction_layer():
+    rx = codec.Receiver()
+    for name in dbc.messages():
+        pf = PeriodicFrame(name)
+        got = [rx.decode(pf.build(0.0)) for _ in range(3)]
+        assert all(type(g).__name__ == name for g in got), (name, got)
+        assert pf.cycle_s == dbc.cycle_time_s(name)
 
 
 def test_rewrite_passes_genuine_frames_bit_for_bit():
@@ -186,6 +194,24 @@ def test_replay_of_a_runs_own_log_is_bit_identical(recorded_run):
     res = replay(log, config=scen, bus="virtual")
     assert res.bit_identical and res.ok, res.summary()
     assert [bytes(m.data) for m in res.replayed] == [bytes(rec.brake[a].data) for a in rec.answers]
+
+
+def test_read_log_takes_asc_and_blf_alike(recorded_run, tmp_path):
+    """The run's bus.asc, and a BLF written from it, give the same WheelSpeed/BrakeCmd streams as bus.log."""
+    import can
+
+    _, log = recorded_run
+    ref = read_log(log)
+    asc = read_log(log.with_suffix(".asc"))
+    blf_path = tmp_path / "bus.blf"
+    with can.BLFWriter(str(blf_path)) as w, can.LogReader(str(log)) as r:
+        for msg in r:
+            w.on_message_received(msg)
+    blf = read_log(blf_path)
+    for other in (asc, blf):
+        assert [bytes(m.data) for m in other.wheel] == [bytes(m.data) for m in ref.wheel]
+        assert [bytes(m.data) for m in other.brake] == [bytes(m.data) for m in ref.brake]
+        assert other.answers == ref.answers
 
 
 def test_replay_into_a_changed_calibration_reports_frame_by_frame(recorded_run, tmp_path):

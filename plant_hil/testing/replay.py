@@ -243,7 +243,6 @@ def _replay_realtime(rig, log: RecordedLog, settle_s: float = 0.2) -> list[can.M
 
     send_bus = rig.open_bus()
     rx_bus = rig.open_bus(can_filters=dbc.can_filters("BrakeCmd"))
-    brake_msg = dbc.message("BrakeCmd")
     sent_at: list[float] = []
     rx: list[can.Message] = []
     stop = threading.Event()
@@ -270,11 +269,11 @@ def _replay_realtime(rig, log: RecordedLog, settle_s: float = 0.2) -> list[can.M
     finally:
         stop.set()
         th.join(2.0)
-    # The first command echoing a frame's counter answers it (same rule as for the recorded log).
-    stream = [("W", w) for w in log.wheel]
-    # Merge by time: python-can timestamps of received commands are wall clock; the sends are ordered, so
-    # interleave each command after the last frame sent before it was received.
+    # The first command echoing a frame's counter answers it (same rule as for the recorded log). Commands are
+    # merged into the send sequence by time: each after the last frame sent before it was received (python-can
+    # timestamps are wall clock; converted to monotonic).
     wall_off = time.time() - time.monotonic()
+    stream = [("W", w) for w in log.wheel]
     merged, j = [], 0
     for msg in rx:
         t = (msg.timestamp - wall_off) if msg.timestamp else 0.0
@@ -283,8 +282,7 @@ def _replay_realtime(rig, log: RecordedLog, settle_s: float = 0.2) -> list[can.M
             j += 1
         merged.append(("B", msg))
     merged += stream[j:]
-    wheel, brake, answers = _pair(merged, by_echo=True)
-    del brake_msg
+    _, brake, answers = _pair(merged, by_echo=True)
     return [brake[a] if a is not None else None for a in answers]
 
 

@@ -38,7 +38,7 @@ from typing import Any, Mapping
 
 import can
 
-from ecu.comms import codec, dbc
+from ecu.comms import dbc
 from ecu.comms.bus import open_bus, resolve_bus_spec, shutdown_quietly
 from ecu.typed_config import load_toml
 from plant_hil.scenario import Scenario, resolve_scenario_path, scenario_from_mapping
@@ -837,4 +837,4 @@ class Rig:
         self.close()
 
 
-__all__ = ["BusHost", "Hit", "Rig", "RigConfig", "RigError", "default_bus", "codec"]
+__all__ = ["BusHost", "Hit", "Rig", "RigConfig", "RigError", "default_bus", "load_ecu_build"]
