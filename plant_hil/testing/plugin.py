@@ -82,12 +82,14 @@ def _settings(config) -> AbsSettings:
 
 def pytest_collection_modifyitems(config, items) -> None:
     for item in items:
+        if not {"abs_rig", "abs_replay", "abs_bus"} & set(getattr(item, "fixturenames", ())):
+            continue  # not a rig test: its own skip logic applies
         m = item.get_closest_marker("abs_bus")
         wants_vcan = item.get_closest_marker("vcan") is not None or (
             m is not None and m.args and str(m.args[0]).startswith("socketcan"))
         if wants_vcan and not VCAN_SYS.exists():
             item.add_marker(pytest.mark.skip(reason="no vcan0 here: run it where the kernel has CAN, or in the qemu "
-                                                    "guest: tools/vcan_vm.py -- .venv/bin/python -m pytest -m vcan"))
+                                                    "guest: tools/vcan_vm.py -- .venv/bin/python -m pytest -m vcan TESTS"))
 
 
 @pytest.fixture(scope="session")
