@@ -105,7 +105,7 @@ class _Hosts:
         self.hosts = {}
 
     def get(self, spec):
-        from plant_hil.testing.rig import BusHost
+        from plant_hil.testing.bus_host import BusHost
 
         if spec not in self.hosts:
             self.hosts[spec] = BusHost(spec, workdir=self.workdir)

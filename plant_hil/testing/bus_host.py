@@ -1,0 +1,72 @@
+"""The bus a test rig's nodes share (``BusHost``), chosen as `abs-hil run` chooses it.
+
+Kept apart so that the bus selection has one place to follow the runner's (a new default bus changes here and
+in ``plant_hil.runner`` only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import uuid
+from pathlib import Path
+
+from ecu.comms.bus import resolve_bus_spec
+
+
+def default_bus() -> str | None:
+    """The bus `abs-hil run` uses when none is given (``RunOptions.bus``)."""
+    from plant_hil.runner import RunOptions
+
+    for f in dataclasses.fields(RunOptions):
+        if f.name == "bus":
+            return f.default
+    return None
+
+
+class BusHost:
+    """The bus the rig's nodes share: a spec for ``open_bus`` and, where the bus needs one, its server.
+
+    Follows ``abs-hil run``: ``remote`` without a URL starts a python-can-remote server on 127.0.0.1 (free
+    port); ``virtual`` gets a channel of its own; anything else (``socketcan:vcan0``, ``remote:URL``) is used as
+    it is.  A context manager; ``close()`` stops the server.
+    """
+
+    def __init__(self, spec: str | None = None, *, workdir: Path | None = None):
+        spec = spec if spec is not None else default_bus()
+        self.requested = spec
+        self.server = None
+        parsed = resolve_bus_spec(spec)
+        self.interface = parsed.interface
+        if spec == "remote":
+            from plant_hil.bus_server import BusServer
+
+            log = workdir / "bus_server.log" if workdir is not None else None
+            self.server = BusServer(log_path=log).start()
+            self.spec = f"remote:{self.server.url}"
+        elif parsed.interface == "virtual":
+            chan = (spec or "").partition(":")[2]
+            self.spec = f"virtual:{chan or 'abs-test-' + uuid.uuid4().hex[:8]}"
+        else:
+            self.spec = str(spec) if spec else str(parsed)
+
+    def pids(self) -> list[int]:
+        """The bus server's process, if this host started one."""
+        return [self.server.pid] if self.server is not None and self.server.pid else []
+
+    @property
+    def in_process(self) -> bool:
+        return self.interface == "virtual"
+
+    def close(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    def __enter__(self) -> "BusHost":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"BusHost({self.spec})"
