@@ -352,3 +352,30 @@ def test_replay_in_real_time_at_the_logs_timing(recorded_run):
     # an ECU cycle answers only the newest of the frames it drained: on this shared VM 40-60 % were answered
     assert res.replayed_answers >= 0.2 * res.wheel_frames, res.summary(3)
     assert wall >= rec.duration_s  # it did not go faster than the log
+
+
+def test_cycle_time_monitor_counts_the_fault_units_dropped_and_delayed_frames_exactly(tmp_path):
+    """The rig's fault-insertion unit (plant_hil.link_faults, seeded) drops and jitters the vehicle's WheelSpeed
+    frames in lockstep: the monitor's count equals the one predicted from the path's own per-frame record
+    (delay drawn per frame in whole periods, -1 = dropped; FIFO: never before the frame sent before it)."""
+    from plant_hil.link_faults import delay_periods
+
+    faults = {"sensor_path": {"delay_ms": 1.0, "jitter": "uniform", "jitter_ms": 1.0, "drop_probability": 0.05,
+                              "seed": 11}}
+    with Rig(RigConfig(PANIC, bus="virtual", link_faults=faults), workdir=tmp_path) as rig:
+        mon = rig.monitor_cycle_time("WheelSpeed", tolerance=0.1)
+        rig.run_for(0.3)
+        path = rig.node.links.sensor
+        period_ns = round(rig.period_s * 1e9)
+        released, last = [], -1
+        for i in range(min(path.pushed, len(path.delays_ns))):
+            d = path.delays_ns[i]
+            if d < 0:
+                continue  # dropped
+            last = max(i + delay_periods(d, period_ns), last)
+            released.append(last)
+        released = [k for k in released if k < round(rig.now_s / rig.period_s)]  # on the wire by now
+        expected = sum(1 for a, b in zip(released, released[1:]) if b - a != 1)
+        assert path.dropped >= 5 and expected >= 10
+        assert mon.count == expected
+        assert mon.frames_seen == len(released)

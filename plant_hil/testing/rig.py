@@ -100,6 +100,9 @@ class RigConfig:
     #: another ECU build: "module:Class" or "path/to/file.py:Class", an ``ecu.app.EcuApplication`` subclass
     #: (e.g. a deliberately broken one); runs in-process, so only on the virtual bus
     ecu_build: str | None = None
+    #: the rig's own fault-insertion unit on the vehicle's paths (``plant_hil.link_faults``): ``{"sensor_path":
+    #: {...}, "command_path": {...}}`` (delay, jitter, drop; seeded; whole periods in lockstep)
+    link_faults: Mapping[str, Any] | None = None
 
 
 def load_ecu_build(ref: str):
@@ -303,6 +306,13 @@ class Rig:
         except Exception as exc:
             raise RigError(f"ECU did not start on {self._host.spec}: {exc}") from exc
 
+    def _link_faults(self):
+        if not self.config.link_faults:
+            return None
+        from plant_hil.link_faults import link_faults_from_mapping
+
+        return link_faults_from_mapping(self.config.link_faults, source="RigConfig.link_faults")
+
     def _setup_stimulus(self) -> None:
         stim = dict(self.config.stimulus)
         if "WheelSpeed" not in stim:
@@ -320,7 +330,8 @@ class Rig:
         if self.config.plant == "vehicle":
             from plant_hil.vehicle_node import VehicleNode
 
-            self.node = VehicleNode(self.scenario, tap, lockstep_timeout_s=self.config.answer_timeout_s)
+            self.node = VehicleNode(self.scenario, tap, lockstep_timeout_s=self.config.answer_timeout_s,
+                                    link_faults=self._link_faults())
             self._vehicle_tap = tap
             target = self._vehicle_loop
         else:
@@ -349,7 +360,7 @@ class Rig:
             from plant_hil.vehicle_node import VehicleNode
 
             tap = _Tap(self, self._open())
-            self.node = VehicleNode(self.scenario, tap)
+            self.node = VehicleNode(self.scenario, tap, link_faults=self._link_faults())
             preroll_s = 0.05  # the vehicle cruises this long first: rig time 0 = braking starts, as simulated time
             self._t0 += preroll_s
             self._t0_wall += preroll_s
