@@ -184,7 +184,7 @@ def abs_replay(request, abs_settings, abs_bus, tmp_path):
     from plant_hil.testing.replay import replay
 
     def run(log, **kw):
-        kw.setdefault("mode", abs_settings.mode)
+        kw.setdefault("mode", _mode_for(request, abs_settings))
         kw.setdefault("controller", abs_settings.controller)
         kw["ecu_overrides"] = _merge_overrides(abs_settings, kw.get("ecu_overrides"))
         kw.setdefault("ecu_build", abs_settings.ecu_build)
