@@ -62,10 +62,15 @@ def test_interaction_layer_fills_counter_and_crc_and_disturbs():
 
 def test_every_dbc_frame_can_be_sent_by_the_interaction_layer():
     rx = codec.Receiver()
-    for name in dbc.messages():
+    for name, m in dbc.messages().items():
+        if not m.cycle_time:
+            continue  # not periodic (no GenMsgCycleTime): nothing to schedule
         pf = PeriodicFrame(name)
-        got = [rx.decode(pf.build(0.0)) for _ in range(3)]
-        assert all(type(g).__name__ == name for g in got), (name, got)
+        frames = [pf.build(0.0) for _ in range(3)]
+        assert all(m.decode(bytes(f.data)) is not None for f in frames)
+        if name in codec.frame_names():  # the codec's frames also pass its E2E and range checks
+            got = [rx.decode(f) for f in frames]
+            assert all(type(g).__name__ == name for g in got), (name, got)
         assert pf.cycle_s == dbc.cycle_time_s(name)
 
 
