@@ -43,7 +43,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin to with --rt (default: the last one)")
     p.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority with --rt")
     p.add_argument("--ready-file", type=Path, default=None, help="touched once the bus is open")
+    p.add_argument("--nvm", type=Path, default=None,
+                   help="folder of the ECU's non-volatile memory (DTC memory, calibration, security counter); "
+                        "kept across restarts. Default: RAM only")
+    p.add_argument("--diag-secret", type=Path, default=None,
+                   help="SecurityAccess secret file (0600; created if missing). Default: $ABS_DIAG_SECRET_FILE, "
+                        "else ~/.config/abs-hil/diag_secret")
+    p.add_argument("--no-diag", action="store_true", help="no UDS server on the bus")
     return p
+
+
+def load_diag_config(path: Path | None):
+    from ecu.diag.config import DiagConfig
+
+    if path is None:
+        return DiagConfig()
+    return from_mapping(DiagConfig, load_toml(path).get("diag", {}), source=f"{path} [diag]")
+
+
+def build_diag_node(args, diag_cfg):
+    """The UDS server of this ECU process (ecu.diag), or None with --no-diag."""
+    if args.no_diag:
+        return None
+    from ecu.diag.node import DiagNode
+    from ecu.diag.nvm import NvmStore
+    from ecu.diag.security import load_secret
+
+    secret = load_secret(args.diag_secret, create=True)
+    return DiagNode(nvm=NvmStore(args.nvm, fsync=diag_cfg.nvm_fsync), secret=secret, config=diag_cfg)
 
 
 def load_configs(path: Path | None):
@@ -65,7 +92,7 @@ def write_ecu_outputs(out: Path, app: EcuApplication, outcome, *, mode: str, bus
     out.mkdir(parents=True, exist_ok=True)
     if app.trace is not None:
         write_columns_csv(out / "ecu_trace.csv", app.trace.columns())
-    report = {"controller": app.kind, "mode": mode, "bus": bus, "outcome": outcome.reason, "error": outcome.error,
+    report = {"diagnostics": app.diag.report() if app.diag is not None else None, "controller": app.kind, "mode": mode, "bus": bus, "outcome": outcome.reason, "error": outcome.error,
               "wall_s": wall_s, "counters": app.counters(),
               "switch_events": app.trace.switch_events if app.trace is not None else [],
               "rt_options": rt_report.to_dict() if rt_report is not None else None,
@@ -86,11 +113,19 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopFlag()
     try:
         ctrl_cfg, safety = load_configs(args.config)
+        diag_cfg = load_diag_config(args.config)
     except ConfigError as exc:
         print(f"abs-ecu: error: {exc}", file=sys.stderr)
         return 2
     capacity = int(args.duration_s / ctrl_cfg.period_s) + 16 if args.out else 0
     app = EcuApplication(ctrl_cfg, args.controller, safety, trace_capacity=capacity)
+    try:
+        node = build_diag_node(args, diag_cfg)
+    except Exception as exc:  # SecretError, DescriptionError, OSError on the NVM folder: the message says what
+        print(f"abs-ecu: error: diagnostics: {exc}", file=sys.stderr)
+        return 2
+    if node is not None:
+        app.attach_diagnostics(node)
     rt_report = None
     if args.rt:
         import os
@@ -100,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
         cpu = args.cpu if args.cpu is not None else (os.cpu_count() or 1) - 1
         rt_report = apply_rt_options(cpu=cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True)
     try:
-        bus = open_bus(args.bus, can_filters=dbc.can_filters("WheelSpeed"))
+        frames = ("WheelSpeed",) if node is None else ("WheelSpeed", node.d.physical_request, node.d.functional_request)
+        bus = open_bus(args.bus, can_filters=dbc.can_filters(*frames))
     except Exception as exc:  # BusUnavailableError and friends: the message says what to do
         print(f"abs-ecu: error: cannot open bus: {exc}", file=sys.stderr)
         return 3

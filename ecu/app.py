@@ -12,6 +12,7 @@ from __future__ import annotations
 from ecu.comms import codec, dbc
 from ecu.config import ControllerConfig
 from ecu.core.controller import AbsController, EcuMode
+from ecu.diag.calibration import rebuild_controller
 from ecu.measurement import EcuTrace
 from ecu.safety import SafetyConfig, SensorSupervisor
 
@@ -63,10 +64,43 @@ class EcuApplication:
         self._sample_index = 0
         self._rejected_at_status = 0  # receiver.rejected when the last EcuStatus was built
         self.sample_time_s = 0.0  # ECU time of the last sample: sensor periods since the first (alive counter)
+        self.vehicle_speed_mps = 0.0  # reference speed of the last valid sample
+        self.diag = None  # ecu.diag.node.DiagNode once attach_diagnostics() is called
+        self._diag_ids: frozenset = frozenset()
+
+    # ------------------------------------------------------------------ diagnostics / calibration
+    def attach_diagnostics(self, node) -> None:
+        """Serve UDS through ``node`` (ecu.diag.node.DiagNode); applies its stored calibration."""
+        self.diag = node
+        self._diag_ids = node.rx_ids
+        node.attach(self)
+
+    def reconfigure(self, config: ControllerConfig) -> None:
+        """Run on ``config`` from the next cycle on (a calibration write, between two cycles). The controller
+        carries on from its state (ecu.diag.calibration.rebuild_controller); the period cannot change."""
+        if config.period_s != self.config.period_s or config.models != self.config.models:
+            raise ValueError("reconfigure: period_s and models are fixed while the ECU runs")
+        self.config = config
+        self.ctrl = rebuild_controller(self.ctrl, config)
+
+    @property
+    def mode(self) -> EcuMode:
+        return self._mode
+
+    def diag_service(self) -> list:
+        """Diagnostics without a control cycle (lockstep between sensor frames): jobs, one request, ISO-TP."""
+        out: list = []
+        if self.diag is not None:
+            self.diag.begin_cycle(self)
+            self.diag.link.service(out, self.diag._handle)
+        return out
 
     # ------------------------------------------------------------------ rx
     def on_frame(self, msg) -> None:
         """Validate one received frame; valid WheelSpeed samples queue for this cycle. Never raises."""
+        if msg.arbitration_id in self._diag_ids:
+            self.diag.on_frame(msg)
+            return
         res = self.receiver.decode(msg)
         if type(res) is codec.WheelSpeed:
             if not res.sensor_valid:
@@ -77,6 +111,9 @@ class EcuApplication:
     # ------------------------------------------------------------------ cycle
     def cycle(self, lateness_ns: int = 0, exec_ns: int = 0, period_ns: int = 0) -> list:
         """One ECU cycle; timing figures are the previous cycle's (the runtime knows them after the fact)."""
+        diag = self.diag
+        if diag is not None:
+            diag.begin_cycle(self)  # calibration writes apply here, between two cycles
         pending = self._pending
         valid = bool(pending)
         if len(pending) > self._max_samples:
@@ -95,6 +132,7 @@ class EcuApplication:
             self._sample_index += step
             self.sample_time_s = self._sample_index * self.config.period_s
             self._demand_nm = s.brake_demand_nm
+            self.vehicle_speed_mps = s.vehicle_speed_mps
             if failsafe:
                 ctrl.sample_gap()
                 continue
@@ -114,8 +152,10 @@ class EcuApplication:
         # else: no fresh sample this cycle -> hold the last command (zero-order hold)
 
         echo = self._last_counter  # the newest sensor frame this command was computed from (latency echo)
-        out = [codec.encode_brake_cmd(self._torque_nm, self._mode == EcuMode.ACTIVE, int(self._mode),
-                                      self._tx_counter, echo or 0, echo is not None)]
+        torque, active = self._torque_nm, self._mode == EcuMode.ACTIVE
+        if diag is not None and diag.actuator_torque_nm is not None:  # UDS actuator test (only at standstill)
+            torque, active = diag.actuator_torque_nm, True
+        out = [codec.encode_brake_cmd(torque, active, int(self._mode), self._tx_counter, echo or 0, echo is not None)]
         self._tx_counter = (self._tx_counter + 1) & 0x0F
         k = self.cycle_count
         if lateness_ns > self._win_late:
@@ -141,6 +181,8 @@ class EcuApplication:
             out.append(codec.encode_ecu_timing(self._win_late / 1e3, self._win_exec / 1e3, self._win_period / 1e3,
                                                k))
             self._win_late = self._win_exec = self._win_period = 0
+        if diag is not None:
+            diag.end_cycle(self, out, lateness_ns)
         self.cycle_count = k + 1
         return out
 

@@ -87,8 +87,11 @@ def run_lockstep(app: EcuApplication, bus: can.BusABC, *, stop, idle_timeout_s: 
     recv, send = bus.recv, bus.send
     try:
         while not stop():
-            msg = recv(poll_s)
+            msg = recv(poll_s if app.diag is None else min(poll_s, 0.001))
             if msg is None:
+                if app.diag is not None:  # no sensor frame: diagnostics still answer (ISO-TP timing)
+                    for out in app.diag_service():
+                        send(out)
                 if time.monotonic() - idle_since > idle_timeout_s:
                     return RunOutcome("idle")
                 continue
@@ -96,6 +99,9 @@ def run_lockstep(app: EcuApplication, bus: can.BusABC, *, stop, idle_timeout_s: 
             app.on_frame(msg)
             if msg.arbitration_id == wheel_id:
                 for out in app.cycle():
+                    send(out)
+            elif app.diag is not None:
+                for out in app.diag_service():
                     send(out)
     except (can.CanError, OSError, ConnectionError) as exc:
         return RunOutcome("bus_lost", None, f"{type(exc).__name__}: {exc}")

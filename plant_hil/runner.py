@@ -222,7 +222,8 @@ def run(opts: RunOptions) -> dict:
         ecu_args = ["-m", "ecu", "--bus", spec, "--mode", opts.mode, "--controller", opts.controller,
                     "--config", str(opts.scenario_path), "--out", str(out / "ecu"),
                     "--duration-s", node_duration, "--loop", opts.loop,
-                    "--precise-margin-us", str(opts.precise_margin_us)]
+                    "--precise-margin-us", str(opts.precise_margin_us),
+                    "--nvm", str(out / "ecu_nvm")]  # DTC memory + calibration: survive kill -9 / restart_ecu
         if opts.rt:
             ecu_args.append("--rt")
         ecu_args += opts.extra_ecu_args

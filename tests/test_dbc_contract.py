@@ -21,6 +21,7 @@ CONTROL_FRAMES = ("WheelSpeed", "BrakeCmd")
 EXPECTED_FRAMES = {"WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth",
                    "EcuSwitchEvent", "EcuRxDiag"}
 DIAG_FRAMES = {"EcuRxDiag": 0.100}  # slow diagnostics
+ISOTP_FRAMES = {"DiagReqPhys", "DiagResp", "DiagReqFunc"}  # UDS over ISO-TP, on request (can-isotp packs them)
 EVENT_FRAMES = {"EcuSwitchEvent"}  # sent on event; GenMsgCycleTime is their minimum interval
 UNIT_BY_SUFFIX = {"_radps": "rad/s", "_mps": "m/s", "_Nm": "Nm", "_us": "us", "_s": "s", "_m": "m"}
 
@@ -35,9 +36,12 @@ def sig(frame: str, name: str):
 
 
 def test_frames_and_nodes(db):
-    assert {m.name for m in db.messages} == EXPECTED_FRAMES
-    assert set(codec.frame_names()) == EXPECTED_FRAMES, "every DBC frame needs a codec layout"
-    assert {n.name for n in db.nodes} == {"ECU", "PLANT", "DASH", "FAULT"}
+    assert {m.name for m in db.messages} == EXPECTED_FRAMES | ISOTP_FRAMES
+    assert set(codec.frame_names()) == EXPECTED_FRAMES, "every DBC frame but the ISO-TP ones needs a codec layout"
+    assert {n.name for n in db.nodes} == {"ECU", "PLANT", "DASH", "FAULT", "TESTER"}
+    assert set(dbc.on_request_frames()) == ISOTP_FRAMES
+    assert dbc.message("DiagResp").senders == ["ECU"]
+    assert dbc.message("DiagReqPhys").senders == dbc.message("DiagReqFunc").senders == ["TESTER"]
     assert dbc.message("WheelSpeed").senders == ["PLANT"] and "ECU" in dbc.message("WheelSpeed").receivers
     assert dbc.message("BrakeCmd").senders == ["ECU"] and "PLANT" in dbc.message("BrakeCmd").receivers
     assert dbc.message("PlantTruth").senders == ["PLANT"]
@@ -57,8 +61,11 @@ def test_classic_can_8_bytes_11_bit(db):
 def test_every_frame_has_a_cycle_time(db):
     for m in db.messages:
         assert m.cycle_time and m.cycle_time > 0, f"{m.name}: no GenMsgCycleTime"
-        assert m.send_type == ("OnEvent" if m.name in EVENT_FRAMES else "Cyclic"), m.name
+        expected = "OnEvent" if m.name in EVENT_FRAMES else "OnRequest" if m.name in ISOTP_FRAMES else "Cyclic"
+        assert m.send_type == expected, m.name
     assert dbc.cycle_time_s("WheelSpeed") == dbc.cycle_time_s("BrakeCmd") == 0.001
+    for name in ISOTP_FRAMES:
+        assert dbc.cycle_time_s(name) == 0.001, name  # minimum interval within one transfer
     for name in EXPECTED_FRAMES - set(CONTROL_FRAMES) - set(DIAG_FRAMES):
         assert dbc.cycle_time_s(name) == 0.010, name
     for name, cycle_s in DIAG_FRAMES.items():

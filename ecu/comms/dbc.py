@@ -150,11 +150,25 @@ class BusLoad:
         return self.bits_per_s / self.bitrate_bps
 
 
-def bus_load(bitrate: int | None = None) -> BusLoad:
-    """Worst-case bus load of the contract: every frame at its DBC cycle time, worst-case bit stuffing."""
+#: GenMsgSendType of frames that flow only while a tester talks (ISO-TP): not part of the cyclic schedule.
+ON_REQUEST = "OnRequest"
+
+
+def on_request_frames() -> tuple[str, ...]:
+    """Frames sent on request only (the diagnostic ISO-TP link), by name."""
+    return tuple(n for n, m in messages().items() if m.send_type == ON_REQUEST)
+
+
+def bus_load(bitrate: int | None = None, *, on_request: bool = False) -> BusLoad:
+    """Worst-case bus load of the contract: every frame at its DBC cycle time, worst-case bit stuffing.
+
+    Frames sent on request (diagnostics) are left out unless ``on_request``: then they count at their minimum
+    interval, i.e. the load while a diagnostic transfer runs."""
     rate = bitrate or bitrate_bps()
     frames = []
     for name, msg in messages().items():
+        if msg.send_type == ON_REQUEST and not on_request:
+            continue
         period = cycle_time_s(name)
         bits = frame_bits_worst_case(msg.length, msg.is_extended_frame)
         frames.append(FrameLoad(name, msg.frame_id, period, bits, bits / period))
@@ -189,6 +203,11 @@ def format_bus_load(load: BusLoad | None = None) -> str:
             f"{f.bits_per_s / 1000:7.1f} kbit/s ({100 * f.bits_per_s / load.bitrate_bps:5.1f} %)"
         )
     lines.append(f"  total {load.bits_per_s / 1000:.1f} kbit/s = {100 * load.load:.1f} %")
+    diag = on_request_frames()
+    if diag:
+        one = max(frame_bits_worst_case(message(n).length) / cycle_time_s(n) for n in diag)
+        lines.append(f"  + diagnostics on request ({', '.join(diag)}): one frame per {min(cycle_time_s(n) for n in diag) * 1e3:g} ms "
+                     f"while a transfer runs = {100 * one / load.bitrate_bps:.1f} % (half duplex)")
     return "\n".join(lines)
 
 

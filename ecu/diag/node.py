@@ -1,0 +1,235 @@
+"""The ECU's diagnostic node: ISO-TP link + UDS server + DTC monitors + calibration, hooked into the ECU cycle.
+
+``EcuApplication`` calls three things, all bounded and non-blocking:
+
+* ``on_frame(msg)`` for frames with an ID in ``rx_ids`` (queued only);
+* ``begin_cycle(app)`` before the controller runs: queued jobs (a calibration write is applied here, between
+  two cycles; a DTC clear; an ECUReset) and the actuator-test ramp;
+* ``end_cycle(app, out, lateness_ns)`` after the cycle's frames are built: the DTC monitors, one UDS request at
+  most, the ISO-TP frames due into ``out``, and the DTC memory's NVM write when one is due (events only).
+
+The node owns a clock (``time.monotonic`` in the ECU process, simulated time in tests) for S3, the security
+delay and the ramp; the application itself stays clock-free.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Callable
+
+import can
+
+from ecu.comms.codec import RejectReason
+from ecu.config import ControllerConfig
+from ecu.core.controller import EcuMode
+from ecu.diag import dtc as dtcmod
+from ecu.diag.calibration import CalibrationStore
+from ecu.diag.config import DiagConfig
+from ecu.diag.description import Description, load_description
+from ecu.diag.dtc import DtcMemory
+from ecu.diag.nvm import NvmStore
+from ecu.diag.server import UdsServer
+from ecu.diag.transport import EcuIsoTpLink
+
+RAMP_NEVER, RAMP_RUNNING, RAMP_COMPLETED, RAMP_STOPPED, RAMP_ABORTED = range(5)
+_R = RejectReason
+
+
+class DiagNode:
+    def __init__(self, *, nvm: NvmStore, secret: bytes, config: DiagConfig | None = None,
+                 description: Description | None = None, clock: Callable[[], float] = time.monotonic):
+        self.d = description or load_description()
+        self.cfg = config or DiagConfig()
+        self.clock = clock
+        self.nvm = nvm
+        self.link = EcuIsoTpLink(self.d, tx_stmin_s=self.cfg.isotp_tx_stmin_s)
+        self.rx_ids = self.link.rx_ids
+        self.dtc = DtcMemory(self.d, nvm, aging_threshold=self.cfg.aging_threshold_cycles,
+                             min_interval_s=self.cfg.nvm_min_interval_s)
+        self.calibration = CalibrationStore(self.d, nvm)
+        self.server = UdsServer(self.d, self.cfg, self.dtc, nvm, secret, self, now_s=clock())
+        ident = nvm.read("identity")
+        if not ident or "serial" not in ident:
+            ident = {"serial": os.urandom(6).hex().upper()}
+            nvm.write("identity", ident)
+        self._serial = str(ident["serial"])
+        self.app = None
+        self.actuator_torque_nm: float | None = None  # set while the actuator test runs
+        self._ramp_state = RAMP_NEVER
+        self._ramp_t0 = self._ramp_s = self._ramp_peak = 0.0
+        self._ramp_elapsed = 0.0
+        self._ramp_last_nm = 0.0
+        self._lateness_max_ns = 0
+        self._prev_accepted = self._prev_invalid = self._prev_overruns = 0
+        self._prev_rc = [0] * (max(_R) + 1)
+        self.resets = 0
+        self.handled = 0
+
+    # ------------------------------------------------------------------ attach
+    def attach(self, app) -> ControllerConfig:
+        """Bind to the application and apply the calibration stored in NVM; returns the config in use."""
+        self.app = app
+        cfg = self.calibration.apply_stored(app.config)
+        if cfg is not app.config:
+            app.reconfigure(cfg)
+        self.dtc.report("calibration", dtcmod.FAILED if self.calibration.load_error else dtcmod.PASSED,
+                        self.snapshot_values)
+        self.dtc.flush(now_s=None)
+        return cfg
+
+    # ------------------------------------------------------------------ hooks from the ECU cycle
+    def on_frame(self, msg: can.Message) -> None:
+        self.link.on_frame(msg)
+
+    def begin_cycle(self, app) -> None:
+        server = self.server
+        if server.busy:
+            for resp in server.run_jobs(self.clock()):
+                self.link.send(resp)
+        if self._ramp_state == RAMP_RUNNING:
+            self._ramp_step()
+
+    def end_cycle(self, app, out: list, lateness_ns: int = 0) -> None:
+        if lateness_ns > self._lateness_max_ns:
+            self._lateness_max_ns = lateness_ns
+        self._monitors(app)
+        now = self.clock()
+        self.server.tick(now)
+        self.handled += self.link.service(out, self._handle)
+        self.dtc.flush(now)
+
+    def _handle(self, payload: bytes, functional: bool) -> bytes | None:
+        return self.server.handle(payload, functional, self.clock())
+
+    # ------------------------------------------------------------------ monitors
+    def _monitors(self, app) -> None:
+        rc = app.receiver.reject_counts
+        prev = self._prev_rc
+        accepted = app.receiver.accepted
+        invalid = app.sensor_invalid
+        valid = (accepted - self._prev_accepted) - (invalid - self._prev_invalid) > 0
+        sup = app.supervisor
+        report = self.dtc.report
+        snap = self.snapshot_values
+        if sup.failsafe:
+            report("sensor_timeout", dtcmod.FAILED, snap)
+        elif sup.started and valid:
+            report("sensor_timeout", dtcmod.PASSED)
+        bad = (invalid != self._prev_invalid or rc[_R.OUT_OF_RANGE] != prev[_R.OUT_OF_RANGE]
+               or rc[_R.NON_FINITE] != prev[_R.NON_FINITE])
+        if bad:
+            report("sensor_implausible", dtcmod.FAILED, snap)
+        elif valid:
+            report("sensor_implausible", dtcmod.PASSED)
+        if rc[_R.BAD_CRC] != prev[_R.BAD_CRC]:
+            report("e2e_crc", dtcmod.FAILED, snap)
+        elif valid:
+            report("e2e_crc", dtcmod.PASSED)
+        if rc[_R.COUNTER_REPEATED] != prev[_R.COUNTER_REPEATED] or rc[_R.COUNTER_SKIPPED] != prev[_R.COUNTER_SKIPPED]:
+            report("e2e_counter", dtcmod.FAILED, snap)
+        elif valid:
+            report("e2e_counter", dtcmod.PASSED)
+        overruns = app.overruns
+        report("loop_overrun", dtcmod.FAILED if overruns != self._prev_overruns else dtcmod.PASSED, snap)
+        self._prev_overruns = overruns
+        self._prev_accepted = accepted
+        self._prev_invalid = invalid
+        for r in (_R.BAD_CRC, _R.COUNTER_REPEATED, _R.COUNTER_SKIPPED, _R.OUT_OF_RANGE, _R.NON_FINITE):
+            prev[r] = rc[r]
+
+    # ------------------------------------------------------------------ EcuPort (what the server asks)
+    def snapshot_values(self) -> dict[int, float]:
+        names = {d.id: d.name for d in self.d.dids.values()}
+        return {did: float(self.live_value(names[did])) for did in self.d.snapshot_dids}
+
+    def live_value(self, name: str):
+        app = self.app
+        ctrl = app.ctrl
+        if name == "slip":
+            return ctrl.slip
+        if name == "mu_hat":
+            return ctrl.mu_hat
+        if name == "active_model":
+            return ctrl.active_model
+        if name == "ecu_mode":
+            return int(app.mode)
+        if name == "vehicle_speed":
+            return app.vehicle_speed_mps
+        if name == "loop_timing":
+            late, self._lateness_max_ns = self._lateness_max_ns, 0
+            return {"lateness_max_us": late / 1e3, "overruns": app.overruns}
+        if name == "reject_counts":
+            rc = app.receiver.reject_counts
+            return {n: min(rc[r], 0xFFFF) for n, r in zip(
+                ("unknown_id", "bad_dlc", "bad_crc", "counter_repeated", "counter_skipped", "out_of_range",
+                 "non_finite", "decode_error"), RejectReason)}
+        raise KeyError(f"live DID {name!r}: no source in ecu.diag.node")
+
+    def identification(self, name: str, default: str) -> str:
+        return self._serial if default == "@installation" else default
+
+    def at_standstill(self) -> bool:
+        app = self.app
+        sup = app.supervisor
+        return sup.started and not sup.failsafe and app.vehicle_speed_mps < self.cfg.standstill_speed_mps
+
+    def abs_active(self) -> bool:
+        return self.app.mode == EcuMode.ACTIVE
+
+    def current_config(self) -> ControllerConfig:
+        return self.app.config
+
+    def apply_config(self, config: ControllerConfig, field: str, value: float) -> None:
+        self.app.reconfigure(config)
+        self.calibration.commit(field, value, self.app.cycle_count)
+        self.dtc.report("calibration", dtcmod.PASSED)
+
+    def ecu_reset(self, kind: int) -> None:
+        self.resets += 1
+        self.ramp_stop()
+        self.app.ctrl.reset()
+        if kind == 0x01:  # hardReset: a new operation cycle, as a power cycle
+            self.dtc.new_operation_cycle()
+
+    def ramp_start(self, peak_nm: float, ramp_s: float) -> None:
+        self._ramp_state = RAMP_RUNNING
+        self._ramp_t0 = self.clock()
+        self._ramp_s = ramp_s
+        self._ramp_peak = peak_nm
+        self._ramp_elapsed = 0.0
+        self._ramp_step()
+
+    def ramp_stop(self) -> None:
+        if self._ramp_state == RAMP_RUNNING:
+            self._ramp_state = RAMP_STOPPED
+        self.actuator_torque_nm = None
+
+    def ramp_state(self) -> tuple[int, float, float]:
+        return self._ramp_state, self._ramp_elapsed, self._ramp_last_nm
+
+    def _ramp_step(self) -> None:
+        t = self.clock() - self._ramp_t0
+        self._ramp_elapsed = t
+        if not self.at_standstill():
+            self._ramp_state = RAMP_ABORTED
+            self.actuator_torque_nm = None
+            return
+        if t >= self._ramp_s:
+            self._ramp_state = RAMP_COMPLETED
+            self.actuator_torque_nm = None
+            return
+        half = self._ramp_s / 2
+        torque = self._ramp_peak * (t / half if t < half else (self._ramp_s - t) / half)
+        self._ramp_last_nm = torque
+        self.actuator_torque_nm = torque
+
+    # ------------------------------------------------------------------ reporting
+    def report(self) -> dict:
+        """For ecu_report.json: DTCs with status, calibration values and writes, counters."""
+        return {"dtcs": {f"0x{n:06X}": {"name": self.d.dtcs[n].name, "status": f"0x{r.status:02X}",
+                                        "occurrence": r.occurrence, "snapshot": r.snapshot}
+                         for n, r in self.dtc.records.items()},
+                "calibration": dict(self.calibration.values), "calibration_writes": list(self.calibration.writes),
+                "requests": self.server.requests, "nrc_counts": {f"0x{k:02X}": v for k, v in self.server.nrc_counts.items()},
+                "isotp_errors": self.link.errors, "resets": self.resets, "nvm_writes": self.nvm.writes}

@@ -1,0 +1,118 @@
+"""ISO-TP (ISO 15765-2) on the ECU side: can-isotp's thread-less core, driven from the ECU cycle.
+
+``isotp.TransportLayerLogic`` with our own rx/tx functions: ``on_frame`` queues a received CAN frame (bounded
+deque), ``process`` (once per ECU cycle) feeds the queued frames to the state machine, and transmitted frames
+are appended to the cycle's output list, which the runtime sends with the control frames. Nothing here blocks
+or starts a thread: can-isotp's threaded ``TransportLayer`` / ``CanStack`` are for the tester.
+
+Work per cycle is bounded: at most ``max_rx_frames`` frames in (the deque drops the oldest beyond that), and
+at most about one consecutive frame out per ``isotp_tx_stmin_s`` (the ECU's own STmin, overriding the tester's
+flow control), so a long response is spread over cycles instead of bursting 585 frames in one.
+
+Physical requests (DiagReqPhys) are answered on DiagResp; functional requests (DiagReqFunc) are single frames
+only (ISO 15765-2), received by a second, receive-only layer, and answered on DiagResp too.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import can
+import isotp
+
+from ecu.comms import dbc
+from ecu.diag.description import Description
+
+
+def _to_isotp(msg: can.Message) -> isotp.CanMessage:
+    return isotp.CanMessage(arbitration_id=msg.arbitration_id, data=bytes(msg.data), dlc=msg.dlc,
+                            extended_id=msg.is_extended_id)
+
+
+class EcuIsoTpLink:
+    def __init__(self, description: Description, *, tx_stmin_s: float = 0.0008, max_rx_frames: int = 32):
+        self.req_id = dbc.frame_id(description.physical_request)
+        self.resp_id = dbc.frame_id(description.physical_response)
+        self.func_id = dbc.frame_id(description.functional_request)
+        self.rx_ids = frozenset((self.req_id, self.func_id))
+        self._rx_phys: deque = deque(maxlen=max_rx_frames)
+        self._rx_func: deque = deque(maxlen=max_rx_frames)
+        self._out: list | None = None
+        self.errors = 0
+        self.dropped_tx = 0
+        params = {"tx_padding": description.padding, "tx_data_min_length": 8, "blocksize": 0, "stmin": 1,
+                  "override_receiver_stmin": tx_stmin_s, "rx_flowcontrol_timeout": 1000,
+                  "rx_consecutive_frame_timeout": 1000, "max_frame_size": 4095, "blocking_send": False}
+        mode = isotp.AddressingMode.Normal_11bits
+        self.phys = isotp.TransportLayerLogic(
+            rxfn=self._rx_phys_fn, txfn=self._tx_fn, error_handler=self._on_error, params=params,
+            address=isotp.Address(mode, rxid=self.req_id, txid=self.resp_id))
+        self.func = isotp.TransportLayerLogic(
+            rxfn=self._rx_func_fn, txfn=self._drop_fn, error_handler=self._on_error, params=params,
+            address=isotp.Address(mode, rxid=self.func_id, txid=self.resp_id))
+
+    # can-isotp calls these from process(), in this thread
+    def _rx_phys_fn(self, timeout: float):
+        return self._rx_phys.popleft() if self._rx_phys else None
+
+    def _rx_func_fn(self, timeout: float):
+        return self._rx_func.popleft() if self._rx_func else None
+
+    def _tx_fn(self, m: isotp.CanMessage) -> None:
+        out = self._out
+        if out is None:
+            self.dropped_tx += 1
+            return
+        out.append(can.Message(arbitration_id=m.arbitration_id, data=m.data, dlc=len(m.data),
+                               is_extended_id=False))
+
+    def _drop_fn(self, m: isotp.CanMessage) -> None:
+        # A functional "first frame" asks for flow control: functional requests are single frames only.
+        self.dropped_tx += 1
+
+    def _on_error(self, exc) -> None:
+        self.errors += 1
+
+    # ------------------------------------------------------------------ ECU side
+    def on_frame(self, msg: can.Message) -> None:
+        """A received frame with one of ``rx_ids`` (the caller routed it here)."""
+        if msg.is_remote_frame or msg.is_error_frame:
+            return
+        (self._rx_phys if msg.arbitration_id == self.req_id else self._rx_func).append(_to_isotp(msg))
+
+    def service(self, out: list, handler) -> int:
+        """One ECU cycle of the link: receive, at most one request through ``handler(payload, functional)``
+        (returns the response bytes or None), transmit what is due into ``out``. Returns requests handled."""
+        self._out = out
+        try:
+            self.phys.process()
+            self.func.process(do_tx=False)
+            req, functional = self.phys.recv(), False
+            if req is None:
+                req, functional = self.func.recv(), True
+            if req is None:
+                return 0
+            resp = handler(bytes(req), functional)
+            if resp:
+                self.send(resp)
+                self.phys.process(do_rx=False)
+            return 1
+        finally:
+            self._out = None
+
+    def send(self, payload: bytes) -> None:
+        """Queue a response (sent by the next ``service``/``flush``)."""
+        self.phys.send(payload)
+
+    def flush(self, out: list) -> None:
+        """Transmit what is due into ``out`` without receiving."""
+        self._out = out
+        try:
+            self.phys.process(do_rx=False)
+        finally:
+            self._out = None
+
+    @property
+    def idle(self) -> bool:
+        return not self._rx_phys and not self._rx_func and not self.phys.transmitting() and \
+            not self.phys.is_rx_active()
