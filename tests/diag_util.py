@@ -58,6 +58,7 @@ class SteppedEcu:
         self.corrupt_crc = False
         self.to_tester: deque = deque()
         self.frames: list = []  # every non-diag frame the ECU sent in the last step
+        self.torques: list[float] = []  # BrakeCmd torque of every cycle
         self.diag_ids = {dbc.frame_id(DESC.physical_response)}
 
     def wheel_frame(self) -> can.Message:
@@ -78,6 +79,7 @@ class SteppedEcu:
             self.frames = []
             for m in out:
                 (self.to_tester.append(m) if m.arbitration_id in self.diag_ids else self.frames.append(m))
+            self.torques.append(codec.decode_brake_cmd(out[0]).brake_torque_cmd_nm)
             self.clock.t += self.app.config.period_s
 
     def brake_cmd(self):

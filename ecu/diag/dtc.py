@@ -1,8 +1,10 @@
 """DTC memory with ISO 14229-1 status bits (Annex D), fault detection counters, aging and snapshots.
 
 Each monitor reports once per ECU cycle: ``FAILED``, ``PASSED`` or ``NOT_RUN`` (test not completed). The fault
-detection counter (FDC, -128..127) debounces: a failed sample adds ``fdc_fail_step``, a passed one subtracts
-``fdc_pass_step``; at +127 the test has failed, at -128 it has passed (a step of 127/128 reports at once).
+detection counter (FDC, -128..127) debounces: a failed sample adds ``fdc_fail_step`` (from 0 if the counter was
+negative: AUTOSAR Dem's "jump up"), a passed one subtracts ``fdc_pass_step``; at +127 the test has failed, at
+-128 it has passed (a step of 127/128 reports at once). So a fault confirms after ceil(127 / fail_step) failed
+samples in a row, or fewer failed samples spread out as long as the passes between them do not undo them.
 Status bits then follow ISO 14229-1 D.2:
 
 * bit 0 testFailed, bit 1 testFailedThisOperationCycle, bit 2 pendingDTC, bit 3 confirmedDTC,
@@ -101,7 +103,7 @@ class DtcMemory:
         rec = self.by_monitor[monitor]
         st = rec.status
         if result == FAILED:
-            fdc = rec.fdc + rec._fail_step
+            fdc = (rec.fdc if rec.fdc > 0 else 0) + rec._fail_step  # jump up from a passed state
             if fdc >= 127:
                 fdc = 127
                 if not st & TF or not st & TFTOC:
@@ -115,7 +117,7 @@ class DtcMemory:
                         st |= WIR
                 st &= ~(TNCSLC | TNCTOC)  # the test completed (debounced to a result)
         else:
-            fdc = rec.fdc - rec._pass_step
+            fdc = -128 if rec._pass_step >= 128 else rec.fdc - rec._pass_step
             if fdc <= -128:
                 fdc = -128
                 st &= ~(TF | TNCSLC | TNCTOC)
