@@ -93,7 +93,10 @@ class EcuProcess:
             [sys.executable, "-m", "ecu", "--bus", self.spec, "--mode", "realtime", "--nvm", str(self.folder / "nvm"),
              "--diag-secret", str(self.secret_file), "--config", str(self.config), "--duration-s", "300",
              "--ready-file", str(ready), "--out", str(self.folder / f"out{self.starts}")],
-            cwd=REPO, stderr=self.stderr, stdout=subprocess.DEVNULL)
+            cwd=REPO, stderr=self.stderr, stdout=subprocess.DEVNULL,
+            # numpy's OpenBLAS pool (idle, native) is the only other thread an ECU process has; pinned to one
+            # here so that a thread count of the process shows any thread the diagnostics might start.
+            env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
         deadline = time.monotonic() + timeout_s
         while not ready.exists():
             if self.proc.poll() is not None or time.monotonic() > deadline:

@@ -219,8 +219,59 @@ def test_written_gain_changes_the_running_controller(rig, tester):
     write_calibration(tester.client, DESC, "target_slip", 0.2)
 
 
+def test_fuzz_over_the_bus(rig, tester):
+    """The bus part of the fuzz (the bulk is in-process, test_diag_fuzz.py): 500 random UDS requests through
+    udsoncan's connection, each answered with a positive response or an NRC (silence only where SPRMIB allows
+    it), then 4500 random frames on the diagnostic IDs; the ECU keeps running and answers afterwards."""
+    import random
+
+    import can
+
+    from test_diag_fuzz import VALID_NRCS, check, random_request
+
+    rng = random.Random(3)
+    f = rig["feeder"]
+    f.speed_mps, f.slip, f.demand_nm = 20.0, 0.05, 1000.0
+    c = tester.client
+    before = read_dids(c, DESC, ["loop_timing"])["loop_timing"]["overruns"]
+    silent = 0
+    for _ in range(500):
+        req = random_request(rng)
+        if not req or req[0] in (0x11, 0x27):  # no resets / security lockouts in the middle of the run
+            continue
+        resp = raw(tester, req, timeout_s=1.0)
+        if resp is None:
+            assert len(req) >= 2 and req[1] & 0x80 and req[0] in (0x10, 0x31, 0x3E, 0x85), req.hex()
+            silent += 1
+        else:
+            check(req, resp, False)
+    sender = open_bus(rig["spec"])
+    try:
+        ids = [dbc.frame_id(DESC.physical_request), dbc.frame_id(DESC.functional_request)]
+        for i in range(4500):
+            n = rng.randint(1, 8)
+            sender.send(can.Message(arbitration_id=rng.choice(ids), is_extended_id=False,
+                                    data=bytes(rng.getrandbits(8) for _ in range(n))))
+            if i % 50 == 0:
+                time.sleep(0.002)
+    finally:
+        shutdown_quietly(sender)
+    time.sleep(1.2)  # ISO-TP receive timeouts of half-received garbage
+    assert rig["ecu"].proc.poll() is None
+    c.conn.empty_rxqueue()
+    v = read_dids(c, DESC, ["part_number", "loop_timing"])
+    assert v["part_number"] == "ABS-MMAC-0001"
+    c.change_session(0x01)
+    print(f"\nbus fuzz: {silent} suppressed answers; ECU overruns during it: {v['loop_timing']['overruns'] - before}")
+    assert VALID_NRCS
+
+
 def test_ecu_report_lists_the_diagnostics(rig):
+    import os
+
     ecu = rig["ecu"]
+    # no helper threads in the ECU process, UDS server and ISO-TP included
+    assert len(os.listdir(f"/proc/{ecu.proc.pid}/task")) == 1
     assert ecu.stop() == 0
     rep = json.loads((rig["folder"] / f"out{ecu.starts}" / "ecu_report.json").read_text())
     diag = rep["diagnostics"]

@@ -24,6 +24,10 @@ from ecu.comms import dbc
 from ecu.diag.description import Description
 
 
+_RX_IDLE = isotp.TransportLayerLogic.RxState.IDLE
+_TX_IDLE = isotp.TransportLayerLogic.TxState.IDLE
+
+
 def _to_isotp(msg: can.Message) -> isotp.CanMessage:
     return isotp.CanMessage(arbitration_id=msg.arbitration_id, data=bytes(msg.data), dlc=msg.dlc,
                             extended_id=msg.is_extended_id)
@@ -83,6 +87,10 @@ class EcuIsoTpLink:
     def service(self, out: list, handler) -> int:
         """One ECU cycle of the link: receive, at most one request through ``handler(payload, functional)``
         (returns the response bytes or None), transmit what is due into ``out``. Returns requests handled."""
+        phys = self.phys
+        if not self._rx_phys and not self._rx_func and phys.rx_state is _RX_IDLE and phys.tx_state is _TX_IDLE \
+                and phys.tx_queue.empty():
+            return 0  # nothing in flight: no ISO-TP work this cycle (the common case)
         self._out = out
         try:
             self.phys.process()
