@@ -266,6 +266,30 @@ def test_fuzz_over_the_bus(rig, tester):
     assert VALID_NRCS
 
 
+def test_abs_hil_diag_cli(rig, capsys, monkeypatch):
+    from plant_hil.cli.main import main
+
+    monkeypatch.setenv("ABS_DIAG_SECRET_FILE", str(rig["secret_file"]))
+    bus = ["diag", "--bus", rig["spec"]]
+    assert main(["diag", "list"]) == 0 and "wheel_speed_signal_lost" in capsys.readouterr().out
+    assert main(bus + ["read", "part_number", "0xD104"]) == 0
+    out = capsys.readouterr().out
+    assert "part_number = ABS-MMAC-0001" in out and "vehicle_speed = " in out
+    assert main(bus + ["write", "gamma", "55"]) == 0 and "gamma = 55.0" in capsys.readouterr().out
+    assert main(bus + ["read", "gamma"]) == 0 and "gamma = 55.0" in capsys.readouterr().out
+    assert main(bus + ["write", "target_slip", "1.5"]) == 1  # out of the typed range: NRC 0x31
+    assert "0x31" in capsys.readouterr().err
+    assert main(bus + ["write", "part_number", "1"]) == 2
+    assert main(bus + ["read", "no_such_did"]) == 2
+    assert main(bus + ["write", "gamma", "60"]) == 0
+    capsys.readouterr()
+    assert main(bus + ["--json", "dtc", "--mask", "0xFF", "--details"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert isinstance(rows, list)
+    assert main(bus + ["clear"]) == 0 and "cleared" in capsys.readouterr().out
+    assert main(["diag", "--bus", "virtual:nobody-here", "--timeout-s", "0.3", "read", "slip"]) == 3
+
+
 def test_ecu_report_lists_the_diagnostics(rig):
     import os
 
