@@ -1,0 +1,74 @@
+"""The ECU's NVM blocks: atomic replacement (a writer killed with SIGKILL mid-write leaves the old or the new
+block, never a torn one), CRC check of stored content, RAM-only mode, the secret file's permissions."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from ecu.diag.nvm import NvmStore
+from ecu.diag.security import SecretError, load_secret
+
+WRITER = """
+import sys
+from ecu.diag.nvm import NvmStore
+store = NvmStore(sys.argv[1])
+i = 0
+print("go", flush=True)
+while True:
+    i += 1
+    store.write("blk", {"i": i, "pad": "x" * (i % 5000)})
+"""
+
+
+def test_sigkill_during_writes_never_leaves_a_torn_block(tmp_path):
+    seen = set()
+    for round_ in range(8):
+        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+        assert proc.stdout.readline().strip() == "go"
+        time.sleep(0.05 + 0.037 * round_)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        store = NvmStore(tmp_path)
+        blk = store.read("blk")
+        assert blk is not None and not store.errors, store.errors
+        assert blk["pad"] == "x" * (blk["i"] % 5000)
+        seen.add(blk["i"])
+    assert len(seen) > 1  # the writer really was interrupted at different points
+
+
+def test_crc_mismatch_and_garbage_read_as_missing_with_a_reason(tmp_path):
+    store = NvmStore(tmp_path)
+    store.write("a", {"x": 1})
+    doc = json.loads((tmp_path / "a.json").read_text())
+    doc["data"]["x"] = 2
+    (tmp_path / "a.json").write_text(json.dumps(doc))
+    (tmp_path / "b.json").write_text("{not json")
+    fresh = NvmStore(tmp_path)
+    assert fresh.read("a") is None and "CRC-32 mismatch" in fresh.errors["a"]
+    assert fresh.read("b") is None and "unreadable" in fresh.errors["b"]
+    assert fresh.read("c") is None and "c" not in fresh.errors
+
+
+def test_ram_only_store():
+    store = NvmStore(None)
+    store.write("a", {"x": [1, 2]})
+    assert store.read("a") == {"x": [1, 2]} and store.writes == 1
+
+
+def test_secret_file_is_created_0600_and_refused_when_open(tmp_path):
+    p = tmp_path / "cfg" / "secret"
+    s1 = load_secret(p, create=True)
+    assert oct(p.stat().st_mode & 0o777) == "0o600" and len(s1) == 32
+    assert load_secret(p, create=True) == s1  # created once
+    p.chmod(0o644)
+    with pytest.raises(SecretError, match="expected 0600"):
+        load_secret(p)
+    with pytest.raises(SecretError, match="not found"):
+        load_secret(tmp_path / "none")
