@@ -1,0 +1,93 @@
+"""Does a diagnostic tester disturb the ECU? Wake-lateness p99 of the ECU loop with a tester polling live DIDs at
+100 Hz over UDS/ISO-TP, against the same run without it.
+
+N pairs of real-time bus runs (`abs-hil run SCENARIO --realtime` on the rig's default bus), without and with an
+extra node (``python -m plant_hil.diag_poller``: one ReadDataByIdentifier of five live DIDs every 10 ms), the
+two kinds alternating so that slow drifts of the machine's load hit both alike. Each run's ECU wake lateness
+(every cycle, from timing.json) gives a p99; per kind the median of the runs' p99 and their spread are printed,
+with the ratio with/without (target: within 10 %) and how many of the tester's requests were answered.
+
+    .venv/bin/python bench/diag_impact.py                  # 3 pairs of scenarios/dry.toml
+    .venv/bin/python bench/diag_impact.py --pairs 5 --rate-hz 100 --json /tmp/diag_impact.json
+
+Bounded by the runner's own timeout per run. Shared 2-core machine: compare only within one invocation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+DEFAULT_SCENARIO = REPO / "scenarios" / "dry.toml"
+
+
+def one_run(scenario: Path, out: Path, tester: bool, rate_hz: float, bus: str) -> dict:
+    from plant_hil.runner import RunOptions, run
+
+    out.mkdir(parents=True, exist_ok=True)
+    stats_path = out / "poller.json"
+    extra = [("diag_poller", ["-m", "plant_hil.diag_poller", "--bus", "{bus}", "--rate-hz", str(rate_hz),
+                              "--out", str(stats_path)])] if tester else []
+    t0 = time.monotonic()
+    run(RunOptions(scenario_path=scenario, out=out, mode="realtime", bus=bus, figures=False, progress=False,
+                   record=False, extra_nodes=extra))
+    ecu = json.loads((out / "timing.json").read_text())["ecu"]
+    lat = ecu["lateness"]
+    poll = json.loads(stats_path.read_text()) if tester and stats_path.exists() else {}
+    rtt = sorted(poll.get("rtt_us", [])) or [0]
+    return {"tester": tester, "p50_us": lat["p50_ns"] / 1e3, "p99_us": lat["p99_ns"] / 1e3, "max_us": lat["max_ns"] / 1e3,
+            "cycles": ecu["cycles"], "skipped_cycles": ecu["skipped_cycles"], "requests": poll.get("requests", 0),
+            "answered": poll.get("answered", 0), "timeouts": poll.get("timeouts", 0),
+            "rtt_p50_us": rtt[len(rtt) // 2], "rtt_p99_us": rtt[min(len(rtt) - 1, int(0.99 * len(rtt)))],
+            "wall_s": round(time.monotonic() - t0, 2), "load_1min": os.getloadavg()[0]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from plant_hil.cli.run import default_bus
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
+    p.add_argument("--pairs", type=int, default=3)
+    p.add_argument("--rate-hz", type=float, default=100.0)
+    p.add_argument("--bus", default=None, help="default: the rig's default bus")
+    p.add_argument("--json", type=Path, default=None)
+    a = p.parse_args(argv)
+    if not 1 <= a.pairs <= 20:
+        p.error("--pairs must be 1..20")
+    bus = a.bus or default_bus()
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="diag_impact_") as tmp:
+        for i in range(a.pairs):
+            for tester in (False, True):
+                r = one_run(a.scenario, Path(tmp) / f"run{i}_{int(tester)}", tester, a.rate_hz, bus)
+                runs.append(r)
+                print(f"pair {i + 1}/{a.pairs} tester {'on ' if tester else 'off'}: lateness p50 {r['p50_us']:7.1f} "
+                      f"p99 {r['p99_us']:8.1f} max {r['max_us']:9.1f} us, skipped {r['skipped_cycles']} of "
+                      f"{r['cycles']}, load {r['load_1min']:.2f}"
+                      + (f"; UDS {r['answered']}/{r['requests']} answered, round trip p50 {r['rtt_p50_us']} "
+                         f"p99 {r['rtt_p99_us']} us" if tester else ""), flush=True)
+    off = [r["p99_us"] for r in runs if not r["tester"]]
+    on = [r["p99_us"] for r in runs if r["tester"]]
+    m_off, m_on = statistics.median(off), statistics.median(on)
+    print(f"\n{a.scenario.name}, real time on {bus}, {a.pairs} runs each, tester at {a.rate_hz:g} Hz:")
+    print(f"  without tester: p99 median {m_off:.1f} us (runs {', '.join(f'{x:.0f}' for x in off)})")
+    print(f"  with tester:    p99 median {m_on:.1f} us (runs {', '.join(f'{x:.0f}' for x in on)})")
+    print(f"  ratio with/without {m_on / m_off:.3f} (target <= 1.10); run-to-run spread "
+          f"{max(max(off) - min(off), max(on) - min(on)):.0f} us; load average {os.getloadavg()[0]:.1f}")
+    if a.json:
+        a.json.write_text(json.dumps({"runs": runs, "p99_median_off_us": m_off, "p99_median_on_us": m_on}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
