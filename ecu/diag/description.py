@@ -90,7 +90,8 @@ class Field:
         (raw,) = struct.unpack(">" + _FORMATS[self.type], data)
         if self.scale == 1.0 and self.offset == 0.0:
             return raw
-        return raw * self.scale + self.offset
+        # rounded to the field's resolution: 1500 * 0.0001 reads 0.15, not 0.15000000000000002
+        return round(raw * self.scale + self.offset, max(0, math.ceil(-math.log10(self.scale)) + 1))
 
 
 @dataclasses.dataclass(frozen=True)
