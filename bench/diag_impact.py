@@ -6,6 +6,8 @@ extra node (``python -m plant_hil.diag_poller``: one ReadDataByIdentifier of fiv
 two kinds alternating so that slow drifts of the machine's load hit both alike. Each run's ECU wake lateness
 (every cycle, from timing.json) gives a p99; per kind the median of the runs' p99 and their spread are printed,
 with the ratio with/without (target: within 10 %) and how many of the tester's requests were answered.
+First, a quieter figure: the ECU cycle's execution time in one process at 1 kHz, with and without a request
+every 10 cycles (no bus: what the diagnostics themselves cost the cycle).
 
     .venv/bin/python bench/diag_impact.py                  # 3 pairs of scenarios/dry.toml
     .venv/bin/python bench/diag_impact.py --pairs 5 --rate-hz 100 --json /tmp/diag_impact.json
@@ -52,6 +54,64 @@ def one_run(scenario: Path, out: Path, tester: bool, rate_hz: float, bus: str) -
             "wall_s": round(time.monotonic() - t0, 2), "load_1min": os.getloadavg()[0]}
 
 
+def inprocess_cost(cycles: int = 5000, every: int = 10) -> dict:
+    """ECU cycle execution time in one process (no bus; cycles paced at 1 ms on absolute deadlines, as the ECU
+    does, so ISO-TP's timing holds): without a tester, and with one ReadDataByIdentifier of the five live DIDs
+    through ISO-TP every ``every`` cycles (1 kHz / 10 = 100 Hz)."""
+    import can
+    import isotp
+
+    from ecu.app import EcuApplication
+    from ecu.comms import codec, dbc
+    from ecu.config import ControllerConfig
+    from ecu.diag.description import load_description
+    from ecu.diag.node import DiagNode
+    from ecu.diag.nvm import NvmStore
+    from plant_hil.diag_tester import isotp_params
+
+    d = load_description()
+    frames = [codec.encode_wheel_speed(80.0, 30.0, 1500.0, True, k & 15) for k in range(16)]
+    req = bytes((0x22,)) + b"".join(d.did_by_name(n).id.to_bytes(2, "big")
+                                    for n in ("slip", "mu_hat", "active_model", "ecu_mode", "vehicle_speed"))
+    resp_id = dbc.frame_id(d.physical_response)
+    out = {}
+    for label, tester in (("without", False), ("with", True)):
+        app = EcuApplication(ControllerConfig(), "acm")
+        app.attach_diagnostics(DiagNode(nvm=NvmStore(None), secret=bytes(32)))
+        to_tester: list = []
+        tl = isotp.TransportLayerLogic(
+            rxfn=lambda timeout: to_tester.pop(0) if to_tester else None,
+            txfn=lambda m: app.on_frame(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False)),
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=dbc.frame_id(d.physical_request),
+                                  rxid=resp_id), params=isotp_params(d))
+        ns = []
+        answered = 0
+        clock = time.perf_counter_ns
+        deadline = time.monotonic()
+        for k in range(cycles):
+            deadline += 1e-3
+            pause = deadline - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+            if tester and k % every == 0:
+                tl.send(req)
+                tl.process()
+            t0 = clock()
+            app.on_frame(frames[k & 15])
+            sent = app.cycle()
+            ns.append(clock() - t0)
+            for m in sent:
+                if m.arbitration_id == resp_id:
+                    to_tester.append(isotp.CanMessage(arbitration_id=m.arbitration_id, data=bytes(m.data), dlc=m.dlc))
+            if tester:
+                tl.process()
+                while tl.recv() is not None:
+                    answered += 1
+        ns.sort()
+        out[label] = {"p50_us": ns[len(ns) // 2] / 1e3, "p99_us": ns[int(0.99 * len(ns))] / 1e3, "answered": answered}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     from plant_hil.cli.run import default_bus
 
@@ -61,9 +121,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate-hz", type=float, default=100.0)
     p.add_argument("--bus", default=None, help="default: the rig's default bus")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--inprocess-only", action="store_true", help="only the in-process cycle-cost part")
     a = p.parse_args(argv)
     if not 1 <= a.pairs <= 20:
         p.error("--pairs must be 1..20")
+    c = inprocess_cost()
+    print(f"in process (no bus, 1 kHz), ECU cycle execution time [us]: without tester p50 {c['without']['p50_us']:.1f} "
+          f"p99 {c['without']['p99_us']:.1f}; with a live-DID request every 10 cycles p50 {c['with']['p50_us']:.1f} "
+          f"p99 {c['with']['p99_us']:.1f} ({c['with']['answered']} answered); p99 ratio "
+          f"{c['with']['p99_us'] / c['without']['p99_us']:.2f}", flush=True)
+    if a.inprocess_only:
+        return 0
     bus = a.bus or default_bus()
     runs = []
     with tempfile.TemporaryDirectory(prefix="diag_impact_") as tmp:

@@ -24,6 +24,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration-s", type=float, default=600.0)
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--ready-file", type=Path, default=None)
+    p.add_argument("--dtc-every-s", type=float, default=0.0,
+                   help="also read the DTCs (mask 0x2F) this often, e.g. for the dashboard's DTC panel (0: never)")
     a = p.parse_args(argv)
     if not 0 < a.rate_hz <= 1000:
         p.error("--rate-hz: expected 0 < rate <= 1000")
@@ -34,18 +36,24 @@ def main(argv: list[str] | None = None) -> int:
 
     die_with_parent()
     stop = StopFlag()
-    stats = {"requests": 0, "answered": 0, "timeouts": 0, "negative": 0, "late_periods": 0, "rtt_us": []}
+    from plant_hil.diag_tester import read_dtcs
+
+    stats = {"dtc_reads": 0, "requests": 0, "answered": 0, "timeouts": 0, "negative": 0, "late_periods": 0, "rtt_us": []}
     with open_tester(a.bus, secret=None, p2_timeout_s=0.2, request_timeout_s=0.5) as t:
         if a.ready_file:
             a.ready_file.write_text(str(time.time()))
         d = t.description
         ids = [d.did_by_name(n).id for n in LIVE]
         period = 1.0 / a.rate_hz
-        nxt = t0 = time.monotonic()
+        nxt = t0 = last_dtc = time.monotonic()
         while not stop() and time.monotonic() - t0 < a.duration_s:
             s = time.monotonic()
             stats["requests"] += 1
             try:
+                if a.dtc_every_s > 0 and s - last_dtc >= a.dtc_every_s:
+                    last_dtc = s
+                    read_dtcs(t.client, 0x2F)
+                    stats["dtc_reads"] += 1
                 read_dids(t.client, d, ids)
                 stats["answered"] += 1
                 if len(stats["rtt_us"]) < 100_000:

@@ -18,7 +18,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from plant_hil.dashboard import from_trace
-from plant_hil.dashboard.blueprint import SWITCH_LOG_VIEW_NAME, TIME_SERIES_VIEWS
+from plant_hil.dashboard.blueprint import DTC_LOG_VIEW_NAME, SWITCH_LOG_VIEW_NAME, TIME_SERIES_VIEWS
 from plant_hil.dashboard.recorder import (BANK_PATH_FMT, SERIES, SWITCH_EVENTS_PATH, TIMELINE, DashboardRecorder,
                                           series_for_column)
 
@@ -158,7 +158,7 @@ def test_switch_events_match_summary(run):
 
 def test_blueprint_has_every_view(run):
     names = run["read"].view_names
-    assert sorted(names) == sorted([n for n, _ in TIME_SERIES_VIEWS] + [SWITCH_LOG_VIEW_NAME])
+    assert sorted(names) == sorted([n for n, _ in TIME_SERIES_VIEWS] + [SWITCH_LOG_VIEW_NAME, DTC_LOG_VIEW_NAME])
 
 
 def test_run_without_timing_columns_and_without_switch_events(tmp_path):

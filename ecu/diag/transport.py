@@ -94,7 +94,8 @@ class EcuIsoTpLink:
         self._out = out
         try:
             self.phys.process()
-            self.func.process(do_tx=False)
+            if self._rx_func:  # functional requests are single frames: no timers to run otherwise
+                self.func.process(do_tx=False)
             req, functional = self.phys.recv(), False
             if req is None:
                 req, functional = self.func.recv(), True

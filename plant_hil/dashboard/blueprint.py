@@ -14,7 +14,7 @@ from typing import Sequence
 
 import rerun.blueprint as rrb
 
-from plant_hil.dashboard.recorder import MODEL_BANK_MU, SERIES, SWITCH_EVENTS_PATH, TIMELINE
+from plant_hil.dashboard.recorder import DTC_PATH, MODEL_BANK_MU, SERIES, SWITCH_EVENTS_PATH, TIMELINE
 
 
 def _parent(column: str) -> str:
@@ -33,6 +33,7 @@ TIME_SERIES_VIEWS: tuple[tuple[str, str], ...] = (
     ("Mode / fault flags", _parent("ecu_mode")),
 )
 SWITCH_LOG_VIEW_NAME = "Switching events (time, from -> to, ΔV)"
+DTC_LOG_VIEW_NAME = "DTCs (whenever a tester reads them: abs-hil diag dtc)"
 
 
 def build_blueprint(model_bank_mu: Sequence[float] = MODEL_BANK_MU, *, collapse_panels: bool = False) -> rrb.Blueprint:
@@ -61,6 +62,13 @@ def build_blueprint(model_bank_mu: Sequence[float] = MODEL_BANK_MU, *, collapse_
                     text_log_columns=[rrb.encodings.TextLogColumn("Body"),
                                       rrb.encodings.TextLogColumn("EntityPath", visible=False),
                                       rrb.encodings.TextLogColumn("LogLevel", visible=False)])))
+    views.append(rrb.TextLogView(
+        origin=DTC_PATH, name=DTC_LOG_VIEW_NAME,
+        columns=rrb.TextLogColumns(
+            timeline_columns=[rrb.encodings.TimelineColumn(TIMELINE)],
+            text_log_columns=[rrb.encodings.TextLogColumn("Body"),
+                              rrb.encodings.TextLogColumn("EntityPath", visible=False),
+                              rrb.encodings.TextLogColumn("LogLevel", visible=False)])))
     grid = rrb.Grid(*views, grid_columns=3, name="ABS braking run")
     panels = [rrb.TimePanel(state="collapsed", timeline=TIMELINE)]
     if collapse_panels:

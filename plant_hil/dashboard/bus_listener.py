@@ -88,6 +88,7 @@ _ECU_FRAME_TYPES = (codec.EcuStatus, codec.EcuModelDebug)
 
 
 RX_DIAG_FRAME = "EcuRxDiag"
+DIAG_RESPONSE_FRAME = "DiagResp"  # UDS responses (ISO-TP): the DTC panel, when the DBC has them
 
 
 def listened_frames() -> tuple[str, ...]:
@@ -344,11 +345,22 @@ class BusListener:
             self._handlers[event_type] = self._switch_event
         if RX_DIAG_FRAME in self.frame_names:
             self._handlers[codec.EcuRxDiag] = self._rx_diag
+        self.sink = sink
+        self._dtc_sniffer = None  # DTC panel: ECU diagnostic responses read passively (dtc_sniffer)
+        self._diag_resp_id = -1
+        if DIAG_RESPONSE_FRAME in dbc.messages():
+            from plant_hil.dashboard.dtc_sniffer import DtcSniffer
+
+            self._dtc_sniffer = DtcSniffer()
+            self._diag_resp_id = self._dtc_sniffer.resp_id
 
     # -- per frame ------------------------------------------------------------------------------------------------
 
     def handle(self, msg: can.Message) -> None:
         """Decode one received frame and buffer its values (flushes batches as they fill)."""
+        if msg.arbitration_id == self._diag_resp_id:
+            self._diag_response(msg)
+            return
         r = self.receiver.decode(msg)
         if r is codec.RejectReason.UNKNOWN_ID:
             self.other_ids += 1
@@ -372,6 +384,14 @@ class BusListener:
                 self.clock.fall_back(self._first_rx)
                 self._drain_pending()
         self._maybe_flush()
+
+    def _diag_response(self, msg: can.Message) -> None:
+        text = self._dtc_sniffer.feed(bytes(msg.data), msg.dlc)
+        log = getattr(self.sink, "log_dtcs", None)
+        if text is None or log is None:
+            return
+        t = self.clock.t(float(msg.timestamp)) if self.clock.synced else 0.0
+        log(round(t - (self.origin_s or 0.0), 9), text)
 
     def _dispatch(self, r: Any, rx: float) -> None:
         self._handlers[type(r)](r, rx)
@@ -580,7 +600,8 @@ def listen(bus_spec: str | None, rrd_path: str | Path, *, viewer: str | None = N
         os.nice(nice)
     cpu0, wall0 = time.process_time(), time.monotonic()
     # Bus first (a wrong spec fails before anything is started or written); frames queue until we read them.
-    bus = ecu_bus.open_bus(bus_spec, can_filters=dbc.can_filters(*listened_frames()))
+    diag = (DIAG_RESPONSE_FRAME,) if DIAG_RESPONSE_FRAME in dbc.messages() else ()
+    bus = ecu_bus.open_bus(bus_spec, can_filters=dbc.can_filters(*listened_frames(), *diag))
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with DashboardRecorder("abs_hil_bus", rid, rrd_path, viewer=viewer) as dash:

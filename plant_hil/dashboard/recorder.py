@@ -120,6 +120,8 @@ SERIES: dict[str, Series] = {
 BANK_PATH_FMT = "/mu/bank/model_{index}"
 #: Switching events (TextLog + machine-readable from/to/delta_v on the same entity).
 SWITCH_EVENTS_PATH = "/switching/events"
+#: DTC lists read by a tester (ReadDTCInformation responses sniffed off the bus: plant_hil.dashboard.dtc_sniffer).
+DTC_PATH = "/diagnostics/dtcs"
 #: Extra columns whose names start with this prefix are treated as mode/fault flags: "flag_x" -> /flags/x.
 FLAG_PREFIX = "flag_"
 
@@ -491,6 +493,12 @@ class DashboardRecorder:
             columns=[*rr.TextLog.columns(text=texts, level=["INFO"] * len(texts)),
                      *rr.AnyValues.columns(from_model=frm, to_model=to, delta_v=dv, delta_v_exact=ex)])
         self.n_switches += len(events)
+
+    def log_dtcs(self, time_s: float, text: str) -> None:
+        """One DTC list (as a tester read it) at ``time_s``: a TextLog line on :data:`DTC_PATH`."""
+        self._check_open()
+        self.rec.send_columns(DTC_PATH, indexes=_time_index(np.array([float(time_s)])),
+                              columns=[*rr.TextLog.columns(text=[text], level=["WARN" if "confirmed" in text else "INFO"])])
 
     def format_switch(self, time_s: float, from_idx: int, to_idx: int, delta_v: float, exact: bool = True) -> str:
         """The event log line (the time is the row's timeline value): from, to, Delta V ("≈" if estimated)."""
