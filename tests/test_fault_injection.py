@@ -38,7 +38,7 @@ def test_example_fault_files_load():
     for f in FAULT_FILES:
         plan = load_fault_plan(f)
         assert plan.source == str(f)
-        assert plan.injects or plan.events, f
+        assert plan.injects or plan.events or plan.path_tables, f  # path faults alone count too
 
 
 BAD_FILES = [
