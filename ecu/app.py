@@ -98,7 +98,7 @@ class EcuApplication:
     # ------------------------------------------------------------------ rx
     def on_frame(self, msg) -> None:
         """Validate one received frame; valid WheelSpeed samples queue for this cycle. Never raises."""
-        if msg.arbitration_id in self._diag_ids:
+        if self._diag_ids and getattr(msg, "arbitration_id", None) in self._diag_ids:
             self.diag.on_frame(msg)
             return
         res = self.receiver.decode(msg)

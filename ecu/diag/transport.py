@@ -80,9 +80,14 @@ class EcuIsoTpLink:
     # ------------------------------------------------------------------ ECU side
     def on_frame(self, msg: can.Message) -> None:
         """A received frame with one of ``rx_ids`` (the caller routed it here)."""
-        if msg.is_remote_frame or msg.is_error_frame:
+        try:
+            if msg.is_remote_frame or msg.is_error_frame or msg.is_extended_id:
+                return
+            frame = _to_isotp(msg)
+        except Exception:  # not a CAN frame we can read: never raise into the ECU cycle
+            self.errors += 1
             return
-        (self._rx_phys if msg.arbitration_id == self.req_id else self._rx_func).append(_to_isotp(msg))
+        (self._rx_phys if msg.arbitration_id == self.req_id else self._rx_func).append(frame)
 
     def service(self, out: list, handler) -> int:
         """One ECU cycle of the link: receive, at most one request through ``handler(payload, functional)``
