@@ -96,8 +96,11 @@ def _kernel_isotp_tester() -> None:
     try:
         probe = socket.socket(socket.AF_CAN, socket.SOCK_DGRAM, socket.CAN_ISOTP)
         probe.close()
-    except OSError:
-        return  # can-isotp.ko not loaded in this kernel
+    except OSError as exc:  # can-isotp.ko not loaded in this kernel: say so, the main part still counts
+        import warnings
+
+        warnings.warn(f"kernel ISO-TP socket unavailable ({exc}): second tester transport not exercised")
+        return
     addr = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=dbc.frame_id(DESC.physical_request),
                          rxid=dbc.frame_id(DESC.physical_response))
     sock = isotp.socket(timeout=0.1)
