@@ -227,7 +227,7 @@ def test_fuzz_over_the_bus(rig, tester):
 
     import can
 
-    from test_diag_fuzz import VALID_NRCS, check, random_request
+    from test_diag_fuzz import check, random_request
 
     rng = random.Random(3)
     f = rig["feeder"]
@@ -263,7 +263,6 @@ def test_fuzz_over_the_bus(rig, tester):
     assert v["part_number"] == "ABS-MMAC-0001"
     c.change_session(0x01)
     print(f"\nbus fuzz: {silent} suppressed answers; ECU overruns during it: {v['loop_timing']['overruns'] - before}")
-    assert VALID_NRCS
 
 
 def test_abs_hil_diag_cli(rig, capsys, monkeypatch):

@@ -3,7 +3,7 @@ reads them, from the real frames of the ECU's diagnostic link."""
 
 from __future__ import annotations
 
-from diag_util import DESC, SteppedEcu, make_client, write_secret
+from diag_util import SteppedEcu, make_client, write_secret
 from ecu.diag import dtc as D
 from plant_hil.dashboard.bus_listener import BusListener
 from plant_hil.diag_tester import read_dtcs
@@ -54,4 +54,3 @@ def test_dtc_panel_shows_what_a_tester_read(tmp_path):
     read_dtcs(client, 0x2F)  # two DTCs: a multi-frame response, reassembled without flow control of our own
     assert "e2e_crc_error" in sink.dtcs[-1][1] and "wheel_speed_signal_lost" in sink.dtcs[-1][1]
     assert listener._dtc_sniffer.lists_seen == 3
-    assert DESC.dtcs
