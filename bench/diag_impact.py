@@ -33,13 +33,13 @@ if str(REPO) not in sys.path:
 DEFAULT_SCENARIO = REPO / "scenarios" / "dry.toml"
 
 
-def one_run(scenario: Path, out: Path, tester: bool, rate_hz: float, bus: str) -> dict:
+def one_run(scenario: Path, out: Path, tester: bool, rate_hz: float, bus: str, dids: str | None = None) -> dict:
     from plant_hil.runner import RunOptions, run
 
     out.mkdir(parents=True, exist_ok=True)
     stats_path = out / "poller.json"
     extra = [("diag_poller", ["-m", "plant_hil.diag_poller", "--bus", "{bus}", "--rate-hz", str(rate_hz),
-                              "--out", str(stats_path)])] if tester else []
+                              "--out", str(stats_path)] + (["--dids", dids] if dids else []))] if tester else []
     t0 = time.monotonic()
     run(RunOptions(scenario_path=scenario, out=out, mode="realtime", bus=bus, figures=False, progress=False,
                    record=False, extra_nodes=extra))
@@ -122,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bus", default=None, help="default: the rig's default bus")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--inprocess-only", action="store_true", help="only the in-process cycle-cost part")
+    p.add_argument("--dids", default=None, help="the poller's DIDs (default: five live DIDs, multi-frame both "
+                                                "ways; e.g. 'slip' for single frames)")
     a = p.parse_args(argv)
     if not 1 <= a.pairs <= 20:
         p.error("--pairs must be 1..20")
@@ -137,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="diag_impact_") as tmp:
         for i in range(a.pairs):
             for tester in (False, True):
-                r = one_run(a.scenario, Path(tmp) / f"run{i}_{int(tester)}", tester, a.rate_hz, bus)
+                r = one_run(a.scenario, Path(tmp) / f"run{i}_{int(tester)}", tester, a.rate_hz, bus, a.dids)
                 runs.append(r)
                 print(f"pair {i + 1}/{a.pairs} tester {'on ' if tester else 'off'}: lateness p50 {r['p50_us']:7.1f} "
                       f"p99 {r['p99_us']:8.1f} max {r['max_us']:9.1f} us, skipped {r['skipped_cycles']} of "

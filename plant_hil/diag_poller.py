@@ -21,6 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m plant_hil.diag_poller", description=__doc__.split("\n")[0])
     p.add_argument("--bus", default=None)
     p.add_argument("--rate-hz", type=float, default=100.0)
+    p.add_argument("--dids", default=",".join(LIVE), help=f"comma-separated DID names (default {','.join(LIVE)})")
     p.add_argument("--duration-s", type=float, default=600.0)
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--ready-file", type=Path, default=None)
@@ -43,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.ready_file:
             a.ready_file.write_text(str(time.time()))
         d = t.description
-        ids = [d.did_by_name(n).id for n in LIVE]
+        ids = [d.did_by_name(n).id for n in a.dids.split(",")]
         period = 1.0 / a.rate_hz
         nxt = t0 = last_dtc = time.monotonic()
         while not stop() and time.monotonic() - t0 < a.duration_s:
