@@ -1,7 +1,10 @@
 """The only place frames are built and parsed.
 
-Encoders take plain floats/ints (SI units, names as in the DBC) and return a ``can.Message``; they encode with
-cantools ``Message.encode`` from the DBC, then apply E2E profile 2 (``e2e.protect``). Policy on values:
+Encoders take plain floats/ints (SI units, names as in the DBC) and return a ``can.Message``. They run on
+functions compiled at load time from the cantools Database (``ecu.comms.compiled``: layout, scaling, ranges,
+choices and E2E data IDs all read from the DBC), with a table-driven CRC-8/H2F for E2E profile 2; the hot path
+calls no cantools. ``ecu.comms.reference_codec`` is the same codec through cantools (slow path, and the oracle of
+tests/test_codec_compiled.py). Policy on values:
 
 * non-finite (NaN, inf) anything: ``ValueError`` naming the frame and signal;
 * physical (scaled) values: saturated to the DBC ``[min, max]`` (what a COM layer does with a range);
@@ -13,7 +16,7 @@ Checks, in AUTOSAR order: ID, frame type, DLC, CRC, alive counter (only with a `
 decode, finiteness, DBC range. A ``CounterTracker`` follows every CRC-valid frame.
 
 All tables are built on first use from the DBC in use (``dbc.dbc_path()``); ``reset_cache()`` rebuilds them.
-Measured encode + decode cost: see ``bench/bus_latency.py`` (about 5 us of each is the pure-Python crccheck CRC).
+Measured encode + decode cost: see ``bench/bus_latency.py``.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from typing import Iterable, NamedTuple
 
 import can
 
-from . import dbc, e2e
+from . import compiled, dbc, e2e
 
 
 class RejectReason(enum.IntEnum):
@@ -258,11 +261,40 @@ class CounterTracker:
 
 
 # ---------------------------------------------------------------------------------------------- frames
-class FrameCodec:
-    """Encoder/decoder of one DBC frame; built from the DBC by ``frame_codec(name)``."""
+_REASONS = {r.name: r for r in RejectReason}
 
-    __slots__ = ("name", "message", "frame_id", "length", "e2e", "fields", "tuple_cls",
-                 "_buf", "_enc", "_dec", "_encode_fn", "_decode_fn")
+
+def _new_message(arbitration_id: int, is_extended_id: bool, is_rx: bool, dlc: int, data: bytearray) -> can.Message:
+    """A ``can.Message`` with the codec's fields set (what ``can.Message(...)`` does, minus its argument checks)."""
+    m = _message_new(_Message)
+    m.timestamp = 0.0
+    m.arbitration_id = arbitration_id
+    m.is_extended_id = is_extended_id
+    m.is_remote_frame = False
+    m.is_error_frame = False
+    m.channel = None
+    m.is_fd = False
+    m.is_rx = is_rx
+    m.bitrate_switch = False
+    m.error_state_indicator = False
+    m.data = data
+    m.dlc = dlc
+    return m
+
+
+_Message = can.Message
+_message_new = can.Message.__new__
+
+
+class FrameCodec:
+    """Encoder/decoder of one DBC frame; built from the DBC by ``frame_codec(name)``.
+
+    ``encode``/``decode`` are functions generated from the DBC (``ecu.comms.compiled``); ``source`` is their
+    Python source. ``ecu.comms.reference_codec`` is the same codec through cantools (the slow path).
+    """
+
+    __slots__ = ("name", "message", "frame_id", "length", "e2e", "fields", "tuple_cls", "encode", "decode",
+                 "source")
 
     def __init__(self, name: str) -> None:
         tuple_cls, layout = _LAYOUT[name]
@@ -282,92 +314,20 @@ class FrameCodec:
                 f"frame {name} in {dbc.dbc_path()}: codec expects signals "
                 f"{[sig for _, sig, _, _ in layout]}; missing {missing}, unexpected {sorted(extra)}"
             )
-        # Preallocated signal dict, reused by every encode of this frame.
-        self._buf = {sig: 0 for sig in signals}
-        enc, dec = [], []
-        for field, sig_name, kind, conv in layout:
-            s = signals[sig_name]
-            lo = s.minimum if s.minimum is not None else -float("inf")
-            hi = s.maximum if s.maximum is not None else float("inf")
-            enc.append((field, sig_name, kind, lo, hi, 1 << s.length))
-            tol = abs(s.scale) * 1e-6  # same tolerance cantools applies to its own range check
-            dec.append((sig_name, lo - tol, hi + tol, conv, s.is_float))
-        self._enc = tuple(enc)
-        self._dec = tuple(dec)
-        self._encode_fn = msg.encode
-        self._decode_fn = msg.decode
-
-    # ---- encode
-    def encode(self, values: tuple) -> can.Message:
-        """Encode field values (in ``fields`` order) into a ready-to-send ``can.Message``.
-
-        Reuses one signal dict per frame: do not encode the same frame from two threads at once.
-        """
-        if len(values) != len(self._enc):
-            raise TypeError(f"{self.name}: expected {len(self._enc)} values {self.fields}, got {len(values)}")
-        buf = self._buf
-        for (field, sig, kind, lo, hi, mod), v in zip(self._enc, values):
-            if kind is _PHYS:
-                if not isfinite(v):
-                    raise ValueError(f"{self.name}.{sig} ({field}): expected a finite number, got {v!r}")
-                if v < lo:
-                    v = lo
-                elif v > hi:
-                    v = hi
-            elif kind is _BOOL:
-                v = 1 if v else 0
-            else:
-                if not isfinite(v) or v != int(v):
-                    raise ValueError(f"{self.name}.{sig} ({field}): expected an integer, got {v!r}")
-                v = int(v)
-                if kind is _ROLL:
-                    if v < 0:
-                        raise ValueError(f"{self.name}.{sig} ({field}): expected a count >= 0, got {v}")
-                    v %= mod
-                elif not lo <= v <= hi:
-                    raise ValueError(f"{self.name}.{sig} ({field}): expected {lo:g}..{hi:g}, got {v}")
-            buf[sig] = v
-        payload = self._encode_fn(buf, scaling=True, padding=False, strict=False)  # range handled above
-        if self.e2e is not None:
-            payload = e2e.protect(self.e2e, payload)
-        return can.Message(arbitration_id=self.frame_id, is_extended_id=False, is_rx=False, dlc=self.length,
-                           data=payload)
-
-    # ---- decode
-    def decode(self, msg: can.Message, tracker: CounterTracker | None = None) -> Decoded | RejectReason:
-        """Decoded values, or why the frame is rejected. Never raises."""
+        if e2e.CRC_SIGNAL in signals and self.e2e is None:
+            raise dbc.DbcError(f"frame {name} in {dbc.dbc_path()}: signal {e2e.CRC_SIGNAL} without E2EProfile")
+        fields = tuple(compiled.FieldSpec(f, sig, kind, conv) for f, sig, kind, conv in layout)
+        e2e_spec = compiled.E2ESpec(self.e2e.data_ids, 1) if self.e2e is not None else None
         try:
-            if msg.arbitration_id != self.frame_id or msg.is_extended_id:
-                return RejectReason.UNKNOWN_ID
-            if msg.is_remote_frame or msg.is_error_frame:
-                return RejectReason.DECODE_ERROR
-            data = msg.data
-            if msg.dlc != self.length or len(data) != self.length:
-                return RejectReason.BAD_DLC
-            cfg = self.e2e
-            if cfg is not None:
-                if not e2e.check(cfg, data):
-                    return RejectReason.BAD_CRC
-                if tracker is not None:
-                    reason = tracker.check(data[1] & 0x0F)
-                    if reason is not None:
-                        return reason
-            try:
-                decoded = self._decode_fn(bytes(data), decode_choices=False, scaling=True,
-                                          allow_truncated=False, allow_excess=False)
-            except Exception:
-                return RejectReason.DECODE_ERROR
-            out = []
-            for sig, lo, hi, conv, is_float in self._dec:
-                v = decoded[sig]
-                if is_float and not isfinite(v):
-                    return RejectReason.NON_FINITE
-                if v < lo or v > hi:
-                    return RejectReason.OUT_OF_RANGE
-                out.append(v if conv is None else conv(v))
-            return self.tuple_cls._make(out)
-        except Exception:  # anything malformed (e.g. not a can.Message): reject, never raise
-            return RejectReason.DECODE_ERROR
+            c = compiled.compile_frame(msg, fields, tuple_cls, e2e_spec, _REASONS, _new_message,
+                                       crc_signal=e2e.CRC_SIGNAL)
+        except ValueError as exc:
+            raise dbc.DbcError(f"frame {name} in {dbc.dbc_path()}: {exc}") from exc
+        #: ``encode(values)``: field values (in ``fields`` order) -> a ready-to-send ``can.Message``
+        self.encode = c.encode
+        #: ``decode(msg, tracker=None)``: the decoded values, or why the frame is rejected. Never raises.
+        self.decode = c.decode
+        self.source = c.source
 
 
 _CODECS: dict[str, FrameCodec] | None = None

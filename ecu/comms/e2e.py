@@ -1,7 +1,9 @@
-"""AUTOSAR E2E profile 2 protection of the control frames, through cantools' helpers.
+"""AUTOSAR E2E profile 2 protection of the control frames.
 
-Layout (profile 2, classic CAN): byte 0 = CRC-8/H2F (poly 0x2F, cantools -> crccheck ``Crc8Autosar``) over
-bytes 1..7 followed by ``DataIDList[counter]``; low nibble of byte 1 = alive counter 0..15.
+Layout (profile 2, classic CAN): byte 0 = CRC-8/H2F (poly 0x2F) over bytes 1..7 followed by
+``DataIDList[counter]``; low nibble of byte 1 = alive counter 0..15. The CRC is the 256-entry table of
+``ecu.comms.compiled`` (bit-exact with ``cantools.autosar``'s crccheck ``Crc8Autosar``, which costs ~20 us a
+call in pure Python: tests/test_codec_compiled.py compares them); the hot path (the compiled codec) inlines it.
 
 The data ID lists, the profile and MaxDeltaCounter live once, in the DBC, as message attributes
 ``E2EProfile`` ("P02"), ``E2EDataIDList`` (16 comma-separated bytes) and ``E2EMaxDeltaCounter``; cantools does
@@ -16,9 +18,8 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
-from cantools.autosar.end_to_end import apply_profile2_crc, check_profile2_crc, compute_profile2_crc
-
 from . import dbc
+from .compiled import profile2_crc
 
 #: Profile name as written in the DBC ``E2EProfile`` attribute.
 PROFILE_2 = "P02"
@@ -87,16 +88,18 @@ def counter_of(payload: bytes | bytearray) -> int:
 
 def crc(cfg: E2EConfig, payload: bytes | bytearray) -> int:
     """Profile 2 CRC of ``payload`` (bytes 1..n-1, then DataIDList[counter])."""
-    return compute_profile2_crc(payload, cfg.data_ids[payload[1] & 0x0F])
+    return profile2_crc(payload, cfg.data_ids[payload[1] & 0x0F])
 
 
 def protect(cfg: E2EConfig, payload: bytes | bytearray) -> bytearray:
     """Return ``payload`` with its profile 2 CRC written into byte 0 (the counter must already be in byte 1)."""
-    return apply_profile2_crc(payload, cfg.data_ids[payload[1] & 0x0F])
+    out = bytearray(payload)
+    out[0] = profile2_crc(payload, cfg.data_ids[payload[1] & 0x0F])
+    return out
 
 
 def check(cfg: E2EConfig, payload: bytes | bytearray) -> bool:
     """True if the payload has the configured length and a correct profile 2 CRC."""
     if len(payload) != cfg.length:
         return False
-    return bool(check_profile2_crc(payload, cfg.data_ids[payload[1] & 0x0F]))
+    return profile2_crc(payload, cfg.data_ids[payload[1] & 0x0F]) == payload[0]
