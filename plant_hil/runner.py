@@ -42,7 +42,7 @@ class RunOptions:
     scenario_path: Path
     out: Path
     controller: str = "acm"
-    bus: str = "remote"
+    bus: str = "unixdgram"  # broker-less Unix datagram bus, a private one per run (ecu.comms.unixbus)
     mode: str = "realtime"  # or "lockstep"
     record: bool = True
     rt: bool = False
@@ -122,7 +122,9 @@ class ProcessSet:
 def _bus_spec_for(opts: RunOptions, server: BusServer | None) -> str:
     if server is not None:
         return f"remote:{server.url}"
-    return opts.bus
+    from ecu.comms.bus import private_run_spec
+
+    return private_run_spec(opts.bus)  # "unixdgram" alone: this run's own bus directory
 
 
 def _timeout_for(scenario: Scenario, opts: RunOptions) -> float:

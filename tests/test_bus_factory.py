@@ -34,6 +34,12 @@ HAS_VCAN0 = Path("/sys/class/net/vcan0").exists()
     ("socketcan:vcan1", BusSpec("socketcan", "vcan1")),
     ("virtual", BusSpec("virtual", "abs")),
     ("VIRTUAL:rig", BusSpec("virtual", "rig")),
+    ("unixdgram", BusSpec("unixdgram", "abs")),
+    ("unixdgram:rig2", BusSpec("unixdgram", "rig2")),
+    ("pcan:PCAN_USBBUS1", BusSpec("pcan", "PCAN_USBBUS1")),
+    ("kvaser:0", BusSpec("kvaser", "0")),
+    ("socketcan:can0", BusSpec("socketcan", "can0")),
+    ("vector", BusSpec("vector", "")),
 ])
 def test_parse_bus_spec(spec, expected):
     got = parse_bus_spec(spec, env={})
@@ -41,8 +47,8 @@ def test_parse_bus_spec(spec, expected):
 
 
 @pytest.mark.parametrize("spec, match", [
-    ("udp_multicast", "unsupported CAN interface"),
-    ("pcan:PCAN_USBBUS1", "unsupported CAN interface"),
+    ("udp_multicast", "default route"),
+    ("nosuchadapter:0", "unsupported CAN interface"),
     ("remote:ws://10.1.2.3:54701/", "not loopback"),
     ("remote:ws://example.com:54701/", "not loopback"),
     ("remote:ws://127.0.0.1/", "explicit port"),
@@ -79,9 +85,10 @@ def test_env_precedence(tmp_path):
     assert res(None, {"CAN_INTERFACE": "socketcan"}) == ("socketcan", "vcan0")
     assert res(None, {"ABS_REMOTE_URL": url}, with_vcan) == ("remote", url)  # a started server beats the probe
     assert res(None, {}, with_vcan) == ("socketcan", "vcan0")
-    assert res(None, {}, without) == ("remote", busmod.DEFAULT_REMOTE_URL)
+    assert res(None, {}, without) == ("unixdgram", "abs")
+    assert res(None, {"CAN_INTERFACE": "kvaser", "CAN_CHANNEL": "0"}) == ("kvaser", "0")
     with pytest.raises(ValueError, match="CAN_INTERFACE"):
-        res(None, {"CAN_INTERFACE": "kvaser"})
+        res(None, {"CAN_INTERFACE": "nosuchadapter"})
     assert "vcan0" in resolve_bus_spec(None, env={}, sys_class_net=without).source
 
 

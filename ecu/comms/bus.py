@@ -1,18 +1,26 @@
 """One bus factory for the ECU and the vehicle, chosen by name like python-can's own configuration.
 
-Spec strings (``open_bus(spec)``):
+Spec strings (``open_bus(spec)``), ``interface[:channel]``:
 
-* ``remote`` -- cross-process bus through a python-can-remote server on loopback (the default on machines
-  without kernel CAN); URL from ``$ABS_REMOTE_URL``, else ``ws://127.0.0.1:54701/`` (can_remote's default port);
+* ``unixdgram[:NAME]`` -- the broker-less cross-process bus of ``ecu.comms.unixbus`` (Unix datagram sockets in a
+  private per-bus directory; the default on machines without kernel CAN; ``NAME`` defaults to ``abs``);
+* ``remote`` -- cross-process bus through a python-can-remote server on loopback (other machines' tools, systems
+  without Unix datagram sockets); URL from ``$ABS_REMOTE_URL``, else ``ws://127.0.0.1:54701/``;
 * ``remote:ws://127.0.0.1:PORT/`` -- the same with an explicit URL (``ws://`` may be left out);
-* ``socketcan:vcan0`` -- kernel SocketCAN (``socketcan`` alone means ``vcan0``);
-* ``virtual:NAME`` -- python-can's in-process bus (``virtual`` alone means ``virtual:abs``), single process only.
+* ``socketcan:vcan0`` -- kernel SocketCAN (``socketcan`` alone means ``vcan0``; ``socketcan:can0`` a real one);
+* ``virtual:NAME`` -- python-can's in-process bus (``virtual`` alone means ``virtual:abs``), single process only;
+* any other python-can interface by name, opened through python-can's own configuration: ``pcan:PCAN_USBBUS1``,
+  ``kvaser:0``, ``vector:0``, ``slcan:/dev/ttyACM0``, ... (channel as that interface expects it; settings the
+  spec does not give, e.g. ``bitrate``, come from ``$CAN_BITRATE`` / ``$CAN_CONFIG`` / python-can's config file
+  ``~/can.conf``, ``~/.canrc``, as for ``can.Bus()``).
 
 With ``spec=None``, in this order: ``$CAN_INTERFACE`` / ``$CAN_CHANNEL`` (python-can's variables; channel
-defaults as above), then ``$ABS_REMOTE_URL`` (implies remote: whoever set it started a server), then
-``socketcan:vcan0`` if ``/sys/class/net/vcan0`` exists, else ``remote``.
+defaults as above), then ``$ABS_REMOTE_URL`` (implies remote: whoever set it started a server), then an
+``interface`` in python-can's config file, then ``socketcan:vcan0`` if ``/sys/class/net/vcan0`` exists, else
+``unixdgram:abs``.
 
-Remote URLs must point at loopback (127.0.0.0/8, ::1, localhost): nothing here sends traffic off the machine.
+Remote URLs must point at loopback (127.0.0.0/8, ::1, localhost): nothing here sends traffic off the machine
+through the network (``udp_multicast`` is refused: it sends through the default route, not loopback).
 
 Remote-bus specifics (python-can-remote 0.3.0): each client gets its own python-can ``virtual`` bus inside the
 server, so ``receive_own_messages`` and ``can_filters`` are applied there, at connect time; ``set_filters()``
@@ -42,7 +50,14 @@ from can_remote.websocket import WebSocket as _WebSocket
 from can_remote.websocket import WebsocketClosed as _WebsocketClosed
 from can_remote.websocket import get_accept_key as _get_accept_key
 
-INTERFACES = ("remote", "socketcan", "virtual")
+#: Interfaces with a default channel here; any other python-can interface (``can.VALID_INTERFACES``, including
+#: plugins) is accepted by name with an explicit channel or python-can's configuration.
+INTERFACES = ("unixdgram", "remote", "socketcan", "virtual")
+#: python-can interfaces refused by name (why).
+REFUSED_INTERFACES = {"udp_multicast": "it sends through the default route (eth0), not loopback: use unixdgram"}
+DEFAULT_INTERFACE = "unixdgram"
+DEFAULT_UNIXDGRAM_CHANNEL = "abs"
+ENV_CAN_BITRATE = "CAN_BITRATE"
 ENV_REMOTE_URL = "ABS_REMOTE_URL"
 ENV_CAN_INTERFACE = "CAN_INTERFACE"
 ENV_CAN_CHANNEL = "CAN_CHANNEL"
@@ -59,8 +74,8 @@ class BusUnavailableError(CanInitializationError):
 
 @dataclass(frozen=True)
 class BusSpec:
-    interface: str  # one of INTERFACES
-    channel: str  # URL for remote, interface name for socketcan, queue name for virtual
+    interface: str  # a python-can interface name (INTERFACES have defaults here)
+    channel: str  # URL for remote, interface name for socketcan, queue name for virtual, bus name for unixdgram
     source: str = "argument"  # where the choice came from, for error messages
 
     def __str__(self) -> str:
@@ -106,14 +121,22 @@ def _default_channel(interface: str, env: Mapping[str, str]) -> str:
         return env.get(ENV_REMOTE_URL, "").strip() or DEFAULT_REMOTE_URL
     if interface == "socketcan":
         return DEFAULT_SOCKETCAN_CHANNEL
-    return DEFAULT_VIRTUAL_CHANNEL
+    if interface == "unixdgram":
+        return DEFAULT_UNIXDGRAM_CHANNEL
+    if interface == "virtual":
+        return DEFAULT_VIRTUAL_CHANNEL
+    return ""  # python-can's configuration (CAN_CHANNEL, config file) or the interface's own default
 
 
 def _make_spec(interface: str, channel: str, source: str, env: Mapping[str, str]) -> BusSpec:
     interface = interface.strip().lower()
-    if interface not in INTERFACES:
+    if interface in REFUSED_INTERFACES:
+        raise ValueError(f"unsupported CAN interface {interface!r} (from {source}): "
+                         f"{REFUSED_INTERFACES[interface]}")
+    if interface not in INTERFACES and interface not in can.VALID_INTERFACES:
         raise ValueError(
-            f"unsupported CAN interface {interface!r} (from {source}); use one of {', '.join(INTERFACES)}"
+            f"unsupported CAN interface {interface!r} (from {source}); use one of {', '.join(INTERFACES)} or a "
+            f"python-can interface ({', '.join(sorted(set(can.VALID_INTERFACES) - set(REFUSED_INTERFACES)))})"
         )
     channel = channel.strip() or _default_channel(interface, env)
     if interface == "remote":
@@ -134,8 +157,14 @@ def parse_bus_spec(spec: str, env: Mapping[str, str] | None = None) -> BusSpec:
 
 
 def resolve_bus_spec(spec: str | None = None, env: Mapping[str, str] | None = None,
-                     sys_class_net: Path = SYS_CLASS_NET) -> BusSpec:
-    """The bus to open: ``spec`` if given, else environment, else the machine's default (see module doc)."""
+                     sys_class_net: Path = SYS_CLASS_NET, config_file=None) -> BusSpec:
+    """The bus to open: ``spec`` if given, else environment, else the machine's default (see module doc).
+
+    ``config_file``: python-can's config file to consult (``True``: python-can's default locations; ``None``,
+    the default: the default locations only when ``env`` is the process environment).
+    """
+    if config_file is None and env is None:
+        config_file = True
     env = _env(env)
     if spec:
         return parse_bus_spec(spec, env)
@@ -145,37 +174,80 @@ def resolve_bus_spec(spec: str | None = None, env: Mapping[str, str] | None = No
     url = env.get(ENV_REMOTE_URL, "").strip()
     if url:
         return _make_spec("remote", url, f"${ENV_REMOTE_URL}", env)
+    if config_file is not None:
+        file_cfg = _file_config(config_file)
+        if file_cfg.get("interface"):
+            return _make_spec(str(file_cfg["interface"]), str(file_cfg.get("channel") or ""),
+                              "python-can's config file", env)
     if (sys_class_net / DEFAULT_SOCKETCAN_CHANNEL).exists():
         return BusSpec("socketcan", DEFAULT_SOCKETCAN_CHANNEL, f"default ({sys_class_net}/vcan0 exists)")
-    return BusSpec("remote", DEFAULT_REMOTE_URL, f"default (no {sys_class_net}/vcan0)")
+    return BusSpec(DEFAULT_INTERFACE, DEFAULT_UNIXDGRAM_CHANNEL, f"default (no {sys_class_net}/vcan0)")
+
+
+def _file_config(config_file) -> dict:
+    """python-can's config file section ``[default]`` (``~/can.conf``, ``~/.canrc``, ... or the given path)."""
+    from can.util import load_file_config
+
+    try:
+        return dict(load_file_config(None if config_file is True else config_file))
+    except Exception:  # noqa: BLE001 - an unreadable config file is python-can's to report when it opens the bus
+        return {}
+
+
+def private_run_spec(spec: str) -> str:
+    """A run's own bus: ``unixdgram`` without a channel becomes ``unixdgram:abs-run-<random>`` (so that runs on
+    one machine never share a bus by accident); every other spec is returned unchanged."""
+    iface, sep, channel = spec.strip().partition(":")
+    if iface.strip().lower() == "unixdgram" and not channel.strip():
+        return f"unixdgram:abs-run-{os.getpid()}-{os.urandom(4).hex()}"
+    return spec
 
 
 def open_bus(spec: str | None = None, *, receive_own_messages: bool = False, can_filters=None,
-             connect_timeout_s: float = 5.0) -> can.BusABC:
+             connect_timeout_s: float = 5.0, bitrate: int | None = None, **kwargs) -> can.BusABC:
     """Open the bus named by ``spec`` (see ``resolve_bus_spec``). Filters are applied at creation.
 
-    Raises ``BusUnavailableError`` (a ``can.CanInitializationError``) naming the bus and the fix.
+    ``bitrate`` (and any other ``kwargs``) go to python-can; unset, python-can's configuration supplies them
+    (``$CAN_BITRATE``, ``$CAN_CONFIG``, config file). Raises ``BusUnavailableError`` (a
+    ``can.CanInitializationError``) naming the bus and the fix.
     """
     bus_spec = resolve_bus_spec(spec)
     filters = list(can_filters) if can_filters else None
     if bus_spec.interface == "remote":
         return RemoteLoopbackBus(bus_spec.channel, receive_own_messages=receive_own_messages,
                                  can_filters=filters, connect_timeout_s=connect_timeout_s)
+    if bitrate is not None:
+        kwargs["bitrate"] = int(bitrate)
     if bus_spec.interface == "socketcan":
-        return _open_socketcan(bus_spec, receive_own_messages, filters)
-    return can.Bus(interface="virtual", channel=bus_spec.channel, receive_own_messages=receive_own_messages,
-                   can_filters=filters)
+        return _open_socketcan(bus_spec, receive_own_messages, filters, kwargs)
+    if bus_spec.interface == "virtual":
+        return can.Bus(interface="virtual", channel=bus_spec.channel, receive_own_messages=receive_own_messages,
+                       can_filters=filters)
+    return _open_generic(bus_spec, receive_own_messages, filters, kwargs)
 
 
-def _open_socketcan(spec: BusSpec, receive_own_messages: bool, filters) -> can.BusABC:
+def _open_generic(spec: BusSpec, receive_own_messages: bool, filters, kwargs: dict) -> can.BusABC:
+    """Any python-can interface, through ``can.Bus`` (which merges python-can's env and config file)."""
+    config = dict(kwargs, interface=spec.interface, receive_own_messages=receive_own_messages,
+                  can_filters=filters)
+    if spec.channel:
+        config["channel"] = spec.channel
+    try:
+        return can.Bus(**config)
+    except (CanInitializationError, OSError, ImportError, ValueError, NotImplementedError) as exc:
+        raise BusUnavailableError(f"{spec.interface}:{spec.channel or '<default channel>'} (from {spec.source}) "
+                                  f"failed to open through python-can: {exc}") from exc
+
+
+def _open_socketcan(spec: BusSpec, receive_own_messages: bool, filters, kwargs: dict | None = None) -> can.BusABC:
     how = ("create it with: sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && "
-           "sudo ip link set up vcan0; or use the remote bus (CAN_INTERFACE=remote)")
+           "sudo ip link set up vcan0; or use the unixdgram bus (CAN_INTERFACE=unixdgram)")
     if not (SYS_CLASS_NET / spec.channel).exists():
         raise BusUnavailableError(f"socketcan:{spec.channel} (from {spec.source}): no network interface "
                                   f"{SYS_CLASS_NET / spec.channel}; {how}")
     try:
         return can.Bus(interface="socketcan", channel=spec.channel, receive_own_messages=receive_own_messages,
-                       can_filters=filters)
+                       can_filters=filters, **(kwargs or {}))
     except (OSError, CanInitializationError) as exc:
         raise BusUnavailableError(f"socketcan:{spec.channel} (from {spec.source}) failed to open: {exc}; "
                                   f"{how}") from exc

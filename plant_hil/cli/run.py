@@ -9,19 +9,28 @@ from plant_hil.runner import RunError, RunOptions, run as run_bus
 
 
 def default_bus() -> str:
-    """socketcan:vcan0 where the kernel has it, else the cross-process remote bus."""
+    """python-can's configuration if set, else socketcan:vcan0 where the kernel has it, else a private
+    unixdgram bus for the run (ecu.comms.unixbus)."""
     from ecu.comms.bus import resolve_bus_spec
 
     spec = resolve_bus_spec(None)
-    return "remote" if spec.interface == "remote" else f"{spec.interface}:{spec.channel}"
+    if spec.interface == "remote":
+        return "remote"
+    if spec.interface == "unixdgram" and spec.source.startswith("default"):
+        return "unixdgram"  # the runner gives the run its own bus directory
+    return f"{spec.interface}:{spec.channel}" if spec.channel else spec.interface
 
 
 def register(sub) -> None:
     p = sub.add_parser("run", help="two processes on one CAN bus: the ECU and the vehicle")
     p.add_argument("scenario", type=Path, nargs="?", default=Path("scenarios/paper.toml"))
     p.add_argument("--bus", default=None,
-                   help="remote (server started here, default without kernel CAN) | socketcan:vcan0 | virtual "
-                        "(in-process, lockstep) | remote:ws://127.0.0.1:PORT/ (a server you started)")
+                   help="unixdgram (a private cross-process bus, default without kernel CAN) | socketcan:vcan0 | "
+                        "virtual (in-process, lockstep) | remote (python-can-remote server started here) | "
+                        "remote:ws://127.0.0.1:PORT/ | any python-can interface:channel (pcan:PCAN_USBBUS1, "
+                        "kvaser:0, socketcan:can0); default from CAN_INTERFACE/CAN_CHANNEL or python-can's config")
+    p.add_argument("--bitrate", type=int, default=None,
+                   help="bit rate for a real adapter (passed to python-can as CAN_BITRATE to every node)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--realtime", dest="mode", action="store_const", const="realtime", help="wall-clock paced (default)")
     g.add_argument("--lockstep", dest="mode", action="store_const", const="lockstep",
@@ -48,6 +57,10 @@ def run(args) -> int:
 
     args.scenario = resolve_scenario_path(args.scenario)
     bus = args.bus or default_bus()
+    if args.bitrate is not None:
+        import os
+
+        os.environ["CAN_BITRATE"] = str(args.bitrate)  # python-can's own variable: every node's can.Bus reads it
     out = args.out or Path("runs") / f"{args.scenario.stem}-{args.mode}"
     opts = RunOptions(scenario_path=args.scenario, out=out, controller=args.controller, bus=bus, mode=args.mode,
                       record=not args.no_record, rt=args.rt, loop=args.loop, precise_margin_us=args.precise_margin_us,

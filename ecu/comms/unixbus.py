@@ -1,0 +1,436 @@
+"""``unixdgram``: a broker-less cross-process CAN bus on Unix datagram sockets, as a python-can interface plugin.
+
+    can.Bus(interface="unixdgram", channel="abs")          # any process of the same user, same machine
+    python -m can.logger -i unixdgram -c abs               # python-can's own tools work unchanged
+
+Design. A bus (channel) is a directory; every participant binds one ``SOCK_DGRAM`` socket in it and sends each
+frame to every other participant's socket (the sender fans out; there is no server to crash or to hop through).
+CAN semantics:
+
+* every frame reaches every other participant, in send order per sender (a Unix datagram socket keeps the order
+  of one sender); ``receive_own_messages=True`` adds the sender's own frames to its receive queue;
+* ``can_filters`` are applied by the receiver (python-can's software filter): every frame is on the wire;
+* ``timestamp`` is the sender's ``time.time()`` at send, carried in the datagram;
+* the receive queue is the socket's kernel queue, bounded by ``/proc/sys/net/unix/max_dgram_qlen`` datagrams
+  (10 by default); a sender never blocks on a slow receiver: a frame a full queue cannot take is dropped. Drops
+  are never silent: the sender counts them per peer (``stats()["tx_dropped"]``), and every datagram carries the
+  sender's sequence number, so the receiver counts the gaps (``stats()["rx_dropped"]``, per sender in
+  ``rx_dropped_by_sender``; a leaving sender's last sequence number closes the count). Optionally
+  ``rx_queue_size=N`` adds a reader thread and a user-space queue of N frames (for loggers that may stall; it
+  costs a thread hand-off per frame, so the real-time nodes do not use it);
+* a participant that leaves says so (``BYE``); one that crashes leaves a socket file nobody has bound: the next
+  send to it fails with ``ECONNREFUSED``, and the file is removed; a joining participant removes such files too.
+  The rest go on;
+* discovery: a joining participant binds first, then lists the directory and greets everyone it finds
+  (``HELLO``); whoever was there before has bound before that listing, so every pair learns of each other either
+  way. Senders also re-list the directory when its mtime changes.
+
+Access: only processes of the same user can join. The channel directory is created ``0700`` and a bus refuses to
+use a directory that is not owned by the current user or is accessible to group/others (binding a socket in it
+needs write+search permission on it; sending to a socket needs write permission on the socket file, created
+``0600``). Root bypasses file permissions, as everywhere.
+
+Channels: a name (``abs``) is a directory under ``$ABS_CANBUS_DIR``, else ``$XDG_RUNTIME_DIR/pycan-unixdgram``,
+else ``/tmp/pycan-unixdgram-<uid>``; a channel containing ``/`` is used as the directory itself.
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import os
+import secrets
+import socket
+import stat
+import struct
+import threading
+import time
+from pathlib import Path
+
+import can
+from can.exceptions import CanInitializationError, CanOperationError
+
+INTERFACE_NAME = "unixdgram"
+ENV_BASE_DIR = "ABS_CANBUS_DIR"
+SUFFIX = ".sock"
+MAX_DGRAM_QLEN_PATH = Path("/proc/sys/net/unix/max_dgram_qlen")
+
+# kind, flags, dlc, data length, arbitration id, timestamp, sender id, sequence number; then the data bytes
+_HDR = struct.Struct("<BBBBIdII")
+_HDR_SIZE = _HDR.size
+_FRAME, _HELLO, _BYE = 1, 2, 3
+_F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
+_SEQ_MOD = 1 << 32
+_RESCAN_S = 0.02  # how often a sender looks at the directory's mtime
+_MTIME_SETTLE_NS = 50_000_000  # a directory mtime this recent may hide a second change in the same tick
+
+
+def base_dir() -> Path:
+    env = os.environ.get(ENV_BASE_DIR, "").strip()
+    if env:
+        return Path(env).expanduser()
+    xdg = os.environ.get("XDG_RUNTIME_DIR", "").strip()
+    if xdg and os.path.isdir(xdg):
+        return Path(xdg) / "pycan-unixdgram"
+    return Path(f"/tmp/pycan-unixdgram-{os.getuid()}")
+
+
+def channel_dir(channel: str) -> Path:
+    """Directory of bus ``channel`` (see module doc)."""
+    channel = str(channel).strip()
+    if not channel:
+        raise ValueError("unixdgram: empty channel name")
+    if "/" in channel:
+        return Path(channel).expanduser()
+    if channel in (".", ".."):
+        raise ValueError(f"unixdgram: invalid channel name {channel!r}")
+    return base_dir() / channel
+
+
+def _check_private(p: Path) -> None:
+    st = os.lstat(p)
+    if not stat.S_ISDIR(st.st_mode):
+        raise CanInitializationError(f"unixdgram: {p} is not a directory")
+    if st.st_uid != os.getuid():
+        raise CanInitializationError(f"unixdgram: bus directory {p} belongs to uid {st.st_uid}, not to this "
+                                     f"user ({os.getuid()}): only the same user's processes may share a bus")
+    if st.st_mode & 0o077:
+        raise CanInitializationError(f"unixdgram: bus directory {p} has mode {stat.S_IMODE(st.st_mode):04o}; "
+                                     f"it must be private (chmod 700 {p}): only the same user's processes may "
+                                     f"share a bus")
+
+
+def _private_dir(path: Path, named: bool) -> None:
+    """Create ``path`` 0700 (and, for a named channel, its base 0700), and check that both are ours and private."""
+    try:
+        if named:
+            path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+            _check_private(path.parent)
+        path.mkdir(mode=0o700, exist_ok=True)
+    except OSError as exc:
+        raise CanInitializationError(f"unixdgram: cannot create bus directory {path}: {exc}") from exc
+    _check_private(path)
+
+
+def max_dgram_qlen() -> int | None:
+    try:
+        return int(MAX_DGRAM_QLEN_PATH.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+class UnixDatagramBus(can.BusABC):
+    """python-can bus ``unixdgram`` (see module doc). Extra arguments: ``rx_queue_size`` (0: none)."""
+
+    def __init__(self, channel: str = "abs", can_filters=None, receive_own_messages: bool = False,
+                 rx_queue_size: int = 0, sndbuf_bytes: int = 4 << 20, **kwargs) -> None:
+        del kwargs  # bitrate, fd, ...: accepted and ignored (no physical layer)
+        self.channel = str(channel)
+        self.directory = channel_dir(self.channel)
+        _private_dir(self.directory, named="/" not in self.channel)
+        self.receive_own_messages = bool(receive_own_messages)
+        self._id = secrets.randbits(32)
+        self._name = f"{os.getpid()}-{self._id:08x}{SUFFIX}"
+        self.path = str(self.directory / self._name)
+        if len(os.fsencode(self.path)) > 107:
+            raise CanInitializationError(f"unixdgram: socket path {self.path} is longer than the 107 bytes a Unix "
+                                         f"socket address holds; use a shorter channel directory")
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        for attempt in range(3):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(sndbuf_bytes))
+                old = os.umask(0o177)
+                try:
+                    sock.bind(self.path)  # socket file 0600
+                finally:
+                    os.umask(old)
+                break
+            except FileNotFoundError:  # the last participant removed the empty directory meanwhile
+                if attempt < 2:
+                    _private_dir(self.directory, named="/" not in self.channel)
+                    continue
+                sock.close()
+                raise CanInitializationError(f"unixdgram: cannot bind {self.path}: directory vanished") from None
+            except OSError as exc:
+                sock.close()
+                raise CanInitializationError(f"unixdgram: cannot bind {self.path}: {exc}") from exc
+        sock.setblocking(False)
+        self._sock = sock
+        self._fd = sock.fileno()
+        self._seq = 0
+        self._peers: dict[str, str] = {}  # file name -> path
+        self._peer_list: tuple[str, ...] = ()
+        self._dir_mtime = -1
+        self._next_scan = 0.0
+        self._own: collections.deque = collections.deque()
+        self._rx_seq: dict[int, int] = {}  # sender id -> next expected sequence number
+        self.tx_frames = 0
+        self.tx_dropped: dict[str, int] = collections.Counter()
+        self.rx_frames = 0
+        self.rx_dropped = 0
+        self.rx_dropped_by_sender: dict[int, int] = collections.Counter()
+        self.peers_removed = 0
+        self._lock = threading.Lock()  # only with rx_queue_size: guards the counters the reader thread updates
+        self._rxq: collections.deque | None = None
+        self._reader: threading.Thread | None = None
+        self.rx_queue_dropped = 0
+        self.channel_info = f"unixdgram {self.directory} (receive queue {max_dgram_qlen()} datagrams)"
+        super().__init__(channel=self.channel, can_filters=can_filters)
+        self._scan(greet=True)
+        if rx_queue_size:
+            self._rxq = collections.deque()
+            self._rxq_max = int(rx_queue_size)
+            self._rx_cond = threading.Condition()
+            self._reader = threading.Thread(target=self._reader_loop, name=f"unixdgram-rx-{self._id:08x}",
+                                            daemon=True)
+            self._reader.start()
+
+    # ------------------------------------------------------------------------------------------ peers
+    def _scan(self, greet: bool = False) -> None:
+        d = self.directory
+        try:
+            st_mtime = os.stat(d).st_mtime_ns
+            names = os.listdir(d)
+        except OSError as exc:
+            raise CanOperationError(f"unixdgram: bus directory {d} is gone: {exc}") from exc
+        self._dir_mtime = st_mtime if time.time_ns() - st_mtime > _MTIME_SETTLE_NS else -1
+        fresh = {}
+        for n in names:
+            if n.endswith(SUFFIX) and n != self._name:
+                fresh[n] = self._peers.get(n) or str(d / n)
+        new = [n for n in fresh if n not in self._peers]
+        self._peers = fresh
+        self._peer_list = tuple(fresh.values())
+        if greet or new:
+            hello = _HDR.pack(_HELLO, 0, 0, 0, 0, time.time(), self._id, self._seq)
+            for n in (list(fresh) if greet else new):
+                self._sendto(hello, n)
+
+    def _maybe_rescan(self, now: float) -> None:
+        self._next_scan = now + _RESCAN_S
+        try:
+            m = os.stat(self.directory).st_mtime_ns
+        except OSError:
+            m = -2
+        if m != self._dir_mtime:
+            self._scan()
+
+    def _remove_peer(self, name: str, unlink: bool) -> None:
+        path = self._peers.pop(name, None)
+        if path is None:
+            return
+        self._peer_list = tuple(self._peers.values())
+        self.peers_removed += 1
+        if unlink:
+            try:
+                os.unlink(path)  # nobody is bound to it: a crashed participant's socket file
+            except OSError:
+                pass
+
+    def _sendto(self, datagram: bytes, name: str) -> bool:
+        path = self._peers.get(name)
+        if path is None:
+            return False
+        try:
+            self._sock.sendto(datagram, path)
+            return True
+        except OSError as exc:
+            self._send_error(path, exc)
+            return False
+
+    # ------------------------------------------------------------------------------------------ send
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._is_shutdown:
+            raise CanOperationError("unixdgram: bus is shut down")
+        ts = time.time()
+        now = time.monotonic()
+        if now >= self._next_scan:
+            self._maybe_rescan(now)
+        data = msg.data
+        flags = ((_F_EXT if msg.is_extended_id else 0) | (_F_RTR if msg.is_remote_frame else 0)
+                 | (_F_ERR if msg.is_error_frame else 0) | (_F_FD if msg.is_fd else 0)
+                 | (_F_BRS if msg.bitrate_switch else 0) | (_F_ESI if msg.error_state_indicator else 0))
+        seq = self._seq
+        self._seq = (seq + 1) % _SEQ_MOD
+        datagram = _HDR.pack(_FRAME, flags, msg.dlc, len(data), msg.arbitration_id, ts, self._id, seq) + data
+        sock = self._sock
+        for path in self._peer_list:
+            try:
+                sock.sendto(datagram, path)
+            except OSError as exc:
+                self._send_error(path, exc)
+        self.tx_frames += 1
+        if self.receive_own_messages:
+            own = can.Message(timestamp=ts, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                              is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
+                              channel=self.channel, dlc=msg.dlc, data=bytes(data), is_fd=msg.is_fd, is_rx=False,
+                              bitrate_switch=msg.bitrate_switch, error_state_indicator=msg.error_state_indicator)
+            if self._rxq is not None:
+                with self._rx_cond:
+                    self._rxq.append(own)
+                    self._rx_cond.notify()
+            else:
+                self._own.append(own)
+
+    def _send_error(self, path: str, exc: OSError) -> None:
+        """A fan-out send failed: a full queue drops the frame (counted), a dead or gone peer is removed."""
+        name = os.path.basename(path)
+        if isinstance(exc, BlockingIOError) or exc.errno == errno.EAGAIN:
+            self.tx_dropped[name] += 1
+        elif isinstance(exc, ConnectionRefusedError) or exc.errno == errno.ECONNREFUSED:
+            self._remove_peer(name, unlink=True)
+        elif isinstance(exc, (FileNotFoundError, NotADirectoryError)) or exc.errno == errno.ENOENT:
+            self._remove_peer(name, unlink=False)
+        else:
+            raise CanOperationError(f"unixdgram: send to {path} failed: {exc}") from exc
+
+    # ------------------------------------------------------------------------------------------ receive
+    def _read_one(self, timeout: float | None) -> can.Message | None:
+        """One frame from the socket (control datagrams handled here), or None when ``timeout`` expires."""
+        sock = self._sock
+        deadline = None
+        while True:
+            try:
+                dg = sock.recv(_HDR_SIZE + 64)
+            except BlockingIOError:
+                if timeout is not None:
+                    now = time.monotonic()
+                    if deadline is None:
+                        deadline = now + timeout
+                    left = deadline - now
+                    if left <= 0:
+                        return None
+                else:
+                    left = None
+                if not self._wait_readable(left):
+                    return None
+                continue
+            except OSError as exc:
+                if self._is_shutdown:
+                    return None
+                raise CanOperationError(f"unixdgram: receive failed: {exc}") from exc
+            if len(dg) < _HDR_SIZE:
+                continue
+            kind, flags, dlc, n, arb, ts, sender, seq = _HDR.unpack_from(dg)
+            if kind == _FRAME:
+                expect = self._rx_seq.get(sender)
+                if expect is not None and seq != expect:
+                    gap = (seq - expect) % _SEQ_MOD
+                    self.rx_dropped += gap
+                    self.rx_dropped_by_sender[sender] += gap
+                self._rx_seq[sender] = (seq + 1) % _SEQ_MOD
+                self.rx_frames += 1
+                m = can.Message(timestamp=ts, arbitration_id=arb, is_extended_id=bool(flags & _F_EXT),
+                                is_remote_frame=bool(flags & _F_RTR), is_error_frame=bool(flags & _F_ERR),
+                                channel=self.channel, dlc=dlc, data=dg[_HDR_SIZE:_HDR_SIZE + n],
+                                is_fd=bool(flags & _F_FD), is_rx=True, bitrate_switch=bool(flags & _F_BRS),
+                                error_state_indicator=bool(flags & _F_ESI))
+                return m
+            if kind == _HELLO:
+                self._rx_seq[sender] = seq
+                self._next_scan = 0.0  # a new peer: list the directory at the next send
+                self._dir_mtime = -1
+            elif kind == _BYE:
+                expect = self._rx_seq.pop(sender, None)
+                if expect is not None and seq != expect:
+                    gap = (seq - expect) % _SEQ_MOD
+                    self.rx_dropped += gap
+                    self.rx_dropped_by_sender[sender] += gap
+                self._next_scan = 0.0
+                self._dir_mtime = -1
+
+    def _wait_readable(self, timeout: float | None) -> bool:
+        import select
+
+        if self._fd < 1024:
+            r, _, _ = select.select((self._fd,), (), (), timeout)
+            return bool(r)
+        p = select.poll()
+        p.register(self._fd, select.POLLIN)
+        return bool(p.poll(None if timeout is None else max(0, int(timeout * 1000 + 0.999))))
+
+    def _recv_internal(self, timeout: float | None):
+        if self._rxq is not None:
+            with self._rx_cond:
+                if not self._rxq and timeout != 0:
+                    self._rx_cond.wait_for(lambda: self._rxq or self._is_shutdown, timeout)
+                return (self._rxq.popleft() if self._rxq else None), False
+        if self._own:
+            return self._own.popleft(), False
+        return self._read_one(timeout), False
+
+    def _reader_loop(self) -> None:
+        while not self._is_shutdown:
+            try:
+                m = self._read_one(0.1)
+            except CanOperationError:
+                if self._is_shutdown:
+                    return
+                raise
+            if m is None:
+                continue
+            with self._rx_cond:
+                if len(self._rxq) >= self._rxq_max:
+                    self.rx_queue_dropped += 1
+                else:
+                    self._rxq.append(m)
+                    self._rx_cond.notify()
+
+    def fileno(self) -> int:
+        if self._rxq is not None or self.receive_own_messages:
+            raise NotImplementedError("unixdgram: no pollable fd with rx_queue_size or receive_own_messages")
+        return self._fd
+
+    # ------------------------------------------------------------------------------------------ info
+    def peers(self) -> tuple[str, ...]:
+        """Socket files of the other participants this bus currently sends to."""
+        return tuple(self._peers)
+
+    def stats(self) -> dict:
+        """Frame counts and drops, never silent (see module doc)."""
+        return {"tx_frames": self.tx_frames, "tx_dropped": sum(self.tx_dropped.values()),
+                "tx_dropped_by_peer": dict(self.tx_dropped), "rx_frames": self.rx_frames,
+                "rx_dropped": self.rx_dropped + self.rx_queue_dropped, "rx_gaps": self.rx_dropped,
+                "rx_queue_dropped": self.rx_queue_dropped,
+                "rx_dropped_by_sender": {f"{k:08x}": v for k, v in self.rx_dropped_by_sender.items()},
+                "peers": len(self._peers), "peers_removed": self.peers_removed,
+                "receive_queue_datagrams": max_dgram_qlen(), "id": f"{self._id:08x}"}
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        bye = _HDR.pack(_BYE, 0, 0, 0, 0, time.time(), self._id, self._seq)
+        for name, path in list(self._peers.items()):
+            deadline = time.monotonic() + 0.2  # a full queue gets a moment to take the last word
+            while True:
+                try:
+                    self._sock.sendto(bye, path)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        break
+                    time.sleep(0.001)
+                except OSError:
+                    break
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+        try:
+            os.rmdir(self.directory)  # the last one out removes the (then empty) bus directory
+        except OSError:
+            pass
+        if self._reader is not None:
+            with self._rx_cond:
+                self._rx_cond.notify_all()
+            self._reader.join(1.0)
+        self._sock.close()
+
+    @staticmethod
+    def _detect_available_configs():
+        try:
+            names = [p.name for p in base_dir().iterdir() if p.is_dir()]
+        except OSError:
+            names = []
+        return [{"interface": INTERFACE_NAME, "channel": n} for n in names]
