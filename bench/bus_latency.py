@@ -1,15 +1,17 @@
-"""Round-trip latency over the remote bus vs a raw Unix socket, codec cost and bus load.
+"""Round-trip latency over the default (unixdgram) bus and the remote bus vs a raw Unix socket, codec cost.
 
-  A (this process) --WheelSpeed--> bus server --> B (child) decodes, answers --BrakeCmd--> server --> A
+  A (this process) --WheelSpeed--> bus --> B (child) decodes, answers --BrakeCmd--> bus --> A
 
 Measured in one run:
-  * remote bus: A encodes WheelSpeed, sends, waits for B's BrakeCmd, decodes it (codec cost of both sides is
-    inside the figure: encode+decode in A and in B); python-can-remote server on 127.0.0.1 (plant_hil.bus_server);
+  * unixdgram bus (the default without vcan0): A encodes WheelSpeed, sends, waits for B's BrakeCmd, decodes it
+    (codec cost of both sides is inside the figure: encode+decode in A and in B);
+  * remote bus (``--remote``): the same through a python-can-remote server on 127.0.0.1 (plant_hil.bus_server);
   * raw: the same 8 bytes over a socketpair(AF_UNIX, SOCK_STREAM) to a child that echoes them (no codec);
-  * codec: encode and decode us per frame, for every frame of the DBC (cantools + crccheck E2E);
+  * codec: encode and decode us per frame, for every frame of the DBC: the compiled codec and, for the ratio,
+    the cantools reference (ecu.comms.reference_codec, cantools + crccheck E2E);
   * worst-case bus load of the DBC at 500 kbit/s.
 
-Usage: .venv/bin/python bench/bus_latency.py [--exchanges 2000] [--warmup 200] [--cpus 0] [--json out.json]
+Usage: .venv/bin/python bench/bus_latency.py [--exchanges 2000] [--warmup 200] [--remote] [--cpus 0] [--json F]
 Every wait is bounded (per-exchange timeout, overall deadline); the server and children are always stopped.
 """
 
@@ -38,12 +40,12 @@ OVERALL_DEADLINE_S = 120.0
 
 
 # ---------------------------------------------------------------------------------------------- children
-def responder(url: str, count: int) -> int:
+def responder(spec: str, count: int) -> int:
     """Process B: answer every WheelSpeed with a BrakeCmd (decode + control stand-in + encode)."""
     deadline = time.monotonic() + OVERALL_DEADLINE_S
     rx = codec.Receiver(["WheelSpeed"])
     answered = 0
-    with open_bus(f"remote:{url}", can_filters=dbc.can_filters("WheelSpeed")) as bus:
+    with open_bus(spec, can_filters=dbc.can_filters("WheelSpeed")) as bus:
         print("READY", flush=True)
         while answered < count and time.monotonic() < deadline:
             msg = bus.recv(0.5)
@@ -115,14 +117,21 @@ def stop_child(proc: subprocess.Popen) -> None:
 
 
 def bench_remote(exchanges: int, warmup: int) -> dict:
+    with BusServer() as server:
+        out = bench_bus(f"remote:{server.url}", exchanges, warmup)
+        out["server_port"] = server.port
+    return out
+
+
+def bench_bus(spec: str, exchanges: int, warmup: int) -> dict:
     total = exchanges + warmup
     samples: list[int] = []
     lost = 0
-    with BusServer() as server:
-        child = subprocess.Popen([sys.executable, __file__, "--responder", server.url, str(total)],
+    if True:
+        child = subprocess.Popen([sys.executable, __file__, "--responder", spec, str(total)],
                                  stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
         try:
-            with open_bus(f"remote:{server.url}", can_filters=dbc.can_filters("BrakeCmd")) as bus:
+            with open_bus(spec, can_filters=dbc.can_filters("BrakeCmd")) as bus:
                 if read_line(child, 60.0) != "READY":
                     raise RuntimeError("responder did not start")
                 rx = codec.Receiver(["BrakeCmd"])
@@ -149,7 +158,7 @@ def bench_remote(exchanges: int, warmup: int) -> dict:
         finally:
             stop_child(child)
     out = percentiles_us(samples)
-    out.update({"lost_or_rejected": lost, "responder": done, "server_port": server.port})
+    out.update({"lost_or_rejected": lost, "responder": done})
     return out
 
 
@@ -183,7 +192,7 @@ def bench_raw(exchanges: int, warmup: int) -> dict:
     return percentiles_us(samples)
 
 
-def bench_codec(n: int = 20000) -> dict:
+def bench_codec(n: int = 20000, reference: bool = False) -> dict:
     args = {
         "WheelSpeed": (110.5, 38.2, 1500.0, True, 5),
         "BrakeCmd": (987.6, True, codec.EcuMode.ACTIVE, 9, 4, True),
@@ -195,8 +204,12 @@ def bench_codec(n: int = 20000) -> dict:
         "EcuRxDiag": (0, 3, 250, 1, 7, 0, 0, 2),
     }
     out = {}
+    from ecu.comms.reference_codec import CantoolsFrameCodec
+
+    if reference:
+        n = max(1, n // 10)
     for name, values in args.items():
-        c = codec.frame_codec(name)
+        c = CantoolsFrameCodec(name) if reference else codec.frame_codec(name)
         msg = c.encode(values)
         perf = time.perf_counter_ns
         t0 = perf()
@@ -215,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--exchanges", type=int, default=2000)
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    p.add_argument("--remote", action="store_true", help="also measure the python-can-remote bus")
     p.add_argument("--cpus", default=None, help="pin this process, the server and the children to these CPUs "
                    "(e.g. 0): on this VM a wake-up of an idle vCPU costs ~60 us, same-CPU hand-offs ~7 us")
     p.add_argument("--responder", nargs=2, metavar=("URL", "COUNT"), help=argparse.SUPPRESS)
@@ -230,12 +244,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}, "
           f"affinity {sorted(os.sched_getaffinity(0))}")
     codec_us = bench_codec()
-    print("codec, us per frame (cantools encode/decode + E2E profile 2 via crccheck):")
+    ref_us = bench_codec(reference=True)
+    print("codec, us per frame: compiled (ecu.comms.codec) vs cantools + crccheck (ecu.comms.reference_codec):")
     for name, r in codec_us.items():
-        print(f"  {name:<14} encode {r['encode_us']:6.1f}  decode {r['decode_us']:6.1f}  "
-              f"sum {r['encode_us'] + r['decode_us']:6.1f}")
-    raw = bench_raw(ns.exchanges, ns.warmup)
-    remote = bench_remote(ns.exchanges, ns.warmup)
+        c_sum, r_sum = r["encode_us"] + r["decode_us"], ref_us[name]["encode_us"] + ref_us[name]["decode_us"]
+        print(f"  {name:<14} encode {r['encode_us']:6.2f}  decode {r['decode_us']:6.2f}  sum {c_sum:6.2f}   "
+              f"cantools sum {r_sum:6.1f}   ratio {r_sum / c_sum:5.1f}x")
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = f"unixdgram:{tmp}/bus"
+        raw = bench_raw(ns.exchanges, ns.warmup)
+        udg = bench_bus(spec, ns.exchanges, ns.warmup)
+    remote = bench_remote(ns.exchanges, ns.warmup) if ns.remote else None
 
     def row(label: str, r: dict) -> str:
         return (f"  {label:<44} n {r.get('n', 0):5d}  p50 {r.get('p50_us', float('nan')):8.1f}  "
@@ -244,12 +265,18 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"round trip, us ({ns.exchanges} exchanges after {ns.warmup} warm-up):")
     print(row("raw Unix socketpair, 8 B echo", raw))
-    print(row("remote bus, WheelSpeed -> BrakeCmd (+codec)", remote))
-    print(f"  remote: lost/rejected {remote['lost_or_rejected']}, responder: {remote['responder']}")
+    print(row("unixdgram bus, WheelSpeed -> BrakeCmd (+codec)", udg))
+    print(f"  unixdgram: lost/rejected {udg['lost_or_rejected']}, responder: {udg['responder']}; "
+          f"p50 ratio to raw {udg['p50_us'] / raw['p50_us']:.2f}x")
+    if remote is not None:
+        print(row("remote bus, WheelSpeed -> BrakeCmd (+codec)", remote))
+        print(f"  remote: lost/rejected {remote['lost_or_rejected']}, responder: {remote['responder']}; "
+              f"p50 ratio to raw {remote['p50_us'] / raw['p50_us']:.2f}x")
+    print(f"load average at the end {os.getloadavg()[0]:.2f}")
     print(dbc.format_bus_load())
     if ns.json:
-        ns.json.write_text(json.dumps({"codec": codec_us, "raw": raw, "remote": remote,
-                                       "bus_load": dbc.bus_load().load}, indent=2))
+        ns.json.write_text(json.dumps({"codec": codec_us, "codec_cantools": ref_us, "raw": raw, "unixdgram": udg,
+                                       "remote": remote, "bus_load": dbc.bus_load().load}, indent=2))
     return 0
 
 

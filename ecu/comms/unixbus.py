@@ -61,6 +61,8 @@ _HDR_SIZE = _HDR.size
 _FRAME, _HELLO, _BYE = 1, 2, 3
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
 _SEQ_MOD = 1 << 32
+_Message = can.Message
+_msg_new = can.Message.__new__
 _RESCAN_S = 0.02  # how often a sender looks at the directory's mtime
 _MTIME_SETTLE_NS = 50_000_000  # a directory mtime this recent may hide a second change in the same tick
 
@@ -138,7 +140,6 @@ class UnixDatagramBus(can.BusABC):
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         for attempt in range(3):
             try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(sndbuf_bytes))
                 old = os.umask(0o177)
                 try:
                     sock.bind(self.path)  # socket file 0600
@@ -154,9 +155,17 @@ class UnixDatagramBus(can.BusABC):
             except OSError as exc:
                 sock.close()
                 raise CanInitializationError(f"unixdgram: cannot bind {self.path}: {exc}") from exc
-        sock.setblocking(False)
-        self._sock = sock
+        self._sock = sock  # receives; blocking with a per-call timeout (poll + recv inside CPython)
         self._fd = sock.fileno()
+        self._timeout: float | None = None
+        sock.settimeout(None)
+        tx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)  # sends, never blocks (a full queue is a drop)
+        try:
+            tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(sndbuf_bytes))
+        except OSError:
+            pass
+        tx.setblocking(False)
+        self._tx = tx
         self._seq = 0
         self._peers: dict[str, str] = {}  # file name -> path
         self._peer_list: tuple[str, ...] = ()
@@ -170,6 +179,7 @@ class UnixDatagramBus(can.BusABC):
         self.rx_dropped = 0
         self.rx_dropped_by_sender: dict[int, int] = collections.Counter()
         self.peers_removed = 0
+        self.tx_control_dropped = 0
         self._lock = threading.Lock()  # only with rx_queue_size: guards the counters the reader thread updates
         self._rxq: collections.deque | None = None
         self._reader: threading.Thread | None = None
@@ -199,6 +209,7 @@ class UnixDatagramBus(can.BusABC):
             if n.endswith(SUFFIX) and n != self._name:
                 fresh[n] = self._peers.get(n) or str(d / n)
         new = [n for n in fresh if n not in self._peers]
+        self.peers_removed += sum(1 for n in self._peers if n not in fresh)
         self._peers = fresh
         self._peer_list = tuple(fresh.values())
         if greet or new:
@@ -228,24 +239,26 @@ class UnixDatagramBus(can.BusABC):
                 pass
 
     def _sendto(self, datagram: bytes, name: str) -> bool:
+        """Send a control datagram (HELLO); a full queue loses it (counted apart from frames)."""
         path = self._peers.get(name)
         if path is None:
             return False
         try:
-            self._sock.sendto(datagram, path)
+            self._tx.sendto(datagram, path)
             return True
+        except BlockingIOError:
+            self.tx_control_dropped += 1
         except OSError as exc:
             self._send_error(path, exc)
-            return False
+        return False
 
     # ------------------------------------------------------------------------------------------ send
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self._is_shutdown:
             raise CanOperationError("unixdgram: bus is shut down")
         ts = time.time()
-        now = time.monotonic()
-        if now >= self._next_scan:
-            self._maybe_rescan(now)
+        if ts >= self._next_scan:
+            self._maybe_rescan(ts)
         data = msg.data
         flags = ((_F_EXT if msg.is_extended_id else 0) | (_F_RTR if msg.is_remote_frame else 0)
                  | (_F_ERR if msg.is_error_frame else 0) | (_F_FD if msg.is_fd else 0)
@@ -253,10 +266,10 @@ class UnixDatagramBus(can.BusABC):
         seq = self._seq
         self._seq = (seq + 1) % _SEQ_MOD
         datagram = _HDR.pack(_FRAME, flags, msg.dlc, len(data), msg.arbitration_id, ts, self._id, seq) + data
-        sock = self._sock
+        sendto = self._tx.sendto
         for path in self._peer_list:
             try:
-                sock.sendto(datagram, path)
+                sendto(datagram, path)
             except OSError as exc:
                 self._send_error(path, exc)
         self.tx_frames += 1
@@ -290,64 +303,76 @@ class UnixDatagramBus(can.BusABC):
         sock = self._sock
         deadline = None
         while True:
+            if timeout != self._timeout:
+                sock.settimeout(timeout)
+                self._timeout = timeout
             try:
                 dg = sock.recv(_HDR_SIZE + 64)
-            except BlockingIOError:
-                if timeout is not None:
-                    now = time.monotonic()
-                    if deadline is None:
-                        deadline = now + timeout
-                    left = deadline - now
-                    if left <= 0:
-                        return None
-                else:
-                    left = None
-                if not self._wait_readable(left):
-                    return None
-                continue
+            except (BlockingIOError, socket.timeout):
+                return None
             except OSError as exc:
                 if self._is_shutdown:
                     return None
                 raise CanOperationError(f"unixdgram: receive failed: {exc}") from exc
-            if len(dg) < _HDR_SIZE:
-                continue
-            kind, flags, dlc, n, arb, ts, sender, seq = _HDR.unpack_from(dg)
-            if kind == _FRAME:
-                expect = self._rx_seq.get(sender)
-                if expect is not None and seq != expect:
-                    gap = (seq - expect) % _SEQ_MOD
-                    self.rx_dropped += gap
-                    self.rx_dropped_by_sender[sender] += gap
-                self._rx_seq[sender] = (seq + 1) % _SEQ_MOD
-                self.rx_frames += 1
-                m = can.Message(timestamp=ts, arbitration_id=arb, is_extended_id=bool(flags & _F_EXT),
-                                is_remote_frame=bool(flags & _F_RTR), is_error_frame=bool(flags & _F_ERR),
-                                channel=self.channel, dlc=dlc, data=dg[_HDR_SIZE:_HDR_SIZE + n],
-                                is_fd=bool(flags & _F_FD), is_rx=True, bitrate_switch=bool(flags & _F_BRS),
-                                error_state_indicator=bool(flags & _F_ESI))
-                return m
-            if kind == _HELLO:
-                self._rx_seq[sender] = seq
-                self._next_scan = 0.0  # a new peer: list the directory at the next send
-                self._dir_mtime = -1
-            elif kind == _BYE:
-                expect = self._rx_seq.pop(sender, None)
-                if expect is not None and seq != expect:
-                    gap = (seq - expect) % _SEQ_MOD
-                    self.rx_dropped += gap
-                    self.rx_dropped_by_sender[sender] += gap
-                self._next_scan = 0.0
-                self._dir_mtime = -1
+            if len(dg) >= _HDR_SIZE:
+                kind, flags, dlc, n, arb, ts, sender, seq = _HDR.unpack_from(dg)
+                if kind == _FRAME:
+                    expect = self._rx_seq.get(sender)
+                    if seq != expect:
+                        self._gap(sender, seq, expect)
+                    else:
+                        self._rx_seq[sender] = (seq + 1) & 0xFFFFFFFF
+                    self.rx_frames += 1
+                    m = _msg_new(_Message)
+                    m.timestamp = ts
+                    m.arbitration_id = arb
+                    m.is_extended_id = bool(flags & _F_EXT)
+                    m.is_remote_frame = bool(flags & _F_RTR)
+                    m.is_error_frame = bool(flags & _F_ERR)
+                    m.channel = self.channel
+                    m.dlc = dlc
+                    m.data = bytearray(dg[_HDR_SIZE:_HDR_SIZE + n])
+                    m.is_fd = bool(flags & _F_FD)
+                    m.is_rx = True
+                    m.bitrate_switch = bool(flags & _F_BRS)
+                    m.error_state_indicator = bool(flags & _F_ESI)
+                    return m
+                self._control(kind, sender, seq)
+            # a control datagram (or junk): keep reading, within the caller's timeout
+            if timeout is not None and timeout > 0:
+                now = time.monotonic()
+                if deadline is None:
+                    deadline = now + timeout
+                timeout = deadline - now
+                if timeout <= 0:
+                    return None
 
-    def _wait_readable(self, timeout: float | None) -> bool:
-        import select
+    def _gap(self, sender: int, seq: int, expect: int | None) -> None:
+        if expect is not None:
+            gap = (seq - expect) % _SEQ_MOD
+            self.rx_dropped += gap
+            self.rx_dropped_by_sender[sender] += gap
+        self._rx_seq[sender] = (seq + 1) % _SEQ_MOD
 
-        if self._fd < 1024:
-            r, _, _ = select.select((self._fd,), (), (), timeout)
-            return bool(r)
-        p = select.poll()
-        p.register(self._fd, select.POLLIN)
-        return bool(p.poll(None if timeout is None else max(0, int(timeout * 1000 + 0.999))))
+    def _control(self, kind: int, sender: int, seq: int) -> None:
+        if kind == _HELLO:
+            self._rx_seq[sender] = seq
+            self._next_scan = 0.0  # a new peer: list the directory at the next send
+            self._dir_mtime = -1
+        elif kind == _BYE:
+            expect = self._rx_seq.pop(sender, None)
+            if expect is not None and seq != expect:
+                gap = (seq - expect) % _SEQ_MOD
+                self.rx_dropped += gap
+                self.rx_dropped_by_sender[sender] += gap
+            self._next_scan = 0.0
+            self._dir_mtime = -1
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """python-can ``recv`` (same contract); the common case, no filter and no local queue, reads directly."""
+        if self._filters is None and self._rxq is None and not self._own:
+            return self._read_one(timeout)
+        return super().recv(timeout)
 
     def _recv_internal(self, timeout: float | None):
         if self._rxq is not None:
@@ -394,6 +419,7 @@ class UnixDatagramBus(can.BusABC):
                 "rx_queue_dropped": self.rx_queue_dropped,
                 "rx_dropped_by_sender": {f"{k:08x}": v for k, v in self.rx_dropped_by_sender.items()},
                 "peers": len(self._peers), "peers_removed": self.peers_removed,
+                "tx_control_dropped": self.tx_control_dropped,
                 "receive_queue_datagrams": max_dgram_qlen(), "id": f"{self._id:08x}"}
 
     def shutdown(self) -> None:
@@ -405,7 +431,7 @@ class UnixDatagramBus(can.BusABC):
             deadline = time.monotonic() + 0.2  # a full queue gets a moment to take the last word
             while True:
                 try:
-                    self._sock.sendto(bye, path)
+                    self._tx.sendto(bye, path)
                     break
                 except BlockingIOError:
                     if time.monotonic() > deadline:
@@ -426,6 +452,7 @@ class UnixDatagramBus(can.BusABC):
                 self._rx_cond.notify_all()
             self._reader.join(1.0)
         self._sock.close()
+        self._tx.close()
 
     @staticmethod
     def _detect_available_configs():

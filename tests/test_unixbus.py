@@ -1,0 +1,252 @@
+"""The unixdgram bus (ecu.comms.unixbus): python-can plugin, CAN semantics, drops, crashes, permissions, load."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from ecu.comms import codec, dbc
+from ecu.comms.bus import open_bus, resolve_bus_spec
+from ecu.comms.unixbus import UnixDatagramBus
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def channel(tmp_path):
+    return str(tmp_path / "bus")
+
+
+def frames(bus, timeout=0.2):
+    out = []
+    while (m := bus.recv(timeout)) is not None:
+        out.append(m)
+    return out
+
+
+def test_plugin_is_registered_with_python_can(channel):
+    assert "unixdgram" in can.VALID_INTERFACES
+    with can.Bus(interface="unixdgram", channel=channel) as a, can.Bus(interface="unixdgram", channel=channel) as b:
+        assert isinstance(a, UnixDatagramBus)
+        a.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01\x02"))
+        m = b.recv(2.0)
+    assert (m.arbitration_id, bytes(m.data), m.is_rx, m.channel) == (0x123, b"\x01\x02", True, channel)
+
+
+def test_every_other_participant_gets_every_frame_in_send_order(channel):
+    with UnixDatagramBus(channel) as a, UnixDatagramBus(channel) as b, UnixDatagramBus(channel) as c:
+        for i in range(8):  # the receive queue holds max_dgram_qlen (10 by default) datagrams
+            a.send(can.Message(arbitration_id=0x100 + i, is_extended_id=i % 2 == 1, data=[i] * (i % 9)))
+        for rx in (b, c):
+            got = frames(rx)
+            assert [m.arbitration_id for m in got] == [0x100 + i for i in range(8)]
+            assert [m.is_extended_id for m in got] == [i % 2 == 1 for i in range(8)]
+            assert [bytes(m.data) for m in got] == [bytes([i] * (i % 9)) for i in range(8)]
+        assert frames(a, 0.05) == []  # no own frames unless asked for
+
+
+def test_receive_own_messages_filters_and_send_timestamps(channel):
+    with UnixDatagramBus(channel, receive_own_messages=True) as rig, \
+            UnixDatagramBus(channel, can_filters=dbc.can_filters("BrakeCmd")) as plant:
+        t0 = time.time()
+        rig.send(codec.encode_wheel_speed(1, 1, 0, True, 0))
+        rig.send(codec.encode_brake_cmd(1, False, 0, 0))
+        t1 = time.time()
+        own = frames(rig, 0.05)
+        got = frames(plant)
+    assert [m.arbitration_id for m in own] == [dbc.frame_id("WheelSpeed"), dbc.frame_id("BrakeCmd")]
+    assert all(not m.is_rx for m in own)
+    assert [m.arbitration_id for m in got] == [dbc.frame_id("BrakeCmd")]  # the filter, at the receiver
+    assert got[0].timestamp == own[1].timestamp  # stamped once, at send
+    assert t0 <= got[0].timestamp <= t1
+
+
+def test_full_receive_queue_drops_are_counted_on_both_sides(channel):
+    with UnixDatagramBus(channel) as tx, UnixDatagramBus(channel) as rx:
+        n = 500
+        for i in range(n):  # rx does not read meanwhile: its kernel queue overflows
+            tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=i.to_bytes(2, "little")))
+        got = frames(rx, 0.1)
+        tx.send(can.Message(arbitration_id=0x11, is_extended_id=False, data=b""))  # once there is room again
+        got += frames(rx, 0.1)
+        st_tx, st_rx = tx.stats(), rx.stats()
+    assert len(got) < n  # something was dropped ...
+    assert st_tx["tx_dropped"] > 0 and len(got) + st_tx["tx_dropped"] == n + 1  # ... and counted, never silently
+    assert st_rx["rx_dropped"] == st_tx["tx_dropped"]  # the receiver sees the same gaps in the sequence numbers
+    seq = [int.from_bytes(m.data, "little") for m in got if m.arbitration_id == 0x10]
+    assert seq == sorted(seq)
+
+
+def test_leaving_sender_closes_the_drop_count(channel):
+    rx = UnixDatagramBus(channel)
+    try:
+        tx = UnixDatagramBus(channel)
+        for i in range(100):
+            tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=b"x"))
+        dropped = tx.stats()["tx_dropped"]
+        got = len(frames(rx, 0.05))  # reading makes room for the BYE
+        tx.shutdown()
+        frames(rx, 0.1)  # the BYE carries the last sequence number: trailing drops are counted too
+        assert got + rx.stats()["rx_dropped"] == 100 and rx.stats()["rx_dropped"] == dropped
+    finally:
+        rx.shutdown()
+
+
+_JOINER = """
+import sys, time
+from ecu.comms.unixbus import UnixDatagramBus
+bus = UnixDatagramBus(sys.argv[1])
+print("READY", flush=True)
+time.sleep(60)
+"""
+
+
+def test_crashed_participant_is_cleaned_up_and_the_rest_go_on(channel):
+    with UnixDatagramBus(channel) as a, UnixDatagramBus(channel) as b:
+        p = subprocess.Popen([sys.executable, "-c", _JOINER, channel], stdout=subprocess.PIPE, text=True,
+                             cwd=REPO)
+        try:
+            assert p.stdout.readline().strip() == "READY"
+            a.send(can.Message(arbitration_id=1, is_extended_id=False, data=b"1"))
+            assert len(a.peers()) == 2
+            os.kill(p.pid, signal.SIGKILL)
+            p.wait(10)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait(10)
+        stale = [n for n in os.listdir(channel) if n.startswith(f"{p.pid}-")]
+        assert len(stale) == 1  # kill -9 left its socket file behind
+        for i in range(3):
+            a.send(can.Message(arbitration_id=2, is_extended_id=False, data=[i]))
+        assert a.peers() == (os.path.basename(b.path),)
+        assert not any(n.startswith(f"{p.pid}-") for n in os.listdir(channel))  # removed by the sender
+        assert [bytes(m.data) for m in frames(b)] == [b"1", b"\x00", b"\x01", b"\x02"]
+
+
+def test_a_joiner_removes_stale_sockets_it_finds(channel):
+    with UnixDatagramBus(channel) as a:
+        p = subprocess.Popen([sys.executable, "-c", _JOINER, channel], stdout=subprocess.PIPE, text=True, cwd=REPO)
+        try:
+            assert p.stdout.readline().strip() == "READY"
+        finally:
+            p.kill()
+            p.wait(10)
+        with UnixDatagramBus(channel) as b:  # greets everyone in the directory: the dead one refuses
+            assert a.path.rsplit("/", 1)[1] in b.peers() and len(b.peers()) == 1
+        assert not any(n.startswith(f"{p.pid}-") for n in os.listdir(channel))
+
+
+def test_only_the_same_user_can_join(tmp_path):
+    """Directory 0700 owned by the user; a bus refuses a directory others could enter or that is not ours."""
+    d = tmp_path / "bus"
+    with UnixDatagramBus(str(d)) as bus:
+        assert (os.stat(d).st_mode & 0o777) == 0o700
+        assert (os.stat(bus.path).st_mode & 0o777) == 0o600
+    d.mkdir(exist_ok=True)
+    os.chmod(d, 0o755)
+    with pytest.raises(can.CanInitializationError, match="must be private"):
+        UnixDatagramBus(str(d))
+    os.chmod(d, 0o700)
+    if os.getuid() != 0:
+        return  # the cross-user cases need root to create a second user's process / directory
+    os.chown(d, 65534, 65534)
+    with pytest.raises(can.CanInitializationError, match="belongs to uid 65534"):
+        UnixDatagramBus(str(d))
+    os.chown(d, 0, 0)
+    # Another (unprivileged) user's process can neither bind in the directory nor send to a socket in it.
+    with UnixDatagramBus(str(d)) as bus:
+        os.chmod(tmp_path, 0o755)
+        probe = f"""
+import os, socket, sys
+os.setgroups([]); os.setgid(65534); os.setuid(65534)
+s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+try:
+    s.sendto(b"x" * 32, {bus.path!r}); print("SENT")
+except PermissionError:
+    print("DENIED-SEND")
+try:
+    s.bind({str(d / "intruder.sock")!r}); print("BOUND")
+except PermissionError:
+    print("DENIED-BIND")
+"""
+        out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=30)
+        assert out.stdout.split() == ["DENIED-SEND", "DENIED-BIND"], out.stderr
+        assert bus.recv(0.05) is None
+
+
+def test_python_can_logger_works_on_it(channel):
+    """`python -m can.logger -i unixdgram -c CHANNEL` from outside the project, unchanged."""
+    log = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "unixdgram", "-c", channel],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd="/")
+    try:
+        with UnixDatagramBus(channel) as bus:
+            deadline = time.monotonic() + 30
+            while not bus.peers() and time.monotonic() < deadline:  # the logger has joined
+                time.sleep(0.05)
+                bus.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=b""))
+            assert bus.peers(), "can.logger did not join the bus"
+            time.sleep(0.2)
+            bus.send(codec.encode_wheel_speed(110.0, 38.0, 1500.0, True, 3))
+            time.sleep(0.5)
+    finally:
+        log.send_signal(signal.SIGINT)
+        out, err = log.communicate(timeout=20)
+    data = codec.encode_wheel_speed(110.0, 38.0, 1500.0, True, 3).data.hex(" ")
+    line = [ln for ln in out.splitlines() if data in ln.lower()]
+    assert line and " 0c0 " in line[0].lower(), (out, err)
+
+
+def test_open_bus_default_and_generic_interfaces(tmp_path, monkeypatch):
+    assert resolve_bus_spec(None, env={}, sys_class_net=tmp_path).interface == "unixdgram"
+    ch = str(tmp_path / "b")
+    monkeypatch.setenv("CAN_INTERFACE", "unixdgram")
+    monkeypatch.setenv("CAN_CHANNEL", ch)
+    monkeypatch.setenv("CAN_BITRATE", "500000")  # python-can's variable: passed through, ignored by unixdgram
+    with open_bus() as a, open_bus(f"unixdgram:{ch}", bitrate=250000) as b:
+        assert isinstance(a, UnixDatagramBus) and a.directory == Path(ch)
+        a.send(codec.encode_brake_cmd(10.0, True, codec.EcuMode.ACTIVE, 1))
+        assert codec.decode_brake_cmd(b.recv(2.0)).brake_torque_cmd_nm == 10.0
+
+
+def test_python_can_config_file_names_the_bus(tmp_path):
+    cfg = tmp_path / "can.conf"
+    cfg.write_text(f"[default]\ninterface = unixdgram\nchannel = {tmp_path / 'cfgbus'}\nbitrate = 500000\n")
+    spec = resolve_bus_spec(None, env={}, sys_class_net=tmp_path, config_file=str(cfg))
+    assert (spec.interface, spec.channel) == ("unixdgram", str(tmp_path / "cfgbus"))
+    assert "config file" in spec.source
+
+
+def test_four_participants_under_load_account_for_every_frame():
+    sys.path.insert(0, str(REPO / "bench"))
+    try:
+        import bus_load
+    finally:
+        sys.path.pop(0)
+    res = bus_load.run(participants=4, rate=4000, seconds=1.5, drain_s=1.0)
+    assert res["survivors"] == [0, 1, 2, 3]
+    assert res["pairs"] == 12 and res["sent"] >= 12 * 1000
+    assert res["problems"] == [], res["problems"]  # sent = received + counted drops for every pair
+
+
+def test_kill_9_of_a_participant_mid_run_leaves_the_others_running():
+    sys.path.insert(0, str(REPO / "bench"))
+    try:
+        import bus_load
+    finally:
+        sys.path.pop(0)
+    res = bus_load.run(participants=4, rate=2000, seconds=2.0, kill_one_at=0.8, drain_s=1.0)
+    assert res["killed"] == 3 and res["survivors"] == [0, 1, 2]
+    for r in res["reports"].values():
+        assert r["sent"] >= 900  # kept sending at its rate (500/s for 2 s) after the kill
+        assert r["peers_at_end"] == 2 and r["stats"]["peers_removed"] >= 1
+    assert res["problems"] == [], res["problems"]
+    json.dumps(res)  # the report is plain data
