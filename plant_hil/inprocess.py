@@ -1,63 +1,104 @@
-"""Both nodes in one process on python-can's in-memory ``virtual`` bus (lockstep only).
+"""Both nodes in one process and one thread (lockstep only): no bus, no thread hand-offs.
 
-The ECU runs in a thread, the vehicle in the caller's: the same code as the two-process run, without a server,
-for quick checks and tests on a single machine.  Real time needs two processes (the GIL would couple the loops).
+The vehicle's ``run_lockstep`` drives; its bus is a ``LockstepBus`` that hands each frame straight to the ECU
+application (``on_frame``, and one ``cycle`` per WheelSpeed frame, as ``ecu.runtime.run_lockstep`` does) and
+queues the ECU's answers for the vehicle's next ``recv``. Frames are still encoded and decoded by the same codec
+(``ecu.comms.codec``) and pass the same receive filters as on a bus, so the run is bit-identical to the
+two-process lockstep run and to ``simulate(..., link=DbcLink())`` (tests/test_bus_run.py). Timestamps are set
+when a frame is handed over (python-can's wall clock, as a bus stamps it).
+
+Real time needs two processes (the GIL would couple the loops).
 """
 
 from __future__ import annotations
 
-import threading
+import collections
 import time
-import uuid
+
+import can
 
 from ecu.__main__ import load_configs, write_ecu_outputs
 from ecu.app import EcuApplication
 from ecu.comms import dbc
-from ecu.comms.bus import open_bus
-from ecu.runtime import RunOutcome, run_lockstep
+from ecu.runtime import RunOutcome
 from plant_hil.__main__ import write_plant_outputs
 from plant_hil.scenario import Scenario
 from plant_hil.vehicle_node import VehicleNode
 
 
-def run_inprocess(scenario: Scenario, opts) -> dict:
-    """Lockstep run of ``scenario`` on a private virtual channel; same outputs as the two-process run."""
-    from plant_hil.runner import build_report
+def _ids(filters: list[dict]) -> frozenset[int]:
+    return frozenset(f["can_id"] for f in filters)
 
+
+class LockstepBus(can.BusABC):
+    """The vehicle's side of a synchronous in-thread link to an ``EcuApplication`` (see module doc)."""
+
+    def __init__(self, app: EcuApplication, ecu_filters: list[dict], plant_filters: list[dict],
+                 channel: str = "lockstep") -> None:
+        self.app = app
+        self._to_ecu = _ids(ecu_filters)
+        self._to_plant = _ids(plant_filters)
+        self._wheel_id = dbc.frame_id("WheelSpeed")
+        self._inbox: collections.deque = collections.deque()
+        self.channel_info = f"in-process lockstep link ({channel})"
+        self.frames_to_ecu = self.frames_to_plant = self.ecu_cycles = 0
+        super().__init__(channel=channel)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_extended_id or msg.arbitration_id not in self._to_ecu:
+            return  # the ECU's receive filter
+        msg.timestamp = time.time()
+        app = self.app
+        self.frames_to_ecu += 1
+        app.on_frame(msg)
+        if msg.arbitration_id == self._wheel_id:
+            self.ecu_cycles += 1
+            inbox, to_plant = self._inbox, self._to_plant
+            for out in app.cycle():
+                if out.arbitration_id in to_plant and not out.is_extended_id:
+                    out.timestamp = time.time()
+                    inbox.append(out)
+
+    def _recv_internal(self, timeout: float | None):
+        if self._inbox:
+            self.frames_to_plant += 1
+            return self._inbox.popleft(), True
+        return None, True  # nothing can arrive while this thread waits: the ECU answered already or never will
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self._inbox:
+            self.frames_to_plant += 1
+            return self._inbox.popleft()
+        return None
+
+
+def run_inprocess(scenario: Scenario, opts, build_report) -> dict:
+    """Lockstep run of ``scenario`` in this thread; same outputs as the two-process run.
+
+    ``build_report(scenario, opts, out, wall_s)``: the runner's report builder (passed in, so that this module
+    does not import the runner, which imports it).
+    """
     if opts.mode != "lockstep":
-        raise ValueError("the virtual bus is in-process only: use --lockstep with it, or --bus remote for real time")
-    channel = opts.bus.partition(":")[2] or f"abs-{uuid.uuid4().hex[:8]}"
-    spec = f"virtual:{channel}"
+        raise ValueError("the in-process bus is lockstep only: use --lockstep with it, or --bus unixdgram for "
+                         "real time")
     ctrl_cfg, safety = load_configs(opts.scenario_path)
     app = EcuApplication(ctrl_cfg, opts.controller, safety,
                          trace_capacity=int(scenario.run.max_time_s / ctrl_cfg.period_s) + 16)
-    ecu_bus = open_bus(spec, can_filters=dbc.can_filters("WheelSpeed"))
-    plant_bus = open_bus(spec, can_filters=dbc.can_filters("BrakeCmd"))
-    done = threading.Event()
-    result: dict[str, RunOutcome] = {}
-
-    def ecu_thread():
-        result["ecu"] = run_lockstep(app, ecu_bus, stop=done.is_set, idle_timeout_s=60.0, poll_s=0.01)
-
-    th = threading.Thread(target=ecu_thread, name="ecu", daemon=True)
-    t0 = time.monotonic()
-    th.start()
+    bus = LockstepBus(app, dbc.can_filters("WheelSpeed"), dbc.can_filters("BrakeCmd"), channel=opts.bus)
     link_faults = None
     args = list(opts.extra_plant_args)
     if "--link-faults" in args:
         from plant_hil.link_faults import load_link_faults
 
         link_faults = load_link_faults(args[args.index("--link-faults") + 1])
-    node = VehicleNode(scenario, plant_bus, link_faults=link_faults)
+    t0 = time.monotonic()
+    node = VehicleNode(scenario, bus, link_faults=link_faults)
     try:
         outcome = node.run_lockstep(lambda: False)
     finally:
-        done.set()
-        th.join(10.0)
-        ecu_bus.shutdown()
-        plant_bus.shutdown()
+        bus.shutdown()
     wall = time.monotonic() - t0
-    write_ecu_outputs(opts.out / "ecu", app, result.get("ecu", RunOutcome("stopped")), mode="lockstep", bus=spec,
+    write_ecu_outputs(opts.out / "ecu", app, RunOutcome("stopped"), mode="lockstep", bus=opts.bus,
                       wall_s=wall)
     write_plant_outputs(opts.out / "plant", node, outcome, mode="lockstep", wall_s=wall)
     return build_report(scenario, opts, opts.out, wall)

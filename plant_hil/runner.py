@@ -177,7 +177,7 @@ def run(opts: RunOptions) -> dict:
     if opts.bus.startswith("virtual"):
         from plant_hil.inprocess import run_inprocess
 
-        return run_inprocess(scenario, opts)
+        return run_inprocess(scenario, opts, build_report)
     procs = ProcessSet(out)
     server = None
     clock = None

@@ -250,3 +250,20 @@ def test_kill_9_of_a_participant_mid_run_leaves_the_others_running():
         assert r["peers_at_end"] == 2 and r["stats"]["peers_removed"] >= 1
     assert res["problems"] == [], res["problems"]
     json.dumps(res)  # the report is plain data
+
+
+def test_lockstep_on_the_default_bus_equals_offline(repo, tmp_path, paper_scenario):
+    """Two processes (plus the recorder) on a private unixdgram bus: bit-identical to the offline DbcLink run."""
+    from plant_hil.dbc_link import DbcLink
+    from plant_hil.offline import simulate
+    from plant_hil.runner import RunOptions, run
+
+    off = simulate(paper_scenario, "acm", link=DbcLink()).summary
+    s = run(RunOptions(scenario_path=repo / "scenarios" / "paper.toml", out=tmp_path / "run", mode="lockstep",
+                       figures=False, progress=False))
+    assert s["bus"] == "unixdgram"
+    for key in ("iae", "stop_distance_m", "stop_time_s"):
+        assert abs(s[key] - off[key]) <= 1e-9 * max(1.0, abs(off[key])), key
+    assert [j for _, j in s["switches"]] == [j for _, j in off["switches"]]
+    assert s["fallback_periods"] == 0
+    assert (tmp_path / "run" / "bus.log").stat().st_size > 0

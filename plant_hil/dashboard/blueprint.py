@@ -14,7 +14,7 @@ from typing import Sequence
 
 import rerun.blueprint as rrb
 
-from plant_hil.dashboard.recorder import MODEL_BANK_MU, SERIES, SWITCH_EVENTS_PATH, TIMELINE
+from plant_hil.dashboard.series import MODEL_BANK_MU, SERIES, SWITCH_EVENTS_PATH, TIMELINE
 
 
 def _parent(column: str) -> str:
