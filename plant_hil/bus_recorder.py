@@ -13,7 +13,7 @@ from pathlib import Path
 
 import can
 
-from ecu.comms.bus import open_bus, shutdown_quietly
+from ecu.comms.bus import open_bus, resolve_bus_spec, shutdown_quietly
 from ecu.process_guard import StopFlag, die_with_parent
 
 
@@ -27,8 +27,15 @@ def main(argv: list[str] | None = None) -> int:
     die_with_parent()
     stop = StopFlag()
     args.out.mkdir(parents=True, exist_ok=True)
+    extra = {}
     try:
-        bus = open_bus(args.bus)
+        if resolve_bus_spec(args.bus).interface == "unixdgram":
+            # A reader thread empties the bus's small kernel queue into a large one, so that the log writers
+            # (~20 us a frame) fall behind without losing frames in a fast lockstep run; the GIL is handed to
+            # that thread within 0.2 ms (default 5 ms: 10 queued datagrams last ~0.25 ms at 40 000 frames/s).
+            extra = {"rx_queue_size": 2_000_000}
+            sys.setswitchinterval(0.0002)
+        bus = open_bus(args.bus, **extra)
     except Exception as exc:
         print(f"abs-bus-recorder: error: cannot open bus: {exc}", file=sys.stderr)
         return 3
@@ -49,14 +56,22 @@ def main(argv: list[str] | None = None) -> int:
             if n % 1000 == 0:
                 for w in writers:
                     w.file.flush()
+        if extra:  # stopped: write what the reader thread has queued already (bounded)
+            drain_end = time.monotonic() + 2.0
+            while time.monotonic() < drain_end and (msg := bus.recv(0)) is not None:
+                for w in writers:
+                    w.on_message_received(msg)
+                n += 1
     except (can.CanError, OSError, ConnectionError) as exc:
         print(f"abs-bus-recorder: error: bus lost after {n} frames: {exc}", file=sys.stderr)
         code = 3
     finally:
         for w in writers:
             w.stop()
+        stats = bus.stats() if hasattr(bus, "stats") else None
         shutdown_quietly(bus)
-    print(f"abs-bus-recorder: {n} frames -> {args.out}/bus.asc, bus.log", file=sys.stderr)
+    dropped = f", {stats['rx_dropped']} dropped by the bus (receive queue full)" if stats else ""
+    print(f"abs-bus-recorder: {n} frames -> {args.out}/bus.asc, bus.log{dropped}", file=sys.stderr)
     return code
 
 

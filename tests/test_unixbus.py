@@ -266,4 +266,11 @@ def test_lockstep_on_the_default_bus_equals_offline(repo, tmp_path, paper_scenar
         assert abs(s[key] - off[key]) <= 1e-9 * max(1.0, abs(off[key])), key
     assert [j for _, j in s["switches"]] == [j for _, j in off["switches"]]
     assert s["fallback_periods"] == 0
-    assert (tmp_path / "run" / "bus.log").stat().st_size > 0
+    # the recorder (a third participant, reader thread + large queue) logged every control frame
+    counts: dict = {}
+    for msg in can.LogReader(str(tmp_path / "run" / "bus.log")):
+        res = codec.decode(msg)
+        assert not isinstance(res, codec.RejectReason), (msg, res)
+        counts[type(res).__name__] = counts.get(type(res).__name__, 0) + 1
+    assert counts["WheelSpeed"] == counts["BrakeCmd"] == s["steps"]
+    assert "0 dropped" in (tmp_path / "run" / "recorder.stderr.log").read_text()
