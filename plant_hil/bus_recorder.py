@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
                     w.file.flush()
         if extra:  # stopped: write what the reader thread has queued already (bounded)
             drain_end = time.monotonic() + 2.0
-            while time.monotonic() < drain_end and (msg := bus.recv(0)) is not None:
+            while time.monotonic() < drain_end and (msg := bus.recv(0.05)) is not None:
                 for w in writers:
                     w.on_message_received(msg)
                 n += 1

@@ -124,7 +124,7 @@ def _bus_spec_for(opts: RunOptions, server: BusServer | None) -> str:
         return f"remote:{server.url}"
     from ecu.comms.bus import private_run_spec
 
-    return private_run_spec(opts.bus)  # "unixdgram" alone: this run's own bus directory
+    return private_run_spec(opts.bus, lockstep=opts.mode == "lockstep")  # "unixdgram" alone: the run's own bus
 
 
 def _timeout_for(scenario: Scenario, opts: RunOptions) -> float:

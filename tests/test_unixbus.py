@@ -274,3 +274,30 @@ def test_lockstep_on_the_default_bus_equals_offline(repo, tmp_path, paper_scenar
         counts[type(res).__name__] = counts.get(type(res).__name__, 0) + 1
     assert counts["WheelSpeed"] == counts["BrakeCmd"] == s["steps"]
     assert "0 dropped" in (tmp_path / "run" / "recorder.stderr.log").read_text()
+
+
+def test_tx_block_s_waits_for_room_instead_of_dropping(channel):
+    """Lockstep runs open the bus with ?tx_block_s=S: a full receive queue makes the sender wait, bounded."""
+    import threading
+
+    with UnixDatagramBus(channel + "?tx_block_s=2") as tx, UnixDatagramBus(channel) as rx:
+        got = []
+
+        def slow_reader():
+            deadline = time.monotonic() + 20
+            while len(got) < 200 and time.monotonic() < deadline:
+                m = rx.recv(0.5)
+                if m is not None:
+                    got.append(int.from_bytes(m.data, "little"))
+                    time.sleep(0.0005)
+
+        th = threading.Thread(target=slow_reader)
+        th.start()
+        for i in range(200):
+            tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=i.to_bytes(2, "little")))
+        th.join(30)
+        st = tx.stats()
+    assert got == list(range(200))
+    assert st["tx_dropped"] == 0 and st["tx_waited"] > 0
+    with pytest.raises(ValueError, match="unknown channel option"):
+        UnixDatagramBus(channel + "?bogus=1")

@@ -194,12 +194,14 @@ def _file_config(config_file) -> dict:
         return {}
 
 
-def private_run_spec(spec: str) -> str:
+def private_run_spec(spec: str, lockstep: bool = False) -> str:
     """A run's own bus: ``unixdgram`` without a channel becomes ``unixdgram:abs-run-<random>`` (so that runs on
-    one machine never share a bus by accident); every other spec is returned unchanged."""
+    one machine never share a bus by accident); in lockstep with ``?tx_block_s=2``: a sender waits (up to 2 s)
+    for room in a full receive queue instead of dropping, so the recorder logs every frame of a fast run and the
+    run goes at the pace of its slowest participant. Every other spec is returned unchanged."""
     iface, sep, channel = spec.strip().partition(":")
     if iface.strip().lower() == "unixdgram" and not channel.strip():
-        return f"unixdgram:abs-run-{os.getpid()}-{os.urandom(4).hex()}"
+        return f"unixdgram:abs-run-{os.getpid()}-{os.urandom(4).hex()}" + ("?tx_block_s=2" if lockstep else "")
     return spec
 
 

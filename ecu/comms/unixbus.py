@@ -125,11 +125,23 @@ class UnixDatagramBus(can.BusABC):
     """python-can bus ``unixdgram`` (see module doc). Extra arguments: ``rx_queue_size`` (0: none)."""
 
     def __init__(self, channel: str = "abs", can_filters=None, receive_own_messages: bool = False,
-                 rx_queue_size: int = 0, sndbuf_bytes: int = 4 << 20, **kwargs) -> None:
+                 rx_queue_size: int = 0, tx_block_s: float = 0.0, sndbuf_bytes: int = 4 << 20, **kwargs) -> None:
         del kwargs  # bitrate, fd, ...: accepted and ignored (no physical layer)
         self.channel = str(channel)
-        self.directory = channel_dir(self.channel)
-        _private_dir(self.directory, named="/" not in self.channel)
+        name, _, query = self.channel.partition("?")
+        opts = dict(kv.partition("=")[::2] for kv in query.split("&") if kv)
+        unknown = set(opts) - {"tx_block_s", "rx_queue_size"}
+        if unknown:
+            raise ValueError(f"unixdgram: unknown channel option(s) {sorted(unknown)} in {self.channel!r} "
+                             f"(known: tx_block_s, rx_queue_size)")
+        tx_block_s = float(opts.get("tx_block_s", tx_block_s))
+        rx_queue_size = int(opts.get("rx_queue_size", rx_queue_size))
+        #: > 0: a full receive queue makes send wait up to this long for room (lossless, for lockstep runs);
+        #: 0 (default): the frame is dropped for that receiver and counted (a sender never waits)
+        self.tx_block_s = tx_block_s
+        self._sndbuf = int(sndbuf_bytes)
+        self.directory = channel_dir(name)
+        _private_dir(self.directory, named="/" not in name)
         self.receive_own_messages = bool(receive_own_messages)
         self._id = secrets.randbits(32)
         self._name = f"{os.getpid()}-{self._id:08x}{SUFFIX}"
@@ -148,7 +160,7 @@ class UnixDatagramBus(can.BusABC):
                 break
             except FileNotFoundError:  # the last participant removed the empty directory meanwhile
                 if attempt < 2:
-                    _private_dir(self.directory, named="/" not in self.channel)
+                    _private_dir(self.directory, named="/" not in name)
                     continue
                 sock.close()
                 raise CanInitializationError(f"unixdgram: cannot bind {self.path}: directory vanished") from None
@@ -159,16 +171,11 @@ class UnixDatagramBus(can.BusABC):
         self._fd = sock.fileno()
         self._timeout: float | None = None
         sock.settimeout(None)
-        tx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)  # sends, never blocks (a full queue is a drop)
-        try:
-            tx.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(sndbuf_bytes))
-        except OSError:
-            pass
-        tx.setblocking(False)
-        self._tx = tx
         self._seq = 0
-        self._peers: dict[str, str] = {}  # file name -> path
-        self._peer_list: tuple[str, ...] = ()
+        # file name -> socket connected to that participant (non-blocking: a full queue is EAGAIN). Connected,
+        # so that a send does no path lookup and poll() can wait for room in that receiver's queue.
+        self._peers: dict[str, socket.socket] = {}
+        self._fanout: tuple = ()  # (name, bound send) of every peer
         self._dir_mtime = -1
         self._next_scan = 0.0
         self._own: collections.deque = collections.deque()
@@ -180,6 +187,7 @@ class UnixDatagramBus(can.BusABC):
         self.rx_dropped_by_sender: dict[int, int] = collections.Counter()
         self.peers_removed = 0
         self.tx_control_dropped = 0
+        self.tx_waited = 0
         self._lock = threading.Lock()  # only with rx_queue_size: guards the counters the reader thread updates
         self._rxq: collections.deque | None = None
         self._reader: threading.Thread | None = None
@@ -196,6 +204,34 @@ class UnixDatagramBus(can.BusABC):
             self._reader.start()
 
     # ------------------------------------------------------------------------------------------ peers
+    def _connect(self, name: str) -> socket.socket | None:
+        """A socket connected to participant ``name``; None (and a stale file removed) if nobody is bound."""
+        path = str(self.directory / name)
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        try:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self._sndbuf)
+        except OSError:
+            pass
+        try:
+            s.connect(path)
+        except ConnectionRefusedError:  # a crashed participant's socket file
+            s.close()
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
+            self.peers_removed += 1
+            return None
+        except OSError:
+            s.close()
+            return None
+        s.setblocking(False)
+        return s
+
+    def _set_peers(self, peers: dict) -> None:
+        self._peers = peers
+        self._fanout = tuple((n, sk.send) for n, sk in peers.items())
+
     def _scan(self, greet: bool = False) -> None:
         d = self.directory
         try:
@@ -204,18 +240,26 @@ class UnixDatagramBus(can.BusABC):
         except OSError as exc:
             raise CanOperationError(f"unixdgram: bus directory {d} is gone: {exc}") from exc
         self._dir_mtime = st_mtime if time.time_ns() - st_mtime > _MTIME_SETTLE_NS else -1
-        fresh = {}
+        old = self._peers
+        fresh, new = {}, []
         for n in names:
             if n.endswith(SUFFIX) and n != self._name:
-                fresh[n] = self._peers.get(n) or str(d / n)
-        new = [n for n in fresh if n not in self._peers]
-        self.peers_removed += sum(1 for n in self._peers if n not in fresh)
-        self._peers = fresh
-        self._peer_list = tuple(fresh.values())
+                sk = old.get(n)
+                if sk is None:
+                    sk = self._connect(n)
+                    if sk is None:
+                        continue
+                    new.append(n)
+                fresh[n] = sk
+        for n, sk in old.items():
+            if n not in fresh:
+                self.peers_removed += 1
+                sk.close()
+        self._set_peers(fresh)
         if greet or new:
             hello = _HDR.pack(_HELLO, 0, 0, 0, 0, time.time(), self._id, self._seq)
             for n in (list(fresh) if greet else new):
-                self._sendto(hello, n)
+                self._control_send(hello, n)
 
     def _maybe_rescan(self, now: float) -> None:
         self._next_scan = now + _RESCAN_S
@@ -227,29 +271,31 @@ class UnixDatagramBus(can.BusABC):
             self._scan()
 
     def _remove_peer(self, name: str, unlink: bool) -> None:
-        path = self._peers.pop(name, None)
-        if path is None:
+        peers = dict(self._peers)
+        sk = peers.pop(name, None)
+        if sk is None:
             return
-        self._peer_list = tuple(self._peers.values())
+        sk.close()
+        self._set_peers(peers)
         self.peers_removed += 1
         if unlink:
             try:
-                os.unlink(path)  # nobody is bound to it: a crashed participant's socket file
+                os.unlink(self.directory / name)  # nobody is bound to it: a crashed participant's socket file
             except OSError:
                 pass
 
-    def _sendto(self, datagram: bytes, name: str) -> bool:
+    def _control_send(self, datagram: bytes, name: str) -> bool:
         """Send a control datagram (HELLO); a full queue loses it (counted apart from frames)."""
-        path = self._peers.get(name)
-        if path is None:
+        sk = self._peers.get(name)
+        if sk is None:
             return False
         try:
-            self._tx.sendto(datagram, path)
+            sk.send(datagram)
             return True
         except BlockingIOError:
             self.tx_control_dropped += 1
         except OSError as exc:
-            self._send_error(path, exc)
+            self._send_error(name, exc, datagram)
         return False
 
     # ------------------------------------------------------------------------------------------ send
@@ -266,12 +312,11 @@ class UnixDatagramBus(can.BusABC):
         seq = self._seq
         self._seq = (seq + 1) % _SEQ_MOD
         datagram = _HDR.pack(_FRAME, flags, msg.dlc, len(data), msg.arbitration_id, ts, self._id, seq) + data
-        sendto = self._tx.sendto
-        for path in self._peer_list:
+        for name, send in self._fanout:
             try:
-                sendto(datagram, path)
+                send(datagram)
             except OSError as exc:
-                self._send_error(path, exc)
+                self._send_error(name, exc, datagram)
         self.tx_frames += 1
         if self.receive_own_messages:
             own = can.Message(timestamp=ts, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
@@ -285,17 +330,40 @@ class UnixDatagramBus(can.BusABC):
             else:
                 self._own.append(own)
 
-    def _send_error(self, path: str, exc: OSError) -> None:
-        """A fan-out send failed: a full queue drops the frame (counted), a dead or gone peer is removed."""
-        name = os.path.basename(path)
+    def _send_error(self, name: str, exc: OSError, datagram: bytes) -> None:
+        """A fan-out send failed: a full queue drops the frame (counted) unless ``tx_block_s`` lets it wait for
+        room; a dead or gone peer is removed."""
         if isinstance(exc, BlockingIOError) or exc.errno == errno.EAGAIN:
+            if self.tx_block_s > 0 and self._send_waiting(name, datagram):
+                return
             self.tx_dropped[name] += 1
-        elif isinstance(exc, ConnectionRefusedError) or exc.errno == errno.ECONNREFUSED:
-            self._remove_peer(name, unlink=True)
-        elif isinstance(exc, (FileNotFoundError, NotADirectoryError)) or exc.errno == errno.ENOENT:
+        elif exc.errno in (errno.ECONNREFUSED, errno.ECONNRESET, errno.ENOTCONN, errno.EPIPE):
+            self._remove_peer(name, unlink=True)  # the participant is gone (crashed: its file is stale)
+        elif exc.errno in (errno.ENOENT, errno.ENOTDIR):
             self._remove_peer(name, unlink=False)
         else:
-            raise CanOperationError(f"unixdgram: send to {path} failed: {exc}") from exc
+            raise CanOperationError(f"unixdgram: send to {self.directory / name} failed: {exc}") from exc
+
+    def _send_waiting(self, name: str, datagram: bytes) -> bool:
+        """Wait for room (poll on the connected socket: the kernel wakes it when that receiver's queue has room).
+        True if the frame went out or the peer turned out to be gone (not a drop)."""
+        sk = self._peers.get(name)
+        if sk is None:
+            return False
+        sk.settimeout(self.tx_block_s)
+        try:
+            sk.send(datagram)
+            self.tx_waited += 1
+            return True
+        except (socket.timeout, BlockingIOError):
+            return False
+        except OSError as exc:
+            sk.setblocking(False)
+            self._send_error(name, exc, datagram)  # not EAGAIN here: removes the peer or raises
+            return True
+        finally:
+            if sk.fileno() >= 0:
+                sk.setblocking(False)
 
     # ------------------------------------------------------------------------------------------ receive
     def _read_one(self, timeout: float | None) -> can.Message | None:
@@ -419,7 +487,8 @@ class UnixDatagramBus(can.BusABC):
                 "rx_queue_dropped": self.rx_queue_dropped,
                 "rx_dropped_by_sender": {f"{k:08x}": v for k, v in self.rx_dropped_by_sender.items()},
                 "peers": len(self._peers), "peers_removed": self.peers_removed,
-                "tx_control_dropped": self.tx_control_dropped,
+                "tx_control_dropped": self.tx_control_dropped, "tx_waited": self.tx_waited,
+                "tx_block_s": self.tx_block_s,
                 "receive_queue_datagrams": max_dgram_qlen(), "id": f"{self._id:08x}"}
 
     def shutdown(self) -> None:
@@ -427,18 +496,14 @@ class UnixDatagramBus(can.BusABC):
             return
         super().shutdown()
         bye = _HDR.pack(_BYE, 0, 0, 0, 0, time.time(), self._id, self._seq)
-        for name, path in list(self._peers.items()):
-            deadline = time.monotonic() + 0.2  # a full queue gets a moment to take the last word
-            while True:
-                try:
-                    self._tx.sendto(bye, path)
-                    break
-                except BlockingIOError:
-                    if time.monotonic() > deadline:
-                        break
-                    time.sleep(0.001)
-                except OSError:
-                    break
+        for name, sk in list(self._peers.items()):
+            try:
+                sk.settimeout(0.2)  # a full queue gets a moment to take the last word
+                sk.send(bye)
+            except OSError:
+                pass
+            sk.close()
+        self._set_peers({})
         try:
             os.unlink(self.path)
         except OSError:
@@ -452,7 +517,6 @@ class UnixDatagramBus(can.BusABC):
                 self._rx_cond.notify_all()
             self._reader.join(1.0)
         self._sock.close()
-        self._tx.close()
 
     @staticmethod
     def _detect_available_configs():
