@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from plant_hil.cli.run import default_bus
 from plant_hil.jitter.hil import MAX_RATE_HZ, JitterOptions, format_report, run_jitter
 from plant_hil.runner import RunError
 
@@ -29,7 +30,8 @@ def register(sub) -> None:
     p.add_argument("--miss-threshold-us", type=float, default=None,
                    help="a wake later than this is a deadline miss (default 10 %% of the period)")
     p.add_argument("--controller", choices=("acs", "acm"), default="acm")
-    p.add_argument("--bus", default="remote", help="remote (server started here) | socketcan:vcan0")
+    p.add_argument("--bus", default=None, help="unixdgram (default without vcan0) | remote (server started here) | "
+                                               "socketcan:vcan0 | any python-can interface:channel")
     p.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority (ECU and cyclictest)")
     p.add_argument("--cpu", type=int, default=None, help="CPU for the ECU with --policy fifo (default: the last)")
     p.add_argument("--link-faults", type=Path, default=None,
@@ -49,7 +51,8 @@ def run(args) -> int:
     try:
         opts = JitterOptions(scenario_path=args.scenario, out=args.out, rate_hz=args.rate, seconds=args.seconds,
                              policy=args.policy, loop=args.loop, precise_margin_us=args.precise_margin_us,
-                             miss_threshold_us=args.miss_threshold_us, controller=args.controller, bus=args.bus,
+                             miss_threshold_us=args.miss_threshold_us, controller=args.controller,
+                             bus=args.bus or default_bus(),
                              cyclictest=not args.no_cyclictest, priority=args.priority, cpu=args.cpu,
                              link_faults=args.link_faults, record=args.record, figures=not args.no_figures)
     except ValueError as exc:
