@@ -4,8 +4,8 @@
     python -m can.logger -i unixdgram -c abs               # python-can's own tools work unchanged
 
 Design. A bus (channel) is a directory; every participant binds one ``SOCK_DGRAM`` socket in it and sends each
-frame to every other participant's socket (the sender fans out; there is no server to crash or to hop through).
-CAN semantics:
+frame to every other participant's socket (the sender fans out over one connected socket per peer; there is no
+server to crash or to hop through). CAN semantics:
 
 * every frame reaches every other participant, in send order per sender (a Unix datagram socket keeps the order
   of one sender); ``receive_own_messages=True`` adds the sender's own frames to its receive queue;
@@ -17,7 +17,9 @@ CAN semantics:
   sender's sequence number, so the receiver counts the gaps (``stats()["rx_dropped"]``, per sender in
   ``rx_dropped_by_sender``; a leaving sender's last sequence number closes the count). Optionally
   ``rx_queue_size=N`` adds a reader thread and a user-space queue of N frames (for loggers that may stall; it
-  costs a thread hand-off per frame, so the real-time nodes do not use it);
+  costs a thread hand-off per frame, so the real-time nodes do not use it). ``tx_block_s=S`` instead makes a
+  sender wait up to S seconds for room (poll on the connected socket) before it drops: lossless, for lockstep
+  runs, where the run may go at the pace of its slowest participant;
 * a participant that leaves says so (``BYE``); one that crashes leaves a socket file nobody has bound: the next
   send to it fails with ``ECONNREFUSED``, and the file is removed; a joining participant removes such files too.
   The rest go on;
@@ -31,7 +33,9 @@ needs write+search permission on it; sending to a socket needs write permission 
 ``0600``). Root bypasses file permissions, as everywhere.
 
 Channels: a name (``abs``) is a directory under ``$ABS_CANBUS_DIR``, else ``$XDG_RUNTIME_DIR/pycan-unixdgram``,
-else ``/tmp/pycan-unixdgram-<uid>``; a channel containing ``/`` is used as the directory itself.
+else ``/tmp/pycan-unixdgram-<uid>``; a channel containing ``/`` is used as the directory itself. Options may follow
+the channel as a query (``abs?tx_block_s=2&rx_queue_size=100000``), so that they pass through tools that only take
+a channel string (``python -m can.logger -c``). The last participant to leave removes the empty directory.
 """
 
 from __future__ import annotations
