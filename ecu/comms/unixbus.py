@@ -128,6 +128,8 @@ def max_dgram_qlen() -> int | None:
 class UnixDatagramBus(can.BusABC):
     """python-can bus ``unixdgram`` (see module doc). Extra arguments: ``rx_queue_size`` (0: none)."""
 
+    _flt: tuple | None = None
+
     def __init__(self, channel: str = "abs", can_filters=None, receive_own_messages: bool = False,
                  rx_queue_size: int = 0, tx_block_s: float = 0.0, sndbuf_bytes: int = 4 << 20, **kwargs) -> None:
         del kwargs  # bitrate, fd, ...: accepted and ignored (no physical layer)
@@ -370,8 +372,9 @@ class UnixDatagramBus(can.BusABC):
                 sk.setblocking(False)
 
     # ------------------------------------------------------------------------------------------ receive
-    def _read_one(self, timeout: float | None) -> can.Message | None:
-        """One frame from the socket (control datagrams handled here), or None when ``timeout`` expires."""
+    def _read_one(self, timeout: float | None, flt: tuple | None = None) -> can.Message | None:
+        """One frame from the socket that passes ``flt`` (control datagrams handled here, frames that do not pass
+        counted and skipped before a Message is built), or None when ``timeout`` expires."""
         sock = self._sock
         deadline = None
         while True:
@@ -395,22 +398,18 @@ class UnixDatagramBus(can.BusABC):
                     else:
                         self._rx_seq[sender] = (seq + 1) & 0xFFFFFFFF
                     self.rx_frames += 1
-                    m = _msg_new(_Message)
-                    m.timestamp = ts
-                    m.arbitration_id = arb
-                    m.is_extended_id = bool(flags & _F_EXT)
-                    m.is_remote_frame = bool(flags & _F_RTR)
-                    m.is_error_frame = bool(flags & _F_ERR)
-                    m.channel = self.channel
-                    m.dlc = dlc
-                    m.data = bytearray(dg[_HDR_SIZE:_HDR_SIZE + n])
-                    m.is_fd = bool(flags & _F_FD)
-                    m.is_rx = True
-                    m.bitrate_switch = bool(flags & _F_BRS)
-                    m.error_state_indicator = bool(flags & _F_ESI)
-                    return m
-                self._control(kind, sender, seq)
-            # a control datagram (or junk): keep reading, within the caller's timeout
+                    if flt is not None:
+                        ext = flags & _F_EXT == _F_EXT
+                        for can_id, mask, f_ext in flt:
+                            if (f_ext is None or f_ext == ext) and (can_id ^ arb) & mask == 0:
+                                break
+                        else:
+                            kind = 0  # filtered out: read on
+                    if kind == _FRAME:
+                        return self._message(dg, flags, dlc, n, arb, ts)
+                else:
+                    self._control(kind, sender, seq)
+            # a control datagram, a filtered-out frame or junk: keep reading, within the caller's timeout
             if timeout is not None and timeout > 0:
                 now = time.monotonic()
                 if deadline is None:
@@ -418,6 +417,22 @@ class UnixDatagramBus(can.BusABC):
                 timeout = deadline - now
                 if timeout <= 0:
                     return None
+
+    def _message(self, dg: bytes, flags: int, dlc: int, n: int, arb: int, ts: float) -> can.Message:
+        m = _msg_new(_Message)
+        m.timestamp = ts
+        m.arbitration_id = arb
+        m.is_extended_id = bool(flags & _F_EXT)
+        m.is_remote_frame = bool(flags & _F_RTR)
+        m.is_error_frame = bool(flags & _F_ERR)
+        m.channel = self.channel
+        m.dlc = dlc
+        m.data = bytearray(dg[_HDR_SIZE:_HDR_SIZE + n])
+        m.is_fd = bool(flags & _F_FD)
+        m.is_rx = True
+        m.bitrate_switch = bool(flags & _F_BRS)
+        m.error_state_indicator = bool(flags & _F_ESI)
+        return m
 
     def _gap(self, sender: int, seq: int, expect: int | None) -> None:
         if expect is not None:
@@ -441,10 +456,16 @@ class UnixDatagramBus(can.BusABC):
             self._dir_mtime = -1
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        """python-can ``recv`` (same contract); the common case, no filter and no local queue, reads directly."""
-        if self._filters is None and self._rxq is None and not self._own:
-            return self._read_one(timeout)
-        return super().recv(timeout)
+        """python-can ``recv`` (same contract); without a local queue (no reader thread, no own frames waiting)
+        it reads the socket directly and applies the filters here."""
+        if self._rxq is not None or self._own:
+            return super().recv(timeout)
+        return self._read_one(timeout, self._flt)
+
+    def _apply_filters(self, filters) -> None:
+        """python-can hook: filters as tuples for the fast path (python-can's own matching semantics)."""
+        self._flt = None if not filters else tuple(
+            (f["can_id"], f["can_mask"], f.get("extended")) for f in filters)
 
     def _recv_internal(self, timeout: float | None):
         if self._rxq is not None:
