@@ -301,3 +301,20 @@ def test_tx_block_s_waits_for_room_instead_of_dropping(channel):
     assert st["tx_dropped"] == 0 and st["tx_waited"] > 0
     with pytest.raises(ValueError, match="unknown channel option"):
         UnixDatagramBus(channel + "?bogus=1")
+
+
+def test_python_can_player_works_on_it(channel, tmp_path):
+    """`python -m can.player -i unixdgram -c CHANNEL log` replays into the bus, unchanged."""
+    log = tmp_path / "in.log"
+    sent = [codec.encode_wheel_speed(50.0 + i, 20.0, 800.0, True, i) for i in range(5)]
+    w = can.CanutilsLogWriter(log, channel="can0")
+    for i, m in enumerate(sent):
+        m.timestamp = 1000.0 + 0.001 * i
+        w.on_message_received(m)
+    w.stop()
+    with UnixDatagramBus(channel) as rx:
+        out = subprocess.run([sys.executable, "-m", "can.player", "-i", "unixdgram", "-c", channel, str(log)],
+                             capture_output=True, text=True, timeout=60, cwd="/")
+        assert out.returncode == 0, out.stderr
+        got = frames(rx, 0.5)
+    assert [bytes(m.data) for m in got] == [bytes(m.data) for m in sent]

@@ -22,7 +22,6 @@ Measured encode + decode cost: see ``bench/bus_latency.py``.
 from __future__ import annotations
 
 import enum
-from math import isfinite
 from typing import Iterable, NamedTuple
 
 import can
