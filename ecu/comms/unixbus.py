@@ -65,6 +65,8 @@ _HDR_SIZE = _HDR.size
 _FRAME, _HELLO, _BYE = 1, 2, 3
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
 _SEQ_MOD = 1 << 32
+_TIMEVAL = struct.Struct("@ll")
+_KERNEL_TIMEOUT_MIN_S = 0.02
 _Message = can.Message
 _msg_new = can.Message.__new__
 _RESCAN_S = 0.02  # how often a sender looks at the directory's mtime
@@ -175,8 +177,9 @@ class UnixDatagramBus(can.BusABC):
                 raise CanInitializationError(f"unixdgram: cannot bind {self.path}: {exc}") from exc
         self._sock = sock  # receives; blocking with a per-call timeout (poll + recv inside CPython)
         self._fd = sock.fileno()
-        self._timeout: float | None = None
-        sock.settimeout(None)
+        self._timeout: float | None = -1.0  # nothing set yet
+        self._blocking_fd = False
+        sock.settimeout(0.0)
         self._seq = 0
         # file name -> socket connected to that participant (non-blocking: a full queue is EAGAIN). Connected,
         # so that a send does no path lookup and poll() can wait for room in that receiver's queue.
@@ -379,8 +382,7 @@ class UnixDatagramBus(can.BusABC):
         deadline = None
         while True:
             if timeout != self._timeout:
-                sock.settimeout(timeout)
-                self._timeout = timeout
+                self._set_timeout(timeout)
             try:
                 dg = sock.recv(_HDR_SIZE + 64)
             except (BlockingIOError, socket.timeout):
@@ -433,6 +435,23 @@ class UnixDatagramBus(can.BusABC):
         m.bitrate_switch = bool(flags & _F_BRS)
         m.error_state_indicator = bool(flags & _F_ESI)
         return m
+
+    def _set_timeout(self, timeout: float | None) -> None:
+        """Long waits (>= 20 ms, or forever) block in the kernel's recv with SO_RCVTIMEO: one system call per
+        frame. Short ones use CPython's poll-then-recv (the poll has the high-resolution timer that a 1 kHz loop
+        needs; SO_RCVTIMEO rounds to scheduler ticks). 0 is a non-blocking recv."""
+        sock = self._sock
+        if timeout is None or timeout >= _KERNEL_TIMEOUT_MIN_S:
+            t = 0.0 if timeout is None else timeout
+            sec = int(t)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(sec, int((t - sec) * 1e6)))
+            if not self._blocking_fd:
+                sock.settimeout(None)  # a blocking fd: the kernel waits, SO_RCVTIMEO bounds it
+                self._blocking_fd = True
+        else:
+            sock.settimeout(timeout)
+            self._blocking_fd = False
+        self._timeout = timeout
 
     def _gap(self, sender: int, seq: int, expect: int | None) -> None:
         if expect is not None:

@@ -21,6 +21,20 @@ def default_bus() -> str:
     return f"{spec.interface}:{spec.channel}" if spec.channel else spec.interface
 
 
+def _default_bus_for(faults: Path | None) -> str:
+    """The default bus, except that a fault file that stops the bus server needs the server's bus (remote)."""
+    if faults is not None:
+        import tomllib
+
+        try:
+            events = tomllib.loads(Path(faults).read_text()).get("events", [])
+        except (OSError, ValueError):
+            events = []  # the runner reports the bad file
+        if any(isinstance(e, dict) and e.get("action") == "stop_bus_server" for e in events):
+            return "remote"
+    return default_bus()
+
+
 def register(sub) -> None:
     p = sub.add_parser("run", help="two processes on one CAN bus: the ECU and the vehicle")
     p.add_argument("scenario", type=Path, nargs="?", default=Path("scenarios/paper.toml"))
@@ -56,7 +70,7 @@ def run(args) -> int:
     from plant_hil.scenario import resolve_scenario_path
 
     args.scenario = resolve_scenario_path(args.scenario)
-    bus = args.bus or default_bus()
+    bus = args.bus or _default_bus_for(resolve_scenario_path(args.faults) if args.faults is not None else None)
     if args.bitrate is not None:
         import os
 
