@@ -13,7 +13,7 @@ from pathlib import Path
 
 import can
 
-from ecu.comms.bus import open_bus, resolve_bus_spec, shutdown_quietly
+from ecu.comms.bus import listener_spec, open_bus, resolve_bus_spec, shutdown_quietly
 from ecu.process_guard import StopFlag, die_with_parent
 
 
@@ -27,15 +27,12 @@ def main(argv: list[str] | None = None) -> int:
     die_with_parent()
     stop = StopFlag()
     args.out.mkdir(parents=True, exist_ok=True)
-    extra = {}
     try:
-        if resolve_bus_spec(args.bus).interface == "unixdgram":
-            # A reader thread empties the bus's small kernel queue into a large one, so that the log writers
-            # (~20 us a frame) fall behind without losing frames in a fast lockstep run; the GIL is handed to
-            # that thread within 0.2 ms (default 5 ms: 10 queued datagrams last ~0.25 ms at 40 000 frames/s).
-            extra = {"rx_queue_size": 2_000_000}
-            sys.setswitchinterval(0.0002)
-        bus = open_bus(args.bus, **extra)
+        spec = resolve_bus_spec(args.bus)
+        # unixdgram: a reader thread empties the bus's small kernel queue into a large one, so that the log
+        # writers (~20 us a frame) may fall behind for a while without losing frames.
+        queued = spec.interface == "unixdgram"
+        bus = open_bus(listener_spec(f"{spec.interface}:{spec.channel}") if queued else args.bus)
     except Exception as exc:
         print(f"abs-bus-recorder: error: cannot open bus: {exc}", file=sys.stderr)
         return 3
@@ -56,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
             if n % 1000 == 0:
                 for w in writers:
                     w.file.flush()
-        if extra:  # stopped: write what the reader thread has queued already (bounded)
+        if queued:  # stopped: write what the reader thread has queued already (bounded)
             drain_end = time.monotonic() + 2.0
             while time.monotonic() < drain_end and (msg := bus.recv(0.05)) is not None:
                 for w in writers:

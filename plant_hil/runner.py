@@ -199,7 +199,9 @@ def run(opts: RunOptions) -> dict:
             procs.start("recorder", ["-m", "plant_hil.bus_recorder", "--bus", spec, "--out", str(out),
                                      "--duration-s", node_duration], ready_timeout_s=opts.ready_timeout_s)
         if opts.dashboard:
-            procs.start("dashboard", ["-m", "plant_hil.dashboard.bus_listener", "--bus", spec,
+            from ecu.comms.bus import listener_spec
+
+            procs.start("dashboard", ["-m", "plant_hil.dashboard.bus_listener", "--bus", listener_spec(spec),
                                       "--rrd", str(out / "dashboard.rrd"), "--viewer", opts.viewer or "none",
                                       "--recording-id", f"{scenario.name}-{opts.controller}-{opts.mode}",
                                       "--wheel-radius-m", str(scenario.vehicle.wheel_radius_m)],

@@ -205,6 +205,20 @@ def private_run_spec(spec: str, lockstep: bool = False) -> str:
     return spec
 
 
+#: User-space receive queue (frames) of listeners (recorder, dashboard) on a unixdgram bus.
+LISTENER_RX_QUEUE = 2_000_000
+
+
+def listener_spec(spec: str) -> str:
+    """``spec`` for a participant that only listens and may stall (recorder, dashboard): on a unixdgram bus it
+    gets a reader thread and a large receive queue (``rx_queue_size``); other specs are returned unchanged."""
+    iface, _, channel = spec.strip().partition(":")
+    if iface.strip().lower() != "unixdgram" or "rx_queue_size=" in channel:
+        return spec
+    channel = channel or DEFAULT_UNIXDGRAM_CHANNEL
+    return f"unixdgram:{channel}{'&' if '?' in channel else '?'}rx_queue_size={LISTENER_RX_QUEUE}"
+
+
 def open_bus(spec: str | None = None, *, receive_own_messages: bool = False, can_filters=None,
              connect_timeout_s: float = 5.0, bitrate: int | None = None, **kwargs) -> can.BusABC:
     """Open the bus named by ``spec`` (see ``resolve_bus_spec``). Filters are applied at creation.

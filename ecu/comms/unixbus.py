@@ -17,7 +17,8 @@ server to crash or to hop through). CAN semantics:
   sender's sequence number, so the receiver counts the gaps (``stats()["rx_dropped"]``, per sender in
   ``rx_dropped_by_sender``; a leaving sender's last sequence number closes the count). Optionally
   ``rx_queue_size=N`` adds a reader thread and a user-space queue of N frames (for loggers that may stall; it
-  costs a thread hand-off per frame, so the real-time nodes do not use it). ``tx_block_s=S`` instead makes a
+  costs a thread hand-off per frame, so the real-time nodes do not use it; it lowers the process's
+  ``sys.setswitchinterval`` to 0.2 ms so that the thread gets the GIL in time). ``tx_block_s=S`` instead makes a
   sender wait up to S seconds for room (poll on the connected socket) before it drops: lossless, for lockstep
   runs, where the run may go at the pace of its slowest participant;
 * a participant that leaves says so (``BYE``); one that crashes leaves a socket file nobody has bound: the next
@@ -47,6 +48,7 @@ import secrets
 import socket
 import stat
 import struct
+import sys
 import threading
 import time
 from pathlib import Path
@@ -67,6 +69,7 @@ _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
 _SEQ_MOD = 1 << 32
 _TIMEVAL = struct.Struct("@ll")
 _KERNEL_TIMEOUT_MIN_S = 0.02
+_READER_SWITCH_INTERVAL_S = 0.0002
 _Message = can.Message
 _msg_new = can.Message.__new__
 _RESCAN_S = 0.02  # how often a sender looks at the directory's mtime
@@ -205,6 +208,10 @@ class UnixDatagramBus(can.BusABC):
         super().__init__(channel=self.channel, can_filters=can_filters)
         self._scan(greet=True)
         if rx_queue_size:
+            # The reader thread must get the GIL before 10 datagrams pile up (~0.25 ms at 40 000 frames/s); the
+            # default switch interval is 5 ms. Only ever lowered, for this process.
+            if sys.getswitchinterval() > _READER_SWITCH_INTERVAL_S:
+                sys.setswitchinterval(_READER_SWITCH_INTERVAL_S)
             self._rxq = collections.deque()
             self._rxq_max = int(rx_queue_size)
             self._rx_cond = threading.Condition()
