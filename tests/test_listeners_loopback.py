@@ -129,9 +129,11 @@ def test_every_listener_of_a_full_run_is_on_loopback(tmp_path):
     faults = tmp_path / "faults.toml"
     faults.write_text('[[corrupt]]\nframe = "WheelSpeed"\nkind = "bad_crc"\nevery_n = 20\n'
                       '[[babble]]\nid = 0x7F0\nrate_hz = 50.0\n')
+    # --bus remote: the run with the most listeners (the default unixdgram bus opens no TCP/UDP socket at all)
     proc = subprocess.Popen([sys.executable, "-m", "plant_hil.cli.main", "run", "scenarios/dry.toml", "--out",
                              str(tmp_path / "run"), "--no-figures", "--dashboard", "--viewer", "serve", "--faults",
-                             str(faults)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                             str(faults), "--bus", "remote"], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
     seen = watch(proc, 240)
     out = proc.stdout.read()
     assert proc.returncode == 0, out

@@ -44,6 +44,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    args.bus = args.bus or default_bus()
     if args.bus.startswith("virtual"):
         print("abs-hil jitter: error: --bus virtual is in-process lockstep only; real time needs remote or socketcan",
               file=sys.stderr)
@@ -52,7 +53,7 @@ def run(args) -> int:
         opts = JitterOptions(scenario_path=args.scenario, out=args.out, rate_hz=args.rate, seconds=args.seconds,
                              policy=args.policy, loop=args.loop, precise_margin_us=args.precise_margin_us,
                              miss_threshold_us=args.miss_threshold_us, controller=args.controller,
-                             bus=args.bus or default_bus(),
+                             bus=args.bus,
                              cyclictest=not args.no_cyclictest, priority=args.priority, cpu=args.cpu,
                              link_faults=args.link_faults, record=args.record, figures=not args.no_figures)
     except ValueError as exc:
