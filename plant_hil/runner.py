@@ -194,6 +194,8 @@ def run(opts: RunOptions) -> dict:
             server = BusServer(log_path=out / "bus_server.log").start()
             say(f"bus: python-can-remote server on {server.url} (pid {server.pid})")
         spec = _bus_spec_for(opts, server)
+        if server is None:
+            say(f"bus: {spec}")  # e.g. python -m can.logger -i unixdgram -c NAME joins it
         node_duration = str(_timeout_for(scenario, opts) + 30)
         if opts.record:
             procs.start("recorder", ["-m", "plant_hil.bus_recorder", "--bus", spec, "--out", str(out),

@@ -152,6 +152,7 @@ class UnixDatagramBus(can.BusABC):
         self.tx_block_s = tx_block_s
         self._sndbuf = int(sndbuf_bytes)
         self.directory = channel_dir(name)
+        self._chan_name = name  # what received frames carry as their channel (without options)
         _private_dir(self.directory, named="/" not in name)
         self.receive_own_messages = bool(receive_own_messages)
         self._id = secrets.randbits(32)
@@ -337,7 +338,7 @@ class UnixDatagramBus(can.BusABC):
         if self.receive_own_messages:
             own = can.Message(timestamp=ts, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
                               is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame,
-                              channel=self.channel, dlc=msg.dlc, data=bytes(data), is_fd=msg.is_fd, is_rx=False,
+                              channel=self._chan_name, dlc=msg.dlc, data=bytes(data), is_fd=msg.is_fd, is_rx=False,
                               bitrate_switch=msg.bitrate_switch, error_state_indicator=msg.error_state_indicator)
             if self._rxq is not None:
                 with self._rx_cond:
@@ -434,7 +435,7 @@ class UnixDatagramBus(can.BusABC):
         m.is_extended_id = bool(flags & _F_EXT)
         m.is_remote_frame = bool(flags & _F_RTR)
         m.is_error_frame = bool(flags & _F_ERR)
-        m.channel = self.channel
+        m.channel = self._chan_name
         m.dlc = dlc
         m.data = bytearray(dg[_HDR_SIZE:_HDR_SIZE + n])
         m.is_fd = bool(flags & _F_FD)
