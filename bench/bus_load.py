@@ -26,6 +26,9 @@ if str(_REPO) not in sys.path:
     sys.path.insert(0, str(_REPO))
 
 
+END_ID = 0x7FF  # a participant's "done sending" marker
+
+
 def participant(channel: str, index: int, rate: float, seconds: float, drain_s: float, start_at: float) -> int:
     import can
 
@@ -39,6 +42,7 @@ def participant(channel: str, index: int, rate: float, seconds: float, drain_s: 
         if m is not None:
             recv_from[m.data[0]] = recv_from.get(m.data[0], 0) + 1
     period = 1.0 / rate
+    ends: set[int] = set()  # who has finished sending
     msg = can.Message(arbitration_id=0x100 + index, is_extended_id=False, data=bytearray(8))
     mono = time.monotonic
     t0 = mono()
@@ -60,11 +64,24 @@ def participant(channel: str, index: int, rate: float, seconds: float, drain_s: 
             continue
         m = bus.recv(min(next_send - now, 0.005))
         if m is not None:
-            recv_from[m.data[0]] = recv_from.get(m.data[0], 0) + 1
-    t_end = mono() + drain_s
-    while (left := t_end - mono()) > 0:
-        m = bus.recv(min(left, 0.05))
-        if m is not None:
+            if m.arbitration_id == END_ID:
+                ends.add(m.data[0])
+            else:
+                recv_from[m.data[0]] = recv_from.get(m.data[0], 0) + 1
+    # Done sending: say so (waiting for room, so that the marker is not dropped), then read on until every
+    # live peer has said so too: no receiver leaves while others still send to it (their frames would be
+    # neither received nor dropped, just addressed to nobody).
+    bus.tx_block_s = 2.0
+    bus.send(can.Message(arbitration_id=END_ID, is_extended_id=False, data=[index]))
+    t_min = mono() + drain_s
+    t_end = mono() + drain_s + 20.0
+    while (now := mono()) < t_end and (now < t_min or len(ends) < len(bus.peers())):
+        m = bus.recv(0.05)
+        if m is None:
+            continue
+        if m.arbitration_id == END_ID:
+            ends.add(m.data[0])
+        else:
             recv_from[m.data[0]] = recv_from.get(m.data[0], 0) + 1
     st = bus.stats()
     print(json.dumps({"index": index, "sent": sent, "recv_from": recv_from, "stats": st,
@@ -98,7 +115,7 @@ def run(participants: int, rate: float, seconds: float, kill_one_at: float | Non
             time.sleep(max(0.0, start_at + kill_one_at - time.time()))
             killed = participants - 1
             os.kill(procs[killed].pid, signal.SIGKILL)
-        deadline = time.monotonic() + seconds + drain_s + 30 + 0.3 * participants
+        deadline = time.monotonic() + seconds + drain_s + 50 + 0.3 * participants
         reports = {}
         for i, p in enumerate(procs):
             if i == killed:
