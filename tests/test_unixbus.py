@@ -318,3 +318,30 @@ def test_python_can_player_works_on_it(channel, tmp_path):
         assert out.returncode == 0, out.stderr
         got = frames(rx, 0.5)
     assert [bytes(m.data) for m in got] == [bytes(m.data) for m in sent]
+
+
+def test_generic_python_can_path_opens_interfaces_by_name(tmp_path, monkeypatch):
+    """Interfaces without a special case here go through can.Bus and python-can's configuration."""
+    import uuid
+
+    from ecu.comms import bus as busmod
+
+    ch = str(tmp_path / "g")
+    monkeypatch.setenv("CAN_BITRATE", "250000")
+    a = busmod._open_generic(busmod.BusSpec("unixdgram", ch), False, None, {})  # the plugin, by its name
+    b = busmod._open_generic(busmod.BusSpec("unixdgram", ch), False, dbc.can_filters("BrakeCmd"), {})
+    name = f"g-{uuid.uuid4().hex[:8]}"
+    v1 = busmod._open_generic(busmod.BusSpec("virtual", name), False, None, {"bitrate": 500000})
+    v2 = busmod._open_generic(busmod.BusSpec("virtual", name), False, None, {})
+    try:
+        a.send(codec.encode_brake_cmd(5.0, True, codec.EcuMode.ACTIVE, 2))
+        assert codec.decode_brake_cmd(b.recv(2.0)).brake_torque_cmd_nm == 5.0
+        v1.send(codec.encode_wheel_speed(1, 1, 0, True, 0))
+        assert v2.recv(2.0).arbitration_id == dbc.frame_id("WheelSpeed")
+    finally:
+        for x in (a, b, v1, v2):
+            x.shutdown()
+    # an adapter whose driver is not installed here: a clear error naming the bus, whatever the driver raised
+    for spec in ("pcan:PCAN_USBBUS1", "kvaser:0"):
+        with pytest.raises(can.CanInitializationError, match=spec.split(":")[0]):
+            open_bus(spec)

@@ -239,6 +239,15 @@ def open_bus(spec: str | None = None, *, receive_own_messages: bool = False, can
     if bus_spec.interface == "virtual":
         return can.Bus(interface="virtual", channel=bus_spec.channel, receive_own_messages=receive_own_messages,
                        can_filters=filters)
+    if bus_spec.interface == "unixdgram":  # directly: works even where the entry point is not installed yet
+        from ecu.comms.unixbus import UnixDatagramBus
+
+        kwargs.pop("bitrate", None)
+        try:
+            return UnixDatagramBus(bus_spec.channel, can_filters=filters, receive_own_messages=receive_own_messages,
+                                   **kwargs)
+        except (CanInitializationError, ValueError) as exc:
+            raise BusUnavailableError(f"unixdgram:{bus_spec.channel} (from {bus_spec.source}): {exc}") from exc
     return _open_generic(bus_spec, receive_own_messages, filters, kwargs)
 
 
@@ -250,14 +259,18 @@ def _open_generic(spec: BusSpec, receive_own_messages: bool, filters, kwargs: di
         config["channel"] = spec.channel
     try:
         return can.Bus(**config)
-    except (CanInitializationError, OSError, ImportError, ValueError, NotImplementedError) as exc:
+    except Exception as exc:  # noqa: BLE001 - drivers raise anything (kvaser without canlib: NameError)
         raise BusUnavailableError(f"{spec.interface}:{spec.channel or '<default channel>'} (from {spec.source}) "
-                                  f"failed to open through python-can: {exc}") from exc
+                                  f"failed to open through python-can: {type(exc).__name__}: {exc}") from exc
 
 
 def _open_socketcan(spec: BusSpec, receive_own_messages: bool, filters, kwargs: dict | None = None) -> can.BusABC:
-    how = ("create it with: sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && "
-           "sudo ip link set up vcan0; or use the unixdgram bus (CAN_INTERFACE=unixdgram)")
+    if spec.channel.startswith("vcan"):
+        how = (f"create it with: sudo modprobe vcan && sudo ip link add dev {spec.channel} type vcan && "
+               f"sudo ip link set up {spec.channel}; or use the unixdgram bus (CAN_INTERFACE=unixdgram)")
+    else:
+        how = (f"is the adapter plugged in and its driver loaded? bring it up with: sudo ip link set "
+               f"{spec.channel} up type can bitrate 500000")
     if not (SYS_CLASS_NET / spec.channel).exists():
         raise BusUnavailableError(f"socketcan:{spec.channel} (from {spec.source}): no network interface "
                                   f"{SYS_CLASS_NET / spec.channel}; {how}")
