@@ -37,6 +37,9 @@ def participant(channel: str, index: int, rate: float, seconds: float, drain_s: 
     bus = UnixDatagramBus(channel=channel)
     print(json.dumps({"ready": index, "name": os.path.basename(bus.path), "id": bus.stats()["id"]}), flush=True)
     recv_from: dict[int, int] = {}
+    # The start time comes on stdin once every participant is on the bus (a fixed start time would let the
+    # first ones send while a slow starter has not joined yet: frames addressed to nobody, counted as sent).
+    start_at = float(sys.stdin.readline())
     while time.time() < start_at:  # everyone joined: start together (a faster clock may start a little early)
         m = bus.recv(min(0.01, max(0.0, start_at - time.time())))
         if m is not None:
@@ -85,7 +88,8 @@ def participant(channel: str, index: int, rate: float, seconds: float, drain_s: 
             recv_from[m.data[0]] = recv_from.get(m.data[0], 0) + 1
     st = bus.stats()
     print(json.dumps({"index": index, "sent": sent, "recv_from": recv_from, "stats": st,
-                      "peers_at_end": len(bus.peers())}), flush=True)
+                      "peers_at_end": len(bus.peers()), "ends_seen": sorted(ends), "t_send_end": end,
+                      "t_left": mono(), "peer_names": sorted(bus.peers())}), flush=True)
     bus.shutdown()
     return 0
 
@@ -98,18 +102,21 @@ def run(participants: int, rate: float, seconds: float, kill_one_at: float | Non
         own_tmp = tempfile.TemporaryDirectory()
         channel_dir = Path(own_tmp.name) / "bus"
     channel = str(channel_dir)
-    start_at = time.time() + 1.5 + 0.3 * participants
     procs = []
     try:
         for i in range(participants):
             procs.append(subprocess.Popen(
                 [sys.executable, __file__, "--participant", channel, str(i), str(rate / participants),
-                 str(seconds), str(drain_s), str(start_at)],
-                stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True))
+                 str(seconds), str(drain_s), "0"],
+                stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True))
         ready = {}
         for i, p in enumerate(procs):
             line = p.stdout.readline()
             ready[i] = json.loads(line)
+        start_at = time.time() + 0.3  # everyone has joined: HELLOs are out
+        for p in procs:
+            p.stdin.write(f"{start_at}\n")
+            p.stdin.flush()
         killed = None
         if kill_one_at is not None:
             time.sleep(max(0.0, start_at + kill_one_at - time.time()))
