@@ -74,8 +74,13 @@ def participant(channel: str, index: int, rate: float, seconds: float, drain_s: 
     # Done sending: say so (waiting for room, so that the marker is not dropped), then read on until every
     # live peer has said so too: no receiver leaves while others still send to it (their frames would be
     # neither received nor dropped, just addressed to nobody).
-    bus.tx_block_s = 2.0
-    bus.send(can.Message(arbitration_id=END_ID, is_extended_id=False, data=[index]))
+    frame_drops = dict(bus.stats()["tx_dropped_by_peer"])  # drops of data frames (the accounting)
+    bus.tx_block_s = 0.5
+    for _ in range(20):  # repeat until no peer's queue refused the marker (receivers keep a set)
+        before = dict(bus.tx_dropped)
+        bus.send(can.Message(arbitration_id=END_ID, is_extended_id=False, data=[index]))
+        if dict(bus.tx_dropped) == before:
+            break
     t_min = mono() + drain_s
     t_end = mono() + drain_s + 20.0
     while (now := mono()) < t_end and (now < t_min or len(ends) < len(bus.peers())):
@@ -87,7 +92,10 @@ def participant(channel: str, index: int, rate: float, seconds: float, drain_s: 
         else:
             recv_from[m.data[0]] = recv_from.get(m.data[0], 0) + 1
     st = bus.stats()
-    print(json.dumps({"index": index, "sent": sent, "recv_from": recv_from, "stats": st,
+    end_drops = {k: v - frame_drops.get(k, 0) for k, v in st["tx_dropped_by_peer"].items()
+                 if v != frame_drops.get(k, 0)}
+    st["tx_dropped_by_peer"] = frame_drops
+    print(json.dumps({"index": index, "sent": sent, "end_drops": end_drops, "recv_from": recv_from, "stats": st,
                       "peers_at_end": len(bus.peers()), "ends_seen": sorted(ends), "t_send_end": end,
                       "t_left": mono(), "peer_names": sorted(bus.peers())}), flush=True)
     bus.shutdown()
@@ -156,7 +164,8 @@ def run(participants: int, rate: float, seconds: float, kill_one_at: float | Non
             pairs += 1
             got = rr["recv_from"].get(str(s), 0)
             dropped = rs["stats"]["tx_dropped_by_peer"].get(name_of[r], 0)
-            gaps = rr["stats"]["rx_dropped_by_sender"].get(id_of[s], 0)
+            end_drops = rs.get("end_drops", {}).get(name_of[r], 0)  # repeated end markers: gaps, not frames
+            gaps = rr["stats"]["rx_dropped_by_sender"].get(id_of[s], 0) - end_drops
             total_sent += rs["sent"]
             total_recv += got
             total_drop += dropped
