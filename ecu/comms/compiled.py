@@ -361,13 +361,11 @@ def _emit_scaled_to_raw(g: _Gen, s, v: str, r: str, structs) -> str:
         g.emit(1, f"{r} = ({v} - {ko}) / {ks}" if s.is_float else f"{r} = round(({v} - {ko}) / {ks})")
     if s.is_float:
         pk, _ = structs[s.name]
-        nbytes = s.length // 8
         inf = g.const(float("inf"), "INF")
         g.emit(1, "try:")
         g.emit(2, f"{r} = int.from_bytes({pk}({r}), 'little')")
         g.emit(1, "except OverflowError:")
         g.emit(2, f"{r} = int.from_bytes({pk}({inf} if {r} > 0 else -{inf}), 'little')")
-        del nbytes
     return r
 
 
