@@ -41,7 +41,7 @@ class RunOptions:
     scenario_path: Path
     out: Path
     controller: str = "acm"
-    bus: str = "remote"
+    bus: str = "unixdgram"  # broker-less Unix datagram bus, a private one per run (ecu.comms.unixbus)
     mode: str = "realtime"  # or "lockstep"
     record: bool = True
     rt: bool = False
@@ -121,7 +121,9 @@ class ProcessSet:
 def _bus_spec_for(opts: RunOptions, server: BusServer | None) -> str:
     if server is not None:
         return f"remote:{server.url}"
-    return opts.bus
+    from ecu.comms.bus import private_run_spec
+
+    return private_run_spec(opts.bus, lockstep=opts.mode == "lockstep")  # "unixdgram" alone: the run's own bus
 
 
 def _timeout_for(scenario: Scenario, opts: RunOptions) -> float:
@@ -174,7 +176,7 @@ def run(opts: RunOptions) -> dict:
     if opts.bus.startswith("virtual"):
         from plant_hil.inprocess import run_inprocess
 
-        return run_inprocess(scenario, opts)
+        return run_inprocess(scenario, opts, build_report)
     procs = ProcessSet(out)
     server = None
     clock = None
@@ -191,12 +193,16 @@ def run(opts: RunOptions) -> dict:
             server = BusServer(log_path=out / "bus_server.log").start()
             say(f"bus: python-can-remote server on {server.url} (pid {server.pid})")
         spec = _bus_spec_for(opts, server)
+        if server is None:
+            say(f"bus: {spec}")  # e.g. python -m can.logger -i unixdgram -c NAME joins it
         node_duration = str(_timeout_for(scenario, opts) + 30)
         if opts.record:
             procs.start("recorder", ["-m", "plant_hil.bus_recorder", "--bus", spec, "--out", str(out),
                                      "--duration-s", node_duration], ready_timeout_s=opts.ready_timeout_s)
         if opts.dashboard:
-            procs.start("dashboard", ["-m", "plant_hil.dashboard.bus_listener", "--bus", spec,
+            from ecu.comms.bus import listener_spec
+
+            procs.start("dashboard", ["-m", "plant_hil.dashboard.bus_listener", "--bus", listener_spec(spec),
                                       "--rrd", str(out / "dashboard.rrd"), "--viewer", opts.viewer or "none",
                                       "--recording-id", f"{scenario.name}-{opts.controller}-{opts.mode}",
                                       "--wheel-radius-m", str(scenario.vehicle.wheel_radius_m)],

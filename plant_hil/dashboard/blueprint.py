@@ -14,7 +14,7 @@ from typing import Sequence
 
 import rerun.blueprint as rrb
 
-from plant_hil.dashboard.recorder import DTC_PATH, MODEL_BANK_MU, SERIES, SWITCH_EVENTS_PATH, TIMELINE
+from plant_hil.dashboard.series import DTC_PATH, MODEL_BANK_MU, SERIES, SWITCH_EVENTS_PATH, TIMELINE
 
 
 def _parent(column: str) -> str:
