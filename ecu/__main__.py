@@ -145,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         rt_report = apply_rt_options(cpu=cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True)
     try:
         frames = ("WheelSpeed",) if node is None else ("WheelSpeed", node.d.physical_request, node.d.functional_request)
+        if args.mode == "lockstep":
+            frames += ("LockstepTick",)  # the vehicle's end-of-period marker: one cycle per tick
         bus = open_bus(args.bus, can_filters=dbc.can_filters(*frames))
     except Exception as exc:  # BusUnavailableError and friends: the message says what to do
         print(f"abs-ecu: error: cannot open bus: {exc}", file=sys.stderr)

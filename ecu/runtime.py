@@ -2,11 +2,13 @@
 
 * ``run_realtime``: read -> update -> write at a fixed rate on absolute deadlines (``ecu.rt.FixedRateLoop``),
   draining received frames without blocking, overruns detected and skipped, per-cycle timing recorded.
-* ``run_lockstep``: one cycle per *accepted* WheelSpeed frame, on simulated time: deterministic and as fast as
-  the bus goes. A rejected frame (a fault injector's copy, a babbling node) is counted and nothing else: it
-  runs no cycle and sends no answer, so it can neither add ECU time nor put an extra BrakeCmd in front of the
-  vehicle (issue 14: every copy used to add a cycle and an answer, and the vehicle took that answer for the
-  next period's, one period of lag more per copy).
+* ``run_lockstep``: one cycle per ``LockstepTick`` frame, on simulated time: deterministic and as fast as the bus
+  goes. The vehicle ends each of its periods with a tick (after every frame it sent for that period); the ECU
+  takes in what arrived before it, as the real-time loop drains what arrived before its deadline, and runs
+  exactly one cycle. So a frame the receive check rejects (a fault injector's copy, a babbling node, a wrong CRC)
+  adds no ECU cycle and no answer (issue 14: when the cycle ran per WheelSpeed frame every copy added one, and
+  the vehicle took that answer for the next period's), and a lost or rejected sensor frame is an empty cycle the
+  sensor supervision counts, as in real time.
 
 No rerun import, no helper thread: nothing competes with the loop for the GIL.
 """
@@ -19,6 +21,7 @@ from dataclasses import dataclass
 import can
 
 from ecu.app import EcuApplication
+from ecu.comms import dbc
 from ecu.rt.fixed_rate_loop import FixedRateLoop, LoopRecord
 
 
@@ -83,31 +86,30 @@ def run_realtime(app: EcuApplication, bus: can.BusABC, *, duration_s: float, sto
 
 def run_lockstep(app: EcuApplication, bus: can.BusABC, *, stop, idle_timeout_s: float = 30.0,
                  poll_s: float = 0.05) -> RunOutcome:
-    """One ECU cycle per WheelSpeed frame the receive check accepts, until stopped or idle for too long.
+    """One ECU cycle per ``LockstepTick`` frame, until stopped or idle for too long (see the module docstring).
 
-    The vehicle (``plant_hil.vehicle_node``) sends frame k and waits for the command naming it
-    (SensorCounterEcho); the frames it puts on the bus are the only ones the ECU accepts, one cycle each.
+    ``bus`` must let the tick through its filters (``dbc.can_filters(..., "LockstepTick")``).
     """
     idle_since = time.monotonic()
     recv, send = bus.recv, bus.send
-    rx = app.receiver
+    tick_id, wheel_id = dbc.frame_id("LockstepTick"), dbc.frame_id("WheelSpeed")
     try:
         while not stop():
             msg = recv(poll_s if app.diag is None else min(poll_s, 0.001))
             if msg is None:
-                if app.diag is not None:  # no sensor frame: diagnostics still answer (ISO-TP timing)
+                if app.diag is not None:  # no frame: diagnostics still answer (ISO-TP timing)
                     for out in app.diag_service():
                         send(out)
                 if time.monotonic() - idle_since > idle_timeout_s:
                     return RunOutcome("idle")
                 continue
             idle_since = time.monotonic()
-            accepted = rx.accepted
-            app.on_frame(msg)
-            if rx.accepted != accepted:
+            if msg.arbitration_id == tick_id and not msg.is_extended_id:
                 for out in app.cycle():
                     send(out)
-            elif app.diag is not None:
+                continue
+            app.on_frame(msg)
+            if app.diag is not None and msg.arbitration_id != wheel_id:  # a tester's frame: answer between cycles
                 for out in app.diag_service():
                     send(out)
     except (can.CanError, OSError, ConnectionError) as exc:

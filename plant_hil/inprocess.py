@@ -1,7 +1,7 @@
 """Both nodes in one process and one thread (lockstep only): no bus, no thread hand-offs.
 
 The vehicle's ``run_lockstep`` drives; its bus is a ``LockstepBus`` that hands each frame straight to the ECU
-application (``on_frame``, and one ``cycle`` per WheelSpeed frame, as ``ecu.runtime.run_lockstep`` does) and
+application (``on_frame``, and one ``cycle`` per ``LockstepTick``, as ``ecu.runtime.run_lockstep`` does) and
 queues the ECU's answers for the vehicle's next ``recv``. Frames are still encoded and decoded by the same codec
 (``ecu.comms.codec``) and pass the same receive filters as on a bus, so the run is bit-identical to the
 two-process lockstep run and to ``simulate(..., link=DbcLink())`` (tests/test_bus_run.py). Timestamps are set
@@ -38,7 +38,7 @@ class LockstepBus(can.BusABC):
         self.app = app
         self._to_ecu = _ids(ecu_filters)
         self._to_plant = _ids(plant_filters)
-        self._wheel_id = dbc.frame_id("WheelSpeed")
+        self._tick_id = dbc.frame_id("LockstepTick")
         self._inbox: collections.deque = collections.deque()
         self.channel_info = f"in-process lockstep link ({channel})"
         self.frames_to_ecu = self.frames_to_plant = self.ecu_cycles = 0
@@ -50,8 +50,9 @@ class LockstepBus(can.BusABC):
         msg.timestamp = time.time()
         app = self.app
         self.frames_to_ecu += 1
-        app.on_frame(msg)
-        if msg.arbitration_id == self._wheel_id:
+        if msg.arbitration_id != self._tick_id:
+            app.on_frame(msg)
+        else:
             self.ecu_cycles += 1
             inbox, to_plant = self._inbox, self._to_plant
             for out in app.cycle():
@@ -84,7 +85,8 @@ def run_inprocess(scenario: Scenario, opts, build_report) -> dict:
     ctrl_cfg, safety = load_configs(opts.scenario_path)
     app = EcuApplication(ctrl_cfg, opts.controller, safety,
                          trace_capacity=int(scenario.run.max_time_s / ctrl_cfg.period_s) + 16)
-    bus = LockstepBus(app, dbc.can_filters("WheelSpeed"), dbc.can_filters("BrakeCmd"), channel=opts.bus)
+    bus = LockstepBus(app, dbc.can_filters("WheelSpeed", "LockstepTick"), dbc.can_filters("BrakeCmd"),
+                      channel=opts.bus)
     link_faults = None
     args = list(opts.extra_plant_args)
     if "--link-faults" in args:

@@ -21,6 +21,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from ecu.comms.bus import release_run_spec
 from ecu.typed_config import ConfigError
 from plant_hil.bus_server import BusServer
 from plant_hil.faults.events import EventRecord, RunClock
@@ -183,6 +184,7 @@ def run(opts: RunOptions) -> dict:
     say = (lambda m: print(m, file=sys.stderr, flush=True)) if opts.progress else (lambda m: None)
     t_start = time.monotonic()
     fault_log: dict = {}
+    spec: str | None = None
     plant_args = list(opts.extra_plant_args)
     if plan is not None and plan.path_tables:
         link_file = out / "link_faults.toml"
@@ -282,6 +284,8 @@ def run(opts: RunOptions) -> dict:
         procs.stop_all()
         if server is not None:
             server.stop()
+        if spec is not None:
+            release_run_spec(spec)  # the run's own unixdgram channel: sockets a killed node left, the directory
     wall = time.monotonic() - t_start
     if plan is not None:
         fault_log = _finish_fault_log(plan, out, fault_log)

@@ -6,18 +6,16 @@ integrates one period, and sends the WheelSpeed frame its sensor reads, plus Pla
 
 * real time: paced by ``FixedRateLoop`` on wall-clock time; a short pre-roll (cruising, no brake demand) lets
   the ECU's command stream start before braking does;
-* lockstep: the vehicle sends WheelSpeed k and waits for the ECU's BrakeCmd *naming frame k*
-  (SensorCounterEcho) before integrating period k, so the run is deterministic and equal to the offline
-  runner's with the DBC link.  Waiting for "the next valid BrakeCmd" is not enough once other nodes are on the
-  bus (issue 14): a fault injector's copies used to make the ECU answer twice, and the vehicle then took the
-  second answer for the next period's -- one period of lag more per copy.  The ECU runs one cycle per frame
-  its receive check accepts (``ecu.runtime.run_lockstep``); the vehicle runs the same check
-  (``ecu.rx_guard.SequenceTracker``) over the frames it puts on the wire and waits only for those, so a frame
-  the ECU must reject (a counter jump after dropped frames) costs no wait.  The answer is the first command
-  whose echo is not behind frame k's counter (an ECU that took a forged frame with a counter ahead -- E2E
-  cannot tell -- answers "ahead").  With a fault file the injector runs in this loop, on simulated time
-  (``_inject``).  If no answer comes within
-  ``lockstep_timeout_s`` (the ECU died), it falls back to conventional braking and stops waiting.
+* lockstep: the vehicle sends WheelSpeed k (and, with a fault file, the injector's copies, which run in this
+  loop on simulated time: ``_inject``), then ``LockstepTick`` k, and waits for the ECU's BrakeCmd before
+  integrating period k, so the run is deterministic and equal to the offline runner's with the DBC link. The
+  ECU runs exactly one cycle per tick on what it received before it (``ecu.runtime.run_lockstep``) and sends
+  exactly one BrakeCmd, so the first BrakeCmd after tick k is the answer to period k whatever else was on the
+  bus (issue 14: when the ECU cycled per WheelSpeed frame, every injected copy made it answer once more and the
+  vehicle took that answer for the next period's, one period of lag more per copy; a rejected or lost sensor
+  frame is now an empty ECU cycle, as in real time). The commands the injector copies reach our own receiver
+  right after the genuine one (``_answer``), never the wait. If no answer comes within ``lockstep_timeout_s``
+  (the ECU died), it falls back to conventional braking and stops waiting.
 
 The rig is also the fault-insertion unit for timing (``plant_hil.link_faults``): with ``link_faults`` every
 WheelSpeed frame passes the sensor path (delay / jitter / drop) before it goes on the bus, every BrakeCmd
@@ -48,8 +46,7 @@ import numpy as np
 
 from ecu.comms import codec, dbc
 from ecu.rt.fixed_rate_loop import FixedRateLoop, LoopRecord
-from ecu.rx_guard import GuardedReceiver, SequenceTracker
-from ecu.safety import SafetyConfig
+from ecu.rx_guard import GuardedReceiver
 from plant_hil.link_faults import LinkFaults, LinkFaultsConfig
 from plant_hil.rig_vehicle import VehicleSim
 from plant_hil.scenario import Scenario
@@ -98,18 +95,12 @@ class VehicleNode:
     """
 
     def __init__(self, scenario: Scenario, bus: can.BusABC, *, command_timeout_s: float = 0.005,
-                 lockstep_timeout_s: float = 2.0, link_faults: LinkFaultsConfig | None = None,
-                 ecu_resync_frames: int = SafetyConfig().resync_frames, injector=None):
+                 lockstep_timeout_s: float = 2.0, link_faults: LinkFaultsConfig | None = None, injector=None):
         self.scenario = scenario
         self.bus = bus
         self.veh = VehicleSim(scenario)
         # Rejected commands (an injector's copies, replays) move nothing, not even the counter check.
         self.receiver = GuardedReceiver(["BrakeCmd"])
-        # Lockstep: which of our WheelSpeed frames the ECU's receive check accepts (the same rules), and the
-        # newest one the ECU must answer; the newest echo read from a command that passed CRC, DLC and range.
-        self._ecu_view = SequenceTracker.for_frame("WheelSpeed", resync_frames=ecu_resync_frames)
-        self._await_ctr: int | None = None
-        self._rx_echo: int | None = None
         self.period_s = scenario.run.control_period_s
         self.period_ns = round(self.period_s * 1e9)
         self.command_timeout_s = command_timeout_s
@@ -210,10 +201,6 @@ class VehicleNode:
             self._wire_ns[seq] = self._clock()
         if seq > self._last_wired:
             self._last_wired = seq
-        if self._lockstep:
-            ctr = self._ctr_of_seq[seq] if seq < self._cap else msg.data[1] & 0x0F
-            if self._ecu_view.check(ctr) is None:
-                self._await_ctr = ctr  # the ECU accepts this frame: it runs a cycle and answers it
         self.bus.send(msg)
         self.stats.sent_wheel += 1
         if self.injector is not None:
@@ -354,27 +341,28 @@ class VehicleNode:
 
     # ------------------------------------------------------------------ loops
     def run_lockstep(self, stop) -> str:
-        """Send, wait for the answers, integrate; until the vehicle stops. Returns the outcome."""
+        """Send, tick, wait for the answer, integrate; until the vehicle stops. Returns the outcome."""
         self._setup_links(lockstep=True)
         veh = self.veh
-        recv = self.bus.recv
+        recv, send = self.bus.recv, self.bus.send
+        brake_id = self._brake_id
+        tick = codec.frame_codec("LockstepTick").encode
         timeout = self.lockstep_timeout_s
         while not veh.finished:
             if stop():
                 return "stopped"
             self._sim_now_ns = veh.k * self.period_ns
             self._release_commands()  # delayed commands due this period
-            self._await_ctr = None
             if self.injector is not None:
                 for bad in self.injector.babble_due(self._sim_now_ns * 1e-9):  # babble on simulated time
-                    self.bus.send(bad)
-                    if bad.arbitration_id == self._brake_id:
+                    send(bad)
+                    if bad.arbitration_id == brake_id:
                         self._answer(bad, inject=False)  # our own receiver hears it too
             self._send_wheel()
+            send(tick((veh.k,)))  # end of period k: the ECU runs one cycle and answers once
             if self._lock_free_running:
                 self._drain()
-            elif self._await_ctr is not None and not self._answered():
-                # Wait for the ECU's answer to the newest frame it accepts (see the module docstring).
+            else:
                 deadline = time.monotonic() + timeout
                 while True:
                     left = deadline - time.monotonic()
@@ -384,31 +372,18 @@ class VehicleNode:
                         self._lock_free_running = True
                         self._cmd_time_s = -1e9
                         break
-                    if msg.arbitration_id == self._brake_id:
+                    if msg.arbitration_id == brake_id:
                         self._answer(msg)
-                        if self._answered():
-                            break
+                        break
             self._apply()
         return "finished"
 
-    def _answered(self) -> bool:
-        """Lockstep: a command naming the awaited frame (or a frame ahead of it) has arrived."""
-        echo = self._rx_echo
-        return echo is not None and (echo - self._await_ctr) % 16 < 8
-
     def _answer(self, msg: can.Message, inject: bool = True) -> None:
-        """Lockstep: a BrakeCmd from the bus: notes its echo, then takes it (or puts it on the command path).
+        """Lockstep: a BrakeCmd from the bus: takes it (or puts it on the command path), then the injector's copies.
 
-        The echo is read from any frame that passes CRC, DLC and range, before the counter check: only the ECU
-        can make a command naming a frame newer than every command so far (a copy carries an old one), while a
-        copy E2E cannot tell from a genuine command (stuck_counter, by chance) may take the genuine answer's
-        counter and get it rejected. The newest echo is kept, so an old copy never moves it back.
+        The copies reach our own receiver right after the genuine command (and the bus, for the log); the receive
+        check rejects them and they move nothing (``ecu.rx_guard``).
         """
-        res = self._brake_codec.decode(msg)
-        if type(res) is codec.BrakeCmd and res.sensor_echo_valid:
-            echo, cur = res.sensor_counter_echo, self._rx_echo
-            if cur is None or (echo - cur) % 16 < 8:
-                self._rx_echo = echo
         path = self.links.command if self.links is not None else None
         if path is None:
             self._take(msg, self._rx_ns(msg, self._clock()), None)

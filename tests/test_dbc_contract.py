@@ -19,7 +19,8 @@ MU_MIN_BANK = 0.2  # smallest road of the model bank {0.2, 0.5, 0.7, 0.9}
 
 CONTROL_FRAMES = ("WheelSpeed", "BrakeCmd")
 EXPECTED_FRAMES = {"WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth",
-                   "EcuSwitchEvent", "EcuRxDiag"}
+                   "EcuSwitchEvent", "EcuRxDiag", "LockstepTick"}
+RIG_ONLY_FRAMES = {"LockstepTick"}  # lockstep runs only, never on a vehicle bus: not in the bus load
 DIAG_FRAMES = {"EcuRxDiag": 0.100}  # slow diagnostics
 ISOTP_FRAMES = {"DiagReqPhys", "DiagResp", "DiagReqFunc"}  # UDS over ISO-TP, on request (can-isotp packs them)
 EVENT_FRAMES = {"EcuSwitchEvent"}  # sent on event; GenMsgCycleTime is their minimum interval
@@ -45,6 +46,7 @@ def test_frames_and_nodes(db):
     assert dbc.message("WheelSpeed").senders == ["PLANT"] and "ECU" in dbc.message("WheelSpeed").receivers
     assert dbc.message("BrakeCmd").senders == ["ECU"] and "PLANT" in dbc.message("BrakeCmd").receivers
     assert dbc.message("PlantTruth").senders == ["PLANT"]
+    assert dbc.message("LockstepTick").senders == ["PLANT"] and "ECU" in dbc.message("LockstepTick").receivers
     for name in ("EcuStatus", "EcuModelDebug", "EcuTiming", "EcuSwitchEvent", "EcuRxDiag"):
         assert dbc.message(name).senders == ["ECU"]
         assert {"PLANT", "DASH"} <= dbc.message(name).receivers
@@ -61,13 +63,15 @@ def test_classic_can_8_bytes_11_bit(db):
 def test_every_frame_has_a_cycle_time(db):
     for m in db.messages:
         assert m.cycle_time and m.cycle_time > 0, f"{m.name}: no GenMsgCycleTime"
-        expected = "OnEvent" if m.name in EVENT_FRAMES else "OnRequest" if m.name in ISOTP_FRAMES else "Cyclic"
+        expected = ("OnEvent" if m.name in EVENT_FRAMES else "OnRequest" if m.name in ISOTP_FRAMES
+                    else "NoMsgSendType" if m.name in RIG_ONLY_FRAMES else "Cyclic")
         assert m.send_type == expected, m.name
     assert dbc.cycle_time_s("WheelSpeed") == dbc.cycle_time_s("BrakeCmd") == 0.001
     for name in ISOTP_FRAMES:
         assert dbc.cycle_time_s(name) == 0.001, name  # minimum interval within one transfer
-    for name in EXPECTED_FRAMES - set(CONTROL_FRAMES) - set(DIAG_FRAMES):
+    for name in EXPECTED_FRAMES - set(CONTROL_FRAMES) - set(DIAG_FRAMES) - RIG_ONLY_FRAMES:
         assert dbc.cycle_time_s(name) == 0.010, name
+    assert dbc.cycle_time_s("LockstepTick") == dbc.cycle_time_s("WheelSpeed")  # one per vehicle period
     for name, cycle_s in DIAG_FRAMES.items():
         assert dbc.cycle_time_s(name) == cycle_s, name
 
@@ -176,7 +180,7 @@ def test_worst_case_frame_length_and_bus_load(capsys):
     assert dbc.frame_bits_worst_case(0) == 34 + 13 + 8
     assert dbc.frame_bits_worst_case(8, extended_id=True) == 160
     load = dbc.bus_load(500_000)
-    expected = sum(135 / dbc.cycle_time_s(n) for n in EXPECTED_FRAMES) / 500_000
+    expected = sum(135 / dbc.cycle_time_s(n) for n in EXPECTED_FRAMES - RIG_ONLY_FRAMES) / 500_000
     assert load.load == pytest.approx(expected)
     assert load.load < 0.70, "the schedule leaves too little headroom at 500 kbit/s"
     assert dbc.bitrate_bps() == 500_000

@@ -100,6 +100,8 @@ def test_babble_on_the_wheel_speed_id_leaves_the_stop_as_clean(tmp_path, clean):
 
 # ---------------------------------------------------------------------------------- every shipped file
 REMOVES = {"kill_ecu.toml", "kill_restart_ecu.toml", "stop_bus_server.toml"}
+# Path faults that lose genuine sensor frames (no copies): the ECU fails safe by its documented rule.
+LOSES_SENSOR = {"sensor_dropout.toml"}
 
 
 @pytest.mark.parametrize("path", FAULT_FILES, ids=lambda p: p.name)
@@ -119,6 +121,20 @@ def test_every_shipped_fault_file(tmp_path, clean, path):
         before = [to for t, to in s["switches"] if t < kill_s - 0.02]
         assert before == [to for t, to in clean["switches"] if t < kill_s - 0.02]
         assert s["ecu_record"]["source"] in ("ecu_trace_stream+bus_log", "bus_log")
+        return
+    if path.name in LOSES_SENSOR:
+        ecu = json.loads((tmp_path / "run" / "ecu" / "ecu_report.json").read_text())["counters"]
+        plant = json.loads((tmp_path / "run" / "plant" / "plant_report.json").read_text())
+        lost = plant["frames"]["wheel_speed_produced"] - plant["frames"]["wheel_speed_sent"]
+        # every frame that reached the ECU was accepted or rejected by its cause (a counter jump past a gap)
+        assert lost > 0 and ecu["accepted_frames"] + ecu["rejected_frames"] == plant["frames"]["wheel_speed_sent"]
+        assert set(ecu["rejected_by_cause"]) <= {"COUNTER_SKIPPED", "COUNTER_REPEATED"}  # a gap of 16: same counter
+        # the ECU still ran one cycle per vehicle period (LockstepTick), so the gaps were empty cycles ...
+        assert ecu["cycles"] == plant["frames"]["wheel_speed_produced"]
+        # ... and it failed safe on them; the vehicle then braked conventionally, as its report says
+        assert ecu["failsafe_entered"] >= 1
+        tr = read_trace(tmp_path / "run" / "plant", "plant_trace.csv")
+        assert s["fallback_periods"] == int(np.count_nonzero(tr["fallback_active"] > 0.5)) > 0
         return
     assert plan.injects
     _assert_like_clean(s, clean, path.name)

@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -171,11 +173,19 @@ def test_schedule_at_sim_time(tmp_path):
             rig.set("WheelSpeed.SensorStatus", 1, at_s=0.1)
 
 
-def test_stopping_the_vehicles_wheelspeed_in_lockstep_is_refused(tmp_path):
+def test_stopping_the_vehicles_wheelspeed_in_lockstep_is_an_empty_ecu_cycle(tmp_path):
+    """The ECU cycles on the LockstepTick, not on WheelSpeed: a stopped sensor stream in lockstep is what it is in
+    real time, cycles without a sample, and the sensor supervision fails safe by its rule (> 10 empty cycles)."""
     with Rig(RigConfig(PANIC, bus="virtual"), workdir=tmp_path) as rig:
+        rig.run_until(0.2)
+        rig.wait_for(sig("BrakeCmd.EcuMode") == EcuMode.ACTIVE, within_s=0.5)
+        t_stop = rig.now_s
         rig.frame("WheelSpeed").stop()
-        with pytest.raises(RigError, match="WheelSpeed stopped while the vehicle runs in lockstep"):
-            rig.run_for(0.01)
+        fs = rig.wait_for(sig("BrakeCmd.EcuMode") == EcuMode.FAIL_SAFE, within_s=0.05)
+        periods = round((fs.time_s - t_stop) / rig.period_s)
+        assert 10 <= periods <= 11, f"fail-safe {periods} periods after the sensor stopped"  # timeout 10 cycles
+        # the ECU answered every period meanwhile: BrakeCmd never missed its 1 ms cycle
+        rig.assert_always(sig("BrakeCmd.EcuMode") == EcuMode.FAIL_SAFE, for_s=0.02)
 
 
 # ---------------------------------------------------------------------------------------------- replay
@@ -297,8 +307,9 @@ def test_fails(abs_rig, abs_bus):
 def test_interrupted(abs_rig, abs_bus):
     rig = abs_rig(SCEN)
     _record(rig, abs_bus)
-    rig.run_for(5.0)
-    rig.run_for(5.0)
+    rig.run_for(0.5)
+    for _ in range(600):  # the outer test looks at the live rig, then interrupts us here (Ctrl-C)
+        time.sleep(0.1)
 '''
 
 
@@ -307,16 +318,25 @@ def _tree_listeners(pid: int) -> set[tuple]:
     return {socks[i] for p in _descendants(pid) for i in _socket_inodes(p) if i in socks}
 
 
+def _bus_sockets(bus_dir: Path) -> set[str]:
+    return {p.name for p in bus_dir.rglob("*") if p.is_socket()} if bus_dir.exists() else set()
+
+
+@pytest.mark.parametrize("bus", ["unixdgram", "remote"])
 @pytest.mark.parametrize("how", ["fails", "interrupted"])
-def test_teardown_leaves_no_process_and_no_socket(tmp_path, how):
+def test_teardown_leaves_no_process_and_no_socket(tmp_path, how, bus):
+    """After a failing or an interrupted test: no rig process left, nothing bound -- on the default bus (Unix
+    datagram sockets in the bus directory) and on the remote bus (a TCP server)."""
     test_file = tmp_path / "test_inner.py"
     test_file.write_text(textwrap.dedent(INNER.format(scen=str(PANIC))))
     out = tmp_path / "rig.json"
     go = tmp_path / "go"
-    env = dict(os.environ, ABS_TEARDOWN_OUT=str(out), ABS_TEARDOWN_GO=str(go), PYTHONDONTWRITEBYTECODE="1")
+    bus_dir = Path(tempfile.mkdtemp(prefix="abs-cb-", dir="/tmp"))  # short: a socket path holds 107 bytes
+    env = dict(os.environ, ABS_TEARDOWN_OUT=str(out), ABS_TEARDOWN_GO=str(go), PYTHONDONTWRITEBYTECODE="1",
+               ABS_CANBUS_DIR=str(bus_dir))
     proc = subprocess.Popen([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(test_file),
-                             "-k", f"test_{how}", "--basetemp", str(tmp_path / "base")], cwd=tmp_path,
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                             "-k", f"test_{how}", "--abs-bus", bus, "--basetemp", str(tmp_path / "base")],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 120
         while not out.exists() and proc.poll() is None and time.monotonic() < deadline:
@@ -325,8 +345,12 @@ def test_teardown_leaves_no_process_and_no_socket(tmp_path, how):
         time.sleep(0.3)
         listening = _tree_listeners(proc.pid)
         rec = json.loads(out.read_text())
-        assert len(rec["pids"]) >= 2 and all(alive(p) for p in rec["pids"])  # ECU process and bus server
-        assert listening, "the default bus should have a server listening while the rig runs"
+        assert rec["pids"] and all(alive(p) for p in rec["pids"])  # the ECU process (and the remote bus server)
+        if bus == "remote":
+            assert len(rec["pids"]) >= 2, "the remote bus has a server process"
+            assert listening, "the remote bus should have a server listening while the rig runs"
+        else:
+            assert _bus_sockets(bus_dir), "the rig's participants bind their sockets in the bus directory"
         if how == "interrupted":
             proc.send_signal(signal.SIGINT)
         go.touch()
@@ -343,6 +367,9 @@ def test_teardown_leaves_no_process_and_no_socket(tmp_path, how):
     assert not [p for p in rec["pids"] if alive(p)]
     still = set(bound_sockets().values()) & listening
     assert not still, f"still bound after the test: {still}"
+    left = _bus_sockets(bus_dir)
+    shutil.rmtree(bus_dir, ignore_errors=True)
+    assert not left, f"sockets left in the bus directory: {left}"
 
 
 def test_replay_in_real_time_at_the_logs_timing(recorded_run):

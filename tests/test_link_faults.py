@@ -172,23 +172,29 @@ class FakeEcu:
         self.thread.start()
 
     def _run(self):
-        tx = 0
+        # The lockstep protocol of ecu.runtime.run_lockstep: one answer per LockstepTick, from the newest sample.
+        tx, last, tick_id = 0, None, dbc.frame_id("LockstepTick")
         while not self.stop.is_set():
             msg = self.bus.recv(0.01)
             if msg is None:
                 continue
-            ws = codec.decode_wheel_speed(msg)
-            if isinstance(ws, codec.RejectReason):
+            if msg.arbitration_id != tick_id:
+                ws = codec.decode_wheel_speed(msg)
+                if not isinstance(ws, codec.RejectReason):
+                    last = ws
                 continue
-            self.bus.send(codec.encode_brake_cmd(100.0 * ws.alive_counter + 50.0, True, codec.EcuMode.ACTIVE, tx,
-                                                 ws.alive_counter, True))
+            if last is None:  # nothing received yet (a delayed sensor path): an answer naming no frame
+                self.bus.send(codec.encode_brake_cmd(0.0, False, codec.EcuMode.PASSIVE, tx))
+            else:
+                self.bus.send(codec.encode_brake_cmd(100.0 * last.alive_counter + 50.0, True, codec.EcuMode.ACTIVE,
+                                                     tx, last.alive_counter, True))
+                self.answered += 1
             tx += 1
-            self.answered += 1
 
 
 def _lockstep_with_faults(mapping, max_time_s=0.12):
     chan = f"lf-{uuid.uuid4().hex[:8]}"
-    ecu_bus = open_bus(f"virtual:{chan}", can_filters=dbc.can_filters("WheelSpeed"))
+    ecu_bus = open_bus(f"virtual:{chan}", can_filters=dbc.can_filters("WheelSpeed", "LockstepTick"))
     plant_bus = open_bus(f"virtual:{chan}", can_filters=dbc.can_filters("BrakeCmd"))
     ecu = FakeEcu(ecu_bus)
     node = VehicleNode(_short_scenario(max_time_s), plant_bus,
@@ -218,9 +224,11 @@ def test_lockstep_injected_delays_delay_frames_exactly(sensor_ms, command_ms):
     k = np.arange(len(torque))
     expect = 100.0 * ((k - n) % 16) + 50.0
     assert np.array_equal(torque[n:], expect[n:])
-    # ... and before the first command arrived it braked conventionally (driver demand, fallback).
+    # ... before the first command arrived (the command path's delay) it braked conventionally (fallback); then,
+    # while the ECU had no sensor frame yet (the sensor path's delay), its passive answers gave the driver's demand.
     fb = node.veh.trace()["fallback_active"]
-    assert np.all(fb[:n] == 1.0) and np.all(fb[n:] == 0.0)
+    assert np.all(fb[:command_ms] == 1.0) and np.all(fb[command_ms:] == 0.0)
+    assert node.stats.fallback_periods == command_ms
 
 
 def test_lockstep_sensor_drops_do_not_stall_and_are_counted():
@@ -228,7 +236,9 @@ def test_lockstep_sensor_drops_do_not_stall_and_are_counted():
     assert outcome == "finished" and not node._lock_free_running
     stats = node.links.stats()["sensor_path"]
     assert stats["dropped"] > 20 and stats["pushed"] == node.stats.produced_wheel
-    assert node.stats.sent_wheel == node.stats.produced_wheel - stats["dropped"] == ecu.answered
+    assert node.stats.sent_wheel == node.stats.produced_wheel - stats["dropped"] == node.stats.answers
+    # The ECU still cycles once per period (LockstepTick): a dropped frame is an answer naming the previous one.
+    assert ecu.answered == node.stats.produced_wheel and node.stats.echo_repeats == stats["dropped"]
     lat = node.latency_arrays()
     assert np.count_nonzero(lat["wire_ns"] < 0) == stats["dropped"]  # dropped frames never reached the bus
 

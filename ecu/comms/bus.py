@@ -205,6 +205,16 @@ def private_run_spec(spec: str, lockstep: bool = False) -> str:
     return spec
 
 
+def release_run_spec(spec: str) -> None:
+    """After a run on ``private_run_spec(...)``'s bus, with every participant gone: remove its unixdgram channel
+    (sockets a killed participant left, the directory). Nothing for any other spec."""
+    iface, _, channel = spec.strip().partition(":")
+    if iface.strip().lower() == "unixdgram" and channel.startswith("abs-run-"):
+        from ecu.comms.unixbus import remove_channel
+
+        remove_channel(channel)
+
+
 #: User-space receive queue (frames) of listeners (recorder, dashboard) on a unixdgram bus.
 LISTENER_RX_QUEUE = 2_000_000
 

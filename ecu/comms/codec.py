@@ -137,7 +137,14 @@ class EcuRxDiag(NamedTuple):
     decode_error: int
 
 
-Decoded = WheelSpeed | BrakeCmd | EcuStatus | EcuModelDebug | EcuTiming | PlantTruth | EcuSwitchEvent | EcuRxDiag
+class LockstepTick(NamedTuple):
+    """Rig-only end-of-period marker of lockstep runs (see its DBC comment)."""
+
+    period: int
+
+
+Decoded = (WheelSpeed | BrakeCmd | EcuStatus | EcuModelDebug | EcuTiming | PlantTruth | EcuSwitchEvent | EcuRxDiag
+           | LockstepTick)
 
 # Encoding policy per signal (see module docstring).
 _PHYS, _BOOL, _ENUM, _ROLL = "phys", "bool", "enum", "roll"
@@ -204,6 +211,9 @@ _LAYOUT: dict[str, tuple[type, tuple[tuple[str, str, str, object], ...]]] = {
         ("slip_true", "SlipTrue", _PHYS, None),
         ("torque_applied_nm", "TorqueApplied_Nm", _PHYS, None),
         ("fallback_active", "FallbackActive", _BOOL, bool),
+    )),
+    "LockstepTick": (LockstepTick, (
+        ("period", "Period", _ROLL, None),
     )),
 }
 
@@ -461,6 +471,12 @@ def decode_ecu_switch_event(msg: can.Message) -> EcuSwitchEvent | RejectReason:
 def decode_ecu_rx_diag(msg: can.Message) -> EcuRxDiag | RejectReason:
     c = _CODECS["EcuRxDiag"] if _CODECS is not None else frame_codec("EcuRxDiag")
     return c.decode(msg)
+
+
+def encode_lockstep_tick(period: int) -> can.Message:
+    """LockstepTick frame (PLANT -> ECU, lockstep runs only): the end of vehicle period ``period``."""
+    c = _CODECS["LockstepTick"] if _CODECS is not None else frame_codec("LockstepTick")
+    return c.encode((period,))
 
 
 def decode_plant_truth(msg: can.Message) -> PlantTruth | RejectReason:

@@ -154,6 +154,10 @@ class BusLoad:
 ON_REQUEST = "OnRequest"
 
 
+#: GenMsgSendType of rig-only frames that a vehicle bus never carries (the lockstep tick): never in the load.
+RIG_ONLY = "NoMsgSendType"
+
+
 def on_request_frames() -> tuple[str, ...]:
     """Frames sent on request only (the diagnostic ISO-TP link), by name."""
     return tuple(n for n, m in messages().items() if m.send_type == ON_REQUEST)
@@ -163,11 +167,12 @@ def bus_load(bitrate: int | None = None, *, on_request: bool = False) -> BusLoad
     """Worst-case bus load of the contract: every frame at its DBC cycle time, worst-case bit stuffing.
 
     Frames sent on request (diagnostics) are left out unless ``on_request``: then they count at their minimum
-    interval, i.e. the load while a diagnostic transfer runs."""
+    interval, i.e. the load while a diagnostic transfer runs. Rig-only frames (``RIG_ONLY``: the lockstep tick)
+    are never counted: a vehicle bus does not carry them."""
     rate = bitrate or bitrate_bps()
     frames = []
     for name, msg in messages().items():
-        if msg.send_type == ON_REQUEST and not on_request:
+        if (msg.send_type == ON_REQUEST and not on_request) or msg.send_type == RIG_ONLY:
             continue
         period = cycle_time_s(name)
         bits = frame_bits_worst_case(msg.length, msg.is_extended_frame)

@@ -42,6 +42,7 @@ a channel string (``python -m can.logger -c``). The last participant to leave re
 from __future__ import annotations
 
 import collections
+import contextlib
 import errno
 import os
 import secrets
@@ -121,6 +122,25 @@ def _private_dir(path: Path, named: bool) -> None:
     except OSError as exc:
         raise CanInitializationError(f"unixdgram: cannot create bus directory {path}: {exc}") from exc
     _check_private(path)
+
+
+def remove_channel(channel: str) -> None:
+    """Remove bus ``channel``'s directory once every participant has left: the socket files a killed participant
+    leaves behind (nobody is left to find them stale) and the directory itself. Only our own private directory
+    holding nothing but sockets is removed; anything else is left alone."""
+    path = channel_dir(channel.partition("?")[0])
+    try:
+        _check_private(path)
+        entries = list(path.iterdir())
+    except (OSError, CanInitializationError):
+        return
+    if any(not stat.S_ISSOCK(os.lstat(e).st_mode) for e in entries):
+        return
+    for e in entries:
+        with contextlib.suppress(OSError):
+            e.unlink()
+    with contextlib.suppress(OSError):
+        path.rmdir()
 
 
 def max_dgram_qlen() -> int | None:

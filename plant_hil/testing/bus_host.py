@@ -10,7 +10,7 @@ import dataclasses
 import uuid
 from pathlib import Path
 
-from ecu.comms.bus import resolve_bus_spec
+from ecu.comms.bus import private_run_spec, release_run_spec, resolve_bus_spec
 
 
 def default_bus() -> str | None:
@@ -27,11 +27,12 @@ class BusHost:
     """The bus the rig's nodes share: a spec for ``open_bus`` and, where the bus needs one, its server.
 
     Follows ``abs-hil run``: ``remote`` without a URL starts a python-can-remote server on 127.0.0.1 (free
-    port); ``virtual`` gets a channel of its own; anything else (``socketcan:vcan0``, ``remote:URL``) is used as
+    port); ``virtual`` and ``unixdgram`` get a channel of their own (``lockstep``: senders wait for room rather
+    than drop, as in `abs-hil run --lockstep`); anything else (``socketcan:vcan0``, ``remote:URL``) is used as
     it is.  A context manager; ``close()`` stops the server.
     """
 
-    def __init__(self, spec: str | None = None, *, workdir: Path | None = None):
+    def __init__(self, spec: str | None = None, *, workdir: Path | None = None, lockstep: bool = False):
         spec = spec if spec is not None else default_bus()
         self.requested = spec
         self.server = None
@@ -46,6 +47,9 @@ class BusHost:
         elif parsed.interface == "virtual":
             chan = (spec or "").partition(":")[2]
             self.spec = f"virtual:{chan or 'abs-test-' + uuid.uuid4().hex[:8]}"
+        elif spec == "unixdgram":
+            # the rig's own channel, as `abs-hil run` gives each run one; removed again in close()
+            self.spec = private_run_spec(spec, lockstep=lockstep)
         else:
             self.spec = str(spec) if spec else str(parsed)
 
@@ -61,6 +65,7 @@ class BusHost:
         if self.server is not None:
             self.server.stop()
             self.server = None
+        release_run_spec(self.spec)
 
     def __enter__(self) -> "BusHost":
         return self

@@ -104,12 +104,13 @@ class _Hosts:
         self.workdir = workdir
         self.hosts = {}
 
-    def get(self, spec):
+    def get(self, spec, lockstep: bool):
         from plant_hil.testing.bus_host import BusHost
 
-        if spec not in self.hosts:
-            self.hosts[spec] = BusHost(spec, workdir=self.workdir)
-        return self.hosts[spec]
+        key = (spec, lockstep)
+        if key not in self.hosts:
+            self.hosts[key] = BusHost(spec, workdir=self.workdir, lockstep=lockstep)
+        return self.hosts[key]
 
     def close(self) -> None:
         for h in self.hosts.values():
@@ -139,7 +140,7 @@ def _mode_for(request, settings: AbsSettings) -> str:
 @pytest.fixture
 def abs_bus(request, abs_settings, _abs_hosts):
     """The bus host this test's rigs use."""
-    return _abs_hosts.get(_bus_for(request, abs_settings))
+    return _abs_hosts.get(_bus_for(request, abs_settings), _mode_for(request, abs_settings) == "lockstep")
 
 
 def _merge_overrides(settings: AbsSettings, own: dict | None) -> dict:

@@ -6,8 +6,8 @@ the BrakeCmd frames, identified by the DBC.  ``replay(log, ...)`` starts a bus a
 :mod:`plant_hil.testing.rig`, no vehicle), sends the recorded WheelSpeed frames -- byte for byte as recorded --
 and records the ECU's BrakeCmd answers:
 
-* lockstep: frame by frame; after each WheelSpeed frame it waits for the ECU's answer (the ECU cycles once
-  per WheelSpeed frame), so the answers pair with the recorded ones by position;
+* lockstep: frame by frame; after each WheelSpeed frame it sends a ``LockstepTick`` and waits for the ECU's
+  answer (the ECU cycles once per tick), so the answers pair with the recorded ones by position;
 * real time: at the log's own timing (relative timestamps, absolute deadlines on the wall clock); an answer is
   the first BrakeCmd that echoes the frame's alive counter (``SensorCounterEcho``), recorded and replayed alike.
 
@@ -28,7 +28,7 @@ from typing import Any, Mapping
 
 import can
 
-from ecu.comms import dbc
+from ecu.comms import codec, dbc
 
 #: Signals never compared: the CRC is a function of the others (and the counter, in real time, of the run).
 IGNORED = {"CRC"}
@@ -230,9 +230,11 @@ def compare(log: RecordedLog, replayed: list[can.Message | None], tol: Tolerance
 
 def _replay_lockstep(rig, log: RecordedLog, answer_timeout_s: float) -> list[can.Message | None]:
     bus = rig.open_bus(can_filters=dbc.can_filters("BrakeCmd"))
+    tick = codec.frame_codec("LockstepTick").encode
     out: list[can.Message | None] = []
-    for w in log.wheel:
+    for k, w in enumerate(log.wheel):
         bus.send(can.Message(arbitration_id=w.arbitration_id, is_extended_id=False, dlc=w.dlc, data=bytes(w.data)))
+        bus.send(tick((k,)))  # the ECU runs one cycle per tick (ecu.runtime.run_lockstep)
         got = bus.recv(answer_timeout_s)
         out.append(got)
     return out

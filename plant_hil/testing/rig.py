@@ -36,7 +36,7 @@ from typing import Any, Mapping
 
 import can
 
-from ecu.comms import dbc
+from ecu.comms import codec, dbc
 from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.typed_config import load_toml
 from plant_hil.scenario import Scenario, resolve_scenario_path, scenario_from_mapping
@@ -148,12 +148,7 @@ class _Tap:
         rig = self.rig
         t = rig._now_node(None)
         out = rig.il.rewrite(msg, t)
-        if out is None:
-            if msg.arbitration_id == rig._wheel_id and rig.config.plant == "vehicle" and rig.mode == "lockstep":
-                raise RigError("WheelSpeed stopped while the vehicle runs in lockstep: the ECU cycles once per "
-                               "WheelSpeed frame, so no frame means no ECU cycle and no answer; for sensor loss in "
-                               "lockstep use wrong_crc(n), freeze_counter() or WheelSpeed.SensorStatus = 0, or "
-                               "run in real time")
+        if out is None:  # stopped: in lockstep the ECU still cycles on the tick (an empty cycle, as in real time)
             return
         self.bus.send(out)
         rig._observe(out, t)
@@ -244,7 +239,7 @@ class Rig:
         try:
             self._load()
             if self._host is None:
-                self._host = BusHost(self.config.bus, workdir=self.workdir)
+                self._host = BusHost(self.config.bus, workdir=self.workdir, lockstep=self.mode == "lockstep")
             if self._host.in_process and self.mode != "lockstep":
                 raise RigError(f"bus {self._host.spec}: the in-process virtual bus runs lockstep only; use a "
                                f"cross-process bus (the default, or socketcan:vcan0) for real time")
@@ -291,7 +286,7 @@ class Rig:
 
             cls = load_ecu_build(cfg.ecu_build) if cfg.ecu_build else EcuApplication
             self.ecu_app = app = cls(self.ecu_controller_config, cfg.controller, self.ecu_safety)
-            bus = self._open(can_filters=dbc.can_filters("WheelSpeed"))
+            bus = self._open(can_filters=dbc.can_filters("WheelSpeed", "LockstepTick"))
             th = threading.Thread(target=run_lockstep, name="rig-ecu", daemon=True,
                                   args=(app, bus), kwargs={"stop": self._ecu_stop.is_set, "idle_timeout_s": 3600.0,
                                                            "poll_s": 0.01})
@@ -436,23 +431,17 @@ class Rig:
 
     def _stimulus_loop(self) -> None:
         tap = self._tap
+        tick = codec.frame_codec("LockstepTick").encode
         n = int(round(self.scenario.run.max_time_s / self.period_s))
         for k in range(n + 1):
             self._k = k
             if self._gate():
                 return
             t = k * self.period_s
-            wheels = 0
             for msg in self.il.due(t):
                 tap.send(msg)
-                wheels += msg.arbitration_id == self._wheel_id
-            deadline = time.monotonic() + self.config.answer_timeout_s
-            answers = 0
-            while answers < wheels:
-                left = deadline - time.monotonic()
-                if left <= 0 or tap.recv(left) is None:
-                    break
-                answers += 1
+            tap.send(tick((k,)))  # end of period k: the ECU runs one cycle and answers once
+            tap.recv(self.config.answer_timeout_s)
         with self._cv:
             self._ended = self._ended or f"the stimulus reached max_time_s at {n * self.period_s:.3f} s"
             self._cv.notify_all()
@@ -670,8 +659,8 @@ class Rig:
     def send_periodic(self, name: str, values: dict | None = None, **kw) -> PeriodicFrame:
         """Send frame ``name`` from the stimulus side at its GenMsgCycleTime, counter and CRC filled in."""
         if name == "WheelSpeed" and self.config.plant == "vehicle" and self.mode == "lockstep":
-            raise RigError("the vehicle already sends WheelSpeed; in lockstep a second sender would add ECU cycles "
-                           "(use rig.frame('WheelSpeed') to set or disturb the vehicle's)")
+            raise RigError("the vehicle already sends WheelSpeed; a second sender would break its alive-counter "
+                           "sequence (use rig.frame('WheelSpeed') to set or disturb the vehicle's)")
         with self._cv:
             return self.il.add(name, values, phase_s=kw.pop("phase_s", self.now_s), **kw)
 
