@@ -24,6 +24,7 @@ ENCODERS = {
     "PlantTruth": codec.encode_plant_truth,
     "EcuSwitchEvent": codec.encode_ecu_switch_event,
     "EcuRxDiag": codec.encode_ecu_rx_diag,
+    "LockstepTick": codec.encode_lockstep_tick,
 }
 DECODERS = {
     "WheelSpeed": codec.decode_wheel_speed,
@@ -34,6 +35,7 @@ DECODERS = {
     "PlantTruth": codec.decode_plant_truth,
     "EcuSwitchEvent": codec.decode_ecu_switch_event,
     "EcuRxDiag": codec.decode_ecu_rx_diag,
+    "LockstepTick": codec.decode_lockstep_tick,
 }
 TYPICAL = {
     "WheelSpeed": (110.5, 38.2, 1500.0, True, 5),
@@ -44,6 +46,7 @@ TYPICAL = {
     "PlantTruth": (6.85, 151.23, 0.2, 0.12, 1200, False),
     "EcuSwitchEvent": (8150, 2, 1, 11, -5.2e-4),
     "EcuRxDiag": (0, 3, 250, 1, 7, 0, 0, 2),
+    "LockstepTick": (123456,),
 }
 
 

@@ -484,6 +484,11 @@ def decode_plant_truth(msg: can.Message) -> PlantTruth | RejectReason:
     return c.decode(msg)
 
 
+def decode_lockstep_tick(msg: can.Message) -> LockstepTick | RejectReason:
+    c = _CODECS["LockstepTick"] if _CODECS is not None else frame_codec("LockstepTick")
+    return c.decode(msg)
+
+
 def decode(msg: can.Message, trackers: dict[str, CounterTracker] | None = None) -> Decoded | RejectReason:
     """Decode any contract frame, dispatching on its ID. ``trackers``: frame name -> CounterTracker."""
     if _CODECS is None:
