@@ -385,7 +385,9 @@ def test_read_dtc_information_negative_responses(client):
     assert raw(client, b"\x19\x04" + SENSOR_LOST.to_bytes(3, "big") + b"\x07") == b"\x7f\x19\x31"
     assert raw(client, b"\x19\x06" + SENSOR_LOST.to_bytes(3, "big") + b"\x09") == b"\x7f\x19\x31"
     assert raw(client, b"\x19\x06" + SENSOR_LOST.to_bytes(3, "big")) == b"\x7f\x19\x13"
-    supported = raw(client, b"\x19\x0a")
+    # a multi-frame answer: can-isotp paces consecutive frames by STmin on the wall clock, and a stepped ECU cycle
+    # takes far less than 1 ms of wall time, so allow more cycles than for a single frame
+    supported = raw(client, b"\x19\x0a", cycles=5000)
     assert supported[:3] == b"\x59\x0a\xff" and len(supported) == 3 + 4 * len(DESC.dtcs)
     assert {int.from_bytes(supported[i:i + 3], "big") for i in range(3, len(supported), 4)} == set(DESC.dtcs)
 

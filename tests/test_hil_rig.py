@@ -189,17 +189,28 @@ def test_stopping_the_vehicles_wheelspeed_in_lockstep_is_an_empty_ecu_cycle(tmp_
 
 
 # ---------------------------------------------------------------------------------------------- replay
-@pytest.fixture(scope="module")
-def recorded_run(tmp_path_factory):
-    """A short lockstep run of `abs-hil run` on the default bus, with its bus.log."""
+def _recorded(tmp_path_factory, *mode: str):
     out = tmp_path_factory.mktemp("run")
     scen = out / "short.toml"
     scen.write_text(ICE_PATCH.read_text().replace("initial_speed_mps = 15.0", "initial_speed_mps = 5.0")
                     .replace("max_time_s = 10.0", "max_time_s = 1.2"))
-    proc = subprocess.run([sys.executable, "-m", "plant_hil.cli.main", "run", str(scen), "--lockstep", "--out",
+    proc = subprocess.run([sys.executable, "-m", "plant_hil.cli.main", "run", str(scen), *mode, "--out",
                            str(out / "run"), "--no-figures"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return scen, out / "run" / "bus.log"
+
+
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory):
+    """A short lockstep run of `abs-hil run` on the default bus, with its bus.log."""
+    return _recorded(tmp_path_factory, "--lockstep")
+
+
+@pytest.fixture(scope="module")
+def recorded_realtime_run(tmp_path_factory):
+    """The same run in real time: its bus.log has the 1 ms timing a real-time replay reproduces (a lockstep log's
+    timestamps are those of a run many times faster than real time)."""
+    return _recorded(tmp_path_factory)
 
 
 def test_replay_of_a_runs_own_log_is_bit_identical(recorded_run):
@@ -372,10 +383,10 @@ def test_teardown_leaves_no_process_and_no_socket(tmp_path, how, bus):
     assert not left, f"sockets left in the bus directory: {left}"
 
 
-def test_replay_in_real_time_at_the_logs_timing(recorded_run):
+def test_replay_in_real_time_at_the_logs_timing(recorded_realtime_run):
     """Real time: the frames leave at the log's own relative times; answers are paired by their counter echo
     (functional: the ECU's asynchronous answers differ from lockstep's, so no equality is asserted)."""
-    scen, log = recorded_run
+    scen, log = recorded_realtime_run
     rec = read_log(log, by_echo=True)
     t = time.monotonic()
     res = replay(log, config=scen, mode="realtime")

@@ -171,7 +171,9 @@ def test_lockstep_over_the_remote_bus_delays_every_answer_exactly(tmp_path, repo
     per = rep["end_to_end"]["periods"]
     assert per["count"] > 250 and per["min_ns"] == per["max_ns"] == 5
     assert rep["link_faults"]["sensor_path"]["delay_ns"]["max"] == 2_000_000
-    assert rep["fallback_periods"] == 5  # conventional braking until the first command arrived
+    # conventional braking until the first command arrived: the command path's 3 periods (the ECU answers every
+    # LockstepTick, passive until the first sensor frame reaches it 2 periods late: the driver's demand, no fallback)
+    assert rep["fallback_periods"] == 3
 
 
 def test_jitter_smoke_run_writes_the_report(tmp_path, repo):
