@@ -65,12 +65,11 @@ def _pair(stream: list[tuple[str, can.Message]], by_echo: bool) -> tuple[list[ca
             open_by_counter[msg.data[1] & 0x0F] = len(wheel) - 1
             continue
         brake.append(msg)
-        if not wheel:
-            continue
         if not by_echo:
-            i = len(wheel) - 1
-            if answers[i] is None:
-                answers[i] = len(brake) - 1
+            # Lockstep: the ECU answers every LockstepTick exactly once, in period order, and every sender's
+            # frames keep their order on the bus; but a recorder hears two senders, so WheelSpeed k+1 (sent once
+            # the vehicle has its answer) may be logged before the answer to k. So the n-th command answers the
+            # n-th sensor frame, whatever the interleaving.
             continue
         try:
             d = brake_msg.decode(bytes(msg.data), decode_choices=False)
@@ -81,13 +80,15 @@ def _pair(stream: list[tuple[str, can.Message]], by_echo: bool) -> tuple[list[ca
         i = open_by_counter.pop(int(d["SensorCounterEcho"]), None)
         if i is not None and answers[i] is None:
             answers[i] = len(brake) - 1
+    if not by_echo:
+        answers = [i if i < len(brake) else None for i in range(len(wheel))]
     return wheel, brake, answers
 
 
 def read_log(path: str | Path, *, by_echo: bool = False) -> RecordedLog:
     """The WheelSpeed and BrakeCmd frames of a log, and which command answered which sensor frame.
 
-    ``by_echo=False`` (lockstep logs): the first BrakeCmd after a WheelSpeed frame answers it;
+    ``by_echo=False`` (lockstep logs): the n-th BrakeCmd answers the n-th WheelSpeed frame (one answer per period);
     ``by_echo=True`` (real-time logs): the first BrakeCmd echoing its alive counter does.
     """
     path = Path(path)
