@@ -281,10 +281,15 @@ def _bad_crc_probe(scenario_path: Path, out: Path) -> EcuProbe:
             time.sleep(0.1)
         assert ready.exists(), f"ECU not ready (exit {ecu.poll()}): {_tail(err)}"
 
+        ticks = 0
+
         def exchange(send) -> None:
-            """Send one frame, then wait for the BrakeCmd the lockstep ECU answers every WheelSpeed with."""
-            nonlocal replies, status_before, status_after
+            """Send one frame and the period's LockstepTick, then wait for the BrakeCmd the lockstep ECU answers
+            every tick with (one ECU cycle per tick, whatever the frame was)."""
+            nonlocal replies, status_before, status_after, ticks
             send()
+            bus.send(codec.encode_lockstep_tick(ticks), timeout=5.0)
+            ticks += 1
             end = time.monotonic() + FRAME_TIMEOUT_S
             while time.monotonic() < end:
                 m = bus.recv(timeout=1.0)
