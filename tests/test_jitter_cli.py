@@ -129,6 +129,11 @@ def test_toml_writer_round_trips_the_scenarios(repo, name):
     assert tomllib.loads(dump_toml(data)) == data
 
 
+def test_toml_writer_refuses_non_finite_values_naming_the_key():
+    with pytest.raises(ValueError, match=r"road\.segments\[1\]\.mu_peak"):
+        dump_toml({"road": {"segments": [{"mu_peak": 0.9}, {"mu_peak": float("nan")}]}})
+
+
 def test_split_delay_puts_whole_periods_on_each_path():
     assert split_delay_ms(5.0, "split", 1e-3) == (2.0, 3.0)
     assert split_delay_ms(5.0, "command", 1e-3) == (0.0, 5.0)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from pathlib import Path
 from types import SimpleNamespace
@@ -26,6 +25,7 @@ import numpy as np
 
 from plant_hil.jitter.latency import latency_report
 from plant_hil.jitter.stats import histogram_png, timing_report
+from plant_hil.sweep import tomlw
 
 __all__ = ["JitterOptions", "derive_scenario", "dump_toml", "analyse_run", "percentile_ratios", "run_jitter",
            "format_report", "RATIO_KEYS"]
@@ -79,47 +79,9 @@ class JitterOptions:
 
 
 # ------------------------------------------------------------------------------------------ scenario copy
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ValueError(f"TOML cannot hold {v!r}")
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a TOML basic string is a JSON string for what scenarios hold
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
 def dump_toml(data: Mapping[str, Any]) -> str:
-    """TOML text for a scenario-shaped mapping (scalars, arrays, tables, arrays of tables)."""
-    lines: list[str] = []
-
-    def emit(table: Mapping[str, Any], prefix: str) -> None:
-        subs = []
-        for k, v in table.items():
-            if isinstance(v, Mapping):
-                subs.append((k, v, False))
-            elif isinstance(v, (list, tuple)) and v and all(isinstance(x, Mapping) for x in v):
-                subs.append((k, v, True))
-            else:
-                lines.append(f"{k} = {_toml_value(v)}")
-        for k, v, is_array in subs:
-            name = f"{prefix}{k}"
-            if is_array:
-                for item in v:
-                    lines.append(f"\n[[{name}]]")
-                    emit(item, name + ".")
-            else:
-                lines.append(f"\n[{name}]")
-                emit(v, name + ".")
-
-    emit(data, "")
-    return "\n".join(lines).lstrip("\n") + "\n"
+    """TOML text for a scenario-shaped mapping (scalars, arrays, tables, arrays of tables); NaN refused."""
+    return tomlw.dumps(dict(data), finite=True)
 
 
 def derive_scenario(src: Path, dst: Path, *, rate_hz: float, seconds: float) -> Path:

@@ -32,11 +32,27 @@ def _key(k: str) -> str:
     return k if k.replace("_", "").replace("-", "").isalnum() and k.isascii() else json.dumps(k)
 
 
-def dumps(table: dict, header: str = "") -> str:
-    """TOML text of ``table`` (None values are left out: TOML has no null, the defaults apply)."""
+def dumps(table: dict, header: str = "", *, finite: bool = False) -> str:
+    """TOML text of ``table`` (None values are left out: TOML has no null, the defaults apply).
+
+    ``finite``: refuse NaN and infinities (ValueError naming the key) instead of writing them, for files whose
+    reader must not be handed one (a scenario or calibration a process loads)."""
+    if finite:
+        _check_finite(table, "")
     lines = [f"# {h}" if h else "#" for h in header.splitlines()] if header else []
     _emit(table, [], lines)
     return "\n".join(lines).strip("\n") + "\n"
+
+
+def _check_finite(v: Any, where: str) -> None:
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"{where or 'value'}: {v!r} cannot be written to this TOML file")
+    if isinstance(v, dict):
+        for k, x in v.items():
+            _check_finite(x, f"{where}.{k}" if where else str(k))
+    elif isinstance(v, (list, tuple)):
+        for i, x in enumerate(v):
+            _check_finite(x, f"{where}[{i}]")
 
 
 def _is_table_array(v: Any) -> bool:
