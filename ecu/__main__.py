@@ -24,6 +24,7 @@ from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.log import configure_cli_logging
 from ecu.node_io import load_configs, write_ecu_outputs
 from ecu.process_guard import StopFlag, die_with_parent
+from ecu.rt.rt_options import CPU_LATENCY_HELP
 from ecu.runtime import run_lockstep, run_realtime
 from ecu.typed_config import ConfigError, from_mapping, load_toml
 
@@ -55,9 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="real time: 'sensor' = cycle phase-locked to and released by the WheelSpeed frame, with its "
                         "own deadline (default, ecu.rt.sensor_sync); 'free' = free-running fixed-rate loop. "
                         "Default: [schedule] mode in --config, else sensor")
-    p.add_argument("--rt", action="store_true", help="try SCHED_FIFO, CPU affinity, mlockall and gc freeze")
+    p.add_argument("--rt", action="store_true",
+                   help="try SCHED_FIFO, CPU affinity, mlockall, gc freeze and a CPU latency request")
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin to with --rt (default: the last one)")
     p.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority with --rt")
+    p.add_argument("--cpu-latency-us", type=int, default=0, help=CPU_LATENCY_HELP)
     p.add_argument("--ready-file", type=Path, default=None, help="touched once the bus is open")
     p.add_argument("--nvm", type=Path, default=None,
                    help="folder of the ECU's non-volatile memory (DTC memory, calibration, security counter); "
@@ -149,7 +152,8 @@ def _serve(args: argparse.Namespace, app: EcuApplication, node: DiagNode | None,
         from ecu.rt.rt_options import apply_rt_options
 
         cpu = args.cpu if args.cpu is not None else (os.cpu_count() or 1) - 1
-        rt_report = apply_rt_options(cpu=cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True)
+        rt_report = apply_rt_options(cpu=cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True,
+                                     cpu_latency_us=args.cpu_latency_us if args.cpu_latency_us >= 0 else None)
     try:
         frames: tuple[str, ...] = (("WheelSpeed",) if node is None
                                    else ("WheelSpeed", node.d.physical_request, node.d.functional_request))

@@ -21,6 +21,7 @@ from ecu.comms import dbc
 from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.log import configure_cli_logging
 from ecu.process_guard import StopFlag, die_with_parent
+from ecu.rt.rt_options import CPU_LATENCY_HELP
 from ecu.typed_config import ConfigError
 from plant_hil.nodes.link_faults import load_link_faults
 from plant_hil.nodes.vehicle_node import VehicleNode
@@ -50,11 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "(plant_hil.faults); its report goes to --injector-out")
     p.add_argument("--injector-out", type=Path, default=None, help="folder for injector_report.json (--faults)")
     p.add_argument("--rt", action="store_true",
-                   help="real time: try SCHED_FIFO (--priority), CPU affinity (--cpu), mlockall and gc freeze for the "
-                        "vehicle's loop (what is granted is reported in plant_report.json)")
+                   help="real time: try SCHED_FIFO (--priority), CPU affinity (--cpu), mlockall, gc freeze and a CPU "
+                        "latency request (--cpu-latency-us) for the vehicle's loop (what is granted is reported in "
+                        "plant_report.json)")
     p.add_argument("--priority", type=int, default=70,
                    help="SCHED_FIFO priority with --rt (default 70: below the ECU's 80, above every SCHED_OTHER task)")
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin the vehicle to with --rt (default: not pinned)")
+    p.add_argument("--cpu-latency-us", type=int, default=0, help=CPU_LATENCY_HELP)
     p.add_argument("--ready-file", type=Path, default=None)
     return p
 
@@ -101,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.rt and args.mode == "realtime":
         from ecu.rt.rt_options import apply_rt_options
 
-        rt_report = apply_rt_options(cpu=args.cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True)
+        rt_report = apply_rt_options(cpu=args.cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True,
+                                     cpu_latency_us=args.cpu_latency_us if args.cpu_latency_us >= 0 else None)
     t0 = time.monotonic()
     record = None
     try:

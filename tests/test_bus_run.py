@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import math
 import socket
 import subprocess
@@ -49,6 +50,8 @@ def test_lockstep_remote_equals_offline(lockstep_remote, offline_dbc):
     on_disk = json.loads((out / "summary.json").read_text())
     assert _same(on_disk["iae"], off["iae"])
     assert bus["fallback_periods"] == 0
+    req = on_disk["cpu_latency_request"]  # the runner's PM QoS request for the lockstep hand-overs
+    assert req["requested"] and req["value"] == 0 and req["granted"] == (req["error"] is None)
 
 
 def test_lockstep_virtual_equals_offline(repo, tmp_path, offline_dbc):
@@ -121,3 +124,18 @@ def test_realtime_smoke_on_remote(repo, tmp_path):
     assert timing["ecu"]["lateness"]["p50_ns"] > 0
     assert s["stop_distance_m"] is not None and math.isfinite(s["iae"])
     assert (tmp_path / "bus.asc").stat().st_size > 0
+
+
+def test_realtime_rt_run_reports_each_rt_option_of_both_loops(repo, tmp_path):
+    """--rt (the real-time default): ECU and vehicle each report what they asked for and what was granted, the
+    CPU latency request included; where the PM QoS device is writable (root) it is granted."""
+    run(RunOptions(scenario_path=data.folder("scenario") / "dry.toml", out=tmp_path, mode="realtime", rt=True,
+                   figures=False, progress=False, record=False))
+    ecu = json.loads((tmp_path / "ecu" / "ecu_report.json").read_text())["rt_options"]
+    plant = json.loads((tmp_path / "plant" / "plant_report.json").read_text())["rt_options"]
+    writable = os.access("/dev/cpu_dma_latency", os.W_OK)
+    for rep in (ecu, plant):
+        opt = rep["options"]["cpu_dma_latency"]
+        assert opt["requested"] and opt["value"] == 0 and opt["granted"] == (opt["error"] is None)
+        assert opt["granted"] == writable
+        assert rep["options"]["sched_fifo"]["requested"]

@@ -149,6 +149,10 @@ def test_cyclictest_verbose_parser_and_command():
     cmd = cyclictest.build_command(1e-3, 500, "fifo", 80, cpu=1, lock_memory=True)
     assert cmd[:7] == ["cyclictest", "-q", "-v", "-N", "-i", "1000", "-l"]
     assert ["-p", "80", "--policy", "fifo"] == cmd[8:12] and "-m" in cmd and "--default-system" in cmd
+    cmd = cyclictest.build_command(1e-3, 500, "fifo", 80, cpu=1, cpu_latency_us=0)
+    assert "--latency=0" in cmd and "--default-system" not in cmd  # the same PM QoS request as our loop held
+    with pytest.raises(ValueError):
+        cyclictest.build_command(1e-3, 10, cpu_latency_us=-1)
     cmd = cyclictest.build_command(200e-6, 10, "other")
     assert cmd[cmd.index("-i") + 1] == "200" and cmd[cmd.index("-p") + 1] == "0" and "other" in cmd
     with pytest.raises(ValueError):

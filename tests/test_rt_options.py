@@ -6,6 +6,7 @@ import errno
 import gc
 import json
 import os
+import struct
 
 import pytest
 
@@ -100,3 +101,51 @@ def test_restore_after_exception_in_context():
         with rto.rt_options(fifo_priority=1, freeze_gc=True):
             raise RuntimeError("boom")
     assert _policy() == before and gc.isenabled()
+
+
+def test_cpu_latency_request_is_written_as_s32_and_held_until_restore(tmp_path, monkeypatch):
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    monkeypatch.setattr(rto, "PM_QOS_PATH", str(dev))
+    rep = rto.apply_rt_options(None, None, lock_memory=False, freeze_gc=False, cpu_latency_us=7)
+    assert rep.cpu_latency == rto.OptionOutcome(True, True, 7) and rep.all_granted
+    assert dev.read_bytes() == struct.pack("=i", 7)  # what the PM QoS device takes: a native s32, in us
+    fd = rep.pm_qos_fd
+    os.fstat(fd)  # the request lasts while this descriptor is open
+    assert rep.to_dict()["options"]["cpu_dma_latency"]["granted"]
+    assert rto.restore(rep) == {"cpu_dma_latency": None}
+    with pytest.raises(OSError):
+        os.fstat(fd)
+    assert rto.restore(rep) == {}  # once: a second restore must not close a descriptor reused since
+
+
+def test_cpu_latency_refusals_reported(tmp_path, monkeypatch):
+    monkeypatch.setattr(rto, "PM_QOS_PATH", str(tmp_path / "absent"))
+    rep = rto.apply_rt_options(None, None, lock_memory=False, freeze_gc=False, cpu_latency_us=0)
+    assert rep.cpu_latency.refused and rep.cpu_latency.error.startswith("ENOENT:") and not rep.all_granted
+    assert rep.pm_qos_fd is None and rto.restore(rep) == {}
+    out, fd = rto.request_cpu_latency(-1)
+    assert out.refused and "ValueError" in out.error and fd is None
+    assert not rto.apply_rt_options(None, None, False, False).cpu_latency.requested
+
+
+def _system_cpu_latency_us() -> int:
+    fd = os.open(rto.PM_QOS_PATH, os.O_RDONLY)
+    try:
+        return struct.unpack("=i", os.read(fd, 4))[0]
+    finally:
+        os.close(fd)
+
+
+@pytest.mark.skipif(not os.access(rto.PM_QOS_PATH, os.W_OK), reason="no writable /dev/cpu_dma_latency here")
+def test_real_cpu_latency_request_is_the_systems_until_released():
+    """Reading the device gives the kernel's effective request (the strictest of all holders)."""
+    before = _system_cpu_latency_us()
+    if before == 0:
+        pytest.skip("another process holds a 0 us request: ours could not be seen")
+    out, fd = rto.request_cpu_latency(0)
+    try:
+        assert out.granted and _system_cpu_latency_us() == 0
+    finally:
+        rto.release_cpu_latency(fd)
+    assert _system_cpu_latency_us() == before

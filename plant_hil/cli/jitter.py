@@ -37,6 +37,9 @@ def register(sub) -> None:
                                                "socketcan:vcan0 | any python-can interface:channel")
     p.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority (ECU and cyclictest)")
     p.add_argument("--cpu", type=int, default=None, help="CPU for the ECU with --policy fifo (default: the last)")
+    p.add_argument("--cpu-latency-us", type=int, default=0,
+                   help="with --policy fifo: the PM QoS CPU latency request ECU and vehicle hold while they run, us "
+                        "(default 0, as cyclictest's: idle CPUs poll; cyclictest gets the same); negative: none")
     p.add_argument("--link-faults", type=Path, default=None,
                    help="TOML: delay/jitter/drop on the sensor and command paths (plant_hil.nodes.link_faults)")
     p.add_argument("--no-cyclictest", action="store_true", help="skip the cyclictest baseline")
@@ -58,6 +61,7 @@ def run(args) -> int:
                              miss_threshold_us=args.miss_threshold_us, controller=args.controller,
                              bus=args.bus,
                              cyclictest=not args.no_cyclictest, priority=args.priority, cpu=args.cpu,
+                             cpu_latency_us=args.cpu_latency_us,
                              link_faults=args.link_faults, record=args.record, figures=not args.no_figures)
     except ValueError as exc:
         print(f"abs-hil jitter: error: {exc}", file=sys.stderr)

@@ -58,10 +58,14 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>-<mode>)")
     p.add_argument("--rt", dest="rt", action="store_true", default=None,
                    help="default in real time: ECU and vehicle try SCHED_FIFO (80 / 70), both pinned to the last CPU, "
-                        "mlockall and gc freeze; what is granted is reported (ecu_report.json, plant_report.json), "
-                        "a refusal only costs jitter")
+                        "mlockall, gc freeze and a CPU latency request; what is granted is reported (ecu_report.json, "
+                        "plant_report.json), a refusal only costs jitter")
     p.add_argument("--no-rt", dest="rt", action="store_false",
                    help="SCHED_OTHER for both loops (what an unprivileged user gets anyway)")
+    p.add_argument("--cpu-latency-us", type=int, default=0,
+                   help="PM QoS CPU latency request held while the loops run, us: by ECU and vehicle with --rt in "
+                        "real time, by the runner in lockstep (default 0, as cyclictest: idle CPUs poll instead of "
+                        "halting, and spin); negative: leave the system's idle policy alone")
     p.add_argument("--sync", choices=("sensor", "free"), default=None,
                    help="real time, the ECU's schedule: sensor (default) = phase-locked to and released by the "
                         "WheelSpeed frame, with its own deadline; free = a free-running fixed-rate loop")
@@ -95,7 +99,7 @@ def run(args) -> int:
                       record=not args.no_record, rt=(args.mode == "realtime") if args.rt is None else args.rt, loop=args.loop, precise_margin_us=args.precise_margin_us,
                       figures=not args.no_figures, timeout_s=args.timeout_s,
                       dashboard=args.dashboard or args.viewer is not None, viewer=args.viewer,
-                      faults=args.faults,
+                      faults=args.faults, cpu_latency_us=args.cpu_latency_us,
                       extra_ecu_args=["--sync", args.sync] if args.sync else [])
     try:
         s = run_bus(opts)

@@ -6,8 +6,9 @@ feed to the same ``summarize()`` as our own lateness, so both sides use one perc
 cyclictest's latency is the same quantity as our lateness: wake time - absolute deadline on
 CLOCK_MONOTONIC, sleeping with clock_nanosleep(TIMER_ABSTIME).
 
-By default ``--default-system`` is passed so cyclictest does not hold /dev/cpu_dma_latency at 0 during
-its run: our loop does not, and the comparison should differ only in the language.
+cyclictest holds the same PM QoS CPU latency request as our loop held (``--latency=US``), or none
+(``--default-system``, its power management left alone) when our loop held none: the comparison should differ
+only in the language.
 
 Install (CI): ``apt-get install -y --no-install-recommends rt-tests``. rt-tests 2.4 (Debian 12) exits 1
 with "Unable to change scheduling policy!" without CAP_SYS_NICE even for ``--policy other``; that comes back
@@ -73,13 +74,14 @@ def build_command(
     priority: int = 80,
     cpu: int | None = None,
     lock_memory: bool = False,
-    tune_system: bool = False,
+    cpu_latency_us: int | None = None,
     executable: str = "cyclictest",
 ) -> list:
     """cyclictest argv for one thread at ``period_s`` (s, rounded to whole us) for ``loops`` cycles.
 
     policy "fifo": ``-p PRIORITY --policy fifo``; policy "other": ``-p 0 --policy other``.
-    cpu -> ``-a CPU``; lock_memory -> ``-m``; tune_system False -> ``--default-system``.
+    cpu -> ``-a CPU``; lock_memory -> ``-m``; cpu_latency_us N -> ``--latency=N`` (its PM QoS request),
+    None -> ``--default-system`` (no request).
     """
     interval_us = round(period_s * 1e6)
     if interval_us < 1:
@@ -99,8 +101,12 @@ def build_command(
         cmd += ["-a", str(int(cpu))]
     if lock_memory:
         cmd.append("-m")
-    if not tune_system:
+    if cpu_latency_us is None:
         cmd.append("--default-system")
+    else:
+        if cpu_latency_us < 0:
+            raise ValueError(f"cpu_latency_us must be >= 0 or None, got {cpu_latency_us!r}")
+        cmd.append(f"--latency={int(cpu_latency_us)}")
     return cmd
 
 
@@ -119,7 +125,7 @@ def run_cyclictest(
     lock_memory: bool = False,
     miss_threshold_ns: int | None = None,
     timeout_s: float | None = None,
-    tune_system: bool = False,
+    cpu_latency_us: int | None = None,
     executable: str = "cyclictest",
 ) -> CyclictestRun:
     """Run cyclictest and summarise its latency like our lateness. Never raises for a missing tool.
@@ -128,6 +134,7 @@ def run_cyclictest(
         period_s: interval, s. loops: cycles to measure. policy/priority/cpu/lock_memory: as our loop's.
         miss_threshold_ns: passed to summarize(), ns.
         timeout_s: kill it after this long, s; default loops * period_s * 2 + 5 s.
+        cpu_latency_us: the PM QoS CPU latency request our loop held (cyclictest holds the same), or None.
 
     Returns:
         CyclictestRun; ``summary`` is None and ``reason`` says why when cyclictest is missing, refused
@@ -137,7 +144,7 @@ def run_cyclictest(
     meta = {"policy": policy, "period_ns": round(period_s * 1e9), "loops": int(loops)}
     if exe is None:
         return CyclictestRun(None, f"{executable} not found on PATH (apt-get install rt-tests)", **meta)
-    cmd = build_command(period_s, loops, policy, priority, cpu, lock_memory, tune_system, exe)
+    cmd = build_command(period_s, loops, policy, priority, cpu, lock_memory, cpu_latency_us, exe)
     if timeout_s is None:
         timeout_s = loops * period_s * 2.0 + 5.0
     try:

@@ -53,6 +53,7 @@ class JitterOptions:
     cyclictest: bool = True
     priority: int = 80
     cpu: int | None = None  # default: the ECU's (the last CPU)
+    cpu_latency_us: int = 0  # with fifo: PM QoS request of ECU and vehicle (and cyclictest's --latency); < 0: none
     link_faults: Path | None = None
     record: bool = False  # bus log off by default: the recorder doubles the remote server's work per frame
     figures: bool = True
@@ -189,6 +190,7 @@ def run_jitter(opts: JitterOptions) -> dict:
                              mode="realtime", record=opts.record, rt=(opts.policy == "fifo"), loop=opts.loop,
                              precise_margin_us=opts.precise_margin_us, miss_threshold_us=opts.threshold_us,
                              figures=False, extra_ecu_args=ecu_args, extra_plant_args=plant_args,
+                             cpu_latency_us=opts.cpu_latency_us,
                              progress=opts.progress))
     doc = analyse_run(out, period_ns, thr_ns)
     rt = doc.get("ecu_rt_options")
@@ -199,8 +201,11 @@ def run_jitter(opts: JitterOptions) -> dict:
     if opts.cyclictest:
         cpu = (rt.get("cpus") or [None])[0] if (rt and _granted(rt, "affinity")) else None
         loops = max(1, int((doc["ecu"] or {}).get("cycles") or round(opts.seconds * opts.rate_hz)))
+        # cyclictest under the same CPU latency request as our loop had (its own --latency), or none.
+        held = opts.cpu_latency_us if (opts.policy == "fifo" and _granted(rt, "cpu_dma_latency")) else None
         cyc = ct.run_cyclictest(opts.period_s, loops, policy="fifo" if fifo else "other", priority=opts.priority,
-                                cpu=cpu, lock_memory=fifo and _granted(rt, "mlockall"), miss_threshold_ns=thr_ns)
+                                cpu=cpu, lock_memory=fifo and _granted(rt, "mlockall"), miss_threshold_ns=thr_ns,
+                                cpu_latency_us=held)
     lat = (doc["ecu"] or {}).get("lateness")
     doc = {
         "tool": "abs-hil jitter",
@@ -263,6 +268,14 @@ def _r(v) -> str:
     return "    -" if v is None else f"{v:5.2f}"
 
 
+def _latency_text(doc: dict) -> str:
+    """The ECU's PM QoS CPU latency request as the report line says it: held (N us), refused (why) or none."""
+    out = (((doc.get("ecu_rt_options") or {}).get("options") or {}).get("cpu_dma_latency")) or {}
+    if not out.get("requested"):
+        return "none"
+    return f"{out.get('value')} us held" if out.get("granted") else f"refused ({out.get('error')})"
+
+
 def format_report(doc: dict) -> str:
     """The human summary `abs-hil jitter` prints."""
     m = doc["machine"]
@@ -272,7 +285,8 @@ def format_report(doc: dict) -> str:
              f"{m['loadavg_1_5_15']} after",
              f"ECU loop: {1e9 / doc['period_ns']:g} Hz {o['loop']}"
              + (f" (margin {o['precise_margin_us']:g} us)" if o["loop"] == "precise" else "")
-             + f", policy asked {o['policy']}, granted {doc['policy_granted']}; miss = wake > "
+             + f", policy asked {o['policy']}, granted {doc['policy_granted']}, CPU latency request "
+             + _latency_text(doc) + "; miss = wake > "
              f"{doc['miss_threshold_ns'] / 1000:g} us late or a skipped deadline"]
     e = doc.get("ecu")
     if e:

@@ -32,3 +32,6 @@ class RunOptions:
     faults: Path | None = None  # fault file (plant_hil.faults.config): injector node, path faults, events
     # lockstep: ECU and vehicle share one CPU, the listeners get the others (plant_hil.runs.lockstep_affinity)
     pin_lockstep: bool = True
+    # PM QoS CPU latency request, us (ecu.rt.rt_options): held by ECU and vehicle with rt in real time, by the
+    # runner for a lockstep run; 0 = idle CPUs poll (cyclictest's default); < 0: none
+    cpu_latency_us: int = 0

@@ -70,14 +70,15 @@ def stalls_summary(plant_report: dict, ecu_report: dict) -> dict | None:
             "ecu_rt": (ecu_report.get("rt_options") or {}).get("policy")}
 
 
-def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float, faults: dict | None = None) -> dict:
+def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float, faults: dict | None = None,
+                 extra: dict | None = None) -> dict:
     """Merge the nodes' measurements into summary.json, trace.csv, timing.json and the figures.
 
     What is said about the ECU comes from what survives kill -9 (``plant_hil.runs.ecu_record``): its report at a
     clean exit, else the trace it streamed to disk up to its last cycle (switches cut to those the bus log
     shows), else the bus log's EcuSwitchEvents; ``summary["ecu_record"]["source"]`` names it. After a restart
     the ECU's files are the last instance's: the ECU columns of trace.csv are left empty, switches come from
-    the bus log.
+    the bus log. ``extra``: the runner's own entries for the summary (its CPU latency request).
     """
     from plant_hil.runs.ecu_record import ecu_record
 
@@ -109,7 +110,8 @@ def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float,
                     "first_fallback_s": plant_report["first_fallback_s"],
                     "stalls": stalls_summary(plant_report, ecu_report),
                     "ecu_outcome": ecu_report["outcome"], "plant_outcome": plant_report["outcome"],
-                    "ecu_record": {k: v for k, v in rec.items() if k not in ("report", "trace", "switch_events")}})
+                    "ecu_record": {k: v for k, v in rec.items() if k not in ("report", "trace", "switch_events")},
+                    **(extra or {})})
     if faults is not None:
         summary["faults"] = fault_summary(faults, plant_report, plant_tr, ecu_report,
                                            out / "bus.log" if opts.record else None, cfg.period_s, out / "plant")

@@ -17,6 +17,7 @@ import signal
 import time
 
 from ecu.comms.bus import release_run_spec
+from ecu.rt.rt_options import release_cpu_latency, request_cpu_latency
 from plant_hil.faults.events import RunClock
 from plant_hil.nodes.bus_server import BusServer
 from plant_hil.runs.fault_schedule import Schedule, finish_fault_log, load_plan, raise_on_bus_stop_failure, toml_tables
@@ -68,6 +69,8 @@ def run(opts: RunOptions) -> dict:
     t_start = time.monotonic()
     fault_log: dict = {}
     spec: str | None = None
+    pm_qos_fd: int | None = None
+    extra: dict = {}
     plant_args = list(opts.extra_plant_args)
     if plan is not None and plan.path_tables:
         link_file = out / "link_faults.toml"
@@ -115,7 +118,7 @@ def run(opts: RunOptions) -> dict:
                     "--precise-margin-us", str(opts.precise_margin_us),
                     "--nvm", str(out / "ecu_nvm")]  # DTC memory + calibration: survive kill -9 / restart_ecu
         if opts.rt:
-            ecu_args.append("--rt")
+            ecu_args += ["--rt", "--cpu-latency-us", str(opts.cpu_latency_us)]
         ecu_args += opts.extra_ecu_args
         ecu = procs.start("ecu", ecu_args, ready_timeout_s=opts.ready_timeout_s)
         say(f"ecu: {opts.controller.upper()} in {opts.mode} (pid {ecu.proc.pid}); vehicle: {scenario.name}")
@@ -125,7 +128,7 @@ def run(opts: RunOptions) -> dict:
             # The vehicle's loop too: SCHED_FIFO below the ECU, above everything else. With the sleeping loop on
             # the ECU's CPU, so a stall of that CPU stalls both (the vehicle holds the command through it) instead
             # of starving one; with the spinning loop (precise) on another CPU, else the ECU's spin starves it.
-            plant_args.append("--rt")
+            plant_args += ["--rt", "--cpu-latency-us", str(opts.cpu_latency_us)]
             if "--cpu" not in plant_args:
                 n_cpu = os.cpu_count() or 1
                 ea = opts.extra_ecu_args  # the ECU's --cpu, else the last CPU (as python -m ecu --rt)
@@ -142,6 +145,12 @@ def run(opts: RunOptions) -> dict:
                                [c.proc.pid for c in procs.children if c is not ecu and c is not plant])
             if pin is not None:
                 say(f"lockstep: ECU and vehicle on CPU {pin['pair_cpu'][0]}, listeners on {pin['other_cpus']}")
+        if opts.mode == "lockstep" and opts.cpu_latency_us >= 0:
+            # No CPU of the hand-over halts between two frames (measured: 114 -> 90 us a period, paper run).
+            latency, pm_qos_fd = request_cpu_latency(opts.cpu_latency_us)
+            extra["cpu_latency_request"] = dataclasses.asdict(latency)
+            say(f"lockstep: CPU latency request {opts.cpu_latency_us} us "
+                + ("held" if latency.granted else f"refused ({latency.error})"))
         if clock is not None:
             clock.start_wall()
         sched = Schedule(plan, procs, ecu, ecu_args, server, clock, say) if plan is not None else None
@@ -185,6 +194,7 @@ def run(opts: RunOptions) -> dict:
                 if sched.pending:
                     fault_log["not_fired"] = [dataclasses.asdict(ev) for ev in sched.pending]
     finally:
+        release_cpu_latency(pm_qos_fd)
         if clock is not None:
             clock.close()
         procs.stop_all()
@@ -195,5 +205,5 @@ def run(opts: RunOptions) -> dict:
     wall = time.monotonic() - t_start
     if plan is not None:
         fault_log = finish_fault_log(plan, out, fault_log)
-    return build_report(scenario, opts, out, wall, fault_log if plan is not None else None)
+    return build_report(scenario, opts, out, wall, fault_log if plan is not None else None, extra=extra)
 
