@@ -7,11 +7,15 @@ Measured in one run:
     (codec cost of both sides is inside the figure: encode+decode in A and in B);
   * remote bus (``--remote``): the same through a python-can-remote server on 127.0.0.1 (plant_hil.nodes.bus_server);
   * raw: the same 8 bytes over a socketpair(AF_UNIX, SOCK_STREAM) to a child that echoes them (no codec);
+  * raw and unixdgram again while this process holds a PM QoS CPU latency request (``--cpu-latency-us``, 0 by
+    default: what a real-time or lockstep run holds, see ecu.rt.rt_options): idle CPUs then poll, and the
+    figures are the hand-over's without the wake-up of a halted vCPU;
   * codec: encode and decode us per frame, for every frame of the DBC: the compiled codec and, for the ratio,
     the cantools reference (ecu.comms.reference_codec, cantools + crccheck E2E);
   * worst-case bus load of the DBC at 500 kbit/s.
 
-Usage: .venv/bin/python bench/bus_latency.py [--exchanges 2000] [--warmup 200] [--remote] [--cpus 0] [--json F]
+Usage: .venv/bin/python bench/bus_latency.py [--exchanges 2000] [--warmup 200] [--remote] [--cpus 0]
+                                            [--cpu-latency-us 0] [--json F]
 Every wait is bounded (per-exchange timeout, overall deadline); the server and children are always stopped.
 """
 
@@ -33,6 +37,7 @@ if str(_REPO) not in sys.path:
 
 from ecu.comms import codec, dbc  # noqa: E402
 from ecu.comms.bus import open_bus  # noqa: E402
+from ecu.rt.rt_options import release_cpu_latency, request_cpu_latency  # noqa: E402
 from plant_hil.nodes.bus_server import BusServer  # noqa: E402
 
 EXCHANGE_TIMEOUT_S = 2.0
@@ -231,6 +236,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--remote", action="store_true", help="also measure the python-can-remote bus")
     p.add_argument("--cpus", default=None, help="pin this process, the server and the children to these CPUs "
                    "(e.g. 0): on this VM a wake-up of an idle vCPU costs ~60 us, same-CPU hand-offs ~7 us")
+    p.add_argument("--cpu-latency-us", type=int, default=0,
+                   help="also measure raw and unixdgram under this PM QoS CPU latency request (the runs' default "
+                        "0); negative: not")
     p.add_argument("--responder", nargs=2, metavar=("URL", "COUNT"), help=argparse.SUPPRESS)
     p.add_argument("--echo", nargs=2, metavar=("FD", "COUNT"), help=argparse.SUPPRESS)
     ns = p.parse_args(argv)
@@ -256,6 +264,17 @@ def main(argv: list[str] | None = None) -> int:
         spec = f"unixdgram:{tmp}/bus"
         raw = bench_raw(ns.exchanges, ns.warmup)
         udg = bench_bus(spec, ns.exchanges, ns.warmup)
+    held = None
+    if ns.cpu_latency_us >= 0:
+        latency, fd = request_cpu_latency(ns.cpu_latency_us)
+        held = {"request": latency.__dict__}
+        if fd is not None:
+            try:
+                with tempfile.TemporaryDirectory() as tmp:
+                    held["raw"] = bench_raw(ns.exchanges, ns.warmup)
+                    held["unixdgram"] = bench_bus(f"unixdgram:{tmp}/bus", ns.exchanges, ns.warmup)
+            finally:
+                release_cpu_latency(fd)
     remote = bench_remote(ns.exchanges, ns.warmup) if ns.remote else None
 
     def row(label: str, r: dict) -> str:
@@ -268,6 +287,14 @@ def main(argv: list[str] | None = None) -> int:
     print(row("unixdgram bus, WheelSpeed -> BrakeCmd (+codec)", udg))
     print(f"  unixdgram: lost/rejected {udg['lost_or_rejected']}, responder: {udg['responder']}; "
           f"p50 ratio to raw {udg['p50_us'] / raw['p50_us']:.2f}x")
+    if held is not None and "raw" in held:
+        print(f"  with a CPU latency request of {ns.cpu_latency_us} us held (as the runs hold it):")
+        print(row("raw Unix socketpair, 8 B echo", held["raw"]))
+        print(row("unixdgram bus, WheelSpeed -> BrakeCmd (+codec)", held["unixdgram"]))
+        print(f"  unixdgram: lost/rejected {held['unixdgram']['lost_or_rejected']}; p50 ratio to raw "
+              f"{held['unixdgram']['p50_us'] / held['raw']['p50_us']:.2f}x")
+    elif held is not None:
+        print(f"  CPU latency request refused ({held['request']['error']}): not measured with it")
     if remote is not None:
         print(row("remote bus, WheelSpeed -> BrakeCmd (+codec)", remote))
         print(f"  remote: lost/rejected {remote['lost_or_rejected']}, responder: {remote['responder']}; "
@@ -276,7 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     print(dbc.format_bus_load())
     if ns.json:
         ns.json.write_text(json.dumps({"codec": codec_us, "codec_cantools": ref_us, "raw": raw, "unixdgram": udg,
-                                       "remote": remote, "bus_load": dbc.bus_load().load}, indent=2))
+                                       "remote": remote, "with_cpu_latency_request": held,
+                                       "bus_load": dbc.bus_load().load}, indent=2))
     return 0
 
 
