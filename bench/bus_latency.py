@@ -22,6 +22,7 @@ Every wait is bounded (per-exchange timeout, overall deadline); the server and c
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import socket
@@ -267,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     held = None
     if ns.cpu_latency_us >= 0:
         latency, fd = request_cpu_latency(ns.cpu_latency_us)
-        held = {"request": latency.__dict__}
+        held = {"request": dataclasses.asdict(latency)}
         if fd is not None:
             try:
                 with tempfile.TemporaryDirectory() as tmp:
