@@ -1,12 +1,21 @@
-"""QuarterCar.advance inlines BrakeActuator.step and tyre.mu_and_slope (the vehicle's hot loop, issue 10): it must
-give the very same floats as the loop written with those calls, over the whole state space (hypothesis)."""
+"""The vehicle's period step (its hot loop, issue 10) in its three forms gives the very same floats over the whole
+state space (hypothesis): the loop written with calls to BrakeActuator.step and tyre.mu_and_slope, the Python step
+that inlines them (``PythonQuarterCar``), and the compiled kernel (``QuarterCar`` where it was built:
+plant_hil/vehicle/quarter_car_kernel.c)."""
 
 from __future__ import annotations
 
+import math
+import os
+import shutil
+import sysconfig
+
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from plant_hil.vehicle.model import QuarterCar
+from plant_hil.vehicle import model
+from plant_hil.vehicle.model import PythonQuarterCar, QuarterCar
 from plant_hil.vehicle.scenario import load_scenario
 from plant_hil.vehicle.tyre import mu_and_slope
 
@@ -58,8 +67,8 @@ def _reference_advance(car: QuarterCar, torque_cmd_nm: float, b: float, c: float
     car.slip = slip
 
 
-def _car(substeps: int) -> QuarterCar:
-    return QuarterCar(_SC.vehicle, _SC.actuator, _SC.run.control_period_s, substeps, 40.0)
+def _car(substeps: int, cls: type = QuarterCar) -> QuarterCar:
+    return cls(_SC.vehicle, _SC.actuator, _SC.run.control_period_s, substeps, 40.0)
 
 
 def _state(car: QuarterCar) -> tuple:
@@ -75,25 +84,72 @@ _f = st.floats
        b=_f(1.0, 40.0), c=_f(0.5, 2.5), d=_f(0.05, 1.3), e=_f(-2.0, 1.0), substeps=st.sampled_from([1, 4, 7]),
        periods=st.integers(1, 5), stopped=st.booleans())
 def test_advance_equals_the_loop_with_calls(v, w_ratio, torque0, cmd, b, c, d, e, substeps, periods, stopped):
-    fast, ref = _car(substeps), _car(substeps)
-    for car in (fast, ref):
+    fast, py, ref = _car(substeps), _car(substeps, PythonQuarterCar), _car(substeps, PythonQuarterCar)
+    for car in (fast, py, ref):
         car.speed_mps = v
         car.wheel_speed_radps = w_ratio * v / car._r
         car.actuator.torque_nm = torque0
         car.stopped = stopped
     for _ in range(periods):
         fast.advance(cmd, b, c, d, e)
+        py.advance(cmd, b, c, d, e)
         _reference_advance(ref, cmd, b, c, d, e)
-        assert repr(_state(fast)) == repr(_state(ref))  # repr: bit-exact floats, NaN == NaN
+        assert repr(_state(py)) == repr(_state(ref))  # repr: bit-exact floats, NaN == NaN
+        assert repr(_state(fast)) == repr(_state(ref))
 
 
 def test_a_whole_stop_is_bit_identical():
-    fast, ref = _car(4), _car(4)
+    fast, py, ref = _car(4), _car(4, PythonQuarterCar), _car(4, PythonQuarterCar)
     for k in range(20000):
         if fast.stopped:
             break
         cmd = 400.0 + 1200.0 * ((k * 37) % 100) / 100.0
-        fast.advance(cmd, 10.0, 1.9, 0.9 if k < 1500 else 0.2, 0.97)
+        for car in (fast, py):
+            car.advance(cmd, 10.0, 1.9, 0.9 if k < 1500 else 0.2, 0.97)
         _reference_advance(ref, cmd, 10.0, 1.9, 0.9 if k < 1500 else 0.2, 0.97)
-        assert repr(_state(fast)) == repr(_state(ref))
-    assert fast.stopped and ref.stopped
+        assert repr(_state(fast)) == repr(_state(ref)) == repr(_state(py))
+    assert fast.stopped and ref.stopped and py.stopped
+
+
+def test_the_kernel_is_built_where_a_compiler_is():
+    """setup.py builds the kernel as optional: a failed build must not pass unnoticed where it should work."""
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        pytest.skip(f"no C compiler ({cc}) on this machine: the vehicle runs its Python step")
+    if os.environ.get("ABS_HIL_KERNELS") == "python":
+        pytest.skip("ABS_HIL_KERNELS=python: the Python reference was asked for")
+    assert model.KERNEL == "compiled", "a C compiler is here but plant_hil/vehicle/quarter_car_kernel.c was not built"
+    assert type(_car(4)).__mro__[2].__module__ == "plant_hil.vehicle.quarter_car_kernel"
+
+
+@pytest.mark.parametrize("field, value, error", [("_floor", 0.0, ZeroDivisionError), ("_j", 0.0, ZeroDivisionError),
+                                                 ("_m", 0.0, ZeroDivisionError)])
+def test_the_kernel_raises_where_the_python_step_raises(field, value, error):
+    states = []
+    for cls in (QuarterCar, PythonQuarterCar):
+        car = _car(4, cls)
+        car.speed_mps = car.wheel_speed_radps = 0.0
+        if field != "_floor":
+            car.speed_mps = 10.0
+            car.wheel_speed_radps = 10.0 / car._r
+        setattr(car, field, value)
+        with pytest.raises(error):
+            car.advance(800.0, 10.0, 1.9, 0.9, 0.97)
+        states.append(repr(_state(car)))
+    assert states[0] == states[1]
+    for cls in (QuarterCar, PythonQuarterCar):  # C = inf at a slip > 0: sin(inf)
+        car = _car(4, cls)
+        car.wheel_speed_radps *= 0.8
+        with pytest.raises(ValueError, match="math domain error"):
+            car.advance(800.0, 10.0, math.inf, 0.9, 0.97)
+
+
+def test_the_kernel_takes_what_python_arithmetic_takes():
+    fast, py = _car(4), _car(4, PythonQuarterCar)
+    fast.advance(800, 10, 2, 1, 0)  # ints
+    py.advance(800, 10, 2, 1, 0)
+    assert repr(_state(fast)) == repr(_state(py))
+    with pytest.raises(TypeError):
+        fast.advance("800", 10.0, 1.9, 0.9, 0.97)
+    with pytest.raises(TypeError):
+        fast.advance(800.0, 10.0, 1.9, 0.9)

@@ -10,6 +10,7 @@ identifies the surface and the slip target follows its peak slip (derivation in 
 
 from __future__ import annotations
 
+import os
 from enum import IntEnum
 from math import exp, nan, sqrt
 
@@ -17,6 +18,17 @@ from ecu.config import ControllerConfig
 from ecu.core.adaptive_law import adaptation_rate, adaptive_control, project, supervisory_control
 from ecu.core.lyapunov_switching import ParameterErrorEstimator, select_model
 from ecu.core.slip_model import input_gain, mf_shape, peak_slip, regressor
+
+try:  # the compiled one-shape update (setup.py builds it where a C compiler is found; controller_kernel.c)
+    from ecu.core import controller_kernel as _kernel
+except ImportError:  # pragma: no cover - depends on the install
+    _kernel = None  # type: ignore[assignment]
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)
+    _kernel = None  # type: ignore[assignment]
+
+#: Which update the controller runs: "compiled" (controller_kernel.c; one regressor shape, the Python update with
+#: slip_target = "peak") or "python" (PyAbsController.update).
+KERNEL = "compiled" if _kernel is not None else "python"
 
 
 class EcuMode(IntEnum):
@@ -27,8 +39,11 @@ class EcuMode(IntEnum):
     FAILSAFE = 2
 
 
-class AbsController:
+class PyAbsController:
     """One wheel's slip controller.  ``multiple_models=False`` is ACS, ``True`` is ACM.
+
+    The reference: the compiled controller (``AbsController`` where ``KERNEL == "compiled"``) runs the same
+    operations in the same order for one regressor shape, and is tested bit-identical to this one.
 
     After :meth:`update`, these attributes describe the period just computed: ``slip``, ``error``
     (lambda_d - lambda), ``mu_hat`` (theta_hat used for this command; ``theta_hat`` is already the next one), ``theta_ls`` (LS estimate, NaN until
@@ -457,3 +472,18 @@ class AbsController:
                 for i in range(len(self._probed)):
                     self._probed[i] = False
                 self._start_probe(s, inn)
+
+
+if _kernel is not None:
+    class AbsController(_kernel.AbsControllerCore, PyAbsController):
+        """:class:`PyAbsController` whose one-shape update is compiled (controller_kernel.c; bit-identical to it);
+        with ``slip_target = "peak"`` it runs the Python update (``_reference_update``)."""
+
+        _reference_update = PyAbsController.update
+
+        def __init__(self, config: ControllerConfig, multiple_models: bool):
+            self._mode_active = EcuMode.ACTIVE
+            self._mode_passive = EcuMode.PASSIVE
+            super().__init__(config, multiple_models)
+else:  # pragma: no cover - depends on the install
+    AbsController = PyAbsController  # type: ignore[misc]

@@ -53,14 +53,37 @@ Which data may move the switch (the paper's "if the estimation converges").  (42
 
 from __future__ import annotations
 
+import os
+from collections.abc import Sequence
 from math import exp, nan, sqrt
+
+try:  # the compiled estimator (setup.py builds it where a C compiler is found; estimator_kernel.c)
+    from ecu.core import estimator_kernel as _kernel
+except ImportError:  # pragma: no cover - depends on the install
+    _kernel = None  # type: ignore[assignment]
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)
+    _kernel = None  # type: ignore[assignment]
 
 # Rebuild the running window sums from the ring every this many pushes, so float drift stays bounded.
 _RESUM_EVERY = 4096
 
+#: Which estimator the controller runs: "compiled" (estimator_kernel.c) or "python" (PyParameterErrorEstimator).
+KERNEL = "compiled" if _kernel is not None else "python"
 
-class ParameterErrorEstimator:
+
+def _plain_sum(xs: list[float]) -> float:
+    """Left-to-right sum from 0.0: what ``sum`` does on Python 3.11 (3.12 compensates), and what the kernel does."""
+    acc = 0.0
+    for x in xs:
+        acc += x
+    return acc
+
+
+class PyParameterErrorEstimator:
     """Filtered regressors (37) and the windowed least-squares estimates (40) of one or more shapes. Pure, preallocated.
+
+    The reference: the compiled estimator (``ParameterErrorEstimator`` where ``KERNEL == "compiled"``) does the
+    same operations in the same order, and is tested bit-identical to this one.
 
     ``n_shapes`` regressors share the measured side z.  After each :meth:`update`: ``theta_ls`` (shape 0),
     ``excitation`` (W of shape 0, 1/s), and per shape ``theta_all``, ``resid_all`` (R_s), ``bias_all`` (bias bound),
@@ -184,7 +207,7 @@ class ParameterErrorEstimator:
         self._unc_prev = bu_unc
         self._phi_prev[0] = phi
 
-    def update_shapes(self, slip: float, phis: list[float], bu: float, bu_unc: float = 0.0) -> None:
+    def update_shapes(self, slip: float, phis: Sequence[float], bu: float, bu_unc: float = 0.0) -> None:
         """As :meth:`update` with one regressor per shape (``phis[s]``)."""
         if self._has_prev:
             a = self._alpha
@@ -232,10 +255,10 @@ class ParameterErrorEstimator:
     def _resum(self) -> None:
         self._pushes = 0
         for s in range(self._k):
-            self._sum_zz[s] = sum(self._zz[s])
-            self._sum_zy[s] = sum(self._zy[s])
-            self._sum_zu[s] = sum(self._zu[s])
-        self._sum_yy = sum(self._yy)
+            self._sum_zz[s] = _plain_sum(self._zz[s])
+            self._sum_zy[s] = _plain_sum(self._zy[s])
+            self._sum_zu[s] = _plain_sum(self._zu[s])
+        self._sum_yy = _plain_sum(self._yy)
 
     def _fit(self) -> None:
         dt = self._dt
@@ -264,6 +287,23 @@ class ParameterErrorEstimator:
         """sqrt(R_s): RMS misfit of the best theta of ``shape`` over the window, in theta units."""
         r = self.resid_all[shape]
         return sqrt(r) if r == r else nan
+
+
+if _kernel is not None:
+    class ParameterErrorEstimator(_kernel.ParameterErrorEstimatorCore):
+        """:class:`PyParameterErrorEstimator`, its update compiled (estimator_kernel.c); bit-identical to it."""
+
+        __slots__ = ()
+
+        def __init__(self, period_s: float, filter_a: float, window_samples: int, n_shapes: int = 1):
+            super().__init__(period_s, exp(-filter_a * period_s), window_samples, n_shapes)
+
+        def spread(self, shape: int = 0) -> float:
+            """sqrt(R_s): RMS misfit of the best theta of ``shape`` over the window, in theta units."""
+            r = self.resid_all[shape]
+            return sqrt(r) if r == r else nan
+else:  # pragma: no cover - depends on the install
+    ParameterErrorEstimator = PyParameterErrorEstimator  # type: ignore[misc]
 
 
 def lyapunov_estimates(error: float, theta_hat: float, theta_ls: float, models: tuple[float, ...], p: float,

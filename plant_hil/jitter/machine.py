@@ -13,6 +13,9 @@ import subprocess
 import sys
 from typing import Any
 
+from ecu.core import lyapunov_switching
+from plant_hil.vehicle import model as vehicle_model
+
 __all__ = ["machine_context"]
 
 
@@ -127,6 +130,8 @@ def machine_context(rt_report: Any = None) -> dict:
             "version": platform.python_version(),
             "implementation": platform.python_implementation(),
             "executable": sys.executable,
+            # the compiled kernels in use, else their Python references (setup.py; ABS_HIL_KERNELS=python)
+            "kernels": {"estimator": lyapunov_switching.KERNEL, "quarter_car": vehicle_model.KERNEL},
         },
         "policy": policy,
     }

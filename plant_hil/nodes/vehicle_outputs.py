@@ -14,6 +14,7 @@ from ecu.comms.codec import RejectReason
 from ecu.measurement import write_columns_csv
 from plant_hil.jitter.latency import latency_report
 from plant_hil.nodes.vehicle_node import VehicleNode
+from plant_hil.vehicle import model
 
 
 def write_plant_outputs(out: Path, node: VehicleNode, outcome: str, *, mode: str, wall_s: float, record=None,
@@ -28,6 +29,7 @@ def write_plant_outputs(out: Path, node: VehicleNode, outcome: str, *, mode: str
     rc = node.receiver.reject_counts
     report = {"scenario": node.scenario.name, "mode": mode, "outcome": outcome, "error": st.error,
               "wall_s": wall_s, "vehicle": node.veh.outcome(),
+              "physics_kernel": model.KERNEL,  # "compiled" or "python" (setup.py; the same numbers)
               "frames": {"wheel_speed_produced": st.produced_wheel, "wheel_speed_sent": st.sent_wheel,
                          "truth_sent": st.sent_truth,
                          "commands_used": st.commands_used, "command_rx_accepted": node.receiver.accepted,

@@ -7,16 +7,37 @@ stiff as v -> 0: its time constant is J v / (r^2 F_z dmu/dlambda)), the vehicle 
 
 from __future__ import annotations
 
+import os
 import random
 from math import atan, cos, exp, inf, pi, sin
 
 from plant_hil.vehicle.config import ActuatorParams, SensorParams, VehicleParams
 
+try:  # the compiled period step (setup.py builds it where a C compiler is found)
+    from plant_hil.vehicle import quarter_car_kernel as _kernel
+except ImportError:  # pragma: no cover - depends on the install
+    _kernel = None
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)
+    _kernel = None
 
-class BrakeActuator:
-    """First-order lag with a rate limit, clamped to [0, torque_max]; exact lag discretisation per substep."""
+#: Which period step the vehicle runs: "compiled" (quarter_car_kernel.c) or "python" (PyQuarterCarState.advance).
+KERNEL: str
+
+
+class PyBrakeActuatorState:
+    """The actuator's state in Python (the compiled kernel's ``BrakeActuatorCore`` holds the same as C doubles)."""
 
     __slots__ = ("_beta", "_rate_step", "_tmax", "torque_nm")
+
+
+class _ActuatorMethods:
+    """First-order lag with a rate limit, clamped to [0, torque_max]; exact lag discretisation per substep."""
+
+    __slots__ = ()
+    _beta: float
+    _rate_step: float
+    _tmax: float
+    torque_nm: float
 
     def __init__(self, params: ActuatorParams, substep_s: float):
         self._beta = 1.0 if params.tau_s == 0.0 else 1.0 - exp(-substep_s / params.tau_s)
@@ -39,42 +60,14 @@ class BrakeActuator:
         return t
 
 
-class QuarterCar:
-    """m v' = -F_x, J w' = r F_x - T_b, F_x = F_z mu(lambda); w >= 0 (a locked wheel stays locked while T_b >= r F_x)."""
+class PyQuarterCarState:
+    """The quarter car's state and period step in Python: the reference the compiled kernel
+    (``quarter_car_kernel.c``, the same operations in the same order) is tested bit-identical against, and the
+    step that runs where the kernel was not built."""
 
     __slots__ = ("_m", "_j", "_r", "_fz", "_floor", "_stop", "_n", "_h", "actuator", "speed_mps",
                  "wheel_speed_radps", "distance_m", "wheel_angle_rad", "time_s", "stopped", "stop_time_s",
                  "friction_force_n", "slip")
-
-    def __init__(self, vehicle: VehicleParams, actuator: ActuatorParams, period_s: float, substeps: int,
-                 initial_speed_mps: float):
-        self._m = vehicle.mass_kg
-        self._j = vehicle.wheel_inertia_kgm2
-        self._r = vehicle.wheel_radius_m
-        self._fz = vehicle.normal_load_n
-        self._floor = vehicle.slip_speed_floor_mps
-        self._stop = vehicle.stop_speed_mps
-        self._n = substeps
-        self._h = period_s / substeps
-        self.actuator = BrakeActuator(actuator, self._h)
-        self.speed_mps = initial_speed_mps
-        self.wheel_speed_radps = initial_speed_mps / vehicle.wheel_radius_m
-        self.distance_m = 0.0
-        self.wheel_angle_rad = 0.0
-        self.time_s = 0.0
-        self.stopped = False
-        self.stop_time_s = inf
-        self.friction_force_n = 0.0
-        self.slip = 0.0
-
-    def slip_now(self) -> float:
-        """Slip (v - w r) / max(v, w r, floor) of the current state."""
-        v = self.speed_mps
-        wr = self.wheel_speed_radps * self._r
-        den = v if v > wr else wr
-        if den < self._floor:
-            den = self._floor
-        return (v - wr) / den
 
     def advance(self, torque_cmd_nm: float, b: float, c: float, d: float, e: float) -> None:
         """Integrate one control period holding the command; the road's Magic Formula is (b, c, d, e).
@@ -151,6 +144,75 @@ class QuarterCar:
         self.time_s = t
         self.friction_force_n = fx
         self.slip = slip
+
+
+
+class _CarMethods:
+    """m v' = -F_x, J w' = r F_x - T_b, F_x = F_z mu(lambda); w >= 0 (a locked wheel stays locked while T_b >= r F_x)."""
+
+    __slots__ = ()
+
+    def __init__(self, vehicle: VehicleParams, actuator: ActuatorParams, period_s: float, substeps: int,
+                 initial_speed_mps: float):
+        self._m = vehicle.mass_kg
+        self._j = vehicle.wheel_inertia_kgm2
+        self._r = vehicle.wheel_radius_m
+        self._fz = vehicle.normal_load_n
+        self._floor = vehicle.slip_speed_floor_mps
+        self._stop = vehicle.stop_speed_mps
+        self._n = substeps
+        self._h = period_s / substeps
+        self.actuator = self.actuator_type(actuator, self._h)
+        self.speed_mps = initial_speed_mps
+        self.wheel_speed_radps = initial_speed_mps / vehicle.wheel_radius_m
+        self.distance_m = 0.0
+        self.wheel_angle_rad = 0.0
+        self.time_s = 0.0
+        self.stopped = False
+        self.stop_time_s = inf
+        self.friction_force_n = 0.0
+        self.slip = 0.0
+
+    def slip_now(self) -> float:
+        """Slip (v - w r) / max(v, w r, floor) of the current state."""
+        v = self.speed_mps
+        wr = self.wheel_speed_radps * self._r
+        den = v if v > wr else wr
+        if den < self._floor:
+            den = self._floor
+        return (v - wr) / den
+
+
+class PythonBrakeActuator(_ActuatorMethods, PyBrakeActuatorState):
+    """The brake actuator with its state in Python."""
+
+    __slots__ = ()
+
+
+class PythonQuarterCar(_CarMethods, PyQuarterCarState):
+    """The quarter car stepped in Python (the reference; what runs where the kernel was not built)."""
+
+    __slots__ = ()
+    actuator_type: type = PythonBrakeActuator
+
+
+if _kernel is not None:
+    class BrakeActuator(_ActuatorMethods, _kernel.BrakeActuatorCore):
+        """The brake actuator, its state in the compiled kernel."""
+
+        __slots__ = ()
+
+    class QuarterCar(_CarMethods, _kernel.QuarterCarCore):
+        """The quarter car, stepped by the compiled kernel (bit-identical to ``PythonQuarterCar``)."""
+
+        __slots__ = ()
+        actuator_type: type = BrakeActuator
+
+    KERNEL = "compiled"
+else:
+    BrakeActuator = PythonBrakeActuator  # type: ignore[misc]
+    QuarterCar = PythonQuarterCar  # type: ignore[misc]
+    KERNEL = "python"
 
 
 class WheelSpeedSensor:
