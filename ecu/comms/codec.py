@@ -22,6 +22,7 @@ Measured encode + decode cost: see ``bench/bus_latency.py``.
 from __future__ import annotations
 
 import enum
+import os
 import typing
 from collections.abc import Callable, Iterable, Sequence
 from typing import Annotated, Any, NamedTuple
@@ -33,6 +34,16 @@ from .field_layout import DbcSignal as DbcSignal  # part of this module's public
 from .field_layout import derive_layout
 from .reject import CounterTracker as CounterTracker  # part of this module's public API
 from .reject import RejectReason as RejectReason
+
+try:  # the C codec (setup.py builds it where a C compiler is found; frame_kernel.c)
+    from . import frame_kernel as _frame_kernel
+except ImportError:  # pragma: no cover - depends on the install
+    _frame_kernel = None  # type: ignore[assignment]
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # the generated Python functions only (A/B runs)
+    _frame_kernel = None  # type: ignore[assignment]
+
+#: Whether frames the C codec takes are encoded and decoded by it: "compiled" (frame_kernel.c) or "python".
+KERNEL = "compiled" if _frame_kernel is not None else "python"
 
 
 class EcuMode(enum.IntEnum):
@@ -184,7 +195,7 @@ class FrameCodec:
     """
 
     __slots__ = ("name", "message", "frame_id", "length", "e2e", "fields", "layout", "tuple_cls", "encode",
-                 "decode", "source")
+                 "decode", "source", "py_encode", "py_decode", "native")
 
     def __init__(self, name: str) -> None:
         tuple_cls, layout = derive_layout(name, _TUPLES[name])
@@ -212,6 +223,21 @@ class FrameCodec:
         #: ``decode(msg, tracker=None)``: the decoded values, or why the frame is rejected. Never raises.
         self.decode: Callable[..., Any] = c.decode
         self.source = c.source
+        #: the generated Python functions (the reference; what runs where the C codec does not)
+        self.py_encode, self.py_decode = c.encode, c.decode
+        #: "" where the C codec encodes and decodes this frame, else why not
+        self.native = "not built" if _frame_kernel is None else ""
+        if _frame_kernel is not None:
+            tables, why = compiled.native_tables(msg, fields, e2e_spec, crc_signal=e2e.CRC_SIGNAL)
+            if tables is None:
+                self.native = why
+            else:
+                frame = _frame_kernel.Frame(
+                    msg.frame_id, bool(msg.is_extended_frame), msg.length, tables,
+                    tuple(e2e_spec.data_ids) if e2e_spec is not None else None, c.encode, c.decode, can.Message,
+                    tuple_cls, tuple(_REASONS[r] for r in ("UNKNOWN_ID", "DECODE_ERROR", "BAD_DLC", "BAD_CRC",
+                                                          "OUT_OF_RANGE")))
+                self.encode, self.decode = frame.encode, frame.decode
 
 
 _CODECS: dict[str, FrameCodec] | None = None

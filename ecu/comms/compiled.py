@@ -342,6 +342,62 @@ def compile_frame(message: Message, fields: tuple[FieldSpec, ...], tuple_cls: ty
     return Compiled(ns["encode"], ns["decode"], source)
 
 
+_KINDS = {PHYS: 0, BOOL: 1, ENUM: 2, ROLL: 3}
+
+
+def native_tables(message: Message, fields: tuple[FieldSpec, ...], e2e: E2ESpec | None,
+                  crc_signal: str | None = None) -> tuple[tuple[Any, ...] | None, str]:
+    """The field table of ``ecu.comms.frame_kernel.Frame`` (the C codec) for ``message``, read from the same
+    cantools objects and by the same rules as the generated Python functions, or None and why the frame stays
+    Python (what the C codec does not take: big-endian, float or multiplexed signals, integer scaling, signals
+    over 53 bits, frames over 8 bytes, a conversion that is not a value table)."""
+    signals = {s.name: s for s in message.signals}
+    if message.length > 8:
+        return None, "longer than 8 bytes"
+    if e2e is not None and (len(e2e.data_ids) != 16 or e2e.counter_byte != 1 or crc_signal not in signals
+                            or (signals[crc_signal].start, signals[crc_signal].length) != (0, 8)):
+        return None, "E2E layout other than CRC in byte 0, counter in byte 1, 16 data IDs"
+
+    def exact(x: float) -> bool:  # a constant the C double holds exactly (the Python code compares it exactly)
+        return isinstance(x, float) or float(x) == x
+
+    table = []
+    for f in fields:
+        s = signals[f.signal]
+        if s.byte_order == "big_endian" or s.is_float or s.multiplexer_signal is not None or s.is_multiplexer:
+            return None, f"{s.name}: big-endian, float or multiplexed"
+        if s.length > 53:
+            return None, f"{s.name}: over 53 bits"
+        kind, scale, offset = _conversion_kind(s)
+        if kind == "linint":
+            return None, f"{s.name}: integer scaling"
+        lo = s.minimum if s.minimum is not None else -float("inf")
+        hi = s.maximum if s.maximum is not None else float("inf")
+        tol = abs(s.scale) * 1e-6
+        if not all(exact(x) for x in (lo, hi, scale, offset)):
+            return None, f"{s.name}: a constant that is not a double"
+        check = not lo - tol <= _scaled(s, _raw_min(s)) <= hi + tol or not lo - tol <= _scaled(s, _raw_max(s)) <= hi + tol
+        conv, values = 0, None
+        if f.conv is bool:
+            conv = 1
+        elif f.conv is not None:
+            try:
+                values = {k: f.conv(k) for k in range(int(lo), int(hi) + 1)} if (
+                    s.scale == 1 and s.offset == 0 and hi - lo <= 4096) else None
+            except (ValueError, TypeError):
+                values = None
+            if values is None:
+                return None, f"{s.name}: a conversion that is not a value table"
+            conv = 2
+        table.append((_KINDS[f.kind], 0 if kind == "identity" else 1, conv, s.start, s.length, int(s.is_signed),
+                      int(check), float(lo), float(hi), float(scale), float(offset), float(lo - tol),
+                      float(hi + tol), values))
+    covered = {f.signal for f in fields} | ({crc_signal} if e2e is not None else set())
+    if set(signals) - covered:
+        return None, "a signal without a codec field"
+    return tuple(table), ""
+
+
 def _crc_expr(d: str, length: int, ids: str, counter_byte: int, out: str) -> str:
     """One expression: profile 2 CRC (before xor-out) of payload ``d`` into ``out``."""
     expr = f"T[255 ^ {d}[1]]"
