@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from ecu.app import EcuApplication
 from ecu.config import load_controller_config
-from ecu.core import lyapunov_switching
+from ecu.kernels import kernels
 from ecu.measurement import write_columns_csv
 from ecu.safety import SafetyConfig
 from ecu.typed_config import from_mapping, load_toml
@@ -44,7 +44,7 @@ def write_ecu_outputs(out: Path, app: EcuApplication, outcome: RunOutcome, *, mo
         write_columns_csv(out / "ecu_trace.csv", app.trace.columns())
     report = {"diagnostics": app.diag.report() if app.diag is not None else None, "controller": app.kind, "mode": mode, "bus": bus, "outcome": outcome.reason, "error": outcome.error,
               "wall_s": wall_s, "counters": app.counters(),
-              "estimator_kernel": lyapunov_switching.KERNEL,  # "compiled" or "python" (setup.py; the same numbers)
+              "kernels": kernels(),  # compiled or Python (ecu.kernels; the same numbers either way)
               "switch_events": app.trace.switch_events if app.trace is not None else [],
               "rt_options": rt_report.to_dict() if rt_report is not None else None,
               "loop": outcome.record.counts() if outcome.record is not None else None,

@@ -153,3 +153,25 @@ def test_the_kernel_takes_what_python_arithmetic_takes():
         fast.advance("800", 10.0, 1.9, 0.9, 0.97)
     with pytest.raises(TypeError):
         fast.advance(800.0, 10.0, 1.9, 0.9)
+
+
+@settings(max_examples=300, deadline=None)
+@given(positions=st.lists(st.floats(0.0, 12.0, allow_nan=False), min_size=1, max_size=60),
+       by=st.sampled_from(["time", "distance"]), sort=st.booleans())
+def test_the_road_segment_shortcut_is_index_at(positions, by, sort):
+    """VehicleSim._segment skips road.index_at while the position stays in the segment it found last: the same
+    index for any sequence of positions (monotone as in a run, or not)."""
+    import dataclasses
+
+    from plant_hil.vehicle.rig_vehicle import VehicleSim
+    from plant_hil.vehicle.scenario import RoadProfile, RoadSegment
+
+    road = RoadProfile(by=by, segments=(RoadSegment(0.0, 0.9, "dry"), RoadSegment(1.0, 0.2, "ice"),
+                                        RoadSegment(4.0, 0.9, "dry"), RoadSegment(4.5, 0.5, "wet")))
+    sim = VehicleSim(dataclasses.replace(_SC, road=road))
+    hint = 0
+    for pos in sorted(positions) if sort else positions:
+        t, x = (pos, 99.0) if by == "time" else (99.0, pos)
+        expected = road.index_at(t, x, hint)
+        assert sim._segment(t, x) == expected, (pos, hint)
+        hint = expected

@@ -13,7 +13,7 @@ import subprocess
 import sys
 from typing import Any
 
-from ecu.core import lyapunov_switching
+from ecu.kernels import kernels
 from plant_hil.vehicle import model as vehicle_model
 
 __all__ = ["machine_context"]
@@ -131,7 +131,7 @@ def machine_context(rt_report: Any = None) -> dict:
             "implementation": platform.python_implementation(),
             "executable": sys.executable,
             # the compiled kernels in use, else their Python references (setup.py; ABS_HIL_KERNELS=python)
-            "kernels": {"estimator": lyapunov_switching.KERNEL, "quarter_car": vehicle_model.KERNEL},
+            "kernels": {**kernels(), "quarter_car": vehicle_model.KERNEL},
         },
         "policy": policy,
     }

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ecu.comms.codec import RejectReason
+from ecu.kernels import kernels
 from ecu.measurement import write_columns_csv
 from plant_hil.jitter.latency import latency_report
 from plant_hil.nodes.vehicle_node import VehicleNode
@@ -29,7 +30,7 @@ def write_plant_outputs(out: Path, node: VehicleNode, outcome: str, *, mode: str
     rc = node.receiver.reject_counts
     report = {"scenario": node.scenario.name, "mode": mode, "outcome": outcome, "error": st.error,
               "wall_s": wall_s, "vehicle": node.veh.outcome(),
-              "physics_kernel": model.KERNEL,  # "compiled" or "python" (setup.py; the same numbers)
+              "kernels": {**kernels(), "quarter_car": model.KERNEL},  # compiled or Python (the same numbers)
               "frames": {"wheel_speed_produced": st.produced_wheel, "wheel_speed_sent": st.sent_wheel,
                          "truth_sent": st.sent_truth,
                          "commands_used": st.commands_used, "command_rx_accepted": node.receiver.accepted,

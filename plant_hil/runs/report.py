@@ -111,6 +111,8 @@ def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float,
                     "stalls": stalls_summary(plant_report, ecu_report),
                     "ecu_outcome": ecu_report["outcome"], "plant_outcome": plant_report["outcome"],
                     "ecu_record": {k: v for k, v in rec.items() if k not in ("report", "trace", "switch_events")},
+                    # what each node ran: compiled kernels or their Python references (the same numbers)
+                    "kernels": {"ecu": ecu_report.get("kernels"), "vehicle": plant_report.get("kernels")},
                     **(extra or {})})
     if faults is not None:
         summary["faults"] = fault_summary(faults, plant_report, plant_tr, ecu_report,

@@ -34,6 +34,8 @@ class VehicleSim:
         self.max_periods = int(round(run.max_time_s / run.control_period_s)) + 1
         self._r = scenario.vehicle.wheel_radius_m
         self._seg = 0
+        self._by_time = scenario.road.by == "time"
+        self._seg_from = self._seg_to = 0.0  # the position range [from, to) of segment _seg, once looked up
         self._cols = [array("d", bytes(8 * self.max_periods)) for _ in PLANT_COLUMNS]
         self.k = 0
 
@@ -47,11 +49,24 @@ class VehicleSim:
         """The vehicle stopped, or the run reached max_time_s."""
         return self.car.stopped or self.k >= self.max_periods
 
+    def _segment(self, time_s: float, distance_m: float) -> int:
+        """``road.index_at(time_s, distance_m, hint)``; while the position stays inside the segment found last
+        (start <= pos < next start: what index_at returns then), without the call."""
+        pos = time_s if self._by_time else distance_m
+        if self._seg_from <= pos < self._seg_to:
+            return self._seg
+        i = self._seg = self.road.index_at(time_s, distance_m, self._seg)
+        segs = self.road.segments
+        self._seg_from = segs[i].start
+        self._seg_to = segs[i + 1].start if i + 1 < len(segs) else float("inf")
+        if not self._seg_from <= pos:  # index_at fell back to segment 0 (before the first start): look up again
+            self._seg_from = self._seg_to = 0.0
+        return i
+
     @property
     def mu_true(self) -> float:
         """True peak friction under the wheel now."""
-        self._seg = self.road.index_at(self.time_s, self.car.distance_m, self._seg)
-        return self._shapes[self._seg].d
+        return self._shapes[self._segment(self.time_s, self.car.distance_m)].d
 
     def measure(self) -> tuple[float, float, float]:
         """(wheel speed rad/s, reference speed m/s, driver demand N m) as sensed at the start of this period."""
@@ -62,8 +77,7 @@ class VehicleSim:
         """Record this period's row, then integrate one period holding ``torque_cmd_nm`` (N m)."""
         car = self.car
         k = self.k
-        self._seg = self.road.index_at(k * self.period_s, car.distance_m, self._seg)
-        sh = self._shapes[self._seg]
+        sh = self._shapes[self._segment(k * self.period_s, car.distance_m)]
         c = self._cols
         c[0][k] = k * self.period_s
         c[1][k] = car.slip_now()

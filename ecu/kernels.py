@@ -1,0 +1,16 @@
+"""Which compiled kernels this install runs (setup.py builds them where a C compiler is found; each is
+bit-identical to its Python reference, so this changes the speed and never the numbers).
+
+``ABS_HIL_KERNELS=python`` in the environment makes every process run the Python references (A/B runs,
+bisecting a difference).
+"""
+
+from __future__ import annotations
+
+from ecu.comms import codec
+from ecu.core import controller, lyapunov_switching
+
+
+def kernels() -> dict[str, str]:
+    """Part -> "compiled" or "python": the codec's hot frames, the controller's one-shape update, the estimator."""
+    return {"codec": codec.KERNEL, "controller": controller.KERNEL, "estimator": lyapunov_switching.KERNEL}
