@@ -61,6 +61,20 @@ class _Mode(enum.IntEnum):
     A = 1
 
 
+class _Flag(enum.IntFlag):
+    B = 2
+
+
+class _Odd(int):
+    """An int whose conversions are not int's: the C codec must leave it to the Python one."""
+
+    def __int__(self):
+        return 0
+
+    def __float__(self):
+        return 0.5
+
+
 class _Msg(can.Message):
     __slots__ = ()
 
@@ -79,14 +93,15 @@ def _value_sets(name, rnd):
             if kind == codec.PHYS:
                 v = lo + rnd.random() * (hi - lo) if u < 0.8 else rnd.choice(
                     (lo - 1.0, hi + 1.0, -0.0, math.nan, math.inf, int(lo), (rnd.randrange(0, 1000) + 0.5) * s.scale,
-                     True, "x", None))
+                     True, _Mode.A, _Odd(3), 2**60, "x", None))
             elif kind == codec.BOOL:
-                v = rnd.choice((True, False, 0, 1, 2, -1, 0.0, 1.5, "", [1], None))
+                v = rnd.choice((True, False, 0, 1, 2, -1, 0.0, 1.5, "", [1], None, _Mode.A, _Odd(0), _Flag.B))
             elif kind == codec.ENUM:
                 v = rnd.randint(int(lo), int(hi)) if u < 0.8 else rnd.choice(
-                    (int(lo) - 1, int(hi) + 1, 1.0, 1.5, math.nan, _Mode.A, True, 2**70, "1"))
+                    (int(lo) - 1, int(hi) + 1, 1.0, 1.5, math.nan, _Mode.A, _Flag.B, _Odd(1), True, 2**70, "1"))
             else:
-                v = rnd.randrange(0, 3 << s.length) if u < 0.8 else rnd.choice((-1, 2.5, 2.0, True, 2**70, None))
+                v = rnd.randrange(0, 3 << s.length) if u < 0.8 else rnd.choice((-1, 2.5, 2.0, True, 2**70, None, _Mode.A,
+                                                                                 _Odd(5), 2**53 + 1))
             vals.append(v)
         out.append(tuple(vals))
         if rnd.random() < 0.05:
@@ -108,6 +123,28 @@ def test_encode_is_the_python_codecs(name):
         paths.add(a[0])
     assert paths == {"ok", "raise"}
     assert _enc(c.encode, iter([0] * len(c.fields))) == _enc(c.py_encode, iter([0] * len(c.fields)))
+
+
+@native
+def test_enum_and_int_values_take_the_c_path():
+    """What the ECU and a user's test pass (an EcuMode, an int for a physical value) is encoded in C: the Python
+    function is not called for it."""
+    c = codec.frame_codec("BrakeCmd")
+    calls = []
+    frame = codec._frame_kernel.Frame  # noqa: SLF001 - a second Frame on a spy, same tables as the codec's
+    from ecu.comms import compiled, e2e
+
+    tables, _ = compiled.native_tables(c.message, c.layout, compiled.E2ESpec(c.e2e.data_ids, 1), e2e.CRC_SIGNAL)
+    spy = frame(c.frame_id, False, c.length, tables, tuple(c.e2e.data_ids), lambda v: calls.append(v) or
+                c.py_encode(v), c.py_decode, can.Message, c.tuple_cls,
+                tuple(codec.RejectReason[r] for r in ("UNKNOWN_ID", "DECODE_ERROR", "BAD_DLC", "BAD_CRC",
+                                                     "OUT_OF_RANGE")))
+    for values in ((987.6, True, codec.EcuMode.ACTIVE, 9, 4, True), (1000, 1, 2, 3, 4, 0)):
+        assert _enc(spy.encode, values) == _enc(c.py_encode, values)
+    assert calls == []
+    with pytest.raises(ValueError, match="expected 0..2, got 7"):  # out of range: the Python function refuses it
+        spy.encode((987.6, True, 7, 9, 4, True))
+    assert len(calls) == 1
 
 
 @native

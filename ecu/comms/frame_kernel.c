@@ -220,18 +220,50 @@ static uint8_t crc_of(const uint8_t *d, int length, const uint8_t *ids)
     return T[c ^ ids[d[1] & 15]];
 }
 
+/* An int the generated code treats as a plain int: int itself, bool, or a subclass that keeps int's conversions,
+ * comparisons and truth value (IntEnum, IntFlag: what int(v), v != int(v), isfinite(v), v < K and `if v` do
+ * on it is what they do on its value). */
+static int plain_int(PyObject *v, int64_t *out)
+{
+    if (!PyLong_CheckExact(v)) {
+        if (!PyLong_Check(v))
+            return 0;
+        PyTypeObject *t = Py_TYPE(v);
+        PyNumberMethods *n = t->tp_as_number, *ln = PyLong_Type.tp_as_number;
+        if (!PyBool_Check(v) && (n == NULL || n->nb_int != ln->nb_int || n->nb_float != ln->nb_float
+                                 || n->nb_index != ln->nb_index || n->nb_bool != ln->nb_bool
+                                 || t->tp_richcompare != PyLong_Type.tp_richcompare))
+            return 0;
+    }
+    int overflow = 0;
+    long long ll = PyLong_AsLongLongAndOverflow(v, &overflow);
+    if (overflow || (ll == -1 && PyErr_Occurred())) {
+        PyErr_Clear();
+        return 0;
+    }
+    if (ll > (1LL << 53) || ll < -(1LL << 53))  /* beyond what a double holds exactly */
+        return 0;
+    *out = ll;
+    return 1;
+}
+
 /* One value to its raw field, or 0 where the Python codec must run (it refuses the value, or its type is not
  * plain). */
 static int to_raw(const Field *f, PyObject *v, uint64_t *out)
 {
     int64_t r;
     double x;
+    int64_t iv;
     if (f->kind == PHYS) {
-        if (!PyFloat_CheckExact(v))
+        if (PyFloat_CheckExact(v)) {
+            x = PyFloat_AS_DOUBLE(v);
+            if (!isfinite(x))
+                return 0;
+        } else if (plain_int(v, &iv)) {
+            x = (double)iv;  /* exact: |iv| <= 2^53 */
+        } else {
             return 0;
-        x = PyFloat_AS_DOUBLE(v);
-        if (!isfinite(x))
-            return 0;
+        }
         if (x < f->lo)
             x = f->lo;
         else if (x > f->hi)
@@ -242,32 +274,16 @@ static int to_raw(const Field *f, PyObject *v, uint64_t *out)
             return 0;
         r = py_round(x);
     } else {
-        int64_t iv;
-        if (PyBool_Check(v)) {
-            iv = v == Py_True;
-        } else if (PyLong_CheckExact(v)) {
-            int overflow = 0;
-            long long ll = PyLong_AsLongLongAndOverflow(v, &overflow);
-            if (overflow || (ll == -1 && PyErr_Occurred())) {
-                PyErr_Clear();
-                return 0;
-            }
-            iv = ll;
-        } else {
+        if (!plain_int(v, &iv))
             return 0;
-        }
         if (f->kind == BOOL) {
             iv = iv != 0;
-        } else {
-            if (iv > (1LL << 53) || iv < -(1LL << 53))
+        } else if (f->kind == ROLL) {
+            if (iv < 0)
                 return 0;
-            if (f->kind == ROLL) {
-                if (iv < 0)
-                    return 0;
-                iv &= (int64_t)((1ULL << f->bits) - 1);
-            } else if (!(f->lo <= (double)iv && (double)iv <= f->hi)) {
-                return 0;
-            }
+            iv &= (int64_t)((1ULL << f->bits) - 1);
+        } else if (!(f->lo <= (double)iv && (double)iv <= f->hi)) {
+            return 0;
         }
         if (f->scaling == SC_LINEAR) {
             x = ((double)iv - f->offset) / f->scale;
