@@ -25,7 +25,9 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 OWN = ("ecu", "plant_hil", "abs_mmac_hil", "__editable__", "_abs_mmac_hil", "__pycache__")
 _IGNORE_ANYWHERE = shutil.ignore_patterns("*.egg-info", "__pycache__", ".pytest_cache", ".mypy_cache", ".ruff_cache",
-                                         ".hypothesis", ".cache")
+                                         ".hypothesis", ".cache", "*.so")  # the wheel builds its own kernels
+KERNELS = ("ecu/comms/frame_kernel", "ecu/core/controller_kernel", "ecu/core/estimator_kernel",
+           "plant_hil/vehicle/quarter_car_kernel")
 _IGNORE_AT_TOP = {".venv", ".git", "build", "dist", "runs", "out"}  # at the top only: plant_hil/runs is a package
 
 
@@ -89,7 +91,7 @@ def installed(tmp_path_factory) -> dict[str, Path]:
           "--disable-pip-version-check", str(whl)], root, env, 300)
     home = root / "empty"
     home.mkdir()
-    return {"venv": venv, "site": site, "cwd": home, "root": root}
+    return {"venv": venv, "site": site, "cwd": home, "root": root, "wheel_names": names}
 
 
 def _env(installed) -> dict[str, str]:
@@ -106,6 +108,24 @@ def test_packages_and_data_come_from_the_wheel(installed):
     for f in out:
         assert Path(f).resolve().is_relative_to(installed["site"].resolve()), f"{f} is not from the installed wheel"
         assert not Path(f).resolve().is_relative_to(REPO), f
+
+
+def test_the_wheel_builds_and_runs_its_compiled_kernels(installed):
+    """setup.py builds the kernels as optional extensions: where a compiler is, the wheel must carry them, and the
+    installed package must run them (not fall back to the Python references unnoticed)."""
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        pytest.skip(f"no C compiler ({cc}): the wheel is pure Python and runs the Python references")
+    names = installed["wheel_names"]
+    for k in KERNELS:
+        assert any(n.startswith(k + ".") and n.endswith(".so") for n in names), f"the wheel lacks {k}"
+    vpy = installed["venv"] / "bin" / "python"
+    code = ("import json; from ecu.kernels import kernels; from plant_hil.vehicle import model, quarter_car_kernel "
+            "as q; print(json.dumps([{**kernels(), 'quarter_car': model.KERNEL}, q.__file__]))")
+    env = {k: v for k, v in _env(installed).items() if k != "ABS_HIL_KERNELS"}
+    ran, so = json.loads(_run([str(vpy), "-c", code], installed["cwd"], env, 120).stdout)
+    assert set(ran.values()) == {"compiled"}, ran
+    assert Path(so).resolve().is_relative_to(installed["site"].resolve()), so
 
 
 def test_abs_hil_without_arguments_from_an_empty_folder(installed):
