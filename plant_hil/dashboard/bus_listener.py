@@ -55,6 +55,7 @@ from typing import Any
 import can
 
 from ecu.comms import codec, dbc
+from ecu.comms.socket_buffer import enlarge_receive_buffer
 from ecu.log import configure_cli_logging
 from plant_hil.dashboard.batcher import MIN_BATCH_S, Batcher
 from plant_hil.dashboard.ecu_clock import EcuClock
@@ -391,6 +392,7 @@ def listen(bus_spec: str | None, rrd_path: str | Path, *, viewer: str | None = N
     # Bus first (a wrong spec fails before anything is started or written); frames queue until we read them.
     diag = (DIAG_RESPONSE_FRAME,) if DIAG_RESPONSE_FRAME in dbc.messages() else ()
     bus = ecu_bus.open_bus(bus_spec, can_filters=dbc.can_filters(*listened_frames(), *diag))
+    enlarge_receive_buffer(bus)  # SocketCAN: the backlog while the viewer draws stays in the kernel
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with DashboardRecorder("abs_hil_bus", rid, rrd_path, viewer=viewer) as dash:

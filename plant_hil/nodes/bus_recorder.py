@@ -20,6 +20,7 @@ from pathlib import Path
 import can
 
 from ecu.comms.bus import listener_spec, open_bus, resolve_bus_spec, shutdown_quietly
+from ecu.comms.socket_buffer import enlarge_receive_buffer
 from ecu.log import configure_cli_logging
 from ecu.process_guard import StopFlag, die_with_parent
 
@@ -47,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
         # writers (~20 us a frame) may fall behind for a while without losing frames.
         queued = spec.interface == "unixdgram"
         bus = open_bus(listener_spec(f"{spec.interface}:{spec.channel}") if queued else args.bus)
+        # SocketCAN: no back-pressure, so a recorder that falls behind (the lockstep pair gets the CPU first)
+        # needs a socket buffer that holds the backlog until it catches up, or the drain after the stop.
+        enlarge_receive_buffer(bus)
     except Exception as exc:  # noqa: BLE001 - process boundary: any driver error opening the bus is exit 3 with its message
         logger.error(f"abs-bus-recorder: error: cannot open bus: {exc}")
         return 3
