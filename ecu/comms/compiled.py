@@ -168,8 +168,7 @@ def compile_frame(message: Message, fields: tuple[FieldSpec, ...], tuple_cls: ty
     for i, f in enumerate(fields):
         s = signals[f.signal]
         v = vs[i]
-        lo = s.minimum if s.minimum is not None else -float("inf")
-        hi = s.maximum if s.maximum is not None else float("inf")
+        lo, hi = _signal_range(s)
         where = f"{name}.{f.signal} ({f.field})"
         if f.kind == PHYS:
             g.emit(1, f"if not isfinite({v}):")
@@ -307,24 +306,16 @@ def compile_frame(message: Message, fields: tuple[FieldSpec, ...], tuple_cls: ty
         if s.is_float:
             g.emit(2, f"if not isfinite({p}):")
             g.emit(3, "return R_NON_FINITE")
-        lo = s.minimum if s.minimum is not None else -float("inf")
-        hi = s.maximum if s.maximum is not None else float("inf")
-        tol = abs(s.scale) * 1e-6  # the tolerance cantools applies to its own range check
-        if s.is_float or not lo - tol <= _scaled(s, _raw_min(s)) <= hi + tol or \
-                not lo - tol <= _scaled(s, _raw_max(s)) <= hi + tol:  # (scaling is monotonic in the raw value)
-            g.emit(2, f"if {p} < {g.const(lo - tol, 'LO')} or {p} > {g.const(hi + tol, 'HI')}:")
+        check, dec_lo, dec_hi = _decode_bounds(s)
+        if check:
+            g.emit(2, f"if {p} < {g.const(dec_lo, 'LO')} or {p} > {g.const(dec_hi, 'HI')}:")
             g.emit(3, "return R_OUT_OF_RANGE")
         if f.conv is None:
             outs.append(p)
         elif f.conv is bool:
             outs.append(f"{p} != 0")
         else:
-            table = None
-            if s.scale == 1 and s.offset == 0 and not s.is_float and hi - lo <= 4096:
-                try:
-                    table = {k: f.conv(k) for k in range(int(lo), int(hi) + 1)}
-                except (ValueError, TypeError):
-                    table = None
+            table = _value_table(s, f.conv)
             if table is not None:
                 outs.append(f"{g.const(table, 'EN')}[{p}]")
             else:
@@ -371,27 +362,21 @@ def native_tables(message: Message, fields: tuple[FieldSpec, ...], e2e: E2ESpec 
         kind, scale, offset = _conversion_kind(s)
         if kind == "linint":
             return None, f"{s.name}: integer scaling"
-        lo = s.minimum if s.minimum is not None else -float("inf")
-        hi = s.maximum if s.maximum is not None else float("inf")
-        tol = abs(s.scale) * 1e-6
+        lo, hi = _signal_range(s)
         if not all(exact(x) for x in (lo, hi, scale, offset)):
             return None, f"{s.name}: a constant that is not a double"
-        check = not lo - tol <= _scaled(s, _raw_min(s)) <= hi + tol or not lo - tol <= _scaled(s, _raw_max(s)) <= hi + tol
+        check, dec_lo, dec_hi = _decode_bounds(s)
         conv, values = 0, None
         if f.conv is bool:
             conv = 1
         elif f.conv is not None:
-            try:
-                values = {k: f.conv(k) for k in range(int(lo), int(hi) + 1)} if (
-                    s.scale == 1 and s.offset == 0 and hi - lo <= 4096) else None
-            except (ValueError, TypeError):
-                values = None
+            values = _value_table(s, f.conv)
             if values is None:
                 return None, f"{s.name}: a conversion that is not a value table"
             conv = 2
         table.append((_KINDS[f.kind], 0 if kind == "identity" else 1, conv, s.start, s.length, int(s.is_signed),
-                      int(check), float(lo), float(hi), float(scale), float(offset), float(lo - tol),
-                      float(hi + tol), values))
+                      int(check), float(lo), float(hi), float(scale), float(offset), float(dec_lo),
+                      float(dec_hi), values))
     covered = {f.signal for f in fields} | ({crc_signal} if e2e is not None else set())
     if set(signals) - covered:
         return None, "a signal without a codec field"
@@ -431,6 +416,35 @@ def _emit_scaled_to_raw(g: _Gen, s: Signal, v: str, r: str, structs: dict[str, t
         g.emit(1, "except OverflowError:")
         g.emit(2, f"{r} = int.from_bytes({pk}({inf} if {r} > 0 else -{inf}), 'little')")
     return r
+
+
+def _signal_range(s: Signal) -> tuple[float, float]:
+    """The DBC range of ``s``, open where the DBC gives none (what encode saturates or checks to)."""
+    return (s.minimum if s.minimum is not None else -float("inf"),
+            s.maximum if s.maximum is not None else float("inf"))
+
+
+def _decode_bounds(s: Signal) -> tuple[bool, float, float]:
+    """(whether decode must range-check ``s``, its low and high bound): the DBC range widened by the tolerance
+    cantools applies to its own check; no check where every raw value scales inside it (scaling is monotonic in
+    the raw value), always one for a float signal."""
+    lo, hi = _signal_range(s)
+    tol = abs(s.scale) * 1e-6
+    check = s.is_float or not lo - tol <= _scaled(s, _raw_min(s)) <= hi + tol or \
+        not lo - tol <= _scaled(s, _raw_max(s)) <= hi + tol
+    return check, lo - tol, hi + tol
+
+
+def _value_table(s: Signal, conv: Callable[[Any], Any]) -> dict[int, Any] | None:
+    """raw -> ``conv(raw)`` over the DBC range of an unscaled integer signal of at most 4097 values, or None
+    (then decode calls ``conv``)."""
+    lo, hi = _signal_range(s)
+    if s.scale == 1 and s.offset == 0 and not s.is_float and hi - lo <= 4096:
+        try:
+            return {k: conv(k) for k in range(int(lo), int(hi) + 1)}
+        except (ValueError, TypeError):
+            return None
+    return None
 
 
 def _raw_min(s: Signal) -> int:
