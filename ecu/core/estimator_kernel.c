@@ -253,33 +253,30 @@ static int push(Estimator *self, double slip, const double *phis, double bu, dou
     return 0;
 }
 
-static int get_doubles(PyObject *const *args, Py_ssize_t nargs, double *out, const char *name)
+static int as_double(PyObject *o, double *out)
+{
+    *out = PyFloat_AsDouble(o);  /* float, int or __float__, as Python's arithmetic takes them */
+    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static int check_call(Estimator *self, Py_ssize_t nargs, const char *name)
 {
     if (nargs < 3 || nargs > 4) {
         PyErr_Format(PyExc_TypeError, "%s() takes 3 or 4 arguments, got %zd", name, nargs);
         return -1;
     }
-    out[3] = 0.0;
-    for (Py_ssize_t i = 0; i < nargs; i++) {
-        out[i] = PyFloat_AsDouble(args[i]);
-        if (out[i] == -1.0 && PyErr_Occurred())
-            return -1;
-    }
-    return 0;
+    return (self->mem == NULL || !lists_intact(self)) ? -1 : 0;
 }
 
 /* update(slip, phi, bu, bu_unc=0.0): one shape's regressor */
 static PyObject *est_update(Estimator *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs < 3 || nargs > 4) {
-        PyErr_Format(PyExc_TypeError, "update() takes 3 or 4 arguments, got %zd", nargs);
+    if (check_call(self, nargs, "update") < 0)
         return NULL;
-    }
-    if (self->mem == NULL || !lists_intact(self))
-        return NULL;
-    double v[4];
-    if (get_doubles(args, nargs, v, "update") < 0)
-        return NULL;
+    double v[4] = {0.0, 0.0, 0.0, 0.0};
+    for (Py_ssize_t i = 0; i < nargs; i++)
+        if (as_double(args[i], &v[i]) < 0)
+            return NULL;
     if (self->k != 1) {  /* the Python estimator fails on this too (IndexError), after moving its filters */
         PyErr_SetString(PyExc_ValueError, "update(): the estimator has several shapes; use update_shapes()");
         return NULL;
@@ -292,11 +289,7 @@ static PyObject *est_update(Estimator *self, PyObject *const *args, Py_ssize_t n
 /* update_shapes(slip, phis, bu, bu_unc=0.0): phis[s] for each shape */
 static PyObject *est_update_shapes(Estimator *self, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs < 3 || nargs > 4) {
-        PyErr_Format(PyExc_TypeError, "update_shapes() takes 3 or 4 arguments, got %zd", nargs);
-        return NULL;
-    }
-    if (self->mem == NULL || !lists_intact(self))
+    if (check_call(self, nargs, "update_shapes") < 0)
         return NULL;
     double phis[64];
     PyObject *seq = PySequence_Fast(args[1], "update_shapes(): phis must be a sequence");
@@ -308,25 +301,15 @@ static PyObject *est_update_shapes(Estimator *self, PyObject *const *args, Py_ss
         return NULL;
     }
     for (int s = 0; s < self->k; s++) {
-        phis[s] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, s));
-        if (phis[s] == -1.0 && PyErr_Occurred()) {
+        if (as_double(PySequence_Fast_GET_ITEM(seq, s), &phis[s]) < 0) {
             Py_DECREF(seq);
             return NULL;
         }
     }
     Py_DECREF(seq);
-    double slip = PyFloat_AsDouble(args[0]);
-    if (slip == -1.0 && PyErr_Occurred())
+    double slip, bu, bu_unc = 0.0;
+    if (as_double(args[0], &slip) < 0 || as_double(args[2], &bu) < 0 || (nargs == 4 && as_double(args[3], &bu_unc) < 0))
         return NULL;
-    double bu = PyFloat_AsDouble(args[2]);
-    if (bu == -1.0 && PyErr_Occurred())
-        return NULL;
-    double bu_unc = 0.0;
-    if (nargs == 4) {
-        bu_unc = PyFloat_AsDouble(args[3]);
-        if (bu_unc == -1.0 && PyErr_Occurred())
-            return NULL;
-    }
     if (push(self, slip, phis, bu, bu_unc) < 0)
         return NULL;
     Py_RETURN_NONE;
