@@ -78,6 +78,27 @@ def test_unixdgram_recorder_writes_the_frames_in_flight_at_its_stop(tmp_path, mo
     _check_logs(tmp_path, done)
 
 
+def test_a_runs_own_channel_converts_to_asc_and_blf(tmp_path):
+    """A run's own channel name gives channel 1 in .asc and .blf, whatever its random part: python-can's writers
+    take the number from a name's trailing digits, and a name ending in ``...b6175122`` once made the BLF writer
+    fail (16-bit channel) on a run's bus.log."""
+    from can.util import channel2int
+
+    channels = {private_run_spec("unixdgram").partition(":")[2] for _ in range(400)}
+    assert len(channels) == 400
+    assert [c for c in channels if channel2int(c) is not None] == []
+    msgs = [can.Message(timestamp=1.0 + k, arbitration_id=0xC0, is_extended_id=False, channel=c, data=bytes([k] * 8))
+            for k, c in enumerate(sorted(channels)[:50])]
+    with can.BLFWriter(str(tmp_path / "bus.blf")) as blf, can.ASCWriter(str(tmp_path / "bus.asc")) as asc:
+        for m in msgs:
+            blf.on_message_received(m)
+            asc.on_message_received(m)
+    for name in ("bus.blf", "bus.asc"):
+        back = list(can.LogReader(str(tmp_path / name)))
+        assert [bytes(m.data) for m in back] == [bytes(m.data) for m in msgs], name
+        assert {m.channel for m in back} == {0}, name  # channel 1, which the readers give back 0-based
+
+
 def test_drain_ends_when_a_sender_never_stops():
     from plant_hil.nodes.bus_recorder import drain
 

@@ -194,13 +194,16 @@ def _file_config(config_file: str | Path | Literal[True]) -> dict[str, Any]:
 
 
 def private_run_spec(spec: str, lockstep: bool = False) -> str:
-    """A run's own bus: ``unixdgram`` without a channel becomes ``unixdgram:abs-run-<random>`` (so that runs on
-    one machine never share a bus by accident); in lockstep with ``?tx_block_s=2``: a sender waits (up to 2 s)
+    """A run's own bus: ``unixdgram`` without a channel becomes ``unixdgram:abs-run-<pid>-<random>-bus`` (so that
+    runs on one machine never share a bus by accident). The name ends in letters: log writers take a channel
+    number from a name's trailing digits (python-can's ``channel2int``), and BLF's is 16 bits, so a name ending
+    in ``...b6175122`` made converting the run's bus.log to BLF fail; this one is channel 1 in .asc and .blf,
+    as a candump log's ``can0`` is. In lockstep with ``?tx_block_s=2``: a sender waits (up to 2 s)
     for room in a full receive queue instead of dropping, so the recorder logs every frame of a fast run and the
     run goes at the pace of its slowest participant. Every other spec is returned unchanged."""
     iface, sep, channel = spec.strip().partition(":")
     if iface.strip().lower() == "unixdgram" and not channel.strip():
-        return f"unixdgram:abs-run-{os.getpid()}-{os.urandom(4).hex()}" + ("?tx_block_s=2" if lockstep else "")
+        return f"unixdgram:abs-run-{os.getpid()}-{os.urandom(4).hex()}-bus" + ("?tx_block_s=2" if lockstep else "")
     return spec
 
 
