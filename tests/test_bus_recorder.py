@@ -76,6 +76,43 @@ def test_unixdgram_recorder_writes_the_frames_in_flight_at_its_stop(tmp_path, mo
         finally:
             release_run_spec(spec)
     _check_logs(tmp_path, done)
+    assert "(read directly: senders wait for room)" in done.stderr, done.stderr  # no reader thread needed
+
+
+def test_unixdgram_recorder_without_back_pressure_explains_every_frame(tmp_path, monkeypatch):
+    """Where senders drop for a full queue (a real-time run's bus) the recorder reads through its reader thread;
+    every frame sent is in the logs or in the drops it reports (the sender's drops show as sequence gaps)."""
+    import re
+
+    with tempfile.TemporaryDirectory(prefix="rec") as short:
+        monkeypatch.setenv("ABS_CANBUS_DIR", short)
+        spec = private_run_spec("unixdgram")  # no tx_block_s: a full queue drops, counted
+        try:
+            done = _record_a_burst(spec, tmp_path)
+        finally:
+            release_run_spec(spec)
+    assert done.returncode == 0, done.stderr
+    assert "(through a reader thread)" in done.stderr, done.stderr
+    dropped = re.search(r"(\d+) dropped by the bus", done.stderr)
+    assert dropped is not None, done.stderr
+    for name in ("bus.log", "bus.asc"):
+        frames = list(can.LogReader(str(tmp_path / name)))
+        assert len(frames) + int(dropped.group(1)) == N_FRAMES, (name, len(frames), done.stderr)
+        demand = [round(codec.decode_wheel_speed(m).brake_demand_nm) for m in frames]  # type: ignore[union-attr]
+        sent = iter(k % 4000 for k in range(N_FRAMES))
+        assert all(d in sent for d in demand), name  # what is logged was sent, in send order
+
+
+def test_only_a_unixdgram_bus_whose_senders_wait_skips_the_reader_thread():
+    from ecu.comms.bus import parse_bus_spec, senders_wait
+
+    assert senders_wait(parse_bus_spec(private_run_spec("unixdgram", lockstep=True)))
+    assert not senders_wait(parse_bus_spec(private_run_spec("unixdgram")))
+    assert senders_wait(parse_bus_spec("unixdgram:abs?rx_queue_size=10&tx_block_s=0.5"))
+    assert not senders_wait(parse_bus_spec("unixdgram:abs?tx_block_s=0"))
+    assert not senders_wait(parse_bus_spec("unixdgram:abs?tx_block_s=soon"))  # the bus reports it when it opens
+    assert not senders_wait(parse_bus_spec("remote:ws://127.0.0.1:54701/"))
+    assert not senders_wait(parse_bus_spec("virtual:abs"))
 
 
 def test_a_runs_own_channel_converts_to_asc_and_blf(tmp_path):

@@ -217,6 +217,20 @@ def release_run_spec(spec: str) -> None:
         remove_channel(channel)
 
 
+def senders_wait(spec: BusSpec) -> bool:
+    """Whether a full receive queue makes senders on ``spec`` wait instead of dropping: a unixdgram channel with
+    ``tx_block_s`` > 0, as a lockstep run's own bus (``private_run_spec``), which every participant opens. A
+    listener there loses nothing when it falls behind, so it needs no reader thread of its own."""
+    if spec.interface != "unixdgram":
+        return False
+    from ecu.comms.unixbus_dir import split_channel
+
+    try:
+        return float(split_channel(spec.channel)[1].get("tx_block_s", 0)) > 0
+    except ValueError:
+        return False  # the bus itself reports a bad option when it opens
+
+
 #: User-space receive queue (frames) of listeners (recorder, dashboard) on a unixdgram bus.
 LISTENER_RX_QUEUE = 2_000_000
 

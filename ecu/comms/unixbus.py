@@ -52,7 +52,7 @@ import can.typechecking
 from can.exceptions import CanInitializationError, CanOperationError
 from can.typechecking import CanFilters
 
-from ecu.comms.unixbus_dir import SUFFIX, base_dir, channel_dir, max_dgram_qlen, private_dir
+from ecu.comms.unixbus_dir import SUFFIX, base_dir, channel_dir, max_dgram_qlen, private_dir, split_channel
 from ecu.comms.unixbus_wire import BYE, F_EXT, FRAME, HEADER, HELLO, SEQ_MOD, flags_of, own_copy, to_message
 
 INTERFACE_NAME = "unixdgram"
@@ -75,8 +75,7 @@ class UnixDatagramBus(can.BusABC):
                  sndbuf_bytes: int = 4 << 20, **kwargs: Any) -> None:
         del kwargs  # bitrate, fd, ...: accepted and ignored (no physical layer)
         self.channel = str(channel)
-        name, _, query = self.channel.partition("?")
-        opts = dict(kv.partition("=")[::2] for kv in query.split("&") if kv)
+        name, opts = split_channel(self.channel)
         unknown = set(opts) - {"tx_block_s", "rx_queue_size"}
         if unknown:
             raise ValueError(f"unixdgram: unknown channel option(s) {sorted(unknown)} in {self.channel!r} "

@@ -36,6 +36,12 @@ def base_dir() -> Path:
     return Path(f"/tmp/pycan-unixdgram-{os.getuid()}")
 
 
+def split_channel(channel: str) -> tuple[str, dict[str, str]]:
+    """``abs?tx_block_s=2&rx_queue_size=100000`` -> ("abs", {"tx_block_s": "2", "rx_queue_size": "100000"})."""
+    name, _, query = str(channel).partition("?")
+    return name, dict(kv.partition("=")[::2] for kv in query.split("&") if kv)
+
+
 def channel_dir(channel: str) -> Path:
     """Directory of bus ``channel`` (see module doc)."""
     channel = str(channel).strip()

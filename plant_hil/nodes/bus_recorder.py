@@ -6,6 +6,14 @@ and then keeps reading until the bus has been quiet for --quiet-s (at most --dra
 way (in the bus server's queue for this client, in a socket, in the unixdgram reader's queue) when the stop came
 were sent before it and belong in the log. The runner stops the recorder after the vehicle and the ECU, so the
 bus goes quiet at once; a node that keeps sending ends the drain at --drain-max-s, with a warning.
+
+How it reads a unixdgram bus: where senders drop frames for a full receive queue (a real-time run), a reader
+thread empties the bus's small kernel queue (``/proc/sys/net/unix/max_dgram_qlen``, 10 here) into a large one,
+so that the writers (~5 us a frame) may fall behind for a while without a loss. Where senders wait for room
+(``tx_block_s``, a lockstep run's bus) nothing can be lost, and the recorder reads the socket itself: the
+thread's hand-off cost ~20 us a frame, more than the writers, and made the recorder the lockstep run's slowest
+participant (the pair waited for it). A datagram is in the receiver's queue when its send returns, so the drain
+after the stop needs a short quiet window there (--quiet-s defaults to 0.05 s; 0.5 s elsewhere).
 """
 
 from __future__ import annotations
@@ -19,7 +27,7 @@ from pathlib import Path
 
 import can
 
-from ecu.comms.bus import listener_spec, open_bus, resolve_bus_spec, shutdown_quietly
+from ecu.comms.bus import listener_spec, open_bus, resolve_bus_spec, senders_wait, shutdown_quietly
 from ecu.comms.socket_buffer import enlarge_receive_buffer
 from ecu.log import configure_cli_logging
 from ecu.process_guard import StopFlag, die_with_parent
@@ -33,8 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="folder for bus.asc and bus.log")
     p.add_argument("--duration-s", type=float, default=600.0)
     p.add_argument("--ready-file", type=Path, default=None)
-    p.add_argument("--quiet-s", type=float, default=0.5,
-                   help="after a stop: the drain ends once no frame came for this long (default 0.5 s)")
+    p.add_argument("--quiet-s", type=float, default=None,
+                   help="after a stop: the drain ends once no frame came for this long (default 0.5 s; 0.05 s on "
+                        "a unixdgram bus whose senders wait for room)")
     p.add_argument("--drain-max-s", type=float, default=10.0,
                    help="after a stop: the drain ends after this long whatever comes (default 10 s)")
     args = p.parse_args(argv)
@@ -44,10 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     try:
         spec = resolve_bus_spec(args.bus)
-        # unixdgram: a reader thread empties the bus's small kernel queue into a large one, so that the log
-        # writers (~20 us a frame) may fall behind for a while without losing frames.
-        queued = spec.interface == "unixdgram"
+        direct = senders_wait(spec)  # see the module doc: a reader thread only where senders drop
+        queued = spec.interface == "unixdgram" and not direct
         bus = open_bus(listener_spec(f"{spec.interface}:{spec.channel}") if queued else args.bus)
+        quiet_s = args.quiet_s if args.quiet_s is not None else (0.05 if direct else 0.5)
         # SocketCAN: no back-pressure, so a recorder that falls behind (the lockstep pair gets the CPU first)
         # needs a socket buffer that holds the backlog until it catches up, or the drain after the stop.
         enlarge_receive_buffer(bus)
@@ -76,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
             if n % 1000 == 0:
                 for w in writers:
                     w.file.flush()
-        drained, quiet = drain(bus, write, args.quiet_s, args.drain_max_s)
+        drained, quiet = drain(bus, write, quiet_s, args.drain_max_s)
         n += drained
         if not quiet:
             logger.warning(f"abs-bus-recorder: the bus was not quiet {args.drain_max_s:g} s after the stop; "
@@ -90,8 +99,9 @@ def main(argv: list[str] | None = None) -> int:
         stats = bus.stats() if hasattr(bus, "stats") else None
         shutdown_quietly(bus)
     dropped = f", {stats['rx_dropped']} dropped by the bus (receive queue full)" if stats else ""
+    reading = " (read directly: senders wait for room)" if direct else (" (through a reader thread)" if queued else "")
     logger.info(f"abs-bus-recorder: {n} frames -> {args.out}/bus.asc, bus.log ({drained} of them after the stop)"
-                f"{dropped}")
+                f"{dropped}{reading}")
     return code
 
 
