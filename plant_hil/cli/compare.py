@@ -7,7 +7,6 @@ from pathlib import Path
 
 from plant_hil.cli._out import check_out_dir, dist_text, stop_text
 from plant_hil.cli.simulate import write_run
-from plant_hil.runs.figures import compare_figure
 from plant_hil.runs.offline import simulate
 from plant_hil.runs.results import write_summary
 from plant_hil.vehicle.scenario import load_scenario
@@ -56,6 +55,8 @@ def run(args) -> int:
                                                          "acm": acm["stop_distance_ratio_to_limit"]},
                         "slip_target_mode": acm["slip_target_mode"],
                         "gains": acm["gains"]}, name="table1.json")
+    from plant_hil.runs.figures import compare_figure  # matplotlib: ~0.3 s to import, only here
+
     compare_figure(out / "compare.png", runs)
     print(table1(scenario.name, acs["iae_window_s"], acs["iae"], acm["iae"]))
     print(f"stop distance: ACS {dist_text(acs['stop_distance_m'])}, ACM {dist_text(acm['stop_distance_m'])}, "

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 
 from plant_hil.cli._out import check_out_dir, stop_text
-from plant_hil.runs.figures import run_figures
 from plant_hil.runs.offline import CONTROLLERS, simulate
 from plant_hil.runs.results import write_summary, write_trace
 from plant_hil.vehicle.scenario import load_scenario
@@ -26,6 +25,8 @@ def write_run(out: Path, result, figures: bool = True) -> None:
     write_summary(out, result.summary)
     write_trace(out, result.trace)
     if figures:
+        from plant_hil.runs.figures import run_figures  # matplotlib: ~0.3 s to import, only here
+
         run_figures(out, result.trace, result.summary)
 
 

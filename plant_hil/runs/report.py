@@ -12,7 +12,6 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from plant_hil.runs.figures import run_figures
 from plant_hil.runs.offline import merge_traces, summarize
 from plant_hil.runs.options import RunOptions
 from plant_hil.runs.processes import RunError
@@ -122,6 +121,8 @@ def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float,
     thr = opts.miss_threshold_us if opts.miss_threshold_us is not None else 0.5 * cfg.period_s * 1e6
     write_summary(out, timing_json(out, cfg.period_s, thr, ecu_report, plant_report), name="timing.json")
     if opts.figures:
+        from plant_hil.runs.figures import run_figures  # matplotlib: ~0.3 s to import, only here
+
         run_figures(out, trace, summary)
     return summary
 
