@@ -237,7 +237,10 @@ LISTENER_RX_QUEUE = 2_000_000
 
 def listener_spec(spec: str) -> str:
     """``spec`` for a participant that only listens and may stall (recorder, dashboard): on a unixdgram bus it
-    gets a reader thread and a large receive queue (``rx_queue_size``); other specs are returned unchanged."""
+    gets a reader thread and a large receive queue (``rx_queue_size``); other specs are returned unchanged. The
+    recorder does without it where senders wait (``senders_wait``); the dashboard keeps it there too: it works in
+    batches, and the large queue spares the lockstep pair the wait (one paper run each: loop 1.33 s with the
+    thread, 1.74 s without)."""
     iface, _, channel = spec.strip().partition(":")
     if iface.strip().lower() != "unixdgram" or "rx_queue_size=" in channel:
         return spec
