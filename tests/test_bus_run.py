@@ -50,6 +50,10 @@ def test_lockstep_remote_equals_offline(lockstep_remote, offline_dbc):
     on_disk = json.loads((out / "summary.json").read_text())
     assert _same(on_disk["iae"], off["iae"])
     assert bus["fallback_periods"] == 0
+    # the loop's own speed beside the whole run's (start-up and stop included): the loop is a part of the run
+    assert 0 < on_disk["loop_wall_s"] < on_disk["wall_time_s"]
+    assert on_disk["loop_real_time_factor"] == pytest.approx(on_disk["simulated_s"] / on_disk["loop_wall_s"])
+    assert on_disk["loop_real_time_factor"] > on_disk["real_time_factor"]
     req = on_disk["cpu_latency_request"]  # the runner's PM QoS request for the lockstep hand-overs
     assert req["requested"] and req["value"] == 0 and req["granted"] == (req["error"] is None)
 

@@ -114,7 +114,9 @@ def run(args) -> int:
                  else f" (physical limit {s['limit_stop_distance_m']:.2f} m)")
     print(f"{s['scenario']} {args.controller.upper()} on {bus} ({args.mode}): IAE {s['iae']:.4f} over "
           f"{s['iae_window_s']}, {stop}, {len(s['switches'])} switches, fallback periods {s['fallback_periods']}, "
-          + (f"{s['real_time_factor']:.2f}x real time" if args.mode == "lockstep" else
+          + (f"{s['loop_real_time_factor']:.2f}x real time in the loop ({s['real_time_factor']:.2f}x with process "
+             f"start-up and stop)" if args.mode == "lockstep" and s.get("loop_real_time_factor") else
+             f"{s['real_time_factor']:.2f}x real time" if args.mode == "lockstep" else
              f"wall {s['wall_time_s']:.1f} s with process start-up"))
     st = s.get("stalls")
     if st:
@@ -124,7 +126,9 @@ def run(args) -> int:
               f"{st['ecu_skipped_deadlines']}, ECU cycles without a sensor frame {st['ecu_cycles_without_sensor_frame']}")
     if "faults" in s:
         print_fault_summary(s["faults"])
-    print(f"-> {out}/ (summary.json, trace.csv, timing.json, bus.asc, bus.log, figures)")
+    wrote = ["summary.json", "trace.csv", "timing.json"] + (["bus.asc", "bus.log"] if opts.record else []) \
+        + (["dashboard.rrd"] if opts.dashboard else []) + (["figures"] if opts.figures else [])
+    print(f"-> {out}/ ({', '.join(wrote)})")
     return 0
 
 

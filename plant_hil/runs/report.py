@@ -105,6 +105,11 @@ def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float,
     switch_events = [ev for ev in switch_events if ev["time_s"] > -1e-9]
     trace = merge_traces(plant_tr, ecu_tr, cfg.target_slip, len(cfg.models), by_time=(opts.mode == "realtime"))
     summary = summarize(scenario, opts.controller, trace, plant_report["vehicle"], switch_events, wall_s)
+    # wall_time_s counts the processes' start-up and stop; the vehicle's loop alone is what a lockstep run's
+    # speed is (plant_report.json wall_s: from its first period to its last)
+    loop_s = plant_report.get("wall_s")
+    summary["loop_wall_s"] = loop_s
+    summary["loop_real_time_factor"] = summary["simulated_s"] / loop_s if loop_s else None
     summary.update({"run_mode": opts.mode, "bus": opts.bus, "fallback_periods": plant_report["fallback_periods"],
                     "first_fallback_s": plant_report["first_fallback_s"],
                     "stalls": stalls_summary(plant_report, ecu_report),
