@@ -59,7 +59,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin the vehicle to with --rt (default: not pinned)")
     p.add_argument("--cpu-latency-us", type=int, default=0, help=CPU_LATENCY_HELP)
     p.add_argument("--ready-file", type=Path, default=None)
+    p.add_argument("--start-file", type=Path, default=None,
+                   help="after --ready-file: wait for this file to exist before the first period (the runner starts "
+                        "the ECU and the vehicle at once and releases the vehicle once both are on the bus)")
+    p.add_argument("--start-timeout-s", type=float, default=120.0,
+                   help="with --start-file: give up (exit 1) after this long without it")
     return p
+
+
+def wait_for_start(path: Path, timeout_s: float, stop: StopFlag) -> bool:
+    """Wait (polling every 2 ms) until ``path`` exists; False if stopped or ``timeout_s`` passed first."""
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        if stop() or time.monotonic() > deadline:
+            return False
+        time.sleep(0.002)
+    return True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -106,6 +121,11 @@ def main(argv: list[str] | None = None) -> int:
 
         rt_report = apply_rt_options(cpu=args.cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True,
                                      cpu_latency_us=args.cpu_latency_us if args.cpu_latency_us >= 0 else None)
+    if args.start_file is not None and not wait_for_start(args.start_file, args.start_timeout_s, stop):
+        shutdown_quietly(bus)
+        if not stop():
+            logger.error(f"abs-plant: error: {args.start_file} did not appear within {args.start_timeout_s:g} s")
+        return 1
     t0 = time.monotonic()
     record = None
     try:

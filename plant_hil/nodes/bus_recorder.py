@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         while not stop() and time.monotonic() < end:
-            msg = bus.recv(0.1)
+            msg = bus.recv(0.02)  # a stop (SIGTERM) is seen within 20 ms: the recv resumes after the signal
             if msg is None:
                 continue
             write(msg)

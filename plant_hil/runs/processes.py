@@ -25,6 +25,8 @@ class Child:
     name: str
     proc: subprocess.Popen
     stderr_path: Path
+    ready_path: Path | None = None  # its ready file, until ``wait_ready`` has seen it
+    ready_timeout_s: float = 20.0
 
 
 def tail(path: Path, n: int = 1200) -> str:
@@ -41,25 +43,41 @@ class ProcessSet:
         self.out = out
         self.children: list[Child] = []
 
-    def start(self, name: str, argv: list[str], ready_timeout_s: float = 20.0, wait_ready: bool = True) -> Child:
+    def start(self, name: str, argv: list[str], ready_timeout_s: float = 20.0, wait_ready: bool = True,
+              defer_ready: bool = False) -> Child:
+        """Start ``python argv``; with ``wait_ready`` it gets a ready file and this waits for it, unless
+        ``defer_ready``: then ``wait_ready(child)`` does, so that several children start at once."""
         ready = self.out / f".{name}.ready"
         ready.unlink(missing_ok=True)
         err = self.out / f"{name}.stderr.log"
         cmd = [sys.executable, *argv] + (["--ready-file", str(ready)] if wait_ready else [])
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                 stderr=open(err, "wb"), close_fds=True)
-        child = Child(name, proc, err)
+        child = Child(name, proc, err, ready if wait_ready else None, ready_timeout_s)
         self.children.append(child)
-        if wait_ready:
-            deadline = time.monotonic() + ready_timeout_s
-            while not ready.exists():
-                if proc.poll() is not None:
-                    raise RunError(f"{name} exited with {proc.returncode} before it was ready: {tail(err)}")
-                if time.monotonic() > deadline:
-                    raise RunError(f"{name} not ready after {ready_timeout_s} s: {tail(err)}")
-                time.sleep(0.01)
-            ready.unlink(missing_ok=True)
+        if not defer_ready:
+            self.wait_ready(child)
         return child
+
+    def wait_ready(self, child: Child) -> None:
+        """Wait for ``child``'s ready file (its ready timeout counted from this call); nothing if it has none."""
+        ready, proc, err = child.ready_path, child.proc, child.stderr_path
+        if ready is None:
+            return
+        deadline = time.monotonic() + child.ready_timeout_s
+        while not ready.exists():
+            if proc.poll() is not None:
+                raise RunError(f"{child.name} exited with {proc.returncode} before it was ready: {tail(err)}")
+            if time.monotonic() > deadline:
+                raise RunError(f"{child.name} not ready after {child.ready_timeout_s} s: {tail(err)}")
+            time.sleep(0.01)
+        ready.unlink(missing_ok=True)
+        child.ready_path = None
+
+    def terminate(self, child: Child) -> None:
+        """SIGTERM without waiting (``stop`` waits), so that several children stop at once."""
+        if child.proc.poll() is None:
+            child.proc.send_signal(signal.SIGTERM)
 
     def stop(self, child: Child, timeout_s: float = 5.0) -> int:
         """SIGTERM, wait, SIGKILL; returns the exit code."""

@@ -10,10 +10,12 @@ The parts: ``plant_hil.runs.options`` (RunOptions), ``.processes`` (the child pr
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
 import signal
+import subprocess
 import time
 
 from ecu.comms.bus import release_run_spec
@@ -69,6 +71,7 @@ def run(opts: RunOptions) -> dict:
     t_start = time.monotonic()
     fault_log: dict = {}
     spec: str | None = None
+    start_file = out / ".plant.start"  # the vehicle's release (see below)
     pm_qos_fd: int | None = None
     extra: dict = {}
     plant_args = list(opts.extra_plant_args)
@@ -120,7 +123,9 @@ def run(opts: RunOptions) -> dict:
         if opts.rt:
             ecu_args += ["--rt", "--cpu-latency-us", str(opts.cpu_latency_us)]
         ecu_args += opts.extra_ecu_args
-        ecu = procs.start("ecu", ecu_args, ready_timeout_s=opts.ready_timeout_s)
+        # The ECU and the vehicle start at once (their imports overlap); the vehicle waits for the start file
+        # before its first period, which it gets once both are ready (and pinned, in lockstep).
+        ecu = procs.start("ecu", ecu_args, ready_timeout_s=opts.ready_timeout_s, defer_ready=True)
         say(f"ecu: {opts.controller.upper()} in {opts.mode} (pid {ecu.proc.pid}); vehicle: {scenario.name}")
         if plan is not None and plan.events:
             clock = RunClock(plan.clock, spec)
@@ -134,9 +139,13 @@ def run(opts: RunOptions) -> dict:
                 ea = opts.extra_ecu_args  # the ECU's --cpu, else the last CPU (as python -m ecu --rt)
                 cpu = int(ea[ea.index("--cpu") + 1]) if "--cpu" in ea else n_cpu - 1
                 plant_args += ["--cpu", str((cpu - 1) % n_cpu if opts.loop == "precise" and n_cpu > 1 else cpu)]
+        start_file.unlink(missing_ok=True)
         plant = procs.start("plant", ["-m", "plant_hil", str(opts.scenario_path), "--bus", spec, "--mode", opts.mode,
-                                      "--out", str(out / "plant"), "--loop", opts.loop] + plant_args,
-                            ready_timeout_s=opts.ready_timeout_s)
+                                      "--out", str(out / "plant"), "--loop", opts.loop,
+                                      "--start-file", str(start_file)] + plant_args,
+                            ready_timeout_s=opts.ready_timeout_s, defer_ready=True)
+        procs.wait_ready(ecu)
+        procs.wait_ready(plant)
         pin = None
         if opts.mode == "lockstep" and opts.pin_lockstep:
             from plant_hil.runs.lockstep_affinity import pin_lockstep
@@ -151,6 +160,7 @@ def run(opts: RunOptions) -> dict:
             extra["cpu_latency_request"] = dataclasses.asdict(latency)
             say(f"lockstep: CPU latency request {opts.cpu_latency_us} us "
                 + ("held" if latency.granted else f"refused ({latency.error})"))
+        start_file.write_text(str(time.time()))  # the vehicle's first period
         if clock is not None:
             clock.start_wall()
         sched = Schedule(plan, procs, ecu, ecu_args, server, clock, say) if plan is not None else None
@@ -169,7 +179,8 @@ def run(opts: RunOptions) -> dict:
                     break
                 time.sleep(0.002)
             else:
-                time.sleep(0.05)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    plant.proc.wait(0.05)  # returns as soon as the vehicle is done
         if sched is not None and sched.bus_stopped:
             fault_log = sched.log()
             server = None  # stopped by the schedule
@@ -178,9 +189,16 @@ def run(opts: RunOptions) -> dict:
             plant_code = plant.proc.returncode
             ecu = sched.ecu if sched is not None else ecu
             ecu_dead = sched is not None and not sched.ecu_alive
+            # The ECU, the injector and the listeners stop at once (each writes its outputs meanwhile), the
+            # injector first (an open-ended babble would keep the bus busy): the recorder writes what is still
+            # arriving until the bus is quiet (plant_hil.nodes.bus_recorder), the ECU's last frames included.
+            if not ecu_dead:
+                procs.terminate(ecu)
+            for name in ("injector", "recorder", "dashboard"):
+                for c in procs.children:
+                    if c.name == name:
+                        procs.terminate(c)
             ecu_code = ecu.proc.returncode if ecu_dead else procs.stop(ecu)
-            # the injector first (an open-ended babble would keep the bus busy), then the listeners: the
-            # recorder writes what is still arriving until the bus is quiet (plant_hil.nodes.bus_recorder)
             for name in ("injector", "recorder", "dashboard"):
                 for c in procs.children:
                     if c.name == name:
@@ -194,6 +212,7 @@ def run(opts: RunOptions) -> dict:
                 if sched.pending:
                     fault_log["not_fired"] = [dataclasses.asdict(ev) for ev in sched.pending]
     finally:
+        start_file.unlink(missing_ok=True)
         release_cpu_latency(pm_qos_fd)
         if clock is not None:
             clock.close()
