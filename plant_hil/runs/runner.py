@@ -189,20 +189,17 @@ def run(opts: RunOptions) -> dict:
             plant_code = plant.proc.returncode
             ecu = sched.ecu if sched is not None else ecu
             ecu_dead = sched is not None and not sched.ecu_alive
-            # The ECU, the injector and the listeners stop at once (each writes its outputs meanwhile), the
-            # injector first (an open-ended babble would keep the bus busy): the recorder writes what is still
-            # arriving until the bus is quiet (plant_hil.nodes.bus_recorder), the ECU's last frames included.
+            # SIGTERM to the ECU, the injector and the listeners at once: each writes its outputs meanwhile, and
+            # the recorder writes what still arrives until the bus is quiet (plant_hil.nodes.bus_recorder), the
+            # last frames of the ECU and of an injector's babble included.
             if not ecu_dead:
                 procs.terminate(ecu)
-            for name in ("injector", "recorder", "dashboard"):
-                for c in procs.children:
-                    if c.name == name:
-                        procs.terminate(c)
+            rest = [c for name in ("injector", "recorder", "dashboard") for c in procs.children if c.name == name]
+            for c in rest:
+                procs.terminate(c)
             ecu_code = ecu.proc.returncode if ecu_dead else procs.stop(ecu)
-            for name in ("injector", "recorder", "dashboard"):
-                for c in procs.children:
-                    if c.name == name:
-                        procs.stop(c, 20.0)
+            for c in rest:
+                procs.stop(c, 20.0)
             if plant_code not in (0,):
                 raise RunError(f"vehicle exited with {plant_code}: {tail(plant.stderr_path)}")
             if not ecu_dead and ecu_code not in (0, -signal.SIGTERM):
