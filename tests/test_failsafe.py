@@ -300,3 +300,39 @@ def test_cli_reports_the_bus_stop(tmp_path):
                           cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.count("bus stop:") == 3 and "exit 3" in proc.stdout
+
+
+def test_a_bus_stop_reports_a_node_that_exits_before_the_runner_looks_again(tmp_path, monkeypatch):
+    """The nodes running when the bus stops are the ones listed in the report, even one that sees the loss and
+    exits while the runner's thread is descheduled right after the signal (CI once reported 2 of 3 nodes)."""
+    from types import SimpleNamespace
+
+    import plant_hil.runs.fault_schedule as fs
+    from plant_hil.runs.processes import Child
+
+    err = tmp_path / "n.stderr.log"
+    err.write_text("abs-bus-recorder: error: bus lost after 9 frames: gone\n")
+    quick = Child("recorder", subprocess.Popen([sys.executable, "-c", "import sys, time; time.sleep(60)"]), err)
+    slow = Child("plant", subprocess.Popen([sys.executable, "-c", "import sys, time; time.sleep(0.3); sys.exit(3)"]),
+                 err)
+    server = SimpleNamespace(pid=-1, stop=lambda: None)
+
+    real_kill = fs.os.kill
+
+    def kill(pid, sig):  # the bus server "dies" and the quick node exits before _stop_bus looks at its children
+        if pid != -1:
+            return real_kill(pid, sig)
+        quick.proc.kill()
+        quick.proc.wait(10)
+        return None
+
+    monkeypatch.setattr(fs.os, "kill", kill)
+    clock = SimpleNamespace(sim_s=1.0, wall_s=lambda: 1.0, clock="sim")
+    plan = SimpleNamespace(events=[], node_exit_timeout_s=10.0, clock="sim")
+    procs = SimpleNamespace(children=[quick, slow])
+    sched = fs.Schedule(plan, procs, slow, [], server, clock, lambda m: None)
+    sched._stop_bus(SimpleNamespace(action="stop_bus_server", at_s=1.0, signal="KILL"), 1.0)
+    nodes = sched.bus_stop["nodes"]
+    assert set(nodes) == {"recorder", "plant"}, nodes
+    assert nodes["recorder"]["exit_code"] == -9 and nodes["plant"]["exit_code"] == 3
+    assert "bus lost" in nodes["recorder"]["said"]

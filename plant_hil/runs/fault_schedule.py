@@ -117,13 +117,15 @@ class Schedule:
     def _stop_bus(self, ev, t: float) -> None:
         srv = self.server
         sig = signal.SIGKILL if ev.signal == "KILL" else signal.SIGTERM
+        # The nodes running when the bus stops, listed before the signal: listed after it, a node that saw the
+        # loss and exited while this thread was descheduled (CI under load) went missing from the report.
+        nodes = [c for c in self.procs.children if c.proc.poll() is None]
         os.kill(srv.pid, sig)
         t0 = time.monotonic()
         self._record(ev, t, pid=srv.pid, signal=ev.signal)
         self.say(f"faults: t={t:.3f} s ({self.plan.clock}): SIG{ev.signal} to the bus server (pid {srv.pid})")
         self.bus_stopped = True
         bound = self.plan.node_exit_timeout_s
-        nodes = [c for c in self.procs.children if c.proc.poll() is None]
         exits: dict = {}
         while time.monotonic() - t0 < bound and len(exits) < len(nodes):
             for c in nodes:
