@@ -15,6 +15,9 @@ Rows (median of --repeat, min..max):
 * two processes: ``abs-hil run --lockstep`` on the default unixdgram bus, recording on: the vehicle's loop
   (plant report ``wall_s``) and the whole run (process start-up and outputs included).
 
+The first line gives the machine's speed (``interpreter_ns``: this VM's has varied ~3x between days), and every
+row its period as a multiple of the offline period measured in the same run, which compares across days.
+
 Per-period timers cost ~0.1 us each (perf_counter_ns); the in-process total is measured without them, in a run
 of its own. Bounded: every run ends when the vehicle stops (scenario max_time_s) or by the runner's timeout.
 """
@@ -155,6 +158,19 @@ def opcodes(path: Path, sc, tmp: Path, first: int, n: int) -> tuple[int, collect
     return min(max(k[0] - first - 1, 0), n), counts
 
 
+def interpreter_ns(n: int = 1_000_000, best_of: int = 3) -> float:
+    """The machine's speed for pure Python: ns per iteration of a bare ``for`` loop adding ints (best of
+    ``best_of``). This VM's speed has varied ~3x between days; figures of two days compare only with it."""
+    best = float("inf")
+    for _ in range(best_of):
+        t0 = time.perf_counter_ns()
+        s = 0
+        for i in range(n):
+            s += i
+        best = min(best, (time.perf_counter_ns() - t0) / n)
+    return best
+
+
 def _q(a: list[int], p: float) -> float:
     a = sorted(a)
     return a[int(p * (len(a) - 1))] / 1e3
@@ -174,7 +190,8 @@ def main() -> int:
     sc = load_scenario(a.scenario)
     dt = sc.run.control_period_s
     print(f"load {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} on {os.cpu_count()} CPUs; {sc.name}, ACM, "
-          f"median of {a.repeat} (min..max)")
+          f"median of {a.repeat} (min..max); interpreter {interpreter_ns():.0f} ns per loop iteration "
+          f"(the machine's speed)")
     off, inp, tim, two = [], [], [], []
     for _ in range(a.repeat):
         off.append(offline(sc))
@@ -186,9 +203,14 @@ def main() -> int:
             with tempfile.TemporaryDirectory() as d:
                 two.append(two_process(a.scenario, Path(d)))
 
+    floor_us = statistics.median([w / n * 1e6 for w, n in off])
+
     def row(label: str, us: list[float], rtf: list[float]) -> None:
+        # the period as a multiple of the offline floor's, measured in the same run: what the machine's speed
+        # changes least (both are mostly interpreter)
         print(f"  {label:<34} {statistics.median(us):7.1f} us/period ({min(us):.1f}..{max(us):.1f})   "
-              f"{statistics.median(rtf):6.1f}x real time ({min(rtf):.1f}..{max(rtf):.1f})")
+              f"{statistics.median(rtf):6.1f}x real time ({min(rtf):.1f}..{max(rtf):.1f})   "
+              f"{statistics.median(us) / floor_us:5.2f}x the offline period")
 
     row("offline, simulate(link=DbcLink())", [w / n * 1e6 for w, n in off], [n * dt / w for w, n in off])
     row("in-process lockstep, vehicle loop", [r["wall_s"] / r["steps"] * 1e6 for r in inp],

@@ -83,7 +83,7 @@ class ProcessSet:
         """SIGTERM, wait, SIGKILL; returns the exit code."""
         p = child.proc
         if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
+            self.terminate(child)
             try:
                 p.wait(timeout_s)
             except subprocess.TimeoutExpired:
