@@ -50,6 +50,25 @@ EXPECTED = {
         "test_replayed_regression": [
             r"BrakeCmd stream differs; \d+ frame\(s\) outside tolerance \(BrakeTorqueCmd_Nm 0\)",
             r"frame \d+ at \d\.\d{3} s: BrakeTorqueCmd_Nm recorded [\d.]+, replayed [\d.]+"],
+        "test_no_wheel_regulated_towards_lock": [
+            r"AbsWheelStatus\.Slip\[RR\] >= 0\.5\): expected never during 1\.200\.\.3\.200 s",
+            r"seen: .*AbsWheelStatus\.Slip\[R[LR]\] = 0\.[5-9]\d*"],
+    },
+    # the four-channel ECU's builds
+    "high_side_unmodulated": {
+        "test_split_mu_steering_correction_within_r13h": [
+            r"steering correction 2[4-9]\d\.\d deg at the steering wheel .* R13-H allows 240 deg"],
+        "test_no_wheel_regulated_towards_lock": [r"seen: AbsWheelStatus\.Slip\[FL\] = 0\.[5-9]\d*"],
+    },
+    "split_mu_select_low": {
+        "test_split_mu_adhesion_utilisation_within_r13h": [
+            r"PlantTruth4W\.VehicleSpeed_mps <= 5: expected within 9\.994 s, window 1\.000\.\.10\.994 s",
+            r"not seen: PlantTruth4W\.VehicleSpeed_mps ranged"],
+    },
+    "wrong_tyre_radius": {
+        "test_reference_speed_tracks_the_vehicle_within_2_percent": [
+            r"AbsVehicleState\.RefSpeed_mps = [\d.]+ m/s at \d+\.\d{3} s against the vehicle's [\d.]+ m/s "
+            r"\(-\d+\.\d\d%, allowed \+-2%"],
     },
     "pedal_stuck": {
         "test_no_activation_without_braking": [
@@ -127,6 +146,8 @@ EVERY_EXAMPLE = {
     "test_no_recovery_before_the_hysteresis", "test_short_crc_burst_is_rejected_without_failsafe",
     "test_frozen_alive_counter_fails_safe", "test_command_cycle_time_under_load", "test_ecu_frames_e2e_protected",
     "test_replayed_regression", "test_ecu_cycle_fits_its_period",
+    "test_reference_speed_tracks_the_vehicle_within_2_percent", "test_no_wheel_regulated_towards_lock",
+    "test_split_mu_steering_correction_within_r13h", "test_split_mu_adhesion_utilisation_within_r13h",
 }
 
 

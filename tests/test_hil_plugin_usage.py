@@ -25,15 +25,16 @@ def run_pytest(tmp_path: Path, *args: str, scenario: str = "paper") -> subproces
 
 @pytest.mark.parametrize("toml, expected", [
     ("[controller\nperiod_s = 1", r"--abs-ecu-override \S+override.toml: expected valid TOML \(.*\)"),
-    ("[vehicle]\nmass_kg = 1", r"--abs-ecu-override \S+: only \[controller\], \[safety\] and \[ecu\] tables, "
-                               r"got \['vehicle'\]"),
+    ("[vehicle]\nmass_kg = 1", r"--abs-ecu-override \S+: only \[controller\], \[safety\], \[abs\] \(four-channel "
+                               r"ECU\) and \[ecu\] tables, got \['vehicle'\]"),
+    ("[abs]\nfront_strategy = 'select_high'", r"--abs-ecu-override \S+ \[abs\]: field 'front_strategy'"),
     ("[controller]\nno_such_gain = 1", r"--abs-ecu-override \S+ \[controller\]: field 'no_such_gain'"),
     ("[controller]\nperiod_s = -1.0", r"--abs-ecu-override \S+ \[controller\]: field 'period_s': expected .*"
                                       r"got -1\.0"),
     ("[ecu]\nbuild = 'nowhere.py:Ecu'", r"--abs-ecu-override \S+: \[ecu\] build: ecu build '\S+nowhere.py:Ecu': "
                                         r"no such file"),
     ("[ecu]\nbuild = 'ecu.app:ControllerConfig'", r"\[ecu\] build: .*ControllerConfig is not an "
-                                                 r"ecu.app.EcuApplication subclass"),
+                                                 r"ecu.app.EcuApplication or ecu.app4w.FourWheelEcuApplication subclass"),
     ("[ecu]\nbuild = 'builds.py:Ecu'\nflash = true", r"\[ecu\] takes one field, build"),
 ])
 def test_a_bad_override_is_a_usage_error(tmp_path, toml, expected):

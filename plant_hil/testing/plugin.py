@@ -112,10 +112,12 @@ def _settings(config) -> AbsSettings:
         if build and build.partition(":")[0].endswith(".py") and not Path(build.partition(":")[0]).is_absolute():
             build = str((Path(path).parent / build).resolve())  # relative to the override file
         if build:
+            from ecu.app import EcuApplication
+            from ecu.app4w import FourWheelEcuApplication
             from plant_hil.testing.rig_config import RigError, load_ecu_build
 
             try:
-                load_ecu_build(build)
+                load_ecu_build(build, (EcuApplication, FourWheelEcuApplication))
             except RigError as exc:
                 raise pytest.UsageError(f"--abs-ecu-override {path}: [ecu] build: {exc}") from None
     bus = config.getoption("--abs-bus")
@@ -133,14 +135,16 @@ def _load_override(p: Path) -> dict:
 
     opt = f"--abs-ecu-override {p}"
     if not p.is_file():
-        raise pytest.UsageError(f"{opt}: no such file (expected a TOML file with [controller], [safety], [ecu])")
+        raise pytest.UsageError(f"{opt}: no such file (expected a TOML file with [controller], [safety], [abs], "
+                                "[ecu])")
     try:
         doc = load_toml(p)
     except ConfigError as exc:
         raise pytest.UsageError(f"{opt}: expected {exc.expected}") from None
-    unknown = set(doc) - {"controller", "safety", "ecu"}
+    unknown = set(doc) - {"controller", "safety", "abs", "ecu"}
     if unknown:
-        raise pytest.UsageError(f"{opt}: only [controller], [safety] and [ecu] tables, got {sorted(unknown)}")
+        raise pytest.UsageError(f"{opt}: only [controller], [safety], [abs] (four-channel ECU) and [ecu] tables, "
+                                f"got {sorted(unknown)}")
     ecu = doc.get("ecu", {})
     if not isinstance(ecu, dict) or set(ecu) - {"build"} or not isinstance(ecu.get("build", ""), str):
         raise pytest.UsageError(f"{opt}: [ecu] takes one field, build = \"module:Class\" or \"file.py:Class\", "
@@ -148,6 +152,10 @@ def _load_override(p: Path) -> dict:
     try:
         load_controller_config(doc.get("controller", {}), source=f"{opt} [controller]")
         from_mapping(SafetyConfig, doc.get("safety", {}), source=f"{opt} [safety]")
+        if "abs" in doc:
+            from ecu.config4w import load_four_channel_config
+
+            load_four_channel_config(doc["abs"], source=f"{opt} [abs]")
     except ConfigError as exc:
         raise pytest.UsageError(str(exc)) from None
     return doc
@@ -274,7 +282,8 @@ def _ecu_properties(rig, build: str | None) -> list[tuple[str, str]]:
 
     version = load_description().did_by_name("software_version").value
     cal = hashlib.sha256(rig.ecu_config_path.read_bytes()).hexdigest()[:16]
-    return [("ecu_software_version", version), ("ecu_build", build or "ecu.app:EcuApplication"),
+    default = "ecu.app4w:FourWheelEcuApplication" if rig.four_wheel else "ecu.app:EcuApplication"
+    return [("ecu_software_version", version), ("ecu_build", build or default),
             ("ecu_calibration_sha256", cal), ("abs_mode", rig.mode), ("abs_bus", rig.bus_spec)]
 
 
@@ -288,6 +297,7 @@ def _merge_overrides(settings: AbsSettings, own: dict | None) -> dict:
 def abs_rig(request, abs_settings, abs_bus, tmp_path):
     """Factory: ``abs_rig(scenario, **RigConfig fields)`` -> a started Rig, closed after the test."""
     from plant_hil.testing.rig import Rig, RigConfig
+    from plant_hil.vehicle.scenario4w import is_four_wheel_file
 
     rigs: list[Rig] = []
     request.node._abs_rigs = rigs
@@ -300,6 +310,8 @@ def abs_rig(request, abs_settings, abs_bus, tmp_path):
         if not reference:
             kw["ecu_overrides"] = _merge_overrides(abs_settings, kw.get("ecu_overrides"))
             kw.setdefault("ecu_build", abs_settings.ecu_build)
+            if not is_four_wheel_file(scenario):  # [abs] calibrates the four-channel ECU only
+                kw["ecu_overrides"].pop("abs", None)
         cfg = RigConfig(scenario, bus=abs_bus.requested, **kw)
         # A second rig while one still runs gets a bus of its own (two ECUs on one bus would both answer).
         busy = any(r.started and not r.closed for r in rigs)

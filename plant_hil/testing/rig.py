@@ -45,7 +45,7 @@ from plant_hil.testing.rig_config import MODES, PLANTS, Hit, Request, RigConfig,
 from plant_hil.testing.rig_nodes import RigNodes
 from plant_hil.testing.rt_remote import RemoteFrame
 from plant_hil.testing.rt_timing import Inconclusive
-from plant_hil.testing.signals import Condition, Sample, SignalStore, WindowStats, as_condition, split_name
+from plant_hil.testing.signals import Condition, Sample, SignalStore, WindowStats, as_condition, channel_of, split_name
 from plant_hil.testing.watch import Coverage, ParticipantFailure, RigEvent
 
 
@@ -269,16 +269,21 @@ class Rig(RigNodes):
         frame that carried it (``frames``: its running count)."""
         frame, signal = split_name(name)
         m = dbc.message(frame)
+        signal, bracket, label = signal.partition("[")
+        channel = channel_of(m, label[:-1]) if bracket else None  # one channel of a multiplexed frame
+        selector = next((s.name for s in m.signals if s.is_multiplexer), None)
         with self._cv:
             frames = [(t, msg) for t, msg in self.frames if msg.arbitration_id == m.frame_id
                       and not msg.is_extended_id and start_s <= t <= end_s]
         out = []
         for t, msg in frames:
             try:
-                v = m.decode(bytes(msg.data), decode_choices=False)[signal]
+                decoded = m.decode(bytes(msg.data), decode_choices=False)
             except Exception:  # noqa: BLE001 - a malformed frame carries no value (as in the signal store)
                 continue
-            out.append(Sample(float(v), t, len(out) + 1))
+            if channel is not None and int(decoded[selector]) != channel:
+                continue
+            out.append(Sample(float(decoded[signal]), t, len(out) + 1))
         return out
 
     def value(self, name: str) -> float:
@@ -322,9 +327,9 @@ class Rig(RigNodes):
 
     def send_periodic(self, name: str, values: dict | None = None, **kw) -> PeriodicFrame:
         """Send frame ``name`` from the stimulus side at its GenMsgCycleTime, counter and CRC filled in."""
-        if name == "WheelSpeed" and self.config.plant == "vehicle" and self.mode == "lockstep":
-            raise RigError("the vehicle already sends WheelSpeed; a second sender would break its alive-counter "
-                           "sequence (use rig.frame('WheelSpeed') to set or disturb the vehicle's)")
+        if name in self.vehicle_frames and self.config.plant == "vehicle" and self.mode == "lockstep":
+            raise RigError(f"the vehicle already sends {name}; a second sender would break its alive-counter "
+                           f"sequence (use rig.frame({name!r}) to set or disturb the vehicle's)")
         with self._cv:
             pf = self.il.add(name, values, phase_s=kw.pop("phase_s", self.now_s), **kw)
         if self.mode == "realtime":

@@ -74,14 +74,21 @@ class RigConfig:
     #: real time: the ECU, the plant and the tap with the real-time options of `abs-hil run --rt` (SCHED_FIFO,
     #: affinity, mlockall, gc freeze, CPU latency request; each where the system grants it)
     rt: bool = True
+    #: four-wheel scenarios: the vehicle's wheel-speed / inertial sensor faults (``plant_hil.faults.wheel_sensor``,
+    #: the file `abs-hil run --sensor-faults` takes), on simulated time
+    sensor_faults: str | Path | None = None
 
 
-def load_ecu_build(ref: str):
-    """The EcuApplication subclass named by ``ref`` ("module:Class" or "file.py:Class")."""
+def load_ecu_build(ref: str, base: type | tuple[type, ...] | None = None):
+    """The ECU application class named by ``ref`` ("module:Class" or "file.py:Class"): a subclass of ``base``
+    (default ``ecu.app.EcuApplication``; the four-wheel rig passes ``ecu.app4w.FourWheelEcuApplication``, the
+    plugin's session-wide check either)."""
     import importlib
     import importlib.util
 
     from ecu.app import EcuApplication
+
+    base = base or EcuApplication
 
     mod_name, _, cls_name = ref.rpartition(":")
     if not mod_name or not cls_name:
@@ -101,6 +108,7 @@ def load_ecu_build(ref: str):
     except Exception as exc:  # noqa: BLE001 - the user's module may raise anything on import: say which build failed
         raise RigError(f"ecu build {ref!r}: cannot load it ({type(exc).__name__}: {exc})") from exc
     cls = getattr(module, cls_name, None)
-    if not (isinstance(cls, type) and issubclass(cls, EcuApplication)):
-        raise RigError(f"ecu build {ref!r}: {cls_name} is not an ecu.app.EcuApplication subclass")
+    if not (isinstance(cls, type) and issubclass(cls, base)):
+        names = " or ".join(f"{b.__module__}.{b.__name__}" for b in (base if isinstance(base, tuple) else (base,)))
+        raise RigError(f"ecu build {ref!r}: {cls_name} is not an {names} subclass")
     return cls

@@ -20,8 +20,10 @@ from plant_hil.testing.rt_rig import RealTimeSide
 from plant_hil.testing.toml_docs import deep_merge, dumps
 from plant_hil.testing.watch import RigEvent
 from plant_hil.vehicle.scenario import Scenario, resolve_scenario_path, scenario_from_mapping
+from plant_hil.vehicle.scenario4w import VEHICLE_KIND as FOUR_WHEEL
+from plant_hil.vehicle.scenario4w import FourWheelScenario, scenario4w_from_mapping
 
-_WATCHED = frozenset({"PlantTruth", "EcuTiming"})
+_WATCHED = frozenset({"PlantTruth", "PlantTruth4W", "EcuTiming"})
 
 
 @functools.cache
@@ -41,7 +43,7 @@ class Tap:
     def __init__(self, rig: RigNodes, bus: can.BusABC):
         self.rig = rig
         self.bus = bus
-        self._brake_id = dbc.frame_id("BrakeCmd")
+        self._brake_id = dbc.frame_id(rig.command_frame)
         self._tick_id = dbc.frame_id("LockstepTick")
         self.channel_info = getattr(bus, "channel_info", "tap")
 
@@ -57,8 +59,8 @@ class Tap:
         rig._observe(out, t)
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        """The next BrakeCmd; every other frame read on the way is observed and not returned (with timeout 0:
-        whatever is queued, up to the first BrakeCmd)."""
+        """The next command frame (BrakeCmd, four wheels: BrakePressureCmd); every other frame read on the way is
+        observed and not returned (with timeout 0: whatever is queued, up to the first command)."""
         deadline = time.monotonic() + (timeout or 0.0)
         rig = self.rig
         for _ in range(1_000_000):  # bounded: a flood of other frames cannot hold the node here forever
@@ -91,20 +93,53 @@ class RigNodes(RealTimeSide):
         data.setdefault("name", path.stem)
         data = deep_merge(data, cfg.scenario_overrides)
         self.scenario_path = path
-        self.scenario: Scenario = scenario_from_mapping(data, source=str(path))
+        self.four_wheel = data.get("vehicle") == FOUR_WHEEL
+        if self.four_wheel:
+            self._check_four_wheel()
+            self.scenario: Scenario | FourWheelScenario = scenario4w_from_mapping(data, source=str(path))
+        else:
+            if cfg.sensor_faults is not None:
+                raise RigError("sensor_faults: the wheel-sensor faults of the four-wheel vehicle; for the quarter "
+                               f"car ({path.name}) use the vehicle's [faults] or link_faults")
+            self.scenario = scenario_from_mapping(data, source=str(path))
+        # the frames that tell this rig's story: the ECU's command and the vehicle's ground truth
+        self.command_frame = "BrakePressureCmd" if self.four_wheel else "BrakeCmd"
+        self.truth_frame = "PlantTruth4W" if self.four_wheel else "PlantTruth"
+        self.vehicle_frames = (("WheelSpeedFront", "WheelSpeedRear", "Inertial") if self.four_wheel
+                               else ("WheelSpeed",))
         self.period_s = self.scenario.run.control_period_s
         self._scenario_data = data
-        ecu_doc = {"run": {"control_period_s": self.period_s},
-                   "controller": deep_merge(data.get("controller", {}), cfg.ecu_overrides.get("controller", {})),
-                   "safety": deep_merge(data.get("safety", {}), cfg.ecu_overrides.get("safety", {}))}
-        unknown = set(cfg.ecu_overrides) - {"controller", "safety"}
+        tables = ("controller", "safety", "abs") if self.four_wheel else ("controller", "safety")
+        ecu_doc = {"run": {"control_period_s": self.period_s}}
+        for t in tables:
+            ecu_doc[t] = deep_merge(data.get(t, {}), cfg.ecu_overrides.get(t, {}))
+        unknown = set(cfg.ecu_overrides) - set(tables)
         if unknown:
-            raise RigError(f"ecu_overrides: only [controller] and [safety] tables, got {sorted(unknown)}")
+            raise RigError(f"ecu_overrides: only {' and '.join(f'[{t}]' for t in tables)} tables for this "
+                           f"{'four-wheel' if self.four_wheel else 'quarter-car'} scenario, got {sorted(unknown)}")
         self.ecu_config_path = self.workdir / "ecu_config.toml"
         self.ecu_config_path.write_text(dumps(ecu_doc))
         from ecu.node_io import load_configs
 
         self.ecu_controller_config, self.ecu_safety = load_configs(self.ecu_config_path)  # ConfigError if bad
+        self.ecu_four_channel = None
+        if self.four_wheel:
+            from ecu.config4w import load_four_channel_config
+
+            self.ecu_four_channel = load_four_channel_config(ecu_doc["abs"], source=f"{self.ecu_config_path} [abs]")
+
+    def _check_four_wheel(self) -> None:
+        """What the rig does not offer with the four-wheel vehicle, said before anything starts."""
+        cfg = self.config
+        if cfg.plant != "vehicle":
+            raise RigError(f"plant {cfg.plant!r}: a four-wheel scenario runs with plant='vehicle' (the stimulus "
+                           "node sends the quarter car's WheelSpeed frame)")
+        if cfg.mode != "lockstep":
+            raise RigError("a four-wheel scenario runs in lockstep in the rig (its real-time rig is the quarter "
+                           "car's; `abs-hil run --realtime` runs the four-wheel vehicle in real time)")
+        if cfg.link_faults:
+            raise RigError("link_faults: the quarter car's fault-insertion unit; the four-wheel vehicle takes "
+                           "sensor_faults (a wheel-sensor fault file)")
 
     @property
     def bus_spec(self) -> str:
@@ -132,12 +167,10 @@ class RigNodes(RealTimeSide):
             raise RigError(f"ecu build {cfg.ecu_build!r} runs in-process in lockstep: use the virtual bus for it "
                            f"(bus here: {self._host.spec}), or real time")
         if self._host.in_process:
-            from ecu.app import EcuApplication
             from ecu.runtime import run_lockstep
 
-            cls = load_ecu_build(cfg.ecu_build) if cfg.ecu_build else EcuApplication
-            self.ecu_app = app = cls(self.ecu_controller_config, cfg.controller, self.ecu_safety)
-            bus = self._open(can_filters=dbc.can_filters("WheelSpeed", "LockstepTick"))
+            self.ecu_app = app = self._ecu_application()
+            bus = self._open(can_filters=dbc.can_filters(*getattr(app, "rx_frames", ("WheelSpeed",)), "LockstepTick"))
 
             def run_ecu():
                 try:
@@ -160,6 +193,8 @@ class RigNodes(RealTimeSide):
         duration = self.scenario.run.max_time_s * 3 + 600
         argv = ["--bus", self._host.spec, "--mode", self.mode, "--controller", cfg.controller,
                 "--config", str(self.ecu_config_path), "--duration-s", str(duration), "--idle-timeout-s", "3600"]
+        if self.four_wheel:
+            argv += ["--vehicle", "four_wheel"]
         if self.mode == "realtime":
             argv += self._ecu_rt_args()
         # another build: the same ECU process with its application class (plant_hil.testing.ecu_build_main)
@@ -168,6 +203,19 @@ class RigNodes(RealTimeSide):
             self.ecu_child = self._processes().start("ecu", argv, ready_timeout_s=cfg.ready_timeout_s)
         except Exception as exc:  # noqa: BLE001 - process boundary: whatever the child's start raised, name the bus
             raise RigError(f"ECU did not start on {self._host.spec}: {exc}") from exc
+
+    def _ecu_application(self):
+        """The in-process ECU: the quarter car's or the four-channel one, or the test's build of either."""
+        cfg = self.config
+        if self.four_wheel:
+            from ecu.app4w import FourWheelEcuApplication
+
+            cls = load_ecu_build(cfg.ecu_build, FourWheelEcuApplication) if cfg.ecu_build else FourWheelEcuApplication
+            return cls(self.ecu_controller_config, cfg.controller, self.ecu_safety, self.ecu_four_channel)
+        from ecu.app import EcuApplication
+
+        cls = load_ecu_build(cfg.ecu_build) if cfg.ecu_build else EcuApplication
+        return cls(self.ecu_controller_config, cfg.controller, self.ecu_safety)
 
     def _link_faults(self):
         if not self.config.link_faults:
@@ -191,7 +239,19 @@ class RigNodes(RealTimeSide):
     def _start_lockstep(self) -> None:
         bus = self._open()  # every frame (the tap sorts them)
         tap = Tap(self, bus)
-        if self.config.plant == "vehicle":
+        if self.config.plant == "vehicle" and self.four_wheel:
+            from plant_hil.nodes.vehicle4w_node import VehicleNode4W
+
+            faults = None
+            if self.config.sensor_faults is not None:
+                from plant_hil.faults.wheel_sensor import load_sensor_faults
+
+                faults = load_sensor_faults(self.config.sensor_faults, self.period_s)
+            self.node = VehicleNode4W(self.scenario, tap, lockstep_timeout_s=self.config.answer_timeout_s,
+                                      sensor_faults=faults)
+            self._vehicle_tap = tap
+            target = self._vehicle_loop
+        elif self.config.plant == "vehicle":
             from plant_hil.nodes.vehicle_node import VehicleNode
 
             self.node = VehicleNode(self.scenario, tap, lockstep_timeout_s=self.config.answer_timeout_s,
@@ -268,15 +328,16 @@ class RigNodes(RealTimeSide):
             return
         t = self._now_node(None)
         k = int(round(t / self.period_s))
-        last = self.store.values.get("BrakeCmd.EcuMode")
-        since = f"last BrakeCmd at {last.time_s:.3f} s" if last is not None else "no BrakeCmd ever"
+        cmd = self.command_frame
+        last = self.store.values.get(f"{cmd}.EcuMode")
+        since = f"last {cmd} at {last.time_s:.3f} s" if last is not None else f"no {cmd} ever"
         app = self.ecu_app
         ecu_thread = getattr(self, "_ecu_thread", None)
         if app is not None and ecu_thread is not None and ecu_thread.is_alive() and app.cycle_count < self._ticks:
             what = (f"hung: its cycle {app.cycle_count} (period {k}, {t:.3f} s) had not returned after "
                     f"{waited_s:g} s of wall time ({since})")
         elif app is not None:
-            what = (f"fell silent: it ran its cycle of period {k} ({t:.3f} s) but sent no BrakeCmd within "
+            what = (f"fell silent: it ran its cycle of period {k} ({t:.3f} s) but sent no {cmd} within "
                     f"{waited_s:g} s of wall time ({since})")
         else:
             what = (f"did not answer period {k} ({t:.3f} s) within {waited_s:g} s of wall time: hung or silent, "
@@ -285,14 +346,14 @@ class RigNodes(RealTimeSide):
 
     def _watch_frame(self, name: str, decoded: dict, t: float) -> None:
         """Events a frame shows: the vehicle's fallback (PlantTruth), an ECU restart (EcuTiming's cycle count)."""
-        if name == "PlantTruth":
+        if name == self.truth_frame:
             fb = bool(decoded.get("FallbackActive", 0))
             if fb != self._fallback:
                 self._fallback = fb
                 if fb:
-                    mode = self.store.values.get("BrakeCmd.EcuMode")
+                    mode = self.store.values.get(f"{self.command_frame}.EcuMode")
                     why = ("the ECU commands FailSafe" if mode is not None and int(mode.value) == EcuMode.FAIL_SAFE
-                           else "no valid BrakeCmd within its command timeout")
+                           else f"no valid {self.command_frame} within its command timeout")
                     self.events.append(RigEvent(t, "vehicle", f"brakes conventionally (fallback): {why}"))
                 else:
                     self.events.append(RigEvent(t, "vehicle", "back under the ECU's command"))
@@ -328,9 +389,13 @@ class RigNodes(RealTimeSide):
         outcome = run_lockstep(self.node, self._gate)
         with self._cv:
             self._ended = self._ended or (
-                f"the vehicle {'stopped' if self.node.veh.car.stopped else 'reached max_time_s'} "
+                f"the vehicle {'stopped' if self._vehicle_stopped() else 'reached max_time_s'} "
                 f"at {self.node.veh.time_s:.3f} s" if outcome == "finished" else outcome)
             self._cv.notify_all()
+
+    def _vehicle_stopped(self) -> bool:
+        veh = self.node.veh
+        return bool(veh.stopped if self.four_wheel else veh.car.stopped)
 
     def _stimulus_loop(self) -> None:
         tap = self._tap
@@ -392,7 +457,7 @@ class RigNodes(RealTimeSide):
             return
         if r.cover is not None:
             r.cover.on_frame(res[0], t)
-        if res[0] not in r.cond.frames:
+        if res[0] not in r.cond.frames or not self.store.carries(res, r.cond.signals):
             return
         vals = {s: self.store.values[s].value for s in r.cond.signals if s in self.store.values}
         matched = r.cond(vals)

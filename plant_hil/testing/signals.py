@@ -25,8 +25,27 @@ class SignalError(AbsHilError, ValueError):
     """A signal name that is not in the DBC (the message lists what is)."""
 
 
+def _mux_labels(msg) -> dict[str, int]:
+    """A multiplexed frame's channel labels -> multiplexer value: the choice names ("FL") and the numbers ("0")."""
+    out: dict[str, int] = {}
+    for s in msg.signals:
+        if s.is_multiplexer:
+            for v, label in (s.choices or {}).items():
+                out[str(label)] = int(v)
+            ids = {i for t in msg.signals for i in (t.multiplexer_ids or ())}
+            out.update({str(i): i for i in ids})
+    return out
+
+
+def channel_of(msg, label: str) -> int | None:
+    """The multiplexer value of channel ``label`` ("FL" or "0") of a multiplexed frame (None if not one)."""
+    return _mux_labels(msg).get(label)
+
+
 def split_name(name: str) -> tuple[str, str]:
-    """``"Frame.Signal"`` -> (frame, signal), checked against the DBC."""
+    """``"Frame.Signal"`` -> (frame, signal), checked against the DBC.  A signal of a multiplexed frame is named
+    for one channel too: ``"AbsWheelStatus.Slip[FL]"`` (the multiplexer's value name, or its number ``[0]``) is
+    the slip of the front-left wheel only; without ``[...]`` it is the newest value of any channel."""
     frame, dot, signal = name.partition(".")
     if not dot or not signal:
         raise SignalError(f"signal {name!r}: expected 'Frame.Signal', e.g. 'BrakeCmd.AbsActive'")
@@ -34,10 +53,20 @@ def split_name(name: str) -> tuple[str, str]:
         msg = dbc.message(frame)
     except dbc.DbcError as exc:
         raise SignalError(f"signal {name!r}: {exc}") from None
+    base, bracket, label = signal.partition("[")
     names = [s.name for s in msg.signals]
-    if signal not in names:
-        raise SignalError(f"signal {name!r}: frame {frame} (0x{msg.frame_id:03X}) has no signal {signal!r}; "
+    if base not in names:
+        raise SignalError(f"signal {name!r}: frame {frame} (0x{msg.frame_id:03X}) has no signal {base!r}; "
                           f"its signals: {', '.join(names)}")
+    if bracket:
+        sig = msg.get_signal_by_name(base)
+        labels = _mux_labels(msg)
+        label = label[:-1] if label.endswith("]") else None
+        if not sig.multiplexer_ids:
+            raise SignalError(f"signal {name!r}: {frame}.{base} is not a multiplexed signal; name it without [...]")
+        if label not in labels or labels[label] not in sig.multiplexer_ids:
+            raise SignalError(f"signal {name!r}: {frame}.{base} channels: "
+                              f"{', '.join(f'[{k}]' for k, v in labels.items() if v in sig.multiplexer_ids)}")
     return frame, signal
 
 
@@ -55,6 +84,14 @@ class SignalStore:
 
     def __init__(self) -> None:
         self._by_id = {m.frame_id: m for m in dbc.load_db().messages}
+        # multiplexed frames: (multiplexer signal, {value: label}, the multiplexed signals)
+        self._mux: dict[int, tuple[str, dict[int, str], frozenset[str]]] = {}
+        for m in self._by_id.values():
+            if m.is_multiplexed():
+                sel = next(s for s in m.signals if s.is_multiplexer)
+                labels = {int(v): str(k) for v, k in (sel.choices or {}).items()}
+                muxed = frozenset(s.name for s in m.signals if s.multiplexer_ids)
+                self._mux[m.frame_id] = (sel.name, labels, muxed)
         self.values: dict[str, Sample] = {}
         self.frames: dict[str, int] = {}
 
@@ -69,14 +106,43 @@ class SignalStore:
             return None
         n = self.frames.get(m.name, 0) + 1
         self.frames[m.name] = n
+        mux = self._mux.get(msg.arbitration_id)
+        if mux is not None:  # each channel's signals under their own names too: "Slip[FL]" (and "Slip[0]")
+            sel, labels, muxed = mux
+            ch = int(decoded[sel])
+            label = labels.get(ch)
+            for s in muxed & decoded.keys():
+                self._put(f"{m.name}.{s}[{ch}]", decoded[s], time_s, n)
+                if label is not None:
+                    self._put(f"{m.name}.{s}[{label}]", decoded[s], time_s, n)
         for s, v in decoded.items():
-            key = f"{m.name}.{s}"
-            cur = self.values.get(key)
-            if cur is None:
-                self.values[key] = Sample(float(v), time_s, n)
-            else:
-                cur.value, cur.time_s, cur.frames = float(v), time_s, n
+            self._put(f"{m.name}.{s}", v, time_s, n)
         return m.name, decoded
+
+    def carries(self, res: tuple[str, dict], signals: tuple[str, ...]) -> bool:
+        """Whether the frame just decoded (``update``'s result) carries a value of one of ``signals`` of its
+        frame: a multiplexed frame carries one channel, so a check on ``Slip[FL]`` is judged on FL's frames only."""
+        frame, decoded = res
+        m = dbc.message(frame)
+        mux = self._mux.get(m.frame_id)
+        if mux is None:
+            return True
+        ch = int(decoded[mux[0]])
+        for name in signals:
+            f, _, signal = name.partition(".")
+            if f != frame:
+                continue
+            base, bracket, label = signal.partition("[")
+            if not bracket or channel_of(m, label[:-1]) == ch:
+                return True
+        return False
+
+    def _put(self, key: str, v, time_s: float, n: int) -> None:
+        cur = self.values.get(key)
+        if cur is None:
+            self.values[key] = Sample(float(v), time_s, n)
+        else:
+            cur.value, cur.time_s, cur.frames = float(v), time_s, n
 
     def get(self, name: str) -> Sample | None:
         split_name(name)

@@ -4,6 +4,7 @@ import threading
 import time
 
 from ecu.app import EcuApplication
+from ecu.app4w import FourWheelEcuApplication
 from ecu.comms import codec
 from plant_hil.faults import mutate
 
@@ -80,6 +81,29 @@ class SlowEcu(EcuApplication):
 
 class SilentEcu(EcuApplication):
     """Keeps cycling but sends nothing after 20 cycles (its transmit path dies)."""
+
+    def cycle(self, *a, **kw):
+        out = super().cycle(*a, **kw)
+        return out if self.cycle_count <= HEALTHY_CYCLES else []
+
+
+class HighSideUnmodulatedEcu(FourWheelEcuApplication):
+    """Four channels: never modulates the front-left wheel (it gets the driver's pressure, whatever its slip), so
+    on split mu with the left side on the high-mu surface the car yaws towards it."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        update = self.abs4.update
+
+        def update_fl_unmodulated(w, valid, pedal_bar, *rest):
+            cmd = update(w, valid, pedal_bar, *rest)
+            cmd[0] = pedal_bar
+            return cmd
+        self.abs4.update = update_fl_unmodulated
+
+
+class SilentEcu4W(FourWheelEcuApplication):
+    """Four channels: keeps cycling but sends nothing after 20 cycles (its transmit path dies)."""
 
     def cycle(self, *a, **kw):
         out = super().cycle(*a, **kw)

@@ -1,0 +1,98 @@
+"""The rig with the four-wheel vehicle and the four-channel ECU (lockstep): what a test sees of it, what the rig
+refuses with it, per-channel names of multiplexed signals, a dead four-channel ECU, sensor faults."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from ecu.typed_config import ConfigError
+from plant_hil.testing import EcuMode, RigError, SignalError, sig
+from plant_hil.testing.rig import Rig, RigConfig
+from plant_hil.testing.watch import ParticipantFailure
+
+BUILDS = Path(__file__).parent / "hil_broken" / "builds.py"
+
+
+def test_four_wheel_rig_runs_the_four_channel_ecu(tmp_path):
+    with Rig(RigConfig("paper_4w", bus="virtual"), workdir=tmp_path) as rig:
+        assert rig.four_wheel and rig.command_frame == "BrakePressureCmd"
+        rig.run_until(rig.scenario.driver.brake_start_s)
+        assert rig.last("BrakeCmd.EcuMode") is None and rig.last("WheelSpeed.VehicleSpeed_mps") is None
+        hit = rig.wait_for(sig("AbsVehicleState.AbsActive") != 0, within_s=0.3)
+        assert hit.time_s > rig.scenario.driver.brake_start_s
+        rig.run_for(0.5)
+        assert rig.value("BrakePressureCmd.EcuMode") == EcuMode.ACTIVE
+        v = rig.value("PlantTruth4W.VehicleSpeed_mps")
+        assert rig.value("AbsVehicleState.RefSpeed_mps") == pytest.approx(v, rel=0.05)
+
+
+def test_a_channel_of_a_multiplexed_frame_is_judged_on_its_own_frames(tmp_path):
+    with Rig(RigConfig("paper_4w", bus="virtual"), workdir=tmp_path) as rig:
+        rig.run_until(1.5)
+        every = rig.history("AbsWheelStatus.Slip", 1.0, 1.5)
+        rl = rig.history("AbsWheelStatus.Slip[RL]", 1.0, 1.5)
+        assert rl and len(every) >= 4 * len(rl) - 4
+        assert rig.history("AbsWheelStatus.Slip[2]", 1.0, 1.5) == rl
+        rl_times = {s.time_s for s in rl}
+        assert rig.last("AbsWheelStatus.Slip[RL]").time_s in rl_times | {s.time_s for s in every if s.time_s > 1.5}
+        # a wait on the RL channel is hit on a frame that carries RL, not on another wheel's frame
+        hit = rig.wait_for(sig("AbsWheelStatus.Slip[RL]") > -1.0, within_s=0.1)
+        assert rig.last("AbsWheelStatus.Slip[RL]").time_s == pytest.approx(hit.time_s)
+        assert rig.history("AbsWheelStatus.WheelIndex", hit.time_s, hit.time_s)[0].value == 2
+
+
+@pytest.mark.parametrize("name, match", [
+    ("AbsWheelStatus.Slip[XX]", r"channels: \[FL\], \[FR\], \[RL\], \[RR\]"),
+    ("AbsWheelStatus.WheelIndex[FL]", r"not a multiplexed signal"),
+    ("AbsVehicleState.RefSpeed_mps[FL]", r"not a multiplexed signal"),
+    ("AbsWheelStatus.Slipp[FL]", r"has no signal 'Slipp'"),
+])
+def test_bad_channel_names_say_what_exists(name, match):
+    with pytest.raises(SignalError, match=match):
+        sig(name)
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"plant": "stimulus"}, r"runs with plant='vehicle'"),
+    ({"mode": "realtime", "bus": None}, r"runs in lockstep in the rig"),
+    ({"link_faults": {"sensor_path": {"drop_prob": 0.1}}}, r"link_faults: the quarter car's"),
+    ({"ecu_overrides": {"abs": {"no_such_field": 1}}}, r"no_such_field"),
+    ({"ecu_build": f"{BUILDS}:SilentEcu"}, r"not an ecu\.app4w\.FourWheelEcuApplication subclass"),
+])
+def test_what_the_four_wheel_rig_refuses_it_says_before_starting(tmp_path, kw, match):
+    kw.setdefault("bus", "virtual")
+    with pytest.raises((RigError, ConfigError), match=match):
+        Rig(RigConfig("paper_4w", **kw), workdir=tmp_path).start()
+
+
+def test_quarter_car_rig_refuses_four_wheel_only_options(tmp_path):
+    with pytest.raises(RigError, match=r"sensor_faults: the wheel-sensor faults of the four-wheel vehicle"):
+        Rig(RigConfig("paper", bus="virtual", sensor_faults="x.toml"), workdir=tmp_path).start()
+    with pytest.raises(RigError, match=r"only \[controller\] and \[safety\] tables for this quarter-car"):
+        Rig(RigConfig("paper", bus="virtual", ecu_overrides={"abs": {}}), workdir=tmp_path).start()
+
+
+def test_a_silent_four_channel_ecu_fails_within_a_second(tmp_path):
+    cfg = RigConfig("paper_4w", bus="virtual", ecu_build=f"{BUILDS}:SilentEcu4W")
+    with Rig(cfg, workdir=tmp_path) as rig:
+        t0 = time.monotonic()
+        with pytest.raises(ParticipantFailure, match=r"ECU fell silent: it ran its cycle of period 2[01] "
+                                                     r"\(0\.02\d s\) but sent no BrakePressureCmd"):
+            rig.assert_always(sig("BrakePressureCmd.EcuMode") != EcuMode.FAIL_SAFE, for_s=0.5)
+        assert time.monotonic() - t0 < 0.5 + 1.0
+    assert any(e.who == "vehicle" and "fallback" in e.what and "BrakePressureCmd" in e.what for e in rig.events), \
+        rig.events
+
+
+def test_a_wheel_sensor_fault_reaches_the_ecu_through_the_rig(tmp_path):
+    faults = tmp_path / "faults.toml"
+    faults.write_text('[[sensor]]\nsensor = "rl"\nkind = "invalid"\nstart_s = 1.5\n')
+    with Rig(RigConfig("paper_4w", bus="virtual", sensor_faults=faults), workdir=tmp_path / "rig") as rig:
+        rig.run_until(1.5)
+        assert rig.value("WheelSpeedRear.WheelValidRL") == 1
+        rig.wait_for(sig("WheelSpeedRear.WheelValidRL") == 0, within_s=0.002)
+        rig.wait_for(sig("AbsWheelStatus.SensorFault[RL]") == 1, within_s=0.1)
+        rig.assert_always(sig("AbsWheelStatus.SensorFault[FL]") == 0, for_s=0.1)
