@@ -333,11 +333,16 @@ def abs_rig(request, abs_settings, abs_bus, tmp_path):
 def abs_replay(request, abs_settings, abs_bus, tmp_path):
     """Factory: ``abs_replay(log, config=..., tolerances=..., ...)`` -> ReplayResult on this test's bus."""
     from plant_hil.testing.replay import replay
+    from plant_hil.testing.replay_log import FOUR_WHEEL, RecordedLog, read_log
 
     def run(log, **kw):
         kw.setdefault("mode", _mode_for(request, abs_settings))
         kw.setdefault("controller", abs_settings.controller)
         kw["ecu_overrides"] = _merge_overrides(abs_settings, kw.get("ecu_overrides"))
+        if not isinstance(log, RecordedLog):
+            log = read_log(log, by_echo=kw["mode"] == "realtime")
+        if log.kind is not FOUR_WHEEL:  # [abs] calibrates the four-channel ECU only
+            kw["ecu_overrides"].pop("abs", None)
         kw.setdefault("ecu_build", abs_settings.ecu_build)
         busy = any(r.started and not r.closed for r in getattr(request.node, "_abs_rigs", ()))
         kw.setdefault("bus", abs_bus.requested)

@@ -1,20 +1,21 @@
-"""Log replay as stimulus: the WheelSpeed stream of a recorded log into the ECU, its answers against the log's.
+"""Log replay as stimulus: the sensor stream of a recorded log into the ECU, its answers against the log's.
 
-``read_log(path)`` reads any log python-can reads (``can.LogReader``: candump ``.log`` as ``abs-hil run``
-writes, Vector ``.asc``, ``.blf``, ``.csv``, ``.trc``, ...) and keeps, in log order, the WheelSpeed frames and
-the BrakeCmd frames, identified by the DBC.  ``replay(log, ...)`` starts a bus and an ECU (the rig of
-:mod:`plant_hil.testing.rig`, no vehicle), sends the recorded WheelSpeed frames -- byte for byte as recorded --
-and records the ECU's BrakeCmd answers:
+``read_log(path)`` (``plant_hil.testing.replay_log``) keeps, in log order, each period's sensor frames and the
+ECU's commands: the quarter car's WheelSpeed and BrakeCmd, or the four-wheel vehicle's WheelSpeedFront /
+WheelSpeedRear / Inertial and BrakePressureCmd.  ``replay(log, ...)`` starts a bus and an ECU of the log's kind
+(the rig of :mod:`plant_hil.testing.rig`, no vehicle), sends the recorded sensor frames -- byte for byte as
+recorded -- and records the ECU's answers:
 
-* lockstep: frame by frame; after each WheelSpeed frame it sends a ``LockstepTick`` and waits for the ECU's
-  answer (the ECU cycles once per tick), so the answers pair with the recorded ones by position;
+* lockstep: period by period; after each period's sensor frames it sends a ``LockstepTick`` and waits for the
+  ECU's answer (the ECU cycles once per tick), so the answers pair with the recorded ones by position;
 * real time: at the log's own timing (relative timestamps, absolute deadlines on the wall clock); an answer is
-  the first BrakeCmd that echoes the frame's alive counter (``SensorCounterEcho``), recorded and replayed alike.
+  the first command that echoes the key sensor frame's alive counter (``SensorCounterEcho``), recorded and
+  replayed alike.
 
-``compare`` pairs recorded and replayed answers per WheelSpeed frame and reports every frame whose signals
-differ by more than the tolerances (default: exact for everything but ``BrakeTorqueCmd_Nm``, 0 N m, i.e. bit
-for bit; the CRC follows from the rest and is not compared as a signal), plus whether the two BrakeCmd
-streams are identical byte for byte.
+``compare`` pairs recorded and replayed answers per period and reports every one whose signals differ by more
+than the tolerances (default: exact, i.e. bit for bit, with the command's output signals named in the report --
+``BrakeTorqueCmd_Nm``, the four ``PressureCmd*_bar``; the CRC follows from the rest and is not compared as a
+signal), plus whether the two command streams are identical byte for byte.
 """
 
 from __future__ import annotations
@@ -30,97 +31,16 @@ from typing import Any
 import can
 
 from ecu.comms import codec, dbc
-from ecu.errors import AbsHilError
+from plant_hil.testing.replay_log import FOUR_WHEEL, QUARTER_CAR, RecordedLog, ReplayError, pair, read_log
 
 #: Signals never compared: the CRC is a function of the others (and the counter, in real time, of the run).
 IGNORED = {"CRC"}
 
 
-class ReplayError(AbsHilError, ValueError):
-    """The log cannot be replayed (unreadable, no WheelSpeed frames); the message says which file and why."""
-
-
-@dataclass
-class RecordedLog:
-    path: Path
-    wheel: list[can.Message]
-    brake: list[can.Message]
-    #: index into ``brake`` of the answer to each WheelSpeed frame (None: unanswered in the log)
-    answers: list[int | None]
-    frames: int
-
-    @property
-    def duration_s(self) -> float:
-        return self.wheel[-1].timestamp - self.wheel[0].timestamp if len(self.wheel) > 1 else 0.0
-
-
-def _pair(stream: list[tuple[str, can.Message]], by_echo: bool) -> tuple[list[can.Message], list[can.Message],
-                                                                           list[int | None]]:
-    """(WheelSpeed frames, BrakeCmd frames, answer index per WheelSpeed) from a stream of (kind, frame)."""
-    brake_msg = dbc.message("BrakeCmd")
-    wheel, brake, answers = [], [], []
-    open_by_counter: dict[int, int] = {}
-    for kind, msg in stream:
-        if kind == "W":
-            wheel.append(msg)
-            answers.append(None)
-            open_by_counter[msg.data[1] & 0x0F] = len(wheel) - 1
-            continue
-        brake.append(msg)
-        if not by_echo:
-            # Lockstep: the ECU answers every LockstepTick exactly once, in period order, and every sender's
-            # frames keep their order on the bus; but a recorder hears two senders, so WheelSpeed k+1 (sent once
-            # the vehicle has its answer) may be logged before the answer to k. So the n-th command answers the
-            # n-th sensor frame, whatever the interleaving.
-            continue
-        try:
-            d = brake_msg.decode(bytes(msg.data), decode_choices=False)
-        except Exception:  # noqa: BLE001 - a mangled command answers nothing
-            continue
-        if not d.get("SensorEchoValid"):
-            continue
-        i = open_by_counter.pop(int(d["SensorCounterEcho"]), None)
-        if i is not None and answers[i] is None:
-            answers[i] = len(brake) - 1
-    if not by_echo:
-        answers = [i if i < len(brake) else None for i in range(len(wheel))]
-    return wheel, brake, answers
-
-
-def read_log(path: str | Path, *, by_echo: bool = False) -> RecordedLog:
-    """The WheelSpeed and BrakeCmd frames of a log, and which command answered which sensor frame.
-
-    ``by_echo=False`` (lockstep logs): the n-th BrakeCmd answers the n-th WheelSpeed frame (one answer per period);
-    ``by_echo=True`` (real-time logs): the first BrakeCmd echoing its alive counter does.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise ReplayError(f"{path}: no such log file")
-    wid, bid = dbc.frame_id("WheelSpeed"), dbc.frame_id("BrakeCmd")
-    stream = []
-    n = 0
-    try:
-        with can.LogReader(str(path)) as reader:
-            for msg in reader:
-                n += 1
-                if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
-                    continue
-                if msg.arbitration_id == wid:
-                    stream.append(("W", msg))
-                elif msg.arbitration_id == bid:
-                    stream.append(("B", msg))
-    except Exception as exc:  # noqa: BLE001 - python-can raises many kinds for a bad file
-        raise ReplayError(f"{path}: python-can cannot read it as a CAN log ({type(exc).__name__}: {exc}); "
-                          f"expected candump .log, .asc, .blf, .csv or .trc") from exc
-    wheel, brake, answers = _pair(stream, by_echo)
-    if not wheel:
-        raise ReplayError(f"{path}: {n} frames, none with the WheelSpeed ID 0x{wid:03X} of {dbc.dbc_path()}")
-    return RecordedLog(path, wheel, brake, answers, n)
-
-
 @dataclass
 class Tolerances:
-    """Allowed |recorded - replayed| per BrakeCmd signal (physical units); signals not named must be equal."""
+    """Allowed |recorded - replayed| per command signal (physical units); signals not named must be equal.
+    The default names the quarter car's torque; ``Tolerances.exact(kind)`` names a log kind's outputs."""
 
     per_signal: dict[str, float] = field(default_factory=lambda: {"BrakeTorqueCmd_Nm": 0.0})
     ignore: frozenset[str] = frozenset(IGNORED)
@@ -128,10 +48,15 @@ class Tolerances:
     def allowed(self, signal: str) -> float:
         return self.per_signal.get(signal, 0.0)
 
+    @classmethod
+    def exact(cls, kind=QUARTER_CAR, tol: float = 0.0) -> Tolerances:
+        """``tol`` on each of the command's output signals of ``kind`` (a ``replay_log.LogKind``), others exact."""
+        return cls({name: float(tol) for name in kind.tolerance_signals})
+
 
 @dataclass
 class Difference:
-    index: int  # WheelSpeed frame index in the log
+    index: int  # period (key sensor frame) index in the log
     time_s: float  # lockstep: simulated time of that frame (index * period); real time: log time since the first
     signal: str
     recorded: float | None
@@ -159,15 +84,17 @@ class ReplayResult:
     #: real time: why the differences cannot be blamed on the ECU ('' if they can): the replayer itself sent a
     #: frame at or before the first difference later than the ECU waits for it (see _replay_verdict)
     inconclusive: str = ""
+    sensor: str = "WheelSpeed"  # the key sensor frame and the command of the log's rig
+    command: str = "BrakeCmd"
 
     @property
     def ok(self) -> bool:
         return not self.differences
 
     def summary(self, limit: int = 20) -> str:
-        head = (f"replay of {self.log} ({self.mode}): {self.wheel_frames} WheelSpeed frames, "
-                f"{self.recorded_answers} recorded / {self.replayed_answers} replayed BrakeCmd answers; "
-                f"BrakeCmd stream {'bit-identical' if self.bit_identical else 'differs'}; "
+        head = (f"replay of {self.log} ({self.mode}): {self.wheel_frames} {self.sensor} frames, "
+                f"{self.recorded_answers} recorded / {self.replayed_answers} replayed {self.command} answers; "
+                f"{self.command} stream {'bit-identical' if self.bit_identical else 'differs'}; "
                 f"{self.frames_differing} frame(s) outside tolerance "
                 f"({', '.join(f'{k} {v:g}' for k, v in self.tolerances.per_signal.items()) or 'exact'})")
         lines = [head] + [f"  {d}" for d in self.differences[:limit]]
@@ -193,8 +120,12 @@ class ReplayResult:
 
 def compare(log: RecordedLog, replayed: list[can.Message | None], tol: Tolerances, *, mode: str,
             wall_s: float = 0.0, compare_counter: bool = True, period_s: float | None = None) -> ReplayResult:
-    """Recorded answer vs replayed answer per WheelSpeed frame (see the module docstring)."""
-    m = dbc.message("BrakeCmd")
+    """Recorded answer vs replayed answer per period (see the module docstring)."""
+    m = dbc.message(log.kind.command)
+    unknown = set(tol.per_signal) - {s.name for s in m.signals}
+    if unknown:
+        raise ReplayError(f"tolerances: {sorted(unknown)} are not signals of {log.kind.command}; its signals: "
+                          f"{', '.join(s.name for s in m.signals)}")
     t0 = log.wheel[0].timestamp
     diffs: list[Difference] = []
     frames_bad = 0
@@ -218,7 +149,7 @@ def compare(log: RecordedLog, replayed: list[can.Message | None], tol: Tolerance
             continue
         t = i * period_s if period_s is not None else w.timestamp - t0
         if rec is None or rep is None:
-            diffs.append(Difference(i, t, "BrakeCmd", None if rec is None else 1.0, None if rep is None else 1.0))
+            diffs.append(Difference(i, t, m.name, None if rec is None else 1.0, None if rep is None else 1.0))
             frames_bad += 1
             continue
         a, b = dec(rec), dec(rep)
@@ -235,15 +166,17 @@ def compare(log: RecordedLog, replayed: list[can.Message | None], tol: Tolerance
     rec_n = sum(a is not None for a in log.answers)
     rep_n = sum(r is not None for r in replayed)
     return ReplayResult(log.path, mode, len(log.wheel), rec_n, rep_n, identical, diffs, frames_bad, tol, wall_s,
-                        list(replayed))
+                        list(replayed), sensor=log.kind.key, command=log.kind.command)
 
 
 def _replay_lockstep(rig, log: RecordedLog, answer_timeout_s: float) -> list[can.Message | None]:
-    bus = rig.open_bus(can_filters=dbc.can_filters("BrakeCmd"))
+    bus = rig.open_bus(can_filters=dbc.can_filters(log.kind.command))
     tick = codec.frame_codec("LockstepTick").encode
     out: list[can.Message | None] = []
-    for k, w in enumerate(log.wheel):
-        bus.send(can.Message(arbitration_id=w.arbitration_id, is_extended_id=False, dlc=w.dlc, data=bytes(w.data)))
+    for k, frames in enumerate(log.periods):
+        for w in frames:
+            bus.send(can.Message(arbitration_id=w.arbitration_id, is_extended_id=False, dlc=w.dlc,
+                                 data=bytes(w.data)))
         bus.send(tick((k,)))  # the ECU runs one cycle per tick (ecu.runtime.run_lockstep)
         got = bus.recv(answer_timeout_s)
         if got is None:  # the ECU exited, hung or fell silent: the replay fails naming it, without waiting on
@@ -293,7 +226,7 @@ def _replay_realtime(rig, log: RecordedLog, settle_s: float = 0.2) -> tuple[list
     import threading
 
     send_bus = rig.open_bus()
-    rx_bus = rig.open_bus(can_filters=dbc.can_filters("BrakeCmd"))
+    rx_bus = rig.open_bus(can_filters=dbc.can_filters(log.kind.command))
     sent_at: list[float] = []
     late_s: list[float] = []  # each frame's send time after its due time (the replayer's own lateness)
     rx: list[can.Message] = []
@@ -309,17 +242,20 @@ def _replay_realtime(rig, log: RecordedLog, settle_s: float = 0.2) -> tuple[list
     t_log0 = log.wheel[0].timestamp
     t0 = time.monotonic() + 0.05
     try:
-        for w in log.wheel:
-            due = t0 + (w.timestamp - t_log0)
-            delay = due - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            # the time before the send: no answer can be stamped before it (taken after the send, a descheduled
-            # replayer would put the answer before its frame and pair it with the frame 16 counters earlier)
-            sent_at.append(time.monotonic())
-            late_s.append(sent_at[-1] - due)
-            send_bus.send(can.Message(arbitration_id=w.arbitration_id, is_extended_id=False, dlc=w.dlc,
-                                      data=bytes(w.data)))
+        for frames in log.periods:
+            for j, w in enumerate(frames):
+                due = t0 + (w.timestamp - t_log0)
+                delay = due - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                if j == 0:  # the key frame: the one its answer echoes
+                    # the time before the send: no answer can be stamped before it (taken after the send, a
+                    # descheduled replayer would put the answer before its frame and pair it with the frame 16
+                    # counters earlier)
+                    sent_at.append(time.monotonic())
+                    late_s.append(sent_at[-1] - due)
+                send_bus.send(can.Message(arbitration_id=w.arbitration_id, is_extended_id=False, dlc=w.dlc,
+                                          data=bytes(w.data)))
         time.sleep(settle_s)
     finally:
         stop.set()
@@ -337,21 +273,28 @@ def _replay_realtime(rig, log: RecordedLog, settle_s: float = 0.2) -> tuple[list
             j += 1
         merged.append(("B", msg))
     merged += stream[j:]
-    _, brake, answers = _pair(merged, by_echo=True)
+    _, brake, answers = pair(merged, True, log.kind.command)
     return [brake[a] if a is not None else None for a in answers], late_s
 
 
-def replay(log: str | Path | RecordedLog, *, config: str | Path = "paper", mode: str = "lockstep",
+def replay(log: str | Path | RecordedLog, *, config: str | Path | None = None, mode: str = "lockstep",
            bus: str | None = None, controller: str = "acm", ecu_overrides: Mapping[str, Any] | None = None,
            tolerances: Tolerances | None = None, workdir: Path | None = None, bus_host=None,
            answer_timeout_s: float = 0.8, ecu_build: str | None = None) -> ReplayResult:
-    """Feed the log's WheelSpeed stream into an ECU calibrated by ``config`` (+ ``ecu_overrides``) and compare."""
+    """Feed the log's sensor stream into an ECU of its kind calibrated by ``config`` (a scenario of the same
+    vehicle kind; default the kind's packaged ``paper`` / ``paper_4w``) + ``ecu_overrides``, and compare."""
     from plant_hil.testing.rig import Rig, RigConfig
+    from plant_hil.vehicle.scenario4w import is_four_wheel_file
 
     if mode not in ("lockstep", "realtime"):
         raise ReplayError(f"mode: 'lockstep' or 'realtime', got {mode!r}")
     rec = log if isinstance(log, RecordedLog) else read_log(log, by_echo=(mode == "realtime"))
-    tol = tolerances or Tolerances()
+    config = rec.kind.default_config if config is None else config
+    if is_four_wheel_file(config) != (rec.kind is FOUR_WHEEL):
+        raise ReplayError(f"{rec.path}: a {rec.kind.vehicle} log ({rec.kind.key} frames), but the calibration "
+                          f"{config} is a {'four_wheel' if rec.kind is QUARTER_CAR else 'quarter_car'} scenario: "
+                          f"name a {rec.kind.vehicle} one (e.g. {rec.kind.default_config})")
+    tol = tolerances or Tolerances.exact(rec.kind)
     tmp = None
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="abs-replay-")

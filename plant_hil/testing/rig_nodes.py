@@ -131,10 +131,10 @@ class RigNodes(RealTimeSide):
     def _check_four_wheel(self) -> None:
         """What the rig does not offer with the four-wheel vehicle, said before anything starts."""
         cfg = self.config
-        if cfg.plant != "vehicle":
+        if cfg.plant == "stimulus":
             raise RigError(f"plant {cfg.plant!r}: a four-wheel scenario runs with plant='vehicle' (the stimulus "
                            "node sends the quarter car's WheelSpeed frame)")
-        if cfg.mode != "lockstep":
+        if cfg.mode != "lockstep" and cfg.plant != "none":  # "none": a replay drives the ECU, in either mode
             raise RigError("a four-wheel scenario runs in lockstep in the rig (its real-time rig is the quarter "
                            "car's; `abs-hil run --realtime` runs the four-wheel vehicle in real time)")
         if cfg.link_faults:
