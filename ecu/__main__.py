@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ecu import lean_can  # noqa: F401 - first: python-can without asammdf (its doc: ~0.5 s a start)
 from ecu.app import EcuApplication
 from ecu.cli_errors import ENV_DEBUG, run_guarded
 from ecu.comms import dbc

@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from ecu import lean_can  # noqa: F401 - first: python-can without asammdf (its doc: ~0.5 s a start)
 from ecu.cli_errors import ENV_DEBUG, run_guarded
 from ecu.comms import dbc
 from ecu.comms.bus import open_bus, resolve_bus_spec, sender_wait_s, shutdown_quietly

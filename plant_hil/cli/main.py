@@ -7,6 +7,7 @@ import importlib
 import pkgutil
 import sys
 
+from ecu import lean_can  # noqa: F401 - first: python-can without asammdf (its doc: ~0.5 s a start)
 from ecu.cli_errors import ENV_DEBUG, run_guarded
 from ecu.log import configure_cli_logging
 

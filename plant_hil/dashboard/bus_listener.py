@@ -29,6 +29,7 @@ import can
 from ecu.comms import dbc
 from ecu.comms.socket_buffer import enlarge_receive_buffer
 from ecu.log import configure_cli_logging
+from plant_hil.can_logs import log_reader
 from plant_hil.dashboard.batcher import MIN_BATCH_S
 from plant_hil.dashboard.frame_listener import (  # noqa: F401 - re-exported: the listener's public names
     DEFAULT_NICE,
@@ -77,7 +78,7 @@ def _kind(vehicle: str) -> tuple[Callable[..., Any], type[BusListener], tuple[st
 def replay_log(log_path: str | Path, rrd_path: str | Path | None = None, *, viewer: str | None = None,
                recording_id: str | None = None, wheel_radius_m: float | None = None,
                min_batch_s: float = MIN_BATCH_S, vehicle: str = "quarter_car") -> tuple[Path, BusListener]:
-    """Replay a bus log (anything ``can.LogReader`` reads: .blf, .asc, .log, ...) into a recording.
+    """Replay a bus log (anything ``can.LogReader`` reads: .blf, .asc, .log, .mf4, ...) into a recording.
 
     Default recording path: the log's path with suffix ``.rrd``. As fast as the file reads (no pacing); the time
     axis comes from the frames. Returns (rrd path, listener with its frame counts).
@@ -90,7 +91,7 @@ def replay_log(log_path: str | Path, rrd_path: str | Path | None = None, *, view
     with recorder("abs_hil_bus", recording_id or log_path.stem, rrd, viewer=viewer) as dash:
         listener = listener_type(dash, wheel_radius_m=wheel_radius_m or _default_wheel_radius_m(vehicle),
                                  min_batch_s=min_batch_s)
-        with can.LogReader(str(log_path)) as reader:
+        with log_reader(log_path) as reader:
             for msg in reader:
                 listener.handle(msg)
         listener.close()

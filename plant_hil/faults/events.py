@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import can
 
 from ecu.comms import codec, dbc
+from plant_hil.can_logs import log_reader
 
 
 class RunClock:
@@ -103,7 +104,7 @@ def accepted_command_sim_times(bus_log, period_s: float) -> list[float]:
     truth_id, wheel_id, cmd_id = (dbc.frame_id(n) for n in ("PlantTruth", "WheelSpeed", "BrakeCmd"))
     sim = math.nan
     out: list[float] = []
-    for msg in can.LogReader(str(path)):
+    for msg in log_reader(path):
         fid = msg.arbitration_id
         if fid == truth_id:
             res = codec.decode_plant_truth(msg)

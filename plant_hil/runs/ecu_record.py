@@ -15,10 +15,9 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import can
-
 from ecu.comms import codec, dbc
 from ecu.rx_guard import GuardedReceiver
+from plant_hil.can_logs import log_reader
 
 _CYCLE_MOD = 1 << 13  # EcuSwitchEvent.CycleCount / EcuTiming.CycleCount: 13 bits
 
@@ -39,7 +38,7 @@ def switch_events_from_bus_log(bus_log: Path, period_s: float) -> list[dict]:
     timing_cycle: int | None = None
     cmds_since_timing = 0
     out: list[dict] = []
-    for msg in can.LogReader(str(bus_log)):
+    for msg in log_reader(bus_log):
         fid = msg.arbitration_id
         if fid == ids["PlantTruth"]:
             res = codec.decode_plant_truth(msg)

@@ -1,7 +1,7 @@
 """Log replay as stimulus: the WheelSpeed stream of a recorded log into the ECU, its answers against the log's.
 
 ``read_log(path)`` reads any log python-can reads (``can.LogReader``: candump ``.log`` as ``abs-hil run``
-writes, Vector ``.asc``, ``.blf``, ``.csv``, ``.trc``, ...) and keeps, in log order, the WheelSpeed frames and
+writes, Vector ``.asc``, ``.blf``, ASAM MDF4 ``.mf4``, ``.csv``, ``.trc``, ...) and keeps, in log order, the WheelSpeed frames and
 the BrakeCmd frames, identified by the DBC.  ``replay(log, ...)`` starts a bus and an ECU (the rig of
 :mod:`plant_hil.testing.rig`, no vehicle), sends the recorded WheelSpeed frames -- byte for byte as recorded --
 and records the ECU's BrakeCmd answers:
@@ -31,6 +31,7 @@ import can
 
 from ecu.comms import codec, dbc
 from ecu.errors import AbsHilError
+from plant_hil.can_logs import log_reader
 
 #: Signals never compared: the CRC is a function of the others (and the counter, in real time, of the run).
 IGNORED = {"CRC"}
@@ -100,7 +101,7 @@ def read_log(path: str | Path, *, by_echo: bool = False) -> RecordedLog:
     stream = []
     n = 0
     try:
-        with can.LogReader(str(path)) as reader:
+        with log_reader(path) as reader:
             for msg in reader:
                 n += 1
                 if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
@@ -111,7 +112,7 @@ def read_log(path: str | Path, *, by_echo: bool = False) -> RecordedLog:
                     stream.append(("B", msg))
     except Exception as exc:  # noqa: BLE001 - python-can raises many kinds for a bad file
         raise ReplayError(f"{path}: python-can cannot read it as a CAN log ({type(exc).__name__}: {exc}); "
-                          f"expected candump .log, .asc, .blf, .csv or .trc") from exc
+                          f"expected candump .log, .asc, .blf, .mf4, .csv or .trc") from exc
     wheel, brake, answers = _pair(stream, by_echo)
     if not wheel:
         raise ReplayError(f"{path}: {n} frames, none with the WheelSpeed ID 0x{wid:03X} of {dbc.dbc_path()}")
