@@ -9,6 +9,7 @@ from ecu.cli_errors import UsageError
 from plant_hil.cli._out import check_out_dir
 from plant_hil.data import locate
 from plant_hil.data import names as packaged_names
+from plant_hil.runs.options import BUS_LOG_FORMATS, DEFAULT_BUS_LOG_FORMATS, TRACE_FORMATS, parse_formats
 from plant_hil.runs.runner import RunError, RunOptions
 from plant_hil.runs.runner import run as run_bus
 
@@ -75,6 +76,13 @@ def register(sub) -> None:
     p.add_argument("--loop", choices=("sleep", "precise"), default="sleep", help="real-time wait strategy")
     p.add_argument("--precise-margin-us", type=float, default=100.0)
     p.add_argument("--no-record", action="store_true", help="do not record the bus log")
+    p.add_argument("--bus-log-format", default=",".join(DEFAULT_BUS_LOG_FORMATS), metavar="FMT[,FMT...]",
+                   help=f"the bus log's formats, comma-separated, of {', '.join(BUS_LOG_FORMATS)} (default "
+                        f"{','.join(DEFAULT_BUS_LOG_FORMATS)}): DIR/bus.<format> each, by python-can's writers; "
+                        "mf4 is ASAM MDF4 (complete once the recorder has stopped, the text logs line by line)")
+    p.add_argument("--trace-format", choices=TRACE_FORMATS, default="csv",
+                   help="the run's trace: csv (DIR/trace.csv, default), mf4 (DIR/trace.mf4: ASAM MDF4, one named "
+                        "channel with its unit per column) or both")
     p.add_argument("--dashboard", action="store_true", help="Rerun dashboard as its own bus participant (DIR/dashboard.rrd)")
     p.add_argument("--viewer", default=None, help="with --dashboard: serve (web viewer on 127.0.0.1) | spawn | URL")
     p.add_argument("--no-figures", action="store_true")
@@ -106,6 +114,10 @@ def run(args) -> int:
         import os
 
         os.environ["CAN_BITRATE"] = str(args.bitrate)  # python-can's own variable: every node's can.Bus reads it
+    try:
+        bus_log_formats = parse_formats(args.bus_log_format, BUS_LOG_FORMATS, "--bus-log-format")
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     out = args.out or Path("runs") / f"{args.scenario.stem}-{args.mode}"
     problem = check_out_dir(out)
     if problem:
@@ -115,7 +127,8 @@ def run(args) -> int:
 
         check_contract()  # a bad $ABS_DBC: named here, before the nodes start (each would fail on it)
     opts = RunOptions(scenario_path=args.scenario, out=out, controller=args.controller, bus=bus, mode=args.mode,
-                      record=not args.no_record, rt=(args.mode == "realtime") if args.rt is None else args.rt, loop=args.loop, precise_margin_us=args.precise_margin_us,
+                      record=not args.no_record, bus_log_formats=bus_log_formats, trace_format=args.trace_format,
+                      rt=(args.mode == "realtime") if args.rt is None else args.rt, loop=args.loop, precise_margin_us=args.precise_margin_us,
                       figures=not args.no_figures, timeout_s=args.timeout_s,
                       dashboard=args.dashboard or args.viewer is not None, viewer=args.viewer,
                       faults=args.faults, cpu_latency_us=args.cpu_latency_us, sensor_faults=args.sensor_faults,
@@ -145,7 +158,8 @@ def run(args) -> int:
               + (f", refused {w['rejected']}" if w["rejected"] else ""))
     if "faults" in s:
         print_fault_summary(s["faults"])
-    wrote = ["summary.json", "trace.csv", "timing.json"] + (["bus.asc", "bus.log"] if opts.record else []) \
+    wrote = ["summary.json", *opts.trace_files(), "timing.json"] \
+        + ([f"bus.{fmt}" for fmt in opts.bus_log_formats] if opts.record and not bus.startswith("virtual") else []) \
         + (["dashboard.rrd"] if opts.dashboard else []) + (["figures"] if opts.figures else [])
     print(f"-> {out}/ ({', '.join(wrote)})")
     return 0

@@ -1,8 +1,9 @@
 """`abs-hil view DIR|RUN.rrd [--viewer auto|spawn|serve|none]`: open a finished run's dashboard recording.
 
 A bus run (`abs-hil run ... --dashboard`) leaves DIR/dashboard.rrd; an offline run (`abs-hil simulate`) has only
-trace.csv, from which the same dashboard is built (DIR/dashboard.rrd). `--from-trace` rebuilds it from trace.csv
-(into DIR/dashboard_trace.rrd when a bus recording exists; that one is never overwritten). Viewers listen on
+trace.csv, from which the same dashboard is built (DIR/dashboard.rrd); a run with `--trace-format mf4` has
+trace.mf4, read the same way. `--from-trace` rebuilds it from the trace (into DIR/dashboard_trace.rrd when a bus
+recording exists; that one is never overwritten). Viewers listen on
 127.0.0.1 only; analytics are switched off first.
 """
 
@@ -18,7 +19,7 @@ def register(sub) -> None:
     p.add_argument("--viewer", choices=("auto", "spawn", "serve", "none"), default="auto",
                    help="spawn: native viewer (needs a display); serve: web viewer on 127.0.0.1, URL printed, "
                         "until Ctrl-C; auto (default): spawn with a display, else serve; none: only build/locate")
-    p.add_argument("--from-trace", action="store_true", help="(re)build the recording from DIR/trace.csv")
+    p.add_argument("--from-trace", action="store_true", help="(re)build the recording from DIR/trace.csv (or DIR/trace.mf4)")
     p.add_argument("--serve-for", type=float, default=None, metavar="S", help="serve: stop after S seconds")
     p.set_defaults(func=run)
 

@@ -1,7 +1,8 @@
 """Build the dashboard recording of a finished run folder, and open it (backs ``abs-hil view DIR``).
 
-A run folder holds ``trace.csv`` (one row per 1 ms control cycle, data-contract header) and ``summary.json``
-(``switches``, ``switch_events``, ``model_bank_mu``). The recording goes to ``DIR/dashboard.rrd``.
+A run folder holds ``trace.csv`` (one row per 1 ms control cycle, data-contract header) or ``trace.mf4`` (the
+same columns as MF4 channels, ``abs-hil run --trace-format mf4``; the CSV is read where both exist) and
+``summary.json`` (``switches``, ``switch_events``, ``model_bank_mu``). The recording goes to ``DIR/dashboard.rrd``.
 
 ``write_synthetic_run`` makes a small plausible run folder for tests and screenshots until the offline runner's
 output is available; it is not a simulation.
@@ -33,6 +34,7 @@ from plant_hil.dashboard import viewer as _viewer
 logger = logging.getLogger(__name__)
 
 TRACE_FILE = "trace.csv"
+MF4_TRACE_FILE = "trace.mf4"
 SUMMARY_FILE = "summary.json"
 RRD_FILE = "dashboard.rrd"
 
@@ -60,8 +62,23 @@ def _to_float(text: str) -> float:
         return v
 
 
+def trace_file(run_dir: str | os.PathLike[str]) -> Path | None:
+    """The run folder's trace: ``trace.csv``, else ``trace.mf4``; None without either."""
+    for name in (TRACE_FILE, MF4_TRACE_FILE):
+        if (Path(run_dir) / name).exists():
+            return Path(run_dir) / name
+    return None
+
+
 def load_trace(run_dir: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Read ``DIR/trace.csv``: returns (time_s [s], {column: values}) for every other column in the file."""
+    """Read ``DIR/trace.csv`` (else ``DIR/trace.mf4``): returns (time_s [s], {column: values}) for every other
+    column (channel) in the file."""
+    found = trace_file(run_dir)
+    if found is not None and found.name == MF4_TRACE_FILE:
+        from plant_hil.runs.mf4 import read_trace_mf4  # asammdf: imported only for an MF4 trace
+
+        trace = read_trace_mf4(found)
+        return trace.pop("time_s"), trace
     path = Path(run_dir) / TRACE_FILE
     with path.open(newline="") as f:
         reader = csv.reader(f)
@@ -143,23 +160,24 @@ VIEW_MODES = ("auto", "spawn", "serve", "none")
 
 
 def ensure_recording(run_dir: str | os.PathLike[str], *, from_trace: bool = False) -> tuple[Path, str]:
-    """The recording to open for a run folder, built from ``trace.csv`` where needed: (path, how it was found).
+    """The recording to open for a run folder, built from its trace where needed: (path, how it was found).
 
     ``DIR/dashboard.rrd`` (written live by the bus dashboard, or built here earlier) is opened as is; a run
     without one (an offline ``abs-hil simulate`` run) gets it built from ``trace.csv``. ``from_trace`` always
     (re)builds from ``trace.csv``, into ``DIR/dashboard_trace.rrd`` if ``DIR/dashboard.rrd`` exists (a bus
-    recording is never overwritten). Raises FileNotFoundError when there is nothing to open or build from.
+    recording is never overwritten). ``trace.csv`` stands for the run's trace, ``trace.mf4`` where it has no CSV
+    (``trace_file``). Raises FileNotFoundError when there is nothing to open or build from.
     """
     run_dir = Path(run_dir)
-    rrd, trace = run_dir / RRD_FILE, run_dir / TRACE_FILE
+    rrd, trace = run_dir / RRD_FILE, trace_file(run_dir)
     if rrd.exists() and not from_trace:
         return rrd, "recording"
-    if not trace.exists():
-        raise FileNotFoundError(f"{run_dir}: no {RRD_FILE} and no {TRACE_FILE}: is it a run folder "
-                                "(abs-hil run / abs-hil simulate --out DIR)?")
+    if trace is None:
+        raise FileNotFoundError(f"{run_dir}: no {RRD_FILE} and no {TRACE_FILE} or {MF4_TRACE_FILE}: is it a run "
+                                "folder (abs-hil run / abs-hil simulate --out DIR)?")
     out = run_dir / (TRACE_RRD_FILE if rrd.exists() else RRD_FILE)
     build_recording(run_dir, out)
-    return out, f"built from {TRACE_FILE}"
+    return out, f"built from {trace.name}"
 
 
 def open_recording(rrd: str | os.PathLike[str], mode: str = "auto", *, serve_for_s: float | None = None,

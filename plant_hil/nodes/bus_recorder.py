@@ -1,7 +1,9 @@
 """`python -m plant_hil.nodes.bus_recorder`: records every frame on the bus with python-can's own writers.
 
-Writes the run's bus log as Vector ASC (``bus.asc``) and candump (``bus.log``) at once; both are line-based
-text, so a log cut short by a crash is readable up to its last line.  Stops on SIGTERM/SIGINT or --duration-s,
+Writes the run's bus log in each format of --formats at once (default Vector ASC ``bus.asc`` and candump
+``bus.log``; also ``bus.blf`` and ASAM MDF4 ``bus.mf4``, ``plant_hil.nodes.mf4_bus_log``). The text logs are
+line-based, so a log cut short by a crash is readable up to its last line; BLF and MF4 are complete once the
+recorder has stopped normally.  Stops on SIGTERM/SIGINT or --duration-s,
 and then keeps reading until the bus has been quiet for --quiet-s (at most --drain-max-s): frames still on their
 way (in the bus server's queue for this client, in a socket, in the unixdgram reader's queue) when the stop came
 were sent before it and belong in the log. The runner stops the recorder after the vehicle and the ECU, so the
@@ -25,6 +27,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+# isort: off
+from ecu import lean_can  # noqa: F401 - first: python-can without asammdf unless bus.mf4 is written (its doc)
+# isort: on
 import can
 
 from ecu.comms.bus import listener_spec, open_bus, resolve_bus_spec, senders_wait, shutdown_quietly
@@ -32,6 +37,7 @@ from ecu.comms.socket_buffer import enlarge_receive_buffer
 from ecu.errors import AbsHilError
 from ecu.log import configure_cli_logging
 from ecu.process_guard import StopFlag, die_with_parent
+from plant_hil.runs.options import BUS_LOG_FORMATS, DEFAULT_BUS_LOG_FORMATS, parse_formats
 
 logger = logging.getLogger(__name__)
 
@@ -46,7 +52,10 @@ class LogWriteFailed(AbsHilError, RuntimeError):
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="abs-bus-recorder")
     p.add_argument("--bus", default=None)
-    p.add_argument("--out", type=Path, required=True, help="folder for bus.asc and bus.log")
+    p.add_argument("--out", type=Path, required=True, help="folder for the bus log (bus.asc, bus.log, ...)")
+    p.add_argument("--formats", default=",".join(DEFAULT_BUS_LOG_FORMATS),
+                   help=f"comma-separated, of {', '.join(BUS_LOG_FORMATS)} (default "
+                        f"{','.join(DEFAULT_BUS_LOG_FORMATS)}): bus.<format> each")
     p.add_argument("--duration-s", type=float, default=600.0)
     p.add_argument("--ready-file", type=Path, default=None)
     p.add_argument("--quiet-s", type=float, default=None,
@@ -55,6 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--drain-max-s", type=float, default=10.0,
                    help="after a stop: the drain ends after this long whatever comes (default 10 s)")
     args = p.parse_args(argv)
+    try:
+        formats = parse_formats(args.formats, BUS_LOG_FORMATS, "--formats")
+    except ValueError as exc:
+        p.error(str(exc))
     configure_cli_logging()
     die_with_parent()
     stop = StopFlag()
@@ -71,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - process boundary: any driver error opening the bus is exit 3 with its message
         logger.error(f"abs-bus-recorder: error: cannot open bus: {exc}")
         return 3
-    writers = [can.ASCWriter(args.out / "bus.asc"), can.CanutilsLogWriter(args.out / "bus.log", channel="can0")]
-    log_names = f"{args.out}/bus.asc, bus.log"
+    writers = [open_writer(args.out / f"bus.{fmt}", fmt) for fmt in formats]
+    log_names = f"{args.out}/" + ", ".join(f"bus.{fmt}" for fmt in formats)
     if args.ready_file:
         args.ready_file.write_text(str(time.time()))
     end = time.monotonic() + args.duration_s
@@ -126,9 +139,20 @@ def main(argv: list[str] | None = None) -> int:
         shutdown_quietly(bus)
     dropped = f", {stats['rx_dropped']} dropped by the bus (receive queue full)" if stats else ""
     reading = " (read directly: senders wait for room)" if direct else (" (through a reader thread)" if queued else "")
-    logger.info(f"abs-bus-recorder: {n} frames -> {args.out}/bus.asc, bus.log ({drained} of them after the stop)"
+    logger.info(f"abs-bus-recorder: {n} frames -> {log_names} ({drained} of them after the stop)"
                 f"{dropped}{reading}")
     return code
+
+
+def open_writer(path: Path, fmt: str) -> can.io.generic.MessageWriter:
+    """python-can's writer for one of ``BUS_LOG_FORMATS`` (MF4: in blocks, ``plant_hil.nodes.mf4_bus_log``)."""
+    if fmt == "mf4":
+        from plant_hil.nodes.mf4_bus_log import BlockMF4Writer
+
+        return BlockMF4Writer(path)
+    if fmt == "log":
+        return can.CanutilsLogWriter(path, channel="can0")
+    return {"asc": can.ASCWriter, "blf": can.BLFWriter}[fmt](path)
 
 
 def drain(bus: can.BusABC, write: Callable[[can.Message], None], quiet_s: float,

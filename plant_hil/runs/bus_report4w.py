@@ -23,7 +23,7 @@ from plant_hil.runs.offline4w import ecu_columns4w, summarize4w
 from plant_hil.runs.options import RunOptions
 from plant_hil.runs.processes import RunError
 from plant_hil.runs.report import bus_accounting, stalls_summary, timing_json, wire_summary
-from plant_hil.runs.results import read_trace, write_summary, write_trace
+from plant_hil.runs.results import read_trace, write_summary, write_traces
 from plant_hil.vehicle.scenario4w import FourWheelScenario
 
 _RIG_PERIOD_MOD = 1 << 16  # WheelSpeedRear.RigPeriod rolls over
@@ -103,7 +103,7 @@ def build_report4w(scenario: FourWheelScenario, opts: RunOptions, out: Path, wal
                     "bus_wire": wire_summary(ecu_report, plant_report, opts.mode, dt, "FourWheel"),
                     **(extra or {})})
     write_summary(out, summary)
-    write_trace(out, trace)
+    write_traces(out, trace, opts.trace_format, opts.source_comment())
     thr = opts.miss_threshold_us if opts.miss_threshold_us is not None else 0.5 * dt * 1e6
     timing = timing_json(out, dt, thr, ecu_report, plant_report)
     timing["bus_drops"] = summary["bus_drops"]

@@ -5,6 +5,23 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+#: The bus log's formats (``bus.<format>``, each through python-can's writer for it: ``plant_hil.nodes.bus_recorder``)
+#: in the order the run's report prefers one to read back: the line-based text logs first (readable after a crash).
+BUS_LOG_FORMATS: tuple[str, ...] = ("log", "asc", "blf", "mf4")
+DEFAULT_BUS_LOG_FORMATS: tuple[str, ...] = ("asc", "log")
+#: The run's trace (``trace.<format>``): the CSV of the data contract, an MF4 of named channels with units, or both.
+TRACE_FORMATS: tuple[str, ...] = ("csv", "mf4", "both")
+
+
+def parse_formats(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:
+    """``"asc,mf4"`` -> ("asc", "mf4") (each once, in the given order); ValueError naming what is not allowed."""
+    names = tuple(dict.fromkeys(n.strip().lower() for n in text.split(",") if n.strip()))
+    bad = [n for n in names if n not in allowed]
+    if bad or not names:
+        raise ValueError(f"{what}: {', '.join(bad) or 'nothing given'}: expected one or more of "
+                         f"{', '.join(allowed)}, comma-separated")
+    return names
+
 
 @dataclass
 class RunOptions:
@@ -16,6 +33,8 @@ class RunOptions:
     bus: str = "unixdgram"  # broker-less Unix datagram bus, a private one per run (ecu.comms.unixbus)
     mode: str = "realtime"  # or "lockstep"
     record: bool = True
+    bus_log_formats: tuple[str, ...] = DEFAULT_BUS_LOG_FORMATS  # of BUS_LOG_FORMATS: bus.asc, bus.log, ...
+    trace_format: str = "csv"  # of TRACE_FORMATS: trace.csv, trace.mf4 or both
     rt: bool = False
     loop: str = "sleep"
     precise_margin_us: float = 100.0
@@ -37,3 +56,20 @@ class RunOptions:
     cpu_latency_us: int = 0
     # four-wheel scenarios: per-sensor faults for the vehicle (plant_hil.faults.wheel_sensor)
     sensor_faults: Path | None = None
+
+    def bus_log(self) -> Path | None:
+        """The recorded bus log the report reads back (EcuSwitchEvents, accepted commands): the first of
+        ``BUS_LOG_FORMATS`` that is recorded; None without a recording."""
+        if not self.record:
+            return None
+        fmt = next(f for f in BUS_LOG_FORMATS if f in self.bus_log_formats)
+        return self.out / f"bus.{fmt}"
+
+    def trace_files(self) -> list[str]:
+        """The trace files the report writes: trace.csv, trace.mf4 or both."""
+        return {"csv": ["trace.csv"], "mf4": ["trace.mf4"], "both": ["trace.csv", "trace.mf4"]}[self.trace_format]
+
+    def source_comment(self) -> str:
+        """What wrote the run's files from what (an MF4 trace's comment)."""
+        return (f"abs-hil run {self.scenario_path} --controller {self.controller} --{self.mode} --bus {self.bus}: "
+                f"the vehicle's and the ECU's trace, one row per control period")

@@ -15,7 +15,7 @@ import numpy as np
 from plant_hil.runs.offline import merge_traces, summarize
 from plant_hil.runs.options import RunOptions
 from plant_hil.runs.processes import RunError
-from plant_hil.runs.results import read_trace, write_summary, write_trace
+from plant_hil.runs.results import read_trace, write_summary, write_traces
 from plant_hil.vehicle.scenario import Scenario
 
 
@@ -176,7 +176,7 @@ def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float,
     cfg = scenario.controller
     # What the ECU did, from what survives kill -9 (plant_hil.runs.ecu_record): its report, else its streamed trace
     # (+ the bus log's switch events), else the bus log.
-    rec = ecu_record(out / "ecu", out / "bus.log" if opts.record else None, cfg.period_s, restarted=restarted)
+    rec = ecu_record(out / "ecu", opts.bus_log(), cfg.period_s, restarted=restarted)
     if rec["report"] is not None:
         ecu_report = rec["report"]
     elif faults is not None:
@@ -212,9 +212,9 @@ def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float,
                     **(extra or {})})
     if faults is not None:
         summary["faults"] = fault_summary(faults, plant_report, plant_tr, ecu_report,
-                                           out / "bus.log" if opts.record else None, cfg.period_s, out / "plant")
+                                           opts.bus_log(), cfg.period_s, out / "plant")
     write_summary(out, summary)
-    write_trace(out, trace)
+    write_traces(out, trace, opts.trace_format, opts.source_comment())
     thr = opts.miss_threshold_us if opts.miss_threshold_us is not None else 0.5 * cfg.period_s * 1e6
     timing = timing_json(out, cfg.period_s, thr, ecu_report, plant_report)
     timing["bus_drops"] = summary["bus_drops"]

@@ -1,4 +1,4 @@
-"""Writing and reading a run folder: summary.json, trace.csv (same layout for offline and bus runs)."""
+"""Writing and reading a run folder: summary.json, trace.csv / trace.mf4 (same layout for offline and bus runs)."""
 
 from __future__ import annotations
 
@@ -46,6 +46,19 @@ def write_trace(out_dir: Path, trace: dict[str, np.ndarray], name: str = "trace.
         w.writerow(names)
         w.writerows(zip(*cols))
     return path
+
+
+def write_traces(out_dir: Path, trace: dict[str, np.ndarray], trace_format: str = "csv", comment: str = "") -> list[Path]:
+    """The trace in ``trace_format``: ``csv`` (trace.csv), ``mf4`` (trace.mf4: named channels with their units,
+    ``plant_hil.runs.mf4``; ``comment`` says where it comes from) or ``both``. Returns the paths written."""
+    if trace_format not in ("csv", "mf4", "both"):
+        raise ValueError(f"trace format: csv, mf4 or both, got {trace_format!r}")
+    paths = [write_trace(out_dir, trace)] if trace_format in ("csv", "both") else []
+    if trace_format in ("mf4", "both"):
+        from plant_hil.runs.mf4 import write_trace_mf4  # asammdf: imported only here
+
+        paths.append(write_trace_mf4(Path(out_dir) / "trace.mf4", trace, comment))
+    return paths
 
 
 def read_trace(run_dir: Path, name: str = "trace.csv") -> dict[str, np.ndarray]:

@@ -2,7 +2,8 @@
 
 Every child gets PR_SET_PDEATHSIG and is terminated (then killed) in a ``finally``: a run that completes, fails
 or is interrupted leaves no process and no bound port behind.  The results have the offline runner's layout
-(summary.json, trace.csv, figures) plus timing.json and the bus log (bus.asc, bus.log).
+(summary.json, trace.csv and/or trace.mf4, figures) plus timing.json and the bus log (bus.asc, bus.log; the
+formats of ``RunOptions.bus_log_formats``).
 
 The parts: ``plant_hil.runs.options`` (RunOptions), ``.processes`` (the child process set), ``.fault_schedule``
 (a fault file's checks and events), ``.report`` (summary, trace, timing.json, figures).
@@ -123,7 +124,8 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
         node_duration = str(_timeout_for(scenario, opts) + 30)
         if opts.record:
             procs.start("recorder", ["-m", "plant_hil.nodes.bus_recorder", "--bus", spec, "--out", str(out),
-                                     "--duration-s", node_duration], ready_timeout_s=opts.ready_timeout_s)
+                                     "--duration-s", node_duration, "--formats", ",".join(opts.bus_log_formats)],
+                        ready_timeout_s=opts.ready_timeout_s)
         if opts.dashboard:
             from ecu.comms.bus import listener_spec
 
