@@ -20,16 +20,18 @@ import pytest
 
 from ecu.comms import codec
 from ecu.comms.bus import open_bus, private_run_spec, release_run_spec, shutdown_quietly
+from plant_hil.can_logs import log_reader
 from plant_hil.nodes.bus_server import BusServer
 
 REPO = Path(__file__).resolve().parents[1]
 N_FRAMES = 20_000
 
 
-def _record_a_burst(spec: str, out: Path) -> subprocess.CompletedProcess[str]:
+def _record_a_burst(spec: str, out: Path, formats: tuple[str, ...] = ()) -> subprocess.CompletedProcess[str]:
     ready = out / "ready"
     rec = subprocess.Popen([sys.executable, "-m", "plant_hil.nodes.bus_recorder", "--bus", spec, "--out",
-                            str(out), "--duration-s", "120", "--ready-file", str(ready)], cwd=REPO,
+                            str(out), "--duration-s", "120", "--ready-file", str(ready)]
+                           + (["--formats", ",".join(formats)] if formats else []), cwd=REPO,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 30
@@ -51,10 +53,10 @@ def _record_a_burst(spec: str, out: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.CompletedProcess(rec.args, rec.returncode, stdout, stderr)
 
 
-def _check_logs(out: Path, done: subprocess.CompletedProcess[str]) -> None:
+def _check_logs(out: Path, done: subprocess.CompletedProcess[str], names=("bus.log", "bus.asc")) -> None:
     assert done.returncode == 0, done.stderr
-    for name in ("bus.log", "bus.asc"):
-        frames = list(can.LogReader(str(out / name)))
+    for name in names:
+        frames = list(log_reader(out / name))
         assert len(frames) == N_FRAMES, (name, len(frames), done.stderr)
         # in order, none twice: frame k's brake demand is k mod 4000 N m
         demand = [round(codec.decode_wheel_speed(m).brake_demand_nm) for m in frames]  # type: ignore[union-attr]
@@ -72,10 +74,10 @@ def test_unixdgram_recorder_writes_the_frames_in_flight_at_its_stop(tmp_path, mo
         monkeypatch.setenv("ABS_CANBUS_DIR", short)
         spec = private_run_spec("unixdgram", lockstep=True)  # a full queue makes the sender wait, not drop
         try:
-            done = _record_a_burst(spec, tmp_path)
+            done = _record_a_burst(spec, tmp_path, ("log", "asc", "mf4"))
         finally:
             release_run_spec(spec)
-    _check_logs(tmp_path, done)
+    _check_logs(tmp_path, done, ("bus.log", "bus.asc", "bus.mf4"))  # MF4 too: saved at the stop, after the drain
     assert "(read directly: senders wait for room)" in done.stderr, done.stderr  # no reader thread needed
 
 

@@ -484,7 +484,7 @@ def test_bus_batches_span_at_least_100_ms_of_ecu_time():
         Batcher(sink, min_batch_s=0.05)
 
 
-@pytest.mark.parametrize("suffix", [".asc", ".log"])
+@pytest.mark.parametrize("suffix", [".asc", ".log", ".mf4"])
 def test_bus_replay_reads_other_log_formats(tmp_path, suffix):
     from plant_hil.dashboard import bus_listener
 
