@@ -265,3 +265,19 @@ def test_nodes_import_python_can_without_asammdf():
                               timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == ["[] None", "[b'ab']"]
+
+
+def test_simulate_writes_the_same_trace_as_mf4(tmp_path, capsys):
+    from plant_hil.cli.main import main
+
+    text = (data.folder("scenario") / "paper.toml").read_text()
+    scenario = tmp_path / "paper_short.toml"
+    scenario.write_text(text.replace("[run]\n", "[run]\nmax_time_s = 0.3\n", 1))
+    for fmt in ("csv", "mf4"):
+        assert main(["simulate", str(scenario), "--no-figures", "--trace-format", fmt, "--out",
+                     str(tmp_path / fmt)]) == 0
+    assert not (tmp_path / "mf4" / "trace.csv").exists() and not (tmp_path / "csv" / "trace.mf4").exists()
+    csv, mf4 = read_trace(tmp_path / "csv"), read_trace_mf4(tmp_path / "mf4" / "trace.mf4")
+    assert list(mf4) == list(csv) and len(csv["time_s"]) == 301
+    for name in csv:
+        np.testing.assert_array_equal(mf4[name], csv[name], err_msg=name)

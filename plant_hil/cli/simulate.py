@@ -7,7 +7,8 @@ from pathlib import Path
 
 from plant_hil.cli._out import check_out_dir, stop_text
 from plant_hil.runs.offline import CONTROLLERS, simulate
-from plant_hil.runs.results import write_summary, write_trace
+from plant_hil.runs.options import TRACE_FORMATS
+from plant_hil.runs.results import write_summary, write_traces
 from plant_hil.vehicle.scenario import load_scenario
 
 
@@ -17,13 +18,20 @@ def register(sub) -> None:
     p.add_argument("--controller", choices=CONTROLLERS, default="acm", help="acs: single model; acm: multiple models")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>-<controller>)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--trace-format", choices=TRACE_FORMATS, default="csv",
+                   help="csv (DIR/trace.csv, default), mf4 (DIR/trace.mf4: named channels with units) or both")
     p.set_defaults(func=run)
 
 
-def write_run(out: Path, result, figures: bool = True) -> None:
-    """summary.json, trace.csv and the figures of one run into ``out``."""
+def _comment(args) -> str:
+    return f"abs-hil simulate {args.scenario} --controller {args.controller}: offline run, one row per control period"
+
+
+def write_run(out: Path, result, figures: bool = True, trace_format: str = "csv", comment: str = "") -> None:
+    """summary.json, trace.csv (and/or trace.mf4: ``trace_format``, ``comment`` its source) and the figures of
+    one run into ``out``."""
     write_summary(out, result.summary)
-    write_trace(out, result.trace)
+    write_traces(out, result.trace, trace_format, comment)
     if figures:
         from plant_hil.runs.figures import run_figures  # matplotlib: ~0.3 s to import, only here
 
@@ -43,7 +51,7 @@ def run_four_wheel(args) -> int:
         return 2
     result = simulate_4w(scenario, args.controller)
     write_summary(out, result.summary)
-    write_trace(out, result.trace)  # `abs-hil view DIR` builds the four-wheel dashboard from it
+    write_traces(out, result.trace, args.trace_format, _comment(args))  # `abs-hil view DIR` shows it
     s = result.summary
 
     def pct(x: float | None) -> str:
@@ -68,7 +76,7 @@ def run(args) -> int:
         print(f"abs-hil simulate: error: {problem}", file=sys.stderr)
         return 2
     result = simulate(scenario, args.controller)
-    write_run(out, result, figures=not args.no_figures)
+    write_run(out, result, figures=not args.no_figures, trace_format=args.trace_format, comment=_comment(args))
     s = result.summary
     rtf = f"{s['real_time_factor']:.0f}x real time" if s["real_time_factor"] is not None else ""
     print(f"{scenario.name} {args.controller.upper()}: IAE {s['iae']:.4f} over {s['iae_window_s']}, {stop_text(s)}, "
