@@ -8,13 +8,15 @@
 2. ``import can`` in a fresh process, with asammdf as python-can imports it and as the nodes do
    (``ecu.lean_can``), median of --repeat.
 3. ``abs-hil run paper --lockstep`` alternately with the default bus log (asc, log) and with ``asc,log,mf4``,
-   --runs each: the loop's real-time factor (summary.json ``loop_real_time_factor``) and the wall time.
+   --runs each: the loop's real-time factor (summary.json ``loop_real_time_factor``), the wall time and the
+   recorder's CPU time per frame (its last log line; what the machine's load does not inflate).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import subprocess
 import sys
@@ -92,8 +94,8 @@ def _timed(cmd: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def runs(n: int) -> dict[str, list[tuple[float, float]]]:
-    res: dict[str, list[tuple[float, float]]] = {"asc,log": [], "asc,log,mf4": []}
+def runs(n: int) -> dict[str, list[tuple[float, float, float]]]:
+    res: dict[str, list[tuple[float, float, float]]] = {"asc,log": [], "asc,log,mf4": []}
     with tempfile.TemporaryDirectory(prefix="mf4run-") as tmp:
         for k in range(n):
             for fmt in res:
@@ -104,7 +106,8 @@ def runs(n: int) -> dict[str, list[tuple[float, float]]]:
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
                 wall = time.perf_counter() - t0
                 s = json.loads((out / "summary.json").read_text())
-                res[fmt].append((s["loop_real_time_factor"], wall))
+                cpu = re.search(r"([0-9.]+) us CPU a frame", (out / "recorder.stderr.log").read_text())
+                res[fmt].append((s["loop_real_time_factor"], wall, float(cpu.group(1)) if cpu else float("nan")))
     return res
 
 
@@ -127,8 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs:
         for fmt, vals in runs(args.runs).items():
             print(f"abs-hil run paper --lockstep --bus-log-format {fmt}: loop "
-                  + ", ".join(f"{r:.2f}x" for r, _ in vals) + " real time; wall "
-                  + ", ".join(f"{w:.1f}" for _, w in vals) + " s")
+                  + ", ".join(f"{r:.2f}x" for r, _, _ in vals) + " real time; wall "
+                  + ", ".join(f"{w:.1f}" for _, w, _ in vals) + " s; recorder "
+                  + ", ".join(f"{c:.1f}" for _, _, c in vals) + " us CPU a frame")
     return 0
 
 

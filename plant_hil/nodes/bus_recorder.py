@@ -89,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.ready_file:
         args.ready_file.write_text(str(time.time()))
     end = time.monotonic() + args.duration_s
+    cpu0_s = time.process_time()  # the recording's CPU time (its writers' cost), start-up excluded
     n = 0
     drained = 0
     code = 0
@@ -139,8 +140,9 @@ def main(argv: list[str] | None = None) -> int:
         shutdown_quietly(bus)
     dropped = f", {stats['rx_dropped']} dropped by the bus (receive queue full)" if stats else ""
     reading = " (read directly: senders wait for room)" if direct else (" (through a reader thread)" if queued else "")
+    cpu_us = (time.process_time() - cpu0_s) * 1e6 / n if n else 0.0
     logger.info(f"abs-bus-recorder: {n} frames -> {log_names} ({drained} of them after the stop)"
-                f"{dropped}{reading}")
+                f"{dropped}{reading}; {cpu_us:.1f} us CPU a frame")
     return code
 
 
