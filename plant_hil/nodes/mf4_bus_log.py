@@ -1,8 +1,9 @@
 """The bus log as ASAM MDF4 (``bus.mf4``): python-can's ``MF4Writer`` with its data frames appended in blocks.
 
 python-can's writer appends every frame to its asammdf file on its own (``MDF4.extend`` with a one-row record):
-~130 us a frame here, against ~4 us for the ASC writer, which would make the recorder the slowest participant
-of a lockstep run and take half a CPU in real time (~4 frames a 1 ms period). ``BlockMF4Writer`` keeps the file
+90-130 us a frame here, 55-65 times the candump writer (``bench/bus_log_writers.py``), which would make the
+recorder the slowest participant of a lockstep run and take a third of a CPU or more in real time (~4 frames a
+1 ms period). ``BlockMF4Writer`` keeps the file
 python-can writes (the same channel groups, record layout, start time and save) and only gathers the data
 frames (classic and FD) into one ``extend`` call per ``block_frames`` frames; remote and error frames, rare on
 this bus, go through python-can's own path after the frames before them. ``can.MF4Reader`` and asammdf read
