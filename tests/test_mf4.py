@@ -281,3 +281,11 @@ def test_simulate_writes_the_same_trace_as_mf4(tmp_path, capsys):
     assert list(mf4) == list(csv) and len(csv["time_s"]) == 301
     for name in csv:
         np.testing.assert_array_equal(mf4[name], csv[name], err_msg=name)
+
+
+def test_run_options_name_a_format_they_cannot_write(tmp_path):
+    for bad in ({"bus_log_formats": ("asc", "csv")}, {"trace_format": "parquet"}):
+        with pytest.raises(ValueError, match="csv|parquet"):
+            run(RunOptions(scenario_path=data.folder("scenario") / "paper.toml", out=tmp_path / "o",
+                           mode="lockstep", progress=False, **bad))
+    assert not (tmp_path / "o").exists()

@@ -3,11 +3,12 @@
 Writes the run's bus log in each format of --formats at once (default Vector ASC ``bus.asc`` and candump
 ``bus.log``; also ``bus.blf`` and ASAM MDF4 ``bus.mf4``, ``plant_hil.nodes.mf4_bus_log``). The text logs are
 line-based, so a log cut short by a crash is readable up to its last line; BLF and MF4 are complete once the
-recorder has stopped normally.  Stops on SIGTERM/SIGINT or --duration-s,
-and then keeps reading until the bus has been quiet for --quiet-s (at most --drain-max-s): frames still on their
-way (in the bus server's queue for this client, in a socket, in the unixdgram reader's queue) when the stop came
-were sent before it and belong in the log. The runner stops the recorder after the vehicle and the ECU, so the
-bus goes quiet at once; a node that keeps sending ends the drain at --drain-max-s, with a warning.
+recorder has stopped normally (SIGKILL leaves an unreadable or empty file). Stops on SIGTERM/SIGINT or
+--duration-s, and then keeps reading until the bus has been quiet for --quiet-s (at most --drain-max-s): frames
+still on their way (in the bus server's queue for this client, in a socket, in the unixdgram reader's queue)
+when the stop came were sent before it and belong in the log. The runner stops the recorder after the vehicle
+and the ECU, so the bus goes quiet at once; a node that keeps sending ends the drain at --drain-max-s, with a
+warning.
 
 How it reads a unixdgram bus: where senders drop frames for a full receive queue (a real-time run), a reader
 thread empties the bus's small kernel queue (``/proc/sys/net/unix/max_dgram_qlen``, 10 here) into a large one,

@@ -57,6 +57,12 @@ class RunOptions:
     # four-wheel scenarios: per-sensor faults for the vehicle (plant_hil.faults.wheel_sensor)
     sensor_faults: Path | None = None
 
+    def check_formats(self) -> None:
+        """ValueError naming a bus-log format or a trace format this run cannot write."""
+        parse_formats(",".join(self.bus_log_formats), BUS_LOG_FORMATS, "bus_log_formats")
+        if self.trace_format not in TRACE_FORMATS:
+            raise ValueError(f"trace_format: {self.trace_format!r}: expected one of {', '.join(TRACE_FORMATS)}")
+
     def bus_log(self) -> Path | None:
         """The recorded bus log the report reads back (EcuSwitchEvents, accepted commands): the first of
         ``BUS_LOG_FORMATS`` that is recorded; None without a recording."""

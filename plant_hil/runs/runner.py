@@ -64,6 +64,7 @@ def run(opts: RunOptions) -> dict:
                                               else load_scenario(opts.scenario_path))
     if opts.mode not in ("realtime", "lockstep"):
         raise ValueError(f"mode: 'realtime' or 'lockstep', got {opts.mode!r}")
+    opts.check_formats()  # ValueError before any process
     from ecu.comms.unixbus_timing import check_bus_options
 
     check_bus_options(opts.bus)  # a channel option the bus would refuse: exit 2 before any process
