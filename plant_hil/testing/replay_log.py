@@ -1,7 +1,7 @@
 """A recorded log as replay input: its sensor frames per period and the ECU's recorded answers, for either rig.
 
 ``read_log(path)`` reads any log python-can reads (``can.LogReader``: candump ``.log`` as ``abs-hil run``
-writes, Vector ``.asc``, ``.blf``, ``.csv``, ``.trc``, ...) and tells the rig from the frames it holds (DBC
+writes, Vector ``.asc``, ``.blf``, ASAM MDF4 ``.mf4``, ``.csv``, ``.trc``, ...) and tells the rig from the frames it holds (DBC
 ``RigVehicle``): the quarter car's log has WheelSpeed frames answered by BrakeCmd, the four-wheel vehicle's
 WheelSpeedFront / WheelSpeedRear / Inertial frames answered by BrakePressureCmd.  A period's sensor frames start
 with its key frame (WheelSpeed, WheelSpeedFront: the frame whose alive counter the command echoes) and hold what
@@ -17,6 +17,7 @@ import can
 
 from ecu.comms import dbc
 from ecu.errors import AbsHilError
+from plant_hil.can_logs import log_reader
 
 
 class ReplayError(AbsHilError, ValueError):
@@ -114,7 +115,7 @@ def read_log(path: str | Path, *, by_echo: bool = False) -> RecordedLog:
     frames: list[tuple[LogKind, str, can.Message]] = []
     n = 0
     try:
-        with can.LogReader(str(path)) as reader:
+        with log_reader(path) as reader:
             for msg in reader:
                 n += 1
                 if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
@@ -124,7 +125,7 @@ def read_log(path: str | Path, *, by_echo: bool = False) -> RecordedLog:
                     frames.append((hit[0], hit[1], msg))
     except Exception as exc:  # noqa: BLE001 - python-can raises many kinds for a bad file
         raise ReplayError(f"{path}: python-can cannot read it as a CAN log ({type(exc).__name__}: {exc}); "
-                          f"expected candump .log, .asc, .blf, .csv or .trc") from exc
+                          f"expected candump .log, .asc, .blf, .mf4, .csv or .trc") from exc
     keyed = [k for k in KINDS if any(kind is k and name == k.key for kind, name, _ in frames)]
     if not keyed:
         keys = ", ".join(f"{k.key} 0x{dbc.frame_id(k.key):03X}" for k in KINDS)
