@@ -1,22 +1,79 @@
 """Peak mode's switching (``slip_target = "peak"``): the bank's models grouped by tyre shape, the surface
 identified by which shapes explain the window, excitation probes, and the chatter guard.
 
-Functions of the controller's state (:class:`ecu.core.controller.PyAbsController`), called from its
+Functions of the controller's state (:class:`PeakModeState`, the controller's), called from its
 ``_switching`` once the window is full and the data are trusted; the rules are in that module's docstring.
 """
 
 from __future__ import annotations
 
 from math import nan
-from typing import TYPE_CHECKING
+from typing import Protocol
 
+from ecu.config import ControllerConfig
 from ecu.core.lyapunov_switching import ParameterErrorEstimator, select_model
 
-if TYPE_CHECKING:
-    from ecu.core.controller import PyAbsController
+
+class PeakModeState(Protocol):
+    """What peak mode reads and writes of the controller (``ecu.core.controller.PyAbsController`` is one): its
+    calibration, the bank by shape, the estimate, the switching state and its guards."""
+
+    config: ControllerConfig
+    # calibration, fixed at construction
+    _p: float
+    _gamma: float
+    _delta: float
+    _delta_shape: float
+    _tmin: float
+    _tmax: float
+    _ls_lo: float
+    _ls_hi: float
+    _reset_min: float
+    _exc_min: float
+    _bias_max: float
+    _spread2_max: float
+    _shape_spread2_max: float
+    _shape_r_tol: float
+    _probe_min: float
+    _dwell: int
+    _hold: int
+    _unclean_max: int
+    _chatter_periods: int
+    # the bank by tyre shape
+    _models: tuple[float, ...]
+    _bank_shape: tuple[int, ...]
+    _members: tuple[tuple[int, ...], ...]
+    _shape_targets: tuple[float, ...]
+    # estimate and switching state
+    theta_hat: float
+    theta_ls: float
+    ls_spread: float
+    ls_bias: float
+    ls_trusted: bool
+    phi: float
+    shape: int
+    slip_target: float
+    v_est: list[float]
+    _allowed: list[bool]
+    _shape_ok: list[bool]
+    _shape_in: list[bool]
+    _phis: list[float]
+    _probed: list[bool]
+    _probe_left: int
+    _probe_theta: float
+    _dwell_left: int
+    _hold_left: int
+    _clean_run: int
+    _unclean: int
+    _fallback: bool
+    _tick: int
+    _changes: list[int]
+    _changes_at: int
+
+    def _switch_to(self, j: int, delta_v: float, theta: float = nan) -> None: ...
 
 
-def switch_among_shapes(c: PyAbsController, est: ParameterErrorEstimator, e: float, probe_ended: bool) -> None:
+def switch_among_shapes(c: PeakModeState, est: ParameterErrorEstimator, e: float, probe_ended: bool) -> None:
     """(41)-(42) over the shapes of the bank: which shapes explain the window, the surface in force, the
     fallback to the fixed target on noisy data, and the switch with its margin."""
     v_est = c.v_est
@@ -148,7 +205,7 @@ def switch_among_shapes(c: PyAbsController, est: ParameterErrorEstimator, e: flo
         new_probe_round(c, ts, inn)
 
 
-def start_probe(c: PyAbsController, chosen: int, in_running: list[bool]) -> None:
+def start_probe(c: PeakModeState, chosen: int, in_running: list[bool]) -> None:
     """Excitation test ("peak" only).  At a constant slip every shape fits the data (only mu(lambda) at that
     slip is seen), so the shapes still in the running when a surface is chosen cannot be told apart by the
     next windows.  For one dwell the target moves half way towards the peak slip of the runner-up (the running
@@ -172,7 +229,7 @@ def start_probe(c: PyAbsController, chosen: int, in_running: list[bool]) -> None
         probed[alt] = True
 
 
-def chattering(c: PyAbsController) -> bool:
+def chattering(c: PeakModeState) -> bool:
     """Record a change of surface; True (and the fixed target for ``surface_chatter_s``) when it is the
     ``surface_changes_max + 1``-th within that time.  Each trip doubles the hold: k trips hold the fixed
     target (2^k - 1) surface_chatter_s, so over a stop of T s there are at most (surface_changes_max + 1)
@@ -194,7 +251,7 @@ def chattering(c: PyAbsController) -> bool:
     c.slip_target = c.config.target_slip
     return True
 
-def new_probe_round(c: PyAbsController, shape: int, in_running: list[bool]) -> None:
+def new_probe_round(c: PeakModeState, shape: int, in_running: list[bool]) -> None:
     """A new surface or grip: every running shape may be probed once more (:func:`start_probe`).  Rounds
     start only on a switch or when theta_hat has moved by ``ls_reset_min`` since the last round, so the probes
     are bounded by the road's changes, not by the number of switches."""
