@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     from ecu.diag.node import DiagNode
     from ecu.rt.sensor_sync import SyncConfig
     from ecu.safety import SafetyConfig
+    from ecu.xcp.config import XcpConfig
 
 #: Rig configurations the ECU serves (the DBC's RigVehicle values, as the scenario files name them).
 VEHICLES = ("quarter_car", "four_wheel")
@@ -81,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--diag-secret", type=Path, default=None,
                    help="SecurityAccess secret file (0600; created if missing). Default: $ABS_DIAG_SECRET_FILE, "
                         "else ~/.config/abs-hil/diag_secret")
-    p.add_argument("--no-diag", action="store_true", help="no UDS server on the bus")
+    p.add_argument("--no-diag", action="store_true", help="no UDS server (and no XCP slave) on the bus")
     p.add_argument("--debug", action="store_true",
                    help=f"on an error, the traceback instead of one line (also {ENV_DEBUG}=1)")
     return p
@@ -106,7 +107,16 @@ def build_diag_node(args: argparse.Namespace, diag_cfg: DiagConfig) -> DiagNode 
     secret = load_secret(args.diag_secret, create=True)
     # background: DTC and calibration writes leave the real-time cycle (ecu.diag.nvm)
     return DiagNode(nvm=NvmStore(args.nvm, fsync=diag_cfg.nvm_fsync, background=True), secret=secret,
-                    config=diag_cfg)
+                    config=diag_cfg, xcp=load_xcp_config(args.config))
+
+
+def load_xcp_config(path: Path | None) -> XcpConfig:
+    """The XCP slave's settings (``[xcp]`` in the config file, ``ecu.xcp.config.XcpConfig``)."""
+    from ecu.xcp.config import XcpConfig
+
+    if path is None:
+        return XcpConfig()
+    return from_mapping(XcpConfig, load_toml(path).get("xcp", {}), source=f"{path} [xcp]")
 
 
 def load_sync_config(path: Path | None, mode: str | None = None) -> SyncConfig:
@@ -196,7 +206,7 @@ def _serve(args: argparse.Namespace, app: EcuApp, node: DiagNode | None, sync_cf
         rt_report = apply_rt_options(cpu=cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True,
                                      cpu_latency_us=args.cpu_latency_us if args.cpu_latency_us >= 0 else None)
     sensors: tuple[str, ...] = getattr(app, "rx_frames", ("WheelSpeed",))
-    frames = sensors if node is None else (*sensors, node.d.physical_request, node.d.functional_request)
+    frames = sensors if node is None else (*sensors, *node.rx_frames)
     if args.mode == "lockstep":
         frames += ("LockstepTick",)  # the vehicle's end-of-period marker: one cycle per tick
     filters = dbc.can_filters(*frames)  # a bad $ABS_DBC is bad input (exit 2), not a bus that failed

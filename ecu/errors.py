@@ -26,6 +26,7 @@ The tree (where each one lives)::
     +-- WireError (OSError)                 ecu.comms.wire        the timed bus's shared wire file is unusable
     +-- ParticipantFailure (AssertionError) plant_hil.testing.watch  a rig participant exited, hung or fell silent
     +-- Inconclusive                        plant_hil.testing.rt_timing  the rig's own timing cannot judge a check
+    +-- XcpError (ValueError)               ecu.xcp.protocol      a command the XCP slave answers with ERR
 
 Outside the tree: ``ecu.diag.server._Nrc`` (the server's internal negative-response signal,
 never leaves that module). ``tools/vcan_vm.py``'s ``VMError`` is a stdlib-only tool's own.

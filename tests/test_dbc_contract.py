@@ -36,6 +36,8 @@ MAX_LOAD = 0.80  # worst case per rig configuration, with a diagnostic transfer 
 RIG_ONLY_FRAMES = {"LockstepTick"}  # lockstep runs only, never on a vehicle bus: not in the bus load
 DIAG_FRAMES = {"EcuRxDiag": 0.100}  # slow diagnostics
 ISOTP_FRAMES = {"DiagReqPhys", "DiagResp", "DiagReqFunc"}  # UDS over ISO-TP, on request (can-isotp packs them)
+XCP_FRAMES = {"XcpCmd", "XcpRes"}  # XCP on CAN, on request (ecu/xcp; DAQ packets counted in ecu/xcp/bus_budget.py)
+ON_REQUEST_FRAMES = ISOTP_FRAMES | XCP_FRAMES
 EVENT_FRAMES = {"EcuSwitchEvent"}  # sent on event; GenMsgCycleTime is their minimum interval
 UNIT_BY_SUFFIX = {"_radps": "rad/s", "_mps": "m/s", "_mps2": "m/s^2", "_Nm": "Nm", "_us": "us", "_s": "s",
                   "_m": "m", "_bar": "bar", "_rad": "rad"}
@@ -51,10 +53,11 @@ def sig(frame: str, name: str):
 
 
 def test_frames_and_nodes(db):
-    assert {m.name for m in db.messages} == EXPECTED_FRAMES | ISOTP_FRAMES
-    assert set(codec.frame_names()) == EXPECTED_FRAMES, "every DBC frame but the ISO-TP ones needs a codec layout"
+    assert {m.name for m in db.messages} == EXPECTED_FRAMES | ON_REQUEST_FRAMES
+    assert set(codec.frame_names()) == EXPECTED_FRAMES, "every DBC frame but the ISO-TP/XCP ones needs a codec layout"
     assert {n.name for n in db.nodes} == {"ECU", "PLANT", "DASH", "FAULT", "TESTER"}
-    assert set(dbc.on_request_frames()) == ISOTP_FRAMES
+    assert set(dbc.on_request_frames()) == ON_REQUEST_FRAMES
+    assert dbc.message("XcpRes").senders == ["ECU"] and dbc.message("XcpCmd").senders == ["TESTER"]
     assert dbc.message("DiagResp").senders == ["ECU"]
     assert dbc.message("DiagReqPhys").senders == dbc.message("DiagReqFunc").senders == ["TESTER"]
     assert dbc.message("WheelSpeed").senders == ["PLANT"] and "ECU" in dbc.message("WheelSpeed").receivers
@@ -83,13 +86,15 @@ def test_classic_can_8_bytes_11_bit(db):
 def test_every_frame_has_a_cycle_time(db):
     for m in db.messages:
         assert m.cycle_time and m.cycle_time > 0, f"{m.name}: no GenMsgCycleTime"
-        expected = ("OnEvent" if m.name in EVENT_FRAMES else "OnRequest" if m.name in ISOTP_FRAMES
+        expected = ("OnEvent" if m.name in EVENT_FRAMES else "OnRequest" if m.name in ON_REQUEST_FRAMES
                     else "NoMsgSendType" if m.name in RIG_ONLY_FRAMES else "Cyclic")
         assert m.send_type == expected, m.name
     for name in ONE_MS_FRAMES:
         assert dbc.cycle_time_s(name) == 0.001, name
     for name in ISOTP_FRAMES:
         assert dbc.cycle_time_s(name) == 0.001, name  # minimum interval within one transfer
+    for name in XCP_FRAMES:  # a command and its response every 2 ms: one frame per ms, as a transfer
+        assert dbc.cycle_time_s(name) == 0.002, name
     for name in EXPECTED_FRAMES - set(ONE_MS_FRAMES) - set(DIAG_FRAMES) - RIG_ONLY_FRAMES:
         assert dbc.cycle_time_s(name) == 0.010, name
     assert dbc.cycle_time_s("LockstepTick") == dbc.cycle_time_s("WheelSpeed")  # one per vehicle period
@@ -269,7 +274,7 @@ def test_worst_case_frame_length_and_bus_load(capsys):
     loads = dbc.bus_loads_per_rig()
     assert set(loads) == {"QuarterCar", "FourWheel"}
     for rig, rig_load in loads.items():
-        frames = set(dbc.rig_frames(rig)) - RIG_ONLY_FRAMES - ISOTP_FRAMES
+        frames = set(dbc.rig_frames(rig)) - RIG_ONLY_FRAMES - ON_REQUEST_FRAMES
         assert {f.name for f in rig_load.frames} == frames, rig
         assert rig_load.load == pytest.approx(sum(135 / dbc.cycle_time_s(n) for n in frames) / 1_000_000), rig
         assert rig_load.load + diag <= MAX_LOAD, f"{rig}: {100 * (rig_load.load + diag):.1f} % with diagnostics"

@@ -8,6 +8,10 @@
 * ``end_cycle(app, out, lateness_ns)`` after the cycle's frames are built: the DTC monitors, one UDS request at
   most, the ISO-TP frames due into ``out``, and the DTC memory's NVM write when one is due (events only).
 
+The node also carries the ECU's XCP-on-CAN slave (``ecu.xcp.slave.XcpSlave``, on unless ``[xcp] enabled =
+false``): its CMD frames come through ``on_frame``, its calibration jobs run in ``begin_cycle`` and its command,
+response and DAQ packets in ``end_cycle``; XCP calibration goes through this node's calibration store and NVM.
+
 The node owns a clock (``time.monotonic`` in the ECU process, simulated time in tests) for S3, the security
 delay and the ramp; the application itself stays clock-free.
 """
@@ -32,6 +36,8 @@ from ecu.diag.dtc import DtcMemory
 from ecu.diag.nvm import NvmStore
 from ecu.diag.server import DEFAULT_SESSION, DidUnavailable, UdsServer
 from ecu.diag.transport import EcuIsoTpLink
+from ecu.xcp.config import XcpConfig
+from ecu.xcp.slave import XcpSlave
 
 if TYPE_CHECKING:
     from ecu.app import EcuApplication
@@ -50,13 +56,21 @@ _MONITORS = ("sensor_timeout", "sensor_implausible", "e2e_crc", "e2e_counter", "
 
 class DiagNode:
     def __init__(self, *, nvm: NvmStore, secret: bytes, config: DiagConfig | None = None,
-                 description: Description | None = None, clock: Callable[[], float] = time.monotonic):
+                 description: Description | None = None, clock: Callable[[], float] = time.monotonic,
+                 xcp: XcpConfig | None = None):
         self.d = description or load_description()
         self.cfg = config or DiagConfig()
         self.clock = clock
         self.nvm = nvm
         self.link = EcuIsoTpLink(self.d, tx_stmin_s=self.cfg.isotp_tx_stmin_s)
-        self.rx_ids = self.link.rx_ids
+        xcp_cfg = xcp or XcpConfig()
+        self.xcp = XcpSlave(self.d, secret, config=xcp_cfg, max_attempts=self.cfg.security_max_attempts,
+                            delay_s=self.cfg.security_delay_s, clock=clock) if xcp_cfg.enabled else None
+        self._xcp_ids = self.xcp.rx_ids if self.xcp is not None else frozenset()
+        self.rx_ids = self.link.rx_ids | self._xcp_ids
+        #: the frames this node receives, by DBC name (the ECU process's bus filter)
+        self.rx_frames = (self.d.physical_request, self.d.functional_request) + (
+            (self.xcp.cmd_frame,) if self.xcp is not None else ())
         self.dtc = DtcMemory(self.d, nvm, aging_threshold=self.cfg.aging_threshold_cycles,
                              min_interval_s=self.cfg.nvm_min_interval_s)
         self._monitored = tuple(self.dtc.by_monitor[m] for m in _MONITORS if m in self.dtc.by_monitor)
@@ -102,16 +116,22 @@ class DiagNode:
         self.dtc.report("calibration", dtcmod.FAILED if self.calibration.load_error else dtcmod.PASSED,
                         self.snapshot_values)
         self.dtc.flush(now_s=None)
+        if self.xcp is not None:
+            self.xcp.attach(app, self)
         return cfg
 
     # ------------------------------------------------------------------ hooks from the ECU cycle
     def on_frame(self, msg: can.Message) -> None:
+        if self.xcp is not None and msg.arbitration_id in self._xcp_ids:
+            self.xcp.on_frame(msg)
+            return
         self.link.on_frame(msg)
 
     def idle(self) -> bool:
         """Nothing to do until a frame arrives: no job pending, no actuator ramp, no ISO-TP transfer in flight
         (a lockstep ECU then blocks on the bus instead of waking every ms for ``diag_service``)."""
-        return not self.server.busy and self._ramp_state != RAMP_RUNNING and self.link.idle
+        return (not self.server.busy and self._ramp_state != RAMP_RUNNING and self.link.idle
+                and (self.xcp is None or self.xcp.idle))
 
     def begin_cycle(self, app: EcuApplication) -> None:
         server = self.server
@@ -120,6 +140,8 @@ class DiagNode:
                 self.link.send(resp)
         if self._ramp_state == RAMP_RUNNING:
             self._ramp_step()
+        if self.xcp is not None:
+            self.xcp.begin_cycle()
 
     def end_cycle(self, app: EcuApplication, out: list[can.Message], lateness_ns: int = 0) -> None:
         if lateness_ns > self._lateness_max_ns:
@@ -133,6 +155,8 @@ class DiagNode:
         dtc = self.dtc
         if dtc.dirty:  # flush() writes nothing otherwise
             dtc.flush(now)
+        if self.xcp is not None:
+            self.xcp.end_cycle(app, out, lateness_ns)
 
     def _handle(self, payload: bytes, functional: bool) -> bytes | None:
         return self.server.handle(payload, functional, self.clock())
@@ -235,6 +259,14 @@ class DiagNode:
 
     def apply_config(self, config: ControllerConfig, field: str, value: float) -> None:
         self.app.reconfigure(config)
+        self.commit_calibration(field, value)
+
+    def apply_working(self, config: ControllerConfig) -> None:
+        """Run on ``config`` from the next cycle on without persisting it (an XCP working-page write)."""
+        self.app.reconfigure(config)
+
+    def commit_calibration(self, field: str, value: float) -> None:
+        """Persist one calibration value (the NVM block of ecu.diag.calibration): a UDS write, an XCP page copy."""
         self.calibration.commit(field, value, self.app.cycle_count)
         self.dtc.report("calibration", dtcmod.PASSED)
 
@@ -248,6 +280,8 @@ class DiagNode:
             self.app.ctrl.reset()
         if kind == 0x01:  # hardReset: a new operation cycle, as a power cycle
             self.dtc.new_operation_cycle()
+        if self.xcp is not None:  # RAM re-initialised: the XCP working page is the reference page again
+            self.xcp.on_reset()
 
     def ramp_start(self, peak_nm: float, ramp_s: float) -> None:
         self._ramp_state = RAMP_RUNNING
@@ -290,4 +324,7 @@ class DiagNode:
                 "calibration": dict(self.calibration.values), "calibration_writes": list(self.calibration.writes),
                 "requests": self.server.requests, "nrc_counts": {f"0x{k:02X}": v for k, v in self.server.nrc_counts.items()},
                 "isotp_errors": self.link.errors, "resets": self.resets, "nvm_writes": self.nvm.writes,
+                "xcp": None if self.xcp is None else {"commands": self.xcp.commands, "errors": {
+                    f"0x{k:02X}": v for k, v in self.xcp.errors.items()},
+                    "dtos": self.xcp.daq.dtos_sent if self.xcp.daq is not None else 0},
                 "nvm_write_errors": dict(self.nvm.write_errors)}

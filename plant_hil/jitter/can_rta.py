@@ -75,3 +75,23 @@ def rig_frames(rig: str, bitrate_bps: int, untimed: set[int]) -> list[CanFrame]:
             continue
         frames.append(CanFrame(f.name, f.frame_id, round(f.period_s * 1e9), round(f.bits * bit_ns)))
     return frames
+
+
+def tester_and_daq_frames(bitrate_bps: int, daq: object = None) -> list[CanFrame]:
+    """What a tester and XCP DAQ add to a rig's frames: the tester link as one frame per its minimum interval
+    at the highest-priority on-request identifier (a UDS transfer or XCP commands, ``ecu.comms.dbc
+    .diagnostic_load``), and one frame per DTO of the DAQ configuration ``daq`` (default: the rig's acceptance
+    measurement, ``ecu.xcp.bus_budget.ISSUE_DAQ``) on the XCP response identifier at its event's period."""
+    from ecu.comms import dbc
+    from ecu.xcp import bus_budget
+
+    bit_ns = 1e9 / bitrate_bps
+    tx = round(dbc.frame_bits_worst_case(8) * bit_ns)
+    link = min(dbc.on_request_frames(), key=dbc.frame_id)
+    interval_s = min(dbc.cycle_time_s(n) for n in dbc.on_request_frames() if dbc.message(n).length)
+    frames = [CanFrame("tester link", dbc.frame_id(link), round(interval_s * 1e9), tx)]
+    config = bus_budget.ISSUE_DAQ if daq is None else daq
+    res_id = dbc.frame_id("XcpRes")
+    frames += [CanFrame(name, res_id, round(period_s * 1e9), tx)
+               for name, period_s in bus_budget.daq_frames(config)]  # type: ignore[arg-type]
+    return frames

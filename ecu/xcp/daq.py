@@ -1,0 +1,267 @@
+"""Dynamic DAQ lists of the XCP slave: allocation, ODT entries, modes, start/stop and the DTOs of an event.
+
+The master builds the configuration with FREE_DAQ, ALLOC_DAQ, ALLOC_ODT, ALLOC_ODT_ENTRY (in that order, the
+standard's allocation sequence), SET_DAQ_PTR / WRITE_DAQ and SET_DAQ_LIST_MODE, then starts lists with
+START_STOP_DAQ_LIST / START_STOP_SYNCH. Identification field: absolute ODT numbers (one PID byte); the first ODT
+of a list with timestamps carries a 2-byte timestamp after its PID, in ECU cycles (GET_DAQ_RESOLUTION_INFO:
+unit 1 us, ticks = the cycle period in us). Every ODT is one DTO of at most ``MAX_DTO`` bytes on classic CAN.
+
+``sample(cycle, send)`` runs in the ECU cycle: for each running list whose event is due (and whose prescaler
+count is reached) it refreshes the measurements the list reads, builds its ODTs into preallocated buffers and
+hands each DTO to ``send``. The work is bounded by the allocation limits (``XcpConfig``).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable
+
+from ecu.xcp.config import XcpConfig
+from ecu.xcp.memory import MemoryImage
+from ecu.xcp.protocol import (
+    ERR_ACCESS_DENIED,
+    ERR_DAQ_ACTIVE,
+    ERR_DAQ_CONFIG,
+    ERR_MEMORY_OVERFLOW,
+    ERR_MODE_NOT_VALID,
+    ERR_OUT_OF_RANGE,
+    ERR_SEQUENCE,
+    MAX_DAQ_PID,
+    MODE_DIRECTION_STIM,
+    MODE_PID_OFF,
+    MODE_RUNNING,
+    MODE_SELECTED,
+    MODE_TIMESTAMP,
+    XcpError,
+)
+
+MAX_DTO = 8  # XCP on CAN, classic CAN: one DTO per 8-byte frame
+TIMESTAMP_BYTES = 2
+MAX_ODT_ENTRY_SIZE = MAX_DTO - 1  # an entry fits one ODT after its PID
+_TS = struct.Struct("<H")
+
+# allocation states: the standard's sequence FREE_DAQ -> ALLOC_DAQ -> ALLOC_ODT -> ALLOC_ODT_ENTRY
+_FREED, _DAQ, _ODT, _ENTRY = range(4)
+
+
+class DaqList:
+    def __init__(self) -> None:
+        self.odts: list[list[tuple[int, int]]] = []  # per ODT: (address, size) entries
+        self.mode = 0  # MODE_TIMESTAMP only (the other bits are state)
+        self.event = -1  # none assigned yet
+        self.prescaler = 1
+        self.priority = 0
+        self.selected = False
+        self.running = False
+        self.first_pid = 0
+        self.count = 0  # prescaler counter
+        # built at start: the DTO buffers with their copy plan, the refreshers of what the list reads
+        self.dtos: list[tuple[bytearray, tuple[tuple[bytearray | bytes, int, int, int], ...]]] = []
+        self.refresh: tuple[Callable[[], None], ...] = ()
+
+
+class DaqProcessor:
+    def __init__(self, image: MemoryImage, config: XcpConfig, events: list[tuple[str, int]]):
+        self.image = image
+        self.cfg = config
+        self.events = events  # (name, every n cycles)
+        self.lists: list[DaqList] = []
+        self._state = _FREED
+        self._odts = self._entries = 0
+        self._ptr: tuple[DaqList, list[tuple[int, int]], int] | None = None
+        self.running: list[DaqList] = []
+        self.dtos_sent = 0
+
+    # ------------------------------------------------------------------ allocation
+    def _check_idle(self) -> None:
+        if self.running:
+            raise XcpError(ERR_DAQ_ACTIVE, "stop the running DAQ lists first")
+
+    def free(self) -> None:
+        self.stop_all()
+        self.lists = []
+        self._state = _FREED
+        self._odts = self._entries = 0
+        self._ptr = None
+
+    def alloc_daq(self, count: int) -> None:
+        self._check_idle()
+        if self._state != _FREED:
+            raise XcpError(ERR_SEQUENCE, "ALLOC_DAQ: FREE_DAQ first")
+        if count > self.cfg.max_daq_lists:
+            raise XcpError(ERR_MEMORY_OVERFLOW, f"{count} DAQ lists: at most {self.cfg.max_daq_lists}")
+        self.lists = [DaqList() for _ in range(count)]
+        self._state = _DAQ
+
+    def _list(self, number: int) -> DaqList:
+        if not 0 <= number < len(self.lists):
+            raise XcpError(ERR_OUT_OF_RANGE, f"DAQ list {number}: {len(self.lists)} allocated")
+        return self.lists[number]
+
+    def alloc_odt(self, daq: int, count: int) -> None:
+        self._check_idle()
+        if self._state not in (_DAQ, _ODT):
+            raise XcpError(ERR_SEQUENCE, "ALLOC_ODT: after ALLOC_DAQ, before ALLOC_ODT_ENTRY")
+        lst = self._list(daq)
+        if lst.odts or self._odts + count > self.cfg.max_odts:
+            raise XcpError(ERR_MEMORY_OVERFLOW, f"ODTs: at most {self.cfg.max_odts} in all")
+        lst.odts = [[] for _ in range(count)]
+        self._odts += count
+        self._state = _ODT
+
+    def alloc_entries(self, daq: int, odt: int, count: int) -> None:
+        self._check_idle()
+        if self._state not in (_ODT, _ENTRY):
+            raise XcpError(ERR_SEQUENCE, "ALLOC_ODT_ENTRY: after ALLOC_ODT")
+        lst = self._list(daq)
+        if not 0 <= odt < len(lst.odts):
+            raise XcpError(ERR_OUT_OF_RANGE, f"ODT {odt} of DAQ list {daq}: {len(lst.odts)} allocated")
+        if lst.odts[odt] or self._entries + count > self.cfg.max_odt_entries:
+            raise XcpError(ERR_MEMORY_OVERFLOW, f"ODT entries: at most {self.cfg.max_odt_entries} in all")
+        lst.odts[odt] = [(0, 0)] * count
+        self._entries += count
+        self._state = _ENTRY
+
+    def set_ptr(self, daq: int, odt: int, entry: int) -> None:
+        self._check_idle()
+        lst = self._list(daq)
+        if not 0 <= odt < len(lst.odts) or not 0 <= entry < len(lst.odts[odt]):
+            raise XcpError(ERR_OUT_OF_RANGE, f"DAQ pointer {daq}/{odt}/{entry} not allocated")
+        self._ptr = (lst, lst.odts[odt], entry)
+
+    def write(self, bit_offset: int, size: int, ext: int, address: int) -> None:
+        self._check_idle()
+        if self._ptr is None:
+            raise XcpError(ERR_SEQUENCE, "WRITE_DAQ: SET_DAQ_PTR first")
+        lst, entries, i = self._ptr
+        if i >= len(entries):
+            raise XcpError(ERR_OUT_OF_RANGE, "WRITE_DAQ: past the last entry of the ODT")
+        if bit_offset != 0xFF or ext != 0 or not 1 <= size <= MAX_ODT_ENTRY_SIZE:
+            raise XcpError(ERR_OUT_OF_RANGE, f"WRITE_DAQ bit {bit_offset} size {size} ext {ext}")
+        try:
+            self.image.region(address, size, 0)
+        except XcpError:
+            raise XcpError(ERR_ACCESS_DENIED, f"WRITE_DAQ 0x{address:08X}+{size}") from None
+        entries[i] = (address, size)
+        self._ptr = (lst, entries, i + 1)
+
+    # ------------------------------------------------------------------ modes, start / stop
+    def set_mode(self, mode: int, daq: int, event: int, prescaler: int, priority: int) -> None:
+        lst = self._list(daq)
+        if lst.running:
+            raise XcpError(ERR_DAQ_ACTIVE, f"DAQ list {daq} is running")
+        if mode & (MODE_DIRECTION_STIM | MODE_PID_OFF):
+            raise XcpError(ERR_MODE_NOT_VALID, "STIM and PID_OFF are not supported")
+        if not 0 <= event < len(self.events) or prescaler < 1:
+            raise XcpError(ERR_OUT_OF_RANGE, f"event {event} (of {len(self.events)}), prescaler {prescaler}")
+        lst.mode = mode & MODE_TIMESTAMP
+        lst.event, lst.prescaler, lst.priority = event, prescaler, priority
+
+    def get_mode(self, daq: int) -> tuple[int, int, int, int]:
+        lst = self._list(daq)
+        mode = lst.mode | (MODE_SELECTED if lst.selected else 0) | (MODE_RUNNING if lst.running else 0)
+        return mode, max(lst.event, 0), lst.prescaler, lst.priority
+
+    def _first_pid(self, lst: DaqList) -> int:
+        pid = 0
+        for other in self.lists:
+            if other is lst:
+                return pid
+            pid += len(other.odts)
+        return pid
+
+    def _prepare(self, lst: DaqList) -> None:
+        if lst.event < 0 or not lst.odts or any(size == 0 for odt in lst.odts for _, size in odt):
+            raise XcpError(ERR_DAQ_CONFIG, "DAQ list without event, ODTs or written entries")
+        first = self._first_pid(lst)
+        if first + len(lst.odts) - 1 > MAX_DAQ_PID:
+            raise XcpError(ERR_DAQ_CONFIG, "more ODTs than DTO identifiers")
+        dtos = []
+        ranges = []
+        for j, odt in enumerate(lst.odts):
+            pos = 1 + (TIMESTAMP_BYTES if j == 0 and lst.mode & MODE_TIMESTAMP else 0)
+            plan = []
+            for address, size in odt:
+                buf, at = self.image.region(address, size, 0)
+                plan.append((buf, at, pos, size))
+                ranges.append((address, size))
+                pos += size
+            if pos > MAX_DTO:
+                raise XcpError(ERR_DAQ_CONFIG, f"ODT {j}: {pos} bytes, a DTO holds {MAX_DTO}")
+            data = bytearray(pos)
+            data[0] = first + j
+            dtos.append((data, tuple(plan)))
+        lst.first_pid = first
+        lst.dtos = dtos
+        lst.refresh = self.image.refreshers_for(ranges)
+
+    def start_stop(self, mode: int, daq: int) -> int:
+        """START_STOP_DAQ_LIST: 0 stop, 1 start, 2 select; returns the list's first PID."""
+        lst = self._list(daq)
+        if mode not in (0, 1, 2):
+            raise XcpError(ERR_MODE_NOT_VALID, f"START_STOP_DAQ_LIST mode {mode}")
+        if mode == 0:
+            self._stop(lst)
+            return self._first_pid(lst)
+        if not lst.running:
+            self._prepare(lst)
+        if mode == 1:
+            self._start(lst)
+        else:
+            lst.selected = True
+        return lst.first_pid
+
+    def synch(self, mode: int) -> None:
+        """START_STOP_SYNCH: 0 stop all, 1 start the selected lists, 2 stop the selected lists."""
+        if mode not in (0, 1, 2):
+            raise XcpError(ERR_MODE_NOT_VALID, f"START_STOP_SYNCH mode {mode}")
+        if mode == 0:
+            self.stop_all()
+            return
+        for lst in self.lists:
+            if lst.selected:
+                lst.selected = False
+                if mode == 1:
+                    self._start(lst)
+                else:
+                    self._stop(lst)
+
+    def _start(self, lst: DaqList) -> None:
+        lst.selected = False
+        if not lst.running:
+            lst.running = True
+            lst.count = 0
+            self.running.append(lst)
+
+    def _stop(self, lst: DaqList) -> None:
+        lst.selected = False
+        if lst.running:
+            lst.running = False
+            self.running.remove(lst)
+
+    def stop_all(self) -> None:
+        for lst in list(self.running):
+            self._stop(lst)
+
+    # ------------------------------------------------------------------ the ECU cycle
+    def sample(self, cycle: int, send: Callable[[bytearray], None]) -> None:
+        """The DTOs of the lists whose event is due in ``cycle`` (timestamp: the cycle, mod 2^16)."""
+        events = self.events
+        for lst in self.running:
+            if cycle % events[lst.event][1]:
+                continue
+            lst.count += 1
+            if lst.count < lst.prescaler:
+                continue
+            lst.count = 0
+            for r in lst.refresh:
+                r()
+            stamp = lst.mode & MODE_TIMESTAMP
+            for data, plan in lst.dtos:
+                if stamp:
+                    _TS.pack_into(data, 1, cycle & 0xFFFF)
+                    stamp = 0
+                for buf, at, pos, size in plan:
+                    data[pos:pos + size] = buf[at:at + size]
+                send(data)
+                self.dtos_sent += 1
