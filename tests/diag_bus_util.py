@@ -76,8 +76,10 @@ class Feeder:
 class EcuProcess:
     """``python -m ecu`` in real time on ``spec`` with its NVM in ``folder``; kill -9 and restart."""
 
-    def __init__(self, spec: str, folder: Path, secret_file: Path, config_toml: str = ""):
+    def __init__(self, spec: str, folder: Path, secret_file: Path, config_toml: str = "",
+                 extra_args: tuple[str, ...] = ()):
         self.spec = spec
+        self.extra_args = extra_args
         self.folder = folder
         self.secret_file = secret_file
         self.config = folder / "ecu.toml"
@@ -92,7 +94,7 @@ class EcuProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "ecu", "--bus", self.spec, "--mode", "realtime", "--nvm", str(self.folder / "nvm"),
              "--diag-secret", str(self.secret_file), "--config", str(self.config), "--duration-s", "300",
-             "--ready-file", str(ready), "--out", str(self.folder / f"out{self.starts}")],
+             "--ready-file", str(ready), "--out", str(self.folder / f"out{self.starts}"), *self.extra_args],
             cwd=REPO, stderr=self.stderr, stdout=subprocess.DEVNULL,
             # numpy's OpenBLAS pool (idle, native) is the only other thread an ECU process has; pinned to one
             # here so that a thread count of the process shows any thread the diagnostics might start.

@@ -1,0 +1,76 @@
+"""pyxcp as the master of the ECU's XCP slave in tests: its configuration for a rig bus, seed and key from the
+ECU's secret, and a DAQ policy that keeps what arrives (the ECU's DAQ timestamps, to count lost packets)."""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+
+from diag_bus_util import REPO
+from pyxcp.config import create_application_from_config, set_application
+from pyxcp.daq_stim import DaqList, DaqOnlinePolicy
+from pyxcp.master import Master
+
+from ecu.comms import dbc
+from ecu.diag.security import compute_key
+from ecu.xcp.memory import Quantity
+
+#: A2L data type -> pyxcp's DAQ measurement type
+PYXCP_TYPES = {"UBYTE": "U8", "SBYTE": "I8", "UWORD": "U16", "SWORD": "I16", "ULONG": "U32", "SLONG": "I32",
+               "FLOAT32_IEEE": "F32"}
+
+
+def master(spec: str, secret: bytes, policy=None) -> Master:
+    """A pyxcp master on ``spec`` (``unixdgram:NAME``): the channel gets a user-space receive queue, as a CAN
+    adapter's receive buffer (the kernel queue of a Unix datagram socket holds 10 frames)."""
+    interface, _, channel = spec.partition(":")
+    app = create_application_from_config({
+        "Transport": {"CAN": {"interface": interface, "channel": f"{channel}?rx_queue_size=100000",
+                              "can_id_master": dbc.frame_id("XcpCmd"), "can_id_slave": dbc.frame_id("XcpRes")}},
+        "General": {"seed_n_key_function": lambda resource, seed: compute_key(secret, resource, seed, 16)},
+    }, log_level=logging.WARNING)
+    set_application(app)  # pyxcp's DAQ processor asks for the application: else it parses sys.argv for one
+    return Master("can", config=app, policy=policy)
+
+
+def daq_list(name: str, event: int, quantities: list[Quantity]) -> DaqList:
+    return DaqList(name, event, False, True, [(q.name, q.address, 0, PYXCP_TYPES[q.dtype]) for q in quantities],
+                   0, 1)
+
+
+class Keep(DaqOnlinePolicy):
+    """Every decoded DAQ sample: rows[list] = [(ECU timestamp in ns, values)]."""
+
+    def __init__(self, lists):
+        super().__init__(lists)
+        self.rows: dict[int, list] = {i: [] for i in range(len(lists))}
+
+    def initialize(self):
+        pass
+
+    def finalize(self):
+        pass
+
+    def on_daq_list(self, daq_list, timestamp0, timestamp1, payload):
+        self.rows[daq_list].append((timestamp1, list(payload)))
+
+
+def lost_and_late(rows, period_ns: int) -> tuple[int, int]:
+    """Samples missing between the first and the last (ECU timestamps one event period apart), and samples out
+    of order (a timestamp not after the one before)."""
+    stamps = [t for t, _ in rows]
+    late = sum(1 for a, b in zip(stamps, stamps[1:]) if b <= a)
+    lost = sum(round((b - a) / period_ns) - 1 for a, b in zip(stamps, stamps[1:]) if b > a)
+    return lost, late
+
+
+def feeder_process(spec: str, speed_mps: float, slip: float, demand_nm: float) -> subprocess.Popen:
+    """The quarter car's WheelSpeed frames at 1 kHz from a process of their own (tests/diag_bus_util.Feeder),
+    so that they share no interpreter lock with the master; stops when its stdin closes."""
+    code = (f"import sys; sys.path[:0] = [{str(REPO / 'tests')!r}, {str(REPO)!r}]\n"
+            "from diag_bus_util import Feeder\n"
+            f"f = Feeder({spec!r}, 1000.0)\n"
+            f"f.speed_mps, f.slip, f.demand_nm = {speed_mps}, {slip}, {demand_nm}\n"
+            "sys.stdin.read()\nf.close()\n")
+    return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, cwd=REPO)
