@@ -350,7 +350,7 @@ def test_a_timestamp_and_six_bytes_do_not_fit_one_dto(daq_rig):
 def test_daq_run_two_events(daq_rig):
     rig = daq_rig
     fast = [["slip", "torque_cmd_nm"]]
-    slow = [["mu_hat", "slip_target", "active_model"], ["vehicle_speed_mps", "ecu_mode", "cycle_count"]]
+    slow = [["mu_hat", "slip_setpoint", "active_model"], ["vehicle_speed_mps", "ecu_mode", "cycle_count"]]
     assert daq_setup(rig, [(0, fast), (1, slow)]) == [0, 1]
     mode = xt.GetDaqListModeResponse.parse(rig.cmd(bytes((p.GET_DAQ_LIST_MODE, 0, 1, 0)))[1:], **INTEL)
     assert mode.currentMode.selected and mode.currentMode.timestamp and not mode.currentMode.running

@@ -104,7 +104,7 @@ def measurement_sources(app: Any) -> list[_Source]:
     four = getattr(app, "abs4", None)
     if four is None:
         add(_Source("slip", "SWORD", lambda: app.ctrl.slip, 1e-4, "-", "wheel slip the controller sees"))
-        add(_Source("slip_target", "SWORD", lambda: app.ctrl.slip_target, 1e-4, "-", "slip the controller holds"))
+        add(_Source("slip_setpoint", "SWORD", lambda: app.ctrl.slip_target, 1e-4, "-", "slip the controller holds"))
         add(_Source("mu_hat", "UWORD", lambda: app.ctrl.mu_hat, 1e-3, "-", "estimated road friction"))
         add(_Source("active_model", "UBYTE", lambda: app.ctrl.active_model, 1.0, "",
                     "0 = adaptive estimate, i = model i of the bank"))

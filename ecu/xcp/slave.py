@@ -70,6 +70,14 @@ def a2l_name(app: Any) -> str:
     return "abs_ecu_4w" if hasattr(app, "abs4") else "abs_ecu"
 
 
+def image_texts(description: Description, app: Any) -> dict[str, str]:
+    """The constant strings of the memory image: GET_ID type 0 (ASCII) and 1 (A2L name), the event names."""
+    ident = (description.did_by_name("part_number").value, description.did_by_name("software_version").value)
+    texts = {"ascii": " ".join(ident), "a2l": a2l_name(app)}
+    texts.update({f"event{i}": name for i, (name, _) in enumerate(EVENTS)})
+    return texts
+
+
 class XcpSlave:
     def __init__(self, description: Description, secret: bytes, *, config: XcpConfig | None = None,
                  max_attempts: int = 3, delay_s: float = 10.0, clock: Callable[[], float] = lambda: 0.0):
@@ -106,10 +114,7 @@ class XcpSlave:
         self._app, self._port = app, port
         self._boot = app.config
         period = float(app.config.period_s)
-        ident = (self.d.did_by_name("part_number").value, self.d.did_by_name("software_version").value)
-        texts = {"ascii": " ".join(ident), "a2l": a2l_name(app)}
-        texts.update({f"event{i}": name for i, (name, _) in enumerate(EVENTS)})
-        self.image = MemoryImage(app, self.d, texts)
+        self.image = MemoryImage(app, self.d, image_texts(self.d, app))
         self.events = [(name, max(1, round(t / period))) for name, t in EVENTS]
         self.daq = DaqProcessor(self.image, self.cfg, self.events)
         self.ticks_us = max(1, round(period * 1e6))

@@ -1,0 +1,49 @@
+"""`abs-hil a2l [SCENARIO] --out FILE`: the A2L of the ECU that `abs-hil run SCENARIO` starts, for an XCP master.
+
+    abs-hil a2l --out abs_ecu_4w.a2l                 # the four-channel ECU of the default scenario (paper_4w)
+    abs-hil a2l paper --out abs_ecu.a2l              # the paper's quarter-car ECU
+
+Generated from the ECU itself (ecu.xcp.a2l): the addresses of the memory image its XCP slave serves, the
+conversions and limits of the typed configuration and the diagnostic description, IF_DATA XCP with XCP_ON_CAN
+(the DBC's identifiers and bit rate). The measurements depend on the ECU kind and its model bank: pass the
+scenario (and --controller) the run uses. Exit codes: 0 written, 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("a2l", help="write the ECU's A2L (XCP on CAN measurement and calibration description)")
+    p.add_argument("scenario", type=Path, nargs="?", default=Path("paper_4w"),
+                   help="scenario TOML file or packaged name, as for `abs-hil run` (default paper_4w)")
+    p.add_argument("--controller", choices=("acs", "acm"), default="acm")
+    p.add_argument("--out", type=Path, required=True, help="the A2L file to write")
+    p.set_defaults(func=run)
+
+
+def build_ecu(scenario: Path, controller: str):
+    """The ECU application `abs-hil run` starts for ``scenario`` (its configuration, its vehicle kind)."""
+    from ecu.__main__ import _four_wheel_app
+    from ecu.app import EcuApplication
+    from ecu.node_io import load_configs
+    from plant_hil.vehicle.scenario import resolve_scenario_path
+    from plant_hil.vehicle.scenario4w import is_four_wheel_file
+
+    path = resolve_scenario_path(scenario)
+    ctrl_cfg, safety = load_configs(path)
+    if is_four_wheel_file(path):
+        return _four_wheel_app(argparse.Namespace(config=path, controller=controller), ctrl_cfg, safety, 0)
+    return EcuApplication(ctrl_cfg, controller, safety)
+
+
+def run(args) -> int:
+    from ecu.diag.description import load_description
+    from ecu.xcp.a2l import a2l_text
+
+    app = build_ecu(args.scenario, args.controller)
+    args.out.write_text(a2l_text(app, load_description()))
+    print(f"{args.out}: A2L of the {'four-channel' if hasattr(app, 'abs4') else 'quarter-car'} ECU")
+    return 0
