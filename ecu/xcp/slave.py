@@ -9,7 +9,8 @@ Driven like the UDS server (``ecu.diag.node.DiagNode`` calls it; no thread, no c
 * ``end_cycle(app, out, lateness_ns)``: a held response once its job is done, else one block-upload frame, else
   at most one command (every ``command_interval_cycles``), then the DAQ lists' DTOs of this cycle into ``out``.
 
-Not connected, the slave is silent to every command but CONNECT (XCP part 2). Memory: ``ecu.xcp.memory``;
+Not connected, the slave is silent to every command but CONNECT (XCP part 2); a frame without a byte carries
+no command and is ignored. Memory: ``ecu.xcp.memory``;
 DAQ: ``ecu.xcp.daq``; seed and key: ``ecu.xcp.seed_key``; the standard's byte layouts are in ``_handle_*``.
 """
 

@@ -77,7 +77,7 @@ def rig_frames(rig: str, bitrate_bps: int, untimed: set[int]) -> list[CanFrame]:
     return frames
 
 
-def tester_and_daq_frames(bitrate_bps: int, daq: object = None) -> list[CanFrame]:
+def daq_and_tester_frames(bitrate_bps: int, daq: object = None) -> list[CanFrame]:
     """What a tester and XCP DAQ add to a rig's frames: the tester link as one frame per its minimum interval
     at the highest-priority on-request identifier (a UDS transfer or XCP commands, ``ecu.comms.dbc
     .diagnostic_load``), and one frame per DTO of the DAQ configuration ``daq`` (default: the rig's acceptance
