@@ -43,7 +43,9 @@ class Keep(DaqOnlinePolicy):
     """Every decoded DAQ sample: rows[list] = [(ECU timestamp in ns, values)]."""
 
     def __init__(self, lists):
-        super().__init__(lists)
+        # with a logger pyxcp does not look for its global application (which would parse sys.argv)
+        super().__init__(lists, logger=logging.getLogger("pyxcp.daq"))
+        self.pid_off = False  # what pyxcp reads from the application otherwise
         self.rows: dict[int, list] = {i: [] for i in range(len(lists))}
 
     def initialize(self):

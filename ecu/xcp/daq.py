@@ -6,15 +6,17 @@ START_STOP_DAQ_LIST / START_STOP_SYNCH. Identification field: absolute ODT numbe
 of a list with timestamps carries a 2-byte timestamp after its PID, in ECU cycles (GET_DAQ_RESOLUTION_INFO:
 unit 1 us, ticks = the cycle period in us). Every ODT is one DTO of at most ``MAX_DTO`` bytes on classic CAN.
 
-``sample(cycle, send)`` runs in the ECU cycle: for each running list whose event is due (and whose prescaler
-count is reached) it refreshes the measurements the list reads, builds its ODTs into preallocated buffers and
-hands each DTO to ``send``. The work is bounded by the allocation limits (``XcpConfig``).
+``sample(cycle, out, make)`` runs in the ECU cycle: for each running list whose event is due (and whose
+prescaler count is reached) it builds its ODTs into preallocated buffers (an entry that is one whole measurement
+is packed straight from the ECU's state, any other is copied from the refreshed memory image) and appends
+``make(dlc, data)`` of each DTO to ``out``. The work is bounded by the allocation limits (``XcpConfig``).
 """
 
 from __future__ import annotations
 
 import struct
 from collections.abc import Callable
+from typing import Any
 
 from ecu.xcp.config import XcpConfig
 from ecu.xcp.memory import MemoryImage
@@ -55,8 +57,11 @@ class DaqList:
         self.running = False
         self.first_pid = 0
         self.count = 0  # prescaler counter
-        # built at start: the DTO buffers with their copy plan, the refreshers of what the list reads
-        self.dtos: list[tuple[bytearray, tuple[tuple[bytearray | bytes, int, int, int], ...]]] = []
+        self.every = 1  # cycles between two events of the list's event channel
+        # built at start: per DTO its buffer, the packers of whole measurements (packer, offset) and the copies
+        # of anything else (image buffer, offset there, offset in the DTO, size); the refreshers those read
+        self.dtos: list[tuple[bytearray, tuple[tuple[Callable[[bytearray, int], None], int], ...],
+                              tuple[tuple[bytearray | bytes, int, int, int], ...]]] = []
         self.refresh: tuple[Callable[[], None], ...] = ()
 
 
@@ -180,18 +185,23 @@ class DaqProcessor:
         ranges = []
         for j, odt in enumerate(lst.odts):
             pos = 1 + (TIMESTAMP_BYTES if j == 0 and lst.mode & MODE_TIMESTAMP else 0)
-            plan = []
+            packed, copied = [], []
             for address, size in odt:
-                buf, at = self.image.region(address, size, 0)
-                plan.append((buf, at, pos, size))
-                ranges.append((address, size))
+                packer = self.image.packer_at(address, size)
+                if packer is not None:
+                    packed.append((packer, pos))
+                else:
+                    buf, at = self.image.region(address, size, 0)
+                    copied.append((buf, at, pos, size))
+                    ranges.append((address, size))
                 pos += size
             if pos > MAX_DTO:
                 raise XcpError(ERR_DAQ_CONFIG, f"ODT {j}: {pos} bytes, a DTO holds {MAX_DTO}")
             data = bytearray(pos)
             data[0] = first + j
-            dtos.append((data, tuple(plan)))
+            dtos.append((data, tuple(packed), tuple(copied)))
         lst.first_pid = first
+        lst.every = self.events[lst.event][1]
         lst.dtos = dtos
         lst.refresh = self.image.refreshers_for(ranges)
 
@@ -244,24 +254,27 @@ class DaqProcessor:
             self._stop(lst)
 
     # ------------------------------------------------------------------ the ECU cycle
-    def sample(self, cycle: int, send: Callable[[bytearray], None]) -> None:
-        """The DTOs of the lists whose event is due in ``cycle`` (timestamp: the cycle, mod 2^16)."""
-        events = self.events
+    def sample(self, cycle: int, out: list[Any], make: Callable[[int, bytearray], Any]) -> None:
+        """Append ``make(dlc, data)`` of the DTOs of the lists whose event is due in ``cycle`` to ``out``
+        (timestamp: the cycle, mod 2^16)."""
         for lst in self.running:
-            if cycle % events[lst.event][1]:
+            if cycle % lst.every:
                 continue
-            lst.count += 1
-            if lst.count < lst.prescaler:
-                continue
-            lst.count = 0
+            if lst.prescaler > 1:
+                lst.count += 1
+                if lst.count < lst.prescaler:
+                    continue
+                lst.count = 0
             for r in lst.refresh:
                 r()
             stamp = lst.mode & MODE_TIMESTAMP
-            for data, plan in lst.dtos:
+            for data, packed, copied in lst.dtos:
                 if stamp:
                     _TS.pack_into(data, 1, cycle & 0xFFFF)
                     stamp = 0
-                for buf, at, pos, size in plan:
+                for pack, pos in packed:
+                    pack(data, pos)
+                for buf, at, pos, size in copied:
                     data[pos:pos + size] = buf[at:at + size]
-                send(data)
+                out.append(make(len(data), bytearray(data)))
                 self.dtos_sent += 1

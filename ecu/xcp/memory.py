@@ -18,6 +18,7 @@ saturates, NaN reads 0.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import struct
 from collections.abc import Callable, Sequence
@@ -189,32 +190,42 @@ class MemoryImage:
         placed = _layout(measurement_sources(app), MEAS_BASE)
         self.measurements: list[Quantity] = []
         self._refreshers: list[Callable[[], None]] = []
+        self._packers: dict[tuple[int, int], Callable[[bytearray, int], None]] = {}
         self._meas = bytearray(sum(struct.calcsize("<" + DTYPES[s.dtype]) for s, _ in placed))
         for s, a in placed:
             q = Quantity(s.name, a, s.dtype, s.scale, 0.0, s.unit, 0.0, 0.0, s.comment)
             lo, hi = q.physical_limits()
             self.measurements.append(dataclasses.replace(q, lower=lo, upper=hi))
-            self._refreshers.append(self._refresher(s, a - MEAS_BASE))
+            packer = self._packer(s)
+            self._packers[(a, q.size)] = packer
+            self._refreshers.append(functools.partial(packer, self._meas, a - MEAS_BASE))
         self.meas_size = len(self._meas)
 
-    def _refresher(self, s: _Source, pos: int) -> Callable[[], None]:
+    @staticmethod
+    def _packer(s: _Source) -> Callable[[bytearray, int], None]:
+        """A function that packs the source's value now into (buffer, offset)."""
         pack_into = struct.Struct("<" + DTYPES[s.dtype]).pack_into
-        buf, get = self._meas, s.getter
+        get = s.getter
         if s.dtype.startswith("FLOAT"):
-            def refresh_float() -> None:
+            def pack_float(buf: bytearray, pos: int) -> None:
                 v = float(get())
                 pack_into(buf, pos, v if -3.4e38 < v < 3.4e38 else (0.0 if v != v else math.copysign(3.4e38, v)))
-            return refresh_float
+            return pack_float
         q = Quantity(s.name, 0, s.dtype, s.scale)
         lo, hi = q.raw_limits()
         inv = 1.0 / s.scale
 
-        def refresh_int() -> None:
+        def pack_int(buf: bytearray, pos: int) -> None:
             x = float(get()) * inv
             if x != x:
                 x = 0.0
             pack_into(buf, pos, lo if x <= lo else hi if x >= hi else round(x))
-        return refresh_int
+        return pack_int
+
+    def packer_at(self, address: int, size: int) -> Callable[[bytearray, int], None] | None:
+        """The packer of the measurement at exactly (``address``, ``size``), if there is one: a DAQ entry that is
+        one whole measurement is packed straight into its DTO."""
+        return self._packers.get((address, size))
 
     # ------------------------------------------------------------------ refresh
     def refresh_all(self) -> None:

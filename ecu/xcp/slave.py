@@ -25,6 +25,7 @@ from typing import Any, Protocol
 
 import can
 
+from ecu.comms.codec import _new_message  # the codec's can.Message constructor without argument checks
 from ecu.config import ControllerConfig
 from ecu.diag.calibration import CalibrationRejected, CalibrationStore, check_value
 from ecu.diag.description import Description
@@ -174,10 +175,13 @@ class XcpSlave:
                 out.append(self._msg(resp))
         daq = self.daq
         if daq is not None and daq.running:
-            daq.sample(cycle, lambda data: out.append(self._msg(bytes(data))))
+            daq.sample(cycle, out, self._dto)
+
+    def _dto(self, dlc: int, data: bytearray) -> can.Message:
+        return _new_message(self.res_id, False, False, dlc, data)
 
     def _msg(self, payload: bytes) -> can.Message:
-        return can.Message(arbitration_id=self.res_id, is_extended_id=False, data=payload, dlc=len(payload))
+        return _new_message(self.res_id, False, False, len(payload), bytearray(payload))
 
     # ------------------------------------------------------------------ one command
     def handle(self, cmd: bytes) -> bytes | None:
