@@ -96,8 +96,9 @@ def load_diag_config(path: Path | None) -> DiagConfig:
     return from_mapping(DiagConfig, load_toml(path).get("diag", {}), source=f"{path} [diag]")
 
 
-def build_diag_node(args: argparse.Namespace, diag_cfg: DiagConfig) -> DiagNode | None:
-    """The UDS server of this ECU process (ecu.diag), or None with --no-diag."""
+def build_diag_node(args: argparse.Namespace, diag_cfg: DiagConfig,
+                    xcp_cfg: XcpConfig | None = None) -> DiagNode | None:
+    """The UDS server (and the XCP slave, ``xcp_cfg``) of this ECU process (ecu.diag), or None with --no-diag."""
     if args.no_diag:
         return None
     from ecu.diag.node import DiagNode
@@ -107,7 +108,7 @@ def build_diag_node(args: argparse.Namespace, diag_cfg: DiagConfig) -> DiagNode 
     secret = load_secret(args.diag_secret, create=True)
     # background: DTC and calibration writes leave the real-time cycle (ecu.diag.nvm)
     return DiagNode(nvm=NvmStore(args.nvm, fsync=diag_cfg.nvm_fsync, background=True), secret=secret,
-                    config=diag_cfg, xcp=load_xcp_config(args.config))
+                    config=diag_cfg, xcp=xcp_cfg)
 
 
 def load_xcp_config(path: Path | None) -> XcpConfig:
@@ -144,6 +145,7 @@ def _main(args: argparse.Namespace) -> int:
     try:
         ctrl_cfg, safety = load_configs(args.config)
         diag_cfg = load_diag_config(args.config)
+        xcp_cfg = load_xcp_config(args.config)
         sync_cfg = load_sync_config(args.config, args.sync)
     except ConfigError as exc:
         print(f"abs-ecu: error: {exc}", file=sys.stderr)
@@ -164,7 +166,7 @@ def _main(args: argparse.Namespace) -> int:
         print(f"abs-ecu: error: trace stream {stream}: {exc}", file=sys.stderr)
         return 2
     try:
-        node = build_diag_node(args, diag_cfg)
+        node = build_diag_node(args, diag_cfg, xcp_cfg)
     except Exception as exc:  # SecretError, DescriptionError, OSError on the NVM folder: the message says what
         print(f"abs-ecu: error: diagnostics: {exc}", file=sys.stderr)
         return 2
