@@ -96,9 +96,11 @@ def main(argv: list[str] | None = None) -> int:
     def med(daq: bool, key: str) -> float:
         return statistics.median(r[key] for r in rows if r["daq"] == daq)
 
-    print(f"\n{'ECU cycle (us)':<22} {'without DAQ':>12} {'with DAQ':>10} {'ratio':>7}")
-    for key in ("exec_p50_us", "exec_p99_us", "late_p99_us"):
-        print(f"{key:<22} {med(False, key):>12.1f} {med(True, key):>10.1f} {med(True, key) / med(False, key):>7.2f}")
+    if rows:
+        print(f"\n{'ECU cycle (us)':<22} {'without DAQ':>12} {'with DAQ':>10} {'ratio':>7}")
+        for key in ("exec_p50_us", "exec_p99_us", "late_p99_us"):
+            print(f"{key:<22} {med(False, key):>12.1f} {med(True, key):>10.1f} "
+                  f"{med(True, key) / med(False, key):>7.2f}")
     for r in rows + ([timed] if timed else []):
         if r["daq"]:
             x = r["xcp"] or {}

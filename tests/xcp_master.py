@@ -25,8 +25,9 @@ def master(spec: str, secret: bytes, policy=None) -> Master:
     """A pyxcp master on ``spec`` (``unixdgram:NAME``): the channel gets a user-space receive queue, as a CAN
     adapter's receive buffer (the kernel queue of a Unix datagram socket holds 10 frames)."""
     interface, _, channel = spec.partition(":")
+    channel += ("&" if "?" in channel else "?") + "rx_queue_size=100000"  # a timed bus has ?bitrate= already
     app = create_application_from_config({
-        "Transport": {"CAN": {"interface": interface, "channel": f"{channel}?rx_queue_size=100000",
+        "Transport": {"CAN": {"interface": interface, "channel": channel,
                               "can_id_master": dbc.frame_id("XcpCmd"), "can_id_slave": dbc.frame_id("XcpRes")}},
         "General": {"seed_n_key_function": lambda resource, seed: compute_key(secret, resource, seed, 16)},
     }, log_level=logging.WARNING)
