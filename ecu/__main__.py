@@ -40,6 +40,7 @@ if TYPE_CHECKING:
     from ecu.diag.node import DiagNode
     from ecu.rt.sensor_sync import SyncConfig
     from ecu.safety import SafetyConfig
+    from ecu.xcp.config import XcpConfig
 
 #: Rig configurations the ECU serves (the DBC's RigVehicle values, as the scenario files name them).
 VEHICLES = ("quarter_car", "four_wheel")
@@ -82,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--diag-secret", type=Path, default=None,
                    help="SecurityAccess secret file (0600; created if missing). Default: $ABS_DIAG_SECRET_FILE, "
                         "else ~/.config/abs-hil/diag_secret")
-    p.add_argument("--no-diag", action="store_true", help="no UDS server on the bus")
+    p.add_argument("--no-diag", action="store_true", help="no UDS server (and no XCP slave) on the bus")
     p.add_argument("--debug", action="store_true",
                    help=f"on an error, the traceback instead of one line (also {ENV_DEBUG}=1)")
     return p
@@ -96,8 +97,9 @@ def load_diag_config(path: Path | None) -> DiagConfig:
     return from_mapping(DiagConfig, load_toml(path).get("diag", {}), source=f"{path} [diag]")
 
 
-def build_diag_node(args: argparse.Namespace, diag_cfg: DiagConfig) -> DiagNode | None:
-    """The UDS server of this ECU process (ecu.diag), or None with --no-diag."""
+def build_diag_node(args: argparse.Namespace, diag_cfg: DiagConfig,
+                    xcp_cfg: XcpConfig | None = None) -> DiagNode | None:
+    """The UDS server (and the XCP slave, ``xcp_cfg``) of this ECU process (ecu.diag), or None with --no-diag."""
     if args.no_diag:
         return None
     from ecu.diag.node import DiagNode
@@ -107,7 +109,16 @@ def build_diag_node(args: argparse.Namespace, diag_cfg: DiagConfig) -> DiagNode 
     secret = load_secret(args.diag_secret, create=True)
     # background: DTC and calibration writes leave the real-time cycle (ecu.diag.nvm)
     return DiagNode(nvm=NvmStore(args.nvm, fsync=diag_cfg.nvm_fsync, background=True), secret=secret,
-                    config=diag_cfg)
+                    config=diag_cfg, xcp=xcp_cfg)
+
+
+def load_xcp_config(path: Path | None) -> XcpConfig:
+    """The XCP slave's settings (``[xcp]`` in the config file, ``ecu.xcp.config.XcpConfig``)."""
+    from ecu.xcp.config import XcpConfig
+
+    if path is None:
+        return XcpConfig()
+    return from_mapping(XcpConfig, load_toml(path).get("xcp", {}), source=f"{path} [xcp]")
 
 
 def load_sync_config(path: Path | None, mode: str | None = None) -> SyncConfig:
@@ -135,6 +146,7 @@ def _main(args: argparse.Namespace) -> int:
     try:
         ctrl_cfg, safety = load_configs(args.config)
         diag_cfg = load_diag_config(args.config)
+        xcp_cfg = load_xcp_config(args.config)
         sync_cfg = load_sync_config(args.config, args.sync)
     except ConfigError as exc:
         print(f"abs-ecu: error: {exc}", file=sys.stderr)
@@ -155,7 +167,7 @@ def _main(args: argparse.Namespace) -> int:
         print(f"abs-ecu: error: trace stream {stream}: {exc}", file=sys.stderr)
         return 2
     try:
-        node = build_diag_node(args, diag_cfg)
+        node = build_diag_node(args, diag_cfg, xcp_cfg)
     except Exception as exc:  # SecretError, DescriptionError, OSError on the NVM folder: the message says what
         print(f"abs-ecu: error: diagnostics: {exc}", file=sys.stderr)
         return 2
@@ -197,7 +209,7 @@ def _serve(args: argparse.Namespace, app: EcuApp, node: DiagNode | None, sync_cf
         rt_report = apply_rt_options(cpu=cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True,
                                      cpu_latency_us=args.cpu_latency_us if args.cpu_latency_us >= 0 else None)
     sensors: tuple[str, ...] = getattr(app, "rx_frames", ("WheelSpeed",))
-    frames = sensors if node is None else (*sensors, node.d.physical_request, node.d.functional_request)
+    frames = sensors if node is None else (*sensors, *node.rx_frames)
     if args.mode == "lockstep":
         frames += ("LockstepTick",)  # the vehicle's end-of-period marker: one cycle per tick
     filters = dbc.can_filters(*frames)  # a bad $ABS_DBC is bad input (exit 2), not a bus that failed
