@@ -9,6 +9,7 @@ time and the bus.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import can
@@ -111,6 +112,8 @@ class EcuApplication:
         self.status_frames = True
         self._encode_brake = codec.frame_codec("BrakeCmd").encode
         self._period_s = config.period_s
+        self._trace_due = False  # the newest sample's trace row waits for after_command
+        self._rest: list[can.Message] = []  # run_cycle's frames after the command (preallocated, reused)
 
     # ------------------------------------------------------------------ diagnostics / calibration
     def attach_diagnostics(self, node: DiagNode) -> None:
@@ -155,7 +158,27 @@ class EcuApplication:
 
     # ------------------------------------------------------------------ cycle
     def cycle(self, lateness_ns: int = 0, exec_ns: int = 0, period_ns: int = 0) -> list[can.Message]:
-        """One ECU cycle; timing figures are the previous cycle's (the runtime knows them after the fact)."""
+        """One ECU cycle: the frames to send, BrakeCmd first (``run_cycle`` collecting what it sends)."""
+        out: list[can.Message] = []
+        self.run_cycle(out.append, lateness_ns, exec_ns, period_ns)
+        return out
+
+    def run_cycle(self, send: Callable[[can.Message], object], lateness_ns: int = 0, exec_ns: int = 0,
+                  period_ns: int = 0) -> None:
+        """One ECU cycle on a bus: ``send`` the command as soon as it is computed (``command``), then do the
+        cycle's bookkeeping (``after_command``) and send its frames. The command so leaves at a fixed point of
+        the cycle, its offset from the cycle's release the controller's time alone. Timing figures are the
+        previous cycle's (the runtime knows them after the fact)."""
+        send(self.command())
+        rest = self._rest
+        rest.clear()
+        self.after_command(rest, lateness_ns, exec_ns, period_ns)
+        for msg in rest:
+            send(msg)
+
+    def command(self) -> can.Message:
+        """The cycle's critical path: diagnostics' calibration writes, the controller once per fresh sample of
+        this cycle, the sensor supervision, and the BrakeCmd frame. ``after_command`` completes the cycle."""
         diag = self.diag
         if diag is not None:
             diag.begin_cycle(self)  # calibration writes apply here, between two cycles
@@ -173,6 +196,7 @@ class EcuApplication:
         if valid:
             trace = self.trace
             period_s = self._period_s
+            newest = pending[-1]
             for s in pending:
                 last = self._last_counter
                 # Sensor periods since the last sample, from the alive counter (lost frames show as a jump).
@@ -193,7 +217,10 @@ class EcuApplication:
                 if ctrl.switched_to:
                     self._queue_switch(from_model, ctrl.switched_to, ctrl.switch_delta_v)
                 if trace is not None:
-                    trace.record(self.sample_time_s, ctrl)
+                    if s is newest:
+                        self._trace_due = True  # recorded after the command is sent (the state stays as it is)
+                    else:
+                        trace.record(self.sample_time_s, ctrl)
             pending.clear()
         if failsafe:
             self._mode = _FAILSAFE
@@ -207,8 +234,18 @@ class EcuApplication:
         torque, active = self._torque_nm, mode == _ACTIVE
         if diag is not None and diag.actuator_torque_nm is not None:  # UDS actuator test (only at standstill)
             torque, active = diag.actuator_torque_nm, True
-        out = [self._encode_brake((torque, active, int(mode), self._tx_counter, echo or 0, echo is not None))]
+        msg = self._encode_brake((torque, active, int(mode), self._tx_counter, echo or 0, echo is not None))
         self._tx_counter = (self._tx_counter + 1) & 0x0F
+        return msg
+
+    def after_command(self, out: list[can.Message], lateness_ns: int = 0, exec_ns: int = 0,
+                      period_ns: int = 0) -> None:
+        """The cycle after its command: the trace of its newest sample, the timing window, the status frames
+        due and the diagnostics (their responses) appended to ``out``; then the cycle is counted."""
+        if self._trace_due:
+            self._trace_due = False
+            assert self.trace is not None  # _trace_due is set only with a trace
+            self.trace.record(self.sample_time_s, self.ctrl)
         k = self.cycle_count
         if lateness_ns > self._win_late:
             self._win_late = lateness_ns
@@ -218,10 +255,10 @@ class EcuApplication:
             self._win_period = period_ns
         if self.status_frames:
             self._periodic_frames(k, out)
+        diag = self.diag
         if diag is not None:
             diag.end_cycle(self, out, lateness_ns)
         self.cycle_count = k + 1
-        return out
 
     def _periodic_frames(self, k: int, out: list[can.Message]) -> None:
         """EcuStatus, EcuModelDebug, EcuSwitchEvent, EcuRxDiag and EcuTiming when due in cycle ``k`` (each at its

@@ -29,6 +29,7 @@ wheel-speed frame (power-up, ``SensorSupervisor`` WAITING) the core does not run
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import can
@@ -233,6 +234,7 @@ class FourWheelEcuApplication:
         self._encode_state = codec.frame_codec("AbsVehicleState").encode
         self._encode_speeds = codec.frame_codec("AbsWheelSpeeds").encode
         self._encode_status = codec.frame_codec("AbsWheelStatus").encode
+        self._rest: list[can.Message] = []  # run_cycle's frames after the command (preallocated, reused)
 
     # ------------------------------------------------------------------ what the diagnostics ask
     @property
@@ -330,7 +332,25 @@ class FourWheelEcuApplication:
 
     # ------------------------------------------------------------------ cycle
     def cycle(self, lateness_ns: int = 0, exec_ns: int = 0, period_ns: int = 0) -> list[can.Message]:
-        """One ECU cycle; timing figures are the previous cycle's (the runtime knows them after the fact)."""
+        """One ECU cycle: the frames to send, BrakePressureCmd first (``run_cycle`` collecting what it sends)."""
+        out: list[can.Message] = []
+        self.run_cycle(out.append, lateness_ns, exec_ns, period_ns)
+        return out
+
+    def run_cycle(self, send: Callable[[can.Message], object], lateness_ns: int = 0, exec_ns: int = 0,
+                  period_ns: int = 0) -> None:
+        """One ECU cycle on a bus: ``send`` the command as soon as it is computed (``command``), then the trace,
+        the broadcasts and the diagnostics (``after_command``) and their frames, as ``ecu.app.EcuApplication``."""
+        send(self.command())
+        rest = self._rest
+        rest.clear()
+        self.after_command(rest, lateness_ns, exec_ns, period_ns)
+        for msg in rest:
+            send(msg)
+
+    def command(self) -> can.Message:
+        """The cycle's critical path: diagnostics' calibration writes, this cycle's inputs, the four-channel core
+        once, and the BrakePressureCmd frame. ``after_command`` completes the cycle."""
         diag = self.diag
         if diag is not None:
             diag.begin_cycle(self)  # type: ignore[arg-type]
@@ -377,9 +397,15 @@ class FourWheelEcuApplication:
         # of sensors that have not spoken yet); Passive, and the modulator passes the driver's pressure through
         command_valid = sup.started and not failsafe
         echo = self._last_echo
-        out = [self._encode_cmd((p[0], p[1], p[2], p[3], command_valid, int(self._mode), self._tx_counter,
-                                 echo or 0, echo is not None))]
+        msg = self._encode_cmd((p[0], p[1], p[2], p[3], command_valid, int(self._mode), self._tx_counter,
+                                echo or 0, echo is not None))
         self._tx_counter = (self._tx_counter + 1) & 0x0F
+        return msg
+
+    def after_command(self, out: list[can.Message], lateness_ns: int = 0, exec_ns: int = 0,
+                      period_ns: int = 0) -> None:
+        """The cycle after its command: its trace row, the timing window, the broadcasts due and the diagnostics
+        (their responses) appended to ``out``; then the cycle is counted."""
         k = self.cycle_count
         if self.trace is not None:
             self.trace.record(k * self._period_s, self)
@@ -391,10 +417,10 @@ class FourWheelEcuApplication:
             self._win_period = period_ns
         if self.status_frames:
             self._periodic_frames(k, out)
+        diag = self.diag
         if diag is not None:
             diag.end_cycle(self, out, lateness_ns)  # type: ignore[arg-type]
         self.cycle_count = k + 1
-        return out
 
     def _periodic_frames(self, k: int, out: list[can.Message]) -> None:
         if k % self._state_every == self._state_at:

@@ -85,8 +85,9 @@ def _cycle_fn(app: EcuApp, bus: can.BusABC, state: dict[str, Any], stop: Callabl
               clock: Callable[[], int], *, drain_limit: int | None) -> Callable[[int, int], bool]:
     """One real-time ECU cycle for a loop (``k``, and the ns the cycle's lateness counts from: its deadline, or
     the sensor frame that released it): receive what is queued (``drain_limit`` frames at most; None: the loop's
-    wait already did), compute, send. A bus error ends the run (``state["error"]``)."""
-    send = bus.send
+    wait already did), compute and send the command, then the cycle's bookkeeping and its frames
+    (``run_cycle``). A bus error ends the run (``state["error"]``)."""
+    send, run_cycle = bus.send, app.run_cycle
 
     def cycle(k: int, ref_ns: int) -> bool:
         if state["error"]:
@@ -98,8 +99,7 @@ def _cycle_fn(app: EcuApp, bus: can.BusABC, state: dict[str, Any], stop: Callabl
         try:
             if drain_limit is not None:
                 _drain(bus, app, drain_limit)
-            for msg in app.cycle(wake - ref_ns, state["prev_exec"], period):
-                send(msg)
+            run_cycle(send, wake - ref_ns, state["prev_exec"], period)  # the command first, at once
         except (can.CanError, OSError, ConnectionError) as exc:
             state["error"] = f"{type(exc).__name__}: {exc}"
             return False
@@ -210,7 +210,7 @@ def run_lockstep(app: EcuApp, bus: can.BusABC, *, stop: Callable[[], bool], idle
     idle_since = time.monotonic()
     recv, send = bus.recv, bus.send
     tick_id, sensor_ids = dbc.frame_id("LockstepTick"), _sensor_ids(app)
-    cycle, on_frame, monotonic = app.cycle, app.on_frame, time.monotonic
+    run_cycle, on_frame, monotonic = app.run_cycle, app.on_frame, time.monotonic
     # The cycle's execution time is its processor time (its sends included): on simulated time wall time says
     # nothing about the ECU, while the processor time of a cycle that needs more than its period still shows in
     # EcuTiming.ExecTimeMax_us (each cycle reports the previous one's, as in real time).
@@ -236,8 +236,7 @@ def run_lockstep(app: EcuApp, bus: can.BusABC, *, stop: Callable[[], bool], idle
             idle_since = monotonic()
             if msg.arbitration_id == tick_id and not msg.is_extended_id:
                 t0 = cpu_ns()
-                for out in cycle(0, exec_ns):
-                    send(out)
+                run_cycle(send, 0, exec_ns)
                 exec_ns = cpu_ns() - t0
                 if diag is not None:
                     wait = poll_s if diag.idle() else short

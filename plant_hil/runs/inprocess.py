@@ -65,11 +65,13 @@ class LockstepBus(can.BusABC):
             self.app.on_frame(msg)
         else:
             self.ecu_cycles += 1
-            inbox, to_plant = self._inbox, self._to_plant
-            for out in self.app.cycle():
-                if out.arbitration_id in to_plant and not out.is_extended_id:
-                    out.timestamp = _wall()
-                    inbox.append(out)
+            self.app.run_cycle(self._to_vehicle)  # the command first, as ecu.runtime sends it
+
+    def _to_vehicle(self, out: can.Message) -> None:
+        """An ECU frame onto the link: queued for the vehicle if its receive filter lets it through."""
+        if out.arbitration_id in self._to_plant and not out.is_extended_id:
+            out.timestamp = _wall()
+            self._inbox.append(out)
 
     def _recv_internal(self, timeout: float | None):
         if self._inbox:

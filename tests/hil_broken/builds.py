@@ -1,4 +1,7 @@
-"""Deliberately broken ECU builds for tests/test_hil_examples.py (loaded with [ecu] build = "builds.py:Class")."""
+"""Deliberately broken ECU builds for tests/test_hil_examples.py (loaded with [ecu] build = "builds.py:Class").
+
+They break the cycle where a real ECU would: its command (``command``, the cycle's critical path) or its
+transmit path (``run_cycle``'s ``send``); ``cycle()`` goes through both."""
 
 import threading
 import time
@@ -20,10 +23,8 @@ class PedalStuckEcu(EcuApplication):
 class FrozenCounterEcu(EcuApplication):
     """Sends every BrakeCmd with alive counter 0 (its E2E counter never runs)."""
 
-    def cycle(self, *a, **kw):
-        out = super().cycle(*a, **kw)
-        out[0] = mutate.counter_set("BrakeCmd", out[0], 0)
-        return out
+    def command(self):
+        return mutate.counter_set("BrakeCmd", super().command(), 0)
 
 
 class FailSafeHoldsTorqueEcu(EcuApplication):
@@ -31,15 +32,14 @@ class FailSafeHoldsTorqueEcu(EcuApplication):
 
     held_nm = 0.0
 
-    def cycle(self, *a, **kw):
-        out = super().cycle(*a, **kw)
-        cmd = codec.decode_brake_cmd(out[0])
+    def command(self):
+        msg = super().command()
+        cmd = codec.decode_brake_cmd(msg)
         if cmd.ecu_mode == codec.EcuMode.FAIL_SAFE:
-            out[0] = codec.encode_brake_cmd(self.held_nm, cmd.abs_active, int(cmd.ecu_mode), cmd.alive_counter,
-                                            cmd.sensor_counter_echo, cmd.sensor_echo_valid)
-        else:
-            self.held_nm = cmd.brake_torque_cmd_nm
-        return out
+            return codec.encode_brake_cmd(self.held_nm, cmd.abs_active, int(cmd.ecu_mode), cmd.alive_counter,
+                                          cmd.sensor_counter_echo, cmd.sensor_echo_valid)
+        self.held_nm = cmd.brake_torque_cmd_nm
+        return msg
 
 
 #: cycles each broken build below runs normally first (20 ms at the 1 ms period)
@@ -49,10 +49,10 @@ HEALTHY_CYCLES = 20
 class ExitsEcu(EcuApplication):
     """The application exits (status 3) in its cycle at 20 ms, as a crashing ECU process would."""
 
-    def cycle(self, *a, **kw):
+    def command(self):
         if self.cycle_count >= HEALTHY_CYCLES:
             raise SystemExit(3)
-        return super().cycle(*a, **kw)
+        return super().command()
 
 
 _NEVER = threading.Event()
@@ -61,26 +61,29 @@ _NEVER = threading.Event()
 class HungEcu(EcuApplication):
     """Stops cycling at 20 ms: its cycle never returns (a bounded wait stands for forever)."""
 
-    def cycle(self, *a, **kw):
+    def command(self):
         if self.cycle_count >= HEALTHY_CYCLES:
             _NEVER.wait(60.0)
-        return super().cycle(*a, **kw)
+        return super().command()
 
 
 class SlowEcu(EcuApplication):
     """Takes 3 ms of processor time in every 1 ms cycle (a busy loop): right answers, far too late."""
 
-    def cycle(self, *a, **kw):
+    def command(self):
         end = time.thread_time_ns() + 3_000_000
         for _ in range(100_000_000):  # bounded: a few hundred thousand turns reach the 3 ms
             if time.thread_time_ns() >= end:
                 break
-        return super().cycle(*a, **kw)
+        return super().command()
 
 
 class SilentEcu(EcuApplication):
     """Keeps cycling but sends nothing after 20 cycles (its transmit path dies)."""
 
-    def cycle(self, *a, **kw):
-        out = super().cycle(*a, **kw)
-        return out if self.cycle_count <= HEALTHY_CYCLES else []
+    def run_cycle(self, send, *a, **kw):
+        super().run_cycle(send if self.cycle_count < HEALTHY_CYCLES else _drop, *a, **kw)
+
+
+def _drop(msg):
+    """The dead transmit path: the frame goes nowhere."""
