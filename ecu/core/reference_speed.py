@@ -43,14 +43,24 @@ No ABS ECU is told the car's speed.  The estimate here combines the rules produc
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 from ecu.config4w import FourChannelConfig
 
+try:  # the compiled update (setup.py builds it where a C compiler is found; reference_kernel.c)
+    from ecu.core import reference_kernel as _kernel
+except ImportError:  # pragma: no cover - depends on the install
+    _kernel = None  # type: ignore[assignment]
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)
+    _kernel = None  # type: ignore[assignment]
+
+#: Which update the reference speed runs: "compiled" (reference_kernel.c) or "python" (PyReferenceSpeed).
+KERNEL = "compiled" if _kernel is not None else "python"
+
 _SPIKE_RESYNC = 5
 _ANCHOR_MEASURE_CYCLES = 10
 _DECEL_MAX_MPS2 = 1.2 * 9.81
-
 
 
 def _median_in_place(t: list[float], n: int) -> float:
@@ -67,8 +77,12 @@ def _median_in_place(t: list[float], n: int) -> float:
         return 0.0
     return t[n // 2] if n % 2 else 0.5 * (t[n // 2 - 1] + t[n // 2])
 
-class ReferenceSpeed:
-    """Reference speed, reference acceleration, accelerometer offset and tyre-radius scales of one car."""
+
+class PyReferenceSpeed:
+    """Reference speed, reference acceleration, accelerometer offset and tyre-radius scales of one car.
+
+    The reference: the compiled one (``ReferenceSpeed`` where ``KERNEL == "compiled"``) runs the same operations
+    in C, bit-identical (tests/test_reference_kernel.py)."""
 
     def __init__(self, config: FourChannelConfig) -> None:
         c = config.reference
@@ -350,3 +364,10 @@ class ReferenceSpeed:
             s = self.radius_scale[i] + self._radius_k * (raw_med / raw - self.radius_scale[i])
             lo, hi = self._scale_lo, self._scale_hi
             self.radius_scale[i] = lo if s < lo else (hi if s > hi else s)
+
+
+if _kernel is not None:
+    class ReferenceSpeed(_kernel.ReferenceSpeedCore, PyReferenceSpeed):
+        """:class:`PyReferenceSpeed` whose update is compiled (reference_kernel.c; bit-identical to it)."""
+else:  # pragma: no cover - depends on the install
+    ReferenceSpeed = PyReferenceSpeed  # type: ignore[misc]
