@@ -63,14 +63,25 @@ Per period, in this order:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from enum import IntEnum
 
 from ecu.config import ControllerConfig
 from ecu.config4w import FRONT_STRATEGIES, FourChannelConfig
 from ecu.core.controller import AbsController, EcuMode
+from ecu.core.ebd import RearEbd
 from ecu.core.peak_seek import PeakSeek
 from ecu.core.reference_speed import ReferenceSpeed
+
+try:  # the compiled update (setup.py builds it where a C compiler is found; four_channel_kernel.c)
+    from ecu.core import four_channel_kernel as _kernel
+except ImportError:  # pragma: no cover - depends on the install
+    _kernel = None  # type: ignore[assignment]
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)
+    _kernel = None  # type: ignore[assignment]
+#: Which update the four-channel logic runs: "compiled" (four_channel_kernel.c) or "python" (PyFourChannelAbs).
+KERNEL = "compiled" if _kernel is not None else "python"
 
 CONTROLLERS = ("acs", "acm")
 _ZERO_SPEED_MPS = 0.5
@@ -92,8 +103,9 @@ _DEGRADED = tuple(Degraded)
 _ACTIVE, _PASSIVE, _FAILSAFE = EcuMode.ACTIVE, EcuMode.PASSIVE, EcuMode.FAILSAFE
 
 
-class FourChannelAbs:
-    """Four MMAC cores, the reference speed and the production logic (module docstring)."""
+class PyFourChannelAbs(RearEbd):
+    """Four MMAC cores, the reference speed and the production logic (module docstring). The reference of the
+    compiled ``FourChannelAbs`` (four_channel_kernel.c; bit-identical, tests/test_four_channel_kernel.py)."""
 
     def __init__(self, config: FourChannelConfig, controller: ControllerConfig, kind: str = "acm") -> None:
         if kind not in CONTROLLERS:
@@ -133,6 +145,8 @@ class FourChannelAbs:
         self._yaw_step = c.yaw_delay_rate_bar_per_s * self._dt
         self._lead_max = c.yaw_delay_lead_max_bar
         self._ebd_dump = c.ebd_dump_rate_bar_per_s * self._dt
+        self._ebd_on, self._ebd_diff_dump = c.ebd_slip_diff_on, c.ebd_slip_diff_dump
+        self._degraded_members, self._modes = _DEGRADED, (_ACTIVE, _PASSIVE, _FAILSAFE)  # what the kernel sets
         self._ebd_rise = c.ebd_rise_rate_bar_per_s * self._dt
         self.pressure_cmd_bar = [0.0] * 4
         self.slip = [0.0] * 4
@@ -458,40 +472,9 @@ class FourChannelAbs:
             self.mode = _PASSIVE
         return out
 
-    def _ebd(self, out: list[float], pedal: float) -> None:
-        """Rear pressure limited by the rear/front slip difference (module docstring, step 7)."""
-        ok = self._wheel_ok
-        n_f = 0
-        s_f = 0.0
-        for i in range(2):
-            if ok[i]:
-                s_f += self.slip[i]
-                n_f += 1
-        s_r = -1.0
-        for i in (2, 3):
-            if ok[i] and self.slip[i] > s_r:
-                s_r = self.slip[i]
-        if n_f == 0 or s_r < -0.5:
-            self.ebd_active = False
-            return
-        diff = s_r - s_f / n_f
-        c = self.config
-        if not self.ebd_active:
-            if diff < c.ebd_slip_diff_on:
-                return
-            self.ebd_active = True
-            self._ebd_limit = out[2] if out[2] < out[3] else out[3]
-        if diff >= c.ebd_slip_diff_dump:
-            self._ebd_limit -= self._ebd_dump
-            if self._ebd_limit < 0.0:
-                self._ebd_limit = 0.0
-        elif diff < c.ebd_slip_diff_on:
-            self._ebd_limit += self._ebd_rise
-            if self._ebd_limit >= pedal:
-                self.ebd_active = False
-                return
-        lim = self._ebd_limit
-        if out[2] > lim:
-            out[2] = lim
-        if out[3] > lim:
-            out[3] = lim
+
+if _kernel is not None:
+    class FourChannelAbs(_kernel.FourChannelCore, PyFourChannelAbs):
+        """:class:`PyFourChannelAbs` whose update is compiled (four_channel_kernel.c; bit-identical to it)."""
+else:  # pragma: no cover - depends on the install
+    FourChannelAbs = PyFourChannelAbs  # type: ignore[misc]

@@ -1,0 +1,132 @@
+"""The compiled four-channel logic (ecu/core/four_channel_kernel.c) gives the very same floats as the Python one
+(``PyFourChannelAbs``, the reference): period by period on random inputs (hypothesis: lost and invalid sensors,
+NaN, pedal on and off, inertial gaps), and over whole four-wheel runs of every front strategy, of split mu, and
+with sensors failing into each degraded mode."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import sysconfig
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ecu.config import ControllerConfig
+from ecu.config4w import FourChannelConfig
+from ecu.core import four_channel
+from ecu.core.four_channel import FourChannelAbs, PyFourChannelAbs
+from plant_hil.runs import offline4w
+from plant_hil.runs.offline4w import simulate_4w
+from plant_hil.vehicle.scenario4w import load_scenario4w
+
+compiled = pytest.mark.skipif(four_channel.KERNEL != "compiled", reason="the compiled four-channel logic was not built")
+
+_STATE = ("pressure_cmd_bar", "slip", "mu_hat", "active_model", "abs_active", "sensor_fault", "switches",
+          "switch_events", "load_n", "_wheel_ok", "_missing", "_zero_run", "_release_run", "_core_p", "_held",
+          "_handback", "_lead", "_gov", "inertial_fault", "_inertial_missing", "_ax", "_ay", "ebd_active",
+          "_ebd_limit", "degraded", "abs_warning_lamp", "ebd_warning_lamp", "mode", "cycle", "_prev_anchor")
+_REF = ("speed_mps", "accel_mps2", "offset_mps2", "anchor_wheel", "anchors", "drift_bound_mps", "wheel_speed_mps",
+        "radius_scale", "_wheel_accel")
+_CORE = ("slip", "mu_hat", "theta_hat", "theta_ls", "v_est", "active_model", "torque_cmd_nm", "mode", "slip_target")
+_SEEK = ("targets", "on", "high", "quiet", "_halves", "_n", "_s", "_d")
+
+
+def _state(a) -> str:
+    """What the application, the trace and the next period read, as repr (bit-exact floats; NaN == NaN)."""
+    out = [(n, getattr(a, n)) for n in _STATE]
+    out += [("ref." + n, getattr(a.reference, n)) for n in _REF]
+    out += [(f"core{i}.{n}", getattr(c, n)) for i, c in enumerate(a.cores) for n in _CORE]
+    out += [("seek." + n, getattr(a.seek, n)) for n in _SEEK]
+    return repr(out)
+
+
+def test_the_kernel_is_built_where_a_compiler_is():
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        pytest.skip(f"no C compiler ({cc}) on this machine: the four-channel logic runs its Python update")
+    if os.environ.get("ABS_HIL_KERNELS") == "python":
+        pytest.skip("ABS_HIL_KERNELS=python: the Python reference was asked for")
+    assert four_channel.KERNEL == "compiled", "a C compiler is here but ecu/core/four_channel_kernel.c was not built"
+    assert FourChannelAbs is not PyFourChannelAbs
+    assert type(FourChannelAbs(FourChannelConfig(), ControllerConfig()).update).__name__ == "builtin_function_or_method"
+
+
+_wheel = st.one_of(st.floats(0.0, 1.1), st.just(0.0), st.just(math.nan))  # x the car's speed / r
+_period = st.tuples(st.floats(0.0, 40.0), st.lists(_wheel, min_size=4, max_size=4),
+                    st.lists(st.booleans(), min_size=4, max_size=4), st.sampled_from([0.0, 5.0, 60.0, 150.0, math.nan]),
+                    st.floats(-11.0, 2.0), st.floats(-3.0, 3.0), st.booleans(), st.integers(1, 30))
+
+
+@compiled
+@settings(max_examples=150, deadline=None)
+@given(steps=st.lists(_period, min_size=1, max_size=25), strategy=st.sampled_from(["yaw_delay", "individual",
+                                                                                     "select_low"]),
+       seek=st.booleans())
+def test_the_compiled_update_is_bit_identical(steps, strategy, seek):
+    cfg = FourChannelConfig(front_strategy=strategy, peak_seek=seek)
+    ctrl = ControllerConfig()
+    fast, ref = FourChannelAbs(cfg, ctrl), PyFourChannelAbs(cfg, ctrl)
+    r = cfg.car.wheel_radius_m
+    assert _state(fast) == _state(ref)
+    for v, ratios, valid, pedal, ax, ay, inertial, repeat in steps:
+        w = [x * v / r for x in ratios]
+        for k in range(repeat):
+            out = [a.update(w, valid, pedal, ax, ay, 0.01, inertial and k % 10 == 0) for a in (fast, ref)]
+            assert repr(out[0]) == repr(out[1])
+            assert _state(fast) == _state(ref)
+
+
+def _failing(schedule):
+    """A sensor-fault hook: from period k on, wheel i (or 'inertial') reads invalid."""
+    def fault(k, wheel_speed, wheel_valid, inertial_valid):
+        for start, what in schedule:
+            if k >= start:
+                if what == "inertial":
+                    inertial_valid[0] = False
+                else:
+                    wheel_valid[what] = False
+    return fault
+
+
+_RUNS = [("paper_4w", {}, None), ("split_distance_4w", {}, None), ("r13h_split_mu", {}, None),
+         ("r13h_split_mu", {"front_strategy": "select_low"}, None),
+         ("r13h_split_mu", {"front_strategy": "individual"}, None), ("wet_ice_4w", {}, None),
+         ("paper_4w", {}, [(1200, 2)]), ("paper_4w", {}, [(1200, 2), (1600, 0)]),
+         ("paper_4w", {}, [(1200, 0), (1300, 1)]), ("ice_4w", {}, [(1100, "inertial")])]
+
+
+@compiled
+@pytest.mark.parametrize(("name", "abs_table", "faults"), _RUNS)
+def test_whole_four_wheel_runs_are_bit_identical(name, abs_table, faults, monkeypatch):
+    sc = load_scenario4w(name)
+    sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, max_time_s=min(sc.run.max_time_s, 4.0)),
+                             abs={**dict(sc.abs), **abs_table})
+    fault = _failing(faults) if faults else None
+    fast = simulate_4w(sc, "acm", fault=fault)
+    monkeypatch.setattr(offline4w, "FourChannelAbs", PyFourChannelAbs)
+    ref = simulate_4w(sc, "acm", fault=fault)
+    assert fast.trace.keys() == ref.trace.keys()
+    for key in fast.trace:
+        assert np.array_equal(fast.trace[key], ref.trace[key], equal_nan=True), key
+    for key in ("switches", "anchors", "sensor_fault", "inertial_fault", "degraded_max"):
+        assert fast.summary.get(key) == ref.summary.get(key), key
+    if faults:  # the faults were there: a degraded mode or the inertial sensor's loss
+        assert fast.summary["degraded_max"] > 0 or fast.trace["inertial_fault"].any()
+
+
+@compiled
+def test_a_state_that_is_not_as_built_is_refused():
+    a = FourChannelAbs(FourChannelConfig(), ControllerConfig())
+    a.slip = [0.0] * 3
+    with pytest.raises(RuntimeError, match="not as built"):
+        a.update([50.0] * 4, [True] * 4, 10.0, 0.0, 0.0, 0.0, True)
+    a = FourChannelAbs(FourChannelConfig(), ControllerConfig())
+    with pytest.raises(TypeError):
+        a.update([50.0] * 4, [True] * 4, 10.0, 0.0, 0.0, 0.0)
+    with pytest.raises(TypeError):
+        a.update([50.0] * 4, [True] * 4, "10", 0.0, 0.0, 0.0, True)
