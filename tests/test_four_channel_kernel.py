@@ -113,7 +113,7 @@ def test_whole_four_wheel_runs_are_bit_identical(name, abs_table, faults, monkey
     assert fast.trace.keys() == ref.trace.keys()
     for key in fast.trace:
         assert np.array_equal(fast.trace[key], ref.trace[key], equal_nan=True), key
-    for key in ("switches", "anchors", "sensor_fault", "inertial_fault", "degraded_max"):
+    for key in ("switch_events", "anchors", "sensor_fault", "inertial_fault", "degraded_max"):
         assert fast.summary.get(key) == ref.summary.get(key), key
     if faults:  # the faults were there: a degraded mode or the inertial sensor's loss
         assert fast.summary["degraded_max"] > 0 or fast.trace["inertial_fault"].any()

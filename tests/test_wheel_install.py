@@ -28,6 +28,7 @@ _IGNORE_ANYWHERE = shutil.ignore_patterns("*.egg-info", "__pycache__", ".pytest_
                                          ".hypothesis", ".cache", "*.so")  # the wheel builds its own kernels
 KERNELS = ("ecu/comms/frame_kernel", "ecu/comms/wire_kernel", "ecu/core/controller_kernel", "ecu/core/estimator_kernel",
            "ecu/core/reference_kernel", "ecu/core/four_channel_kernel",
+           "ecu/core/peak_seek_kernel",
            "plant_hil/vehicle/quarter_car_kernel", "plant_hil/vehicle/four_wheel_kernel")
 _IGNORE_AT_TOP = {".venv", ".git", "build", "dist", "runs", "out"}  # at the top only: plant_hil/runs is a package
 

@@ -41,14 +41,25 @@ released every target is ``target_slip``.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig
 
+try:  # the compiled per-period methods (setup.py builds them where a C compiler is found; peak_seek_kernel.c)
+    from ecu.core import peak_seek_kernel as _kernel
+except ImportError:  # pragma: no cover - depends on the install
+    _kernel = None  # type: ignore[assignment]
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)
+    _kernel = None  # type: ignore[assignment]
+#: Which peak seeking runs: "compiled" (peak_seek_kernel.c) or "python" (PyPeakSeek).
+KERNEL = "compiled" if _kernel is not None else "python"
 
-class PeakSeek:
-    """Per-wheel slip targets (module docstring); ``targets[i]`` is wheel i's centre target."""
+
+class PyPeakSeek:
+    """Per-wheel slip targets (module docstring); ``targets[i]`` is wheel i's centre target. The reference of the
+    compiled ``PeakSeek`` (peak_seek_kernel.c; bit-identical, tests/test_peak_seek_kernel.py)."""
 
     def __init__(self, config: FourChannelConfig, controller: ControllerConfig) -> None:
         c = config
@@ -183,3 +194,10 @@ class PeakSeek:
         lam += step
         lam = self._lo if lam < self._lo else (self._top if lam > self._top else lam)
         self.targets[0] = self.targets[1] = lam
+
+
+if _kernel is not None:
+    class PeakSeek(_kernel.PeakSeekCore, PyPeakSeek):
+        """:class:`PyPeakSeek` whose per-period methods are compiled (peak_seek_kernel.c; bit-identical to them)."""
+else:  # pragma: no cover - depends on the install
+    PeakSeek = PyPeakSeek  # type: ignore[misc]
