@@ -193,5 +193,10 @@ def test_jitter_smoke_run_writes_the_report(tmp_path, repo):
     assert doc["end_to_end"]["frames_answered"] > 0 and doc["end_to_end"]["end_to_end_arrival"]["min_ns"] > 0
     assert doc["machine"]["cpu_count"] >= 1 and doc["policy_granted"] == "SCHED_OTHER"
     assert (doc["ratio_to_cyclictest"] is None) == (doc["cyclictest"]["summary"] is None)
+    # the execution time's floor: the same scenario's cycle hot in-process, one per vehicle period of that run
+    h = doc["execution_to_hot_cycle"]
+    assert h["hot_cycles"] > 200 and 0 < h["hot_p50_ns"] <= h["hot_p99_ns"]
+    assert h["p50"] == e["execution"]["p50_ns"] / h["hot_p50_ns"]
+    assert h["p99"] == e["execution"]["p99_ns"] / h["hot_p50_ns"]
     for f in doc["figures"]:
         assert (out / f).stat().st_size > 5000

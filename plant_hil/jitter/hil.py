@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from plant_hil.jitter.hot_cycle import hot_cycle_ns, hot_ratios
 from plant_hil.jitter.latency import latency_report
 from plant_hil.jitter.stats import histogram_png, timing_report
 from plant_hil.sweep import tomlw
@@ -207,6 +208,8 @@ def run_jitter(opts: JitterOptions) -> dict:
                                 cpu=cpu, lock_memory=fifo and _granted(rt, "mlockall"), miss_threshold_ns=thr_ns,
                                 cpu_latency_us=held)
     lat = (doc["ecu"] or {}).get("lateness")
+    # the floor of the execution time: the same scenario's cycle run hot in one process, right after the run
+    hot = hot_ratios((doc["ecu"] or {}).get("execution"), hot_cycle_ns(scen, opts.controller))
     doc = {
         "tool": "abs-hil jitter",
         "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(opts).items()},
@@ -222,6 +225,7 @@ def run_jitter(opts: JitterOptions) -> dict:
         "bus_wire": summary.get("bus_wire"),
         "cyclictest": cyc.to_dict() if cyc is not None else None,
         "ratio_to_cyclictest": percentile_ratios(lat, cyc.summary if cyc is not None else None),
+        "execution_to_hot_cycle": hot,
         "files": {"ecu_per_cycle": "ecu/ecu_loop.npz (lateness_ns, execution_ns, period_ns, deadline_index)",
                   "per_sensor_frame": "plant/latency.npz (produced/wire/arrival/applied _ns, k_produced, k_applied)"},
     }
@@ -277,6 +281,12 @@ def _latency_text(doc: dict) -> str:
     if not out.get("requested"):
         return "none"
     return f"{out.get('value')} us held" if out.get("granted") else f"refused ({out.get('error')})"
+
+
+#: The real-time ECU cycle's execution time as a multiple of the same cycle's hot in-process cost (its p50): the
+#: targets of the node loops (what waking up, the socket calls and the machine may add to the interpreter's work).
+EXEC_P50_TARGET = 2.0
+EXEC_P99_TARGET = 4.0
 
 
 def format_report(doc: dict) -> str:
@@ -346,6 +356,15 @@ def format_report(doc: dict) -> str:
             r = doc.get("ratio_to_cyclictest") or {}
             lines.append(f"ours / cyclictest lateness: p50 {_r(r.get('p50'))}  p99 {_r(r.get('p99'))}  "
                          f"p99.9 {_r(r.get('p99_9'))}  max {_r(r.get('max'))}")
+    h = doc.get("execution_to_hot_cycle")
+    if h:
+        lines.append(f"ECU cycle execution / the same cycle hot in-process (p50 {h['hot_p50_ns'] / 1e3:.1f} us over "
+                     f"{h['hot_cycles']} cycles, this run): p50 {_r(h['p50'])} (target <= {EXEC_P50_TARGET:g}), "
+                     f"p99 {_r(h['p99'])} (target <= {EXEC_P99_TARGET:g})")
+    e2e = doc.get("end_to_end") or {}
+    if e2e:
+        lines.append(f"unanswered sensor frames: {e2e['unanswered']} of {e2e['frames_produced']} (target 0 on a "
+                     f"quiet machine)")
     rs = doc.get("run_summary") or {}
     if rs.get("simulated_s") is not None:
         lines.append(f"braking: {rs['scenario']} {str(rs['controller']).upper()}, {rs['simulated_s']:.2f} s simulated, "
