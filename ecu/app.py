@@ -1,10 +1,11 @@
 """The ECU application: frames in, frames out, one cycle at a time. No clock, no bus, no files.
 
 ``on_frame`` validates every received frame (codec + E2E + counter + range) and keeps the valid sensor samples
-of this cycle; ``cycle`` runs the controller once per fresh sample (so the discrete-time controller sees the
-sensor's own rate), supervises the sensor (``ecu.safety``) and returns the frames to send: BrakeCmd every
-cycle; EcuStatus, EcuModelDebug and EcuTiming at their DBC cycle times.  The runtime (``ecu.runtime``) owns
-time and the bus.
+of this cycle; ``run_cycle(send)`` runs the controller once per fresh sample (so the discrete-time controller sees
+the sensor's own rate), supervises the sensor (``ecu.safety``) and sends BrakeCmd at once (``command``, the
+cycle's critical path), then records the trace, builds EcuStatus, EcuModelDebug, EcuTiming and EcuRxDiag at their
+DBC cycle times and serves the diagnostics (``after_command``) and sends those frames; ``cycle()`` returns the
+same frames as a list.  The runtime (``ecu.runtime``) owns time and the bus.
 """
 
 from __future__ import annotations

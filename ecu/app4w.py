@@ -3,9 +3,10 @@
 The shape of ``ecu.app.EcuApplication`` for the four-wheel rig. ``on_frame`` validates every received frame
 (codec + E2E + alive counter + DBC range + plausibility against the last accepted frame, ``ecu.rx_guard``; a
 rejected frame is counted and moves nothing) and keeps the newest valid WheelSpeedFront, WheelSpeedRear and
-Inertial of this cycle. ``cycle`` runs ``ecu.core.four_channel.FourChannelAbs`` exactly once and returns the
-frames to send: BrakePressureCmd every cycle; AbsWheelSpeeds, AbsVehicleState, AbsWheelStatus (one wheel per
-frame, rotating), EcuTiming and EcuRxDiag at their DBC cycle times, staggered.
+Inertial of this cycle. ``run_cycle(send)`` runs ``ecu.core.four_channel.FourChannelAbs`` exactly once and sends
+BrakePressureCmd at once (``command``), then the trace row, AbsWheelSpeeds, AbsVehicleState, AbsWheelStatus (one
+wheel per frame, rotating), EcuTiming and EcuRxDiag at their DBC cycle times, staggered, and the diagnostics
+(``after_command``); ``cycle()`` returns the same frames as a list.
 
 What the core is told each cycle, per input:
 
