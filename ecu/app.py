@@ -38,6 +38,17 @@ _FAILSAFE = EcuMode.FAILSAFE
 PERIODIC_FRAMES = ("EcuStatus", "EcuModelDebug", "EcuTiming", "EcuRxDiag")
 
 
+def overrides_cycle_only(cls: type) -> bool:
+    """True for an application class (an ``[ecu] build``) that overrides ``cycle()`` below the class that defines
+    its ``run_cycle``: what the loops then call is its ``cycle()``, its frames sent when it returns (its command
+    after its whole cycle, as that list API always sent them), so that the override still takes effect."""
+    def definer(name: str) -> type | None:
+        return next((k for k in cls.__mro__ if name in vars(k)), None)
+
+    c, r = definer("cycle"), definer("run_cycle")
+    return c is not None and r is not None and c is not r and issubclass(c, r)
+
+
 def periodic_schedule(period_s: float) -> dict[str, tuple[int, int]]:
     """Frame -> (every n cycles, in the cycles k with k % n == offset) for ``PERIODIC_FRAMES``.
 

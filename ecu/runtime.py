@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any, Union
 
 import can
 
-from ecu.app import EcuApplication
+from ecu.app import EcuApplication, overrides_cycle_only
 from ecu.comms import dbc
 from ecu.errors import AbsHilError
 from ecu.rt.fixed_rate_loop import FixedRateLoop, LoopRecord
@@ -68,6 +68,21 @@ class RunOutcome:
     error: str = ""
 
 
+def _run_cycle(app: EcuApp) -> Callable[..., None]:
+    """What a loop calls once per cycle: ``app.run_cycle`` (the command sent first), or for a build that overrides
+    ``cycle()`` alone (``ecu.app.overrides_cycle_only``) one that sends what its ``cycle()`` returns."""
+    if not overrides_cycle_only(type(app)):
+        return app.run_cycle
+    cycle = app.cycle
+
+    def run_cycle(send: Callable[[can.Message], object], lateness_ns: int = 0, exec_ns: int = 0,
+                  period_ns: int = 0) -> None:
+        for msg in cycle(lateness_ns, exec_ns, period_ns):
+            send(msg)
+
+    return run_cycle
+
+
 def _drain(bus: can.BusABC, app: EcuApp, limit: int) -> int:
     """Hand every frame already received to the application, without blocking; at most ``limit``."""
     n = 0
@@ -87,7 +102,7 @@ def _cycle_fn(app: EcuApp, bus: can.BusABC, state: dict[str, Any], stop: Callabl
     the sensor frame that released it): receive what is queued (``drain_limit`` frames at most; None: the loop's
     wait already did), compute and send the command, then the cycle's bookkeeping and its frames
     (``run_cycle``). A bus error ends the run (``state["error"]``)."""
-    send, run_cycle = bus.send, app.run_cycle
+    send, run_cycle = bus.send, _run_cycle(app)
 
     def cycle(k: int, ref_ns: int) -> bool:
         if state["error"]:
@@ -210,7 +225,7 @@ def run_lockstep(app: EcuApp, bus: can.BusABC, *, stop: Callable[[], bool], idle
     idle_since = time.monotonic()
     recv, send = bus.recv, bus.send
     tick_id, sensor_ids = dbc.frame_id("LockstepTick"), _sensor_ids(app)
-    run_cycle, on_frame, monotonic = app.run_cycle, app.on_frame, time.monotonic
+    run_cycle, on_frame, monotonic = _run_cycle(app), app.on_frame, time.monotonic
     # The cycle's execution time is its processor time (its sends included): on simulated time wall time says
     # nothing about the ECU, while the processor time of a cycle that needs more than its period still shows in
     # EcuTiming.ExecTimeMax_us (each cycle reports the previous one's, as in real time).

@@ -11,11 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from ecu.app import EcuApplication
+from ecu import runtime
+from ecu.app import EcuApplication, overrides_cycle_only
 from ecu.app4w import FourWheelEcuApplication
 from ecu.comms import codec, dbc
 from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig
+from plant_hil.faults import mutate
+from plant_hil.runs.inprocess import LockstepBus
 
 _CYCLES = 40  # > the 10 ms status cycle and the 10 ms four-wheel broadcasts
 
@@ -112,3 +115,55 @@ def test_four_wheel_command_before_bookkeeping(four_wheel):
         broadcasts += len(spy.seen) - 1
         assert all(fid != cmd_id for fid, _, _ in spy.seen[1:])
     assert broadcasts >= 3 * _CYCLES // 10  # AbsVehicleState, AbsWheelSpeeds, AbsWheelStatus each 10 ms
+
+
+class _ListApiBuild(EcuApplication):
+    """A build written against the list API: overrides cycle() alone (its command's alive counter frozen at 0)."""
+
+    def cycle(self, *a, **kw):
+        out = super().cycle(*a, **kw)
+        out[0] = mutate.counter_set("BrakeCmd", out[0], 0)
+        return out
+
+
+class _ListApiBuild4W(FourWheelEcuApplication):
+    def cycle(self, *a, **kw):
+        return []
+
+
+def test_which_builds_keep_the_list_api():
+    assert not overrides_cycle_only(EcuApplication) and not overrides_cycle_only(FourWheelEcuApplication)
+    assert overrides_cycle_only(_ListApiBuild) and overrides_cycle_only(_ListApiBuild4W)
+
+    class CommandBuild(EcuApplication):
+        def command(self):
+            return super().command()
+
+    class SendBuild(_ListApiBuild):  # run_cycle overridden below the cycle() override: its run_cycle is called
+        def run_cycle(self, send, *a, **kw):
+            super().run_cycle(send, *a, **kw)
+
+    assert not overrides_cycle_only(CommandBuild) and not overrides_cycle_only(SendBuild)
+
+
+def test_a_cycle_override_still_takes_effect_in_the_loops_and_on_the_link():
+    """The runtime's loops and the in-process link send what such a build's cycle() returns."""
+    app = _ListApiBuild(ControllerConfig(), "acm")
+    sent: list = []
+    run = runtime._run_cycle(app)
+    for k in range(1, 6):
+        app.on_frame(_wheel_frame(k, 65.0))
+        run(sent.append, 0, 0, 0)
+    cmds = [codec.decode_brake_cmd(m) for m in sent if m.arbitration_id == dbc.frame_id("BrakeCmd")]
+    assert len(cmds) == 5 and {c.alive_counter for c in cmds} == {0}
+    app = _ListApiBuild(ControllerConfig(), "acm")
+    bus = LockstepBus(app, dbc.can_filters("WheelSpeed", "LockstepTick"), dbc.can_filters("BrakeCmd"))
+    try:
+        got = []
+        for k in range(1, 6):
+            bus.send(_wheel_frame(k, 65.0))
+            bus.send(codec.encode_lockstep_tick(k))
+            got.append(bus.recv(0.0))
+    finally:
+        bus.shutdown()
+    assert all(m is not None and codec.decode_brake_cmd(m).alive_counter == 0 for m in got)

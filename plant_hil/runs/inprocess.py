@@ -18,7 +18,7 @@ import time
 import can
 
 from ecu.node_io import load_configs, write_ecu_outputs
-from ecu.app import EcuApplication
+from ecu.app import EcuApplication, overrides_cycle_only
 from ecu.comms import dbc
 from ecu.runtime import RunOutcome
 from plant_hil.nodes.vehicle_outputs import write_plant_outputs
@@ -50,6 +50,8 @@ class LockstepBus(can.BusABC):
         self._inbox: collections.deque = collections.deque()
         self.channel_info = f"in-process lockstep link ({channel})"
         self.frames_to_ecu = self.frames_to_plant = self.ecu_cycles = 0
+        # a build that overrides cycle() alone: its cycle's list, sent when it returns (ecu.app.overrides_cycle_only)
+        self._list_cycle = overrides_cycle_only(type(app))
         # Nobody but the vehicle is on this link: the ECU's status frames would be built to be dropped here.
         if not self._to_plant & _STATUS_IDS:
             app.status_frames = False
@@ -65,7 +67,11 @@ class LockstepBus(can.BusABC):
             self.app.on_frame(msg)
         else:
             self.ecu_cycles += 1
-            self.app.run_cycle(self._to_vehicle)  # the command first, as ecu.runtime sends it
+            if self._list_cycle:
+                for out in self.app.cycle():
+                    self._to_vehicle(out)
+            else:
+                self.app.run_cycle(self._to_vehicle)  # the command first, as ecu.runtime sends it
 
     def _to_vehicle(self, out: can.Message) -> None:
         """An ECU frame onto the link: queued for the vehicle if its receive filter lets it through."""
