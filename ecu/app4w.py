@@ -256,7 +256,7 @@ class FourWheelEcuApplication:
         """Serve UDS through ``node`` (ecu.diag.node.DiagNode); applies its stored calibration."""
         self.diag = node
         self._diag_ids = node.rx_ids
-        node.attach(self)  # type: ignore[arg-type]  # the diagnostics read the attributes both apps have
+        node.attach(self)
 
     def reconfigure(self, config: ControllerConfig) -> None:
         """Run every wheel's core on ``config`` from the next cycle on (a calibration write between two cycles)."""
@@ -303,7 +303,7 @@ class FourWheelEcuApplication:
         """Diagnostics without a control cycle (lockstep between sensor frames): jobs, one request, ISO-TP."""
         out: list[can.Message] = []
         if self.diag is not None:
-            self.diag.begin_cycle(self)  # type: ignore[arg-type]
+            self.diag.begin_cycle(self)
             self.diag.link.service(out, self.diag._handle)
         return out
 
@@ -354,7 +354,7 @@ class FourWheelEcuApplication:
         once, and the BrakePressureCmd frame. ``after_command`` completes the cycle."""
         diag = self.diag
         if diag is not None:
-            diag.begin_cycle(self)  # type: ignore[arg-type]
+            diag.begin_cycle(self)
         w, valid = self.wheel_speed_radps, self.wheel_valid
         front, rear, ine = self._front, self._rear, self._inertial
         self._front = self._rear = self._inertial = None
@@ -420,7 +420,7 @@ class FourWheelEcuApplication:
             self._periodic_frames(k, out)
         diag = self.diag
         if diag is not None:
-            diag.end_cycle(self, out, lateness_ns)  # type: ignore[arg-type]
+            diag.end_cycle(self, out, lateness_ns)
         self.cycle_count = k + 1
 
     def _periodic_frames(self, k: int, out: list[can.Message]) -> None:

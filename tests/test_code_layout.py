@@ -1,5 +1,6 @@
-"""The shape of the code: no import cycle among the modules of ``ecu`` and ``plant_hil`` (module-level
-and function-level imports alike, read with ``ast``), and no module longer than 500 lines."""
+"""The shape of the code: no import cycle among the modules of ``ecu`` and ``plant_hil`` (module-level,
+function-level and ``if TYPE_CHECKING:`` imports alike, read with ``ast``: a cycle that only the type checker
+follows still ties two modules together), and no module longer than 500 lines."""
 
 from __future__ import annotations
 
@@ -23,21 +24,12 @@ def _modules() -> dict[str, Path]:
     return out
 
 
-def _is_type_checking(test: ast.expr) -> bool:
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
-
-
 def _imports(tree: ast.AST, module: str, is_package: bool) -> list[tuple[str, str | None, int]]:
-    """(module, imported name or None, line) for every import in the tree at any depth (function bodies
-    included); ``if TYPE_CHECKING:`` blocks are skipped (they never run). Relative imports are made absolute."""
+    """(module, imported name or None, line) for every import in the tree at any depth (function bodies and
+    ``if TYPE_CHECKING:`` blocks included). Relative imports are made absolute."""
     found: list[tuple[str, str | None, int]] = []
 
     def visit(node: ast.AST) -> None:
-        if isinstance(node, ast.If) and _is_type_checking(node.test):
-            for child in node.orelse:
-                visit(child)
-            return
         if isinstance(node, ast.Import):
             found.extend((a.name, None, node.lineno) for a in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -142,7 +134,7 @@ def test_the_scanner_sees_function_level_imports_and_cycles():
     assert ("pkg.sub", "x", 1) in _imports(ast.parse("from . import x\n"), "pkg.sub", True)
     guarded = _imports(ast.parse("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import pkg.b\n"), "pkg.a",
                        False)
-    assert all(m != "pkg.b" for m, _, _ in guarded)
+    assert ("pkg.b", None, 3) in guarded
     g = {"a": {"b": 1}, "b": {"c": 2}, "c": {"a": 3}, "d": {"a": 1}}
     assert find_cycles(g) == [["a", "b", "c", "a"]]
     assert find_cycles({"a": {"b": 1}, "b": {}}) == []

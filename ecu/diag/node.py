@@ -1,6 +1,7 @@
 """The ECU's diagnostic node: ISO-TP link + UDS server + DTC monitors + calibration, hooked into the ECU cycle.
 
-``EcuApplication`` calls three things, all bounded and non-blocking:
+The ECU application (``ecu.app`` or ``ecu.app4w``: a ``DiagnosedEcu``) calls three things, all bounded and
+non-blocking:
 
 * ``on_frame(msg)`` for frames with an ID in ``rx_ids`` (queued only);
 * ``begin_cycle(app)`` before the controller runs: queued jobs (a calibration write is applied here, between
@@ -21,7 +22,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import can
 
@@ -32,15 +33,13 @@ from ecu.diag import dtc as dtcmod
 from ecu.diag.calibration import CalibrationStore
 from ecu.diag.config import DiagConfig
 from ecu.diag.description import Description, load_description
+from ecu.diag.diagnosed_ecu import DiagnosedEcu
 from ecu.diag.dtc import DtcMemory
 from ecu.diag.nvm import NvmStore
 from ecu.diag.server import DEFAULT_SESSION, DidUnavailable, UdsServer
 from ecu.diag.transport import EcuIsoTpLink
 from ecu.xcp.config import XcpConfig
 from ecu.xcp.slave import XcpSlave
-
-if TYPE_CHECKING:
-    from ecu.app import EcuApplication
 
 RAMP_NEVER, RAMP_RUNNING, RAMP_COMPLETED, RAMP_STOPPED, RAMP_ABORTED = range(5)
 _R = RejectReason
@@ -81,7 +80,7 @@ class DiagNode:
             ident = {"serial": os.urandom(6).hex().upper()}
             nvm.write("identity", ident)
         self._serial = str(ident["serial"])
-        self._app: EcuApplication | None = None
+        self._app: DiagnosedEcu | None = None
         self._dtc_states: Callable[[], tuple[tuple[str, bool], ...]] | None = None
         self._prev_states: tuple[tuple[str, bool], ...] | None = None
         self._wheel_values: Callable[[str], Any] | None = None
@@ -97,14 +96,14 @@ class DiagNode:
         self.handled = 0
 
     @property
-    def app(self) -> EcuApplication:
+    def app(self) -> DiagnosedEcu:
         """The application this node is attached to (:meth:`attach`)."""
         if self._app is None:
-            raise RuntimeError("DiagNode: not attached to an EcuApplication yet (attach(app) first)")
+            raise RuntimeError("DiagNode: not attached to an ECU application yet (attach(app) first)")
         return self._app
 
     # ------------------------------------------------------------------ attach
-    def attach(self, app: EcuApplication) -> ControllerConfig:
+    def attach(self, app: DiagnosedEcu) -> ControllerConfig:
         """Bind to the application and apply the calibration stored in NVM; returns the config in use."""
         self._app = app
         # (name, failed) of monitors of the application's own (ecu.app4w: per wheel-speed sensor, inertial sensor)
@@ -133,7 +132,7 @@ class DiagNode:
         return (not self.server.busy and self._ramp_state != RAMP_RUNNING and self.link.idle
                 and (self.xcp is None or self.xcp.idle))
 
-    def begin_cycle(self, app: EcuApplication) -> None:
+    def begin_cycle(self, app: DiagnosedEcu) -> None:
         server = self.server
         if server.busy:
             for resp in server.run_jobs(self.clock()):
@@ -143,7 +142,7 @@ class DiagNode:
         if self.xcp is not None:
             self.xcp.begin_cycle()
 
-    def end_cycle(self, app: EcuApplication, out: list[can.Message], lateness_ns: int = 0) -> None:
+    def end_cycle(self, app: DiagnosedEcu, out: list[can.Message], lateness_ns: int = 0) -> None:
         if lateness_ns > self._lateness_max_ns:
             self._lateness_max_ns = lateness_ns
         self._monitors(app)
@@ -162,7 +161,7 @@ class DiagNode:
         return self.server.handle(payload, functional, self.clock())
 
     # ------------------------------------------------------------------ monitors
-    def _monitors(self, app: EcuApplication) -> None:
+    def _monitors(self, app: DiagnosedEcu) -> None:
         states = self._dtc_states
         if states is not None:  # the four-channel ECU's per-sensor monitors, reported when their result changes
             now_states = states()
