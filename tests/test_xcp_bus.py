@@ -12,7 +12,7 @@ import time
 
 import pytest
 from diag_bus_util import EcuProcess, wait_until
-from xcp_master import Keep, daq_list, feeder_process, lost_and_late, master
+from xcp_master import Keep, daq_list, feeder_process, lost_and_late, master, write_daq_mf4
 
 from ecu.app import EcuApplication
 from ecu.app4w import FourWheelEcuApplication
@@ -23,6 +23,7 @@ from ecu.diag.description import load_description
 from ecu.diag.security import load_secret
 from ecu.xcp import bus_budget
 from ecu.xcp.memory import MemoryImage
+from plant_hil.runs.mf4 import read_mf4_channels
 
 DESC = load_description()
 DAQ_S = 3.0
@@ -122,5 +123,15 @@ def test_daq_of_the_acceptance_configuration_on_the_four_channel_ecu(tmp_path):
         assert len(fast_rows) > 0.5 * DAQ_S * 1000 and len(slow_rows) > 0.5 * DAQ_S * 100
         assert lost_and_late(fast_rows, 1_000_000) == (0, 0)
         assert lost_and_late(slow_rows, 10_000_000) == (0, 0)
+        # the recording as MF4 (one group per DAQ list, physical values with units), read back by asammdf
+        mf4 = write_daq_mf4(tmp_path / "daq.mf4", ["fast", "slow"], [fast, slow], daq.rows,
+                            "XCP DAQ of the four-channel ECU, tests/test_xcp_bus.py")
+        for group, (quantities, rows) in enumerate(((fast, fast_rows), (slow, slow_rows))):
+            time_s, channels = read_mf4_channels(mf4, group)
+            assert list(channels) == [q.name for q in quantities]
+            assert time_s.tolist() == [t * 1e-9 for t, _ in rows]
+            for j, q in enumerate(quantities):
+                values, unit = channels[q.name]
+                assert unit == q.unit and values.tolist() == [v[j] * q.scale + q.offset for _, v in rows]
     finally:
         assert ecu.stop() == 0

@@ -77,3 +77,20 @@ def feeder_process(spec: str, speed_mps: float, slip: float, demand_nm: float) -
             f"f.speed_mps, f.slip, f.demand_nm = {speed_mps}, {slip}, {demand_nm}\n"
             "sys.stdin.read()\nf.close()\n")
     return subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, cwd=REPO)
+
+
+def write_daq_mf4(path, names: list[str], lists: list[list[Quantity]], rows: dict[int, list], comment: str):
+    """A DAQ recording as MF4: one channel group per DAQ list (``names``), its master the ECU's DAQ timestamps
+    [s], each measurement in physical units (raw * scale + offset, the A2L's conversion) with its unit."""
+    import numpy as np
+
+    from plant_hil.runs.mf4 import Mf4Group, write_mf4_groups
+
+    groups = []
+    for i, (name, quantities) in enumerate(zip(names, lists)):
+        stamps = np.array([t for t, _ in rows[i]], dtype=np.float64) * 1e-9
+        raw = np.array([v for _, v in rows[i]], dtype=np.float64).reshape(len(rows[i]), len(quantities))
+        columns = {q.name: (raw[:, j] * q.scale + q.offset, q.unit) for j, q in enumerate(quantities)}
+        groups.append(Mf4Group(stamps, columns, name, f"XCP DAQ list {i} ({name})",
+                               {q.name: q.comment for q in quantities}))
+    return write_mf4_groups(path, groups, comment)
