@@ -272,14 +272,14 @@ class FourWheelEcuApplication:
         self.abs4.reset()
 
     def dtc_states(self) -> tuple[tuple[str, bool], ...]:
-        """(DTC name, failed) of the four-channel monitors (ecu/data/abs_diag.toml): one per wheel-speed sensor and
+        """(DTC name, failed) of the four-channel monitors (dbc/abs_diag.toml): one per wheel-speed sensor and
         one for the inertial sensor; the core latches the faults."""
         f = self.abs4.sensor_fault
         return (("wheel_sensor_fl", bool(f[0])), ("wheel_sensor_fr", bool(f[1])), ("wheel_sensor_rl", bool(f[2])),
                 ("wheel_sensor_rr", bool(f[3])), ("inertial_sensor", bool(self.abs4.inertial_fault)))
 
     def wheel_values(self, name: str) -> dict[str, float]:
-        """The per-wheel live DIDs (ecu/data/abs_diag.toml, ``ecu.diag.node.WHEEL_DIDS``) by field name."""
+        """The per-wheel live DIDs (dbc/abs_diag.toml, ``ecu.diag.node.WHEEL_DIDS``) by field name."""
         a = self.abs4
         w = _WHEELS
         if name == "wheel_speeds":

@@ -22,7 +22,7 @@ from plant_hil.dashboard.recorder import BANK_PATH_FMT, SERIES, SWITCH_EVENTS_PA
 
 pytestmark = pytest.mark.slow
 
-STATUS_PERIOD_S = 0.010  # EcuStatus cycle time (ecu/data/abs.dbc)
+STATUS_PERIOD_S = 0.010  # EcuStatus cycle time (dbc/abs.dbc)
 
 # The paper scenario with the road pattern compressed: 0.9, 0.2 from 0.3 s, 0.9 from 1.0 s; 1.5 s of braking.
 SHORT_PAPER = """\

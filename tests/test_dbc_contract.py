@@ -1,4 +1,4 @@
-"""The bus contract (ecu/data/abs.dbc) against what the vehicle and the ECU need."""
+"""The bus contract (dbc/abs.dbc) against what the vehicle and the ECU need."""
 
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ from plant_hil.vehicle.scenario import load_scenario
 
 
 def test_packaged_files_exist_and_are_listed():
-    assert dbc.DEFAULT_DBC_PATH.is_file() and dbc.DEFAULT_DBC_PATH.parent.name == "data"
+    assert dbc.DEFAULT_DBC_PATH.is_file() and dbc.DEFAULT_DBC_PATH.parent.name in ("dbc", "data")  # checkout, wheel
     assert DEFAULT_DIAG_PATH.is_file()
     assert {"paper", "dry", "ice", "paper_sensor"} <= set(data.names("scenario"))
     assert {"soak", "kill_ecu", "corrupt_frames"} <= set(data.names("faults"))

@@ -73,6 +73,8 @@ def installed(tmp_path_factory) -> dict[str, Path]:
                  "plant_hil/data/scenarios/paper.toml", "plant_hil/data/faults/soak.toml",
                  "plant_hil/data/sweeps/latency.toml"):
         assert need in names, f"{whl.name} lacks {need}"
+    for name in ("abs.dbc", "abs_diag.toml"):  # the wheel's copy is the checkout's dbc/ file, byte for byte
+        assert zipfile.ZipFile(whl).read(f"ecu/data/{name}") == (REPO / "dbc" / name).read_bytes(), name
 
     venv = root / "venv"
     _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], root, env, 120)
@@ -178,3 +180,17 @@ def test_pytest_plugin_of_the_installed_package(installed):
     proc = _run([str(installed["venv"] / "bin" / "python"), "-m", "pytest", "-q", "-p", "no:cacheprovider",
                  "test_one.py"], cwd, _env(installed), 600)
     assert "1 passed" in proc.stdout
+
+
+def test_the_checkout_reads_the_one_copy_of_the_bus_contract_in_dbc():
+    """In a checkout (the editable install the suite runs from) the DBC and the diagnostic description are read
+    from the top-level dbc/, and the package holds no second copy to keep in step."""
+    from ecu.comms import dbc
+    from ecu.data import data_path
+    from ecu.diag import description
+
+    for name in ("abs.dbc", "abs_diag.toml"):
+        assert data_path(name) == REPO / "dbc" / name
+        assert not (REPO / "ecu" / "data" / name).exists()
+    assert dbc.DEFAULT_DBC_PATH == REPO / "dbc" / "abs.dbc"
+    assert description.DEFAULT_DIAG_PATH == REPO / "dbc" / "abs_diag.toml"

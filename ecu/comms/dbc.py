@@ -1,9 +1,10 @@
-"""The bus contract: locate, load (once) and query ``abs.dbc`` (package data: ``ecu/data/abs.dbc``).
+"""The bus contract: locate, load (once) and query ``abs.dbc`` (the repository's ``dbc/abs.dbc``, packaged into
+the wheel as ``ecu/data/abs.dbc``; ``ecu.data.data_path`` finds it in either).
 
 Everything about a frame (ID, layout, scale, range, cycle time, E2E data IDs) comes from the DBC; code asks this
 module by frame name and never hard-codes an ID or a byte offset.
 
-Lookup order for the file: ``$ABS_DBC`` if set, else the packaged ``ecu/data/abs.dbc`` (importlib.resources).
+Lookup order for the file: ``$ABS_DBC`` if set, else the shipped ``abs.dbc`` (``ecu.data.data_path``).
 
 ``python -m ecu.comms.dbc`` prints the frame table and the worst-case bus load.
 """
@@ -25,7 +26,7 @@ from ecu.errors import AbsHilError
 
 #: Environment variable that overrides the DBC location.
 ENV_DBC = "ABS_DBC"
-#: The packaged bus contract (``ecu/data/abs.dbc``, shipped in the wheel: the ECU is flashed with it).
+#: The shipped bus contract (``dbc/abs.dbc``, in the wheel: the ECU is flashed with it).
 DEFAULT_DBC_PATH = data_path("abs.dbc")
 #: Bit rate used for the bus-load figure when the DBC has no ``Baudrate`` attribute (chassis CAN is 500 kbit/s).
 DEFAULT_BITRATE_BPS = 500_000
@@ -36,7 +37,7 @@ class DbcError(AbsHilError, RuntimeError):
 
 
 def dbc_path() -> Path:
-    """Path of the DBC in use: ``$ABS_DBC`` if set (non-empty), else the packaged ``ecu/data/abs.dbc``."""
+    """Path of the DBC in use: ``$ABS_DBC`` if set (non-empty), else the shipped ``dbc/abs.dbc``."""
     override = os.environ.get(ENV_DBC, "").strip()
     return Path(override).expanduser().resolve() if override else DEFAULT_DBC_PATH
 
@@ -47,7 +48,7 @@ def _load(path: Path) -> Database:
     if not path.is_file():
         raise DbcError(
             f"CAN database not found: {path} (from {origin}). "
-            f"Set {ENV_DBC}=/path/to/abs.dbc or reinstall the package (it ships ecu/data/abs.dbc)."
+            f"Set {ENV_DBC}=/path/to/abs.dbc or reinstall the package (it ships dbc/abs.dbc)."
         )
     try:
         db = cantools.database.load_file(str(path), database_format="dbc", strict=True)

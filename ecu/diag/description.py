@@ -1,11 +1,12 @@
-"""The diagnostic description (``abs_diag.toml``, package data: ``ecu/data/abs_diag.toml``): DIDs, DTCs, routines and their scaling, loaded once.
+"""The diagnostic description (``dbc/abs_diag.toml``, packaged into the wheel as ``ecu/data/abs_diag.toml``): DIDs,
+DTCs, routines and their scaling, loaded once.
 
 This is the one source for what the ECU's UDS server answers and for how a tester decodes it: the server builds
 its tables from :func:`load_description`, the tester builds its udsoncan ``DataIdentifier`` codecs from the same
 object (``plant_hil.nodes.diag_tester``), and both encode and decode values with :meth:`Did.encode` / :meth:`Did.decode`
 below, so the scaling exists once.
 
-Lookup order for the file: ``$ABS_DIAG`` if set, else the packaged ``ecu/data/abs_diag.toml`` (importlib.resources).
+Lookup order for the file: ``$ABS_DIAG`` if set, else the shipped ``abs_diag.toml`` (``ecu.data.data_path``).
 """
 
 from __future__ import annotations
@@ -231,7 +232,7 @@ def _load(path: Path) -> Description:
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise DescriptionError(f"diagnostic description not found: {path}; set ${ENV_DIAG} or reinstall the "
-                               f"package (it ships ecu/data/abs_diag.toml)") from None
+                               f"package (it ships dbc/abs_diag.toml)") from None
     except tomllib.TOMLDecodeError as exc:
         raise DescriptionError(f"{path}: not valid TOML ({exc})") from None
     try:

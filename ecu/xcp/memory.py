@@ -4,7 +4,7 @@ Addresses (address extension 0, byte granularity, Intel byte order), fixed per E
 (``ecu.xcp.a2l``):
 
 * ``ID_BASE``: read-only constants: the GET_ID strings and the DAQ event names;
-* ``CAL_BASE``: segment 0, the CHARACTERISTICs: the calibration DIDs of ``ecu/data/abs_diag.toml`` with the
+* ``CAL_BASE``: segment 0, the CHARACTERISTICs: the calibration DIDs of ``dbc/abs_diag.toml`` with the
   same raw type and scaling, page 0 the working page (RAM, what the ECU runs on), page 1 the reference page
   (flash: the TOML values with the NVM calibration block over them);
 * ``MEAS_BASE``: the MEASUREMENTs, packed from the ECU's state by precompiled ``struct.Struct.pack_into`` into

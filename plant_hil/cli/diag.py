@@ -1,6 +1,6 @@
 """`abs-hil diag`: a UDS tester (udsoncan over ISO-TP) for the ECU on any rig bus.
 
-    abs-hil diag [--bus SPEC] list                      # DIDs, DTCs and routines of ecu/data/abs_diag.toml (no bus)
+    abs-hil diag [--bus SPEC] list                      # DIDs, DTCs and routines of dbc/abs_diag.toml (no bus)
     abs-hil diag [--bus SPEC] dtc [--mask 0x2F] [--details]
     abs-hil diag [--bus SPEC] clear [--dtc 0x403131]
     abs-hil diag [--bus SPEC] read NAME|0xDID ...       # e.g. slip mu_hat ecu_mode part_number 0xD106

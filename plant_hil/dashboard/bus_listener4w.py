@@ -1,7 +1,7 @@
 """The live dashboard of the four-wheel rig: its frames decoded from the bus into the four-wheel views.
 
 The same listener as the quarter car's (``plant_hil.dashboard.frame_listener``: its ECU clock, batching, time
-origin and DTC panel), on the four-wheel rig's frames (``ecu/data/abs.dbc``):
+origin and DTC panel), on the four-wheel rig's frames (``dbc/abs.dbc``):
 
 * the ECU's clock steps on BrakePressureCmd (one per cycle, first in the cycle, alive counter), re-anchored by
   EcuTiming, as BrakeCmd does on the quarter car; AbsVehicleState / AbsWheelStatus / AbsWheelSpeeds belong to the

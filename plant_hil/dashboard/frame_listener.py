@@ -3,7 +3,7 @@
 The process around it (live bus, bus log, command line) is :mod:`plant_hil.dashboard.bus_listener`; nothing here
 is ever imported by the ECU (rerun would stall its loop).
 
-Frames (``ecu/data/abs.dbc``, decoded by ``ecu.comms.codec``): EcuStatus, EcuModelDebug, EcuTiming, PlantTruth,
+Frames (``dbc/abs.dbc``, decoded by ``ecu.comms.codec``): EcuStatus, EcuModelDebug, EcuTiming, PlantTruth,
 BrakeCmd, WheelSpeed, and EcuSwitchEvent when the DBC has it.
 
 Time axis: "time since braking started" on the ECU's clock, like summary.json.
@@ -50,7 +50,7 @@ logger = logging.getLogger(__name__)
 
 #: Name of the optional switching-event frame (sent by the ECU in the cycle of each switch).
 SWITCH_EVENT_FRAME = "EcuSwitchEvent"
-#: Frames the dashboard decodes (all of them are in ecu/data/abs.dbc).
+#: Frames the dashboard decodes (all of them are in dbc/abs.dbc).
 BASE_FRAMES: tuple[str, ...] = ("WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth")
 SYNC_WAIT_S = 0.5
 #: Live mode: flush what is buffered when the bus has been quiet this long (wall time) [s].

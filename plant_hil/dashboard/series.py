@@ -63,7 +63,7 @@ SERIES: dict[str, Series] = {
     "u_a_nm": Series("/aux/u_a_nm", "u_a (adaptive part) [N m]", _GREY),
     "u_s_nm": Series("/aux/u_s_nm", "u_s (switching part) [N m]", _GREY),
     "fallback_active": Series("/flags/fallback_active", "plant fallback braking", _GREY, step=True),
-    # Bus-only signals (ecu/data/abs.dbc), logged by bus_listener; the trace.csv contract does not have them.
+    # Bus-only signals (dbc/abs.dbc), logged by bus_listener; the trace.csv contract does not have them.
     "slip_true": Series("/slip/true", "true slip (plant)", _GREEN),
     "brake_demand_nm": Series("/torque/driver_demand", "driver demand [N m]", _GREY),
     "wake_lateness_max_us": Series("/timing/wake_lateness_max", "wake lateness, max of 10 cycles [µs]", _ORANGE),

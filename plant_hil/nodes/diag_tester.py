@@ -1,6 +1,6 @@
 """The diagnostic tester: a udsoncan client configured from the ECU's diagnostic description, on any rig bus.
 
-``client_config()`` turns ``ecu/data/abs_diag.toml`` (through ``ecu.diag.description``) into udsoncan's client
+``client_config()`` turns ``dbc/abs_diag.toml`` (through ``ecu.diag.description``) into udsoncan's client
 configuration: one ``DidCodec`` per DID (the same scaling code the ECU's server uses), the SecurityAccess
 algorithm (HMAC with the installation's secret, ``ecu.diag.security``), the snapshot and extended-data sizes.
 ``open_tester(bus)`` opens the bus with ``ecu.comms.bus.open_bus`` and runs can-isotp's threaded ``CanStack``
