@@ -143,6 +143,7 @@ def test_runnable_blocks_are_valid_and_name_existing_commands():
     (".venv/bin/python bench/no_such_bench.py\n", "no such file"),
     (".venv/bin/python -m pytest examples/no_such_tests\n", "no such file"),
     ("cd /tmp && frobnicate-the-bus --now\n", "no such command"),
+    ("abs-hil run paper --lockstep\n", "write .venv/bin/abs-hil"),
     ("for x in; do\n", "bash -n"),
 ])
 def test_block_check_can_fail(text, wrong):

@@ -200,3 +200,28 @@ def test_jitter_smoke_run_writes_the_report(tmp_path, repo):
     assert h["p99"] == e["execution"]["p99_ns"] / h["hot_p50_ns"]
     for f in doc["figures"]:
         assert (out / f).stat().st_size > 5000
+
+
+def test_scenario_copy_of_a_four_wheel_scenario_sets_the_four_channel_period_too(tmp_path, repo):
+    from ecu.config4w import load_four_channel_config
+    from plant_hil.vehicle.scenario4w import load_scenario4w
+
+    dst = derive_scenario(data.folder("scenario") / "paper_4w.toml", tmp_path / "s.toml", rate_hz=2000, seconds=2)
+    s = load_scenario4w(dst)
+    assert s.run.control_period_s == pytest.approx(5e-4) and s.run.max_time_s == 2.0
+    assert load_four_channel_config(dict(s.abs)).period_s == s.run.control_period_s
+
+
+def test_jitter_smoke_run_of_the_four_channel_ecu(tmp_path, repo):
+    """1 s of real time with the four-wheel vehicle and the four-channel ECU: the same report, its floor the
+    four-channel cycle run hot."""
+    out = tmp_path / "j4"
+    assert cli_main(["jitter", "paper_4w", "--seconds", "1.5", "--no-cyclictest", "--no-figures",
+                     "--out", str(out)]) == 0
+    doc = json.loads((out / "jitter.json").read_text())
+    e = doc["ecu"]
+    assert e["cycles"] > 300 and e["deadlines"] == e["cycles"] + e["skipped_cycles"]
+    assert doc["end_to_end"]["frames_answered"] > 300
+    h = doc["execution_to_hot_cycle"]
+    assert h["hot_cycles"] > 300 and h["p50"] == e["execution"]["p50_ns"] / h["hot_p50_ns"]
+    assert doc["run_summary"]["scenario"].startswith("paper_4w")

@@ -124,6 +124,9 @@ def check_command(words: list[str], root: Path = REPO) -> str | None:
     name, args = Path(words[0]).name, words[1:]
     if words[0].startswith(".venv/bin/") and name not in {"python", "pip", "abs-hil", "abs-ecu", "abs-plant"}:
         return f"{words[0]}: not a command this project installs"
+    if name in {"abs-hil", "abs-ecu", "abs-plant"} and words[0] != f".venv/bin/{name}":
+        # README's set-up does not activate the venv: at the repository root the command is .venv/bin/NAME
+        return f"{words[0]}: write .venv/bin/{name} (the venv of README's set-up is not on PATH)"
     if name == "abs-hil":
         from plant_hil.cli.main import build_parser
 

@@ -91,12 +91,15 @@ def dump_toml(data: Mapping[str, Any]) -> str:
 
 
 def derive_scenario(src: Path, dst: Path, *, rate_hz: float, seconds: float) -> Path:
-    """Copy of scenario ``src`` at ``dst`` with ``run.control_period_s = 1/rate_hz`` (the ECU's period follows)
-    and ``run.max_time_s = seconds``; validated by loading it back."""
+    """Copy of scenario ``src`` at ``dst`` with ``run.control_period_s = 1/rate_hz`` (the ECU's period follows;
+    a four-wheel scenario's ``[abs] period_s`` too) and ``run.max_time_s = seconds``; validated by loading it
+    back with the loader of its vehicle kind."""
     from ecu.typed_config import load_toml
     from plant_hil.vehicle.scenario import load_scenario, resolve_scenario_path
+    from plant_hil.vehicle.scenario4w import is_four_wheel_file, load_scenario4w
 
     src = resolve_scenario_path(src)
+    four_wheel = is_four_wheel_file(src)
     data = load_toml(src)
     data.setdefault("name", src.stem)
     run = dict(data.get("run", {}))
@@ -109,10 +112,12 @@ def derive_scenario(src: Path, dst: Path, *, rate_hz: float, seconds: float) -> 
         data["controller"] = ctrl
     else:
         data.pop("controller", None)
+    if four_wheel:  # the four-channel ECU runs at the control period (abs-ecu checks the two agree)
+        data["abs"] = {**dict(data.get("abs", {})), "period_s": 1.0 / rate_hz}
     data["description"] = f"{data.get('description', '')} [jitter copy: {rate_hz:g} Hz, {seconds:g} s]".strip()
     dst.parent.mkdir(parents=True, exist_ok=True)
     dst.write_text(f"# Written by abs-hil jitter from {src}\n" + dump_toml(data))
-    load_scenario(dst)  # raises ConfigError naming dst if the copy is not a valid scenario
+    (load_scenario4w if four_wheel else load_scenario)(dst)  # ConfigError naming dst if the copy is not valid
     return dst
 
 
@@ -217,7 +222,8 @@ def run_jitter(opts: JitterOptions) -> dict:
         "policy_requested": opts.policy,
         "policy_granted": (rt or {}).get("policy", "SCHED_OTHER") if opts.policy == "fifo" else "SCHED_OTHER",
         "machine": machine,
-        "run_summary": {k: summary.get(k) for k in ("scenario", "controller", "iae", "stop_time_s", "stop_distance_m",
+        "run_summary": {k: summary.get(k) for k in ("scenario", "vehicle", "controller", "iae",
+                                                     "reference_speed_error_rms", "stop_time_s", "stop_distance_m",
                                                      "simulated_s", "fallback_periods", "real_time_factor")},
         **doc,
         # a timed bus (--bus 'unixdgram:?bitrate=N'): each frame's wire time and queueing, its measured worst
@@ -367,8 +373,10 @@ def format_report(doc: dict) -> str:
                      f"quiet machine)")
     rs = doc.get("run_summary") or {}
     if rs.get("simulated_s") is not None:
+        quality = (f"IAE {rs['iae']:.4f}" if rs.get("iae") is not None else  # the four-wheel run: its reference
+                   f"reference speed error RMS {100 * (rs.get('reference_speed_error_rms') or 0):.2f} %")
         lines.append(f"braking: {rs['scenario']} {str(rs['controller']).upper()}, {rs['simulated_s']:.2f} s simulated, "
-                     f"IAE {rs['iae']:.4f}, fallback periods {rs['fallback_periods']}")
+                     f"{quality}, fallback periods {rs['fallback_periods']}")
     return "\n".join(lines)
 
 

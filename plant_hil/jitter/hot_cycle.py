@@ -1,6 +1,6 @@
 """The floor of a real-time ECU cycle's execution time: the same cycle run hot, in one process.
 
-The jitter run's scenario is run once more in lockstep on the in-process link (``plant_hil.runs.inprocess``),
+The jitter run's scenario (either vehicle kind) is run once more in lockstep on the in-process link (``plant_hil.runs.inprocess``),
 the ECU set up as its process sets itself up (trace streamed to a memory-mapped file, UDS server attached,
 status frames built), and every period's ECU work is timed: the ``on_frame`` of its frames plus its
 ``run_cycle``. Nothing sleeps between two cycles, so caches and branch predictors stay warm: what the cycle costs
@@ -26,22 +26,41 @@ from plant_hil.nodes.vehicle_node import VehicleNode
 from plant_hil.nodes.vehicle_runtime import run_lockstep
 from plant_hil.runs.inprocess import LockstepBus
 from plant_hil.vehicle.scenario import load_scenario
+from plant_hil.vehicle.scenario4w import is_four_wheel_file, load_scenario4w
+
+
+def _applications(scenario_path: Path, controller: str, periods: int, stream: Path):
+    """(ECU application as its process builds it, vehicle node class, scenario, frames the ECU reads, its
+    command frame) of the scenario's vehicle kind."""
+    ctrl_cfg, safety = load_configs(scenario_path)
+    if is_four_wheel_file(scenario_path):
+        from ecu.app4w import FourWheelEcuApplication
+        from ecu.config4w import load_four_channel_config
+        from plant_hil.nodes.vehicle4w_node import VehicleNode4W
+
+        sc4 = load_scenario4w(scenario_path)
+        four = load_four_channel_config(dict(sc4.abs), source=f"{scenario_path} [abs]")
+        app4 = FourWheelEcuApplication(ctrl_cfg, controller, safety, four, trace_capacity=periods)
+        return app4, VehicleNode4W, sc4, FourWheelEcuApplication.rx_frames, "BrakePressureCmd"
+    app = EcuApplication(ctrl_cfg, controller, safety, trace_capacity=periods, trace_stream=stream)
+    return app, VehicleNode, load_scenario(scenario_path), ("WheelSpeed",), "BrakeCmd"
 
 
 def hot_cycle_ns(scenario_path: Path, controller: str) -> np.ndarray:
-    """Per-period ECU work (ns) of ``scenario_path`` run in-process: frames in + one cycle."""
-    sc = load_scenario(scenario_path)
-    ctrl_cfg, safety = load_configs(scenario_path)
-    periods = int(sc.run.max_time_s / ctrl_cfg.period_s) + 16
+    """Per-period ECU work (ns) of ``scenario_path`` (either vehicle kind) run in-process: frames in + one
+    cycle."""
+    ctrl_cfg, _ = load_configs(scenario_path)
+    run = (load_scenario4w(scenario_path) if is_four_wheel_file(scenario_path) else load_scenario(scenario_path)).run
+    periods = int(run.max_time_s / ctrl_cfg.period_s) + 16
     out = np.zeros(periods, dtype=np.int64)
     n = 0
     with tempfile.TemporaryDirectory() as tmp:
-        app = EcuApplication(ctrl_cfg, controller, safety, trace_capacity=periods,
-                             trace_stream=Path(tmp) / "ecu_trace.stream")
+        app, node_cls, sc, rx_frames, command = _applications(scenario_path, controller, periods,
+                                                              Path(tmp) / "ecu_trace.stream")
         app.attach_diagnostics(DiagNode(nvm=NvmStore(None), secret=os.urandom(32)))
         assert app.diag is not None
-        bus = LockstepBus(app, dbc.can_filters("WheelSpeed", "LockstepTick")
-                          + [{"can_id": i, "can_mask": 0x7FF} for i in app.diag.rx_ids], dbc.can_filters("BrakeCmd"))
+        bus = LockstepBus(app, dbc.can_filters(*rx_frames, "LockstepTick")
+                          + [{"can_id": i, "can_mask": 0x7FF} for i in app.diag.rx_ids], dbc.can_filters(command))
         app.status_frames = True  # as in the ECU process
         perf = time.perf_counter_ns
         on_frame, run_cycle = app.on_frame, app.run_cycle
@@ -63,7 +82,7 @@ def hot_cycle_ns(scenario_path: Path, controller: str) -> np.ndarray:
 
         app.on_frame, app.run_cycle = timed_on_frame, timed_cycle  # type: ignore[method-assign]
         try:
-            run_lockstep(VehicleNode(sc, bus), lambda: False)
+            run_lockstep(node_cls(sc, bus), lambda: False)
         finally:
             bus.shutdown()
             if app.trace is not None:
