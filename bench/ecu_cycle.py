@@ -24,7 +24,7 @@ if str(_REPO) not in sys.path:
 from ecu.app import EcuApplication  # noqa: E402
 from ecu.comms import codec, dbc  # noqa: E402
 from ecu.comms.bus import open_bus  # noqa: E402
-from ecu.node_io import load_configs  # noqa: E402
+from ecu.process_files import load_configs  # noqa: E402
 from plant_hil import data  # noqa: E402
 
 

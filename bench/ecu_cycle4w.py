@@ -29,7 +29,7 @@ from ecu.app import EcuApplication  # noqa: E402
 from ecu.app4w import FourWheelEcuApplication  # noqa: E402
 from ecu.comms import dbc  # noqa: E402
 from ecu.config4w import load_four_channel_config  # noqa: E402
-from ecu.node_io import load_configs  # noqa: E402
+from ecu.process_files import load_configs  # noqa: E402
 from plant_hil.nodes.vehicle4w_node import VehicleNode4W  # noqa: E402
 from plant_hil.nodes.vehicle_node import VehicleNode  # noqa: E402
 from plant_hil.nodes.vehicle_runtime import run_lockstep  # noqa: E402

@@ -136,7 +136,7 @@ def run_hil(names, args) -> int:
     """Each configuration through `abs-hil jitter` (ECU against the vehicle, real time), then cyclictest."""
     import tempfile
 
-    from plant_hil.jitter.hil import JitterOptions, run_jitter
+    from plant_hil.jitter.measure import JitterOptions, run_jitter
 
     root = args.png_dir or Path(tempfile.mkdtemp(prefix="jitter-hil-"))
     print("# HIL: ECU process vs vehicle process on the remote bus, scenario "

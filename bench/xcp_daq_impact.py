@@ -34,7 +34,7 @@ if str(REPO) not in sys.path:
 def scenario(folder: Path, seconds: float, speed_mps: float) -> Path:
     """ice_4w at its 1 kHz for ``seconds`` s, from ``speed_mps`` (at about 1 m/s^2 on ice: a stop that long)."""
     from ecu.typed_config import load_toml
-    from plant_hil.jitter.hil import dump_toml
+    from plant_hil.jitter.measure import dump_toml
     from plant_hil.vehicle.scenario4w import load_scenario4w, resolve_scenario4w_path
 
     data = load_toml(resolve_scenario4w_path("ice_4w"))

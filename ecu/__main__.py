@@ -26,7 +26,7 @@ from ecu.cli_errors import ENV_DEBUG, run_guarded
 from ecu.comms import dbc
 from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.log import configure_cli_logging
-from ecu.node_io import load_configs, write_ecu_outputs
+from ecu.process_files import load_configs, write_ecu_outputs
 from ecu.process_guard import StopFlag, die_with_parent
 from ecu.rt.rt_options import CPU_LATENCY_HELP
 from ecu.runtime import EcuApp, run_lockstep, run_realtime

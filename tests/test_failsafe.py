@@ -175,7 +175,7 @@ def test_sensor_status_invalid_is_a_missing_sample():
 
 
 def test_failsafe_settings_come_from_the_scenario_file(tmp_path):
-    from ecu.node_io import load_configs
+    from ecu.process_files import load_configs
 
     f = tmp_path / "s.toml"
     f.write_text((data.folder("scenario") / "paper.toml").read_text()

@@ -15,9 +15,9 @@ import pytest
 from ecu.rt.fixed_rate_loop import FixedRateLoop
 from plant_hil import data
 from plant_hil.cli.main import main as cli_main
-from plant_hil.jitter.hil import analyse_run, derive_scenario, dump_toml, percentile_ratios
 from plant_hil.jitter.latency import latency_report
-from plant_hil.jitter.sweep import split_delay_ms
+from plant_hil.jitter.latency_sweep import split_delay_ms
+from plant_hil.jitter.measure import analyse_run, derive_scenario, dump_toml, percentile_ratios
 from plant_hil.vehicle.scenario import load_scenario
 
 US = 1000

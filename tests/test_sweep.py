@@ -281,10 +281,10 @@ def test_sweep_latency_offline_is_the_sweep_engine_and_equals_a_faulty_link_run(
     """`abs-hil sweep-latency --backend offline` runs through plant_hil.sweep; same numbers as FaultyLink runs."""
     import tomllib
 
-    from plant_hil.jitter.sweep import faults_mapping, split_delay_ms
-    from plant_hil.jitter.sweep import run_sweep as latency_sweep
+    from plant_hil.jitter.latency_sweep import faults_mapping, split_delay_ms
+    from plant_hil.jitter.latency_sweep import run_sweep as latency_sweep
     from plant_hil.nodes.link_faults import FaultyLink, link_faults_from_mapping
-    from plant_hil.sweep.tomlw import dumps
+    from plant_hil.sweep.toml_writer import dumps
 
     raw = tomllib.loads(Path(PAPER).read_text())
     raw["run"].update({"initial_speed_mps": 8.0, "max_time_s": 2.0, "window_s": 2.0})

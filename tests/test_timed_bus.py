@@ -386,7 +386,7 @@ def test_injected_errors_make_a_node_error_passive_then_bus_off(channel):
 
 
 def test_the_jitter_report_lists_every_timed_frame_with_its_bound(timed_lockstep_run):
-    from plant_hil.jitter.hil import bus_wire_lines
+    from plant_hil.jitter.measure import bus_wire_lines
 
     _, out, _ = timed_lockstep_run
     wire = json.loads((out / "summary.json").read_text())["bus_wire"]

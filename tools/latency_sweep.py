@@ -23,7 +23,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from plant_hil import data  # noqa: E402
-from plant_hil.jitter.sweep import PATHS, run_sweep  # noqa: E402
+from plant_hil.jitter.latency_sweep import PATHS, run_sweep  # noqa: E402
 
 # The points (0, 1, 2, 5, 10 ms) plus enough beyond to show where braking breaks down.
 DEFAULT_LATENCIES = "0,1,2,5,10,15,20,25,30,40,50"

@@ -28,7 +28,7 @@ def build_ecu(scenario: Path, controller: str):
     """The ECU application `abs-hil run` starts for ``scenario`` (its configuration, its vehicle kind)."""
     from ecu.__main__ import _four_wheel_app
     from ecu.app import EcuApplication
-    from ecu.node_io import load_configs
+    from ecu.process_files import load_configs
     from plant_hil.vehicle.scenario import resolve_scenario_path
     from plant_hil.vehicle.scenario4w import is_four_wheel_file
 

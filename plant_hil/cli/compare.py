@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from plant_hil.cli._out import check_out_dir, dist_text, stop_text
+from plant_hil.cli.run_output import check_out_dir, dist_text, stop_text
 from plant_hil.cli.simulate import write_run
 from plant_hil.runs.offline import simulate
 from plant_hil.runs.results import write_summary

@@ -2,7 +2,7 @@
 
 The ECU loop against the vehicle in real time, measured per cycle (wake lateness against the absolute deadline,
 execution time, actual period) and per sensor frame (end-to-end latency WheelSpeed send -> BrakeCmd at the
-plant), with cyclictest's figures for the same period and policy side by side (plant_hil.jitter.hil).
+plant), with cyclictest's figures for the same period and policy side by side (plant_hil.jitter.measure).
 """
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from plant_hil.cli._out import check_out_dir
 from plant_hil.cli.run import default_bus
-from plant_hil.jitter.hil import MAX_RATE_HZ, JitterOptions, format_report, run_jitter
+from plant_hil.cli.run_output import check_out_dir
+from plant_hil.jitter.measure import MAX_RATE_HZ, JitterOptions, format_report, run_jitter
 from plant_hil.runs.runner import RunError
 
 

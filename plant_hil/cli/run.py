@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ecu.cli_errors import UsageError
-from plant_hil.cli._out import check_out_dir
+from plant_hil.cli.run_output import check_out_dir
 from plant_hil.data import locate
 from plant_hil.data import names as packaged_names
 from plant_hil.runs.options import BUS_LOG_FORMATS, DEFAULT_BUS_LOG_FORMATS, TRACE_FORMATS, parse_formats

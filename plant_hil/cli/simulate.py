@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from plant_hil.cli._out import check_out_dir, stop_text
+from plant_hil.cli.run_output import check_out_dir, stop_text
 from plant_hil.runs.offline import CONTROLLERS, simulate
 from plant_hil.runs.options import TRACE_FORMATS
 from plant_hil.runs.results import write_summary, write_traces

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from plant_hil.cli._out import check_out_dir
+from plant_hil.cli.run_output import check_out_dir
 from plant_hil.runs.out_lock import hold_out_dir
 from plant_hil.sweep.spec import LINKS, code_fingerprint, count_points, expand, load_spec
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from plant_hil.cli._out import check_out_dir
-from plant_hil.jitter.sweep import PATHS, run_sweep
+from plant_hil.cli.run_output import check_out_dir
+from plant_hil.jitter.latency_sweep import PATHS, run_sweep
 
 
 def _latencies(text: str) -> list[float]:

@@ -21,7 +21,7 @@ from ecu.app import EcuApplication
 from ecu.comms import dbc
 from ecu.diag.node import DiagNode
 from ecu.diag.nvm import NvmStore
-from ecu.node_io import load_configs
+from ecu.process_files import load_configs
 from plant_hil.nodes.vehicle_node import VehicleNode
 from plant_hil.nodes.vehicle_runtime import run_lockstep
 from plant_hil.runs.inprocess import LockstepBus

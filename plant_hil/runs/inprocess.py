@@ -17,7 +17,7 @@ import time
 
 import can
 
-from ecu.node_io import load_configs, write_ecu_outputs
+from ecu.process_files import load_configs, write_ecu_outputs
 from ecu.app import EcuApplication, overrides_cycle_only
 from ecu.comms import dbc
 from ecu.runtime import RunOutcome

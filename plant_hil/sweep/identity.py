@@ -18,7 +18,7 @@ POINT_SCHEMA = 1
 _CODE_DIRS = ("ecu", "plant_hil")
 _CODE_SKIP = ("plant_hil/cli/", "plant_hil/dashboard/", "plant_hil/jitter/", "plant_hil/faults/",
               "plant_hil/sweep/engine.py", "plant_hil/sweep/report.py", "plant_hil/sweep/store.py",
-              "plant_hil/sweep/tomlw.py", "plant_hil/sweep/spec.py",
+              "plant_hil/sweep/toml_writer.py", "plant_hil/sweep/spec.py",
               "plant_hil/sweep/identity.py")
 _code: str | None = None
 

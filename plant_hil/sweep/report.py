@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from plant_hil.sweep.spec import SweepSpec, defaults_at
-from plant_hil.sweep.tomlw import dumps
+from plant_hil.sweep.toml_writer import dumps
 
 LOWER_IS_WORSE = ("pi_percent",)
 LABELS = {"iae": "IAE of slip [s]", "stop_distance_m": "stopping distance [m]",

@@ -288,7 +288,7 @@ def _ecu_properties(rig, build: str | None) -> list[tuple[str, str]]:
 
 
 def _merge_overrides(settings: AbsSettings, own: dict | None) -> dict:
-    from plant_hil.testing.toml_docs import deep_merge
+    from plant_hil.testing.rig_files import deep_merge
 
     return deep_merge(dict(own or {}), settings.ecu_overrides)  # the command line wins: a broken build is broken
 

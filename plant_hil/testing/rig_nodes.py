@@ -16,8 +16,8 @@ from ecu.comms.bus import open_bus
 from ecu.comms.codec import EcuMode
 from ecu.typed_config import load_toml
 from plant_hil.testing.rig_config import Hit, RigError, load_ecu_build
+from plant_hil.testing.rig_files import deep_merge, dumps
 from plant_hil.testing.rt_rig import RealTimeSide
-from plant_hil.testing.toml_docs import deep_merge, dumps
 from plant_hil.testing.watch import RigEvent
 from plant_hil.vehicle.scenario import Scenario, resolve_scenario_path, scenario_from_mapping
 from plant_hil.vehicle.scenario4w import VEHICLE_KIND as FOUR_WHEEL
@@ -119,7 +119,7 @@ class RigNodes(RealTimeSide):
                            f"{'four-wheel' if self.four_wheel else 'quarter-car'} scenario, got {sorted(unknown)}")
         self.ecu_config_path = self.workdir / "ecu_config.toml"
         self.ecu_config_path.write_text(dumps(ecu_doc))
-        from ecu.node_io import load_configs
+        from ecu.process_files import load_configs
 
         self.ecu_controller_config, self.ecu_safety = load_configs(self.ecu_config_path)  # ConfigError if bad
         self.ecu_four_channel = None

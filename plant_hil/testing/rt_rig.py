@@ -38,8 +38,8 @@ import can
 from ecu.comms import dbc
 from plant_hil.testing import rt_link
 from plant_hil.testing.rig_config import RigError
+from plant_hil.testing.rig_files import dumps
 from plant_hil.testing.rt_timing import Inconclusive, RigTiming, SensorSlots, signal_bit
-from plant_hil.testing.toml_docs import dumps
 from plant_hil.testing.watch import GAP_CYCLES, RigEvent, cyclic_period_s
 
 #: the record is complete up to t once the tap has read past t + this (frames from several senders interleave)

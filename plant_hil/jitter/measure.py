@@ -27,7 +27,7 @@ import numpy as np
 from plant_hil.jitter.hot_cycle import hot_cycle_ns, hot_ratios
 from plant_hil.jitter.latency import latency_report
 from plant_hil.jitter.stats import histogram_png, timing_report
-from plant_hil.sweep import tomlw
+from plant_hil.sweep import toml_writer
 
 __all__ = ["JitterOptions", "derive_scenario", "dump_toml", "analyse_run", "percentile_ratios", "run_jitter",
            "format_report", "RATIO_KEYS"]
@@ -87,7 +87,7 @@ class JitterOptions:
 # ------------------------------------------------------------------------------------------ scenario copy
 def dump_toml(data: Mapping[str, Any]) -> str:
     """TOML text for a scenario-shaped mapping (scalars, arrays, tables, arrays of tables); NaN refused."""
-    return tomlw.dumps(dict(data), finite=True)
+    return toml_writer.dumps(dict(data), finite=True)
 
 
 def derive_scenario(src: Path, dst: Path, *, rate_hz: float, seconds: float) -> Path:

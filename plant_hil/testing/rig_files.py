@@ -1,11 +1,12 @@
-"""The rig's TOML files (scenario and ECU calibration, written by ``plant_hil.sweep.tomlw``) and merging overrides."""
+"""The rig's TOML files (scenario and ECU calibration, written by ``plant_hil.sweep.toml_writer``) and merging
+overrides."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from typing import Any
 
-from plant_hil.sweep.tomlw import dumps as _dumps
+from plant_hil.sweep.toml_writer import dumps as _dumps
 
 
 def dumps(data: Mapping[str, Any]) -> str:
