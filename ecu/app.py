@@ -10,11 +10,11 @@ same frames as a list.  The runtime (``ecu.runtime``) owns time and the bus.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import can
 
+from ecu.command_first import CommandFirstCycle
 from ecu.comms import codec, dbc
 from ecu.config import ControllerConfig
 from ecu.core.controller import AbsController, EcuMode
@@ -64,7 +64,7 @@ def periodic_schedule(period_s: float) -> dict[str, tuple[int, int]]:
             for i, (name, every) in enumerate(zip(PERIODIC_FRAMES, everies))}
 
 
-class EcuApplication:
+class EcuApplication(CommandFirstCycle):
     """One ABS ECU: controller ``kind`` ('acs' | 'acm'), its calibration and its safety settings."""
 
     def __init__(self, config: ControllerConfig, kind: str, safety: SafetyConfig | None = None,
@@ -169,25 +169,6 @@ class EcuApplication:
             self._pending.append(res)
 
     # ------------------------------------------------------------------ cycle
-    def cycle(self, lateness_ns: int = 0, exec_ns: int = 0, period_ns: int = 0) -> list[can.Message]:
-        """One ECU cycle: the frames to send, BrakeCmd first (``run_cycle`` collecting what it sends)."""
-        out: list[can.Message] = []
-        self.run_cycle(out.append, lateness_ns, exec_ns, period_ns)
-        return out
-
-    def run_cycle(self, send: Callable[[can.Message], object], lateness_ns: int = 0, exec_ns: int = 0,
-                  period_ns: int = 0) -> None:
-        """One ECU cycle on a bus: ``send`` the command as soon as it is computed (``command``), then do the
-        cycle's bookkeeping (``after_command``) and send its frames. The command so leaves at a fixed point of
-        the cycle, its offset from the cycle's release the controller's time alone. Timing figures are the
-        previous cycle's (the runtime knows them after the fact)."""
-        send(self.command())
-        rest = self._rest
-        rest.clear()
-        self.after_command(rest, lateness_ns, exec_ns, period_ns)
-        for msg in rest:
-            send(msg)
-
     def command(self) -> can.Message:
         """The cycle's critical path: diagnostics' calibration writes, the controller once per fresh sample of
         this cycle, the sensor supervision, and the BrakeCmd frame. ``after_command`` completes the cycle."""

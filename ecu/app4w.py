@@ -30,11 +30,11 @@ wheel-speed frame (power-up, ``SensorSupervisor`` WAITING) the core does not run
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import can
 
+from ecu.command_first import CommandFirstCycle
 from ecu.comms import codec, dbc
 from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig
@@ -160,7 +160,7 @@ class Trace4W:
         """Nothing to release (the buffer is in memory)."""
 
 
-class FourWheelEcuApplication:
+class FourWheelEcuApplication(CommandFirstCycle):
     """One four-channel ABS ECU: controller ``kind`` ('acs' | 'acm') per wheel, the four-channel calibration,
     and the safety settings of the receive checks (``ecu.safety.SafetyConfig``)."""
 
@@ -332,23 +332,6 @@ class FourWheelEcuApplication:
             self._inertial = res
 
     # ------------------------------------------------------------------ cycle
-    def cycle(self, lateness_ns: int = 0, exec_ns: int = 0, period_ns: int = 0) -> list[can.Message]:
-        """One ECU cycle: the frames to send, BrakePressureCmd first (``run_cycle`` collecting what it sends)."""
-        out: list[can.Message] = []
-        self.run_cycle(out.append, lateness_ns, exec_ns, period_ns)
-        return out
-
-    def run_cycle(self, send: Callable[[can.Message], object], lateness_ns: int = 0, exec_ns: int = 0,
-                  period_ns: int = 0) -> None:
-        """One ECU cycle on a bus: ``send`` the command as soon as it is computed (``command``), then the trace,
-        the broadcasts and the diagnostics (``after_command``) and their frames, as ``ecu.app.EcuApplication``."""
-        send(self.command())
-        rest = self._rest
-        rest.clear()
-        self.after_command(rest, lateness_ns, exec_ns, period_ns)
-        for msg in rest:
-            send(msg)
-
     def command(self) -> can.Message:
         """The cycle's critical path: diagnostics' calibration writes, this cycle's inputs, the four-channel core
         once, and the BrakePressureCmd frame. ``after_command`` completes the cycle."""
