@@ -204,6 +204,23 @@ class FourChannelConfig:
         source="the two low halves of a gradient's stencil 0.2 s apart differ by more than this share of the mean "
                "deceleration: the road changed (a mu jump; in time or by distance), the targets restart from "
                "target_slip; on one road they differ by ~1-4 % (the accelerometer's noise, the slip loop's ring)")
+    seek_seed_delay_s: float = param(
+        0.1, ge=0, unit="s",
+        source="the search starts from the grip the car's deceleration shows over this long with both front "
+               "wheels in ABS (after a start or a road change): the pressure build of a panic application is ~0.15 s")
+    seek_seed_decel_split_mps2: float = param(
+        3.9, gt=0, unit="m/s^2",
+        source="the car's mean deceleration over the seed's periods below it (0.4 g): a low-grip road (snow, ice: "
+               "Magic Formula peaks at slip 0.31-0.39, mu <= 0.35), above it a high-grip one (wet, dry: peaks at "
+               "0.09 and 0.18, mu >= 0.5); the deceleration measures the grip with no tyre model in it")
+    seek_seed_low_grip: float = param(
+        0.3, gt=0, lt=0.5,
+        source="the first centre target on low grip: 100 % of the snow and 99 % of the ice curve's peak force, "
+               "98.6 % of the dry shape's at low mu (Magic Formula shapes, docs/sources.md)")
+    seek_seed_high_grip: float = param(
+        0.14, gt=0, lt=0.5,
+        source="the first centre target on high grip: 99 % of the dry and 96-97 % of the wet curve's peak force, "
+               "where the paper's 0.2 gives 99.9 % and 91 %")
     seek_resonance_ratio: float = param(
         2.0, gt=0,
         source="the slip's swing over a dither period above this many times the dither's own swing: the dither "

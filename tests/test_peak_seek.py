@@ -100,3 +100,22 @@ def test_a_slip_loop_ringing_with_the_dither_stops_it() -> None:
     pk._halves[:] = [1.0, lam, 7.5, FRONT_SHARE, 1.0, lam, 4.0, FRONT_SHARE, 1.0, lam, 0.9, FRONT_SHARE]
     pk._step_targets()  # wet -> ice: the search restarts, with the dither
     assert not pk.quiet and pk.target(0, True, 30.0) > lam
+
+
+@pytest.mark.parametrize(("decel_mps2", "seed"), [(0.9, "seek_seed_low_grip"), (2.9, "seek_seed_low_grip"),
+                                                  (8.0, "seek_seed_high_grip")])
+def test_the_search_starts_from_the_grip_the_deceleration_shows(decel_mps2: float, seed: str) -> None:
+    """Ice (0.1 g), snow (0.3 g): the peak lies at a high slip; wet, dry (0.8 g): at a low one.  The seed comes
+    after seek_seed_delay_s of recorded periods, once per (re)start: a road change or a released pedal clears it."""
+    cfg = FourChannelConfig()
+    pk = PeakSeek(cfg, ControllerConfig())
+    n = round(cfg.seek_seed_delay_s / cfg.period_s)
+    for k in range(1, n + 1):
+        pk.begin(k, True, True, (0.8, 0.8))
+        assert [pk.target(i, True, 30.0) for i in (2, 3)] == [pk.target0] * 2 and not pk.seeded
+        pk.record(pk.target0, decel_mps2, FRONT_SHARE, 30.0)
+        pk.end()
+    assert pk.seeded and pk.targets[:2] == [getattr(cfg, seed)] * 2
+    assert [pk.target(i, True, 30.0) for i in (2, 3)] == [getattr(cfg, seed)] * 2  # the rear follows its side
+    pk.begin(n + 1, False, False, (0.8, 0.8))  # the pedal released: the next stop seeds afresh
+    assert not pk.seeded and pk.targets == [pk.target0] * 4

@@ -29,7 +29,8 @@ from plant_hil.vehicle.scenario4w import load_scenario4w
 
 compiled = pytest.mark.skipif(seek_mod.KERNEL != "compiled", reason="the compiled peak seeking was not built here")
 
-_STATE = ("targets", "on", "high", "quiet", "_phase", "_n", "_s", "_d", "_share", "_halves")
+_STATE = ("targets", "on", "high", "quiet", "_phase", "_n", "_s", "_d", "_share", "_halves", "seeded", "_entered",
+          "_seed_d")
 
 
 def _state(pk) -> str:
@@ -92,6 +93,7 @@ def test_a_seek_on_a_force_curve_is_bit_identical(swing):
     road change under the stencil)."""
     fast, ref = _pair()
     lam0 = fast.target0
+    quiet = seeded = False
     for k in range(1, 8000):
         grip = 9.0 if k < 4000 else 6.0
         _both(fast, ref, "begin", k, True, True, [0.8, 0.8], True)
@@ -100,10 +102,13 @@ def test_a_seek_on_a_force_curve_is_bit_identical(swing):
         slip = lam0 + swing * (t[0] - fast.targets[0])
         _both(fast, ref, "record", slip, grip * math.sin(1.9 * math.atan(12.0 * slip)), 0.62, 25.0)
         _both(fast, ref, "end")
+        quiet |= fast.quiet
+        seeded |= fast.seeded
+    assert seeded  # the search started from the measured grip
     if swing == 1.0:
         assert fast.targets[0] != lam0  # it stepped
     else:
-        assert fast.quiet
+        assert quiet  # the resonance stop was taken (a road change or a new seed clears it again)
 
 
 @compiled

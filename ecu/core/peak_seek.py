@@ -6,6 +6,13 @@ A fixed slip target cannot suit every road: the Magic Formula tyre peaks at slip
 the paper's 0.2 gives 91 % and 93 % of those peaks.  The ECU does not know the road, so the front axle finds its
 peak:
 
+* **Seed.**  The search starts where the road's grip says the peak lies: after ``seek_seed_delay_s`` of periods
+  with both front wheels in ABS (after a start, a road change or a released pedal) the car's mean deceleration
+  over them picks ``seek_seed_low_grip`` (below ``seek_seed_decel_split_mps2``, 0.4 g: snow and ice, whose Magic
+  Formula peaks lie at slip 0.31-0.39) or ``seek_seed_high_grip`` (wet and dry, 0.09 and 0.18) as the centre, and
+  the gradient search goes on from there.  Until then the centre is the controller's ``target_slip``.  The
+  deceleration measures the grip with no tyre model, brake gain or modulator in it (the front cores' mu-hat needs
+  their estimator to have converged, which a slow modulator delays).
 * **Dither.**  While a front wheel is in ABS above ``seek_min_speed_mps`` its core's target is the centre target
   ``x (1 +- seek_dither_frac)``, a square wave of ``2 seek_half_period_s`` shared by both front wheels (in phase:
   the axle's force swings with it).
@@ -78,6 +85,12 @@ class PyPeakSeek:
         self._split_ratio = c.split_mu_ratio
         self._split_low = c.split_mu_low_max
         self.target0 = controller.target_slip
+        self._seed_n = int(round(c.seek_seed_delay_s / c.period_s))
+        self._seed_decel = c.seek_seed_decel_split_mps2
+        self._seed_low, self._seed_high = c.seek_seed_low_grip, c.seek_seed_high_grip
+        self.seeded = False  # the centre started from the grip measured since the last (re)start
+        self._entered = 0  # periods recorded since the last (re)start, up to the seed's
+        self._seed_d = 0.0  # their sum of the deceleration
         self.targets = [self.target0] * 4
         self.on = False  # seeking this period (braking, the inertial sensor alive, not split mu)
         self.high = True  # the dither's half
@@ -94,6 +107,7 @@ class PyPeakSeek:
             self.targets[i] = self.target0
         self._clear()
         self.on = False
+        self._unseed()
 
     def begin(self, cycle: int, braking: bool, front_active: bool, mu_hat: Sequence[float],
               inertial_ok: bool = True) -> None:
@@ -107,6 +121,7 @@ class PyPeakSeek:
                 self.targets[i] = self.target0
             if self.on:
                 self._clear()
+            self._unseed()
         self.on = on
         self._phase = cycle % (2 * self._nh)
         self.high = self._phase < self._nh
@@ -131,6 +146,19 @@ class PyPeakSeek:
         deceleration (offset removed) and the front axle's share of the load."""
         if v_ref < self._v_min:
             return
+        if not self.seeded:
+            self._entered += 1
+            self._seed_d += decel_mps2
+            if self._entered >= self._seed_n:
+                # the grip the car's deceleration shows picks the start of the search: a low-grip road's peak lies
+                # at a high slip (snow, ice), a high-grip road's at a low one (dry, wet); the search then starts
+                # afresh from there
+                lam = self._seed_low if self._seed_d / self._entered < self._seed_decel else self._seed_high
+                lam = self._lo if lam < self._lo else (self._top if lam > self._top else lam)
+                self.targets[0] = self.targets[1] = lam
+                self.seeded = True
+                self._clear()
+            return
         self._n += 1.0
         self._s += slip_front
         self._d += decel_mps2
@@ -144,6 +172,11 @@ class PyPeakSeek:
             self._push_half()
             if self._phase == 2 * self._nh - 1:
                 self._step_targets()
+
+    def _unseed(self) -> None:
+        self.seeded = False
+        self._entered = 0
+        self._seed_d = 0.0
 
     def _clear(self) -> None:
         self.quiet = False
@@ -173,6 +206,7 @@ class PyPeakSeek:
             for i in range(4):
                 self.targets[i] = self.target0
             self.quiet = False
+            self._unseed()
             return
         ds = h[5] - 0.5 * (h[1] + h[9])
         lam = self.targets[0]
@@ -180,7 +214,8 @@ class PyPeakSeek:
             return
         if ds > self._resonance * 2.0 * self._frac * lam:
             # the slip swings several times the dither's swing: the dither excites the slip loop's resonance (a slow
-            # modulator), which raises the pressure peaks a mu drop can meet; the dither stops, the targets hold
+            # modulator), which raises the pressure peaks a mu drop can meet; the dither stops, and the targets
+            # hold, at most the controller's target (a ringing loop overshoots a high target into a lock)
             self.quiet = True
             return
         load = d_mean * (h[3] + h[7] + h[11]) * (1.0 / 3.0)

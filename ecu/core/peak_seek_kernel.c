@@ -23,9 +23,9 @@
 typedef struct {
     PyObject_HEAD
     double n_min, frac, gain, step, lo, hi, top, v_min, road_change, resonance, split_ratio, split_low, target0;
-    double n, s, d, share;
-    int nh, phase;
-    char enabled, quiet, on, high;
+    double n, s, d, share, seed_decel, seed_low, seed_high, seed_d;
+    int nh, phase, seed_n, entered;
+    char enabled, quiet, on, high, seeded;
     PyObject *targets, *halves;
 } Seek;
 
@@ -39,7 +39,9 @@ static PyMemberDef seek_members[] = {
     D("_top", top), D("_v_min", v_min), D("_road_change", road_change), D("_resonance", resonance),
     D("_split_ratio", split_ratio), D("_split_low", split_low), D("target0", target0), D("_n", n), D("_s", s),
     D("_d", d), D("_share", share), I("_nh", nh), I("_phase", phase), B("enabled", enabled), B("quiet", quiet),
-    B("on", on), B("high", high), O("targets", targets), O("_halves", halves),
+    B("on", on), B("high", high), O("targets", targets), O("_halves", halves), D("_seed_decel", seed_decel),
+    D("_seed_low", seed_low), D("_seed_high", seed_high), D("_seed_d", seed_d), I("_seed_n", seed_n),
+    I("_entered", entered), B("seeded", seeded),
     {NULL}
 };
 
@@ -125,6 +127,13 @@ static int clear_halves(Seek *self)
     return 0;
 }
 
+static void unseed(Seek *self)
+{
+    self->seeded = 0;
+    self->entered = 0;
+    self->seed_d = 0.0;
+}
+
 static PyObject *seek_begin(Seek *self, PyObject *const *args, Py_ssize_t nargsf, PyObject *kwnames)
 {
     Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
@@ -154,7 +163,7 @@ static PyObject *seek_begin(Seek *self, PyObject *const *args, Py_ssize_t nargsf
         Py_DECREF(o0);
         return NULL;
     }
-    double m0, m1;
+    double m0 = 0.0, m1 = 0.0;
     int rc = as_double(o0, &m0) < 0 || as_double(o1, &m1) < 0;
     Py_DECREF(o0);
     Py_DECREF(o1);
@@ -168,6 +177,7 @@ static PyObject *seek_begin(Seek *self, PyObject *const *args, Py_ssize_t nargsf
             return NULL;
         if (self->on && clear_halves(self) < 0)
             return NULL;
+        unseed(self);
     }
     self->on = (char)on;
     long period = 2L * self->nh;
@@ -227,6 +237,22 @@ static PyObject *seek_record(Seek *self, PyObject *const *args, Py_ssize_t nargs
         return NULL;
     if (v_ref < self->v_min)
         Py_RETURN_NONE;
+    if (!self->seeded) {
+        if (check_state(self) < 0)
+            return NULL;
+        self->entered += 1;
+        self->seed_d += decel;
+        if (self->entered >= self->seed_n) {
+            double lam = self->seed_d / self->entered < self->seed_decel ? self->seed_low : self->seed_high;
+            lam = lam < self->lo ? self->lo : (lam > self->top ? self->top : lam);
+            if (put(self->targets, 0, lam) < 0 || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
+                return NULL;
+            self->seeded = 1;
+            if (clear_halves(self) < 0)
+                return NULL;
+        }
+        Py_RETURN_NONE;
+    }
     self->n += 1.0;
     self->s += slip;
     self->d += decel;
@@ -264,6 +290,7 @@ static int step_targets(Seek *self)
         if (set_targets0(self) < 0)
             return -1;
         self->quiet = 0;
+        unseed(self);
         return 0;
     }
     double ds = h[5] - 0.5 * (h[1] + h[9]);

@@ -43,12 +43,13 @@ def four_wheel_table(name: str, summaries: dict[str, dict]) -> str:
         return "n/a" if x is None else f"{100 * x:.2f}"
 
     lines = [f"{name} (four-wheel): ACS vs ACM per wheel, the reference speed estimated by the ECU",
-             f"{'':<6}{'stop m':>9}{'x limit':>9}{'ref err RMS %':>15}{'max %':>8}{'yaw rad/s':>11}"
+             f"{'':<6}{'stop m':>9}{'x limit':>9}{'x apply':>9}{'ref err RMS %':>15}{'max %':>8}{'yaw rad/s':>11}"
              f"{'steer rad':>11}{'lock s':>8}"]
     for kind, s in summaries.items():
-        ratio = s.get("ratio_to_limit")
+        ratio, applied = s.get("ratio_to_limit"), s.get("ratio_to_apply_limit")
         lines.append(f"{kind.upper():<6}{dist_text(s['stop_distance_m']):>9}"
-                     f"{'n/a' if ratio is None else f'{ratio:.4f}':>9}{pct(s['reference_speed_error_rms']):>15}"
+                     f"{'n/a' if ratio is None else f'{ratio:.4f}':>9}"
+                     f"{'n/a' if applied is None else f'{applied:.4f}':>9}{pct(s['reference_speed_error_rms']):>15}"
                      f"{pct(s['reference_speed_error_max']):>8}{s['peak_yaw_rate_radps']:>11.4f}"
                      f"{s['max_steering_rad']:>11.4f}{s['lock_time_s']:>8.3f}")
     return "\n".join(lines)
@@ -128,9 +129,11 @@ def run_four_wheel(args) -> int:
     r13h = r13h_report(scenario) if all(s["stop_distance_m"] is not None for s in summaries.values()) else None
     write_summary(out, {"scenario": scenario.name, "vehicle": "four_wheel", "r13h": r13h,
                         **{f"{key}": {k: s.get(key) for k, s in summaries.items()} for key in
-                           ("stop_distance_m", "stop_time_s", "ratio_to_limit", "reference_speed_error_rms",
+                           ("stop_distance_m", "stop_time_s", "ratio_to_limit", "ratio_to_apply_limit",
+                            "reference_speed_error_rms",
                             "reference_speed_error_max", "peak_yaw_rate_radps", "max_steering_rad", "lock_time_s")},
-                        "physical_limit_stop_m": summaries["acm"].get("physical_limit_stop_m")},
+                        "physical_limit_stop_m": summaries["acm"].get("physical_limit_stop_m"),
+                        "apply_limit_stop_m": summaries["acm"].get("apply_limit_stop_m")},
                   name="compare4w.json")
     print(four_wheel_table(scenario.name, summaries))
     for kind, s in summaries.items():

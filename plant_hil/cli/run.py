@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ecu.cli_errors import UsageError
-from plant_hil.cli.run_output import check_out_dir
+from plant_hil.cli.run_output import apply_text, check_out_dir
 from plant_hil.data import locate
 from plant_hil.data import names as packaged_names
 from plant_hil.runs.options import BUS_LOG_FORMATS, DEFAULT_BUS_LOG_FORMATS, TRACE_FORMATS, parse_formats
@@ -192,7 +192,8 @@ def print_four_wheel_summary(s: dict, controller: str, bus: str, mode: str) -> N
     stop = (f"stopped in {s['stop_time_s']:.3f} s / {s['stop_distance_m']:.2f} m" if s["stop_time_s"] is not None
             else "did not stop")
     if s.get("physical_limit_stop_m") is not None and s.get("ratio_to_limit") is not None:
-        stop += f" = {s['ratio_to_limit']:.4f} x the four-wheel limit {s['physical_limit_stop_m']:.2f} m"
+        stop += (f" = {s['ratio_to_limit']:.4f} x the four-wheel limit {s['physical_limit_stop_m']:.2f} m"
+                 + apply_text(s))
     print(f"{s['scenario']} four-wheel {controller.upper()} on {bus} ({mode}): {stop}, fallback periods "
           f"{s['fallback_periods']}, {_speed(s, mode)}")
     rms, mx = s.get("reference_speed_error_rms"), s.get("reference_speed_error_max")

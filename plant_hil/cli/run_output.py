@@ -34,7 +34,14 @@ def stop_text(summary: dict) -> str:
         return f"did not stop within max_time_s ({lim_txt})"
     ratio = summary.get("stop_distance_ratio_to_limit")
     return (f"stop {summary['stop_time_s']:.3f} s, {summary['stop_distance_m']:.2f} m"
-            + (f" = {ratio:.4f} x the {lim_txt}" if ratio is not None else f" ({lim_txt})"))
+            + (f" = {ratio:.4f} x the {lim_txt}" if ratio is not None else f" ({lim_txt})") + apply_text(summary))
+
+
+def apply_text(summary: dict) -> str:
+    """'; 1.0091 x the limit with the driver's pressure build-up 92.56 m' where a four-wheel summary has it
+    (plant_hil.vehicle.apply_limit4w: the ABS's own share of the distance)."""
+    r, a = summary.get("ratio_to_apply_limit"), summary.get("apply_limit_stop_m")
+    return "" if r is None or a is None else f" ({r:.4f} x the limit with the driver's pressure build-up {a:.2f} m)"
 
 
 def dist_text(d: float | None) -> str:

@@ -119,7 +119,10 @@ def summarize4w(scenario: FourWheelScenario, kind: str, trace: dict[str, np.ndar
     except ImportError:  # the limit of the four-wheel model is the vehicle's module
         limit = {"physical_limit_stop_m": None, "ratio_to_limit": None}
     else:
+        from plant_hil.vehicle.apply_limit4w import apply_limit_report4w
+
         limit = dict(limit_report4w(scenario, outcome["stop_distance_m"]))
+        limit.update(apply_limit_report4w(scenario, outcome["stop_distance_m"], limit["physical_limit_stop_m"]))
     sim_s = float(len(v) * dt)
     brk_fast = (trace["braking"] > 0.5) & (v > LOCK_MIN_SPEED_MPS)
     regulating_idx = np.nonzero(regulating)[0]

@@ -63,12 +63,16 @@ def _index(starts: list[float], pos: float) -> int:
     return i
 
 
-def limit_stop4w(scenario: FourWheelScenario, friction: str = "peak") -> tuple[float, float]:
-    """(stopping distance m, stopping time s) from the braking start at ``scenario.run.initial_speed_mps``."""
+def limit_stop4w(scenario: FourWheelScenario, friction: str = "peak",
+                 start: tuple[float, float, float] | None = None) -> tuple[float, float]:
+    """(stopping distance m, stopping time s) from the braking start at ``scenario.run.initial_speed_mps``, or from
+    ``start`` = (time since braking started s, distance m, speed m/s) of a stop already under way."""
     if friction not in FRICTIONS:
         raise ValueError(f"friction: one of {FRICTIONS}, got {friction!r}")
-    v = float(scenario.run.initial_speed_mps)
-    t = x = 0.0
+    if start is None:
+        t, x, v = 0.0, 0.0, float(scenario.run.initial_speed_mps)
+    else:
+        t, x, v = (float(q) for q in start)
     wheels = _wheel_segments(scenario, friction)
     bound = 4 * sum(len(w[2]) for w in wheels) + 4
     for _ in range(bound):
