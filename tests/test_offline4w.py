@@ -169,3 +169,16 @@ def test_peak_seeking_on_wet_ice_with_the_car_off_its_calibration(path, value):
     seek = simulate_4w(sc, "acm", config=FourChannelConfig(peak_seek=True)).summary
     assert seek["stop_distance_m"] < fixed["stop_distance_m"], (seek["stop_distance_m"], fixed["stop_distance_m"])
     assert max(seek["lock_longest_s"].values()) <= LOCK_MAX_S
+
+
+@pytest.mark.parametrize("name", ["wet_4w", "ice_4w", "wet_ice_4w"])
+def test_the_seeded_search_stops_shorter_than_one_from_the_fixed_target(name):
+    """The wet peak (slip 0.09) and the ice peak (0.39) lie far from the controller's 0.2: a search that starts
+    where the deceleration says the peak lies stops shorter than one that climbs there from 0.2 (a seed delay
+    longer than the stop never seeds)."""
+    sc = load_scenario4w(name)
+    seeded = simulate_4w(sc, "acm").summary
+    unseeded = simulate_4w(sc, "acm", config=FourChannelConfig(seek_seed_delay_s=1e3)).summary
+    assert seeded["stop_distance_m"] < unseeded["stop_distance_m"], (seeded["stop_distance_m"],
+                                                                      unseeded["stop_distance_m"])
+    assert max(seeded["lock_longest_s"].values()) <= LOCK_MAX_S
