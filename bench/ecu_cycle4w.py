@@ -27,8 +27,8 @@ if str(_REPO) not in sys.path:
 
 from ecu.app import EcuApplication  # noqa: E402
 from ecu.app4w import FourWheelEcuApplication  # noqa: E402
+from ecu.build4w import four_wheel_ecu  # noqa: E402
 from ecu.comms import dbc  # noqa: E402
-from ecu.config4w import load_four_channel_config  # noqa: E402
 from ecu.process_files import load_configs  # noqa: E402
 from plant_hil.nodes.vehicle4w_node import VehicleNode4W  # noqa: E402
 from plant_hil.nodes.vehicle_node import VehicleNode  # noqa: E402
@@ -87,9 +87,7 @@ def quarter_car() -> np.ndarray:
 def four_wheel() -> np.ndarray:
     path = resolve_scenario_path("paper_4w")
     sc = load_scenario4w(path)
-    ctrl, safety = load_configs(path)
-    four = load_four_channel_config(dict(sc.abs), source=f"{path} [abs]")
-    app = FourWheelEcuApplication(ctrl, "acm", safety, four)
+    app = four_wheel_ecu(path, "acm")
     bus = TimedBus(app, (*FourWheelEcuApplication.rx_frames, "LockstepTick"), ("BrakePressureCmd",), 20_000)
     try:
         run_lockstep(VehicleNode4W(sc, bus), lambda: False)

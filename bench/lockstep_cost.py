@@ -50,8 +50,8 @@ from bus_latency import bench_raw  # noqa: E402  (bench/ is this script's folder
 from ecu.__main__ import load_configs  # noqa: E402
 from ecu.app import EcuApplication  # noqa: E402
 from ecu.app4w import FourWheelEcuApplication  # noqa: E402
+from ecu.build4w import four_wheel_ecu  # noqa: E402
 from ecu.comms import dbc  # noqa: E402
-from ecu.config4w import load_four_channel_config  # noqa: E402
 from ecu.diag.node import DiagNode  # noqa: E402
 from ecu.diag.nvm import NvmStore  # noqa: E402
 from plant_hil.nodes.vehicle4w_node import VehicleNode4W  # noqa: E402
@@ -87,8 +87,7 @@ def _nodes(path: Path, sc, tmp: Path):
     ctrl_cfg, safety = load_configs(path)
     periods = int(sc.run.max_time_s / ctrl_cfg.period_s) + 16
     if isinstance(sc, FourWheelScenario):
-        four = load_four_channel_config(dict(sc.abs), source=f"{path} [abs]")
-        app = FourWheelEcuApplication(ctrl_cfg, "acm", safety, four, trace_capacity=periods)
+        app = four_wheel_ecu(path, "acm", trace_capacity=periods)
         rx, tx = (*FourWheelEcuApplication.rx_frames, "LockstepTick"), ("BrakePressureCmd",)
     else:
         app = EcuApplication(ctrl_cfg, "acm", safety, trace_capacity=periods, trace_stream=tmp / "ecu_trace.stream")

@@ -35,11 +35,9 @@ from ecu.typed_config import ConfigError, from_mapping, load_toml
 logger = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
-    from ecu.config import ControllerConfig
     from ecu.diag.config import DiagConfig
     from ecu.diag.node import DiagNode
     from ecu.rt.sensor_sync import SyncConfig
-    from ecu.safety import SafetyConfig
     from ecu.xcp.config import XcpConfig
 
 #: Rig configurations the ECU serves (the DBC's RigVehicle values, as the scenario files name them).
@@ -159,7 +157,7 @@ def _main(args: argparse.Namespace) -> int:
     try:
         app: EcuApp = (EcuApplication(ctrl_cfg, args.controller, safety, trace_capacity=capacity, trace_stream=stream)
                        if args.vehicle == "quarter_car" else
-                       _four_wheel_app(args, ctrl_cfg, safety, capacity))
+                       _four_wheel_app(args, capacity))
     except ConfigError as exc:
         print(f"abs-ecu: error: {exc}", file=sys.stderr)
         return 2
@@ -178,20 +176,11 @@ def _main(args: argparse.Namespace) -> int:
             node.nvm.close()
 
 
-def _four_wheel_app(args: argparse.Namespace, ctrl_cfg: ControllerConfig, safety: SafetyConfig,
-                    capacity: int) -> EcuApp:
+def _four_wheel_app(args: argparse.Namespace, capacity: int) -> EcuApp:
     """The four-channel ECU, its calibration from the ``[abs]`` table of --config (ConfigError names the file)."""
-    from ecu.app4w import FourWheelEcuApplication
-    from ecu.config4w import load_four_channel_config
+    from ecu.build4w import four_wheel_ecu
 
-    table = load_toml(args.config).get("abs", {}) if args.config is not None else {}
-    if not isinstance(table, dict):
-        raise ConfigError(str(args.config), "abs", "a table", table)
-    four = load_four_channel_config(table, source=f"{args.config} [abs]")
-    if abs(four.period_s - ctrl_cfg.period_s) > 1e-15:
-        raise ConfigError(f"{args.config} [abs]", "period_s", f"equal to the control period ({ctrl_cfg.period_s} s)",
-                          four.period_s)
-    return FourWheelEcuApplication(ctrl_cfg, args.controller, safety, four, trace_capacity=capacity)
+    return four_wheel_ecu(args.config, args.controller, trace_capacity=capacity)
 
 
 def _serve(args: argparse.Namespace, app: EcuApp, node: DiagNode | None, sync_cfg: SyncConfig,

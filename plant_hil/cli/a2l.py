@@ -11,7 +11,6 @@ scenario (and --controller) the run uses. Exit codes: 0 written, 2 bad input.
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 
@@ -26,16 +25,16 @@ def register(sub) -> None:
 
 def build_ecu(scenario: Path, controller: str):
     """The ECU application `abs-hil run` starts for ``scenario`` (its configuration, its vehicle kind)."""
-    from ecu.__main__ import _four_wheel_app
     from ecu.app import EcuApplication
+    from ecu.build4w import four_wheel_ecu
     from ecu.process_files import load_configs
     from plant_hil.vehicle.scenario import resolve_scenario_path
     from plant_hil.vehicle.scenario4w import is_four_wheel_file
 
     path = resolve_scenario_path(scenario)
-    ctrl_cfg, safety = load_configs(path)
     if is_four_wheel_file(path):
-        return _four_wheel_app(argparse.Namespace(config=path, controller=controller), ctrl_cfg, safety, 0)
+        return four_wheel_ecu(path, controller)
+    ctrl_cfg, safety = load_configs(path)
     return EcuApplication(ctrl_cfg, controller, safety)
 
 

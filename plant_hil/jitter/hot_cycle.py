@@ -32,16 +32,14 @@ from plant_hil.vehicle.scenario4w import is_four_wheel_file, load_scenario4w
 def _applications(scenario_path: Path, controller: str, periods: int, stream: Path):
     """(ECU application as its process builds it, vehicle node class, scenario, frames the ECU reads, its
     command frame) of the scenario's vehicle kind."""
-    ctrl_cfg, safety = load_configs(scenario_path)
     if is_four_wheel_file(scenario_path):
-        from ecu.app4w import FourWheelEcuApplication
-        from ecu.config4w import load_four_channel_config
+        from ecu.build4w import four_wheel_ecu
         from plant_hil.nodes.vehicle4w_node import VehicleNode4W
 
         sc4 = load_scenario4w(scenario_path)
-        four = load_four_channel_config(dict(sc4.abs), source=f"{scenario_path} [abs]")
-        app4 = FourWheelEcuApplication(ctrl_cfg, controller, safety, four, trace_capacity=periods)
-        return app4, VehicleNode4W, sc4, FourWheelEcuApplication.rx_frames, "BrakePressureCmd"
+        app4 = four_wheel_ecu(scenario_path, controller, trace_capacity=periods)
+        return app4, VehicleNode4W, sc4, app4.rx_frames, "BrakePressureCmd"
+    ctrl_cfg, safety = load_configs(scenario_path)
     app = EcuApplication(ctrl_cfg, controller, safety, trace_capacity=periods, trace_stream=stream)
     return app, VehicleNode, load_scenario(scenario_path), ("WheelSpeed",), "BrakeCmd"
 

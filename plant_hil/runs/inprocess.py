@@ -129,16 +129,15 @@ def run_inprocess4w(scenario, opts, build_report4w) -> dict:
     """Lockstep run of a four-wheel ``scenario`` in this thread: the four-channel ECU (ecu.app4w) and the
     four-wheel vehicle node on the same link; the same outputs as the two-process run."""
     from ecu.app4w import FourWheelEcuApplication
-    from ecu.config4w import load_four_channel_config
+    from ecu.build4w import build_four_wheel_ecu, load_four_wheel_ecu_config
     from plant_hil.nodes.vehicle4w_node import VehicleNode4W
 
     if opts.mode != "lockstep":
         raise ValueError("the in-process bus is lockstep only: use --lockstep with it, or --bus unixdgram for "
                          "real time")
-    ctrl_cfg, safety = load_configs(opts.scenario_path)
-    four = load_four_channel_config(dict(scenario.abs), source=f"{opts.scenario_path} [abs]")
-    node_periods = int((scenario.run.max_time_s + 60.0) / ctrl_cfg.period_s) + 16
-    app = FourWheelEcuApplication(ctrl_cfg, opts.controller, safety, four, trace_capacity=node_periods)
+    ecu_cfg = load_four_wheel_ecu_config(opts.scenario_path)
+    node_periods = int((scenario.run.max_time_s + 60.0) / ecu_cfg.controller.period_s) + 16
+    app = build_four_wheel_ecu(ecu_cfg, opts.controller, trace_capacity=node_periods)
     bus = LockstepBus(app, dbc.can_filters(*FourWheelEcuApplication.rx_frames, "LockstepTick"),
                       dbc.can_filters("BrakePressureCmd"), channel=opts.bus)
     app.status_frames = False  # nobody but the vehicle on this link

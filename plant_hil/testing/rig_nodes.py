@@ -122,11 +122,11 @@ class RigNodes(RealTimeSide):
         from ecu.process_files import load_configs
 
         self.ecu_controller_config, self.ecu_safety = load_configs(self.ecu_config_path)  # ConfigError if bad
-        self.ecu_four_channel = None
-        if self.four_wheel:
-            from ecu.config4w import load_four_channel_config
+        self.ecu_four_wheel = None
+        if self.four_wheel:  # checked now, before anything starts; the ECU is built from it (ecu.build4w)
+            from ecu.build4w import load_four_wheel_ecu_config
 
-            self.ecu_four_channel = load_four_channel_config(ecu_doc["abs"], source=f"{self.ecu_config_path} [abs]")
+            self.ecu_four_wheel = load_four_wheel_ecu_config(self.ecu_config_path)
 
     def _check_four_wheel(self) -> None:
         """What the rig does not offer with the four-wheel vehicle, said before anything starts."""
@@ -207,11 +207,12 @@ class RigNodes(RealTimeSide):
     def _ecu_application(self):
         """The in-process ECU: the quarter car's or the four-channel one, or the test's build of either."""
         cfg = self.config
-        if self.four_wheel:
+        if self.ecu_four_wheel is not None:
             from ecu.app4w import FourWheelEcuApplication
+            from ecu.build4w import build_four_wheel_ecu
 
             cls = load_ecu_build(cfg.ecu_build, FourWheelEcuApplication) if cfg.ecu_build else FourWheelEcuApplication
-            return cls(self.ecu_controller_config, cfg.controller, self.ecu_safety, self.ecu_four_channel)
+            return build_four_wheel_ecu(self.ecu_four_wheel, cfg.controller, build=cls)
         from ecu.app import EcuApplication
 
         cls = load_ecu_build(cfg.ecu_build) if cfg.ecu_build else EcuApplication
