@@ -96,3 +96,16 @@ def test_a_wheel_sensor_fault_reaches_the_ecu_through_the_rig(tmp_path):
         rig.wait_for(sig("WheelSpeedRear.WheelValidRL") == 0, within_s=0.002)
         rig.wait_for(sig("AbsWheelStatus.SensorFault[RL]") == 1, within_s=0.1)
         rig.assert_always(sig("AbsWheelStatus.SensorFault[FL]") == 0, for_s=0.1)
+
+
+def test_a_check_on_one_channel_needs_that_channels_frames(tmp_path):
+    """AbsWheelStatus cycles through the wheels (each every 40 ms): a check on Slip[FL] is not covered by the
+    other wheels' frames. With the front-left wheel left out of the round after its first frames, assert_always
+    on it over a window that saw those fails as no data of that channel, while the same check on FR passes."""
+    cfg = RigConfig("paper_4w", bus="virtual", ecu_build=f"{BUILDS}:NoFrontLeftStatusEcu4W")
+    with Rig(cfg, workdir=tmp_path) as rig:
+        with pytest.raises(AssertionError, match=r"no data from AbsWheelStatus\[FL\] between .* more than 2 "
+                                                 r"cycles of 40 ms"):
+            rig.assert_always(sig("AbsWheelStatus.Slip[FL]") < 0.5, for_s=0.3)
+        assert any(s.time_s < 0.03 for s in rig.history("AbsWheelStatus.Slip[FL]", 0.0, 0.3))  # FL came, then not
+        rig.assert_always(sig("AbsWheelStatus.Slip[FR]") < 0.5, for_s=0.3)

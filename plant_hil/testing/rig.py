@@ -143,7 +143,7 @@ class Rig(RigNodes):
         start = self.now_s
         end = start + duration_s
         stats = WindowStats(cond.signals) if cond is not None else None
-        cover = Coverage(cond.frames, start) if cond is not None else None
+        cover = Coverage(cond.frames, start, cond.signals) if cond is not None else None
         if self.mode != "lockstep":
             req = self._advance_rt(Request(start, end, 0, cond, stats, cover=cover))
             self._raise_node_error()

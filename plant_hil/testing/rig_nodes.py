@@ -457,7 +457,7 @@ class RigNodes(RealTimeSide):
         if t < r.start_s - 1e-12 or t > r.end_s + 1e-9:
             return
         if r.cover is not None:
-            r.cover.on_frame(res[0], t)
+            r.cover.on_frame(res[0], t, res[1])
         if res[0] not in r.cond.frames or not self.store.carries(res, r.cond.signals):
             return
         vals = {s: self.store.values[s].value for s in r.cond.signals if s in self.store.values}

@@ -8,6 +8,9 @@
   ``GenMsgSendType`` Cyclic) the condition reads must arrive at least once every ``GAP_CYCLES`` of its
   ``GenMsgCycleTime`` from the window's start to its end; a longer gap fails as "no data from ... between ...
   and ...", since a condition on the newest value would otherwise be judged on a value that stopped changing.
+  A signal of one channel of a multiplexed frame (``AbsWheelStatus.Slip[FL]``) needs that channel's frames: the
+  frame cycles through its channels, so the channel's own cycle is the frame's times the number of channels, and a
+  frame of the other channels covers nothing of it.
 """
 
 from __future__ import annotations
@@ -65,21 +68,73 @@ class Gap:
                 f"{self.cycle_s * 1e3:g} ms")
 
 
-class Coverage:
-    """Gaps of the cyclic frames among ``frames`` over a window from ``start_s`` (see the module docstring)."""
+@functools.cache
+def channels_of(frame: str) -> tuple[str, dict[str, int]] | None:
+    """A multiplexed frame's multiplexer signal and its channels (label -> value: the value names and the
+    numbers), None if the frame is not multiplexed."""
+    msg = dbc.message(frame)
+    sel = next((s for s in msg.signals if s.is_multiplexer), None)
+    if sel is None:
+        return None
+    ids = sorted({i for t in msg.signals for i in (t.multiplexer_ids or ())})
+    labels = {str(i): i for i in ids}
+    labels.update({str(label): int(v) for v, label in (sel.choices or {}).items() if int(v) in ids})
+    return sel.name, labels
 
-    def __init__(self, frames: Iterable[str], start_s: float):
-        self.period_s = {f: p for f in frames if (p := cyclic_period_s(f)) is not None}
+
+def _stream(signal: str) -> tuple[str, int | None, float, str] | None:
+    """(frame, channel or None, cycle s, the channel's label) that a condition on ``signal`` ("Frame.Signal" or
+    "Frame.Signal[CH]") needs, None where the frame is not cyclic."""
+    frame, _, name = signal.partition(".")
+    period = cyclic_period_s(frame)
+    if period is None:
+        return None
+    _, bracket, label = name.partition("[")
+    mux = channels_of(frame) if bracket else None
+    if mux is None or label[:-1] not in mux[1]:
+        return frame, None, period, ""
+    return frame, mux[1][label[:-1]], period * len(set(mux[1].values())), label[:-1]
+
+
+class Coverage:
+    """Gaps of the cyclic frames among ``frames`` over a window from ``start_s`` (see the module docstring); with
+    ``signals``, also of each channel of a multiplexed frame a signal names."""
+
+    def __init__(self, frames: Iterable[str], start_s: float, signals: Iterable[str] = ()):
+        self.period_s: dict[str, float] = {f: p for f in frames if (p := cyclic_period_s(f)) is not None}
+        #: (frame, channel) -> the key of that channel's stream ("AbsWheelStatus[FL]"), with its own cycle
+        self._channel: dict[tuple[str, int], str] = {}
+        self._mux: dict[str, str] = {}  # frame -> its multiplexer signal, for frames with a channel stream
+        for sig in signals:
+            st = _stream(sig)
+            if st is None or st[1] is None:
+                continue
+            frame, ch, period, label = st
+            if (frame, ch) in self._channel:
+                continue
+            key = f"{frame}[{label}]"
+            self._channel[(frame, ch)] = key
+            self._mux[frame] = channels_of(frame)[0]  # type: ignore[index]
+            self.period_s[key] = period
         self.last_s = dict.fromkeys(self.period_s, start_s)
         self.gap: Gap | None = None
 
-    def on_frame(self, frame: str, time_s: float) -> None:
-        last = self.last_s.get(frame)
+    def on_frame(self, frame: str, time_s: float, decoded: dict | None = None) -> None:
+        """A frame at ``time_s``; ``decoded`` (its signal values) tells a multiplexed frame's channel."""
+        sel = self._mux.get(frame)
+        if sel is not None and decoded is not None and sel in decoded:
+            key = self._channel.get((frame, int(decoded[sel])))
+            if key is not None:
+                self._seen(key, time_s)
+        self._seen(frame, time_s)
+
+    def _seen(self, key: str, time_s: float) -> None:
+        last = self.last_s.get(key)
         if last is None:
             return
-        self._check(frame, last, time_s)
+        self._check(key, last, time_s)
         if time_s > last:
-            self.last_s[frame] = time_s
+            self.last_s[key] = time_s
 
     def _check(self, frame: str, last: float, time_s: float) -> None:
         p = self.period_s[frame]

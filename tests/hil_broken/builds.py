@@ -110,3 +110,21 @@ class SilentEcu4W(FourWheelEcuApplication):
 
     def run_cycle(self, send, *a, **kw):
         super().run_cycle(send if self.cycle_count < HEALTHY_CYCLES else _drop, *a, **kw)
+
+
+class NoFrontLeftStatusEcu4W(FourWheelEcuApplication):
+    """Four channels: after 20 cycles its AbsWheelStatus round leaves out the front-left wheel (the frame keeps
+    coming, for the other three)."""
+
+    def run_cycle(self, send, *a, **kw):
+        from ecu.comms import dbc
+
+        status = dbc.message("AbsWheelStatus")
+
+        def without_fl(msg):
+            if (self.cycle_count >= HEALTHY_CYCLES and msg.arbitration_id == status.frame_id
+                    and status.decode(bytes(msg.data), decode_choices=False)["WheelIndex"] == 0):
+                return None
+            return send(msg)
+
+        super().run_cycle(without_fl, *a, **kw)
