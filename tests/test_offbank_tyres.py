@@ -50,14 +50,14 @@ def test_never_longer_than_the_fixed_target_by_half_a_percent(name):
                                                                          fixed["stop_distance_m"])
 
 
-LATE_PEAK = pytest.mark.xfail(strict=True, reason="the bank's latest peak slip is ice's 0.39: a curve peaking at "
-                                                  "0.60-0.65 is braked at 0.39 (no identified curve between or "
-                                                  "beyond the bank's shapes yet)")
+ONSET = pytest.mark.xfail(strict=True, reason="the onset at the bank's first peak slip (dry 0.18) until the first "
+                                              "identification (~0.1 s) costs ~0.9 % of this 30 m/s stop on a curve "
+                                              "peaking at 0.65 and the climb beyond ice's 0.39 ~0.3 %: with the "
+                                              "target known from the start the slip loop stops at 1.011x")
 
 
-@pytest.mark.parametrize("name", ["dry", "gravel", "snow", "wet",
-                                  pytest.param("flat-topped", marks=LATE_PEAK),
-                                  pytest.param("late-peak ice", marks=LATE_PEAK)])
+@pytest.mark.parametrize("name", ["dry", "gravel", "snow", "wet", pytest.param("flat-topped", marks=ONSET),
+                                  "late-peak ice"])
 def test_stops_within_two_percent_of_the_physical_limit(name):
     ratio = run(name, "peak")["stop_distance_ratio_to_limit"]
     assert ratio <= 1.02, ratio
@@ -94,3 +94,49 @@ def test_a_limit_cycle_between_shapes_falls_back_to_the_fixed_target():
     held = (peak.trace["slip_target"] == cfg.target_slip) & (peak.trace["abs_active"] > 0.5)
     assert held.sum() * cfg.period_s >= cfg.surface_chatter_s  # the fixed target held at least one hold long
     assert peak.summary["stop_distance_m"] <= 1.005 * fixed["stop_distance_m"]
+
+
+@pytest.mark.parametrize("name", ["flat-topped", "late-peak ice"])
+def test_a_curve_peaking_beyond_the_bank_is_braked_beyond_the_banks_peak_slip(name):
+    """The climb (ecu/core/peak_climb.py): on the bank's latest-peaking shape (ice, 0.39) the target steps beyond
+    and the stretched shape fitted through the two measured frictions gives the target: past 0.55 on both curves
+    (peaks 0.60-0.65), never above the calibrated ceiling, with no switch for it."""
+    res = simulate(_mode(uniform(name), "peak"), "acm")
+    cfg = TYRES.controller
+    tr = res.trace
+    braking = (tr["abs_active"] > 0.5) & (tr["vehicle_speed_mps"] > 10.0) & (tr["time_s"] > 0.5)
+    targets = tr["slip_target"][braking]
+    assert targets.min() > 0.55 and targets.max() <= cfg.peak_slip_max, (targets.min(), targets.max())
+    assert len(res.summary["switches"]) == 1
+
+
+def test_the_climb_comes_back_on_a_bank_curve():
+    """Ice itself (a bank shape): the step beyond its peak finds no rise, the fit gives the bank's own peak, and
+    the target is ice's peak slip again within a few settle times."""
+    from ecu.core.slip_model import peak_slip
+
+    sc = load_scenario("ice")
+    res = simulate(_mode(sc, "peak"), "acm")
+    cfg = sc.controller
+    ice = next(s for s in cfg.surfaces if s.name == "ice")
+    tr = res.trace
+    late = (tr["abs_active"] > 0.5) & (tr["time_s"] > 1.0) & (tr["vehicle_speed_mps"] > 5.0)
+    assert abs(tr["slip_target"][late] - peak_slip(ice.b, ice.c, ice.e)).max() < 0.01
+
+
+def test_the_fit_recovers_a_stretched_shape_and_the_banks_own_peak():
+    """fitted_peak: through two points of a curve that is the ice shape stretched along the slip axis it gives that
+    curve's peak; through two points of the ice curve itself, the ice peak; a steeper rise than a curve peaking at
+    the ceiling gives the ceiling."""
+    from ecu.core.peak_climb import fitted_peak
+    from ecu.core.slip_model import mf_shape, peak_slip
+
+    ice = (4.0, 2.0, 1.0)
+    p = peak_slip(*ice)
+    for b_road in (2.6, 3.0, 3.5):
+        road = (b_road, 2.0, 1.0)
+        ratio = mf_shape(0.47, *road) / mf_shape(0.389, *road)
+        assert fitted_peak(ice, p, 0.389, 0.47, ratio, 0.8) == pytest.approx(peak_slip(*road), abs=1e-6)
+    ratio = mf_shape(0.47, *ice) / mf_shape(0.3, *ice)
+    assert fitted_peak(ice, p, 0.3, 0.47, ratio, 0.65) == pytest.approx(p, abs=1e-6)
+    assert fitted_peak(ice, p, 0.389, 0.47, 0.47 / 0.389, 0.65) == 0.65

@@ -22,6 +22,7 @@ from math import exp, nan, sqrt
 from ecu.config import ControllerConfig
 from ecu.core.adaptive_law import adaptation_rate, adaptive_control, project, supervisory_control
 from ecu.core.lyapunov_switching import ParameterErrorEstimator
+from ecu.core.peak_climb import climb
 from ecu.core.peak_mode import switch_among_shapes
 from ecu.core.slip_model import input_gain, mf_shape, peak_slip, regressor
 
@@ -123,6 +124,12 @@ class PyAbsController:
         self._probed = [False] * n_sh
         self._reset_min = c.ls_reset_min
         self._delta_shape = c.delta_shape
+        # the climb beyond the bank's peak slips (ecu.core.peak_climb): on the shape with the latest peak only
+        self._climb_shape = (max(range(n_sh), key=lambda s: self._shape_targets[s])
+                             if self._peak and c.peak_slip_max > max(self._shape_targets) else -1)
+        self._climb_settle = int(round(c.peak_climb_settle_s / c.period_s))
+        self._climb_lam = [0.0, 0.0]
+        self._climb_mu = [0.0, 0.0]
         # per shape, the bank indices (1-based) of its models: the LS reset picks the nearest as the model index
         self._members = tuple(tuple(i + 1 for i in range(len(bank)) if bank[i][0] == s) for s in range(n_sh))
         self._cmd_hist = [0.0] * (self._d_max + 1)
@@ -167,6 +174,9 @@ class PyAbsController:
         self._hold_left = 0
         self._hold = self._chatter_periods
         self._changes_at = 0
+        self._climb_stage = 0
+        self._climb_at = 0
+        self._climb_onset = True
         for i in range(len(self._changes)):
             self._changes[i] = -self._chatter_periods - 1
         for i in range(len(self._probed)):
@@ -399,6 +409,9 @@ class PyAbsController:
             self._switching_one_shape(est, e)
             return
         switch_among_shapes(self, est, e, probe_ended)
+        if self._climb_shape >= 0:
+            s = self.shape
+            climb(self, est.theta_all[s], est.resid_all[s])
 
 
 if _kernel is not None:

@@ -12,6 +12,7 @@ from typing import Protocol
 
 from ecu.config import ControllerConfig
 from ecu.core.lyapunov_switching import ParameterErrorEstimator, select_model
+from ecu.core.peak_climb import climb_reset
 
 
 class PeakModeState(Protocol):
@@ -69,6 +70,17 @@ class PeakModeState(Protocol):
     _tick: int
     _changes: list[int]
     _changes_at: int
+    # the climb beyond the bank's peak slips (ecu.core.peak_climb)
+    _shapes: tuple[tuple[float, float, float], ...]
+    _climb_shape: int
+    _climb_settle: int
+    _climb_stage: int
+    _climb_at: int
+    _climb_onset: bool
+    _climb_lam: list[float]
+    _climb_mu: list[float]
+    switched_to: int
+    slip: float
 
     def _switch_to(self, j: int, delta_v: float, theta: float = nan) -> None: ...
 
@@ -139,6 +151,7 @@ def switch_among_shapes(c: PeakModeState, est: ParameterErrorEstimator, e: float
             # a window's worth of clean data (and no chatter hold): identify again
             c._fallback = False
             c.slip_target = c._shape_targets[c.shape]
+            climb_reset(c)
     elif trusted:
         c._clean_run = 0
         c._unclean += 1
@@ -213,6 +226,8 @@ def start_probe(c: PeakModeState, chosen: int, in_running: list[bool]) -> None:
     holds two slips, the misfit R separates the shapes, and at the end of the dwell the surface may change
     (the shape in force drops out of the running) or the next untested shape is probed.  Near a peak the
     curve is flat, so the probe costs little friction (measured: <= 0.1 % of stopping distance per change)."""
+    if chosen == c._climb_shape and c._climb_stage == 0:
+        return  # the climb's first step beyond this shape's peak excites the data as a probe would
     lam = c._shape_targets[chosen]
     v_est, mshape, probed = c.v_est, c._bank_shape, c._probed
     alt, alt_v = -1, 0.0
@@ -256,6 +271,7 @@ def new_probe_round(c: PeakModeState, shape: int, in_running: list[bool]) -> Non
     start only on a switch or when theta_hat has moved by ``ls_reset_min`` since the last round, so the probes
     are bounded by the road's changes, not by the number of switches."""
     c._probe_theta = c.theta_hat
+    climb_reset(c)
     for i in range(len(c._probed)):
         c._probed[i] = False
     start_probe(c, shape, in_running)
