@@ -133,23 +133,20 @@ class ControllerConfig:
                                 source="'peak': theta_LS of a shape farther than this from each of its models resets "
                                        "theta_hat to theta_LS (clipped), not to a model: half the bank's 0.15 spacing")
     peak_climb_step: float = param(0.08, gt=0, lt=0.5,
-                                   source="'peak': the climb's first step of the target beyond the bank's latest peak "
-                                          "slip (ice 0.39): a bank ice curve keeps 99.6 % of its peak 0.08 beyond it, "
-                                          "so the test costs little where the bank is right")
+                                   source="'peak': the climb's step beyond the bank's latest peak slip (ice 0.39, "
+                                          "ecu/core/peak_climb.py): the bank's ice curve keeps 99.6 % of its peak "
+                                          "there, a curve peaking at 0.60 gains 2 %")
     peak_climb_gain_min: float = param(0.002, ge=0,
-                                       source="'peak': the friction measured at the step must exceed that at the "
-                                              "bank's peak by this fraction for the climb to go on (on the bank's ice "
-                                              "curve it falls by 0.4 %: a margin below the rise of a curve peaking "
-                                              "later, e.g. +1.4 % for a peak at 0.60)")
+                                       source="tuned here: the friction measured at the step must exceed the first "
+                                              "point's by this fraction for the climb to go on")
     peak_climb_settle_s: float = param(0.1, gt=0, unit="s",
-                                       source="'peak': a climb's plateau is measured this long after the target "
-                                              "moved: the window T (50 ms) of data after the slip loop settled "
-                                              "(2 / lambda_1 = 50 ms)")
+                                       source="a climb's plateau is measured this long after the target moved: the "
+                                              "slip loop settles in ~2 / lambda_1 = 50 ms, then a window T = 50 ms")
     peak_slip_max: float = param(0.65, gt=0, lt=1.0,
-                                 source="'peak': ceiling of the climbed slip target: the latest peak slip of the "
-                                        "tyre curves the project checks (flat-topped 0.65, late-peak ice 0.60); "
-                                        "by Pacejka's similarity method for combined slip (docs/sources.md) a "
-                                        "tyre at slip 0.65 keeps little side force, so the climb goes no further")
+                                 source="ceiling of the climbed target: covers curves peaking up to 0.65 (the flattest "
+                                        "checked, offbank_tyres); under the similarity method (docs/sources.md) "
+                                        "a tyre's lateral share of force falls as 1 / lambda, a third of slip 0.2's "
+                                        "at 0.65, so the climb trades no more steering than that")
     surfaces: tuple[SurfaceModel, ...] = param(DEFAULT_SURFACES, source="bank of slip_target = 'peak' (MathWorks shapes)")
     torque_max_nm: float = param(2000.0, gt=0, unit="N m", source="MathWorks sldemo_absbrake PBmax*Kf ~ 2034 N m")
     actuator_tau_s: float = param(0.01, ge=0, unit="s", source="ECU's model of its hydraulic lag; MathWorks TB = 0.01 s")

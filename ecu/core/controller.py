@@ -10,6 +10,8 @@ switch there keeps (42)'s margin (``delta`` within the shape in force, ``delta_s
 the surface changes only when the shape in force stops explaining the window; theta_hat is reset to theta_LS
 (clipped) when that is farther than ``ls_reset_min`` from each model of its shape; probes follow a change of
 surface or grip only; and a limit cycle between shapes falls back to the fixed target (:mod:`ecu.core.peak_mode`).
+On the shape with the bank's latest peak the target may climb beyond it, to the peak of a curve fitted to the data
+(:mod:`ecu.core.peak_climb`).
 The bound on the unknown torque covers the command's delay range and, with ``actuator_tau_max_s``, a range of lags.
 """
 

@@ -1,26 +1,34 @@
 """Peak mode beyond the bank's peak slips: a bounded climb of the slip target on the shape with the latest peak.
 
 The bank's shapes peak at fixed slips (the latest, ice, at 0.39), so a tyre whose curve peaks later (a
-flat-topped or a late-peak curve) would be braked at that shape's peak.  When the shape in force is the bank's
-latest-peaking one, the data decide whether the road's curve keeps rising beyond it:
+flat-topped or a late-peak curve) would be braked at that shape's peak.  When the stop's first identification
+picks the bank's latest-peaking shape, the data decide whether the road's curve keeps rising beyond it:
 
-* **A.**  Once the identified shape's peak slip lambda_A has held for ``peak_climb_settle_s`` (a clean window of it
-  alone), the road's friction there is mu_A = theta_LS g_s(lambda_A): at one slip theta_LS g_s(lambda) is the
-  friction measured, whatever the shape s (every shape fits a constant-slip window, with theta_s = mu / g_s).
-* **B.**  The target steps to lambda_B = lambda_A + ``peak_climb_step`` (at most ``peak_slip_max``); after the
+* **A.**  At one slip theta_LS g_s(lambda) is the friction measured, whatever the shape s (every shape fits a
+  constant-slip window, with theta_s = mu / g_s).  Point A is the switch's own window (clean, at the slip the first
+  target held since the onset) when that slip is below the shape's peak; otherwise the shape's peak slip once it
+  has held for ``peak_climb_settle_s``.
+* **B.**  The target steps to the shape's peak slip + ``peak_climb_step`` (at most ``peak_slip_max``); after the
   settle time, mu_B likewise.  If mu_B is not above mu_A by ``peak_climb_gain_min`` (relative), the road's peak
-  is the bank's: the target returns to lambda_A, and the climb is over (on a bank ice curve lambda_B keeps
-  99.9 % of the peak: the test costs ~0.1 % of the force for one settle time).
+  is the bank's: the target returns to the shape's peak, and the climb is over.
 * **Fit.**  Otherwise the curve is fitted through the two points: the identified shape stretched along the slip
-  axis, g_s(kappa lambda), kappa in (0, 1] (a curve between the bank's and the ceiling: a bank member is kappa =
-  1).  mu_B / mu_A = g_s(kappa lambda_B) / g_s(kappa lambda_A) fixes kappa (bisection: the ratio falls as kappa
-  rises while both points are on the rising side); the fitted peak is lambda_peak_s / kappa, within the ceiling.
-* **C.**  The target moves there; after the settle time mu_C is measured, and if it is below mu_B the target
-  returns to lambda_B (the fit overshot).  The climb is over.
+  axis, g_s(kappa lambda), kappa in [peak / ceiling, 1] (a bank member is kappa = 1).  mu_B / mu_A =
+  g_s(kappa lambda_B) / g_s(kappa lambda_A) fixes kappa (bisection: the ratio falls as kappa rises); the fitted
+  peak is lambda_peak_s / kappa, within the ceiling, and the target moves there.
+* **C.**  After the settle time mu_C is measured; below mu_B, the fit is not confirmed and the target is the
+  shape's peak again.  The climb is over.  A plateau that finds no clean window within three settle times ends the
+  climb at the shape's peak too.
 
-So a road change costs at most three moves of the target and no switch; the climb starts again after a switch or
-a move of the grip (:func:`ecu.core.peak_mode.new_probe_round`) and after the fallback ends, and never runs in the
-fallback, during a probe or a dwell.
+At each measured plateau theta_hat becomes that plateau's LS estimate (clipped to the projection set), as the LS
+reset of :mod:`ecu.core.peak_mode` does: the target moved, not the road, and the grip test of the probes (theta_hat
+against its value at the last round) starts from there.
+
+So a stop's climb is at most three moves of the target and no switch.  It runs only from the stop's first
+identification: after a later road change (a switch or a move of the grip, :func:`ecu.core.peak_mode.new_probe_round`,
+or the end of the fallback) the bank's peak holds, because the window of a change is in transit and the LS
+estimate moves by up to ~1 % between plateaus on the bank's own ice curve, as much as that curve falls from its
+peak to the step.  Never in the fallback or during a probe; while the climb may start, the step replaces the
+probe of :func:`ecu.core.peak_mode.start_probe` on this shape (it excites the data as the probe would).
 """
 
 from __future__ import annotations
