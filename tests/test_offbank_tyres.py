@@ -140,3 +140,15 @@ def test_the_fit_recovers_a_stretched_shape_and_the_banks_own_peak():
     ratio = mf_shape(0.47, *ice) / mf_shape(0.3, *ice)
     assert fitted_peak(ice, p, 0.3, 0.47, ratio, 0.65) == pytest.approx(p, abs=1e-6)
     assert fitted_peak(ice, p, 0.389, 0.47, 0.47 / 0.389, 0.65) == 0.65
+
+
+def test_the_climb_follows_a_road_change_onto_a_late_peak():
+    """The whole offbank_tyres road: after the change from gravel to the flat-topped curve (by distance, 55 m) the
+    probe runs, then the climb; on the second half of that segment the target is beyond 0.55."""
+    res = simulate(_mode(TYRES, "peak"), "acm")
+    tr = res.trace
+    seg = [s.start for s in TYRES.road.segments]
+    i = NAMES.index("flat-topped")
+    lo, hi = seg[i], seg[i + 1]
+    on = (tr["distance_m"] >= 0.5 * (lo + hi)) & (tr["distance_m"] < hi)
+    assert on.any() and tr["slip_target"][on].min() > 0.55, tr["slip_target"][on].min()

@@ -1,13 +1,14 @@
 """Peak mode beyond the bank's peak slips: a bounded climb of the slip target on the shape with the latest peak.
 
 The bank's shapes peak at fixed slips (the latest, ice, at 0.39), so a tyre whose curve peaks later (a
-flat-topped or a late-peak curve) would be braked at that shape's peak.  When the stop's first identification
-picks the bank's latest-peaking shape, the data decide whether the road's curve keeps rising beyond it:
+flat-topped or a late-peak curve) would be braked at that shape's peak.  When a switch picks the bank's
+latest-peaking shape, the data decide whether the road's curve keeps rising beyond it:
 
 * **A.**  At one slip theta_LS g_s(lambda) is the friction measured, whatever the shape s (every shape fits a
-  constant-slip window, with theta_s = mu / g_s).  Point A is the switch's own window (clean, at the slip the first
-  target held since the onset) when that slip is below the shape's peak; otherwise the shape's peak slip once it
-  has held for ``peak_climb_settle_s``.
+  constant-slip window, with theta_s = mu / g_s).  At the stop's first identification point A is the switch's
+  own window (clean, at the slip the first target held since the onset) when that slip is below the shape's peak;
+  otherwise (a later road change, whose window's slip is in transit) the shape's peak slip once it has held for
+  ``peak_climb_settle_s`` after the probe.
 * **B.**  The target steps to the shape's peak slip + ``peak_climb_step`` (at most ``peak_slip_max``); after the
   settle time, mu_B likewise.  If mu_B is not above mu_A by ``peak_climb_gain_min`` (relative), the road's peak
   is the bank's: the target returns to the shape's peak, and the climb is over.
@@ -15,20 +16,20 @@ picks the bank's latest-peaking shape, the data decide whether the road's curve 
   axis, g_s(kappa lambda), kappa in [peak / ceiling, 1] (a bank member is kappa = 1).  mu_B / mu_A =
   g_s(kappa lambda_B) / g_s(kappa lambda_A) fixes kappa (bisection: the ratio falls as kappa rises); the fitted
   peak is lambda_peak_s / kappa, within the ceiling, and the target moves there.
-* **C.**  After the settle time mu_C is measured; below mu_B, the fit is not confirmed and the target is the
-  shape's peak again.  The climb is over.  A plateau that finds no clean window within three settle times ends the
-  climb at the shape's peak too.
+* **C.**  After the settle time mu_C is measured; below mu_B, the fit is not confirmed: the target is the better
+  of A and B when A was measured at the shape's peak, else the shape's peak (the LS estimate moves by up to ~1 %
+  between plateaus on the bank's own ice curve, as much as that curve falls from its peak to B, so B alone is no
+  evidence against the bank's peak).  The climb is over.  A plateau that finds no clean window within three
+  settle times ends it at the shape's peak too.
 
 At each measured plateau theta_hat becomes that plateau's LS estimate (clipped to the projection set), as the LS
 reset of :mod:`ecu.core.peak_mode` does: the target moved, not the road, and the grip test of the probes (theta_hat
 against its value at the last round) starts from there.
 
-So a stop's climb is at most three moves of the target and no switch.  It runs only from the stop's first
-identification: after a later road change (a switch or a move of the grip, :func:`ecu.core.peak_mode.new_probe_round`,
-or the end of the fallback) the bank's peak holds, because the window of a change is in transit and the LS
-estimate moves by up to ~1 % between plateaus on the bank's own ice curve, as much as that curve falls from its
-peak to the step.  Never in the fallback or during a probe; while the climb may start, the step replaces the
-probe of :func:`ecu.core.peak_mode.start_probe` on this shape (it excites the data as the probe would).
+So a climb is at most three moves of the target and no switch; it starts again after a switch or a move of the
+grip (:func:`ecu.core.peak_mode.new_probe_round`) and after the fallback ends.  Never in the fallback or during a
+probe; at the stop's first identification the step replaces the probe of :func:`ecu.core.peak_mode.start_probe`
+on this shape (it excites the data as the probe would).
 """
 
 from __future__ import annotations
@@ -74,11 +75,11 @@ class ClimbState(Protocol):
 
 
 def climb_reset(c: ClimbState) -> None:
-    """A new surface or grip, or the end of the fallback: the target is the shape's peak; the climb may start
-    from there only before the stop's first identification has happened (module docstring)."""
+    """A new surface or grip, or the end of the fallback: the target is the shape's peak and the climb may start
+    again from there."""
     if c._climb_stage != IDLE and not c._fallback and c.shape == c._climb_shape:
         c.slip_target = c._shape_targets[c.shape]
-    c._climb_stage = IDLE if c._climb_onset else DONE
+    c._climb_stage = IDLE
     c._climb_at = c._tick
 
 
@@ -158,10 +159,12 @@ def climb(c: ClimbState, theta_ls: float, resid: float) -> None:
         c._climb_stage = AT_C
     else:  # AT_C
         if not mu >= mus[1]:
-            # the fitted peak does not hold what B measured: the fit is not confirmed (the LS estimate moves by
-            # ~1 % between plateaus, as much as the bank's ice curve falls from its peak to B), so the target is
-            # the bank's peak again
-            c.slip_target = c._shape_targets[c.shape]
+            # the fitted peak does not hold what B measured: the fit is not confirmed.  With A measured at the
+            # shape's peak (a plateau) the better of A and B; with A from the switch's window (below the peak) the
+            # shape's peak: the LS estimate moves by up to ~1 % between plateaus, as much as the bank's ice curve
+            # falls from its peak to B, so B alone is no evidence against the bank's peak
+            peak_lam = c._shape_targets[c.shape]
+            c.slip_target = lam[1] if lam[0] == peak_lam and mus[1] > mus[0] else peak_lam
         c._climb_stage = DONE
 
 

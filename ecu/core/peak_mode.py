@@ -226,7 +226,7 @@ def start_probe(c: PeakModeState, chosen: int, in_running: list[bool]) -> None:
     holds two slips, the misfit R separates the shapes, and at the end of the dwell the surface may change
     (the shape in force drops out of the running) or the next untested shape is probed.  Near a peak the
     curve is flat, so the probe costs little friction (measured: <= 0.1 % of stopping distance per change)."""
-    if chosen == c._climb_shape and c._climb_stage == 0:
+    if chosen == c._climb_shape and c._climb_stage == 0 and c._climb_onset:
         return  # the climb's first step beyond this shape's peak excites the data as a probe would
     lam = c._shape_targets[chosen]
     v_est, mshape, probed = c.v_est, c._bank_shape, c._probed
