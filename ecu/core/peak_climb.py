@@ -16,10 +16,10 @@ latest-peaking shape, the data decide whether the road's curve keeps rising beyo
   axis, g_s(kappa lambda), kappa in [peak / ceiling, 1] (a bank member is kappa = 1).  mu_B / mu_A =
   g_s(kappa lambda_B) / g_s(kappa lambda_A) fixes kappa (bisection: the ratio falls as kappa rises); the fitted
   peak is lambda_peak_s / kappa, within the ceiling, and the target moves there.
-* **C.**  After the settle time mu_C is measured; below mu_B, the fit is not confirmed: the target is the better
-  of A and B when A was measured at the shape's peak, else the shape's peak (the LS estimate moves by up to ~1 %
-  between plateaus on the bank's own ice curve, as much as that curve falls from its peak to B, so B alone is no
-  evidence against the bank's peak).  The climb is over.  A plateau that finds no clean window within three
+* **C.**  After the settle time mu_C is measured; below mu_B, the fit is not confirmed and the target is the
+  shape's peak again (the LS estimate moves by up to ~1 % between plateaus on the bank's own ice curve, more with
+  a wheel inertia 20 % off its calibration, as much as that curve falls from its peak to B: B alone is no evidence
+  against the bank's peak).  The climb is over.  A plateau that finds no clean window within three
   settle times ends it at the shape's peak too.
 
 At each measured plateau theta_hat becomes that plateau's LS estimate (clipped to the projection set), as the LS
@@ -159,12 +159,10 @@ def climb(c: ClimbState, theta_ls: float, resid: float) -> None:
         c._climb_stage = AT_C
     else:  # AT_C
         if not mu >= mus[1]:
-            # the fitted peak does not hold what B measured: the fit is not confirmed.  With A measured at the
-            # shape's peak (a plateau) the better of A and B; with A from the switch's window (below the peak) the
-            # shape's peak: the LS estimate moves by up to ~1 % between plateaus, as much as the bank's ice curve
-            # falls from its peak to B, so B alone is no evidence against the bank's peak
-            peak_lam = c._shape_targets[c.shape]
-            c.slip_target = lam[1] if lam[0] == peak_lam and mus[1] > mus[0] else peak_lam
+            # the fitted peak does not hold what B measured: the fit is not confirmed, and B alone is no evidence
+            # against the bank's peak (the LS estimate moves by up to ~1 % between plateaus on the bank's own ice
+            # curve, more with a wheel inertia off its calibration: as much as that curve falls from its peak to B)
+            c.slip_target = c._shape_targets[c.shape]
         c._climb_stage = DONE
 
 
