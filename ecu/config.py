@@ -146,7 +146,8 @@ class ControllerConfig:
                                  source="ceiling of the climbed target: covers curves peaking up to 0.65 (the flattest "
                                         "checked, offbank_tyres); under the similarity method (docs/sources.md) "
                                         "a tyre's lateral share of force falls as 1 / lambda, a third of slip 0.2's "
-                                        "at 0.65, so the climb trades no more steering than that")
+                                        "at 0.65, so the climb trades no more steering than that; at or below "
+                                        "the bank's latest peak slip there is no climb")
     surfaces: tuple[SurfaceModel, ...] = param(DEFAULT_SURFACES, source="bank of slip_target = 'peak' (MathWorks shapes)")
     torque_max_nm: float = param(2000.0, gt=0, unit="N m", source="MathWorks sldemo_absbrake PBmax*Kf ~ 2034 N m")
     actuator_tau_s: float = param(0.01, ge=0, unit="s", source="ECU's model of its hydraulic lag; MathWorks TB = 0.01 s")
