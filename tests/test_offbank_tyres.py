@@ -152,3 +152,16 @@ def test_the_climb_follows_a_road_change_onto_a_late_peak():
     lo, hi = seg[i], seg[i + 1]
     on = (tr["distance_m"] >= 0.5 * (lo + hi)) & (tr["distance_m"] < hi)
     assert on.any() and tr["slip_target"][on].min() > 0.55, tr["slip_target"][on].min()
+
+
+def test_a_ceiling_at_the_banks_latest_peak_disables_the_climb():
+    """peak_slip_max at or below the bank's latest peak slip: the target never goes beyond the bank's peaks."""
+    from ecu.core.slip_model import peak_slip
+
+    sc = _mode(uniform("late-peak ice"), "peak")
+    latest = max(peak_slip(s.b, s.c, s.e) for s in sc.controller.surfaces)
+    sc = dataclasses.replace(sc, controller=dataclasses.replace(sc.controller, peak_slip_max=latest))
+    tr = simulate(sc, "acm").trace
+    assert tr["slip_target"].max() <= latest
+    with_climb = run("late-peak ice", "peak")["stop_distance_m"]
+    assert with_climb < simulate(sc, "acm").summary["stop_distance_m"]

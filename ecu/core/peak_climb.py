@@ -64,7 +64,6 @@ class ClimbState(Protocol):
     _tmin: float
     _tmax: float
     theta_hat: float
-    _dwell_left: int
     _fallback: bool
     _tick: int
     shape: int
@@ -140,7 +139,7 @@ def climb(c: ClimbState, theta_ls: float, resid: float) -> None:
         lam_b = c._shape_targets[c.shape] + cfg.peak_climb_step
         if lam_b > cfg.peak_slip_max:
             lam_b = cfg.peak_slip_max
-        if lam_b <= lam_now or lam_b <= c._shape_targets[c.shape]:
+        if lam_b <= lam_now or lam_b <= c._shape_targets[c.shape] or not mu > 0.0:
             c._climb_stage = DONE
             return
         lam[0], mus[0] = lam_now, mu
