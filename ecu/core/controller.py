@@ -10,6 +10,8 @@ switch there keeps (42)'s margin (``delta`` within the shape in force, ``delta_s
 the surface changes only when the shape in force stops explaining the window; theta_hat is reset to theta_LS
 (clipped) when that is farther than ``ls_reset_min`` from each model of its shape; probes follow a change of
 surface or grip only; and a limit cycle between shapes falls back to the fixed target (:mod:`ecu.core.peak_mode`).
+On the shape with the bank's latest peak the target may climb beyond it, to the peak of a curve fitted to the data
+(:mod:`ecu.core.peak_climb`).
 The bound on the unknown torque covers the command's delay range and, with ``actuator_tau_max_s``, a range of lags.
 """
 
@@ -22,6 +24,7 @@ from math import exp, nan, sqrt
 from ecu.config import ControllerConfig
 from ecu.core.adaptive_law import adaptation_rate, adaptive_control, project, supervisory_control
 from ecu.core.lyapunov_switching import ParameterErrorEstimator
+from ecu.core.peak_climb import climb
 from ecu.core.peak_mode import switch_among_shapes
 from ecu.core.slip_model import input_gain, mf_shape, peak_slip, regressor
 
@@ -123,6 +126,12 @@ class PyAbsController:
         self._probed = [False] * n_sh
         self._reset_min = c.ls_reset_min
         self._delta_shape = c.delta_shape
+        # the climb beyond the bank's peak slips (ecu.core.peak_climb): on the shape with the latest peak only
+        self._climb_shape = (max(range(n_sh), key=lambda s: self._shape_targets[s])
+                             if self._peak and c.peak_slip_max > max(self._shape_targets) else -1)
+        self._climb_settle = int(round(c.peak_climb_settle_s / c.period_s))
+        self._climb_lam = [0.0, 0.0]
+        self._climb_mu = [0.0, 0.0]
         # per shape, the bank indices (1-based) of its models: the LS reset picks the nearest as the model index
         self._members = tuple(tuple(i + 1 for i in range(len(bank)) if bank[i][0] == s) for s in range(n_sh))
         self._cmd_hist = [0.0] * (self._d_max + 1)
@@ -167,6 +176,9 @@ class PyAbsController:
         self._hold_left = 0
         self._hold = self._chatter_periods
         self._changes_at = 0
+        self._climb_stage = 0
+        self._climb_at = 0
+        self._climb_onset = True
         for i in range(len(self._changes)):
             self._changes[i] = -self._chatter_periods - 1
         for i in range(len(self._probed)):
@@ -399,6 +411,9 @@ class PyAbsController:
             self._switching_one_shape(est, e)
             return
         switch_among_shapes(self, est, e, probe_ended)
+        if self._climb_shape >= 0:
+            s = self.shape
+            climb(self, est.theta_all[s], est.resid_all[s])
 
 
 if _kernel is not None:
