@@ -80,7 +80,7 @@ def fallback_after_stalls(plant_dir: Path, window: int = 40) -> int:
 
     from plant_hil.runs.results import read_trace
 
-    fb = read_trace(plant_dir, "plant_trace.csv")["fallback_active"] > 0.5
+    fb = read_trace(plant_dir, "vehicle_trace.csv")["fallback_active"] > 0.5
     k_prod = np.load(plant_dir / "latency.npz")["k_produced"]
     produced = np.zeros(len(fb) + 1, dtype=bool)
     produced[k_prod[(k_prod >= 0) & (k_prod < len(produced))]] = True
@@ -94,8 +94,8 @@ def fallback_after_stalls(plant_dir: Path, window: int = 40) -> int:
 def one_run(scenario: Path, faults: Path | None, out: Path) -> dict:
     s = run(RunOptions(scenario_path=scenario, out=out, bus="remote", mode="realtime", figures=False,
                        progress=False, record=False, faults=faults))
-    plant = json.loads((out / "plant" / "plant_report.json").read_text())
-    stall_fb = fallback_after_stalls(out / "plant")
+    plant = json.loads((out / "vehicle" / "vehicle_report.json").read_text())
+    stall_fb = fallback_after_stalls(out / "vehicle")
     ecu_path = out / "ecu" / "ecu_report.json"  # absent if the file killed the ECU
     loop = json.loads(ecu_path.read_text()).get("loop") if ecu_path.exists() else None
     return {"fallback_after_stall": stall_fb, "ecu_skipped_deadlines": loop["skipped_cycles"] if loop else None,

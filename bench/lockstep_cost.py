@@ -14,7 +14,7 @@ Rows (median of --repeat, min..max):
   physics (``VehicleSim.measure`` + ``apply``) and the rest (the vehicle node's frames, checks and latency
   record, the in-thread hand-over); also its thread CPU time per period (what the load does not inflate);
 * two processes: ``abs-hil run --lockstep`` on the default unixdgram bus, recording off and on: the vehicle's
-  loop (plant report ``wall_s``) and the whole run (process start-up and outputs included);
+  loop (vehicle report ``wall_s``) and the whole run (process start-up and outputs included);
 * the floor of a two-process period: a raw Unix socketpair round trip between two processes (``bench/bus_latency.py``'s
   8-byte echo, p50), plus the offline period.
 
@@ -156,7 +156,7 @@ def two_process(path: Path, tmp: Path, record: bool) -> dict:
     s = run(RunOptions(scenario_path=path, out=tmp, bus="unixdgram", mode="lockstep", record=record, figures=False,
                        progress=False))
     wall = time.monotonic() - t0
-    loop = json.loads((tmp / "plant" / "plant_report.json").read_text())["wall_s"]
+    loop = json.loads((tmp / "vehicle" / "vehicle_report.json").read_text())["wall_s"]
     return {"simulated_s": s["simulated_s"], "steps": s["steps"], "loop_s": loop, "run_s": wall}
 
 

@@ -6,7 +6,7 @@
 Prints simulated seconds per wall second for: offline (no bus), in-process (both nodes in one thread,
 plant_hil.runs.inprocess), two processes over the default unixdgram bus, two processes over the remote bus
 (python-can-remote server on loopback). "run" is the runner's wall time (process start-up included), "loop" the
-vehicle's own lockstep loop (plant report wall_s). Recording (recorder process writing bus.asc/bus.log) is on
+vehicle's own lockstep loop (vehicle report wall_s). Recording (recorder process writing bus.asc/bus.log) is on
 unless --no-record. Bounded: each run is bounded by the runner's own timeout.
 """
 
@@ -29,8 +29,8 @@ from plant_hil.vehicle.scenario import load_scenario  # noqa: E402
 
 
 def _loop_wall(out: Path) -> float | None:
-    for name in ("report.json", "plant_report.json", "summary.json"):
-        p = out / "plant" / name
+    for name in ("report.json", "vehicle_report.json", "summary.json"):
+        p = out / "vehicle" / name
         if p.exists():
             try:
                 return float(json.loads(p.read_text())["wall_s"])

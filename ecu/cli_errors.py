@@ -1,4 +1,4 @@
-"""The one error path of the command-line programs (``abs-hil``, ``abs-ecu``, ``abs-plant``).
+"""The one error path of the command-line programs (``abs-hil``, ``abs-ecu``, ``abs-vehicle``).
 
 An error a user can cause ends in one line on stderr, ``PROG: error: WHAT``, naming the file or option, the field
 and what was expected, and an exit code: 2 for bad input (a file, an option, a field), 1 for the environment (a

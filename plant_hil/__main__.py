@@ -1,8 +1,9 @@
-"""`abs-plant` / `python -m plant_hil`: the vehicle as a process on the CAN bus.
+"""`abs-vehicle` / `python -m plant_hil`: the vehicle as a process on the CAN bus (`abs-vehicle`: the same command
+under its earlier name).
 
-Writes to --out on completion: plant_trace.csv (one row per control period), plant_report.json (outcome,
+Writes to --out on completion: vehicle_trace.csv (one row per control period), vehicle_report.json (outcome,
 frames, fallback, end-to-end latency, link-fault counters), latency.npz (per WheelSpeed frame: produced / wire /
-arrival / applied times and period indices, see plant_hil.jitter.latency), plant_loop.npz (real time: per-cycle
+arrival / applied times and period indices, see plant_hil.jitter.latency), vehicle_loop.npz (real time: per-cycle
 lateness/execution/period). ``--link-faults FILE.toml`` puts the delay/jitter/drop model of
 plant_hil.nodes.link_faults on the sensor and command paths (the vehicle is the rig's fault-insertion unit).
 A four-wheel scenario file (``vehicle = "four_wheel"``) runs the four-wheel vehicle
@@ -29,7 +30,7 @@ from ecu.rt.rt_options import CPU_LATENCY_HELP
 from ecu.typed_config import ConfigError
 from plant_hil.nodes.link_faults import load_link_faults
 from plant_hil.nodes.vehicle_node import VehicleNode
-from plant_hil.nodes.vehicle_outputs import write_plant_outputs
+from plant_hil.nodes.vehicle_outputs import write_vehicle_outputs
 from plant_hil.nodes.vehicle_runtime import run_lockstep, run_realtime
 from plant_hil.vehicle.scenario import load_scenario
 
@@ -37,7 +38,7 @@ logger = logging.getLogger(__name__)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="abs-plant", description="quarter-car vehicle process on the CAN bus")
+    p = argparse.ArgumentParser(prog="abs-vehicle", description="the vehicle process on the CAN bus")
     p.add_argument("scenario", type=Path, help="scenario TOML")
     p.add_argument("--bus", default=None,
                    help="unixdgram[:NAME] | socketcan[:vcan0] | remote[:URL] | virtual[:NAME] | any python-can "
@@ -62,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt", action="store_true",
                    help="real time: try SCHED_FIFO (--priority), CPU affinity (--cpu), mlockall, gc freeze and a CPU "
                         "latency request (--cpu-latency-us) for the vehicle's loop (what is granted is reported in "
-                        "plant_report.json)")
+                        "vehicle_report.json)")
     p.add_argument("--priority", type=int, default=70,
                    help="SCHED_FIFO priority with --rt (default 70: below the ECU's 80, above every SCHED_OTHER task)")
     p.add_argument("--cpu", type=int, default=None, help="CPU to pin the vehicle to with --rt (default: not pinned)")
@@ -92,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_cli_logging()
     # an error a user can cause (a bad $ABS_DBC, an unwritable --out): one line and exit 2 / 1 (ecu.cli_errors)
-    return run_guarded("abs-plant", lambda: _main(args), debug=args.debug)
+    return run_guarded("abs-vehicle", lambda: _main(args), debug=args.debug)
 
 
 def _main(args: argparse.Namespace) -> int:
@@ -102,11 +103,11 @@ def _main(args: argparse.Namespace) -> int:
 
     four_wheel = is_four_wheel_file(args.scenario)
     if args.sensor_faults is not None and not four_wheel:
-        print(f"abs-plant: error: --sensor-faults: only with a four-wheel scenario ({args.scenario} is not one)",
+        print(f"abs-vehicle: error: --sensor-faults: only with a four-wheel scenario ({args.scenario} is not one)",
               file=sys.stderr)
         return 2
     if four_wheel and (args.faults is not None or args.link_faults is not None):
-        print("abs-plant: error: --faults / --link-faults: not with a four-wheel scenario (the quarter car's "
+        print("abs-vehicle: error: --faults / --link-faults: not with a four-wheel scenario (the quarter car's "
               "fault-insertion unit)", file=sys.stderr)
         return 2
     try:
@@ -117,12 +118,12 @@ def _main(args: argparse.Namespace) -> int:
         else:
             scenario = load_scenario(args.scenario)
     except ConfigError as exc:
-        print(f"abs-plant: error: {exc}", file=sys.stderr)
+        print(f"abs-vehicle: error: {exc}", file=sys.stderr)
         return 2
     try:
         faults = load_link_faults(args.link_faults) if args.link_faults is not None else None
     except ConfigError as exc:
-        print(f"abs-plant: error: {exc}", file=sys.stderr)
+        print(f"abs-vehicle: error: {exc}", file=sys.stderr)
         return 2
     injector = None
     if args.faults is not None:
@@ -130,13 +131,13 @@ def _main(args: argparse.Namespace) -> int:
         from plant_hil.faults.injector import Injector
 
         if args.mode != "lockstep":
-            print("abs-plant: error: --faults: only with --mode lockstep (in real time the injector is a node of "
+            print("abs-vehicle: error: --faults: only with --mode lockstep (in real time the injector is a node of "
                   "its own: python -m plant_hil.faults.injector)", file=sys.stderr)
             return 2
         try:
             injector = Injector(load_fault_plan(args.faults))
         except ConfigError as exc:
-            print(f"abs-plant: error: {exc}", file=sys.stderr)
+            print(f"abs-vehicle: error: {exc}", file=sys.stderr)
             return 2
     sensor_faults = None
     if args.sensor_faults is not None:
@@ -145,14 +146,14 @@ def _main(args: argparse.Namespace) -> int:
         try:
             sensor_faults = load_sensor_faults(args.sensor_faults, scenario.run.control_period_s)
         except ConfigError as exc:
-            print(f"abs-plant: error: {exc}", file=sys.stderr)
+            print(f"abs-vehicle: error: {exc}", file=sys.stderr)
             return 2
     # a bad $ABS_DBC is bad input (exit 2), not a bus that failed
     filters = dbc.can_filters("BrakePressureCmd" if four_wheel else "BrakeCmd")
     try:
         bus = open_bus(args.bus, can_filters=filters)
     except Exception as exc:  # noqa: BLE001 - process boundary: any driver error opening the bus is exit 3 with its message
-        logger.error(f"abs-plant: error: cannot open bus: {exc}")
+        logger.error(f"abs-vehicle: error: cannot open bus: {exc}")
         return 3
     if args.ready_file:
         args.ready_file.write_text(str(time.time()))
@@ -177,7 +178,7 @@ def _main(args: argparse.Namespace) -> int:
     if args.start_file is not None and not wait_for_start(args.start_file, args.start_timeout_s, stop):
         shutdown_quietly(bus)
         if not stop():
-            logger.error(f"abs-plant: error: {args.start_file} did not appear within {args.start_timeout_s:g} s")
+            logger.error(f"abs-vehicle: error: {args.start_file} did not appear within {args.start_timeout_s:g} s")
         return 1
     t0 = time.monotonic()
     record = None
@@ -201,11 +202,11 @@ def _main(args: argparse.Namespace) -> int:
         args.injector_out.mkdir(parents=True, exist_ok=True)
         (args.injector_out / "injector_report.json").write_text(json.dumps(rep, indent=2) + "\n")
     if args.out:
-        write_plant_outputs(args.out, node, outcome, mode=args.mode, wall_s=wall, record=record,
-                            preroll_s=args.preroll_s if args.mode == "realtime" else 0.0, rt_report=rt_report,
-                            bus_stats=bus_stats)
+        write_vehicle_outputs(args.out, node, outcome, mode=args.mode, wall_s=wall, record=record,
+                              preroll_s=args.preroll_s if args.mode == "realtime" else 0.0, rt_report=rt_report,
+                              bus_stats=bus_stats)
     if outcome == "bus_lost":
-        logger.error(f"abs-plant: error: bus lost: {node.stats.error}")
+        logger.error(f"abs-vehicle: error: bus lost: {node.stats.error}")
         return 3
     return 0 if outcome == "finished" else 1
 

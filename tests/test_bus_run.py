@@ -136,7 +136,7 @@ def test_realtime_rt_run_reports_each_rt_option_of_both_loops(repo, tmp_path):
     run(RunOptions(scenario_path=data.folder("scenario") / "dry.toml", out=tmp_path, mode="realtime", rt=True,
                    figures=False, progress=False, record=False))
     ecu = json.loads((tmp_path / "ecu" / "ecu_report.json").read_text())["rt_options"]
-    plant = json.loads((tmp_path / "plant" / "plant_report.json").read_text())["rt_options"]
+    plant = json.loads((tmp_path / "vehicle" / "vehicle_report.json").read_text())["rt_options"]
     writable = os.access("/dev/cpu_dma_latency", os.W_OK)
     for rep in (ecu, plant):
         opt = rep["options"]["cpu_dma_latency"]

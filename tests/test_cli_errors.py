@@ -108,7 +108,7 @@ def test_the_nodes_report_a_bad_dbc_in_one_line(prog, tmp_path):
     env = dict(os.environ, ABS_DBC=str(path))
     r = subprocess.run([PY, *prog, "--out", str(tmp_path / "o")], env=env, capture_output=True, text=True,
                        timeout=60)
-    name = "abs-ecu" if prog[1] == "ecu" else "abs-plant"
+    name = "abs-ecu" if prog[1] == "ecu" else "abs-vehicle"
     assert r.returncode == 2, r.stderr
     assert str(path) in _one_error_line(r.stderr, name)
 

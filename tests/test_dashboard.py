@@ -338,7 +338,7 @@ def test_bus_replay_time_axis_is_time_since_braking_started(bus_replay):
     t_ns, v = r.scalars(SERIES["wheel_linear_speed_mps"].path)  # plant frames: by receive time
     assert np.all(np.abs(t_ns - np.array(cycles_ns(range(BUS_MS)))) < 0.2e6)  # just before the cycle's command
     assert v[0] == pytest.approx(100.0 * 0.3)
-    t_ns, sim = r.scalars(SERIES["plant_time_s"].path)
+    t_ns, sim = r.scalars(SERIES["vehicle_time_s"].path)
     assert np.all(np.abs(t_ns / 1e9 - sim) < 0.5e-3)  # plant time and the axis agree
 
 

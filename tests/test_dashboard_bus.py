@@ -65,7 +65,7 @@ def bus_run(tmp_path_factory):
     summary = run(RunOptions(scenario_path=scenario, out=out, mode="lockstep", bus="remote", dashboard=True,
                              figures=False, progress=False, timeout_s=240.0))
     ecu = json.loads((out / "ecu" / "ecu_report.json").read_text())
-    plant = json.loads((out / "plant" / "plant_report.json").read_text())
+    plant = json.loads((out / "vehicle" / "vehicle_report.json").read_text())
     return {"out": out, "summary": summary, "ecu": ecu, "plant": plant, "read": Rrd(out / "dashboard.rrd")}
 
 
@@ -121,7 +121,7 @@ def test_time_axis_is_summarys_time_since_braking_started(bus_run):
     assert list(t_ns) == [k * 1_000_000 for k in range(cycles)]
     t_ns, _ = r.scalars(SERIES["slip"].path)
     assert list(t_ns) == [k * 1_000_000 for k in range(0, cycles, 10)]
-    t_ns, sim_s = r.scalars(SERIES["plant_time_s"].path)  # the vehicle's own clock says the same
+    t_ns, sim_s = r.scalars(SERIES["vehicle_time_s"].path)  # the vehicle's own clock says the same
     np.testing.assert_allclose(t_ns / 1e9, sim_s, atol=0.5e-3)
 
 

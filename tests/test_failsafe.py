@@ -204,7 +204,7 @@ def _check_ecu_kill(out: Path, s: dict, max_fallback_s: float = 0.010):
     assert ev["action"] == "kill_ecu" and f["ecu_instances"][0]["exit_code"] == -9
     # conventional braking within 10 ms of simulated time after the dead ECU's last command in force
     assert kill["fallback_after_last_command_s"] is not None
-    plant = json.loads((out / "plant" / "plant_report.json").read_text())
+    plant = json.loads((out / "vehicle" / "vehicle_report.json").read_text())
     # Periods the vehicle integrated after a stall of its own (a loaded machine) hold the command in force and
     # do not age it (plant_hil.nodes.vehicle_runtime), so they may stand between the last command and the
     # fallback; none in lockstep. (+1e-9: simulated times are sums of 1 ms periods, so "exactly 10 periods"
@@ -212,13 +212,13 @@ def _check_ecu_kill(out: Path, s: dict, max_fallback_s: float = 0.010):
     held_s = plant["held_command_periods"] * 0.001
     assert 0 < kill["fallback_after_last_command_s"] <= max_fallback_s + held_s + 1e-9, (kill, held_s)
     # ... and it holds: every period after it is conventional braking at the driver's demand
-    tr = read_trace(out / "plant", "plant_trace.csv")
+    tr = read_trace(out / "vehicle", "vehicle_trace.csv")
     i = int(np.searchsorted(tr["time_s"], kill["first_fallback_s"] - 1e-9))
     assert np.all(tr["fallback_active"][i:] == 1.0)
     assert np.allclose(tr["torque_cmd_rx_nm"][i:], 2000.0)  # the paper scenario: driver demand 2000 N m
     assert np.all(tr["abs_active"][i:] == 0.0)
     # the run completed: the car stopped, and the bus log reads to its last frame
-    assert s["stop_distance_m"] is not None and s["plant_outcome"] == "finished"
+    assert s["stop_distance_m"] is not None and s["vehicle_outcome"] == "finished"
     for name in ("bus.log", "bus.asc"):
         frames = _log_is_readable_to_the_end(out / name)
         wheel = [m for m in frames if m.arbitration_id == dbc.frame_id("WheelSpeed")]
@@ -251,9 +251,9 @@ def test_ecu_restart_brings_abs_back(tmp_path):
     f = s["faults"]
     assert [e["action"] for e in f["events"]] == ["kill_ecu", "restart_ecu"]
     assert len(f["ecu_instances"]) == 2 and f["ecu_instances"][0]["exit_code"] == -9
-    held_s = json.loads((tmp_path / "plant" / "plant_report.json").read_text())["held_command_periods"] * 0.001
+    held_s = json.loads((tmp_path / "vehicle" / "vehicle_report.json").read_text())["held_command_periods"] * 0.001
     assert 0 < f["ecu_kills"][0]["fallback_after_last_command_s"] <= 0.010 + held_s + 1e-9  # see _check_ecu_kill
-    tr = read_trace(tmp_path / "plant", "plant_trace.csv")
+    tr = read_trace(tmp_path / "vehicle", "vehicle_trace.csv")
     restart_s = f["events"][1]["sim_s"]
     after = tr["time_s"] > restart_s
     # the new ECU starts WAITING, sees the sensor, and the vehicle takes its commands again: ABS regulates
@@ -273,12 +273,12 @@ def test_bus_server_death_every_node_reports_and_exits_nonzero(tmp_path, sig, mo
     s = run(RunOptions(scenario_path=data.folder("scenario") / "paper.toml", out=tmp_path / "run", bus="remote",
                        mode=mode, figures=False, progress=False, faults=faults))
     stop = s["faults"]["bus_stop"]
-    assert set(stop["nodes"]) == {"recorder", "ecu", "plant"}
+    assert set(stop["nodes"]) == {"recorder", "ecu", "vehicle"}
     for name, e in stop["nodes"].items():
         assert e["exit_code"] == 3, (name, e)  # bus lost
         assert e["exit_after_s"] is not None and e["exit_after_s"] <= 5.0, (name, e)
         assert "bus lost" in e["said"], (name, e)
-    assert s["plant_outcome"] == "bus_lost" and s["ecu_outcome"] == "bus_lost"
+    assert s["vehicle_outcome"] == "bus_lost" and s["ecu_outcome"] == "bus_lost"
     # no orphan: every process of the run is gone, and nothing listens on the server's port any more
     pids = [p["pid"] for p in s["faults"]["ecu_instances"]] + [s["faults"]["events"][0]["pid"]]
     assert not any(alive(p) for p in pids)

@@ -533,7 +533,7 @@ def test_path_tables_go_to_the_vehicle_link_faults(repo, tmp_path):
     s = run(RunOptions(scenario_path=data.folder("scenario") / "dry.toml", out=tmp_path / "run", bus="remote",
                        mode="realtime", figures=False, progress=False, record=False, faults=faults))
     assert (tmp_path / "run" / "link_faults.toml").exists()
-    plant = json.loads((tmp_path / "run" / "plant" / "plant_report.json").read_text())
+    plant = json.loads((tmp_path / "run" / "vehicle" / "vehicle_report.json").read_text())
     assert plant["link_faults"]["sensor_path"]["dropped"] > 20
     ecu = json.loads((tmp_path / "run" / "ecu" / "ecu_report.json").read_text())["counters"]
     # dropped sensor frames show at the ECU as alive-counter gaps (within max delta: accepted, counted as lost)

@@ -51,7 +51,7 @@ def _assert_like_clean(s: dict, clean: dict, what: str) -> None:
 
 def _reports(out: Path) -> tuple[dict, dict, dict]:
     ecu = json.loads((out / "ecu" / "ecu_report.json").read_text())["counters"]
-    plant = json.loads((out / "plant" / "plant_report.json").read_text())
+    plant = json.loads((out / "vehicle" / "vehicle_report.json").read_text())
     inj = json.loads((out / "injector" / "injector_report.json").read_text())
     return ecu, plant, inj
 
@@ -112,9 +112,9 @@ def test_every_shipped_fault_file(tmp_path, clean, path):
     if path.name in REMOVES:
         assert plan.events  # the file removes the ECU or the bus: what the report says must be what happened
         if plan.stops_bus:
-            assert s["plant_outcome"] == "bus_lost"
+            assert s["vehicle_outcome"] == "bus_lost"
             return
-        tr = read_trace(tmp_path / "run" / "plant", "plant_trace.csv")
+        tr = read_trace(tmp_path / "run" / "vehicle", "vehicle_trace.csv")
         assert s["fallback_periods"] == int(np.count_nonzero(tr["fallback_active"] > 0.5)) > 0
         kill_s = plan.events[0].at_s
         assert s["first_fallback_s"] >= kill_s
@@ -125,7 +125,7 @@ def test_every_shipped_fault_file(tmp_path, clean, path):
         return
     if path.name in LOSES_SENSOR:
         ecu = json.loads((tmp_path / "run" / "ecu" / "ecu_report.json").read_text())["counters"]
-        plant = json.loads((tmp_path / "run" / "plant" / "plant_report.json").read_text())
+        plant = json.loads((tmp_path / "run" / "vehicle" / "vehicle_report.json").read_text())
         lost = plant["frames"]["wheel_speed_produced"] - plant["frames"]["wheel_speed_sent"]
         # every frame that reached the ECU was accepted or rejected by its cause (a counter jump past a gap)
         assert lost > 0 and ecu["accepted_frames"] + ecu["rejected_frames"] == plant["frames"]["wheel_speed_sent"]
@@ -134,7 +134,7 @@ def test_every_shipped_fault_file(tmp_path, clean, path):
         assert ecu["cycles"] == plant["frames"]["wheel_speed_produced"]
         # ... and it failed safe on them; the vehicle then braked conventionally, as its report says
         assert ecu["failsafe_entered"] >= 1
-        tr = read_trace(tmp_path / "run" / "plant", "plant_trace.csv")
+        tr = read_trace(tmp_path / "run" / "vehicle", "vehicle_trace.csv")
         assert s["fallback_periods"] == int(np.count_nonzero(tr["fallback_active"] > 0.5)) > 0
         return
     assert plan.injects
@@ -211,7 +211,7 @@ def test_random_fault_mixes_never_use_an_invalid_frame_and_keep_the_stop(tmp_pat
     s = _lockstep(tmp / "run", f, record=True)
     out = tmp / "run"
     ecu = json.loads((out / "ecu" / "ecu_report.json").read_text())["counters"]
-    genuine = np.load(out / "plant" / "latency.npz")["payload"]
+    genuine = np.load(out / "vehicle" / "latency.npz")["payload"]
     # The ECU's receive check, replayed over the bus log (every WheelSpeed-ID frame comes from the rig's
     # loop in lockstep, so the log has the ECU's order): what it accepts is what the ECU used.
     safety = SafetyConfig()
@@ -229,7 +229,7 @@ def test_random_fault_mixes_never_use_an_invalid_frame_and_keep_the_stop(tmp_pat
         _assert_like_clean(s, clean, json.dumps(doc))
     else:
         # The vehicle braked conventionally (the ECU stopped answering, or said FailSafe): the report says so.
-        tr = read_trace(out / "plant", "plant_trace.csv")
+        tr = read_trace(out / "vehicle", "vehicle_trace.csv")
         assert s["fallback_periods"] == int(np.count_nonzero(tr["fallback_active"] > 0.5))
         assert s["first_fallback_s"] is not None and math.isfinite(s["stop_distance_m"])
     PROPERTY_RUNS["n"] += 1

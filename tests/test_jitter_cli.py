@@ -52,11 +52,11 @@ def _fake_run(tmp_path, late_ns, work_ns):
 
     rec = loop.run(cycle, t0_ns=ft.t0)
     (tmp_path / "ecu").mkdir()
-    (tmp_path / "plant").mkdir()
+    (tmp_path / "vehicle").mkdir()
     np.savez(tmp_path / "ecu" / "ecu_loop.npz", lateness_ns=rec.lateness_ns, execution_ns=rec.execution_ns,
              period_ns=rec.actual_period_ns, deadline_index=rec.deadline_index)
     (tmp_path / "ecu" / "ecu_report.json").write_text(json.dumps({"loop": rec.counts(), "rt_options": None}))
-    (tmp_path / "plant" / "plant_report.json").write_text(json.dumps({"loop": None}))
+    (tmp_path / "vehicle" / "vehicle_report.json").write_text(json.dumps({"loop": None}))
     return rec
 
 
@@ -165,15 +165,15 @@ def test_offline_sweep_writes_figure_and_points(tmp_path, repo):
 
 
 def test_lockstep_over_the_remote_bus_delays_every_answer_exactly(tmp_path, repo):
-    """The vehicle process applies --link-faults given through RunOptions.extra_plant_args, exactly."""
+    """The vehicle process applies --link-faults given through RunOptions.extra_vehicle_args, exactly."""
     from plant_hil.runs.runner import RunOptions, run
 
     scen = derive_scenario(data.folder("scenario") / "dry.toml", tmp_path / "s.toml", rate_hz=1000, seconds=0.3)
     faults = tmp_path / "faults.toml"
     faults.write_text("[sensor_path]\ndelay_ms = 2.0\n[command_path]\ndelay_ms = 3.0\n")
     run(RunOptions(scenario_path=scen, out=tmp_path / "run", bus="remote", mode="lockstep", record=False,
-                   figures=False, progress=False, extra_plant_args=["--link-faults", str(faults)]))
-    rep = json.loads((tmp_path / "run" / "plant" / "plant_report.json").read_text())
+                   figures=False, progress=False, extra_vehicle_args=["--link-faults", str(faults)]))
+    rep = json.loads((tmp_path / "run" / "vehicle" / "vehicle_report.json").read_text())
     per = rep["end_to_end"]["periods"]
     assert per["count"] > 250 and per["min_ns"] == per["max_ns"] == 5
     assert rep["link_faults"]["sensor_path"]["delay_ns"]["max"] == 2_000_000

@@ -36,7 +36,7 @@ def test_ctrl_c_stops_every_process(repo, tmp_path):
                             text=True)
     # wait until the vehicle runs (its stderr log appears once the ECU is ready), bounded
     deadline = time.monotonic() + 60
-    while not (tmp_path / "plant.stderr.log").exists() and time.monotonic() < deadline and proc.poll() is None:
+    while not (tmp_path / "vehicle.stderr.log").exists() and time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.05)
     assert proc.poll() is None, proc.communicate()
     time.sleep(1.0)

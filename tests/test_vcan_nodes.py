@@ -165,7 +165,7 @@ def lockstep_on_vcan(tmp_path_factory, short_scenario_path) -> LoggedRun:
                     timeout_s=RUN_TIMEOUT_S,
                     # the ECU waits for the vehicle process to start, which takes long in the guest
                     extra_ecu_args=["--idle-timeout-s", str(RUN_TIMEOUT_S)],
-                    extra_plant_args=["--lockstep-timeout-s", str(LOCKSTEP_TIMEOUT_S)],
+                    extra_vehicle_args=["--lockstep-timeout-s", str(LOCKSTEP_TIMEOUT_S)],
                 ))
             except Exception as exc:  # RunError and friends: reported by the tests below
                 error = f"{type(exc).__name__}: {exc}"

@@ -38,6 +38,8 @@ OPERATORS = {"&&", "||", ";", "|", "&", ";;"}
 SHELL_BUILTINS = {"export", "cd", "wait", "kill", "true", "false", "set", "unset"}
 STANDARD = {"sleep", "head", "tail", "cat", "echo", "mkdir", "ls", "rm", "cp", "sudo", "modprobe", "ip", "git",
             "dask"}
+#: The console scripts the project installs (abs-plant: the earlier name of abs-vehicle).
+COMMANDS = {"abs-hil", "abs-ecu", "abs-vehicle", "abs-plant"}
 
 
 @dataclass(frozen=True)
@@ -122,9 +124,9 @@ def check_command(words: list[str], root: Path = REPO) -> str | None:
     if not words:
         return None
     name, args = Path(words[0]).name, words[1:]
-    if words[0].startswith(".venv/bin/") and name not in {"python", "pip", "abs-hil", "abs-ecu", "abs-plant"}:
+    if words[0].startswith(".venv/bin/") and name not in {"python", "pip", *COMMANDS}:
         return f"{words[0]}: not a command this project installs"
-    if name in {"abs-hil", "abs-ecu", "abs-plant"} and words[0] != f".venv/bin/{name}":
+    if name in COMMANDS and words[0] != f".venv/bin/{name}":
         # README's set-up does not activate the venv: at the repository root the command is .venv/bin/NAME
         return f"{words[0]}: write .venv/bin/{name} (the venv of README's set-up is not on PATH)"
     if name == "abs-hil":

@@ -77,6 +77,6 @@ def run(args) -> int:
         print(f"abs-hil jitter: error: {exc}", file=sys.stderr)
         return 1
     print(format_report(doc))
-    files = ["jitter.json", "timing.json", *doc.get("figures", []), "ecu/ecu_loop.npz", "plant/latency.npz"]
+    files = ["jitter.json", "timing.json", *doc.get("figures", []), "ecu/ecu_loop.npz", "vehicle/latency.npz"]
     print(f"-> {args.out}/ ({', '.join(files)})")
     return 0

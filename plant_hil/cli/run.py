@@ -63,7 +63,7 @@ def register(sub) -> None:
     p.add_argument("--rt", dest="rt", action="store_true", default=None,
                    help="default in real time: ECU and vehicle try SCHED_FIFO (80 / 70), both pinned to the last CPU, "
                         "mlockall, gc freeze and a CPU latency request; what is granted is reported (ecu_report.json, "
-                        "plant_report.json), a refusal only costs jitter")
+                        "vehicle_report.json), a refusal only costs jitter")
     p.add_argument("--no-rt", dest="rt", action="store_false",
                    help="SCHED_OTHER for both loops (what an unprivileged user gets anyway)")
     p.add_argument("--cpu-latency-us", type=int, default=0,

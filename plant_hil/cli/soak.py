@@ -25,6 +25,7 @@ from pathlib import Path
 from ecu.typed_config import ConfigError
 from plant_hil.faults.config import load_fault_plan
 from plant_hil.nodes.bus_server import BusServer
+from plant_hil.nodes.vehicle_files import REPORT, VEHICLE_DIR, process_file
 from plant_hil.runs.processes import ProcessSet, RunError, tail
 from plant_hil.vehicle.scenario import load_scenario
 
@@ -112,8 +113,8 @@ def run(args) -> int:
         spec = private_run_spec(bus)  # "unixdgram": the soak's own bus directory, removed at the end
     failures: list[str] = []
     stops: list[dict] = []
-    plant_frames: dict[str, int] = {}
-    plant_rejects: dict[str, int] = {}
+    vehicle_frames: dict[str, int] = {}
+    vehicle_rejects: dict[str, int] = {}
     fallback_periods = caught_up = 0
     rss: dict[str, dict] = {}
     t0 = time.monotonic()
@@ -142,11 +143,11 @@ def run(args) -> int:
         next_progress = t_start + 60.0
         i = 0
         while time.monotonic() < deadline:
-            pdir = out / "plant"
-            plant = procs.start(f"plant_{i:03d}", ["-m", "plant_hil", str(scenario_path), "--bus", spec, "--mode",
+            pdir = out / VEHICLE_DIR
+            vehicle = procs.start(f"vehicle_{i:03d}", ["-m", "plant_hil", str(scenario_path), "--bus", spec, "--mode",
                                                    "realtime", "--out", str(pdir)])
             vdl = time.monotonic() + vehicle_timeout_s
-            while plant.proc.poll() is None:
+            while vehicle.proc.poll() is None:
                 if time.monotonic() > vdl:
                     raise RunError(f"vehicle {i} did not finish within {vehicle_timeout_s:.0f} s")
                 for c in procs.children:
@@ -155,20 +156,20 @@ def run(args) -> int:
                 if i == 0 and "start" not in rss and time.monotonic() - t_start > 3.0:
                     rss["start"] = {n: rss_kib(p) for n, p in long_lived.items()}
                 time.sleep(0.05)
-            procs.children.remove(plant)
-            if plant.proc.returncode != 0:
-                failures.append(f"vehicle {i} exited with {plant.proc.returncode}: {tail(plant.stderr_path)}")
+            procs.children.remove(vehicle)
+            if vehicle.proc.returncode != 0:
+                failures.append(f"vehicle {i} exited with {vehicle.proc.returncode}: {tail(vehicle.stderr_path)}")
                 break
-            rep = json.loads((pdir / "plant_report.json").read_text())
+            rep = json.loads(process_file(pdir, REPORT).read_text())
             fr = rep["frames"]
-            _add(plant_frames, {k: v for k, v in fr.items() if isinstance(v, int)})
-            _add(plant_rejects, fr.get("command_rejected_by_cause", {}))
+            _add(vehicle_frames, {k: v for k, v in fr.items() if isinstance(v, int)})
+            _add(vehicle_rejects, fr.get("command_rejected_by_cause", {}))
             fallback_periods += rep["fallback_periods"]
             caught_up += rep.get("caught_up_periods", 0)
             v = rep["vehicle"]
             stops.append({"i": i, "stop_time_s": v["stop_time_s"], "stop_distance_m": v["stop_distance_m"],
                           "fallback_periods": rep["fallback_periods"]})
-            plant.stderr_path.unlink(missing_ok=True)
+            vehicle.stderr_path.unlink(missing_ok=True)
             i += 1
             if time.monotonic() >= next_progress:
                 next_progress += 60.0
@@ -192,14 +193,14 @@ def run(args) -> int:
             server.stop()
         release_run_spec(spec)
     args.bus = spec
-    report = _report(out, args, plan, stops, plant_frames, plant_rejects, fallback_periods, caught_up, rss,
+    report = _report(out, args, plan, stops, vehicle_frames, vehicle_rejects, fallback_periods, caught_up, rss,
                      soak_wall_s, failures)
     (out / "soak_report.json").write_text(json.dumps(report, indent=2) + "\n")
     print(format_report(report))
     return 0 if not report["failures"] and report["balanced"] else 1
 
 
-def _report(out: Path, args, plan, stops, plant_frames, plant_rejects, fallback_periods, caught_up, rss, wall_s,
+def _report(out: Path, args, plan, stops, vehicle_frames, vehicle_rejects, fallback_periods, caught_up, rss, wall_s,
             failures) -> dict:
     ecu_path, inj_path = out / "ecu" / "ecu_report.json", out / "injector" / "injector_report.json"
     ecu = json.loads(ecu_path.read_text()) if ecu_path.exists() else {}
@@ -208,8 +209,8 @@ def _report(out: Path, args, plan, stops, plant_frames, plant_rejects, fallback_
     loop = ecu.get("loop") or {}
     # Frames on the WheelSpeed ID that reached the ECU's filter: the vehicles' and the injector's copies.
     to_ecu_injected = sum(s["sent"] for s in inj["sent"] if s.get("frame") == "WheelSpeed")
-    to_plant_injected = sum(s["sent"] for s in inj["sent"] if s.get("frame") == "BrakeCmd")
-    ws_sent = plant_frames.get("wheel_speed_sent", 0)
+    to_vehicle_injected = sum(s["sent"] for s in inj["sent"] if s.get("frame") == "BrakeCmd")
+    ws_sent = vehicle_frames.get("wheel_speed_sent", 0)
     ecu_seen = ec.get("accepted_frames", 0) + ec.get("rejected_frames", 0)
     expected_by_cause = {}
     for s in inj["sent"]:
@@ -257,11 +258,11 @@ def _report(out: Path, args, plan, stops, plant_frames, plant_rejects, fallback_
             "stops": len(stops), "stop_distance_m": [min(dist), max(dist)] if dist else None,
             "not_stopped": sum(1 for s in stops if s["stop_distance_m"] is None),
             "rss": rss,
-            "frames": {"vehicle": plant_frames, "vehicle_cmd_rejected_by_cause": plant_rejects,
+            "frames": {"vehicle": vehicle_frames, "vehicle_cmd_rejected_by_cause": vehicle_rejects,
                        "vehicle_fallback_periods": fallback_periods, "vehicle_caught_up_periods": caught_up,
                        "injector_sent": {s["table"] + " " + s["kind"] + (f" {s['frame']}" if s.get("frame") else ""):
                                          s["sent"] for s in inj["sent"]},
-                       "injector_sent_to_ecu": to_ecu_injected, "injector_sent_to_vehicle": to_plant_injected,
+                       "injector_sent_to_ecu": to_ecu_injected, "injector_sent_to_vehicle": to_vehicle_injected,
                        "ecu": {k: ec.get(k) for k in ("cycles", "samples_used", "accepted_frames", "rejected_frames",
                                                       "rejected_by_cause", "dropped_in_burst", "failsafe_entered",
                                                       "failsafe_recovered", "overruns")}},

@@ -309,7 +309,7 @@ class BusListener:
         # is its exact ECU time (and origin = cycle - SimTime exactly). Real time: by timestamp.
         t = self._truth_time(rx, r.sim_time_s)
         self.batcher.add("PlantTruth", t, {
-            "plant_time_s": r.sim_time_s, "distance_m": r.stop_distance_m, "mu_true": r.mu_true,
+            "vehicle_time_s": r.sim_time_s, "distance_m": r.stop_distance_m, "mu_true": r.mu_true,
             "slip_true": r.slip_true, "torque_applied_nm": r.torque_applied_nm,
             "fallback_active": 1.0 if r.fallback_active else 0.0,
         })

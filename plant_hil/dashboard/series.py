@@ -62,9 +62,9 @@ SERIES: dict[str, Series] = {
     "theta_ls": Series("/aux/theta_ls", "θ LS estimate", _GREY),
     "u_a_nm": Series("/aux/u_a_nm", "u_a (adaptive part) [N m]", _GREY),
     "u_s_nm": Series("/aux/u_s_nm", "u_s (switching part) [N m]", _GREY),
-    "fallback_active": Series("/flags/fallback_active", "plant fallback braking", _GREY, step=True),
+    "fallback_active": Series("/flags/fallback_active", "vehicle fallback braking", _GREY, step=True),
     # Bus-only signals (dbc/abs.dbc), logged by bus_listener; the trace.csv contract does not have them.
-    "slip_true": Series("/slip/true", "true slip (plant)", _GREEN),
+    "slip_true": Series("/slip/true", "true slip (vehicle)", _GREEN),
     "brake_demand_nm": Series("/torque/driver_demand", "driver demand [N m]", _GREY),
     "wake_lateness_max_us": Series("/timing/wake_lateness_max", "wake lateness, max of 10 cycles [µs]", _ORANGE),
     "exec_time_max_us": Series("/timing/exec_time_max", "execution time, max of 10 cycles [µs]", _BLUE),
@@ -74,7 +74,7 @@ SERIES: dict[str, Series] = {
                               _ORANGE, step=True),
     "dash_rejected_frames": Series("/counters/dash_rejected_frames", "frames rejected by the dashboard", _GREY,
                                    step=True),
-    "plant_time_s": Series("/aux/plant_time_s", "plant simulation time [s]", _GREY),
+    "vehicle_time_s": Series("/aux/vehicle_time_s", "vehicle simulation time [s]", _GREY),
     # EcuRxDiag: the ECU's rejected frames by cause (rolling, mod 256)
     **{f"rx_{cause}": Series(f"/counters/rx/{cause}", f"ECU rejected: {cause.replace('_', ' ')} (mod 256)", _GREY,
                              step=True)

@@ -56,7 +56,7 @@ def end_to_end_ns(arrays: Mapping[str, Any], which: str = "arrival") -> np.ndarr
 
 
 def latency_report(arrays: Mapping[str, Any], period_ns: int, miss_threshold_ns: int | None = None) -> dict:
-    """The ``end_to_end`` block of timing.json / plant_report.json (ns; see the module docstring).
+    """The ``end_to_end`` block of timing.json / vehicle_report.json (ns; see the module docstring).
 
     ``miss_threshold_ns``: count end-to-end (arrival) samples above it (e.g. one period); None: no count.
     """

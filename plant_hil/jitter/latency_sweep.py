@@ -106,6 +106,7 @@ def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, 
                 summary, measured, rdir = row, None, None
                 fallback = None
             elif backend == "remote":
+                from plant_hil.nodes.vehicle_files import REPORT, vehicle_file
                 from plant_hil.runs.runner import RunOptions, run
 
                 run_dir.mkdir(parents=True, exist_ok=True)
@@ -113,8 +114,8 @@ def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, 
                                                                                         mapping))]
                 summary = run(RunOptions(scenario_path=scenario_path, out=run_dir, controller=kind, bus="remote",
                                          mode="lockstep", record=False, figures=False, progress=False,
-                                         extra_plant_args=extra))
-                rep = json.loads((run_dir / "plant" / "plant_report.json").read_text())
+                                         extra_vehicle_args=extra))
+                rep = json.loads(vehicle_file(run_dir, REPORT).read_text())
                 per = rep["end_to_end"]["periods"]
                 measured = {"count": per["count"], "min": per["min_ns"], "p50": per["p50_ns"], "max": per["max_ns"]}
                 if per["count"] and not (per["min_ns"] == per["max_ns"] == expected):

@@ -2,7 +2,7 @@
 
 One run = ``plant_hil.runs.runner.run`` in real time on a copy of the scenario with the asked rate and length
 (``derive_scenario``), then ``analyse_run`` on what the processes recorded in their preallocated arrays
-(ECU: ``ecu/ecu_loop.npz`` per cycle; vehicle: ``plant/latency.npz`` per sensor frame), then cyclictest with the
+(ECU: ``ecu/ecu_loop.npz`` per cycle; vehicle: ``vehicle/latency.npz`` per sensor frame), then cyclictest with the
 same period and policy (``plant_hil.jitter.cyclictest``), run after the HIL run, never beside it: on 2 cores
 the two would disturb each other. Histograms and statistics are built after the run, never in the loop.
 
@@ -27,6 +27,8 @@ import numpy as np
 from plant_hil.jitter.hot_cycle import hot_cycle_ns, hot_ratios
 from plant_hil.jitter.latency import latency_report
 from plant_hil.jitter.stats import histogram_png, timing_report
+from plant_hil.nodes import vehicle_files as files
+from plant_hil.nodes.vehicle_files import vehicle_file
 from plant_hil.sweep import toml_writer
 
 __all__ = ["JitterOptions", "derive_scenario", "dump_toml", "analyse_run", "percentile_ratios", "run_jitter",
@@ -143,9 +145,9 @@ def _loop_record(npz: Path, loop: Mapping[str, Any]) -> SimpleNamespace:
 
 
 def analyse_run(run_dir: Path, period_ns: int, miss_threshold_ns: int) -> dict:
-    """Statistics of a finished real-time run folder (``ecu/``, ``plant/`` as the runner leaves them)."""
+    """Statistics of a finished real-time run folder (``ecu/``, ``vehicle/`` as the runner leaves them)."""
     ecu_report = json.loads((run_dir / "ecu" / "ecu_report.json").read_text())
-    plant_report = json.loads((run_dir / "plant" / "plant_report.json").read_text())
+    vehicle_report = json.loads(vehicle_file(run_dir, files.REPORT).read_text())
     doc: dict = {"period_ns": int(period_ns), "miss_threshold_ns": int(miss_threshold_ns)}
     loop = ecu_report.get("loop")
     npz = run_dir / "ecu" / "ecu_loop.npz"
@@ -154,20 +156,20 @@ def analyse_run(run_dir: Path, period_ns: int, miss_threshold_ns: int) -> dict:
     doc["ecu_loop_config"] = ecu_report.get("loop_config")
     doc["ecu_sync"] = (loop or {}).get("sync")
     doc["ecu_rejected_by_cause"] = (ecu_report.get("counters") or {}).get("rejected_by_cause")
-    doc["vehicle_stalls"] = {k: plant_report.get(k) for k in ("stalls", "longest_stall_periods", "caught_up_periods",
+    doc["vehicle_stalls"] = {k: vehicle_report.get(k) for k in ("stalls", "longest_stall_periods", "caught_up_periods",
                                                                "held_command_periods")}
-    lat = run_dir / "plant" / "latency.npz"
+    lat = vehicle_file(run_dir, files.LATENCY)
     if lat.exists():
         doc["end_to_end"] = latency_report(dict(np.load(lat)), period_ns, period_ns)
     else:
         doc["end_to_end"] = None
-    ploop = plant_report.get("loop")
-    pnpz = run_dir / "plant" / "plant_loop.npz"
-    doc["plant"] = timing_report(_loop_record(pnpz, ploop), period_ns, miss_threshold_ns) if ploop and pnpz.exists() else None
-    doc["vehicle"] = plant_report.get("vehicle")
-    doc["plant_frames"] = plant_report.get("frames")
-    doc["link_faults"] = plant_report.get("link_faults")
-    doc["caught_up_periods"] = plant_report.get("caught_up_periods")
+    ploop = vehicle_report.get("loop")
+    pnpz = vehicle_file(run_dir, files.LOOP)
+    doc["vehicle_loop"] = timing_report(_loop_record(pnpz, ploop), period_ns, miss_threshold_ns) if ploop and pnpz.exists() else None
+    doc["vehicle"] = vehicle_report.get("vehicle")
+    doc["vehicle_frames"] = vehicle_report.get("frames")
+    doc["link_faults"] = vehicle_report.get("link_faults")
+    doc["caught_up_periods"] = vehicle_report.get("caught_up_periods")
     return doc
 
 
@@ -190,12 +192,12 @@ def run_jitter(opts: JitterOptions) -> dict:
     period_ns = round(opts.period_s * 1e9)
     thr_ns = round(opts.threshold_us * 1e3)
     ecu_args = ["--sync", opts.sync, "--priority", str(opts.priority)] + (["--cpu", str(opts.cpu)] if opts.cpu is not None else [])
-    plant_args = ["--link-faults", str(opts.link_faults)] if opts.link_faults is not None else []
+    vehicle_args = ["--link-faults", str(opts.link_faults)] if opts.link_faults is not None else []
     load_before = _loadavg()
     summary = run(RunOptions(scenario_path=scen, out=out, controller=opts.controller, bus=opts.bus,
                              mode="realtime", record=opts.record, rt=(opts.policy == "fifo"), loop=opts.loop,
                              precise_margin_us=opts.precise_margin_us, miss_threshold_us=opts.threshold_us,
-                             figures=False, extra_ecu_args=ecu_args, extra_plant_args=plant_args,
+                             figures=False, extra_ecu_args=ecu_args, extra_vehicle_args=vehicle_args,
                              cpu_latency_us=opts.cpu_latency_us,
                              progress=opts.progress))
     doc = analyse_run(out, period_ns, thr_ns)
@@ -233,7 +235,7 @@ def run_jitter(opts: JitterOptions) -> dict:
         "ratio_to_cyclictest": percentile_ratios(lat, cyc.summary if cyc is not None else None),
         "execution_to_hot_cycle": hot,
         "files": {"ecu_per_cycle": "ecu/ecu_loop.npz (lateness_ns, execution_ns, period_ns, deadline_index)",
-                  "per_sensor_frame": "plant/latency.npz (produced/wire/arrival/applied _ns, k_produced, k_applied)"},
+                  "per_sensor_frame": "vehicle/latency.npz (produced/wire/arrival/applied _ns, k_produced, k_applied)"},
     }
     if opts.figures:
         doc["figures"] = _figures(out, doc, cyc)
@@ -261,11 +263,11 @@ def _figures(out: Path, doc: dict, cyc) -> list[str]:
                        ("period_ns", "ECU actual period (wake to wake)")):
         vals = d[key][1:] if key == "period_ns" else d[key]
         paths.append(histogram_png(vals, out / f"jitter_{key[:-3]}.png", f"{title}, {tag}"))
-    lat = out / "plant" / "latency.npz"
+    lat = vehicle_file(out, files.LATENCY)
     if lat.exists():
         e2e = end_to_end_ns(dict(np.load(lat)), "arrival")
         paths.append(histogram_png(e2e, out / "jitter_end_to_end.png",
-                                   f"End-to-end latency (sensor send -> command at plant), {tag}", max_bins=5000))
+                                   f"End-to-end latency (sensor send -> command at the vehicle), {tag}", max_bins=5000))
     if cyc is not None and cyc.values_ns is not None:
         paths.append(histogram_png(cyc.values_ns, out / "jitter_cyclictest.png",
                                    f"cyclictest latency ({cyc.policy}), {rate:g} Hz"))
@@ -345,7 +347,7 @@ def format_report(doc: dict) -> str:
         lines.append(f"  unanswered {ee['unanswered']}: ECU rejected {doc.get('ecu_rejected_by_cause') or {}} (a vehicle "
                      f"stall that skips n >= 2 deadlines jumps the alive counter by n + 1 > the E2E max delta 2: the "
                      f"next 2 frames are refused, then resynced); vehicle stalls {vs.get('stalls')}, longest {vs.get('longest_stall_periods')} periods")
-    pl = doc.get("plant")
+    pl = doc.get("vehicle_loop")
     if pl:
         lines.append(f"  vehicle loop: cycles {pl['cycles']}, late {pl['late_cycles']}, skipped {pl['skipped_cycles']}, "
                      f"miss rate {100 * (pl['miss_rate'] or 0):.3f} %, lateness p50 {_us(pl['lateness']['p50_ns'])} "

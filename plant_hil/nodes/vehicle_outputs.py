@@ -1,4 +1,5 @@
-"""What the vehicle process writes into its folder: plant_trace.csv, plant_report.json, latency.npz, plant_loop.npz.
+"""What the vehicle process writes into its folder: vehicle_trace.csv, vehicle_report.json, latency.npz,
+vehicle_loop.npz (their names in ``plant_hil.nodes.vehicle_files``).
 
 Shared by the vehicle process (``plant_hil.__main__``) and the in-process runs (``plant_hil.runs.inprocess``).
 """
@@ -14,16 +15,17 @@ from ecu.comms.codec import RejectReason
 from ecu.kernels import kernels
 from ecu.measurement import write_columns_csv
 from plant_hil.jitter.latency import latency_report
+from plant_hil.nodes import vehicle_files as files
 from plant_hil.nodes.vehicle_node import VehicleNode
 from plant_hil.vehicle import model
 
 
-def write_plant_outputs(out: Path, node: VehicleNode, outcome: str, *, mode: str, wall_s: float, record=None,
-                        preroll_s: float = 0.0, rt_report=None, bus_stats: dict | None = None) -> None:
-    """plant_trace.csv, plant_report.json, latency.npz and (real time) plant_loop.npz into ``out``."""
+def write_vehicle_outputs(out: Path, node: VehicleNode, outcome: str, *, mode: str, wall_s: float, record=None,
+                          preroll_s: float = 0.0, rt_report=None, bus_stats: dict | None = None) -> None:
+    """vehicle_trace.csv, vehicle_report.json, latency.npz and (real time) vehicle_loop.npz into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     st = node.stats
-    write_columns_csv(out / "plant_trace.csv", node.veh.trace())
+    write_columns_csv(out / files.TRACE, node.veh.trace())
     arrays = node.latency_arrays()
     e2e = latency_report(arrays, node.period_ns)
     arr = e2e["end_to_end_arrival"]
@@ -54,8 +56,12 @@ def write_plant_outputs(out: Path, node: VehicleNode, outcome: str, *, mode: str
               "link_faults": node.links.stats() if node.links is not None else (
                   node.link_config.to_dict() if node.link_config is not None else None),
               "loop": record.counts() if record is not None else None}
-    (out / "plant_report.json").write_text(json.dumps(report, indent=2) + "\n")
-    np.savez(out / "latency.npz", **arrays)
+    (out / files.REPORT).write_text(json.dumps(report, indent=2) + "\n")
+    np.savez(out / files.LATENCY, **arrays)
     if record is not None:
-        np.savez(out / "plant_loop.npz", lateness_ns=record.lateness_ns, execution_ns=record.execution_ns,
+        np.savez(out / files.LOOP, lateness_ns=record.lateness_ns, execution_ns=record.execution_ns,
                  period_ns=record.actual_period_ns)
+
+
+#: The earlier name of :func:`write_vehicle_outputs`.
+write_plant_outputs = write_vehicle_outputs

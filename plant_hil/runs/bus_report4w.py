@@ -1,7 +1,7 @@
 """A four-wheel bus run's report: the vehicle's and the ECU's measurements merged into summary.json, trace.csv and
 timing.json, with the offline run's summary (``plant_hil.runs.offline4w.summarize4w``) and columns.
 
-The trace: the vehicle's rows (plant_trace.csv, one per period) beside the ECU's cycles (ecu_trace.csv). In
+The trace: the vehicle's rows (vehicle_trace.csv, one per period) beside the ECU's cycles (ecu_trace.csv). In
 lockstep ECU cycle k answers vehicle period k (row k = cycle k), so the bus run's trace and summary equal
 ``simulate_4w(..., link=DbcLink4W())``'s (tests/test_bus4w.py). In real time each vehicle period takes the
 ECU's first cycle that used the sensor frames measured at that period's start (or later ones, where they were
@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from ecu.config4w import load_four_channel_config
+from plant_hil.nodes import vehicle_files as files
+from plant_hil.nodes.vehicle_files import vehicle_dir, vehicle_file
 from plant_hil.runs.offline4w import ecu_columns4w, summarize4w
 from plant_hil.runs.options import RunOptions
 from plant_hil.runs.processes import RunError
@@ -77,35 +79,35 @@ def _core_view(scenario: FourWheelScenario, ecu_report: dict[str, Any]) -> Simpl
 def build_report4w(scenario: FourWheelScenario, opts: RunOptions, out: Path, wall_s: float,
                    extra: dict | None = None, pids: dict[int, str] | None = None) -> dict:
     """Merge the nodes' measurements into summary.json, trace.csv and timing.json; returns the summary."""
-    plant_report = json.loads((out / "plant" / "plant_report.json").read_text())
+    vehicle_report = json.loads(vehicle_file(out, files.REPORT).read_text())
     ecu_path = out / "ecu" / "ecu_report.json"
     if not ecu_path.exists():
         raise RunError(f"ECU wrote no report ({ecu_path})")
     ecu_report = json.loads(ecu_path.read_text())
-    plant_tr = read_trace(out / "plant", "plant_trace.csv")
+    vehicle_tr = read_trace(vehicle_dir(out), vehicle_file(out, files.TRACE).name)
     ecu_file = out / "ecu" / "ecu_trace.csv"
     ecu_tr = read_trace(out / "ecu", "ecu_trace.csv") if ecu_file.exists() else {}
     dt = scenario.run.control_period_s
-    trace = merge_traces4w(plant_tr, ecu_tr, by_rig_period=(opts.mode == "realtime"))
-    outcome = dict(plant_report["vehicle"], fallback_periods=plant_report["fallback_periods"])
+    trace = merge_traces4w(vehicle_tr, ecu_tr, by_rig_period=(opts.mode == "realtime"))
+    outcome = dict(vehicle_report["vehicle"], fallback_periods=vehicle_report["fallback_periods"])
     summary = summarize4w(scenario, opts.controller, trace, outcome, _core_view(scenario, ecu_report), wall_s)
-    loop_s = plant_report.get("wall_s")
+    loop_s = vehicle_report.get("wall_s")
     summary["loop_wall_s"] = loop_s
     summary["loop_real_time_factor"] = summary["simulated_s"] / loop_s if loop_s else None
-    summary.update({"run_mode": opts.mode, "bus": opts.bus, "fallback_periods": plant_report["fallback_periods"],
-                    "first_fallback_s": plant_report["first_fallback_s"],
-                    "stalls": stalls_summary(plant_report, ecu_report),
-                    "ecu_outcome": ecu_report["outcome"], "plant_outcome": plant_report["outcome"],
+    summary.update({"run_mode": opts.mode, "bus": opts.bus, "fallback_periods": vehicle_report["fallback_periods"],
+                    "first_fallback_s": vehicle_report["first_fallback_s"],
+                    "stalls": stalls_summary(vehicle_report, ecu_report),
+                    "ecu_outcome": ecu_report["outcome"], "vehicle_outcome": vehicle_report["outcome"],
                     "ecu_rejected_by_cause": (ecu_report.get("counters") or {}).get("rejected_by_cause"),
-                    "kernels": {"ecu": ecu_report.get("kernels"), "vehicle": plant_report.get("kernels")},
+                    "kernels": {"ecu": ecu_report.get("kernels"), "vehicle": vehicle_report.get("kernels")},
                     # what each sender did not deliver, per receiver by name (the unixdgram bus's counts)
-                    "bus_drops": bus_accounting(ecu_report, plant_report, pids or {}),
-                    "bus_wire": wire_summary(ecu_report, plant_report, opts.mode, dt, "FourWheel"),
+                    "bus_drops": bus_accounting(ecu_report, vehicle_report, pids or {}),
+                    "bus_wire": wire_summary(ecu_report, vehicle_report, opts.mode, dt, "FourWheel"),
                     **(extra or {})})
     write_summary(out, summary)
     write_traces(out, trace, opts.trace_format, opts.source_comment())
     thr = opts.miss_threshold_us if opts.miss_threshold_us is not None else 0.5 * dt * 1e6
-    timing = timing_json(out, dt, thr, ecu_report, plant_report)
+    timing = timing_json(out, dt, thr, ecu_report, vehicle_report)
     timing["bus_drops"] = summary["bus_drops"]
     timing["bus_wire"] = summary["bus_wire"]
     write_summary(out, timing, name="timing.json")

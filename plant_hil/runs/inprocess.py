@@ -21,7 +21,8 @@ from ecu.process_files import load_configs, write_ecu_outputs
 from ecu.app import EcuApplication, overrides_cycle_only
 from ecu.comms import dbc
 from ecu.runtime import RunOutcome
-from plant_hil.nodes.vehicle_outputs import write_plant_outputs
+from plant_hil.nodes.vehicle_files import VEHICLE_DIR
+from plant_hil.nodes.vehicle_outputs import write_vehicle_outputs
 from plant_hil.vehicle.scenario import Scenario
 from plant_hil.nodes.vehicle_node import VehicleNode
 from plant_hil.nodes.vehicle_runtime import run_lockstep
@@ -107,7 +108,7 @@ def run_inprocess(scenario: Scenario, opts, build_report) -> dict:
     bus = LockstepBus(app, dbc.can_filters("WheelSpeed", "LockstepTick"), dbc.can_filters("BrakeCmd"),
                       channel=opts.bus)
     link_faults = None
-    args = list(opts.extra_plant_args)
+    args = list(opts.extra_vehicle_args)
     if "--link-faults" in args:
         from plant_hil.nodes.link_faults import load_link_faults
 
@@ -121,7 +122,7 @@ def run_inprocess(scenario: Scenario, opts, build_report) -> dict:
     wall = time.monotonic() - t0
     write_ecu_outputs(opts.out / "ecu", app, RunOutcome("stopped"), mode="lockstep", bus=opts.bus,
                       wall_s=wall)
-    write_plant_outputs(opts.out / "plant", node, outcome, mode="lockstep", wall_s=wall)
+    write_vehicle_outputs(opts.out / VEHICLE_DIR, node, outcome, mode="lockstep", wall_s=wall)
     return build_report(scenario, opts, opts.out, wall)
 
 
@@ -154,5 +155,5 @@ def run_inprocess4w(scenario, opts, build_report4w) -> dict:
         bus.shutdown()
     wall = time.monotonic() - t0
     write_ecu_outputs(opts.out / "ecu", app, RunOutcome("stopped"), mode="lockstep", bus=opts.bus, wall_s=wall)
-    write_plant_outputs(opts.out / "plant", node, outcome, mode="lockstep", wall_s=wall)
+    write_vehicle_outputs(opts.out / VEHICLE_DIR, node, outcome, mode="lockstep", wall_s=wall)
     return build_report4w(scenario, opts, opts.out, wall)

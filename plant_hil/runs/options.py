@@ -46,7 +46,7 @@ class RunOptions:
     viewer: str | None = None  # None | "serve" | "spawn" | a viewer URL
     extra_nodes: list[tuple[str, list[str]]] = field(default_factory=list)  # (name, argv after python)
     extra_ecu_args: list[str] = field(default_factory=list)
-    extra_plant_args: list[str] = field(default_factory=list)
+    extra_vehicle_args: list[str] = field(default_factory=list)  # the vehicle process's (abs-vehicle) own options
     progress: bool = True
     faults: Path | None = None  # fault file (plant_hil.faults.config): injector node, path faults, events
     # lockstep: ECU and vehicle share one CPU, the listeners get the others (plant_hil.runs.lockstep_affinity)
@@ -56,6 +56,13 @@ class RunOptions:
     cpu_latency_us: int = 0
     # four-wheel scenarios: per-sensor faults for the vehicle (plant_hil.faults.wheel_sensor)
     sensor_faults: Path | None = None
+    # the earlier name of extra_vehicle_args: still taken, added to it (and None afterwards)
+    extra_plant_args: list[str] | None = None
+
+    def __post_init__(self) -> None:
+        if self.extra_plant_args:
+            self.extra_vehicle_args = [*self.extra_vehicle_args, *self.extra_plant_args]
+        self.extra_plant_args = None
 
     def check_formats(self) -> None:
         """ValueError naming a bus-log format or a trace format this run cannot write."""

@@ -12,6 +12,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from plant_hil.nodes import vehicle_files as files
+from plant_hil.nodes.vehicle_files import vehicle_dir, vehicle_file
 from plant_hil.runs.offline import merge_traces, summarize
 from plant_hil.runs.options import RunOptions
 from plant_hil.runs.processes import RunError
@@ -32,7 +34,7 @@ def _loop_record(npz_path: Path, report_loop: dict | None):
                            deadline_lateness_ns=d["deadline_lateness_ns"] if "deadline_lateness_ns" in d else None)
 
 
-def timing_json(out: Path, period_s: float, miss_threshold_us: float, ecu_report: dict, plant_report: dict) -> dict:
+def timing_json(out: Path, period_s: float, miss_threshold_us: float, ecu_report: dict, vehicle_report: dict) -> dict:
     """timing.json: ECU loop (lateness/execution/period percentiles, misses, overruns), vehicle loop, latency."""
     from plant_hil.jitter.stats import timing_report
 
@@ -42,30 +44,30 @@ def timing_json(out: Path, period_s: float, miss_threshold_us: float, ecu_report
            "miss_definition": "wake later than the threshold after its absolute deadline, or a deadline skipped "
                               "after an overrun"}
     for name, rep, npz in (("ecu", ecu_report, out / "ecu" / "ecu_loop.npz"),
-                           ("plant", plant_report, out / "plant" / "plant_loop.npz")):
+                           ("vehicle", vehicle_report, vehicle_file(out, files.LOOP))):
         rec = _loop_record(npz, rep.get("loop"))
         doc[name] = timing_report(rec, period_ns, thr_ns) if rec is not None else None
     if ecu_report.get("rt_options"):
         doc["ecu_rt_options"] = ecu_report["rt_options"]
-    doc["sensor_to_command_latency_us"] = plant_report.get("latency_us")
+    doc["sensor_to_command_latency_us"] = vehicle_report.get("latency_us")
     doc["ecu_counters"] = ecu_report.get("counters")
     return doc
 
 
-def stalls_summary(plant_report: dict, ecu_report: dict) -> dict | None:
+def stalls_summary(vehicle_report: dict, ecu_report: dict) -> dict | None:
     """Real time: what stalled, never hidden (a stall the loops rode out is still one)."""
-    if plant_report.get("loop") is None:
+    if vehicle_report.get("loop") is None:
         return None
     loop = ecu_report.get("loop") or {}
     sync = loop.get("sync") or {}
-    return {"vehicle_stalls": plant_report.get("stalls"),
-            "vehicle_longest_stall_periods": plant_report.get("longest_stall_periods"),
-            "vehicle_caught_up_periods": plant_report.get("caught_up_periods"),
-            "vehicle_held_command_periods": plant_report.get("held_command_periods"),
-            "vehicle_skipped_deadlines": plant_report["loop"].get("skipped_cycles"),
+    return {"vehicle_stalls": vehicle_report.get("stalls"),
+            "vehicle_longest_stall_periods": vehicle_report.get("longest_stall_periods"),
+            "vehicle_caught_up_periods": vehicle_report.get("caught_up_periods"),
+            "vehicle_held_command_periods": vehicle_report.get("held_command_periods"),
+            "vehicle_skipped_deadlines": vehicle_report["loop"].get("skipped_cycles"),
             "ecu_skipped_deadlines": loop.get("skipped_cycles"), "ecu_overruns": loop.get("overruns"),
             "ecu_cycles_without_sensor_frame": sync.get("timed_out"),
-            "vehicle_rt": (plant_report.get("rt_options") or {}).get("policy"),
+            "vehicle_rt": (vehicle_report.get("rt_options") or {}).get("policy"),
             "ecu_rt": (ecu_report.get("rt_options") or {}).get("policy")}
 
 
@@ -78,13 +80,13 @@ def _peer_name(sock: str, pids: dict[int, str]) -> str:
     return pids.get(pid) or f"pid {pid} (not started by the run)"
 
 
-def bus_accounting(ecu_report: dict, plant_report: dict, pids: dict[int, str]) -> dict | None:
+def bus_accounting(ecu_report: dict, vehicle_report: dict, pids: dict[int, str]) -> dict | None:
     """What each sender of the run did not deliver, per receiver by name (``recorder``, ``dashboard``, ``pid N
     (not started by the run)`` for an external logger): from the senders' own counts (``ecu.comms.unixbus``
     ``stats()``), None where the bus keeps none. ``stalled``: receivers dropped from the run after a whole
     ``tx_block_s`` wait (they stopped reading); every frame sent after that is in their count."""
     doc = {}
-    for sender, rep in (("ecu", ecu_report), ("vehicle", plant_report)):
+    for sender, rep in (("ecu", ecu_report), ("vehicle", vehicle_report)):
         st = rep.get("bus_stats")
         if not st:
             continue
@@ -100,7 +102,7 @@ def bus_accounting(ecu_report: dict, plant_report: dict, pids: dict[int, str]) -
     return doc or None
 
 
-def wire_summary(ecu_report: dict, plant_report: dict, mode: str, period_s: float, rig: str) -> dict | None:
+def wire_summary(ecu_report: dict, vehicle_report: dict, mode: str, period_s: float, rig: str) -> dict | None:
     """What the run's two senders put on a timed bus (``?bitrate=``; None on any other bus): frames, bits, wire
     time and the measured load, per identifier with its wire time and (real time) its queueing delay.
 
@@ -113,7 +115,7 @@ def wire_summary(ecu_report: dict, plant_report: dict, mode: str, period_s: floa
     from ecu.comms import dbc
 
     senders = {name: (rep.get("bus_stats") or {}).get("wire") for name, rep in (("ecu", ecu_report),
-                                                                                ("vehicle", plant_report))}
+                                                                                ("vehicle", vehicle_report))}
     senders = {k: v for k, v in senders.items() if v}
     if not senders:
         return None
@@ -171,7 +173,7 @@ def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float,
     """
     from plant_hil.runs.ecu_record import ecu_record
 
-    plant_report = json.loads((out / "plant" / "plant_report.json").read_text())
+    vehicle_report = json.loads(vehicle_file(out, files.REPORT).read_text())
     restarted = bool(faults and len(faults.get("ecu_instances", [])) > 1)
     cfg = scenario.controller
     # What the ECU did, from what survives kill -9 (plant_hil.runs.ecu_record): its report, else its streamed trace
@@ -183,40 +185,40 @@ def build_report(scenario: Scenario, opts: RunOptions, out: Path, wall_s: float,
         ecu_report = {"outcome": "killed", "error": "", "switch_events": [], "counters": None, "loop": None}
     else:
         raise RunError(f"ECU wrote no report ({out / 'ecu' / 'ecu_report.json'})")
-    plant_tr = read_trace(out / "plant", "plant_trace.csv")
+    vehicle_tr = read_trace(vehicle_dir(out), vehicle_file(out, files.TRACE).name)
     ecu_tr = dict(rec["trace"]) if rec["trace"] is not None else {"time_s": np.empty(0)}
     bus_times = rec["source"] == "bus_log"  # already simulated time since braking began
-    preroll = plant_report.get("preroll_s", 0.0)
+    preroll = vehicle_report.get("preroll_s", 0.0)
     switch_events = [dict(ev, time_s=ev["time_s"] - (0.0 if bus_times else preroll)) for ev in rec["switch_events"]]
     if len(ecu_tr.get("time_s", [])):
         ecu_tr["time_s"] = ecu_tr["time_s"] - preroll
         keep = ecu_tr["time_s"] > -1e-9
         ecu_tr = {k: v[keep] for k, v in ecu_tr.items()}
     switch_events = [ev for ev in switch_events if ev["time_s"] > -1e-9]
-    trace = merge_traces(plant_tr, ecu_tr, cfg.target_slip, len(cfg.models), by_time=(opts.mode == "realtime"))
-    summary = summarize(scenario, opts.controller, trace, plant_report["vehicle"], switch_events, wall_s)
+    trace = merge_traces(vehicle_tr, ecu_tr, cfg.target_slip, len(cfg.models), by_time=(opts.mode == "realtime"))
+    summary = summarize(scenario, opts.controller, trace, vehicle_report["vehicle"], switch_events, wall_s)
     # wall_time_s counts the processes' start-up and stop; the vehicle's loop alone is what a lockstep run's
-    # speed is (plant_report.json wall_s: from its first period to its last)
-    loop_s = plant_report.get("wall_s")
+    # speed is (vehicle_report.json wall_s: from its first period to its last)
+    loop_s = vehicle_report.get("wall_s")
     summary["loop_wall_s"] = loop_s
     summary["loop_real_time_factor"] = summary["simulated_s"] / loop_s if loop_s else None
-    summary.update({"run_mode": opts.mode, "bus": opts.bus, "fallback_periods": plant_report["fallback_periods"],
-                    "first_fallback_s": plant_report["first_fallback_s"],
-                    "stalls": stalls_summary(plant_report, ecu_report),
-                    "ecu_outcome": ecu_report["outcome"], "plant_outcome": plant_report["outcome"],
+    summary.update({"run_mode": opts.mode, "bus": opts.bus, "fallback_periods": vehicle_report["fallback_periods"],
+                    "first_fallback_s": vehicle_report["first_fallback_s"],
+                    "stalls": stalls_summary(vehicle_report, ecu_report),
+                    "ecu_outcome": ecu_report["outcome"], "vehicle_outcome": vehicle_report["outcome"],
                     "ecu_record": {k: v for k, v in rec.items() if k not in ("report", "trace", "switch_events")},
                     # what each node ran: compiled kernels or their Python references (the same numbers)
-                    "kernels": {"ecu": ecu_report.get("kernels"), "vehicle": plant_report.get("kernels")},
-                    "bus_drops": bus_accounting(ecu_report, plant_report, pids or {}),
-                    "bus_wire": wire_summary(ecu_report, plant_report, opts.mode, cfg.period_s, "QuarterCar"),
+                    "kernels": {"ecu": ecu_report.get("kernels"), "vehicle": vehicle_report.get("kernels")},
+                    "bus_drops": bus_accounting(ecu_report, vehicle_report, pids or {}),
+                    "bus_wire": wire_summary(ecu_report, vehicle_report, opts.mode, cfg.period_s, "QuarterCar"),
                     **(extra or {})})
     if faults is not None:
-        summary["faults"] = fault_summary(faults, plant_report, plant_tr, ecu_report,
-                                           opts.bus_log(), cfg.period_s, out / "plant")
+        summary["faults"] = fault_summary(faults, vehicle_report, vehicle_tr, ecu_report,
+                                           opts.bus_log(), cfg.period_s, vehicle_dir(out))
     write_summary(out, summary)
     write_traces(out, trace, opts.trace_format, opts.source_comment())
     thr = opts.miss_threshold_us if opts.miss_threshold_us is not None else 0.5 * cfg.period_s * 1e6
-    timing = timing_json(out, cfg.period_s, thr, ecu_report, plant_report)
+    timing = timing_json(out, cfg.period_s, thr, ecu_report, vehicle_report)
     timing["bus_drops"] = summary["bus_drops"]
     timing["bus_wire"] = summary["bus_wire"]
     write_summary(out, timing, name="timing.json")
@@ -236,8 +238,8 @@ def _last_answer_before_gap(k_applied: np.ndarray, k_from: int, gap_periods: int
     return int(ka[gaps[0]] if len(gaps) else ka[-1])
 
 
-def fault_summary(faults: dict, plant_report: dict, plant_tr: dict, ecu_report: dict, bus_log: Path | None,
-                   period_s: float, plant_dir: Path | None = None) -> dict:
+def fault_summary(faults: dict, vehicle_report: dict, vehicle_tr: dict, ecu_report: dict, bus_log: Path | None,
+                   period_s: float, vehicle_folder: Path | None = None) -> dict:
     """What the faults did: fallback after each ECU kill (vehicle's own records), bus-stop exits, rejects.
 
     Fallback after a kill is measured in simulated time from the last period in which an answer of the killed
@@ -251,13 +253,13 @@ def fault_summary(faults: dict, plant_report: dict, plant_tr: dict, ecu_report: 
     inj = faults.get("injector")
     out["injector_sent"] = {s["table"]: s["sent"] for s in inj["sent"]} if inj else None
     out["ecu_rejected_by_cause"] = (ecu_report.get("counters") or {}).get("rejected_by_cause")
-    out["vehicle_rejected_by_cause"] = plant_report["frames"].get("command_rejected_by_cause")
-    t, fb = plant_tr.get("time_s", np.empty(0)), plant_tr.get("fallback_active", np.empty(0))
+    out["vehicle_rejected_by_cause"] = vehicle_report["frames"].get("command_rejected_by_cause")
+    t, fb = vehicle_tr.get("time_s", np.empty(0)), vehicle_tr.get("fallback_active", np.empty(0))
     kill_events = [ev for ev in faults.get("events", []) if ev["action"] == "kill_ecu"]
     if not kill_events:
         out["ecu_kills"] = []
         return out
-    lat_path = plant_dir / "latency.npz" if plant_dir is not None else None
+    lat_path = vehicle_folder / "latency.npz" if vehicle_folder is not None else None
     k_applied = np.load(lat_path)["k_applied"] if lat_path is not None and lat_path.exists() else None
     cmd_t = np.asarray(accepted_command_sim_times(bus_log, period_s) if bus_log is not None and bus_log.exists()
                        else [], dtype=float)

@@ -23,6 +23,7 @@ from ecu.comms.bus import release_run_spec
 from ecu.rt.rt_options import release_cpu_latency, request_cpu_latency
 from plant_hil.faults.events import RunClock
 from plant_hil.nodes.bus_server import BusServer
+from plant_hil.nodes.vehicle_files import VEHICLE_DIR
 from plant_hil.runs.bus_report4w import build_report4w
 from plant_hil.runs.fault_schedule import Schedule, finish_fault_log, load_plan, raise_on_bus_stop_failure, toml_tables
 from plant_hil.runs.options import RunOptions
@@ -79,8 +80,8 @@ def run(opts: RunOptions) -> dict:
     if opts.sensor_faults is not None and not four_wheel:
         raise RunError(f"--sensor-faults {opts.sensor_faults}: per-sensor faults of the four-wheel rig; "
                        f"{opts.scenario_path} is a quarter-car scenario (its faults: --faults)")
-    if four_wheel and (opts.faults is not None or opts.extra_plant_args):
-        what = "--faults" if opts.faults is not None else "vehicle options " + " ".join(opts.extra_plant_args)
+    if four_wheel and (opts.faults is not None or opts.extra_vehicle_args):
+        what = "--faults" if opts.faults is not None else "vehicle options " + " ".join(opts.extra_vehicle_args)
         raise RunError(f"{opts.scenario_path}: {what}: the quarter car's fault-insertion unit; a four-wheel "
                        f"scenario takes per-sensor faults (--sensor-faults FILE)")
     out = opts.out
@@ -105,16 +106,16 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
     t_start = time.monotonic()
     fault_log: dict = {}
     spec: str | None = None
-    start_file = out / ".plant.start"  # the vehicle's release (see below)
+    start_file = out / ".vehicle.start"  # the vehicle's release (see below)
     pm_qos_fd: int | None = None
     extra: dict = {}
-    plant_args = list(opts.extra_plant_args)
+    vehicle_args = list(opts.extra_vehicle_args)
     if opts.sensor_faults is not None:
-        plant_args += ["--sensor-faults", str(opts.sensor_faults)]
+        vehicle_args += ["--sensor-faults", str(opts.sensor_faults)]
     if plan is not None and plan.path_tables:
         link_file = out / "link_faults.toml"
         link_file.write_text(toml_tables(plan.path_faults(), f"path faults from {plan.source}"))
-        plant_args += ["--link-faults", str(link_file)]
+        vehicle_args += ["--link-faults", str(link_file)]
     try:
         if opts.bus == "remote":
             server = BusServer(log_path=out / "bus_server.log").start()
@@ -148,7 +149,7 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
             # Lockstep: the injector runs in the vehicle's loop on simulated time (plant_hil.nodes.vehicle_node): its
             # copies follow their genuine frame at once, as the file says, and the run is repeatable. A separate
             # node lags under load, and a late copy is a different fault.
-            plant_args += ["--faults", str(opts.faults), "--injector-out", str(out / "injector")]
+            vehicle_args += ["--faults", str(opts.faults), "--injector-out", str(out / "injector")]
             say(f"faults: injector in the vehicle's lockstep loop, from {opts.faults}")
         elif plan is not None and plan.injects:
             inj = procs.start("injector", ["-m", "plant_hil.faults.injector", "--bus", spec, "--faults",
@@ -175,25 +176,25 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
             # The vehicle's loop too: SCHED_FIFO below the ECU, above everything else. With the sleeping loop on
             # the ECU's CPU, so a stall of that CPU stalls both (the vehicle holds the command through it) instead
             # of starving one; with the spinning loop (precise) on another CPU, else the ECU's spin starves it.
-            plant_args += ["--rt", "--cpu-latency-us", str(opts.cpu_latency_us)]
-            if "--cpu" not in plant_args:
+            vehicle_args += ["--rt", "--cpu-latency-us", str(opts.cpu_latency_us)]
+            if "--cpu" not in vehicle_args:
                 n_cpu = os.cpu_count() or 1
                 ea = opts.extra_ecu_args  # the ECU's --cpu, else the last CPU (as python -m ecu --rt)
                 cpu = int(ea[ea.index("--cpu") + 1]) if "--cpu" in ea else n_cpu - 1
-                plant_args += ["--cpu", str((cpu - 1) % n_cpu if opts.loop == "precise" and n_cpu > 1 else cpu)]
+                vehicle_args += ["--cpu", str((cpu - 1) % n_cpu if opts.loop == "precise" and n_cpu > 1 else cpu)]
         start_file.unlink(missing_ok=True)
-        plant = procs.start("plant", ["-m", "plant_hil", str(opts.scenario_path), "--bus", spec, "--mode", opts.mode,
-                                      "--out", str(out / "plant"), "--loop", opts.loop,
-                                      "--start-file", str(start_file)] + plant_args,
+        vehicle = procs.start("vehicle", ["-m", "plant_hil", str(opts.scenario_path), "--bus", spec, "--mode", opts.mode,
+                                        "--out", str(out / VEHICLE_DIR), "--loop", opts.loop,
+                                        "--start-file", str(start_file)] + vehicle_args,
                             ready_timeout_s=opts.ready_timeout_s, defer_ready=True)
         procs.wait_ready(ecu)
-        procs.wait_ready(plant)
+        procs.wait_ready(vehicle)
         pin = None
         if opts.mode == "lockstep" and opts.pin_lockstep:
             from plant_hil.runs.lockstep_affinity import pin_lockstep
 
-            pin = pin_lockstep([ecu.proc.pid, plant.proc.pid],
-                               [c.proc.pid for c in procs.children if c is not ecu and c is not plant])
+            pin = pin_lockstep([ecu.proc.pid, vehicle.proc.pid],
+                               [c.proc.pid for c in procs.children if c is not ecu and c is not vehicle])
             if pin is not None:
                 say(f"lockstep: ECU and vehicle on CPU {pin['pair_cpu'][0]}, listeners on {pin['other_cpus']}")
         if opts.mode == "lockstep" and opts.cpu_latency_us >= 0:
@@ -209,7 +210,7 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
         if sched is not None and pin is not None:
             sched.pin_cpus = set(pin["pair_cpu"])
         deadline = time.monotonic() + _timeout_for(scenario, opts)
-        while plant.proc.poll() is None:
+        while vehicle.proc.poll() is None:
             if time.monotonic() > deadline:
                 raise RunError(f"vehicle did not finish within {_timeout_for(scenario, opts):.0f} s")
             for c in procs.children:
@@ -222,13 +223,13 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
                 time.sleep(0.002)
             else:
                 with contextlib.suppress(subprocess.TimeoutExpired):
-                    plant.proc.wait(0.05)  # returns as soon as the vehicle is done
+                    vehicle.proc.wait(0.05)  # returns as soon as the vehicle is done
         if sched is not None and sched.bus_stopped:
             fault_log = sched.log()
             server = None  # stopped by the schedule
             raise_on_bus_stop_failure(fault_log)
         else:
-            plant_code = plant.proc.returncode
+            vehicle_code = vehicle.proc.returncode
             ecu = sched.ecu if sched is not None else ecu
             ecu_dead = sched is not None and not sched.ecu_alive
             # SIGTERM to the ECU, the injector and the listeners at once: each writes its outputs meanwhile, and
@@ -242,8 +243,8 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
             ecu_code = ecu.proc.returncode if ecu_dead else procs.stop(ecu)
             for c in rest:
                 procs.stop(c, 20.0)
-            if plant_code not in (0,):
-                raise RunError(f"vehicle exited with {plant_code}: {tail(plant.stderr_path)}")
+            if vehicle_code not in (0,):
+                raise RunError(f"vehicle exited with {vehicle_code}: {tail(vehicle.stderr_path)}")
             if not ecu_dead and ecu_code not in (0, -signal.SIGTERM):
                 raise RunError(f"ECU exited with {ecu_code}: {tail(ecu.stderr_path)}")
             if sched is not None:
