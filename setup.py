@@ -1,10 +1,11 @@
 """The compiled kernels, and the bus contract copied into the wheel. Everything else about the package is in
 pyproject.toml.
 
+Each kernel's C source is in a ``_native`` subpackage beside its Python reference (``KERNELS`` below).
 ``optional=True``: a machine without a C compiler still installs, and runs the Python step instead (the same
 numbers, slower; ``KERNEL`` in ecu.comms.codec, ecu.comms.frame_time, ecu.core.controller,
 ecu.core.lyapunov_switching, ecu.core.reference_speed, ecu.core.four_channel,
-ecu.core.peak_seek and plant_hil.vehicle.model says which one runs).
+ecu.core.peak_seek, plant_hil.vehicle.model and plant_hil.vehicle.four_wheel says which one runs).
 Contraction into fused multiply-adds is off, so each kernel stays bit-identical to its Python reference on targets
 with FMA (aarch64).
 """
@@ -33,18 +34,20 @@ class BuildPyWithContract(build_py):
 
 _FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math"]
 
-setup(cmdclass={"build_py": BuildPyWithContract}, ext_modules=[
-    Extension("ecu.comms.frame_kernel", ["ecu/comms/frame_kernel.c"], extra_compile_args=_FLAGS, optional=True),
-    Extension("ecu.comms.wire_kernel", ["ecu/comms/wire_kernel.c"], extra_compile_args=_FLAGS, optional=True),
-    Extension("ecu.core.controller_kernel", ["ecu/core/controller_kernel.c"], extra_compile_args=_FLAGS,
-              optional=True),
-    Extension("ecu.core.estimator_kernel", ["ecu/core/estimator_kernel.c"], extra_compile_args=_FLAGS, optional=True),
-    Extension("ecu.core.reference_kernel", ["ecu/core/reference_kernel.c"], extra_compile_args=_FLAGS, optional=True),
-    Extension("ecu.core.four_channel_kernel", ["ecu/core/four_channel_kernel.c"], extra_compile_args=_FLAGS,
-              optional=True),
-    Extension("ecu.core.peak_seek_kernel", ["ecu/core/peak_seek_kernel.c"], extra_compile_args=_FLAGS, optional=True),
-    Extension("plant_hil.vehicle.quarter_car_kernel", ["plant_hil/vehicle/quarter_car_kernel.c"],
-              extra_compile_args=_FLAGS, optional=True),
-    Extension("plant_hil.vehicle.four_wheel_kernel", ["plant_hil/vehicle/four_wheel_kernel.c"],
-              extra_compile_args=_FLAGS, optional=True),
-])
+#: Package -> its compiled kernels: each is PACKAGE/_native/NAME.c, built as PACKAGE._native.NAME, beside the Python
+#: reference in PACKAGE it is bit-identical to (the _native package's docstring names them).
+KERNELS = {
+    "ecu.comms": ("frame_kernel", "wire_kernel"),
+    "ecu.core": ("controller_kernel", "estimator_kernel", "reference_kernel", "four_channel_kernel",
+                 "peak_seek_kernel"),
+    "plant_hil.vehicle": ("quarter_car_kernel", "four_wheel_kernel"),
+}
+
+
+def _kernel(package, name):
+    return Extension(f"{package}._native.{name}", [f"{package.replace('.', '/')}/_native/{name}.c"],
+                     extra_compile_args=_FLAGS, optional=True)
+
+
+setup(cmdclass={"build_py": BuildPyWithContract},
+      ext_modules=[_kernel(package, name) for package, names in KERNELS.items() for name in names])

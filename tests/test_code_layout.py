@@ -152,3 +152,40 @@ def test_no_module_over_500_lines():
     long = {str(p.relative_to(REPO)): n for p in _modules().values()
             if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert not long, f"modules over {MAX_LINES} lines: " + ", ".join(f"{k} ({v})" for k, v in sorted(long.items()))
+
+
+def _tracked_files() -> list[str]:
+    import shutil
+    import subprocess
+
+    import pytest
+
+    if shutil.which("git") is None or not (REPO / ".git").exists():
+        pytest.skip("not a git checkout (an unpacked sdist): nothing is tracked")
+    out = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True, timeout=60)
+    return out.stdout.splitlines()
+
+
+def test_no_build_output_is_tracked():
+    files = _tracked_files()
+    assert len(files) > 100, "git ls-files listed almost nothing: the check is broken"
+    built = [f for f in files if f.endswith((".so", ".pyd", ".o", ".dylib", ".dll")) or f.startswith(("build/", "dist/"))]
+    assert not built, f"build outputs tracked by git (setup.py makes them; .gitignore keeps them out): {built}"
+
+
+def test_the_c_kernels_sit_in_native_subpackages_beside_their_python_references():
+    """Every C source of the packages is PACKAGE/_native/NAME.c, a package with an ``__init__`` that names the
+    references, and setup.py builds exactly those (as PACKAGE._native.NAME)."""
+    c_files = [f for f in _tracked_files() if f.endswith(".c") and f.startswith(PACKAGES)]
+    assert c_files, "no C kernel found: the check is broken"
+    outside = [f for f in c_files if Path(f).parent.name != "_native"]
+    assert not outside, f"C kernels outside a _native/ subpackage: {outside}"
+    for f in c_files:
+        init = REPO / Path(f).parent / "__init__.py"
+        assert init.exists() and Path(f).name in init.read_text(), f"{init} does not name {Path(f).name}"
+    setup_src = (REPO / "setup.py").read_text()
+    tree = ast.parse(setup_src)
+    kernels = next(ast.literal_eval(n.value) for n in ast.walk(tree) if isinstance(n, ast.Assign)
+                   and any(isinstance(t, ast.Name) and t.id == "KERNELS" for t in n.targets))
+    built = sorted(f"{pkg.replace('.', '/')}/_native/{name}.c" for pkg, names in kernels.items() for name in names)
+    assert built == sorted(c_files), f"setup.py KERNELS {built} != the C files {sorted(c_files)}"

@@ -1,4 +1,4 @@
-"""The compiled controller update (ecu/core/controller_kernel.c) gives the very same floats as the
+"""The compiled controller update (ecu/core/_native/controller_kernel.c) gives the very same floats as the
 Python one (``PyAbsController``, the reference): sample by sample on random input sequences (hypothesis), ACS and
 ACM, with gaps, stalls, resets, non-finite samples and calibration rebuilds; and whole runs of the shipped
 scenarios are bit-identical either way. With slip_target = "peak" the compiled controller runs the Python update."""
@@ -57,7 +57,7 @@ def test_the_kernel_is_built_where_a_compiler_is():
         pytest.skip(f"no C compiler ({cc}) on this machine: the controller runs its Python update")
     if os.environ.get("ABS_HIL_KERNELS") == "python":
         pytest.skip("ABS_HIL_KERNELS=python: the Python reference was asked for")
-    assert controller_mod.KERNEL == "compiled", "a C compiler is here but ecu/core/controller_kernel.c was not built"
+    assert controller_mod.KERNEL == "compiled", "a C compiler is here but ecu/core/_native/controller_kernel.c is not built"
     assert AbsController is not PyAbsController
     assert type(AbsController(ControllerConfig(), True).update).__name__ == "builtin_function_or_method"
 

@@ -1,4 +1,4 @@
-"""The compiled estimator (ecu/core/estimator_kernel.c) gives the very same floats as the Python one
+"""The compiled estimator (ecu/core/_native/estimator_kernel.c) gives the very same floats as the Python one
 (``PyParameterErrorEstimator``, the reference) on every sample sequence: one shape and several, gaps, resets, the
 periodic rebuild of the running sums, NaN and infinite inputs; and whole ACM runs are bit-identical either way."""
 
@@ -34,7 +34,7 @@ def test_the_kernel_is_built_where_a_compiler_is():
         pytest.skip(f"no C compiler ({cc}) on this machine: the controller runs the Python estimator")
     if os.environ.get("ABS_HIL_KERNELS") == "python":
         pytest.skip("ABS_HIL_KERNELS=python: the Python reference was asked for")
-    assert ls.KERNEL == "compiled", "a C compiler is here but ecu/core/estimator_kernel.c was not built"
+    assert ls.KERNEL == "compiled", "a C compiler is here but ecu/core/_native/estimator_kernel.c is not built"
     assert ParameterErrorEstimator is not PyParameterErrorEstimator
     assert ls._kernel.RESUM_EVERY == ls._RESUM_EVERY
 

@@ -1,4 +1,4 @@
-"""The compiled four-channel logic (ecu/core/four_channel_kernel.c) gives the very same floats as the Python one
+"""The compiled four-channel logic (ecu/core/_native/four_channel_kernel.c) gives the very same floats as the Python one
 (``PyFourChannelAbs``, the reference): period by period on random inputs (hypothesis: lost and invalid sensors,
 NaN, pedal on and off, inertial gaps), and over whole four-wheel runs of every front strategy, of split mu, and
 with sensors failing into each degraded mode."""
@@ -51,7 +51,7 @@ def test_the_kernel_is_built_where_a_compiler_is():
         pytest.skip(f"no C compiler ({cc}) on this machine: the four-channel logic runs its Python update")
     if os.environ.get("ABS_HIL_KERNELS") == "python":
         pytest.skip("ABS_HIL_KERNELS=python: the Python reference was asked for")
-    assert four_channel.KERNEL == "compiled", "a C compiler is here but ecu/core/four_channel_kernel.c was not built"
+    assert four_channel.KERNEL == "compiled", "a C compiler is here but ecu/core/_native/four_channel_kernel.c is not built"
     assert FourChannelAbs is not PyFourChannelAbs
     assert type(FourChannelAbs(FourChannelConfig(), ControllerConfig()).update).__name__ == "builtin_function_or_method"
 

@@ -1,4 +1,4 @@
-"""The C codec (ecu/comms/frame_kernel.c) against the generated Python functions it is derived with
+"""The C codec (ecu/comms/_native/frame_kernel.c) against the generated Python functions it is derived with
 (``FrameCodec.py_encode`` / ``py_decode``, themselves bit-exact with cantools: tests/test_codec_compiled.py, which
 runs through the C codec wherever it is built): the same bytes, values, types, rejects and errors, on the C path
 and on every hand-over to the Python functions (odd value types, refused values, malformed messages, a tracker

@@ -36,3 +36,27 @@ def test_python_references_and_compiled_kernels_give_the_same_run(tmp_path):
     assert trace_c == trace_p and ecu_c == ecu_p
     for key in ("iae", "stop_time_s", "stop_distance_m", "steps", "switches", "fallback_periods"):
         assert s_c[key] == s_p[key], key
+
+
+def test_each_compiled_kernel_is_the_native_module_beside_its_reference():
+    """A kernel that runs is PACKAGE._native.NAME, built from the PACKAGE/_native/NAME.c next to the module that
+    holds its Python reference (setup.py's KERNELS; the layout test checks the sources)."""
+    from pathlib import Path
+
+    from ecu.comms import codec, frame_time
+    from ecu.core import controller, four_channel, lyapunov_switching, peak_seek, reference_speed
+    from plant_hil.vehicle import four_wheel
+
+    loaded = {(codec, "frame_kernel"): codec._frame_kernel, (frame_time, "wire_kernel"): frame_time._wire_kernel,
+              (controller, "controller_kernel"): controller._kernel,
+              (lyapunov_switching, "estimator_kernel"): lyapunov_switching._kernel,
+              (reference_speed, "reference_kernel"): reference_speed._kernel,
+              (four_channel, "four_channel_kernel"): four_channel._kernel,
+              (peak_seek, "peak_seek_kernel"): peak_seek._kernel, (model, "quarter_car_kernel"): model._kernel,
+              (four_wheel, "four_wheel_kernel"): four_wheel._kernel}
+    if any(k is None for k in loaded.values()):
+        pytest.skip(f"the compiled kernels are not all built or in use here ({kernels()}, quarter car {model.KERNEL})")
+    for (ref, name), kernel in loaded.items():
+        assert kernel.__name__ == f"{ref.__package__}._native.{name}", (ref.__name__, kernel.__name__)
+        assert Path(kernel.__file__).parent == Path(ref.__file__).parent / "_native", kernel.__file__
+        assert (Path(ref.__file__).parent / "_native" / f"{name}.c").is_file(), name

@@ -1,7 +1,7 @@
 """The vehicle's period step (its hot loop) in its three forms gives the very same floats over the whole
 state space (hypothesis): the loop written with calls to BrakeActuator.step and tyre.mu_and_slope, the Python step
 that inlines them (``PythonQuarterCar``), and the compiled kernel (``QuarterCar`` where it was built:
-plant_hil/vehicle/quarter_car_kernel.c)."""
+plant_hil/vehicle/_native/quarter_car_kernel.c)."""
 
 from __future__ import annotations
 
@@ -118,8 +118,8 @@ def test_the_kernel_is_built_where_a_compiler_is():
         pytest.skip(f"no C compiler ({cc}) on this machine: the vehicle runs its Python step")
     if os.environ.get("ABS_HIL_KERNELS") == "python":
         pytest.skip("ABS_HIL_KERNELS=python: the Python reference was asked for")
-    assert model.KERNEL == "compiled", "a C compiler is here but plant_hil/vehicle/quarter_car_kernel.c was not built"
-    assert type(_car(4)).__mro__[2].__module__ == "plant_hil.vehicle.quarter_car_kernel"
+    assert model.KERNEL == "compiled", "a C compiler is here but vehicle/_native/quarter_car_kernel.c is not built"
+    assert type(_car(4)).__mro__[2].__module__ == "plant_hil.vehicle._native.quarter_car_kernel"
 
 
 @pytest.mark.parametrize("field, value, error", [("_floor", 0.0, ZeroDivisionError), ("_j", 0.0, ZeroDivisionError),

@@ -1,4 +1,4 @@
-"""The compiled reference speed (ecu/core/reference_kernel.c) gives the very same floats as the Python one
+"""The compiled reference speed (ecu/core/_native/reference_kernel.c) gives the very same floats as the Python one
 (``PyReferenceSpeed``, the reference): period by period on random inputs (hypothesis: lost sensors, spikes,
 inertial on and off, braking and rolling, resets), through the re-anchoring of long stops with and without the
 inertial sensor, and over whole four-wheel runs."""
@@ -54,7 +54,7 @@ def test_the_kernel_is_built_where_a_compiler_is():
         pytest.skip(f"no C compiler ({cc}) on this machine: the reference speed runs its Python update")
     if os.environ.get("ABS_HIL_KERNELS") == "python":
         pytest.skip("ABS_HIL_KERNELS=python: the Python reference was asked for")
-    assert ref_mod.KERNEL == "compiled", "a C compiler is here but ecu/core/reference_kernel.c was not built"
+    assert ref_mod.KERNEL == "compiled", "a C compiler is here but ecu/core/_native/reference_kernel.c is not built"
     assert ReferenceSpeed is not PyReferenceSpeed
     assert type(ReferenceSpeed(FourChannelConfig()).update).__name__ == "builtin_function_or_method"
 

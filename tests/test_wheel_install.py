@@ -26,10 +26,10 @@ REPO = Path(__file__).resolve().parents[1]
 OWN = ("ecu", "plant_hil", "abs_mmac_hil", "__editable__", "_abs_mmac_hil", "__pycache__")
 _IGNORE_ANYWHERE = shutil.ignore_patterns("*.egg-info", "__pycache__", ".pytest_cache", ".mypy_cache", ".ruff_cache",
                                          ".hypothesis", ".cache", "*.so")  # the wheel builds its own kernels
-KERNELS = ("ecu/comms/frame_kernel", "ecu/comms/wire_kernel", "ecu/core/controller_kernel", "ecu/core/estimator_kernel",
-           "ecu/core/reference_kernel", "ecu/core/four_channel_kernel",
-           "ecu/core/peak_seek_kernel",
-           "plant_hil/vehicle/quarter_car_kernel", "plant_hil/vehicle/four_wheel_kernel")
+KERNELS = ("ecu/comms/_native/frame_kernel", "ecu/comms/_native/wire_kernel", "ecu/core/_native/controller_kernel",
+           "ecu/core/_native/estimator_kernel", "ecu/core/_native/reference_kernel",
+           "ecu/core/_native/four_channel_kernel", "ecu/core/_native/peak_seek_kernel",
+           "plant_hil/vehicle/_native/quarter_car_kernel", "plant_hil/vehicle/_native/four_wheel_kernel")
 _IGNORE_AT_TOP = {".venv", ".git", "build", "dist", "runs", "out"}  # at the top only: plant_hil/runs is a package
 
 
@@ -73,6 +73,8 @@ def installed(tmp_path_factory) -> dict[str, Path]:
                  "plant_hil/data/scenarios/paper.toml", "plant_hil/data/faults/soak.toml",
                  "plant_hil/data/sweeps/latency.toml"):
         assert need in names, f"{whl.name} lacks {need}"
+    stubs = [k + ".pyi" for k in KERNELS if k.startswith("ecu/")]  # the ECU's kernels' type stubs (PEP 561)
+    assert all(s in names for s in stubs), f"{whl.name} lacks {[s for s in stubs if s not in names]}"
     for name in ("abs.dbc", "abs_diag.toml"):  # the wheel's copy is the checkout's dbc/ file, byte for byte
         assert zipfile.ZipFile(whl).read(f"ecu/data/{name}") == (REPO / "dbc" / name).read_bytes(), name
 
@@ -124,8 +126,9 @@ def test_the_wheel_builds_and_runs_its_compiled_kernels(installed):
     for k in KERNELS:
         assert any(n.startswith(k + ".") and n.endswith(".so") for n in names), f"the wheel lacks {k}"
     vpy = installed["venv"] / "bin" / "python"
-    code = ("import json; from ecu.kernels import kernels; from plant_hil.vehicle import four_wheel, model, "
-            "quarter_car_kernel as q; print(json.dumps([{**kernels(), 'quarter_car': model.KERNEL, "
+    code = ("import json; from ecu.kernels import kernels; from plant_hil.vehicle import four_wheel, model; "
+            "from plant_hil.vehicle._native import quarter_car_kernel as q; "
+            "print(json.dumps([{**kernels(), 'quarter_car': model.KERNEL, "
             "'four_wheel': four_wheel.KERNEL}, q.__file__]))")
     env = {k: v for k, v in _env(installed).items() if k != "ABS_HIL_KERNELS"}
     ran, so = json.loads(_run([str(vpy), "-c", code], installed["cwd"], env, 120).stdout)

@@ -47,7 +47,7 @@ from .reject import CounterTracker as CounterTracker  # part of this module's pu
 from .reject import RejectReason as RejectReason
 
 try:  # the C codec (setup.py builds it where a C compiler is found; frame_kernel.c)
-    from . import frame_kernel as _frame_kernel
+    from ._native import frame_kernel as _frame_kernel
 except ImportError:  # pragma: no cover - depends on the install
     _frame_kernel = None  # type: ignore[assignment]
 if os.environ.get("ABS_HIL_KERNELS") == "python":  # the generated Python functions only (A/B runs)

@@ -342,7 +342,7 @@ NATIVE_MAX_FIELDS = 16
 
 def native_tables(message: Message, fields: tuple[FieldSpec, ...], e2e: E2ESpec | None,
                   crc_signal: str | None = None) -> tuple[tuple[Any, ...] | None, str]:
-    """The field table of ``ecu.comms.frame_kernel.Frame`` (the C codec) for ``message``, read from the same
+    """The field table of ``ecu.comms._native.frame_kernel.Frame`` (the C codec) for ``message``, read from the same
     cantools objects and by the same rules as the generated Python functions, or None and why the frame stays
     Python (what the C codec does not take: big-endian, float or multiplexed signals, integer scaling, signals
     over 53 bits, frames over 8 bytes or over NATIVE_MAX_FIELDS fields, a conversion that is not a value table)."""

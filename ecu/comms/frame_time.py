@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from ecu.errors import AbsHilError
 
 try:  # the Classical count in C (setup.py builds it where a C compiler is found; wire_kernel.c)
-    from . import wire_kernel as _wire_kernel
+    from ._native import wire_kernel as _wire_kernel
 except ImportError:  # pragma: no cover - a machine without a C compiler: the Python count, the same numbers
     _wire_kernel = None  # type: ignore[assignment]
 if os.environ.get("ABS_HIL_KERNELS") == "python":  # the Python count only (A/B runs)

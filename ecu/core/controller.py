@@ -26,7 +26,7 @@ from ecu.core.peak_mode import switch_among_shapes
 from ecu.core.slip_model import input_gain, mf_shape, peak_slip, regressor
 
 try:  # the compiled one-shape update (setup.py builds it where a C compiler is found; controller_kernel.c)
-    from ecu.core import controller_kernel as _kernel
+    from ecu.core._native import controller_kernel as _kernel
 except ImportError:  # pragma: no cover - depends on the install
     _kernel = None  # type: ignore[assignment]
 if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)

@@ -75,7 +75,7 @@ from ecu.core.peak_seek import PeakSeek
 from ecu.core.reference_speed import ReferenceSpeed
 
 try:  # the compiled update (setup.py builds it where a C compiler is found; four_channel_kernel.c)
-    from ecu.core import four_channel_kernel as _kernel
+    from ecu.core._native import four_channel_kernel as _kernel
 except ImportError:  # pragma: no cover - depends on the install
     _kernel = None  # type: ignore[assignment]
 if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)

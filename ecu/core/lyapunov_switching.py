@@ -58,7 +58,7 @@ from collections.abc import Sequence
 from math import exp, nan, sqrt
 
 try:  # the compiled estimator (setup.py builds it where a C compiler is found; estimator_kernel.c)
-    from ecu.core import estimator_kernel as _kernel
+    from ecu.core._native import estimator_kernel as _kernel
 except ImportError:  # pragma: no cover - depends on the install
     _kernel = None  # type: ignore[assignment]
 if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)

@@ -48,7 +48,7 @@ from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig
 
 try:  # the compiled per-period methods (setup.py builds them where a C compiler is found; peak_seek_kernel.c)
-    from ecu.core import peak_seek_kernel as _kernel
+    from ecu.core._native import peak_seek_kernel as _kernel
 except ImportError:  # pragma: no cover - depends on the install
     _kernel = None  # type: ignore[assignment]
 if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)

@@ -49,7 +49,7 @@ from collections.abc import Sequence
 from ecu.config4w import FourChannelConfig
 
 try:  # the compiled update (setup.py builds it where a C compiler is found; reference_kernel.c)
-    from ecu.core import reference_kernel as _kernel
+    from ecu.core._native import reference_kernel as _kernel
 except ImportError:  # pragma: no cover - depends on the install
     _kernel = None  # type: ignore[assignment]
 if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)

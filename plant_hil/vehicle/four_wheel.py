@@ -70,7 +70,7 @@ from plant_hil.vehicle.four_wheel_step import (  # the state layout and the Pyth
 from plant_hil.vehicle.scenario4w import FourWheelScenario
 
 try:  # the compiled substep loop (setup.py builds it where a C compiler is found)
-    from plant_hil.vehicle import four_wheel_kernel as _kernel
+    from plant_hil.vehicle._native import four_wheel_kernel as _kernel
 except ImportError:  # pragma: no cover - depends on the install
     _kernel = None
 if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)

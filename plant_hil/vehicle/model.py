@@ -14,7 +14,7 @@ from math import atan, cos, exp, inf, pi, sin
 from plant_hil.vehicle.config import ActuatorParams, SensorParams, VehicleParams
 
 try:  # the compiled period step (setup.py builds it where a C compiler is found)
-    from plant_hil.vehicle import quarter_car_kernel as _kernel
+    from plant_hil.vehicle._native import quarter_car_kernel as _kernel
 except ImportError:  # pragma: no cover - depends on the install
     _kernel = None
 if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A/B runs, bisecting a difference)

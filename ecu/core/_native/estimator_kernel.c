@@ -365,7 +365,7 @@ static PyGetSetDef est_getset[] = {
 
 static PyTypeObject EstimatorType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "ecu.core.estimator_kernel.ParameterErrorEstimatorCore",
+    .tp_name = "ecu.core._native.estimator_kernel.ParameterErrorEstimatorCore",
     .tp_doc = PyDoc_STR("Filtered regressors and windowed least squares (eqs. 37-40), compiled."),
     .tp_basicsize = sizeof(Estimator),
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE,
@@ -379,7 +379,7 @@ static PyTypeObject EstimatorType = {
 
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
-    .m_name = "ecu.core.estimator_kernel",
+    .m_name = "ecu.core._native.estimator_kernel",
     .m_doc = PyDoc_STR("The ACM estimator's update, compiled from the same operations as the Python estimator."),
     .m_size = -1,
 };

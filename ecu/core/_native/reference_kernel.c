@@ -532,7 +532,7 @@ static PyMethodDef ref_methods[] = {
 
 static PyTypeObject RefType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "ecu.core.reference_kernel.ReferenceSpeedCore",
+    .tp_name = "ecu.core._native.reference_kernel.ReferenceSpeedCore",
     .tp_doc = PyDoc_STR("State and period update of the four-channel ECU's reference speed, compiled."),
     .tp_basicsize = sizeof(Ref),
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE | Py_TPFLAGS_HAVE_GC,
@@ -546,7 +546,7 @@ static PyTypeObject RefType = {
 
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
-    .m_name = "ecu.core.reference_kernel",
+    .m_name = "ecu.core._native.reference_kernel",
     .m_doc = PyDoc_STR("The four-channel reference speed's update, compiled from the same operations as the "
                        "Python one."),
     .m_size = -1,

@@ -323,7 +323,7 @@ static PyMethodDef seek_methods[] = {
 
 static PyTypeObject SeekType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "ecu.core.peak_seek_kernel.PeakSeekCore",
+    .tp_name = "ecu.core._native.peak_seek_kernel.PeakSeekCore",
     .tp_doc = PyDoc_STR("State and per-period methods of the four-channel ABS's peak seeking, compiled."),
     .tp_basicsize = sizeof(Seek),
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE | Py_TPFLAGS_HAVE_GC,
@@ -337,7 +337,7 @@ static PyTypeObject SeekType = {
 
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
-    .m_name = "ecu.core.peak_seek_kernel",
+    .m_name = "ecu.core._native.peak_seek_kernel",
     .m_doc = PyDoc_STR("The four-channel peak seeking's per-period methods, compiled from the same operations as "
                        "the Python ones."),
     .m_size = -1,

@@ -44,7 +44,7 @@ static PyMemberDef actuator_members[] = {
 
 static PyTypeObject BrakeActuatorCoreType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "plant_hil.vehicle.quarter_car_kernel.BrakeActuatorCore",
+    .tp_name = "plant_hil.vehicle._native.quarter_car_kernel.BrakeActuatorCore",
     .tp_doc = PyDoc_STR("State of the brake actuator (first-order lag with a rate limit), as C doubles."),
     .tp_basicsize = sizeof(BrakeActuatorCore),
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE,
@@ -206,7 +206,7 @@ static PyMethodDef car_methods[] = {
 
 static PyTypeObject QuarterCarCoreType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "plant_hil.vehicle.quarter_car_kernel.QuarterCarCore",
+    .tp_name = "plant_hil.vehicle._native.quarter_car_kernel.QuarterCarCore",
     .tp_doc = PyDoc_STR("State and period step of the quarter car, compiled."),
     .tp_basicsize = sizeof(QuarterCarCore),
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE,
@@ -218,7 +218,7 @@ static PyTypeObject QuarterCarCoreType = {
 
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
-    .m_name = "plant_hil.vehicle.quarter_car_kernel",
+    .m_name = "plant_hil.vehicle._native.quarter_car_kernel",
     .m_doc = PyDoc_STR("The quarter car's period step, compiled from the same operations as the Python step."),
     .m_size = -1,
 };

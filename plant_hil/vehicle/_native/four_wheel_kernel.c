@@ -220,7 +220,7 @@ static PyMethodDef methods[] = {
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "plant_hil.vehicle.four_wheel_kernel",
+    PyModuleDef_HEAD_INIT, "plant_hil.vehicle._native.four_wheel_kernel",
     PyDoc_STR("The four-wheel vehicle's substep loop, compiled (bit-identical to four_wheel.integrate_py)."), -1,
     methods, NULL, NULL, NULL, NULL
 };

@@ -822,7 +822,7 @@ static PyMethodDef abs_methods[] = {
 
 static PyTypeObject AbsType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "ecu.core.four_channel_kernel.FourChannelCore",
+    .tp_name = "ecu.core._native.four_channel_kernel.FourChannelCore",
     .tp_doc = PyDoc_STR("State and period update of the four-channel ABS logic, compiled."),
     .tp_basicsize = sizeof(Abs4),
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE | Py_TPFLAGS_HAVE_GC,
@@ -836,7 +836,7 @@ static PyTypeObject AbsType = {
 
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
-    .m_name = "ecu.core.four_channel_kernel",
+    .m_name = "ecu.core._native.four_channel_kernel",
     .m_doc = PyDoc_STR("The four-channel ABS logic's update, compiled from the same operations as the Python one."),
     .m_size = -1,
 };

@@ -551,7 +551,7 @@ static PyMethodDef frame_methods[] = {
 
 static PyTypeObject FrameType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "ecu.comms.frame_kernel.Frame",
+    .tp_name = "ecu.comms._native.frame_kernel.Frame",
     .tp_doc = PyDoc_STR("One DBC frame's encode and decode, compiled from its table (ecu.comms.compiled)."),
     .tp_basicsize = sizeof(Frame),
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
@@ -565,7 +565,7 @@ static PyTypeObject FrameType = {
 
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
-    .m_name = "ecu.comms.frame_kernel",
+    .m_name = "ecu.comms._native.frame_kernel",
     .m_doc = PyDoc_STR("The compiled codec's per-frame encode/decode in C (tables from the DBC, at load)."),
     .m_size = -1,
 };

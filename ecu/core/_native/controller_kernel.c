@@ -11,7 +11,7 @@
  *
  * The state is the object's: the scalars are C members (the Python code reads and writes them by the same names),
  * the lists it shares with the Python code (v_est, the actuator model's delay line and lags) are updated in place.
- * The estimator is called through its methods (the compiled one, ecu/core/estimator_kernel.c, or the Python one).
+ * The estimator is called through its methods (the compiled one, _native/estimator_kernel.c, or the Python one).
  */
 
 #define PY_SSIZE_T_CLEAN
@@ -513,7 +513,7 @@ static PyMethodDef ctrl_methods[] = {
 
 static PyTypeObject ControllerType = {
     PyVarObject_HEAD_INIT(NULL, 0)
-    .tp_name = "ecu.core.controller_kernel.AbsControllerCore",
+    .tp_name = "ecu.core._native.controller_kernel.AbsControllerCore",
     .tp_doc = PyDoc_STR("State and one-shape period update of the ABS slip controller, compiled."),
     .tp_basicsize = sizeof(Controller),
     .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE | Py_TPFLAGS_HAVE_GC,
@@ -527,7 +527,7 @@ static PyTypeObject ControllerType = {
 
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
-    .m_name = "ecu.core.controller_kernel",
+    .m_name = "ecu.core._native.controller_kernel",
     .m_doc = PyDoc_STR("The ABS controller's one-shape update, compiled from the same operations as the Python one."),
     .m_size = -1,
 };

@@ -1,0 +1,15 @@
+"""The compiled kernels of ``ecu.core``, each bit-identical to its Python reference in the folder above:
+
+- ``controller_kernel.c``: ``ecu/core/controller.py`` ``PyAbsController.update`` (one regressor shape; ACS and ACM
+  "fixed"), tested by tests/test_controller_kernel.py.
+- ``estimator_kernel.c``: ``ecu/core/lyapunov_switching.py`` ``PyParameterErrorEstimator``
+  (tests/test_estimator_kernel.py).
+- ``reference_kernel.c``: ``ecu/core/reference_speed.py`` ``PyReferenceSpeed.update`` (tests/test_reference_kernel.py).
+- ``four_channel_kernel.c``: ``ecu/core/four_channel.py`` ``PyFourChannelAbs.update``
+  (tests/test_four_channel_kernel.py).
+- ``peak_seek_kernel.c``: ``ecu/core/peak_seek.py`` ``PyPeakSeek`` (tests/test_peak_seek_kernel.py).
+
+setup.py builds each (``ecu.core._native.<name>``) where a C compiler is found; the ``.pyi`` beside it is its type
+stub. The Python module imports its kernel and runs its reference without it or with ``ABS_HIL_KERNELS=python``
+(its ``KERNEL`` says which runs; ``ecu.kernels.kernels()`` lists them all). Build outputs never enter git.
+"""
