@@ -43,8 +43,8 @@ _perf = time.perf_counter_ns
 class TimedBus(LockstepBus):
     """The in-process link, timing the application's work per period (frames in + one cycle)."""
 
-    def __init__(self, app, ecu_frames, plant_frames, capacity: int) -> None:
-        super().__init__(app, dbc.can_filters(*ecu_frames), dbc.can_filters(*plant_frames), channel="bench")
+    def __init__(self, app, ecu_frames, vehicle_frames, capacity: int) -> None:
+        super().__init__(app, dbc.can_filters(*ecu_frames), dbc.can_filters(*vehicle_frames), channel="bench")
         app.status_frames = True  # the broadcasts are part of a cycle's work
         self.ns = np.zeros(capacity, dtype=np.int64)
         self.n = 0
@@ -67,7 +67,7 @@ class TimedBus(LockstepBus):
             self.ns[self.n] = dt
             self.n += 1
         for out in outs:
-            if out.arbitration_id in self._to_plant:
+            if out.arbitration_id in self._to_vehicle_ids:
                 self._inbox.append(out)
 
 

@@ -49,7 +49,7 @@ class RecordingLockstepBus(LockstepBus):
         self.sent_by_ecu: list[tuple[int, bytes]] = []
         self.truth_delivered = 0
         # record every frame the ECU sends (the vehicle's own receiver takes only BrakePressureCmd)
-        self._to_plant = frozenset(m.frame_id for m in dbc.messages().values() if "ECU" in m.senders)
+        self._to_vehicle_ids = frozenset(m.frame_id for m in dbc.messages().values() if "ECU" in m.senders)
         app.status_frames = True
 
     def send(self, msg, timeout=None):

@@ -1,4 +1,4 @@
-"""`abs-hil bench`: microseconds per controller step (ACS, ACM) and per plant step; offline real-time factor."""
+"""`abs-hil bench`: microseconds per controller step (ACS, ACM) and per vehicle step; offline real-time factor."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from plant_hil.vehicle.scenario import load_scenario
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="controller/plant step cost and offline real-time factor")
+    p = sub.add_parser("bench", help="controller/vehicle step cost and offline real-time factor")
     p.add_argument("scenario", type=Path, nargs="?", default=Path("paper"))
     p.add_argument("--repeat", type=int, default=5, help="repetitions; the median is printed (min in brackets)")
     p.set_defaults(func=run)
@@ -49,7 +49,7 @@ def core_figures(scenario, repeat: int = 5) -> dict:
 
         res[f"{kind}_step_us"] = _time_loop(ctrl_loop, repeat)
 
-    def plant_loop():
+    def vehicle_loop():
         car = QuarterCar(scenario.vehicle, scenario.actuator, scenario.run.control_period_s,
                          scenario.run.plant_substeps, scenario.run.initial_speed_mps)
         adv = car.advance
@@ -58,11 +58,11 @@ def core_figures(scenario, repeat: int = 5) -> dict:
             adv(tq, b, c, d, e)
         return len(torques)
 
-    res["plant_step_us"] = _time_loop(plant_loop, repeat)
+    res["vehicle_step_us"] = _time_loop(vehicle_loop, repeat)
     for kind in ("acs", "acm"):
         res[f"offline_{kind}_rtf"] = [simulate(scenario, kind).summary["real_time_factor"] for _ in range(repeat)]
     res["steps"] = len(inputs)
-    res["plant_substeps"] = scenario.run.plant_substeps
+    res["vehicle_substeps"] = scenario.run.plant_substeps
     del r
     return res
 
@@ -71,9 +71,9 @@ def run(args) -> int:
     scenario = load_scenario(args.scenario)
     res = core_figures(scenario, args.repeat)
     print(f"scenario {scenario.name}: {res['steps']} control periods of {scenario.run.control_period_s * 1e3:g} ms, "
-          f"plant {res['plant_substeps']} substeps; median of {args.repeat} (min)")
+          f"vehicle {res['vehicle_substeps']} substeps; median of {args.repeat} (min)")
     for key, label, unit in (("acs_step_us", "ACS controller step", "us"), ("acm_step_us", "ACM controller step", "us"),
-                             ("plant_step_us", "plant step (1 period)", "us"),
+                             ("vehicle_step_us", "vehicle step (1 period)", "us"),
                              ("offline_acs_rtf", "offline ACS run", "x real time"),
                              ("offline_acm_rtf", "offline ACM run", "x real time")):
         vals = res[key]

@@ -42,19 +42,19 @@ def _ids(filters: list[dict]) -> frozenset[int]:
 class LockstepBus(can.BusABC):
     """The vehicle's side of a synchronous in-thread link to an ``EcuApplication`` (see module doc)."""
 
-    def __init__(self, app: EcuApplication, ecu_filters: list[dict], plant_filters: list[dict],
+    def __init__(self, app: EcuApplication, ecu_filters: list[dict], vehicle_filters: list[dict],
                  channel: str = "lockstep") -> None:
         self.app = app
         self._to_ecu = _ids(ecu_filters)
-        self._to_plant = _ids(plant_filters)
+        self._to_vehicle_ids = _ids(vehicle_filters)
         self._tick_id = dbc.frame_id("LockstepTick")
         self._inbox: collections.deque = collections.deque()
         self.channel_info = f"in-process lockstep link ({channel})"
-        self.frames_to_ecu = self.frames_to_plant = self.ecu_cycles = 0
+        self.frames_to_ecu = self.frames_to_vehicle = self.ecu_cycles = 0
         # a build that overrides cycle() alone: its cycle's list, sent when it returns (ecu.app.overrides_cycle_only)
         self._list_cycle = overrides_cycle_only(type(app))
         # Nobody but the vehicle is on this link: the ECU's status frames would be built to be dropped here.
-        if not self._to_plant & _STATUS_IDS:
+        if not self._to_vehicle_ids & _STATUS_IDS:
             app.status_frames = False
         super().__init__(channel=channel)
 
@@ -76,19 +76,19 @@ class LockstepBus(can.BusABC):
 
     def _to_vehicle(self, out: can.Message) -> None:
         """An ECU frame onto the link: queued for the vehicle if its receive filter lets it through."""
-        if out.arbitration_id in self._to_plant and not out.is_extended_id:
+        if out.arbitration_id in self._to_vehicle_ids and not out.is_extended_id:
             out.timestamp = _wall()
             self._inbox.append(out)
 
     def _recv_internal(self, timeout: float | None):
         if self._inbox:
-            self.frames_to_plant += 1
+            self.frames_to_vehicle += 1
             return self._inbox.popleft(), True
         return None, True  # nothing can arrive while this thread waits: the ECU answered already or never will
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         if self._inbox:
-            self.frames_to_plant += 1
+            self.frames_to_vehicle += 1
             return self._inbox.popleft()
         return None
 
