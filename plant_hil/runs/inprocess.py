@@ -21,7 +21,8 @@ from ecu.process_files import load_configs, write_ecu_outputs
 from ecu.app import EcuApplication, overrides_cycle_only
 from ecu.comms import dbc
 from ecu.runtime import RunOutcome
-from plant_hil.nodes.vehicle_outputs import write_plant_outputs
+from plant_hil.nodes.vehicle_files import VEHICLE_DIR
+from plant_hil.nodes.vehicle_outputs import write_vehicle_outputs
 from plant_hil.vehicle.scenario import Scenario
 from plant_hil.nodes.vehicle_node import VehicleNode
 from plant_hil.nodes.vehicle_runtime import run_lockstep
@@ -41,19 +42,19 @@ def _ids(filters: list[dict]) -> frozenset[int]:
 class LockstepBus(can.BusABC):
     """The vehicle's side of a synchronous in-thread link to an ``EcuApplication`` (see module doc)."""
 
-    def __init__(self, app: EcuApplication, ecu_filters: list[dict], plant_filters: list[dict],
+    def __init__(self, app: EcuApplication, ecu_filters: list[dict], vehicle_filters: list[dict],
                  channel: str = "lockstep") -> None:
         self.app = app
         self._to_ecu = _ids(ecu_filters)
-        self._to_plant = _ids(plant_filters)
+        self._to_vehicle_ids = _ids(vehicle_filters)
         self._tick_id = dbc.frame_id("LockstepTick")
         self._inbox: collections.deque = collections.deque()
         self.channel_info = f"in-process lockstep link ({channel})"
-        self.frames_to_ecu = self.frames_to_plant = self.ecu_cycles = 0
+        self.frames_to_ecu = self.frames_to_vehicle = self.ecu_cycles = 0
         # a build that overrides cycle() alone: its cycle's list, sent when it returns (ecu.app.overrides_cycle_only)
         self._list_cycle = overrides_cycle_only(type(app))
         # Nobody but the vehicle is on this link: the ECU's status frames would be built to be dropped here.
-        if not self._to_plant & _STATUS_IDS:
+        if not self._to_vehicle_ids & _STATUS_IDS:
             app.status_frames = False
         super().__init__(channel=channel)
 
@@ -75,19 +76,19 @@ class LockstepBus(can.BusABC):
 
     def _to_vehicle(self, out: can.Message) -> None:
         """An ECU frame onto the link: queued for the vehicle if its receive filter lets it through."""
-        if out.arbitration_id in self._to_plant and not out.is_extended_id:
+        if out.arbitration_id in self._to_vehicle_ids and not out.is_extended_id:
             out.timestamp = _wall()
             self._inbox.append(out)
 
     def _recv_internal(self, timeout: float | None):
         if self._inbox:
-            self.frames_to_plant += 1
+            self.frames_to_vehicle += 1
             return self._inbox.popleft(), True
         return None, True  # nothing can arrive while this thread waits: the ECU answered already or never will
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         if self._inbox:
-            self.frames_to_plant += 1
+            self.frames_to_vehicle += 1
             return self._inbox.popleft()
         return None
 
@@ -107,7 +108,7 @@ def run_inprocess(scenario: Scenario, opts, build_report) -> dict:
     bus = LockstepBus(app, dbc.can_filters("WheelSpeed", "LockstepTick"), dbc.can_filters("BrakeCmd"),
                       channel=opts.bus)
     link_faults = None
-    args = list(opts.extra_plant_args)
+    args = list(opts.extra_vehicle_args)
     if "--link-faults" in args:
         from plant_hil.nodes.link_faults import load_link_faults
 
@@ -121,7 +122,7 @@ def run_inprocess(scenario: Scenario, opts, build_report) -> dict:
     wall = time.monotonic() - t0
     write_ecu_outputs(opts.out / "ecu", app, RunOutcome("stopped"), mode="lockstep", bus=opts.bus,
                       wall_s=wall)
-    write_plant_outputs(opts.out / "plant", node, outcome, mode="lockstep", wall_s=wall)
+    write_vehicle_outputs(opts.out / VEHICLE_DIR, node, outcome, mode="lockstep", wall_s=wall)
     return build_report(scenario, opts, opts.out, wall)
 
 
@@ -154,5 +155,5 @@ def run_inprocess4w(scenario, opts, build_report4w) -> dict:
         bus.shutdown()
     wall = time.monotonic() - t0
     write_ecu_outputs(opts.out / "ecu", app, RunOutcome("stopped"), mode="lockstep", bus=opts.bus, wall_s=wall)
-    write_plant_outputs(opts.out / "plant", node, outcome, mode="lockstep", wall_s=wall)
+    write_vehicle_outputs(opts.out / VEHICLE_DIR, node, outcome, mode="lockstep", wall_s=wall)
     return build_report4w(scenario, opts, opts.out, wall)
