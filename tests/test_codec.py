@@ -77,7 +77,8 @@ E2E_FRAMES = ("WheelSpeed", "BrakeCmd", "WheelSpeedFront", "WheelSpeedRear", "Br
 
 
 def test_every_codec_frame_is_covered_here():
-    assert set(ENCODERS) == set(DECODERS) == set(TYPICAL) == set(codec.frame_names())
+    # the CAN FD frames (longer than 8 bytes) have their own tests: tests/test_codec_fd.py
+    assert set(ENCODERS) == set(DECODERS) == set(TYPICAL) == set(codec.frame_names()) - set(dbc.fd_frames())
     assert set(e2e.protected_frames()) == set(E2E_FRAMES)
 
 

@@ -35,7 +35,8 @@ def _encode(c, values):
         m = c.encode(values)
     except Exception as exc:  # noqa: BLE001 - the type is what is compared
         return ("raise", type(exc))
-    return ("ok", bytes(m.data), m.arbitration_id, m.is_extended_id, m.dlc, m.is_rx, m.is_remote_frame)
+    return ("ok", bytes(m.data), m.arbitration_id, m.is_extended_id, m.dlc, m.is_rx, m.is_remote_frame, m.is_fd,
+            m.bitrate_switch)
 
 
 def _fingerprint(result):
@@ -190,7 +191,8 @@ def test_bulk_signal_sets_and_raw_payloads(name):
         a, b = _encode(c, values), _encode(r, values)
         assert a == b, values
         refused += a[0] == "raise"
-    assert 0 < refused < BULK_N // 5  # both the refusals and the encodes were exercised
+    # both the refusals and the encodes were exercised (a 32-field FD frame refuses a third of its random sets)
+    assert 0 < refused < BULK_N // 2
     cfg = c.e2e
     ta = tb = None
     if cfg is not None:

@@ -30,7 +30,8 @@ ONE_MS_FRAMES = ("WheelSpeed", "BrakeCmd", "WheelSpeedFront", "WheelSpeedRear", 
 QUARTER_FRAMES = {"WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "PlantTruth", "EcuSwitchEvent"}
 FOUR_WHEEL_FRAMES = {"WheelSpeedFront", "WheelSpeedRear", "BrakePressureCmd", "Inertial", "AbsWheelSpeeds",
                      "AbsVehicleState", "AbsWheelStatus", "PlantTruth4W"}
-EXPECTED_FRAMES = QUARTER_FRAMES | FOUR_WHEEL_FRAMES | {"EcuTiming", "EcuRxDiag", "LockstepTick"}
+FD_FRAMES = {"AbsWheelStatusFd"}  # CAN FD (VFrameFormat StandardCAN_FD): four-wheel rig on an FD bus only
+EXPECTED_FRAMES = QUARTER_FRAMES | FOUR_WHEEL_FRAMES | FD_FRAMES | {"EcuTiming", "EcuRxDiag", "LockstepTick"}
 TRUTH_FRAMES = ("PlantTruth", "PlantTruth4W")
 MAX_LOAD = 0.80  # worst case per rig configuration, with a diagnostic transfer running
 RIG_ONLY_FRAMES = {"LockstepTick"}  # lockstep runs only, never on a vehicle bus: not in the bus load
@@ -67,7 +68,7 @@ def test_frames_and_nodes(db):
         assert dbc.message(name).senders == ["PLANT"] and "ECU" in dbc.message(name).receivers, name
     # The four-wheel ECU never reads a true speed: the rig's truth frame is not addressed to it.
     assert dbc.message("PlantTruth4W").senders == ["PLANT"] and "ECU" not in dbc.message("PlantTruth4W").receivers
-    for name in ("BrakePressureCmd", "AbsWheelSpeeds", "AbsVehicleState", "AbsWheelStatus"):
+    for name in ("BrakePressureCmd", "AbsWheelSpeeds", "AbsVehicleState", "AbsWheelStatus", "AbsWheelStatusFd"):
         assert dbc.message(name).senders == ["ECU"] and {"PLANT", "DASH"} <= dbc.message(name).receivers, name
     assert dbc.message("LockstepTick").senders == ["PLANT"] and "ECU" in dbc.message("LockstepTick").receivers
     for name in ("EcuStatus", "EcuModelDebug", "EcuTiming", "EcuSwitchEvent", "EcuRxDiag"):
@@ -77,8 +78,8 @@ def test_frames_and_nodes(db):
 
 def test_classic_can_8_bytes_11_bit(db):
     for m in db.messages:
-        assert not m.is_extended_frame and not m.is_fd, m.name
-        assert m.length == 8, m.name
+        assert not m.is_extended_frame and m.is_fd == (m.name in FD_FRAMES), m.name
+        assert m.length == 8 or m.name in FD_FRAMES, m.name
         assert 0 <= m.frame_id <= 0x7FF, m.name
         assert m.comment, f"{m.name} has no comment"
 
@@ -125,8 +126,10 @@ def test_rig_vehicle_attribute_names_each_frames_rig(db):
     assert dbc.rig_configurations() == ("QuarterCar", "FourWheel")
     rigs = {m.name: dbc.rig_vehicle(m.name) for m in db.messages}
     assert {n for n, r in rigs.items() if r == "QuarterCar"} == QUARTER_FRAMES
-    assert {n for n, r in rigs.items() if r == "FourWheel"} == FOUR_WHEEL_FRAMES
-    assert set(dbc.rig_frames("FourWheel")) == FOUR_WHEEL_FRAMES | (set(rigs) - QUARTER_FRAMES - FOUR_WHEEL_FRAMES)
+    assert {n for n, r in rigs.items() if r == "FourWheel"} == FOUR_WHEEL_FRAMES | FD_FRAMES
+    shared = set(rigs) - QUARTER_FRAMES - FOUR_WHEEL_FRAMES - FD_FRAMES
+    assert set(dbc.rig_frames("FourWheel")) == FOUR_WHEEL_FRAMES | shared  # a Classical CAN bus
+    assert set(dbc.rig_frames("FourWheel", fd=True)) == FOUR_WHEEL_FRAMES | FD_FRAMES | shared
     with pytest.raises(dbc.DbcError, match="Tractor"):
         dbc.rig_frames("Tractor")
 
@@ -267,7 +270,7 @@ def test_worst_case_frame_length_and_bus_load(capsys):
     assert dbc.frame_bits_worst_case(8, extended_id=True) == 160
     assert dbc.bitrate_bps() == 1_000_000
     load = dbc.bus_load(500_000)
-    expected = sum(135 / dbc.cycle_time_s(n) for n in EXPECTED_FRAMES - RIG_ONLY_FRAMES) / 500_000
+    expected = sum(135 / dbc.cycle_time_s(n) for n in EXPECTED_FRAMES - RIG_ONLY_FRAMES - FD_FRAMES) / 500_000
     assert load.load == pytest.approx(expected)
     diag = 135 / 0.001 / 1_000_000
     assert dbc.diagnostic_load() == pytest.approx(diag)

@@ -38,6 +38,7 @@ from .field_layout import derive_layout
 from .frames4w import AbsVehicleState as AbsVehicleState  # the four-wheel rig's value tuples: public API too
 from .frames4w import AbsWheelSpeeds as AbsWheelSpeeds
 from .frames4w import AbsWheelStatus as AbsWheelStatus
+from .frames4w import AbsWheelStatusFd as AbsWheelStatusFd
 from .frames4w import BrakePressureCmd as BrakePressureCmd
 from .frames4w import Inertial as Inertial
 from .frames4w import PlantTruth4W as PlantTruth4W
@@ -143,7 +144,7 @@ class LockstepTick(NamedTuple):
 
 Decoded = (WheelSpeed | BrakeCmd | EcuStatus | EcuModelDebug | EcuTiming | PlantTruth | EcuSwitchEvent | EcuRxDiag
            | LockstepTick | WheelSpeedFront | WheelSpeedRear | BrakePressureCmd | Inertial | AbsWheelSpeeds
-           | AbsVehicleState | AbsWheelStatus | PlantTruth4W)
+           | AbsVehicleState | AbsWheelStatus | AbsWheelStatusFd | PlantTruth4W)
 
 #: Encoding policy per signal (see the module docstring; ``ecu.comms.compiled`` implements them).
 PHYS, BOOL, ENUM, ROLL = compiled.PHYS, compiled.BOOL, compiled.ENUM, compiled.ROLL
@@ -182,6 +183,20 @@ _Message = can.Message
 _message_new = can.Message.__new__
 
 
+def _fd_message_factory(bitrate_switch: bool) -> Callable[[int, bool, bool, int, bytearray], can.Message]:
+    """``_new_message`` for a CAN FD frame of the DBC: ``is_fd`` set, ``bitrate_switch`` as its ``CANFD_BRS``
+    (python-can's ``dlc`` of an FD frame is its length in bytes, 12..64, as for a Classical one)."""
+
+    def new_fd_message(arbitration_id: int, is_extended_id: bool, is_rx: bool, dlc: int,
+                       data: bytearray) -> can.Message:
+        m = _new_message(arbitration_id, is_extended_id, is_rx, dlc, data)
+        m.is_fd = True
+        m.bitrate_switch = bitrate_switch
+        return m
+
+    return new_fd_message
+
+
 class FrameCodec:
     """Encoder/decoder of one DBC frame; built from the DBC by ``frame_codec(name)``.
 
@@ -209,7 +224,8 @@ class FrameCodec:
         fields = layout
         e2e_spec = compiled.E2ESpec(self.e2e.data_ids, 1) if self.e2e is not None else None
         try:
-            c = compiled.compile_frame(msg, fields, tuple_cls, e2e_spec, _REASONS, _new_message,
+            factory = _fd_message_factory(dbc.bitrate_switch(name)) if msg.is_fd else _new_message
+            c = compiled.compile_frame(msg, fields, tuple_cls, e2e_spec, _REASONS, factory,
                                        crc_signal=e2e.CRC_SIGNAL)
         except ValueError as exc:
             raise dbc.DbcError(f"frame {name} in {dbc.dbc_path()}: {exc}") from exc

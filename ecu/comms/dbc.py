@@ -213,12 +213,31 @@ def rig_configurations() -> tuple[str, ...]:
     return tuple(str(c) for c in definition.choices or () if c != RIG_ANY)
 
 
-def rig_frames(rig: str) -> tuple[str, ...]:
-    """Frames on the bus of rig configuration ``rig``: its own and those of every rig ("Any"), in DBC order."""
+def rig_frames(rig: str, *, fd: bool = False) -> tuple[str, ...]:
+    """Frames on the bus of rig configuration ``rig``: its own and those of every rig ("Any"), in DBC order;
+    the CAN FD frames (``fd_frames``) only with ``fd`` (a Classical CAN bus never carries them)."""
     known = rig_configurations()
     if rig not in known:
         raise DbcError(f"rig configuration {rig!r} is not in {dbc_path()} ({RIG_ATTRIBUTE}: {', '.join(known)})")
-    return tuple(n for n in messages() if rig_vehicle(n) in (RIG_ANY, rig))
+    return tuple(n for n, m in messages().items() if rig_vehicle(n) in (RIG_ANY, rig) and (fd or not m.is_fd))
+
+
+#: The message attribute of Vector's tools that says whether an FD frame switches to the data bit rate.
+BRS_ATTRIBUTE = "CANFD_BRS"
+
+
+def fd_frames() -> tuple[str, ...]:
+    """The CAN FD frames of the DBC (``VFrameFormat`` StandardCAN_FD / ExtendedCAN_FD), in DBC order: sent only
+    on a CAN FD bus, never part of a Classical CAN bus's load."""
+    return tuple(n for n, m in messages().items() if m.is_fd)
+
+
+def bitrate_switch(name: str) -> bool:
+    """Whether frame ``name`` is sent with bit rate switching (FD frames: ``CANFD_BRS``, Vector's default 1;
+    a Classical CAN frame never switches). cantools gives an explicit ENUM value as its index ("0", "1")."""
+    if not message(name).is_fd:
+        return False
+    return str(message_attribute(name, BRS_ATTRIBUTE, "1")) == "1"
 
 
 def on_request_frames() -> tuple[str, ...]:
@@ -231,15 +250,16 @@ def bus_load(bitrate: int | None = None, *, on_request: bool = False, rig: str |
 
     Frames sent on request (diagnostics) are left out unless ``on_request``: then they count at their minimum
     interval, i.e. the load while a diagnostic transfer runs. Rig-only frames (``RIG_ONLY``: the lockstep tick)
-    are never counted: a vehicle bus does not carry them. ``rig``: only the frames of that rig configuration
-    (``rig_frames``); None counts every frame of the DBC as if all rigs shared one bus."""
+    are never counted: a vehicle bus does not carry them, nor are the CAN FD frames (``fd_frames``: sent only on
+    an FD bus). ``rig``: only the frames of that rig configuration (``rig_frames``); None counts every frame of
+    the DBC as if all rigs shared one bus."""
     rate = bitrate or bitrate_bps()
     frames = []
     names = set(rig_frames(rig)) if rig is not None else None
     for name, msg in messages().items():
         if names is not None and name not in names:
             continue
-        if (msg.send_type == ON_REQUEST and not on_request) or msg.send_type == RIG_ONLY:
+        if (msg.send_type == ON_REQUEST and not on_request) or msg.send_type == RIG_ONLY or msg.is_fd:
             continue
         period = cycle_time_s(name)
         bits = frame_bits_worst_case(msg.length, msg.is_extended_frame)
@@ -276,6 +296,7 @@ def format_frame_table() -> str:
     for msg in sorted(load_db().messages, key=lambda m: m.frame_id):
         lines.append(
             f"0x{msg.frame_id:03X} {msg.name:<14} {msg.cycle_time:>3} ms  {msg.length} B  "
+            f"{('CAN FD' + (' BRS' if bitrate_switch(msg.name) else '') + '  ') if msg.is_fd else ''}"
             f"{','.join(msg.senders)} -> {','.join(sorted(msg.receivers))}"
         )
         for sig in msg.signals:

@@ -98,6 +98,44 @@ class AbsWheelStatus(NamedTuple):
     radius_scale: float
 
 
+class AbsWheelStatusFd(NamedTuple):
+    """The four wheels' controller state in one CAN FD frame (10 ms, FD buses only): ``AbsWheelStatus``'s fields
+    per wheel, suffixed _fl _fr _rl _rr."""
+
+    slip_fl: float
+    slip_target_fl: float
+    mu_hat_fl: float
+    active_model_fl: int
+    wheel_valid_fl: bool
+    sensor_fault_fl: bool
+    switch_count_fl: int
+    radius_scale_fl: float
+    slip_fr: float
+    slip_target_fr: float
+    mu_hat_fr: float
+    active_model_fr: int
+    wheel_valid_fr: bool
+    sensor_fault_fr: bool
+    switch_count_fr: int
+    radius_scale_fr: float
+    slip_rl: float
+    slip_target_rl: float
+    mu_hat_rl: float
+    active_model_rl: int
+    wheel_valid_rl: bool
+    sensor_fault_rl: bool
+    switch_count_rl: int
+    radius_scale_rl: float
+    slip_rr: float
+    slip_target_rr: float
+    mu_hat_rr: float
+    active_model_rr: int
+    wheel_valid_rr: bool
+    sensor_fault_rr: bool
+    switch_count_rr: int
+    radius_scale_rr: float
+
+
 class PlantTruth4W(NamedTuple):
     """Rig-only truth of the four-wheel vehicle (10 ms, display grade; the ECU never receives it)."""
 

@@ -28,6 +28,8 @@ class CantoolsFrameCodec:
         self.message = msg
         self.frame_id = msg.frame_id
         self.length = msg.length
+        self.is_fd = bool(msg.is_fd)
+        self.bitrate_switch = dbc.bitrate_switch(name)
         self.e2e = e2e.config(name)
         self.tuple_cls = tuple_cls
         self.fields = tuple(f for f, *_ in layout)
@@ -73,7 +75,7 @@ class CantoolsFrameCodec:
         if self.e2e is not None:
             payload = apply_profile2_crc(payload, self.e2e.data_ids[payload[1] & 0x0F])
         return can.Message(arbitration_id=self.frame_id, is_extended_id=False, is_rx=False, dlc=self.length,
-                           data=payload)
+                           data=payload, is_fd=self.is_fd, bitrate_switch=self.bitrate_switch)
 
     def decode(self, msg: can.Message, tracker: CounterTracker | None = None) -> Decoded | RejectReason:
         try:
