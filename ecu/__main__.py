@@ -18,13 +18,14 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from ecu import lean_can  # noqa: F401 - first: python-can without asammdf (its doc: ~0.5 s a start)
 from ecu.app import EcuApplication
 from ecu.cli_errors import ENV_DEBUG, run_guarded
 from ecu.comms import dbc
-from ecu.comms.bus import open_bus, shutdown_quietly
+from ecu.comms.bus import open_bus, resolve_bus_spec, shutdown_quietly
+from ecu.comms.can_fd import CanConfig, fd_open_kwargs
 from ecu.log import configure_cli_logging
 from ecu.process_files import load_configs, write_ecu_outputs
 from ecu.process_guard import StopFlag, die_with_parent
@@ -112,6 +113,13 @@ def build_diag_node(args: argparse.Namespace, diag_cfg: DiagConfig,
                     config=diag_cfg, xcp=xcp_cfg)
 
 
+def load_can_config(path: Path | None) -> CanConfig:
+    """The frame formats of the bus (``[can]`` in the config file, ``ecu.comms.can_fd.CanConfig``)."""
+    if path is None:
+        return CanConfig()
+    return from_mapping(CanConfig, load_toml(path).get("can", {}), source=f"{path} [can]")
+
+
 def load_xcp_config(path: Path | None) -> XcpConfig:
     """The XCP slave's settings (``[xcp]`` in the config file, ``ecu.xcp.config.XcpConfig``)."""
     from ecu.xcp.config import XcpConfig
@@ -148,6 +156,7 @@ def _main(args: argparse.Namespace) -> int:
         diag_cfg = load_diag_config(args.config)
         xcp_cfg = load_xcp_config(args.config)
         sync_cfg = load_sync_config(args.config, args.sync)
+        args.can_fd = load_can_config(args.config).fd
     except ConfigError as exc:
         print(f"abs-ecu: error: {exc}", file=sys.stderr)
         return 2
@@ -191,7 +200,8 @@ def _four_wheel_app(args: argparse.Namespace, ctrl_cfg: ControllerConfig, safety
     if abs(four.period_s - ctrl_cfg.period_s) > 1e-15:
         raise ConfigError(f"{args.config} [abs]", "period_s", f"equal to the control period ({ctrl_cfg.period_s} s)",
                           four.period_s)
-    return FourWheelEcuApplication(ctrl_cfg, args.controller, safety, four, trace_capacity=capacity)
+    return FourWheelEcuApplication(ctrl_cfg, args.controller, safety, four, trace_capacity=capacity,
+                                   can_fd=getattr(args, "can_fd", False))
 
 
 def _serve(args: argparse.Namespace, app: EcuApp, node: DiagNode | None, sync_cfg: SyncConfig,
@@ -213,8 +223,16 @@ def _serve(args: argparse.Namespace, app: EcuApp, node: DiagNode | None, sync_cf
     if args.mode == "lockstep":
         frames += ("LockstepTick",)  # the vehicle's end-of-period marker: one cycle per tick
     filters = dbc.can_filters(*frames)  # a bad $ABS_DBC is bad input (exit 2), not a bus that failed
+    fd_kwargs: dict[str, Any] = {}
+    if args.can_fd:
+        try:
+            spec = resolve_bus_spec(args.bus)
+            fd_kwargs = fd_open_kwargs(spec.interface, spec.channel, True)
+        except ValueError as exc:  # FdBusError: [can] fd on a bus that cannot carry FD frames; a bad bus spec
+            print(f"abs-ecu: error: {exc}", file=sys.stderr)
+            return 2
     try:
-        bus = open_bus(args.bus, can_filters=filters)
+        bus = open_bus(args.bus, can_filters=filters, **fd_kwargs)
     except Exception as exc:  # BusUnavailableError and friends: the message says what to do
         logger.error(f"abs-ecu: error: cannot open bus: {exc}")
         return 3

@@ -171,7 +171,7 @@ class FourWheelEcuApplication(CommandFirstCycle):
 
     def __init__(self, config: ControllerConfig, kind: str, safety: SafetyConfig | None = None,
                  four: FourChannelConfig | None = None, trace_capacity: int = 0,
-                 trace_stream: str | os.PathLike[str] | None = None) -> None:
+                 trace_stream: str | os.PathLike[str] | None = None, *, can_fd: bool = False) -> None:
         if kind not in ("acs", "acm"):
             raise ValueError(f"controller: expected 'acs' or 'acm', got {kind!r}")
         del trace_stream  # the four-channel trace is kept in memory and written at the end
@@ -235,6 +235,10 @@ class FourWheelEcuApplication(CommandFirstCycle):
         self._encode_state = codec.frame_codec("AbsVehicleState").encode
         self._encode_speeds = codec.frame_codec("AbsWheelSpeeds").encode
         self._encode_status = codec.frame_codec("AbsWheelStatus").encode
+        #: a CAN FD bus (``[can] fd``, ``ecu.comms.can_fd``): the four wheels in one AbsWheelStatusFd every 10 ms
+        self.can_fd = bool(can_fd)
+        self._encode_status_fd = codec.frame_codec("AbsWheelStatusFd").encode
+        self._status_fd_values: list[Any] = [0] * 32  # reused: the FD frame's 32 fields, 8 per wheel
         self._rest: list[can.Message] = []  # run_cycle's frames after the command (preallocated, reused)
 
     # ------------------------------------------------------------------ what the diagnostics ask
@@ -413,7 +417,7 @@ class FourWheelEcuApplication(CommandFirstCycle):
             r, s, w = self._radius_m, self.abs4.radius_scale, self.wheel_speed_radps
             out.append(self._encode_speeds((w[0] * r * s[0], w[1] * r * s[1], w[2] * r * s[2], w[3] * r * s[3])))
         if k % self._status_every == self._status_at:
-            out.append(self._wheel_status_frame())
+            out.append(self._wheel_status_fd_frame() if self.can_fd else self._wheel_status_frame())
         if k % self._rxdiag_every == self._rxdiag_at:
             out.append(codec.encode_ecu_rx_diag(*self.receiver.reject_counts[1:]))
         if k % self._timing_every == self._timing_at:
@@ -440,6 +444,14 @@ class FourWheelEcuApplication(CommandFirstCycle):
         return self._encode_status((i, _finite(a.slip[i]), _finite(core.slip_target), _finite(a.mu_hat[i]),
                                     min(max(int(model), 0), 4), self.wheel_valid[i], a.sensor_fault[i],
                                     a.switches[i], _finite(a.radius_scale[i], 1.0)))
+
+    def _wheel_status_fd_frame(self) -> can.Message:
+        a, v = self.abs4, self._status_fd_values
+        for i in range(4):
+            v[8 * i:8 * i + 8] = (_finite(a.slip[i]), _finite(a.cores[i].slip_target), _finite(a.mu_hat[i]),
+                                  min(max(int(a.active_model[i]), 0), 4), self.wheel_valid[i], a.sensor_fault[i],
+                                  a.switches[i], _finite(a.radius_scale[i], 1.0))
+        return self._encode_status_fd(v)
 
     # ------------------------------------------------------------------ reporting
     def counters(self) -> dict[str, Any]:

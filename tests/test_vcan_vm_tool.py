@@ -327,6 +327,7 @@ def test_init_script_is_valid_sh(tmp_path: Path) -> None:
     (tmp_path / "init").write_text(text)
     subprocess.run(["sh", "-n", str(tmp_path / "init")], timeout=30, check=True)
     assert "type vcan" in text and "poweroff -f" in text
+    assert text.index('mtu 72') < text.index('ip link set "vcan$i" up')  # CAN FD links (set while down)
 
 
 def test_qemu_command_is_tcg_one_cpu_no_network_read_only_root(tmp_path: Path) -> None:

@@ -31,7 +31,7 @@ from plant_hil.dashboard.recorder import DashboardRecorder, _time_index
 
 #: the four-wheel rig's frames the dashboard decodes
 FRAMES: tuple[str, ...] = ("WheelSpeedFront", "WheelSpeedRear", "BrakePressureCmd", "Inertial", "AbsWheelSpeeds",
-                           "AbsVehicleState", "AbsWheelStatus", "EcuTiming", "PlantTruth4W")
+                           "AbsVehicleState", "AbsWheelStatus", "AbsWheelStatusFd", "EcuTiming", "PlantTruth4W")
 
 
 class FourWheelRecorder(DashboardRecorder):
@@ -73,6 +73,7 @@ class FourWheelBusListener(BusListener):
         self._handlers = {
             codec.BrakePressureCmd: self._pressure_cmd, codec.EcuTiming: self._timing,
             codec.AbsVehicleState: self._vehicle_state, codec.AbsWheelStatus: self._wheel_status,
+            codec.AbsWheelStatusFd: self._wheel_status_fd,
             codec.AbsWheelSpeeds: self._abs_wheel_speeds, codec.WheelSpeedFront: self._front,
             codec.WheelSpeedRear: self._rear, codec.Inertial: self._inertial, codec.PlantTruth4W: self._truth4w,
         }
@@ -104,6 +105,15 @@ class FourWheelBusListener(BusListener):
         self.batcher.add(f"AbsWheelStatus/{w}", self.clock.t(rx), {
             f"slip/{w}/ecu": r.slip, f"slip/{w}/target": r.slip_target, f"mu/{w}/mu_hat": r.mu_hat,
             f"mu/{w}/active_model": float(r.active_model), f"ecu/radius_scale_{w}": r.radius_scale})
+
+    def _wheel_status_fd(self, r: codec.AbsWheelStatusFd, rx: float) -> None:
+        """A CAN FD bus's AbsWheelStatusFd: the four wheels' AbsWheelStatus at once (8 fields a wheel)."""
+        t = self.clock.t(rx)
+        for i, w in enumerate(WHEELS):
+            slip, target, mu_hat, model, _valid, _fault, _switches, radius = r[8 * i:8 * i + 8]
+            self.batcher.add(f"AbsWheelStatus/{w}", t, {
+                f"slip/{w}/ecu": slip, f"slip/{w}/target": target, f"mu/{w}/mu_hat": mu_hat,
+                f"mu/{w}/active_model": float(model), f"ecu/radius_scale_{w}": radius})
 
     def _abs_wheel_speeds(self, r: codec.AbsWheelSpeeds, rx: float) -> None:
         v = (r.wheel_speed_fl_mps, r.wheel_speed_fr_mps, r.wheel_speed_rl_mps, r.wheel_speed_rr_mps)

@@ -34,6 +34,7 @@ from ecu import lean_can  # noqa: F401 - first: python-can without asammdf unles
 import can
 
 from ecu.comms.bus import listener_spec, open_bus, resolve_bus_spec, senders_wait, shutdown_quietly
+from ecu.comms.can_fd import listener_open_kwargs
 from ecu.comms.socket_buffer import enlarge_receive_buffer
 from ecu.errors import AbsHilError
 from ecu.log import configure_cli_logging
@@ -77,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         spec = resolve_bus_spec(args.bus)
         direct = senders_wait(spec)  # see the module doc: a reader thread only where senders drop
         queued = spec.interface == "unixdgram" and not direct
-        bus = open_bus(listener_spec(f"{spec.interface}:{spec.channel}") if queued else args.bus)
+        bus = open_bus(listener_spec(f"{spec.interface}:{spec.channel}") if queued else args.bus,
+                       **listener_open_kwargs(spec.interface))  # SocketCAN: FD frames recorded too
         quiet_s = args.quiet_s if args.quiet_s is not None else (0.05 if direct else 0.5)
         # SocketCAN: no back-pressure, so a recorder that falls behind (the lockstep pair gets the CPU first)
         # needs a socket buffer that holds the backlog until it catches up, or the drain after the stop.

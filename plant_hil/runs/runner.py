@@ -68,6 +68,12 @@ def run(opts: RunOptions) -> dict:
     from ecu.comms.unixbus_timing import check_bus_options
 
     check_bus_options(opts.bus)  # a channel option the bus would refuse: exit 2 before any process
+    if isinstance(scenario, FourWheelScenario) and scenario.can.fd:  # [can] fd on a bus without FD: exit 2
+        from ecu.comms.bus import parse_bus_spec
+        from ecu.comms.can_fd import fd_open_kwargs
+
+        bus_spec = parse_bus_spec(opts.bus)
+        fd_open_kwargs(bus_spec.interface, bus_spec.channel, True)
     if isinstance(scenario, FourWheelScenario):  # the ECU's [abs] calibration: a bad one is exit 2 before any process
         from ecu.config4w import load_four_channel_config
 

@@ -30,6 +30,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from ecu.comms.can_fd import CanConfig
 from ecu.config import ControllerConfig
 from ecu.typed_config import ConfigError, from_mapping, load_toml, param
 from plant_hil.vehicle.config import RunParams
@@ -80,6 +81,8 @@ class FourWheelScenario:
     driver: Driver4WParams = dataclasses.field(default_factory=Driver4WParams)
     sensor: Sensor4WParams = dataclasses.field(default_factory=Sensor4WParams)
     controller: ControllerConfig = dataclasses.field(default_factory=ControllerConfig)
+    #: the frame formats of the rig's bus (``[can] fd``: the DBC's CAN FD frames; ``ecu.comms.can_fd``)
+    can: CanConfig = dataclasses.field(default_factory=CanConfig)
     #: the ``[abs]`` table as read (read-only); the four-channel ECU's loader validates it
     abs: Mapping[str, Any] = dataclasses.field(default_factory=lambda: MappingProxyType({}), compare=False)
     #: the file it was read from ("" if built in code), for the ECU loader's messages
@@ -92,7 +95,7 @@ class FourWheelScenario:
 
 
 _TOP = ("name", "description", "vehicle", "run", "road", "chassis", "brake", "modulator", "tyre", "driver", "sensor",
-        "controller", "abs")
+        "controller", "abs", "can")
 _SECTIONS: dict[str, type] = {"chassis": ChassisParams, "brake": BrakeParams, "modulator": ModulatorParams,
                               "tyre": TyreParams, "driver": Driver4WParams, "sensor": Sensor4WParams}
 
@@ -170,6 +173,7 @@ def scenario4w_from_mapping(data: Mapping[str, Any], *, source: str) -> FourWhee
         raise ConfigError(source, "controller.period_s", f"equal to run.control_period_s ({run.control_period_s} s)",
                           controller.period_s)
     kwargs["controller"] = controller
+    kwargs["can"] = from_mapping(CanConfig, data.get("can", {}), source=source, prefix="can.")
     table = data.get("abs", {})
     if not isinstance(table, Mapping):
         raise ConfigError(source, "abs", "a table", table)
@@ -185,8 +189,8 @@ def scenario4w_to_dict(sc: FourWheelScenario) -> dict[str, Any]:
     the vehicle's sections explicit; ``[abs]`` as read, its loader fills its defaults)."""
     d: dict[str, Any] = {}
     for f in dataclasses.fields(sc):
-        if f.name in ("abs", "source"):
-            continue
+        if f.name in ("abs", "source") or (f.name == "can" and sc.can == CanConfig()):
+            continue  # [can] only where it differs from Classical CAN
         v = getattr(sc, f.name)
         d[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
     d["vehicle"] = VEHICLE_KIND

@@ -379,6 +379,7 @@ ip link set lo up || die "ip link set lo up"
 i=0
 while [ "$i" -lt "$VCAN_COUNT" ]; do
     ip link add dev "vcan$i" type vcan || die "ip link add dev vcan$i type vcan"
+    ip link set "vcan$i" mtu 72 || die "ip link set vcan$i mtu 72 (CAN FD)"
     ip link set "vcan$i" up || die "ip link set vcan$i up"
     i=$((i + 1))
 done
