@@ -96,3 +96,19 @@ def test_bus_logs_keep_fd_and_brs(fmt, tmp_path):
     assert not back[0].bitrate_switch and not back[2].bitrate_switch
     assert bytes(back[0].data) == bytes(classic.data) and back[0].dlc == 8
     _check_received(back[1], frames[1])
+
+
+def test_the_four_wheel_dashboard_plots_the_fd_frame_as_the_four_wheels():
+    from plant_hil.dashboard.bus_listener4w import FourWheelBusListener
+    from plant_hil.dashboard.four_wheel import WHEELS
+
+    lis = FourWheelBusListener(None, wheel_radius_m=0.344)
+    added: list = []
+    lis.batcher.add = lambda group, t, values: added.append((group, values))  # type: ignore[method-assign]
+    lis.clock.fall_back(0.0)
+    r = codec.frame_codec(FD).decode(_fd_frame())
+    lis._dispatch(r, 0.01)
+    assert [g for g, _ in added] == [f"AbsWheelStatus/{w}" for w in WHEELS]
+    for i, (w, (_, v)) in enumerate(zip(WHEELS, added)):
+        assert v == {f"slip/{w}/ecu": r[8 * i], f"slip/{w}/target": r[8 * i + 1], f"mu/{w}/mu_hat": r[8 * i + 2],
+                     f"mu/{w}/active_model": float(r[8 * i + 3]), f"ecu/radius_scale_{w}": r[8 * i + 7]}
