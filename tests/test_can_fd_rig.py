@@ -137,8 +137,9 @@ def test_fd_on_a_classical_timed_bus_is_refused_before_the_run(tmp_path):
     assert e.returncode == 2 and "a timed Classical CAN bus" in e.stderr and "Traceback" not in e.stderr, e.stderr
 
 
-def test_a_lockstep_run_on_a_timed_fd_bus_logs_fd_frames(tmp_path):
-    r = _abs_hil("run", str(_fd_scenario(tmp_path)), "--lockstep", "--no-figures", "--bus",
+def test_a_lockstep_run_on_a_timed_fd_bus_logs_fd_frames_and_replays(tmp_path):
+    sc = _fd_scenario(tmp_path)
+    r = _abs_hil("run", str(sc), "--lockstep", "--no-figures", "--bus",
                  "unixdgram:?bitrate=500k&data_bitrate=2M", "--out", str(tmp_path / "run"))
     assert r.returncode == 0, r.stderr
     fid = dbc.frame_id("AbsWheelStatusFd")
@@ -147,3 +148,6 @@ def test_a_lockstep_run_on_a_timed_fd_bus_logs_fd_frames(tmp_path):
     assert len(frames) > 100 and all(m.is_fd and m.bitrate_switch and m.dlc == 32 for m in frames)
     assert all(type(codec.frame_codec("AbsWheelStatusFd").decode(m)) is codec.AbsWheelStatusFd for m in frames)
     assert "AbsWheelStatus " not in r.stdout
+    # the log with its FD frames replays into the ECU as any four-wheel log: the command stream bit for bit
+    rep = _abs_hil("replay", str(tmp_path / "run" / "bus.log"), "--config", str(sc), "--lockstep")
+    assert rep.returncode == 0 and "BrakePressureCmd stream bit-identical" in rep.stdout, rep.stdout + rep.stderr
