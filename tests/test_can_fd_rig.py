@@ -33,6 +33,11 @@ def test_can_fd_is_off_by_default_and_read_from_the_scenario(tmp_path):
     sc = load_scenario4w(_fd_scenario(tmp_path))
     assert sc.can.fd and scenario4w_to_dict(sc)["can"] == {"fd": True}
     assert "can" not in scenario4w_to_dict(load_scenario4w("paper_4w"))  # Classical: no [can] table written
+    # the one factory of the four-channel ECU (the ECU process, the in-process run, the rig) reads it too
+    from ecu.build4w import four_wheel_ecu
+
+    assert four_wheel_ecu(_fd_scenario(tmp_path), "acm").can_fd
+    assert not four_wheel_ecu(resolve_scenario4w_path("paper_4w"), "acm").can_fd
 
 
 def test_fd_open_kwargs_per_bus(tmp_path):
