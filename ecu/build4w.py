@@ -1,7 +1,7 @@
 """The four-channel ECU built from its configuration file: the one way every caller builds it.
 
-The file is a scenario (or the rig's ECU calibration) holding ``[controller]``, ``[safety]``, ``[run]`` and the
-four-channel ECU's ``[abs]`` table. The ECU process (``abs-ecu --vehicle four_wheel``), the in-process lockstep
+The file is a scenario (or the rig's ECU calibration) holding ``[controller]``, ``[safety]``, ``[run]``, the
+four-channel ECU's ``[abs]`` table and the bus's ``[can]`` (``fd``: the DBC's CAN FD frame, ``ecu.comms.can_fd``). The ECU process (``abs-ecu --vehicle four_wheel``), the in-process lockstep
 run, the pytest plugin's rig and the jitter command's hot cycle all pass only that file (and, for the rig, the
 test's build of the application class); what the tables mean and how they are checked is decided here.
 """
@@ -14,11 +14,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ecu.app4w import FourWheelEcuApplication
+from ecu.comms.can_fd import CanConfig
 from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig, load_four_channel_config
 from ecu.process_files import load_configs
 from ecu.safety import SafetyConfig
-from ecu.typed_config import ConfigError, load_toml
+from ecu.typed_config import ConfigError, from_mapping, load_toml
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,7 @@ class FourWheelEcuConfig:
     controller: ControllerConfig
     safety: SafetyConfig
     four: FourChannelConfig
+    can: CanConfig = CanConfig()
 
 
 def load_four_wheel_ecu_config(path: str | os.PathLike[str] | None) -> FourWheelEcuConfig:
@@ -44,7 +46,9 @@ def load_four_wheel_ecu_config(path: str | os.PathLike[str] | None) -> FourWheel
     if abs(four.period_s - controller.period_s) > 1e-15:
         raise ConfigError(source, "period_s", f"equal to the control period ({controller.period_s} s)",
                           four.period_s)
-    return FourWheelEcuConfig(controller, safety, four)
+    data = load_toml(p) if p is not None else {}
+    can = from_mapping(CanConfig, data.get("can", {}), source=f"{path} [can]")
+    return FourWheelEcuConfig(controller, safety, four, can)
 
 
 def build_four_wheel_ecu(config: FourWheelEcuConfig, controller: str, *, trace_capacity: int = 0,
@@ -52,7 +56,8 @@ def build_four_wheel_ecu(config: FourWheelEcuConfig, controller: str, *, trace_c
     """The four-channel ECU application of ``config`` with the ``controller`` kind ("acs" or "acm") in every
     wheel's core; ``trace_capacity`` periods of trace (0: none); ``build``: the application class (a test's
     build derives from FourWheelEcuApplication)."""
-    return build(config.controller, controller, config.safety, config.four, trace_capacity=trace_capacity)
+    return build(config.controller, controller, config.safety, config.four, trace_capacity=trace_capacity,
+                 can_fd=config.can.fd)
 
 
 def four_wheel_ecu(path: str | os.PathLike[str] | None, controller: str, *, trace_capacity: int = 0,
