@@ -7,14 +7,16 @@ Design. A bus (channel) is a directory; every participant binds one ``SOCK_DGRAM
 frame to every other participant's socket (the sender fans out over one connected socket per peer; there is no
 server to crash or to hop through). CAN semantics:
 
-* every frame reaches every other participant, in send order per sender (a Unix datagram socket keeps the order
+* every frame reaches every other participant (that its filters accept), in send order per sender (a Unix datagram socket keeps the order
   of one sender); ``receive_own_messages=True`` adds the sender's own frames to its receive queue;
-* ``can_filters`` are applied by the receiver (python-can's software filter): every frame is on the wire;
+* ``can_filters`` are applied at the sender, as SocketCAN's kernel applies them before a socket's queue: a
+  participant publishes its filters in the bus directory and a sender does not send a peer what they reject
+  (``ecu.comms.unixbus_filters``; a change is honoured within one rescan interval); the receiver checks again;
 * ``timestamp`` is the sender's ``time.time()`` at send, carried in the datagram;
 * the receive queue is the socket's kernel queue, bounded by ``/proc/sys/net/unix/max_dgram_qlen`` datagrams
   (10 by default); a sender never blocks on a slow receiver: a frame a full queue cannot take is dropped. Drops
   are never silent: the sender counts them per peer (``stats()["tx_dropped"]``), and every datagram carries the
-  sender's sequence number, so the receiver counts the gaps (``stats()["rx_dropped"]``, per sender in
+  sender's sequence number for that receiver, so the receiver counts the gaps (``stats()["rx_dropped"]``, per sender in
   ``rx_dropped_by_sender``; a leaving sender's last sequence number closes the count). Optionally
   ``rx_queue_size=N`` adds a reader thread and a user-space queue of N frames (for loggers that may stall; a
   frame a full queue cannot take is dropped and counted: ``rx_queue_dropped``, per sender in
@@ -46,7 +48,6 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Callable
 from typing import Any
 
 import can
@@ -54,10 +55,25 @@ import can.typechecking
 from can.exceptions import CanInitializationError, CanOperationError
 from can.typechecking import CanFilters
 
+from ecu.comms import unixbus_filters as filters_
 from ecu.comms.unixbus_dir import SUFFIX, channel_dir, channel_names, max_dgram_qlen, private_dir, split_channel
-from ecu.comms.unixbus_socket import bind_socket, set_recv_timeout
+from ecu.comms.unixbus_filters import Peer, Route, Spec
+from ecu.comms.unixbus_socket import bind_socket, connect_peer, set_recv_timeout
+from ecu.comms.unixbus_stats import BusCounters
 from ecu.comms.unixbus_timed import TimedTx, channel_options
-from ecu.comms.unixbus_wire import BYE, F_EXT, FRAME, HEADER, HELLO, SEQ_MOD, flags_of, own_copy, to_message
+from ecu.comms.unixbus_wire import (
+    BYE,
+    F_EXT,
+    FRAME,
+    HEADER,
+    HELLO,
+    SEQ,
+    SEQ_AT,
+    SEQ_MOD,
+    flags_of,
+    own_copy,
+    to_message,
+)
 
 INTERFACE_NAME = "unixdgram"
 _HDR_SIZE = HEADER.size
@@ -67,10 +83,10 @@ _RESCAN_S = 0.02  # how often a sender looks at the directory's mtime
 _MTIME_SETTLE_NS = 50_000_000  # a directory mtime this recent may hide a second change in the same tick
 
 
-class UnixDatagramBus(can.BusABC):
+class UnixDatagramBus(BusCounters, can.BusABC):
     """python-can bus ``unixdgram`` (see module doc). Extra arguments: ``rx_queue_size`` (0: none)."""
 
-    _flt: tuple[tuple[int, int, bool | None], ...] | None = None
+    _flt: Spec = None
 
     def __init__(self, channel: str = "abs", can_filters: CanFilters | None = None,
                  receive_own_messages: bool = False, rx_queue_size: int = 0, tx_block_s: float = 0.0,
@@ -95,38 +111,31 @@ class UnixDatagramBus(can.BusABC):
         if len(os.fsencode(self.path)) > 107:
             raise CanInitializationError(f"unixdgram: socket path {self.path} is longer than the 107 bytes a Unix "
                                          f"socket address holds; use a shorter channel directory")
+        self._published: Spec = None
+        self._published_once = False
+        self._publish(filters_.normalize(can_filters))  # before the bind: a sender that sees us sees our filters
         sock = bind_socket(self.path, lambda: private_dir(self.directory, named="/" not in name))
         self._sock = sock  # receives; blocking with a per-call timeout (poll + recv inside CPython)
         self._fd = sock.fileno()
         self._timeout: float | None = -1.0  # nothing set yet
         self._blocking_fd = False
         sock.settimeout(0.0)
-        self._seq = 0
-        # file name -> socket connected to that participant (non-blocking: a full queue is EAGAIN). Connected,
-        # so that a send does no path lookup and poll() can wait for room in that receiver's queue.
-        self._peers: dict[str, socket.socket] = {}
-        self._fanout: tuple[tuple[str, Callable[[bytes], int]], ...] = ()  # (name, bound send) of every peer
+        # file name -> the participant: its socket connected (non-blocking: a full queue is EAGAIN; connected, so
+        # that a send does no path lookup and poll() can wait for room in that receiver's queue), its filters
+        self._peers: dict[str, Peer] = {}
+        self._routes: dict[int, Route] = {}  # identifier (| 1 << 31 if extended) -> where its frames go
         self._dir_mtime = -1
         self._next_scan = 0.0
         self._own: collections.deque[can.Message] = collections.deque()
         self._rx_seq: dict[int, int] = {}  # sender id -> next expected sequence number
-        self.tx_frames = 0
-        self.tx_dropped: dict[str, int] = collections.Counter()
-        self.rx_frames = 0
-        self.rx_dropped = 0
-        self.rx_dropped_by_sender: dict[int, int] = collections.Counter()
-        self.peers_removed = 0
-        self.tx_control_dropped = 0
-        self.tx_waited = 0
-        #: peers that stayed full for a whole ``tx_block_s`` wait (stopped reading): file name -> ``tx_frames`` when
-        #: they were dropped. They get nothing more, so that one hung reader does not hold up the bus; every frame
-        #: sent since counts as dropped for them (``stats()``), which costs nothing per frame here.
-        self._stalled: dict[str, int] = {}
+        self._init_counters()
+        #: peers that stayed full for a whole ``tx_block_s`` wait (stopped reading): file name -> their filters.
+        #: They get nothing more, so that one hung reader does not hold up the bus; every frame sent since that
+        #: their filters accept counts as dropped for them.
+        self._stalled: dict[str, Spec] = {}
         self._lock = threading.Lock()  # only with rx_queue_size: guards the counters the reader thread updates
         self._rxq: collections.deque[can.Message] | None = None
         self._reader: threading.Thread | None = None
-        self.rx_queue_dropped = 0
-        self.rx_queue_dropped_by_sender: dict[int, int] = collections.Counter()
         self._last_sender = 0  # sender id of the frame _read_one returned last (the reader thread's drops)
         self.channel_info = f"unixdgram {self.directory} (receive queue {max_dgram_qlen()} datagrams)"
         #: ?bitrate=: the timed bus's transmitter (``ecu.comms.unixbus_timed``; fault injection there)
@@ -149,31 +158,15 @@ class UnixDatagramBus(can.BusABC):
     # ------------------------------------------------------------------------------------------ peers
     def _connect(self, name: str) -> socket.socket | None:
         """A socket connected to participant ``name``; None (and a stale file removed) if nobody is bound."""
-        path = str(self.directory / name)
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        try:
-            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self._sndbuf)
-        except OSError:
-            pass
-        try:
-            s.connect(path)
-        except ConnectionRefusedError:  # a crashed participant's socket file
-            s.close()
-            try:
-                os.unlink(path)
-            except OSError:
-                pass
+        sk, stale = connect_peer(str(self.directory / name), self._sndbuf)
+        if stale:
+            filters_.unpublish(self.directory, name)
             self.peers_removed += 1
-            return None
-        except OSError:
-            s.close()
-            return None
-        s.setblocking(False)
-        return s
+        return sk
 
-    def _set_peers(self, peers: dict[str, socket.socket]) -> None:
+    def _set_peers(self, peers: dict[str, Peer]) -> None:
         self._peers = peers
-        self._fanout = tuple((n, sk.send) for n, sk in peers.items())
+        self._routes = {}
 
     def _scan(self, greet: bool = False) -> None:
         d = self.directory
@@ -184,27 +177,31 @@ class UnixDatagramBus(can.BusABC):
             raise CanOperationError(f"unixdgram: bus directory {d} is gone: {exc}") from exc
         self._dir_mtime = st_mtime if time.time_ns() - st_mtime > _MTIME_SETTLE_NS else -1
         old = self._peers
-        fresh, new = {}, []
-        for gone in [n for n in self._stalled if n not in names]:
-            self.tx_dropped[gone] += self.tx_frames - self._stalled.pop(gone)
+        fresh: dict[str, Peer] = {}
+        new = []
+        listed = set(names)
+        for gone in [n for n in self._stalled if n not in listed]:
+            del self._stalled[gone]
         for n in names:
             if n.endswith(SUFFIX) and n != self._name and n not in self._stalled:
-                sk = old.get(n)
-                if sk is None:
+                spec = filters_.read_published(d, n, listed)
+                peer = old.get(n)
+                if peer is None:
                     sk = self._connect(n)
                     if sk is None:
                         continue
+                    peer = Peer(n, sk, spec)
                     new.append(n)
-                fresh[n] = sk
-        for n, sk in old.items():
+                peer.spec = spec
+                fresh[n] = peer
+        for n, peer in old.items():
             if n not in fresh:
                 self.peers_removed += 1
-                sk.close()
+                peer.sock.close()
         self._set_peers(fresh)
         if greet or new:
-            hello = HEADER.pack(HELLO, 0, 0, 0, 0, time.time(), self._id, self._seq)
             for n in (list(fresh) if greet else new):
-                self._control_send(hello, n)
+                self._control_send(HELLO, n)
 
     def _maybe_rescan(self, now: float) -> None:
         self._next_scan = now + _RESCAN_S
@@ -217,10 +214,10 @@ class UnixDatagramBus(can.BusABC):
 
     def _remove_peer(self, name: str, unlink: bool) -> None:
         peers = dict(self._peers)
-        sk = peers.pop(name, None)
-        if sk is None:
+        peer = peers.pop(name, None)
+        if peer is None:
             return
-        sk.close()
+        peer.sock.close()
         self._set_peers(peers)
         self.peers_removed += 1
         if unlink:
@@ -228,14 +225,17 @@ class UnixDatagramBus(can.BusABC):
                 os.unlink(self.directory / name)  # nobody is bound to it: a crashed participant's socket file
             except OSError:
                 pass
+            filters_.unpublish(self.directory, name)
 
-    def _control_send(self, datagram: bytes, name: str) -> bool:
-        """Send a control datagram (HELLO); a full queue loses it (counted apart from frames)."""
-        sk = self._peers.get(name)
-        if sk is None:
+    def _control_send(self, kind: int, name: str) -> bool:
+        """Send a control datagram (HELLO) with the peer's next sequence number; a full queue loses it (counted
+        apart from frames)."""
+        peer = self._peers.get(name)
+        if peer is None:
             return False
+        datagram = HEADER.pack(kind, 0, 0, 0, 0, time.time(), self._id, peer.seq)
         try:
-            sk.send(datagram)
+            peer.sock.send(datagram)
             return True
         except BlockingIOError:
             self.tx_control_dropped += 1
@@ -256,14 +256,23 @@ class UnixDatagramBus(can.BusABC):
             self._maybe_rescan(ts)
         data = msg.data
         flags = flags_of(msg)
-        seq = self._seq
-        self._seq = (seq + 1) % SEQ_MOD
-        datagram = HEADER.pack(FRAME, flags, msg.dlc, len(data), msg.arbitration_id, ts, self._id, seq) + data
-        for name, send in self._fanout:
+        arb = msg.arbitration_id
+        key = arb | (flags & F_EXT) << 31
+        to, skipped, stalled = self._routes.get(key) or filters_.cache_route(
+            self._routes, key, self._peers.values(), self._stalled, arb, bool(flags & F_EXT))
+        datagram = bytearray(HEADER.pack(FRAME, flags, msg.dlc, len(data), arb, ts, self._id, 0))
+        datagram += data
+        for peer in to:
+            seq = peer.seq
+            peer.seq = (seq + 1) & 0xFFFFFFFF
+            SEQ.pack_into(datagram, SEQ_AT, seq)
             try:
-                send(datagram)
+                peer.send(datagram)
             except OSError as exc:
-                self._send_error(name, exc, datagram)
+                self._send_error(peer.name, exc, datagram)
+        for name in stalled:
+            self.tx_dropped[name] += 1
+        self.tx_filtered += skipped
         self.tx_frames += 1
         if self.receive_own_messages:
             own = own_copy(msg, ts, self._chan_name)
@@ -274,7 +283,7 @@ class UnixDatagramBus(can.BusABC):
             else:
                 self._own.append(own)
 
-    def _send_error(self, name: str, exc: OSError, datagram: bytes) -> None:
+    def _send_error(self, name: str, exc: OSError, datagram: bytes | bytearray) -> None:
         """A fan-out send failed: a full queue drops the frame (counted) unless ``tx_block_s`` lets it wait for
         room; a dead or gone peer is removed."""
         if isinstance(exc, BlockingIOError) or exc.errno == errno.EAGAIN:
@@ -288,12 +297,13 @@ class UnixDatagramBus(can.BusABC):
         else:
             raise CanOperationError(f"unixdgram: send to {self.directory / name} failed: {exc}") from exc
 
-    def _send_waiting(self, name: str, datagram: bytes) -> bool:
+    def _send_waiting(self, name: str, datagram: bytes | bytearray) -> bool:
         """Wait for room (poll on the connected socket: the kernel wakes it when that receiver's queue has room).
         True if the frame went out or the peer turned out to be gone (not a drop)."""
-        sk = self._peers.get(name)
-        if sk is None:
+        peer = self._peers.get(name)
+        if peer is None:
             return False
+        sk = peer.sock
         sk.settimeout(self.tx_block_s)
         try:
             sk.send(datagram)
@@ -313,19 +323,18 @@ class UnixDatagramBus(can.BusABC):
     def _stall_peer(self, name: str) -> None:
         """``name`` did not take a frame within ``tx_block_s``: it gets no more frames (this one included, which
         the caller counts), and every later frame counts as dropped for it."""
-        sk = self._peers.get(name)
-        if sk is None:
+        peer = self._peers.get(name)
+        if peer is None:
             return
         peers = dict(self._peers)
         del peers[name]
+        self._stalled[name] = peer.spec  # the frame being sent is counted by the caller
         self._set_peers(peers)
-        self._stalled[name] = self.tx_frames + 1  # the frame being sent is counted by the caller
         with contextlib.suppress(OSError):
-            sk.close()
+            peer.sock.close()
 
     # ------------------------------------------------------------------------------------------ receive
-    def _read_one(self, timeout: float | None,
-                  flt: tuple[tuple[int, int, bool | None], ...] | None = None) -> can.Message | None:
+    def _read_one(self, timeout: float | None, flt: Spec = None) -> can.Message | None:
         """One frame from the socket that passes ``flt`` (control datagrams handled here, frames that do not pass
         counted and skipped before a Message is built), or None when ``timeout`` expires."""
         sock = self._sock
@@ -357,6 +366,7 @@ class UnixDatagramBus(can.BusABC):
                                 break
                         else:
                             kind = 0  # filtered out: read on
+                            self.rx_filtered += 1
                     if kind == FRAME:
                         self._last_sender = sender
                         return to_message(dg, flags, dlc, n, arb, ts, self._chan_name)
@@ -404,9 +414,20 @@ class UnixDatagramBus(can.BusABC):
         return self._read_one(timeout, self._flt)
 
     def _apply_filters(self, filters: CanFilters | None) -> None:
-        """python-can hook: filters as tuples for the fast path (python-can's own matching semantics)."""
-        self._flt = None if not filters else tuple(
-            (f["can_id"], f["can_mask"], f.get("extended")) for f in filters)
+        """python-can hook: filters as tuples for the fast path (python-can's own matching semantics), published
+        for the senders (``ecu.comms.unixbus_filters``)."""
+        self._flt = filters_.normalize(filters)
+        self._publish(self._flt)
+
+    def _publish(self, spec: Spec) -> None:
+        if spec == self._published and self._published_once:
+            return
+        try:
+            filters_.publish(self.directory, self._name, spec)
+        except OSError as exc:
+            raise CanOperationError(f"unixdgram: cannot publish the filters of {self.path} in {self.directory}: "
+                                    f"{exc}; expected a writable bus directory") from exc
+        self._published, self._published_once = spec, True
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._rxq is not None:
@@ -423,7 +444,7 @@ class UnixDatagramBus(can.BusABC):
         assert rxq is not None
         while not self._is_shutdown:
             try:
-                m = self._read_one(0.1)
+                m = self._read_one(0.1, self._flt)  # python-can checks again: the same filters
             except CanOperationError:
                 if self._is_shutdown:
                     return
@@ -443,45 +464,18 @@ class UnixDatagramBus(can.BusABC):
             raise NotImplementedError("unixdgram: no pollable fd with rx_queue_size or receive_own_messages")
         return self._fd
 
-    # ------------------------------------------------------------------------------------------ info
-    def peers(self) -> tuple[str, ...]:
-        """Socket files of the other participants this bus currently sends to."""
-        return tuple(self._peers)
-
-    def tx_dropped_by_peer(self) -> dict[str, int]:
-        """Frames each peer did not get (a full queue, or all since it stalled), by its socket file name."""
-        drops = dict(self.tx_dropped)
-        for n, since in self._stalled.items():
-            drops[n] = drops.get(n, 0) + self.tx_frames - since
-        return {n: c for n, c in drops.items() if c}
-
-    def stats(self) -> dict[str, Any]:
-        """Frame counts and drops, never silent (see module doc)."""
-        by_peer = self.tx_dropped_by_peer()
-        return {"tx_frames": self.tx_frames, "tx_dropped": sum(by_peer.values()),
-                "tx_dropped_by_peer": by_peer, "peers_stalled": sorted(self._stalled), "rx_frames": self.rx_frames,
-                "rx_dropped": self.rx_dropped + self.rx_queue_dropped, "rx_gaps": self.rx_dropped,
-                "rx_queue_dropped": self.rx_queue_dropped,
-                "rx_queue_dropped_by_sender": {f"{k:08x}": v for k, v in self.rx_queue_dropped_by_sender.items()},
-                "rx_dropped_by_sender": {f"{k:08x}": v for k, v in self.rx_dropped_by_sender.items()},
-                "peers": len(self._peers), "peers_removed": self.peers_removed,
-                "tx_control_dropped": self.tx_control_dropped, "tx_waited": self.tx_waited,
-                "tx_block_s": self.tx_block_s,
-                "receive_queue_datagrams": max_dgram_qlen(), "id": f"{self._id:08x}",
-                "wire": self.timed.report() if self.timed is not None else None}
-
     def shutdown(self) -> None:
         if self._is_shutdown:
             return
         super().shutdown()
-        bye = HEADER.pack(BYE, 0, 0, 0, 0, time.time(), self._id, self._seq)
-        for sk in list(self._peers.values()):
+        filters_.unpublish(self.directory, self._name)
+        for peer in list(self._peers.values()):
             try:
-                sk.settimeout(0.2)  # a full queue gets a moment to take the last word
-                sk.send(bye)
+                peer.sock.settimeout(0.2)  # a full queue gets a moment to take the last word
+                peer.sock.send(HEADER.pack(BYE, 0, 0, 0, 0, time.time(), self._id, peer.seq))
             except OSError:
                 pass
-            sk.close()
+            peer.sock.close()
         self._set_peers({})
         with contextlib.suppress(OSError):
             os.unlink(self.path)

@@ -21,6 +21,8 @@ from pathlib import Path
 
 from can.exceptions import CanInitializationError
 
+from ecu.comms.unixbus_filters import is_filter_file
+
 ENV_BASE_DIR = "ABS_CANBUS_DIR"
 SUFFIX = ".sock"
 MAX_DGRAM_QLEN_PATH = Path("/proc/sys/net/unix/max_dgram_qlen")
@@ -89,8 +91,8 @@ def private_dir(path: Path, named: bool) -> None:
 
 def remove_channel(channel: str) -> None:
     """Remove bus ``channel``'s directory once every participant has left: the socket files a killed participant
-    leaves behind (nobody is left to find them stale) and the directory itself. Only our own private directory
-    holding nothing but sockets is removed; anything else is left alone."""
+    leaves behind (nobody is left to find them stale), their filter files, and the directory itself. Only our own
+    private directory holding nothing but those is removed; anything else is left alone."""
     path = channel_dir(channel.partition("?")[0])
     try:
         check_private(path)
@@ -98,7 +100,8 @@ def remove_channel(channel: str) -> None:
     except (OSError, CanInitializationError):
         return
     wire = path / "wire"  # a timed bus's shared wire state (ecu.comms.wire): a regular file of ours
-    if any(not stat.S_ISSOCK(os.lstat(e).st_mode) and not (e == wire and stat.S_ISREG(os.lstat(e).st_mode))
+    if any(not stat.S_ISSOCK(os.lstat(e).st_mode) and not ((e == wire or is_filter_file(e.name))
+                                                            and stat.S_ISREG(os.lstat(e).st_mode))
            for e in entries):
         return
     for e in entries:

@@ -1,8 +1,9 @@
-"""A ``unixdgram`` participant's socket: bound private in its bus directory; its receive timeout (one system call
-per frame on long waits, the high-resolution poll on short ones)."""
+"""A ``unixdgram`` participant's socket: bound private in its bus directory; one connected to a peer; its receive
+timeout (one system call per frame on long waits, the high-resolution poll on short ones)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import struct
@@ -39,6 +40,26 @@ def bind_socket(path: str, make_dir: Callable[[], None]) -> socket.socket:
     raise AssertionError("unreachable: the last attempt returns or raises")
 
 
+def connect_peer(path: str, sndbuf: int) -> tuple[socket.socket | None, bool]:
+    """A non-blocking socket connected to the participant bound at ``path`` (send buffer ``sndbuf`` bytes), or
+    None; True if ``path`` was a crashed participant's socket file (nobody bound: the file is removed)."""
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    with contextlib.suppress(OSError):
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf)
+    try:
+        s.connect(path)
+    except ConnectionRefusedError:
+        s.close()
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+        return None, True
+    except OSError:
+        s.close()
+        return None, False
+    s.setblocking(False)
+    return s, False
+
+
 def set_recv_timeout(sock: socket.socket, timeout: float | None, blocking_fd: bool) -> bool:
     """Long waits (>= ``KERNEL_TIMEOUT_MIN_S``, or forever) block in the kernel's recv with SO_RCVTIMEO: one
     system call per frame. Short ones use CPython's poll-then-recv (the poll has the high-resolution timer that a
@@ -54,4 +75,4 @@ def set_recv_timeout(sock: socket.socket, timeout: float | None, blocking_fd: bo
     return False
 
 
-__all__ = ["KERNEL_TIMEOUT_MIN_S", "bind_socket", "set_recv_timeout"]
+__all__ = ["KERNEL_TIMEOUT_MIN_S", "bind_socket", "connect_peer", "set_recv_timeout"]

@@ -1,7 +1,7 @@
 """The datagram of a ``unixdgram`` bus (``ecu.comms.unixbus``): a fixed header, then the frame's data bytes.
 
 Header: kind (frame, or the HELLO / BYE control datagrams), flags, DLC, data length, arbitration ID, the sender's
-``time.time()`` at send, the sender's random ID and its sequence number (the receiver counts gaps with it).
+``time.time()`` at send, the sender's random ID and its sequence number for that receiver (the receiver counts gaps with it).
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ HEADER = struct.Struct("<BBBBIdII")
 FRAME, HELLO, BYE = 1, 2, 3
 F_EXT, F_RTR, F_ERR, F_FD, F_BRS, F_ESI = 1, 2, 4, 8, 16, 32
 SEQ_MOD = 1 << 32
+SEQ = struct.Struct("<I")  # the sequence number alone, at SEQ_AT: a sender writes each receiver's into the datagram
+SEQ_AT = HEADER.size - SEQ.size
 _HDR_SIZE = HEADER.size
 
 _Message = can.Message
