@@ -86,6 +86,9 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(0.05)
             stats["daq_s"] = round(time.monotonic() - t_start, 3)
             x.transport.timeout = 300_000_000  # the ECU may stop first at the run's end
+            bus = x.transport.can_interface.can_interface  # pyxcp's python-can bus: what reached the master
+            stats["master_bus"] = {k: v for k, v in bus.stats().items() if k.startswith("rx_")} \
+                if hasattr(bus, "stats") else None
             try:
                 daq.stop()
                 x.disconnect()

@@ -118,9 +118,13 @@ def test_daq_of_the_acceptance_configuration_on_the_four_channel_ecu(tmp_path):
             daq.start()
             time.sleep(DAQ_S)
             daq.stop()
+            rx = x.transport.can_interface.can_interface.stats()  # the master's python-can bus (unixdgram)
             x.disconnect()
         fast_rows, slow_rows = daq.rows[0], daq.rows[1]
         assert len(fast_rows) > 0.5 * DAQ_S * 1000 and len(slow_rows) > 0.5 * DAQ_S * 100
+        # pyxcp's filter (XcpRes only) is applied by the senders: every frame that reached the master's socket was
+        # one it takes, so its 10-datagram queue holds its DTOs alone, and nothing was lost on the way
+        assert rx["rx_frames"] > len(fast_rows) and rx["rx_filtered"] == 0 and rx["rx_dropped"] == 0, rx
         assert lost_and_late(fast_rows, 1_000_000) == (0, 0)
         assert lost_and_late(slow_rows, 10_000_000) == (0, 0)
         # the recording as MF4 (one group per DAQ list, physical values with units), read back by asammdf

@@ -23,7 +23,9 @@ PYXCP_TYPES = {"UBYTE": "U8", "SBYTE": "I8", "UWORD": "U16", "SWORD": "I16", "UL
 
 def master(spec: str, secret: bytes, policy=None) -> Master:
     """A pyxcp master on ``spec`` (``unixdgram:NAME``): the channel gets a user-space receive queue, as a CAN
-    adapter's receive buffer (the kernel queue of a Unix datagram socket holds 10 frames)."""
+    adapter's receive buffer (the kernel queue of a Unix datagram socket holds 10 frames). pyxcp opens its
+    python-can bus with ``can_filters`` for CAN_ID_SLAVE (XcpRes) itself; the unixdgram senders apply them, so
+    that queue holds the slave's packets only."""
     interface, _, channel = spec.partition(":")
     channel += ("&" if "?" in channel else "?") + "rx_queue_size=100000"  # a timed bus has ?bitrate= already
     app = create_application_from_config({
