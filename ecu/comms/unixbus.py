@@ -7,17 +7,16 @@ Design. A bus (channel) is a directory; every participant binds one ``SOCK_DGRAM
 frame to every other participant's socket (the sender fans out over one connected socket per peer; there is no
 server to crash or to hop through). CAN semantics:
 
-* every frame reaches every other participant (that its filters accept), in send order per sender (a Unix datagram socket keeps the order
-  of one sender); ``receive_own_messages=True`` adds the sender's own frames to its receive queue;
-* ``can_filters`` are applied at the sender, as SocketCAN's kernel applies them before a socket's queue: a
-  participant publishes its filters in the bus directory and a sender does not send a peer what they reject
-  (``ecu.comms.unixbus_filters``; a change is honoured within one rescan interval); the receiver checks again;
+* every frame reaches every other participant whose ``can_filters`` accept it, in send order per sender (a Unix
+  datagram socket keeps the order of one sender): the sender applies the filters, as SocketCAN's kernel does
+  before a socket's queue (``ecu.comms.unixbus_filters``; a change is honoured within one rescan interval), the
+  receiver again; ``receive_own_messages=True`` adds the sender's own frames to its receive queue;
 * ``timestamp`` is the sender's ``time.time()`` at send, carried in the datagram;
 * the receive queue is the socket's kernel queue, bounded by ``/proc/sys/net/unix/max_dgram_qlen`` datagrams
   (10 by default); a sender never blocks on a slow receiver: a frame a full queue cannot take is dropped. Drops
   are never silent: the sender counts them per peer (``stats()["tx_dropped"]``), and every datagram carries the
-  sender's sequence number for that receiver, so the receiver counts the gaps (``stats()["rx_dropped"]``, per sender in
-  ``rx_dropped_by_sender``; a leaving sender's last sequence number closes the count). Optionally
+  sender's sequence number for that receiver, so the receiver counts the gaps (``stats()["rx_dropped"]``, per
+  sender in ``rx_dropped_by_sender``; a leaving sender's last sequence number closes the count). Optionally
   ``rx_queue_size=N`` adds a reader thread and a user-space queue of N frames (for loggers that may stall; a
   frame a full queue cannot take is dropped and counted: ``rx_queue_dropped``, per sender in
   ``rx_queue_dropped_by_sender``; it costs a thread hand-off per frame, so the real-time nodes do not use it;
@@ -133,7 +132,6 @@ class UnixDatagramBus(BusCounters, can.BusABC):
         #: They get nothing more, so that one hung reader does not hold up the bus; every frame sent since that
         #: their filters accept counts as dropped for them.
         self._stalled: dict[str, Spec] = {}
-        self._lock = threading.Lock()  # only with rx_queue_size: guards the counters the reader thread updates
         self._rxq: collections.deque[can.Message] | None = None
         self._reader: threading.Thread | None = None
         self._last_sender = 0  # sender id of the frame _read_one returned last (the reader thread's drops)
