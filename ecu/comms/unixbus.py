@@ -252,14 +252,14 @@ class UnixDatagramBus(BusCounters, can.BusABC):
             ts = time.time() - (time.monotonic_ns() - deliver_ns) * 1e-9
         if ts >= self._next_scan:
             self._maybe_rescan(ts)
-        data = msg.data
-        flags = flags_of(msg)
-        arb = msg.arbitration_id
-        key = arb | (flags & F_EXT) << 31
+        arb, ext = msg.arbitration_id, msg.is_extended_id
+        key = arb | 1 << 31 if ext else arb
         to, skipped, stalled = self._routes.get(key) or filters_.cache_route(
-            self._routes, key, self._peers.values(), self._stalled, arb, bool(flags & F_EXT))
-        datagram = bytearray(HEADER.pack(FRAME, flags, msg.dlc, len(data), arb, ts, self._id, 0))
-        datagram += data
+            self._routes, key, self._peers.values(), self._stalled, arb, bool(ext))
+        if to:  # else no peer takes it: nothing to build
+            data = msg.data
+            datagram = bytearray(HEADER.pack(FRAME, flags_of(msg), msg.dlc, len(data), arb, ts, self._id, 0))
+            datagram += data
         for peer in to:
             seq = peer.seq
             peer.seq = (seq + 1) & 0xFFFFFFFF
