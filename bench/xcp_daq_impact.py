@@ -47,13 +47,13 @@ def scenario(folder: Path, seconds: float, speed_mps: float) -> Path:
     return path
 
 
-def one_run(scen: Path, out: Path, daq: bool, bus: str) -> dict:
+def one_run(scen: Path, out: Path, daq: bool, bus: str, policy: str = "batch") -> dict:
     from plant_hil.runs.runner import RunOptions, run
 
     out.mkdir(parents=True, exist_ok=True)
     stats_path = out / "xcp_daq.json"
     extra = [("xcp_daq", [str(REPO / "bench" / "xcp_daq_master.py"), "--bus", "{bus}", "--scenario", str(scen),
-                          "--out", str(stats_path)])] if daq else []
+                          "--out", str(stats_path), "--policy", policy])] if daq else []
     t0 = time.monotonic()
     summary = run(RunOptions(scenario_path=scen, out=out, mode="realtime", bus=bus, figures=False, progress=False,
                              record=False, extra_nodes=extra))
@@ -78,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speed-mps", type=float, default=55.0)
     p.add_argument("--no-timed", action="store_true", help="skip the run on the timed bus")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--master-policy", choices=("batch", "normal"), default="batch",
+                   help="the DAQ master's scheduling policy (bench/xcp_daq_master.py --policy)")
     a = p.parse_args(argv)
     from ecu.xcp.bus_budget import worst_load_with_daq
 
@@ -87,9 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for i in range(a.pairs):
         for daq in ((False, True) if i % 2 == 0 else (True, False)):
-            rows.append(one_run(scen, work / f"run{len(rows)}", daq, "unixdgram"))
+            rows.append(one_run(scen, work / f"run{len(rows)}", daq, "unixdgram", a.master_policy))
             print(json.dumps(rows[-1]), flush=True)
-    timed = None if a.no_timed else one_run(scen, work / "timed", True, "unixdgram:?bitrate=1000000")
+    timed = None if a.no_timed else one_run(scen, work / "timed", True, "unixdgram:?bitrate=1000000", a.master_policy)
     if timed:
         print(json.dumps(timed), flush=True)
 

@@ -8,7 +8,8 @@ default file), sets up 2 measurements on the 1 ms event and 8 on the 10 ms event
 .ISSUE_DAQ; the four-channel ECU: reference speed and mu-hat FL, then slip and pressure command per wheel; the
 quarter car: slip and torque, then its other integer values), starts them, and on SIGTERM (or --duration-s)
 stops them and writes the counts: samples per list, samples lost between the first and the last (from the ECU's
-DAQ timestamps), samples out of order.
+DAQ timestamps), samples out of order. Its threads run at SCHED_BATCH (``--policy normal``: as started), so
+that its wake-ups do not preempt the ECU.
 """
 
 from __future__ import annotations
@@ -48,9 +49,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--ready-file", type=Path, default=None)
     p.add_argument("--duration-s", type=float, default=600.0)
+    p.add_argument("--policy", choices=("batch", "normal"), default="batch",
+                   help="batch: the master's threads at SCHED_BATCH (tests/xcp_master.yielding_cpu), normal: as started")
     a = p.parse_args(argv)
     from pyxcp.types import XcpTimeoutError
-    from xcp_master import Keep, daq_list, lost_and_late, master
+    from xcp_master import Keep, daq_list, lost_and_late, master, yielding_cpu
 
     from ecu.diag.security import load_secret, secret_path
     from ecu.process_guard import StopFlag, die_with_parent
@@ -66,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     while not secret_path().exists() and time.monotonic() - t0 < 60:  # the ECU creates it at its start
         time.sleep(0.1)
-    with master(a.bus, load_secret(), policy=daq) as x:
+    stats["policy"] = a.policy
+    with yielding_cpu(a.policy == "batch"), master(a.bus, load_secret(), policy=daq) as x:
         x.transport.timeout = 500_000_000  # ns: retry CONNECT every 0.5 s until the ECU is up
         while not stop() and time.monotonic() - t0 < 60:
             try:

@@ -3,7 +3,9 @@ ECU's secret, and a DAQ policy that keeps what arrives (the ECU's DAQ timestamps
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import subprocess
 import sys
 
@@ -35,6 +37,28 @@ def master(spec: str, secret: bytes, policy=None) -> Master:
     }, log_level=logging.WARNING)
     set_application(app)  # pyxcp's DAQ processor asks for the application: else it parses sys.argv for one
     return Master("can", config=app, policy=policy)
+
+
+@contextlib.contextmanager
+def yielding_cpu(enabled: bool = True):
+    """The calling thread, and the threads it starts meanwhile (pyxcp's, the bus's reader), at SCHED_BATCH, restored
+    on exit: Linux's fair scheduler wakes a batch task without preempting the running one, so a DTO the ECU sends
+    does not stop the ECU's cycle to hand the master the CPU (on a busy machine each wake-up otherwise costs the
+    ECU the master's per-frame work); the master runs when a CPU is free. A measuring tool on the rig's machine
+    yields to the device it measures. No privilege needed; where the policy is missing or refused, nothing."""
+    prev = None
+    if enabled and hasattr(os, "SCHED_BATCH"):
+        try:
+            prev = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+        except OSError:
+            prev = None
+    try:
+        yield
+    finally:
+        if prev is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, *prev)
 
 
 def daq_list(name: str, event: int, quantities: list[Quantity]) -> DaqList:

@@ -1,0 +1,183 @@
+"""What XCP DAQ adds to one four-channel ECU cycle, and where it goes: a cycle profile in one process.
+
+The four-channel ECU (with its diagnostics node and XCP slave) runs ``paper_4w`` in lockstep on the in-process
+link (plant_hil.runs.inprocess.LockstepBus), and sends every frame of its cycle on a real ``unixdgram`` bus, as
+the real-time ECU does, to two listeners in processes of their own that drain their sockets: a "vehicle" whose
+filters take BrakePressureCmd and a "master" whose filters take XcpRes (what pyxcp sets). Timed per cycle
+(perf_counter): the cycle and its sends. Runs alternate without DAQ and with the acceptance configuration (2 x 16
+bit on the 1 ms event, 8 x 16 bit on the 10 ms event, timestamps on; ecu.xcp.bus_budget.ISSUE_DAQ), configured
+straight on the slave's DAQ processor; then one run with DAQ under cProfile, its top functions by own time.
+
+Usage: .venv/bin/python bench/xcp_daq_cycle.py [--rounds 3] [--profile-top 15] [--json F]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import os
+import pstats
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+_REPO = Path(__file__).resolve().parents[1]
+if str(_REPO) not in sys.path:
+    sys.path.insert(0, str(_REPO))
+
+from ecu.app4w import FourWheelEcuApplication  # noqa: E402
+from ecu.comms import dbc  # noqa: E402
+from ecu.comms.bus import open_bus, shutdown_quietly  # noqa: E402
+from ecu.config4w import load_four_channel_config  # noqa: E402
+from ecu.diag.config import DiagConfig  # noqa: E402
+from ecu.diag.description import load_description  # noqa: E402
+from ecu.diag.node import DiagNode  # noqa: E402
+from ecu.diag.nvm import NvmStore  # noqa: E402
+from ecu.process_files import load_configs  # noqa: E402
+from ecu.xcp.memory import MemoryImage  # noqa: E402
+from ecu.xcp.protocol import MODE_TIMESTAMP  # noqa: E402
+from plant_hil.nodes.vehicle4w_node import VehicleNode4W  # noqa: E402
+from plant_hil.nodes.vehicle_runtime import run_lockstep  # noqa: E402
+from plant_hil.runs.inprocess import LockstepBus  # noqa: E402
+from plant_hil.vehicle.scenario import resolve_scenario_path  # noqa: E402
+from plant_hil.vehicle.scenario4w import load_scenario4w  # noqa: E402
+
+_perf = time.perf_counter_ns
+_DRAIN = ("import sys, select\nsys.path.insert(0, {repo!r})\nfrom ecu.comms.bus import open_bus\n"
+          "from ecu.comms import dbc\nbus = open_bus({spec!r}, can_filters=dbc.can_filters({frame!r}))\n"
+          "print('up', flush=True)\n"
+          "while not select.select([sys.stdin], [], [], 0)[0]:\n    bus.recv(0.05)\nbus.shutdown()\n")
+
+
+class TimedLink(LockstepBus):
+    """The in-process link; each ECU cycle timed with its frames sent on ``out`` (a real bus)."""
+
+    def __init__(self, app, out, capacity: int) -> None:
+        super().__init__(app, dbc.can_filters(*FourWheelEcuApplication.rx_frames, "LockstepTick"),
+                         dbc.can_filters("BrakePressureCmd"), channel="bench")
+        app.status_frames = True  # the real-time ECU sends its broadcasts
+        self._out_send = out.send
+        self.ns = np.zeros(capacity, dtype=np.int64)
+        self.n = 0
+
+    def _send_both(self, msg) -> None:
+        self._out_send(msg)
+        self._to_vehicle(msg)
+
+    def send(self, msg, timeout=None):
+        fid = msg.arbitration_id
+        if fid != self._tick_id or fid not in self._to_ecu:
+            super().send(msg, timeout)
+            return
+        t0 = _perf()
+        self.app.run_cycle(self._send_both)
+        if self.n < len(self.ns):
+            self.ns[self.n] = _perf() - t0
+            self.n += 1
+
+
+def start_daq(app) -> None:
+    """The acceptance configuration on the slave's DAQ processor (what pyxcp's DAQ setup commands build)."""
+    q = {m.name: m for m in MemoryImage(app, load_description(), {}).measurements}
+    wheels = ("fl", "fr", "rl", "rr")
+    fast = [q["reference_speed_mps"], q["mu_hat_fl"]]
+    slow = [q[f"slip_{w}"] for w in wheels] + [q[f"pressure_cmd_{w}_bar"] for w in wheels]
+    daq = app.diag.xcp.daq
+    daq.free()
+    odts = [[fast], [slow[:2], slow[2:5], slow[5:]]]  # 7 bytes each with PID (and timestamp in the first)
+    daq.alloc_daq(2)
+    for i, lst in enumerate(odts):
+        daq.alloc_odt(i, len(lst))
+    for i, lst in enumerate(odts):
+        for j, entries in enumerate(lst):
+            daq.alloc_entries(i, j, len(entries))
+    for i, lst in enumerate(odts):
+        for j, entries in enumerate(lst):
+            daq.set_ptr(i, j, 0)
+            for m in entries:
+                daq.write(0xFF, m.size, 0, m.address)
+        daq.set_mode(MODE_TIMESTAMP, i, i, 1, 0)
+    for i in range(len(odts)):
+        daq.start_stop(1, i)
+
+
+def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | None = None) -> tuple[np.ndarray,
+                                                                                                      int]:
+    path = resolve_scenario_path("paper_4w")
+    sc = load_scenario4w(path)
+    ctrl, safety = load_configs(path)
+    four = load_four_channel_config(dict(sc.abs), source=f"{path} [abs]")
+    app = FourWheelEcuApplication(ctrl, "acm", safety, four)
+    app.attach_diagnostics(DiagNode(nvm=NvmStore(folder / "nvm"), secret=b"bench" * 4, config=DiagConfig(),
+                                    clock=time.monotonic))
+    if daq:
+        start_daq(app)
+    out = open_bus(bus_spec)
+    link = TimedLink(app, out, 20_000)
+    try:
+        if profile is not None:
+            profile.enable()
+        run_lockstep(VehicleNode4W(sc, link), lambda: False)
+    finally:
+        if profile is not None:
+            profile.disable()
+        link.shutdown()
+        shutdown_quietly(out)
+    return link.ns[:link.n], app.diag.xcp.daq.dtos_sent
+
+
+def stats(ns: np.ndarray) -> dict:
+    us = ns / 1e3
+    return {"cycles": int(us.size), "p50_us": float(np.percentile(us, 50)), "p90_us": float(np.percentile(us, 90)),
+            "p99_us": float(np.percentile(us, 99))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--profile-top", type=int, default=15)
+    p.add_argument("--json", type=Path, default=None)
+    a = p.parse_args(argv)
+    folder = Path(tempfile.mkdtemp(prefix="xcp_daq_cycle"))
+    spec = f"unixdgram:{folder / 'bus'}"
+    listeners = [subprocess.Popen([sys.executable, "-c", _DRAIN.format(repo=str(_REPO), spec=spec, frame=f)],
+                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                 for f in ("BrakePressureCmd", "XcpRes")]
+    rows = []
+    try:
+        for lp in listeners:
+            assert lp.stdout is not None and lp.stdout.readline().strip() == "up"
+        print(f"load {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; ECU cycle + its sends, us")
+        for r in range(max(1, a.rounds)):
+            off, _ = one_run(spec, False, folder)
+            on, dtos = one_run(spec, True, folder)
+            row = {"without": stats(off), "with": stats(on), "dtos": dtos}
+            row["p50_ratio"] = row["with"]["p50_us"] / row["without"]["p50_us"]
+            rows.append(row)
+            print(f"round {r + 1}: without DAQ p50 {row['without']['p50_us']:.1f} p99 {row['without']['p99_us']:.1f}"
+                  f"; with DAQ p50 {row['with']['p50_us']:.1f} p99 {row['with']['p99_us']:.1f} ({dtos} DTOs); "
+                  f"p50 ratio {row['p50_ratio']:.2f}")
+        if a.profile_top:
+            prof = cProfile.Profile()
+            one_run(spec, True, folder, prof)
+            s = io.StringIO()
+            pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(a.profile_top)
+            print(s.getvalue())
+    finally:
+        for lp in listeners:
+            if lp.stdin is not None:
+                lp.stdin.close()
+            lp.wait(10)
+    if a.json:
+        a.json.write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
