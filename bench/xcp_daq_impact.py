@@ -47,7 +47,7 @@ def scenario(folder: Path, seconds: float, speed_mps: float) -> Path:
     return path
 
 
-def one_run(scen: Path, out: Path, daq: bool, bus: str, policy: str = "batch") -> dict:
+def one_run(scen: Path, out: Path, daq: bool, bus: str, policy: str = "normal") -> dict:
     from plant_hil.runs.runner import RunOptions, run
 
     out.mkdir(parents=True, exist_ok=True)
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speed-mps", type=float, default=55.0)
     p.add_argument("--no-timed", action="store_true", help="skip the run on the timed bus")
     p.add_argument("--json", type=Path, default=None)
-    p.add_argument("--master-policy", choices=("batch", "normal"), default="batch",
+    p.add_argument("--master-policy", choices=("batch", "normal"), default="normal",
                    help="the DAQ master's scheduling policy (bench/xcp_daq_master.py --policy)")
     a = p.parse_args(argv)
     from ecu.xcp.bus_budget import worst_load_with_daq

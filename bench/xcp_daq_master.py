@@ -8,8 +8,8 @@ default file), sets up 2 measurements on the 1 ms event and 8 on the 10 ms event
 .ISSUE_DAQ; the four-channel ECU: reference speed and mu-hat FL, then slip and pressure command per wheel; the
 quarter car: slip and torque, then its other integer values), starts them, and on SIGTERM (or --duration-s)
 stops them and writes the counts: samples per list, samples lost between the first and the last (from the ECU's
-DAQ timestamps), samples out of order. Its threads run at SCHED_BATCH (``--policy normal``: as started), so
-that its wake-ups do not preempt the ECU.
+DAQ timestamps), samples out of order. ``--policy batch`` runs its threads at SCHED_BATCH, so that its wake-ups
+do not preempt the ECU (and it loses DTOs under a foreign load: tests/xcp_master.yielding_cpu).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--ready-file", type=Path, default=None)
     p.add_argument("--duration-s", type=float, default=600.0)
-    p.add_argument("--policy", choices=("batch", "normal"), default="batch",
+    p.add_argument("--policy", choices=("batch", "normal"), default="normal",
                    help="batch: the master's threads at SCHED_BATCH (tests/xcp_master.yielding_cpu), normal: as started")
     a = p.parse_args(argv)
     from pyxcp.types import XcpTimeoutError

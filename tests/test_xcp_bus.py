@@ -12,7 +12,7 @@ import time
 
 import pytest
 from diag_bus_util import EcuProcess, wait_until
-from xcp_master import Keep, daq_list, feeder_process, lost_and_late, master, write_daq_mf4, yielding_cpu
+from xcp_master import Keep, daq_list, feeder_process, lost_and_late, master, write_daq_mf4
 
 from ecu.app import EcuApplication
 from ecu.app4w import FourWheelEcuApplication
@@ -108,7 +108,7 @@ def test_daq_of_the_acceptance_configuration_on_the_four_channel_ecu(tmp_path):
         assert [[m.size for m in fast], [m.size for m in slow]] == [list(s) for _, s in bus_budget.ISSUE_DAQ]
         lists = [daq_list("fast", 0, fast), daq_list("slow", 1, slow)]
         daq = Keep(lists)
-        with yielding_cpu(), master(spec, load_secret(tmp_path / "secret"), policy=daq) as x:
+        with master(spec, load_secret(tmp_path / "secret"), policy=daq) as x:
             x.connect()
             x.cond_unlock()
             daq.setup()

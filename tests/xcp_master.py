@@ -42,10 +42,11 @@ def master(spec: str, secret: bytes, policy=None) -> Master:
 @contextlib.contextmanager
 def yielding_cpu(enabled: bool = True):
     """The calling thread, and the threads it starts meanwhile (pyxcp's, the bus's reader), at SCHED_BATCH, restored
-    on exit: Linux's fair scheduler wakes a batch task without preempting the running one, so a DTO the ECU sends
-    does not stop the ECU's cycle to hand the master the CPU (on a busy machine each wake-up otherwise costs the
-    ECU the master's per-frame work); the master runs when a CPU is free. A measuring tool on the rig's machine
-    yields to the device it measures. No privilege needed; where the policy is missing or refused, nothing."""
+    on exit (bench/xcp_daq_master.py --policy batch). Linux's fair scheduler wakes a batch task without preempting
+    the running one: a DTO the ECU sends then does not stop the ECU's cycle to run the master, but the master's
+    reader also waits for a CPU hog's time slice to end, longer than the 10 frames of its socket queue last: under
+    a foreign load it loses DTOs. So the tests' master keeps its normal policy. No privilege needed; where the
+    policy is missing or refused, nothing."""
     prev = None
     if enabled and hasattr(os, "SCHED_BATCH"):
         try:
