@@ -4,7 +4,7 @@ The four-channel ECU (with its diagnostics node and XCP slave) runs ``paper_4w``
 link (plant_hil.runs.inprocess.LockstepBus), and sends every frame of its cycle on a real ``unixdgram`` bus, as
 the real-time ECU does, to two listeners in processes of their own that drain their sockets: a "vehicle" whose
 filters take BrakePressureCmd and a "master" whose filters take XcpRes (what pyxcp sets). Timed per cycle
-(perf_counter): the cycle and its sends. Runs alternate without DAQ and with the acceptance configuration (2 x 16
+(perf_counter, and the thread's processor time, which a preemption does not inflate): the cycle and its sends. Runs alternate without DAQ and with the acceptance configuration (2 x 16
 bit on the 1 ms event, 8 x 16 bit on the 10 ms event, timestamps on; ecu.xcp.bus_budget.ISSUE_DAQ), configured
 straight on the slave's DAQ processor; then one run with DAQ under cProfile, its top functions by own time.
 
@@ -49,6 +49,7 @@ from plant_hil.vehicle.scenario import resolve_scenario_path  # noqa: E402
 from plant_hil.vehicle.scenario4w import load_scenario4w  # noqa: E402
 
 _perf = time.perf_counter_ns
+_cpu = time.thread_time_ns
 _DRAIN = ("import sys, select\nsys.path.insert(0, {repo!r})\nfrom ecu.comms.bus import open_bus\n"
           "from ecu.comms import dbc\nbus = open_bus({spec!r}, can_filters=dbc.can_filters({frame!r}))\n"
           "print('up', flush=True)\n"
@@ -64,6 +65,7 @@ class TimedLink(LockstepBus):
         app.status_frames = True  # the real-time ECU sends its broadcasts
         self._out_send = out.send
         self.ns = np.zeros(capacity, dtype=np.int64)
+        self.cpu_ns = np.zeros(capacity, dtype=np.int64)  # the thread's processor time: without preemptions
         self.n = 0
 
     def _send_both(self, msg) -> None:
@@ -75,10 +77,12 @@ class TimedLink(LockstepBus):
         if fid != self._tick_id or fid not in self._to_ecu:
             super().send(msg, timeout)
             return
-        t0 = _perf()
+        c0, t0 = _cpu(), _perf()
         self.app.run_cycle(self._send_both)
+        t1, c1 = _perf(), _cpu()
         if self.n < len(self.ns):
-            self.ns[self.n] = _perf() - t0
+            self.ns[self.n] = t1 - t0
+            self.cpu_ns[self.n] = c1 - c0
             self.n += 1
 
 
@@ -107,8 +111,8 @@ def start_daq(app) -> None:
         daq.start_stop(1, i)
 
 
-def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | None = None) -> tuple[np.ndarray,
-                                                                                                      int]:
+def one_run(bus_spec: str, daq: bool, folder: Path,
+            profile: cProfile.Profile | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     path = resolve_scenario_path("paper_4w")
     sc = load_scenario4w(path)
     ctrl, safety = load_configs(path)
@@ -129,13 +133,13 @@ def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | 
             profile.disable()
         link.shutdown()
         shutdown_quietly(out)
-    return link.ns[:link.n], app.diag.xcp.daq.dtos_sent
+    return link.ns[:link.n], link.cpu_ns[:link.n], app.diag.xcp.daq.dtos_sent
 
 
-def stats(ns: np.ndarray) -> dict:
+def stats(ns: np.ndarray, cpu_ns: np.ndarray) -> dict:
     us = ns / 1e3
     return {"cycles": int(us.size), "p50_us": float(np.percentile(us, 50)), "p90_us": float(np.percentile(us, 90)),
-            "p99_us": float(np.percentile(us, 99))}
+            "p99_us": float(np.percentile(us, 99)), "cpu_p50_us": float(np.percentile(cpu_ns / 1e3, 50))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -155,14 +159,16 @@ def main(argv: list[str] | None = None) -> int:
             assert lp.stdout is not None and lp.stdout.readline().strip() == "up"
         print(f"load {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; ECU cycle + its sends, us")
         for r in range(max(1, a.rounds)):
-            off, _ = one_run(spec, False, folder)
-            on, dtos = one_run(spec, True, folder)
-            row = {"without": stats(off), "with": stats(on), "dtos": dtos}
+            off, off_cpu, _ = one_run(spec, False, folder)
+            on, on_cpu, dtos = one_run(spec, True, folder)
+            row = {"without": stats(off, off_cpu), "with": stats(on, on_cpu), "dtos": dtos}
             row["p50_ratio"] = row["with"]["p50_us"] / row["without"]["p50_us"]
+            row["cpu_p50_ratio"] = row["with"]["cpu_p50_us"] / row["without"]["cpu_p50_us"]
             rows.append(row)
-            print(f"round {r + 1}: without DAQ p50 {row['without']['p50_us']:.1f} p99 {row['without']['p99_us']:.1f}"
-                  f"; with DAQ p50 {row['with']['p50_us']:.1f} p99 {row['with']['p99_us']:.1f} ({dtos} DTOs); "
-                  f"p50 ratio {row['p50_ratio']:.2f}")
+            w, d = row["without"], row["with"]
+            print(f"round {r + 1}: without DAQ p50 {w['p50_us']:.1f} p99 {w['p99_us']:.1f} (cpu p50 "
+                  f"{w['cpu_p50_us']:.1f}); with DAQ p50 {d['p50_us']:.1f} p99 {d['p99_us']:.1f} (cpu p50 "
+                  f"{d['cpu_p50_us']:.1f}; {dtos} DTOs); p50 ratio {row['p50_ratio']:.2f}, cpu {row['cpu_p50_ratio']:.2f}")
         if a.profile_top:
             prof = cProfile.Profile()
             one_run(spec, True, folder, prof)
