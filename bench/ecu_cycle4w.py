@@ -27,8 +27,8 @@ if str(_REPO) not in sys.path:
 
 from ecu.app import EcuApplication  # noqa: E402
 from ecu.app4w import FourWheelEcuApplication  # noqa: E402
+from ecu.build4w import four_wheel_ecu  # noqa: E402
 from ecu.comms import dbc  # noqa: E402
-from ecu.config4w import load_four_channel_config  # noqa: E402
 from ecu.process_files import load_configs  # noqa: E402
 from plant_hil.nodes.vehicle4w_node import VehicleNode4W  # noqa: E402
 from plant_hil.nodes.vehicle_node import VehicleNode  # noqa: E402
@@ -43,8 +43,8 @@ _perf = time.perf_counter_ns
 class TimedBus(LockstepBus):
     """The in-process link, timing the application's work per period (frames in + one cycle)."""
 
-    def __init__(self, app, ecu_frames, plant_frames, capacity: int) -> None:
-        super().__init__(app, dbc.can_filters(*ecu_frames), dbc.can_filters(*plant_frames), channel="bench")
+    def __init__(self, app, ecu_frames, vehicle_frames, capacity: int) -> None:
+        super().__init__(app, dbc.can_filters(*ecu_frames), dbc.can_filters(*vehicle_frames), channel="bench")
         app.status_frames = True  # the broadcasts are part of a cycle's work
         self.ns = np.zeros(capacity, dtype=np.int64)
         self.n = 0
@@ -67,7 +67,7 @@ class TimedBus(LockstepBus):
             self.ns[self.n] = dt
             self.n += 1
         for out in outs:
-            if out.arbitration_id in self._to_plant:
+            if out.arbitration_id in self._to_vehicle_ids:
                 self._inbox.append(out)
 
 
@@ -87,9 +87,7 @@ def quarter_car() -> np.ndarray:
 def four_wheel() -> np.ndarray:
     path = resolve_scenario_path("paper_4w")
     sc = load_scenario4w(path)
-    ctrl, safety = load_configs(path)
-    four = load_four_channel_config(dict(sc.abs), source=f"{path} [abs]")
-    app = FourWheelEcuApplication(ctrl, "acm", safety, four)
+    app = four_wheel_ecu(path, "acm")
     bus = TimedBus(app, (*FourWheelEcuApplication.rx_frames, "LockstepTick"), ("BrakePressureCmd",), 20_000)
     try:
         run_lockstep(VehicleNode4W(sc, bus), lambda: False)

@@ -132,6 +132,22 @@ class ControllerConfig:
     ls_reset_min: float = param(0.075, gt=0,
                                 source="'peak': theta_LS of a shape farther than this from each of its models resets "
                                        "theta_hat to theta_LS (clipped), not to a model: half the bank's 0.15 spacing")
+    peak_climb_step: float = param(0.08, gt=0, lt=0.5,
+                                   source="'peak': the climb's step beyond the bank's latest peak slip (ice 0.39, "
+                                          "ecu/core/peak_climb.py): the bank's ice curve keeps 99.6 % of its peak "
+                                          "there, a curve peaking at 0.60 gains 2 %")
+    peak_climb_gain_min: float = param(0.002, ge=0,
+                                       source="tuned here: the friction measured at the step must exceed the first "
+                                              "point's by this fraction for the climb to go on")
+    peak_climb_settle_s: float = param(0.1, gt=0, unit="s",
+                                       source="a climb's plateau is measured this long after the target moved: the "
+                                              "slip loop settles in ~2 / lambda_1 = 50 ms, then a window T = 50 ms")
+    peak_slip_max: float = param(0.65, gt=0, lt=1.0,
+                                 source="ceiling of the climbed target: covers curves peaking up to 0.65 (the flattest "
+                                        "checked, offbank_tyres); under the similarity method (docs/sources.md) "
+                                        "a tyre's lateral share of force falls as 1 / lambda, a third of slip 0.2's "
+                                        "at 0.65, so the climb trades no more steering than that; at or below "
+                                        "the bank's latest peak slip there is no climb")
     surfaces: tuple[SurfaceModel, ...] = param(DEFAULT_SURFACES, source="bank of slip_target = 'peak' (MathWorks shapes)")
     torque_max_nm: float = param(2000.0, gt=0, unit="N m", source="MathWorks sldemo_absbrake PBmax*Kf ~ 2034 N m")
     actuator_tau_s: float = param(0.01, ge=0, unit="s", source="ECU's model of its hydraulic lag; MathWorks TB = 0.01 s")
