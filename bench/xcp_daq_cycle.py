@@ -32,14 +32,13 @@ if str(_REPO) not in sys.path:
     sys.path.insert(0, str(_REPO))
 
 from ecu.app4w import FourWheelEcuApplication  # noqa: E402
+from ecu.build4w import four_wheel_ecu  # noqa: E402
 from ecu.comms import dbc  # noqa: E402
 from ecu.comms.bus import open_bus, shutdown_quietly  # noqa: E402
-from ecu.config4w import load_four_channel_config  # noqa: E402
 from ecu.diag.config import DiagConfig  # noqa: E402
 from ecu.diag.description import load_description  # noqa: E402
 from ecu.diag.node import DiagNode  # noqa: E402
 from ecu.diag.nvm import NvmStore  # noqa: E402
-from ecu.process_files import load_configs  # noqa: E402
 from ecu.xcp.memory import MemoryImage  # noqa: E402
 from ecu.xcp.protocol import MODE_TIMESTAMP  # noqa: E402
 from plant_hil.nodes.vehicle4w_node import VehicleNode4W  # noqa: E402
@@ -115,9 +114,7 @@ def one_run(bus_spec: str, daq: bool, folder: Path,
             profile: cProfile.Profile | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     path = resolve_scenario_path("paper_4w")
     sc = load_scenario4w(path)
-    ctrl, safety = load_configs(path)
-    four = load_four_channel_config(dict(sc.abs), source=f"{path} [abs]")
-    app = FourWheelEcuApplication(ctrl, "acm", safety, four)
+    app = four_wheel_ecu(path, "acm")
     app.attach_diagnostics(DiagNode(nvm=NvmStore(folder / "nvm"), secret=b"bench" * 4, config=DiagConfig(),
                                     clock=time.monotonic))
     if daq:
