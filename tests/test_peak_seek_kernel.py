@@ -1,4 +1,4 @@
-"""The compiled peak seeking (ecu/core/peak_seek_kernel.c) gives the very same floats as the Python one
+"""The compiled peak seeking (ecu/core/_native/peak_seek_kernel.c) gives the very same floats as the Python one
 (``PyPeakSeek``, the reference): period by period on random calls (hypothesis), through the gradient steps, road
 changes and the resonance stop of a seek on a synthetic force-slip curve, and the whole four-channel ECU with
 every kernel against every Python reference over whole four-wheel runs."""
@@ -54,7 +54,7 @@ def test_the_kernel_is_built_where_a_compiler_is():
         pytest.skip(f"no C compiler ({cc}) on this machine: the peak seeking runs its Python methods")
     if os.environ.get("ABS_HIL_KERNELS") == "python":
         pytest.skip("ABS_HIL_KERNELS=python: the Python reference was asked for")
-    assert seek_mod.KERNEL == "compiled", "a C compiler is here but ecu/core/peak_seek_kernel.c was not built"
+    assert seek_mod.KERNEL == "compiled", "a C compiler is here but ecu/core/_native/peak_seek_kernel.c was not built"
     assert type(PeakSeek(FourChannelConfig(), ControllerConfig()).target).__name__ == "builtin_function_or_method"
 
 

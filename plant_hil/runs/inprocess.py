@@ -13,26 +13,30 @@ Real time needs two processes (the GIL would couple the loops).
 from __future__ import annotations
 
 import collections
+import functools
 import time
 
 import can
 
-from ecu.process_files import load_configs, write_ecu_outputs
 from ecu.app import EcuApplication, overrides_cycle_only
 from ecu.comms import dbc
+from ecu.process_files import load_configs, write_ecu_outputs
 from ecu.runtime import RunOutcome
 from plant_hil.nodes.vehicle_files import VEHICLE_DIR
-from plant_hil.nodes.vehicle_outputs import write_vehicle_outputs
-from plant_hil.vehicle.scenario import Scenario
 from plant_hil.nodes.vehicle_node import VehicleNode
+from plant_hil.nodes.vehicle_outputs import write_vehicle_outputs
 from plant_hil.nodes.vehicle_runtime import run_lockstep
+from plant_hil.vehicle.scenario import Scenario
 
 _wall = time.time
 
 
-#: what EcuApplication.status_frames switches off
-_STATUS_IDS = frozenset(dbc.frame_id(n) for n in ("EcuStatus", "EcuModelDebug", "EcuTiming", "EcuRxDiag",
-                                                    "EcuSwitchEvent"))
+@functools.cache
+def _status_ids() -> frozenset[int]:
+    """What EcuApplication.status_frames switches off (read from the DBC when first needed, not at import: a
+    missing or bad DBC is then the command's one-line error, not an import traceback)."""
+    return frozenset(dbc.frame_id(n) for n in ("EcuStatus", "EcuModelDebug", "EcuTiming", "EcuRxDiag",
+                                               "EcuSwitchEvent"))
 
 
 def _ids(filters: list[dict]) -> frozenset[int]:
@@ -54,7 +58,7 @@ class LockstepBus(can.BusABC):
         # a build that overrides cycle() alone: its cycle's list, sent when it returns (ecu.app.overrides_cycle_only)
         self._list_cycle = overrides_cycle_only(type(app))
         # Nobody but the vehicle is on this link: the ECU's status frames would be built to be dropped here.
-        if not self._to_vehicle_ids & _STATUS_IDS:
+        if not self._to_vehicle_ids & _status_ids():
             app.status_frames = False
         super().__init__(channel=channel)
 
