@@ -207,7 +207,7 @@ def bench_codec(n: int = 20000, reference: bool = False) -> dict:
         "EcuStatus": (0.153, 0.18, 0.87, 2, codec.EcuMode.ACTIVE, 0, 12, 3),
         "EcuModelDebug": (3, 1.25e-4, -0.42),
         "EcuTiming": (37, 12, 1004, 4321),
-        "PlantTruth": (6.85, 151.23, 0.2, 0.12, 1200, False),
+        "VehicleTruth": (6.85, 151.23, 0.2, 0.12, 1200, False),
         "EcuSwitchEvent": (8150, 2, 1, 11, -5.2e-4),
         "EcuRxDiag": (0, 3, 250, 1, 7, 0, 0, 2),
         "WheelSpeedFront": (110.5, 109.8, 85.37, True, True, True, 5),
@@ -218,7 +218,7 @@ def bench_codec(n: int = 20000, reference: bool = False) -> dict:
         "AbsVehicleState": (38.125, -8.5, 5, False, True, False, 1, codec.EcuMode.ACTIVE, True, 4, False, 0.043,
                             17),
         "AbsWheelStatus": (2, 0.153, 0.18, 0.87, 3, True, False, 12, 1.024),
-        "PlantTruth4W": (6.85, 38.21, -0.123, 0.031, -0.45, False),
+        "VehicleTruth4W": (6.85, 38.21, -0.123, 0.031, -0.45, False),
     }
     out = {}
     from ecu.comms.reference_codec import CantoolsFrameCodec

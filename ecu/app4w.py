@@ -19,7 +19,7 @@ What the core is told each cycle, per input:
   reject (RxOutOfRange), and the core's timeout latches the inertial fault (a DTC);
 * pedal: the master-cylinder pressure of the newest accepted front frame whose ``PressureValid`` is set.
 
-The ECU never reads a true speed: the rig's truth frame (PlantTruth4W) is not addressed to it in the DBC, and
+The ECU never reads a true speed: the rig's truth frame (VehicleTruth4W) is not addressed to it in the DBC, and
 ``on_frame`` drops every contract frame the ECU is not a receiver of before any check, as a CAN controller's
 acceptance filter does (uncounted: another node's frame is not a fault); unknown IDs are counted rejects.
 With no wheel-speed frame at all for ``SafetyConfig.sensor_timeout_cycles`` cycles (``ecu.safety``) the command

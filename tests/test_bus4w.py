@@ -41,10 +41,10 @@ class RecordingLockstepBus(LockstepBus):
     the rig's truth frame: "pass" (as sent), "corrupt" (payload replaced), "drop" (never delivered)."""
 
     def __init__(self, app, truth: str = "drop", seed: int = 1):
-        rx = ECU_RX + (("PlantTruth4W",) if truth != "drop" else ())
+        rx = ECU_RX + (("VehicleTruth4W",) if truth != "drop" else ())
         super().__init__(app, dbc.can_filters(*rx), dbc.can_filters("BrakePressureCmd"), channel="test")
         self.truth = truth
-        self.truth_id = dbc.frame_id("PlantTruth4W")
+        self.truth_id = dbc.frame_id("VehicleTruth4W")
         self.rng = random.Random(seed)
         self.sent_by_ecu: list[tuple[int, bytes]] = []
         self.truth_delivered = 0
@@ -57,7 +57,7 @@ class RecordingLockstepBus(LockstepBus):
             if self.rng.random() < 0.5:
                 data = bytes(self.rng.getrandbits(8) for _ in range(8))  # garbage, often out of range
             else:  # a well-formed truth frame that lies: standstill, full yaw
-                data = bytes(codec.frame_codec("PlantTruth4W").encode((1.0, 0.0, 1.9, 0.4, 1.4, True)).data)
+                data = bytes(codec.frame_codec("VehicleTruth4W").encode((1.0, 0.0, 1.9, 0.4, 1.4, True)).data)
             msg = can.Message(arbitration_id=self.truth_id, is_extended_id=False, data=data)
         if msg.arbitration_id == self.truth_id and msg.arbitration_id in self._to_ecu:
             self.truth_delivered += 1
@@ -112,7 +112,7 @@ def test_ecu_output_is_bit_identical_with_the_truth_frame_corrupted_or_absent(pa
     _, _, passed = lockstep_run(sc, truth="pass")
     _, _, corrupted = lockstep_run(sc, truth="corrupt")
     periods = short_paper_4w_periods(sc)
-    n_truth = len(range(0, periods, round(dbc.cycle_time_s("PlantTruth4W") / sc.run.control_period_s)))
+    n_truth = len(range(0, periods, round(dbc.cycle_time_s("VehicleTruth4W") / sc.run.control_period_s)))
     assert passed.truth_delivered == corrupted.truth_delivered == n_truth and dropped.truth_delivered == 0
     assert len(dropped.sent_by_ecu) > periods
     assert passed.sent_by_ecu == dropped.sent_by_ecu

@@ -70,7 +70,7 @@ def test_the_bus_log_carries_the_four_wheel_frames_at_their_cycle_times(bus_run)
     assert periods > 2000
     for name in ("WheelSpeedRear", "BrakePressureCmd"):
         assert counts[dbc.frame_id(name)] == periods, name
-    for name in ("Inertial", "AbsVehicleState", "AbsWheelSpeeds", "AbsWheelStatus", "PlantTruth4W"):
+    for name in ("Inertial", "AbsVehicleState", "AbsWheelSpeeds", "AbsWheelStatus", "VehicleTruth4W"):
         expected = periods * 1e-3 / dbc.cycle_time_s(name)
         assert abs(counts[dbc.frame_id(name)] - expected) <= 1, name
     assert dbc.frame_id("WheelSpeed") not in counts and dbc.frame_id("BrakeCmd") not in counts
@@ -95,7 +95,7 @@ def test_the_live_dashboard_of_the_four_wheel_rig_follows_the_run(bus_run, tmp_p
 
     _, out = bus_run
     rrd_path, listener = replay_log(out / "bus.log", tmp_path / "d.rrd", vehicle="four_wheel")
-    assert listener.rejected == 0 and listener.origin_source == "PlantTruth"
+    assert listener.rejected == 0 and listener.origin_source == "VehicleTruth"
     with can.LogReader(str(out / "bus.log")) as reader:
         ids = [m.arbitration_id for m in reader]
     rrd = Rrd(rrd_path)

@@ -85,12 +85,12 @@ def test_bus_log_decodes_and_cycle_times_hold(lockstep_remote, name):
     # One WheelSpeed and one BrakeCmd per 1 ms period; 10 ms frames once per ten (simulated time).
     assert len(frames["WheelSpeed"]) == steps
     assert len(frames["BrakeCmd"]) == steps
-    for n10 in ("EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth"):
+    for n10 in ("EcuStatus", "EcuModelDebug", "EcuTiming", "VehicleTruth"):
         expected = steps * dbc.cycle_time_s("WheelSpeed") / dbc.cycle_time_s(n10)
         assert abs(len(frames[n10]) - expected) <= 2, (n10, len(frames[n10]), expected)
-    # PlantTruth carries simulated time: consecutive frames 10 ms apart (its DBC cycle time), within 1 ms.
-    t = np.array([f.sim_time_s for f in frames["PlantTruth"]])
-    assert np.all(np.abs(np.diff(t) - dbc.cycle_time_s("PlantTruth")) <= 1e-3 + 1e-9)
+    # VehicleTruth carries simulated time: consecutive frames 10 ms apart (its DBC cycle time), within 1 ms.
+    t = np.array([f.sim_time_s for f in frames["VehicleTruth"]])
+    assert np.all(np.abs(np.diff(t) - dbc.cycle_time_s("VehicleTruth")) <= 1e-3 + 1e-9)
     # alive counters step by one, frame after frame
     ctr = np.array([f.alive_counter for f in frames["WheelSpeed"]])
     assert np.all(np.diff(ctr) % 16 == 1)

@@ -21,7 +21,7 @@ ENCODERS = {
     "EcuStatus": codec.encode_ecu_status,
     "EcuModelDebug": codec.encode_ecu_model_debug,
     "EcuTiming": codec.encode_ecu_timing,
-    "PlantTruth": codec.encode_plant_truth,
+    "VehicleTruth": codec.encode_plant_truth,
     "EcuSwitchEvent": codec.encode_ecu_switch_event,
     "EcuRxDiag": codec.encode_ecu_rx_diag,
     "LockstepTick": codec.encode_lockstep_tick,
@@ -32,7 +32,7 @@ DECODERS = {
     "EcuStatus": codec.decode_ecu_status,
     "EcuModelDebug": codec.decode_ecu_model_debug,
     "EcuTiming": codec.decode_ecu_timing,
-    "PlantTruth": codec.decode_plant_truth,
+    "VehicleTruth": codec.decode_plant_truth,
     "EcuSwitchEvent": codec.decode_ecu_switch_event,
     "EcuRxDiag": codec.decode_ecu_rx_diag,
     "LockstepTick": codec.decode_lockstep_tick,
@@ -43,7 +43,7 @@ TYPICAL = {
     "EcuStatus": (0.153, 0.18, 0.87, 2, codec.EcuMode.ACTIVE, codec.FaultFlag.OVERRUN, 12, 3),
     "EcuModelDebug": (3, 1.25e-4, -0.42),
     "EcuTiming": (37, 12, 1004, 4321),
-    "PlantTruth": (6.85, 151.23, 0.2, 0.12, 1200, False),
+    "VehicleTruth": (6.85, 151.23, 0.2, 0.12, 1200, False),
     "EcuSwitchEvent": (8150, 2, 1, 11, -5.2e-4),
     "EcuRxDiag": (0, 3, 250, 1, 7, 0, 0, 2),
     "LockstepTick": (123456,),
@@ -56,7 +56,7 @@ TYPICAL = {
                         codec.DegradedMode.REDUCED_ABS, codec.EcuMode.ACTIVE, True, codec.WheelFlag.RL, False, 0.043,
                         17),
     "AbsWheelStatus": (2, 0.153, 0.18, 0.87, 3, True, False, 12, 1.024),
-    "PlantTruth4W": (6.85, 38.21, -0.123, 0.031, -0.45, False),
+    "VehicleTruth4W": (6.85, 38.21, -0.123, 0.031, -0.45, False),
 }
 
 
@@ -70,7 +70,7 @@ def _frame_decoder(name):
 
 # The four-wheel frames go through the same generated codec (no per-frame helper functions).
 FOUR_WHEEL = ("WheelSpeedFront", "WheelSpeedRear", "BrakePressureCmd", "Inertial", "AbsWheelSpeeds",
-              "AbsVehicleState", "AbsWheelStatus", "PlantTruth4W")
+              "AbsVehicleState", "AbsWheelStatus", "VehicleTruth4W")
 ENCODERS.update({n: _frame_encoder(n) for n in FOUR_WHEEL})
 DECODERS.update({n: _frame_decoder(n) for n in FOUR_WHEEL})
 E2E_FRAMES = ("WheelSpeed", "BrakeCmd", "WheelSpeedFront", "WheelSpeedRear", "BrakePressureCmd", "Inertial")
@@ -338,7 +338,7 @@ crc_valid_frames = st.builds(lambda name, body: with_valid_crc(name, bytes(1) + 
 def test_random_frames_never_raise(msg):
     trackers = {n: codec.CounterTracker.for_frame(n) for n in e2e.protected_frames()}
     results = [DECODERS["WheelSpeed"](msg, trackers["WheelSpeed"]), DECODERS["BrakeCmd"](msg, trackers["BrakeCmd"])]
-    results += [DECODERS[n](msg) for n in ("EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth")]
+    results += [DECODERS[n](msg) for n in ("EcuStatus", "EcuModelDebug", "EcuTiming", "VehicleTruth")]
     results += [codec.decode(msg), codec.decode(msg, trackers), codec.Receiver().decode(msg)]
     for r in results:
         assert isinstance(r, RejectReason) or type(r).__name__ in ENCODERS, r

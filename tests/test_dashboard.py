@@ -260,7 +260,7 @@ def write_bus_log(path: Path, t0: float = 1_700_000_000.0, *, preroll_ms: int = 
                   jitter_s: float = 0.0, drop_brake_cmd: tuple[int, ...] = (),
                   stall: tuple[int, int] | None = None) -> None:
     """The frames of a lockstep run, in its order: per ms WheelSpeed, BrakeCmd, and every 10 ms EcuStatus,
-    EcuModelDebug (rotating 0..4), EcuTiming, then PlantTruth (from braking start on: plant time 0 at
+    EcuModelDebug (rotating 0..4), EcuTiming, then VehicleTruth (from braking start on: plant time 0 at
     ``preroll_ms``). Receive times: k ms plus a small in-cycle offset plus up to ``jitter_s`` of noise;
     ``stall=(k, ms)``: from cycle k on, everything is ``ms`` later (a real-time ECU that skipped ``ms`` deadlines:
     its cycle count goes on where it was)."""
@@ -408,7 +408,7 @@ def test_bus_replay_without_plant_truth_uses_ecu_time(tmp_path):
 
     write_bus_log(tmp_path / "bus.log", preroll_ms=BUS_MS)  # the vehicle never starts braking
     rrd, lst = bus_listener.replay_log(tmp_path / "bus.log")
-    assert lst.origin_s == 0.0 and "no PlantTruth" in lst.origin_source
+    assert lst.origin_s == 0.0 and "no VehicleTruth" in lst.origin_source
     t_ns, _ = Rrd(rrd).scalars(SERIES["slip"].path)
     assert t_ns[0] == START_CYCLE * 1_000_000
 

@@ -199,6 +199,6 @@ def test_listener_stats_account_for_every_frame(bus_run):
     frames = bus_run["plant"]["frames"]
     n_events = stats["switch_event_frames"]  # 0 unless the ECU sends EcuSwitchEvent
     assert stats["frames"] == (cycles + n_periodic + frames["wheel_speed_sent"] + frames["truth_sent"] + n_events)
-    assert stats["rejected"] == 0 and stats["origin_s"] == 0.0 and stats["origin_source"] == "PlantTruth"
+    assert stats["rejected"] == 0 and stats["origin_s"] == 0.0 and stats["origin_source"] == "VehicleTruth"
     assert 0 < stats["cpu_fraction"] < 1.5
     assert stats["niceness"] >= 10  # the listener steps back for the ECU

@@ -27,12 +27,12 @@ QUARTER_CONTROL = ("WheelSpeed", "BrakeCmd")
 FOUR_WHEEL_CONTROL = ("WheelSpeedFront", "WheelSpeedRear", "BrakePressureCmd", "Inertial")
 CONTROL_FRAMES = QUARTER_CONTROL + FOUR_WHEEL_CONTROL
 ONE_MS_FRAMES = ("WheelSpeed", "BrakeCmd", "WheelSpeedFront", "WheelSpeedRear", "BrakePressureCmd")
-QUARTER_FRAMES = {"WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "PlantTruth", "EcuSwitchEvent"}
+QUARTER_FRAMES = {"WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "VehicleTruth", "EcuSwitchEvent"}
 FOUR_WHEEL_FRAMES = {"WheelSpeedFront", "WheelSpeedRear", "BrakePressureCmd", "Inertial", "AbsWheelSpeeds",
-                     "AbsVehicleState", "AbsWheelStatus", "PlantTruth4W"}
+                     "AbsVehicleState", "AbsWheelStatus", "VehicleTruth4W"}
 FD_FRAMES = {"AbsWheelStatusFd"}  # CAN FD (VFrameFormat StandardCAN_FD): four-wheel rig on an FD bus only
 EXPECTED_FRAMES = QUARTER_FRAMES | FOUR_WHEEL_FRAMES | FD_FRAMES | {"EcuTiming", "EcuRxDiag", "LockstepTick"}
-TRUTH_FRAMES = ("PlantTruth", "PlantTruth4W")
+TRUTH_FRAMES = ("VehicleTruth", "VehicleTruth4W")
 MAX_LOAD = 0.80  # worst case per rig configuration, with a diagnostic transfer running
 RIG_ONLY_FRAMES = {"LockstepTick"}  # lockstep runs only, never on a vehicle bus: not in the bus load
 DIAG_FRAMES = {"EcuRxDiag": 0.100}  # slow diagnostics
@@ -56,24 +56,24 @@ def sig(frame: str, name: str):
 def test_frames_and_nodes(db):
     assert {m.name for m in db.messages} == EXPECTED_FRAMES | ON_REQUEST_FRAMES
     assert set(codec.frame_names()) == EXPECTED_FRAMES, "every DBC frame but the ISO-TP/XCP ones needs a codec layout"
-    assert {n.name for n in db.nodes} == {"ECU", "PLANT", "DASH", "FAULT", "TESTER"}
+    assert {n.name for n in db.nodes} == {"ECU", "VEHICLE", "DASH", "FAULT", "TESTER"}
     assert set(dbc.on_request_frames()) == ON_REQUEST_FRAMES
     assert dbc.message("XcpRes").senders == ["ECU"] and dbc.message("XcpCmd").senders == ["TESTER"]
     assert dbc.message("DiagResp").senders == ["ECU"]
     assert dbc.message("DiagReqPhys").senders == dbc.message("DiagReqFunc").senders == ["TESTER"]
-    assert dbc.message("WheelSpeed").senders == ["PLANT"] and "ECU" in dbc.message("WheelSpeed").receivers
-    assert dbc.message("BrakeCmd").senders == ["ECU"] and "PLANT" in dbc.message("BrakeCmd").receivers
-    assert dbc.message("PlantTruth").senders == ["PLANT"]
+    assert dbc.message("WheelSpeed").senders == ["VEHICLE"] and "ECU" in dbc.message("WheelSpeed").receivers
+    assert dbc.message("BrakeCmd").senders == ["ECU"] and "VEHICLE" in dbc.message("BrakeCmd").receivers
+    assert dbc.message("VehicleTruth").senders == ["VEHICLE"]
     for name in ("WheelSpeedFront", "WheelSpeedRear", "Inertial"):
-        assert dbc.message(name).senders == ["PLANT"] and "ECU" in dbc.message(name).receivers, name
+        assert dbc.message(name).senders == ["VEHICLE"] and "ECU" in dbc.message(name).receivers, name
     # The four-wheel ECU never reads a true speed: the rig's truth frame is not addressed to it.
-    assert dbc.message("PlantTruth4W").senders == ["PLANT"] and "ECU" not in dbc.message("PlantTruth4W").receivers
+    assert dbc.message("VehicleTruth4W").senders == ["VEHICLE"] and "ECU" not in dbc.message("VehicleTruth4W").receivers
     for name in ("BrakePressureCmd", "AbsWheelSpeeds", "AbsVehicleState", "AbsWheelStatus", "AbsWheelStatusFd"):
-        assert dbc.message(name).senders == ["ECU"] and {"PLANT", "DASH"} <= dbc.message(name).receivers, name
-    assert dbc.message("LockstepTick").senders == ["PLANT"] and "ECU" in dbc.message("LockstepTick").receivers
+        assert dbc.message(name).senders == ["ECU"] and {"VEHICLE", "DASH"} <= dbc.message(name).receivers, name
+    assert dbc.message("LockstepTick").senders == ["VEHICLE"] and "ECU" in dbc.message("LockstepTick").receivers
     for name in ("EcuStatus", "EcuModelDebug", "EcuTiming", "EcuSwitchEvent", "EcuRxDiag"):
         assert dbc.message(name).senders == ["ECU"]
-        assert {"PLANT", "DASH"} <= dbc.message(name).receivers
+        assert {"VEHICLE", "DASH"} <= dbc.message(name).receivers
 
 
 def test_classic_can_8_bytes_11_bit(db):
@@ -118,7 +118,7 @@ def test_control_frames_have_the_lowest_ids(db):
 def test_existing_ids_are_kept():
     ids = {"WheelSpeed": 0x0C0, "BrakeCmd": 0x0C8, "EcuStatus": 0x300, "EcuSwitchEvent": 0x301, "EcuRxDiag": 0x310,
            "EcuModelDebug": 0x600, "EcuTiming": 0x610, "LockstepTick": 0x6E0, "DiagReqPhys": 0x6F0,
-           "DiagResp": 0x6F8, "DiagReqFunc": 0x6FF, "PlantTruth": 0x700}
+           "DiagResp": 0x6F8, "DiagReqFunc": 0x6FF, "VehicleTruth": 0x700}
     assert {n: dbc.frame_id(n) for n in ids} == ids
 
 
@@ -175,15 +175,15 @@ def test_ranges_cover_the_vehicle():
     covers("WheelSpeed", "WheelSpeed_radps", 0, max(250.0, V0_MPS / WHEEL_RADIUS_M), 0.005)
     covers("WheelSpeed", "BrakeDemand_Nm", 0, 4000, 0.1)
     covers("BrakeCmd", "BrakeTorqueCmd_Nm", 0, 4000, 0.1)
-    covers("PlantTruth", "TorqueApplied_Nm", 0, BRAKE_LIMIT_NM)
-    covers("PlantTruth", "SimTime_s", 0, 600, 0.001)
+    covers("VehicleTruth", "TorqueApplied_Nm", 0, BRAKE_LIMIT_NM)
+    covers("VehicleTruth", "SimTime_s", 0, 600, 0.001)
     # Stop from v0 on the slipperiest road of the bank: v0^2 / (2 mu g) = 408 m.
-    covers("PlantTruth", "StopDistance_m", 0, max(500.0, V0_MPS**2 / (2 * MU_MIN_BANK * G_MPS2)), 0.01)
+    covers("VehicleTruth", "StopDistance_m", 0, max(500.0, V0_MPS**2 / (2 * MU_MIN_BANK * G_MPS2)), 0.01)
     covers("EcuStatus", "Slip", -0.5, 1.2, 1e-3)
     covers("EcuStatus", "SlipTarget", 0, 1.0, 1e-3)
     covers("EcuStatus", "MuHat", 0, 1.5)
-    covers("PlantTruth", "MuTrue", 0, 1.5)
-    covers("PlantTruth", "SlipTrue", -0.5, 1.2)
+    covers("VehicleTruth", "MuTrue", 0, 1.5)
+    covers("VehicleTruth", "SlipTrue", -0.5, 1.2)
     covers("EcuModelDebug", "ThetaErr_est", -2, 2)
     covers("EcuStatus", "ActiveModel", 0, 4)
     covers("EcuModelDebug", "ModelIndex", 0, 4)
@@ -204,9 +204,9 @@ def test_ranges_cover_the_vehicle():
     covers("AbsWheelStatus", "MuHat", 0, 1.5)
     covers("AbsWheelStatus", "ActiveModel", 0, 4)
     covers("AbsWheelStatus", "RadiusScale", 0.97, 1.03)  # +-3 % tyre tolerance
-    covers("PlantTruth4W", "VehicleSpeed_mps", 0, 70.0, 0.01)
-    covers("PlantTruth4W", "SimTime_s", 0, 600, 0.001)
-    covers("PlantTruth4W", "YawRate_radps", -YAW_SPAN_RADPS, YAW_SPAN_RADPS)
+    covers("VehicleTruth4W", "VehicleSpeed_mps", 0, 70.0, 0.01)
+    covers("VehicleTruth4W", "SimTime_s", 0, 600, 0.001)
+    covers("VehicleTruth4W", "YawRate_radps", -YAW_SPAN_RADPS, YAW_SPAN_RADPS)
 
 
 def test_v_est_has_the_dynamic_range():
@@ -309,6 +309,6 @@ def test_dbc_override(monkeypatch, tmp_path):
                                                               'BA_ "GenMsgCycleTime" BO_ 1792 20;'))
     monkeypatch.setenv(dbc.ENV_DBC, str(copy))
     assert dbc.dbc_path() == copy.resolve()
-    assert dbc.cycle_time_s("PlantTruth") == 0.020
+    assert dbc.cycle_time_s("VehicleTruth") == 0.020
     monkeypatch.delenv(dbc.ENV_DBC)
-    assert dbc.cycle_time_s("PlantTruth") == 0.010
+    assert dbc.cycle_time_s("VehicleTruth") == 0.010

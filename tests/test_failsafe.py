@@ -223,7 +223,7 @@ def _check_ecu_kill(out: Path, s: dict, max_fallback_s: float = 0.010):
         frames = _log_is_readable_to_the_end(out / name)
         wheel = [m for m in frames if m.arbitration_id == dbc.frame_id("WheelSpeed")]
         assert len(wheel) == plant["frames"]["wheel_speed_sent"], name
-        truth = [codec.decode_plant_truth(m) for m in frames if m.arbitration_id == dbc.frame_id("PlantTruth")]
+        truth = [codec.decode_plant_truth(m) for m in frames if m.arbitration_id == dbc.frame_id("VehicleTruth")]
         assert truth[-1].fallback_active and truth[-1].sim_time_s > kill["first_fallback_s"]
         cmds = [m for m in frames if m.arbitration_id == dbc.frame_id("BrakeCmd")]
         assert cmds and cmds[-1].timestamp < wheel[-1].timestamp  # nothing from the ECU after its death

@@ -148,7 +148,7 @@ def _drive(plan_table: dict, frame: str = "WheelSpeed", n: int = 2003):
     accepted = []
     t = 0.0
     for k, g in enumerate(_genuine_stream(n, frame)):
-        if k % 10 == 0:  # the sim clock: PlantTruth every 10 periods
+        if k % 10 == 0:  # the sim clock: VehicleTruth every 10 periods
             inj.on_frame(codec.encode_plant_truth(k * 1e-3, 0.0, 0.9, 0.1, 100.0, False), t)
         genuine.add(bytes(g.data))
         for m in [g, *inj.on_frame(g, t)]:

@@ -45,8 +45,8 @@ EXPECTED = {
             r"0\.15 <= EcuStatus\.Slip <= 0\.25: expected always during 0\.600\.\.1\.490 s",
             r"violated: EcuStatus\.Slip = [\d.]+ at \d\.\d{3} s"],
         "test_true_slip_stays_below_lock_on_the_patch": [
-            r"PlantTruth\.SlipTrue >= 0\.5: expected never during 0\.300\.\.1\.500 s",
-            r"seen: PlantTruth\.SlipTrue = 0\.[5-9]\d* at \d\.\d{3} s"],
+            r"VehicleTruth\.SlipTrue >= 0\.5: expected never during 0\.300\.\.1\.500 s",
+            r"seen: VehicleTruth\.SlipTrue = 0\.[5-9]\d* at \d\.\d{3} s"],
         "test_replayed_regression": [
             r"BrakeCmd stream differs; \d+ frame\(s\) outside tolerance \(BrakeTorqueCmd_Nm 0\)",
             r"frame \d+ at \d\.\d{3} s: BrakeTorqueCmd_Nm recorded [\d.]+, replayed [\d.]+"],
@@ -62,8 +62,8 @@ EXPECTED = {
     },
     "split_mu_select_low": {
         "test_split_mu_adhesion_utilisation_within_r13h": [
-            r"PlantTruth4W\.VehicleSpeed_mps <= 5: expected within 9\.994 s, window 1\.000\.\.10\.994 s",
-            r"not seen: PlantTruth4W\.VehicleSpeed_mps ranged"],
+            r"VehicleTruth4W\.VehicleSpeed_mps <= 5: expected within 9\.994 s, window 1\.000\.\.10\.994 s",
+            r"not seen: VehicleTruth4W\.VehicleSpeed_mps ranged"],
     },
     "wrong_tyre_radius": {
         "test_reference_speed_tracks_the_vehicle_within_2_percent": [
@@ -75,8 +75,8 @@ EXPECTED = {
             r"\(BrakeCmd\.AbsActive == 1\) or \(BrakeCmd\.EcuMode != PASSIVE \(0\)\): expected never during "
             r"0\.000\.\.0\.500 s", r"seen: BrakeCmd\.AbsActive = 1, BrakeCmd\.EcuMode = 1 at 0\.000 s"],
         "test_no_brake_torque_without_braking": [
-            r"PlantTruth\.TorqueApplied_Nm == 0: expected always during 0\.000\.\.0\.500 s",
-            r"violated: PlantTruth\.TorqueApplied_Nm = \d+ at 0\.0\d\d s"],
+            r"VehicleTruth\.TorqueApplied_Nm == 0: expected always during 0\.000\.\.0\.500 s",
+            r"violated: VehicleTruth\.TorqueApplied_Nm = \d+ at 0\.0\d\d s"],
     },
     "no_failsafe": {
         "test_failsafe_within_15_ms_of_sensor_loss": [

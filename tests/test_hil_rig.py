@@ -59,9 +59,9 @@ def test_interaction_layer_fills_counter_and_crc_and_disturbs():
     with pytest.raises(ValueError, match=r"outside the DBC range \[0, 300\]"):
         pf.set("WheelSpeed_radps", 301.0)
     # a frame with no E2E: sent as encoded from the DBC
-    truth = PeriodicFrame("PlantTruth", {"SimTime_s": 1.5})
+    truth = PeriodicFrame("VehicleTruth", {"SimTime_s": 1.5})
     assert codec.decode_plant_truth(truth.build(0.0)).sim_time_s == pytest.approx(1.5)
-    assert truth.cycle_s == dbc.cycle_time_s("PlantTruth")
+    assert truth.cycle_s == dbc.cycle_time_s("VehicleTruth")
 
 
 def test_every_dbc_frame_can_be_sent_by_the_interaction_layer():
@@ -95,12 +95,12 @@ def _sent_violations(times: list[float], period: float, tol: float) -> int:
 
 
 def test_cycle_time_monitor_counts_jittered_and_stopped_frames_exactly(tmp_path):
-    """A stimulus node sends PlantTruth (10 ms) jittered by up to 3 ms, then stops for 50 ms: the monitor on the
+    """A stimulus node sends VehicleTruth (10 ms) jittered by up to 3 ms, then stops for 50 ms: the monitor on the
     bus counts exactly the violations of the node's own send record (lockstep: simulated time)."""
     cfg = RigConfig(PANIC, bus="virtual", plant="stimulus")
     with Rig(cfg, workdir=tmp_path) as rig:
-        truth = rig.send_periodic("PlantTruth", {"SimTime_s": 0.0})
-        mon = rig.monitor_cycle_time("PlantTruth", tolerance=0.1)
+        truth = rig.send_periodic("VehicleTruth", {"SimTime_s": 0.0})
+        mon = rig.monitor_cycle_time("VehicleTruth", tolerance=0.1)
         rig.run_for(0.1)  # clean: no violation
         assert mon.count == 0 and mon.frames_seen == 10
         truth.jitter(0.003, seed=7)
@@ -117,7 +117,7 @@ def test_cycle_time_monitor_counts_jittered_and_stopped_frames_exactly(tmp_path)
         assert 5 <= expected  # the jitter did produce violations
         gaps = [v for v in mon.violations if "> 11.000 ms" in v.what and float(v.what.split()[1]) > 50]
         assert len(gaps) == 1  # the stop: one violation, when the frame comes back
-        with pytest.raises(AssertionError, match=r"cycle time of PlantTruth \(0x700, period 10 ms"):
+        with pytest.raises(AssertionError, match=r"cycle time of VehicleTruth \(0x700, period 10 ms"):
             rig.check_monitors()
 
 
@@ -236,11 +236,11 @@ def test_a_gap_in_the_checked_frame_is_no_data(tmp_path):
     naming the frame and the gap."""
     with Rig(RigConfig(PANIC, bus="virtual"), workdir=tmp_path) as rig:
         rig.run_until(0.1)
-        rig.frame("PlantTruth").stop()
-        with pytest.raises(AssertionError, match=r"not judged: no data from PlantTruth between 0\.100 and "
+        rig.frame("VehicleTruth").stop()
+        with pytest.raises(AssertionError, match=r"not judged: no data from VehicleTruth between 0\.100 and "
                                                  r"0\.200 s \(simulated time, lockstep\): \d+\.\d ms without a "
                                                  r"frame, more than 2 cycles of 10 ms"):
-            rig.assert_always(sig("PlantTruth.TorqueApplied_Nm") >= 0, for_s=0.1)
+            rig.assert_always(sig("VehicleTruth.TorqueApplied_Nm") >= 0, for_s=0.1)
 
 
 def test_a_monitor_that_saw_nothing_fails(tmp_path):
@@ -348,7 +348,7 @@ def test_realtime_rig_with_the_vehicle_and_a_stimulus(tmp_path):
     with Rig(RigConfig(PANIC, mode="realtime"), workdir=tmp_path / "v") as rig:
         hit = rig.wait_for(sig("BrakeCmd.AbsActive") == 1, within_s=10.0)
         assert hit.time_s > 0  # not in the pre-roll (negative rig time), which cruises without a brake demand
-        rig.wait_for(sig("PlantTruth.SimTime_s") > 0.05, within_s=10.0)
+        rig.wait_for(sig("VehicleTruth.SimTime_s") > 0.05, within_s=10.0)
     with Rig(RigConfig(PANIC, mode="realtime", plant="stimulus"), workdir=tmp_path / "s") as rig:
         rig.wait_for(sig("BrakeCmd.EcuMode") == EcuMode.ACTIVE, within_s=10.0)
         rig.set("WheelSpeed.SensorStatus", 0)

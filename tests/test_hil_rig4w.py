@@ -25,7 +25,7 @@ def test_four_wheel_rig_runs_the_four_channel_ecu(tmp_path):
         assert hit.time_s > rig.scenario.driver.brake_start_s
         rig.run_for(0.5)
         assert rig.value("BrakePressureCmd.EcuMode") == EcuMode.ACTIVE
-        v = rig.value("PlantTruth4W.VehicleSpeed_mps")
+        v = rig.value("VehicleTruth4W.VehicleSpeed_mps")
         assert rig.value("AbsVehicleState.RefSpeed_mps") == pytest.approx(v, rel=0.05)
 
 

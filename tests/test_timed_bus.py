@@ -265,7 +265,7 @@ def timed_lockstep_run(tmp_path_factory):
 def _log_load(bus_log: Path, period_s: float, bitrate_bps: int) -> tuple[float, int]:
     """(load, frames) of a bus log by the independent ISO builder: every frame with wire time, over the LockstepTick
     periods the log holds."""
-    untimed = {dbc.frame_id(n) for n in ("LockstepTick", "PlantTruth", "PlantTruth4W")}
+    untimed = {dbc.frame_id(n) for n in ("LockstepTick", "VehicleTruth", "VehicleTruth4W")}
     bits = frames = ticks = 0
     with can.LogReader(str(bus_log)) as log:
         for m in log:

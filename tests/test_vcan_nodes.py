@@ -220,7 +220,7 @@ def test_can_logger_records_the_run_and_every_frame_decodes_with_the_dbc(lockste
     # Lockstep: one WheelSpeed and one BrakeCmd per period, none lost; 10 ms frames once per ten periods.
     assert len(frames["WheelSpeed"]) == steps
     assert len(frames["BrakeCmd"]) == steps
-    for name in ("EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth"):
+    for name in ("EcuStatus", "EcuModelDebug", "EcuTiming", "VehicleTruth"):
         expected = steps * dbc.cycle_time_s("WheelSpeed") / dbc.cycle_time_s(name)
         assert abs(len(frames.get(name, [])) - expected) <= 2, (name, len(frames.get(name, [])), expected)
     for name in ("WheelSpeed", "BrakeCmd"):

@@ -41,7 +41,7 @@ from .frames4w import AbsWheelStatus as AbsWheelStatus
 from .frames4w import AbsWheelStatusFd as AbsWheelStatusFd
 from .frames4w import BrakePressureCmd as BrakePressureCmd
 from .frames4w import Inertial as Inertial
-from .frames4w import PlantTruth4W as PlantTruth4W
+from .frames4w import VehicleTruth4W as VehicleTruth4W
 from .frames4w import WheelSpeedFront as WheelSpeedFront
 from .frames4w import WheelSpeedRear as WheelSpeedRear
 from .reject import CounterTracker as CounterTracker  # part of this module's public API
@@ -106,7 +106,7 @@ class EcuTiming(NamedTuple):
     cycle_count: int
 
 
-class PlantTruth(NamedTuple):
+class VehicleTruth(NamedTuple):
     sim_time_s: float
     stop_distance_m: float
     mu_true: float
@@ -142,9 +142,9 @@ class LockstepTick(NamedTuple):
     period: int
 
 
-Decoded = (WheelSpeed | BrakeCmd | EcuStatus | EcuModelDebug | EcuTiming | PlantTruth | EcuSwitchEvent | EcuRxDiag
+Decoded = (WheelSpeed | BrakeCmd | EcuStatus | EcuModelDebug | EcuTiming | VehicleTruth | EcuSwitchEvent | EcuRxDiag
            | LockstepTick | WheelSpeedFront | WheelSpeedRear | BrakePressureCmd | Inertial | AbsWheelSpeeds
-           | AbsVehicleState | AbsWheelStatus | AbsWheelStatusFd | PlantTruth4W)
+           | AbsVehicleState | AbsWheelStatus | AbsWheelStatusFd | VehicleTruth4W)
 
 #: Encoding policy per signal (see the module docstring; ``ecu.comms.compiled`` implements them).
 PHYS, BOOL, ENUM, ROLL = compiled.PHYS, compiled.BOOL, compiled.ENUM, compiled.ROLL
@@ -302,7 +302,7 @@ def check_contract() -> None:
 # ---------------------------------------------------------------------------------------------- encoders
 def encode_wheel_speed(wheel_speed_radps: float, vehicle_speed_mps: float, brake_demand_nm: float,
                        sensor_valid: bool, alive_counter: int) -> can.Message:
-    """WheelSpeed frame (PLANT -> ECU, 1 ms). Speeds in rad/s and m/s, demand in N m."""
+    """WheelSpeed frame (VEHICLE -> ECU, 1 ms). Speeds in rad/s and m/s, demand in N m."""
     c = _CODECS["WheelSpeed"] if _CODECS is not None else frame_codec("WheelSpeed")
     return c.encode((wheel_speed_radps, vehicle_speed_mps, brake_demand_nm, sensor_valid, alive_counter))
 
@@ -310,7 +310,7 @@ def encode_wheel_speed(wheel_speed_radps: float, vehicle_speed_mps: float, brake
 def encode_brake_cmd(brake_torque_cmd_nm: float, abs_active: bool, ecu_mode: int,
                      alive_counter: int, sensor_counter_echo: int = 0,
                      sensor_echo_valid: bool = False) -> can.Message:
-    """BrakeCmd frame (ECU -> PLANT, 1 ms). Torque in N m; ``ecu_mode`` an ``EcuMode``.
+    """BrakeCmd frame (ECU -> VEHICLE, 1 ms). Torque in N m; ``ecu_mode`` an ``EcuMode``.
 
     ``sensor_counter_echo``: AliveCounter of the WheelSpeed frame the command answers (taken modulo 16), with
     ``sensor_echo_valid`` True once there is one; the vehicle matches it to its send time (end-to-end latency).
@@ -357,8 +357,8 @@ def encode_ecu_rx_diag(*counts: int) -> can.Message:
 
 def encode_plant_truth(sim_time_s: float, stop_distance_m: float, mu_true: float, slip_true: float,
                        torque_applied_nm: float, fallback_active: bool) -> can.Message:
-    """PlantTruth frame (PLANT -> all, 10 ms, display grade)."""
-    c = _CODECS["PlantTruth"] if _CODECS is not None else frame_codec("PlantTruth")
+    """VehicleTruth frame (VEHICLE -> all, 10 ms, display grade)."""
+    c = _CODECS["VehicleTruth"] if _CODECS is not None else frame_codec("VehicleTruth")
     return c.encode((sim_time_s, stop_distance_m, mu_true, slip_true, torque_applied_nm, fallback_active))
 
 
@@ -406,14 +406,14 @@ def decode_ecu_rx_diag(msg: can.Message) -> EcuRxDiag | RejectReason:
 
 
 def encode_lockstep_tick(period: int) -> can.Message:
-    """LockstepTick frame (PLANT -> ECU, lockstep runs only): the end of vehicle period ``period``."""
+    """LockstepTick frame (VEHICLE -> ECU, lockstep runs only): the end of vehicle period ``period``."""
     c = _CODECS["LockstepTick"] if _CODECS is not None else frame_codec("LockstepTick")
     return c.encode((period,))
 
 
-def decode_plant_truth(msg: can.Message) -> PlantTruth | RejectReason:
-    c = _CODECS["PlantTruth"] if _CODECS is not None else frame_codec("PlantTruth")
-    out: PlantTruth | RejectReason = c.decode(msg)
+def decode_plant_truth(msg: can.Message) -> VehicleTruth | RejectReason:
+    c = _CODECS["VehicleTruth"] if _CODECS is not None else frame_codec("VehicleTruth")
+    out: VehicleTruth | RejectReason = c.decode(msg)
     return out
 
 

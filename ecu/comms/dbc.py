@@ -69,11 +69,16 @@ def load_db() -> Database:
     return _load(dbc_path())
 
 
+#: former frame names users' tests and tools may still use: the vehicle's truth frames were "PlantTruth"
+FRAME_ALIASES = {"PlantTruth": "VehicleTruth", "PlantTruth4W": "VehicleTruth4W"}
+
+
 def message(name: str) -> Message:
-    """The cantools message object for frame ``name`` (e.g. ``"WheelSpeed"``)."""
+    """The cantools message object for frame ``name`` (e.g. ``"WheelSpeed"``; a name of ``FRAME_ALIASES`` gives
+    the frame it was renamed to)."""
     db = load_db()
     try:
-        return db.get_message_by_name(name)
+        return db.get_message_by_name(FRAME_ALIASES.get(name, name))
     except KeyError:
         known = ", ".join(m.name for m in db.messages)
         raise DbcError(f"frame {name!r} is not in {dbc_path()} (frames: {known})") from None

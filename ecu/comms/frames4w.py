@@ -11,7 +11,7 @@ from .field_layout import DbcSignal
 
 
 class WheelSpeedFront(NamedTuple):
-    """Front wheel-speed sensors and master-cylinder pressure (PLANT -> ECU, 1 ms)."""
+    """Front wheel-speed sensors and master-cylinder pressure (VEHICLE -> ECU, 1 ms)."""
 
     wheel_speed_fl_radps: float
     wheel_speed_fr_radps: float
@@ -23,7 +23,7 @@ class WheelSpeedFront(NamedTuple):
 
 
 class WheelSpeedRear(NamedTuple):
-    """Rear wheel-speed sensors (PLANT -> ECU, 1 ms); ``rig_period`` pairs it with its WheelSpeedFront."""
+    """Rear wheel-speed sensors (VEHICLE -> ECU, 1 ms); ``rig_period`` pairs it with its WheelSpeedFront."""
 
     wheel_speed_rl_radps: float
     wheel_speed_rr_radps: float
@@ -34,7 +34,7 @@ class WheelSpeedRear(NamedTuple):
 
 
 class BrakePressureCmd(NamedTuple):
-    """Four brake-pressure commands (ECU -> PLANT, 1 ms), bar, FL FR RL RR."""
+    """Four brake-pressure commands (ECU -> VEHICLE, 1 ms), bar, FL FR RL RR."""
 
     pressure_cmd_fl_bar: float
     pressure_cmd_fr_bar: float
@@ -48,7 +48,7 @@ class BrakePressureCmd(NamedTuple):
 
 
 class Inertial(NamedTuple):
-    """Inertial sensor cluster (PLANT -> ECU, 10 ms)."""
+    """Inertial sensor cluster (VEHICLE -> ECU, 10 ms)."""
 
     accel_x_mps2: float
     accel_y_mps2: float
@@ -136,7 +136,7 @@ class AbsWheelStatusFd(NamedTuple):
     radius_scale_rr: float
 
 
-class PlantTruth4W(NamedTuple):
+class VehicleTruth4W(NamedTuple):
     """Rig-only truth of the four-wheel vehicle (10 ms, display grade; the ECU never receives it)."""
 
     sim_time_s: float

@@ -47,7 +47,7 @@ def test_true_slip_stays_below_lock_on_the_patch(abs_rig):
     """REQ-ACT-4: the wheel never locks on the patch: true slip (rig's truth) stays below 0.5."""
     rig = abs_rig(SCENARIO)
     rig.run_until(PATCH_S)
-    rig.assert_never(sig("PlantTruth.SlipTrue") >= 0.5, for_s=PATCH_END_S - PATCH_S)
+    rig.assert_never(sig("VehicleTruth.SlipTrue") >= 0.5, for_s=PATCH_END_S - PATCH_S)
 
 
 @pytest.mark.requirement("REQ-ACT-5")

@@ -41,7 +41,7 @@ def test_failsafe_brakes_conventionally(failed_safe):
     """REQ-FS-2: in FailSafe the ECU does not modulate; the vehicle brakes with the driver's full demand."""
     rig = failed_safe
     rig.assert_always((sig("BrakeCmd.AbsActive") == 0) & (sig("BrakeCmd.BrakeTorqueCmd_Nm") == 2000), for_s=0.1)
-    rig.wait_for(sig("PlantTruth.FallbackActive") == 1, within_s=0.011)
+    rig.wait_for(sig("VehicleTruth.FallbackActive") == 1, within_s=0.011)
 
 
 @pytest.mark.requirement("REQ-FS-3")

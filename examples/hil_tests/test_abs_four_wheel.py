@@ -37,9 +37,9 @@ def test_reference_speed_tracks_the_vehicle_within_2_percent(abs_rig):
     start = _braking_start_s(rig)
     rig.run_until(start)
     rig.wait_for(sig("AbsVehicleState.AbsActive") != 0, within_s=0.3)
-    rig.wait_for(sig("PlantTruth4W.VehicleSpeed_mps") <= REF_SPEED_MIN_MPS,
+    rig.wait_for(sig("VehicleTruth4W.VehicleSpeed_mps") <= REF_SPEED_MIN_MPS,
                  within_s=rig.scenario.run.max_time_s - rig.now_s)
-    truth = {round(s.time_s, 6): s.value for s in rig.history("PlantTruth4W.VehicleSpeed_mps", start)}
+    truth = {round(s.time_s, 6): s.value for s in rig.history("VehicleTruth4W.VehicleSpeed_mps", start)}
     # the ECU's state frame of cycle k is stamped a period after the truth of period k (lockstep)
     pairs = [(s.time_s, s.value, truth.get(round(s.time_s - rig.period_s, 6)))
              for s in rig.history("AbsVehicleState.RefSpeed_mps", start)]
@@ -70,17 +70,17 @@ def test_split_mu_steering_correction_within_r13h(abs_rig):
     rig = abs_rig("r13h_split_mu")
     start = _braking_start_s(rig)
     ratio = rig.scenario.driver.steering_ratio
-    road_wheel = sig("PlantTruth4W.SteeringAngle_rad")
+    road_wheel = sig("VehicleTruth4W.SteeringAngle_rad")
     lim_2s = math.radians(STEERING_2S_MAX_DEG) / ratio
     lim = math.radians(STEERING_MAX_DEG) / ratio
     rig.run_until(start)
     rig.assert_always(road_wheel.between(-lim_2s, lim_2s), for_s=2.0)
-    stop = rig.wait_for(sig("PlantTruth4W.VehicleSpeed_mps") <= 1.0, within_s=rig.scenario.run.max_time_s - rig.now_s)
-    steering = rig.history("PlantTruth4W.SteeringAngle_rad", start, stop.time_s)
+    stop = rig.wait_for(sig("VehicleTruth4W.VehicleSpeed_mps") <= 1.0, within_s=rig.scenario.run.max_time_s - rig.now_s)
+    steering = rig.history("VehicleTruth4W.SteeringAngle_rad", start, stop.time_s)
     worst = max(steering, key=lambda s: abs(s.value))
     assert abs(worst.value) <= lim, (
         f"steering correction {math.degrees(abs(worst.value)) * ratio:.1f} deg at the steering wheel "
-        f"(PlantTruth4W.SteeringAngle_rad = {worst.value:.4f} at {worst.time_s:.3f} s) between the pedal at "
+        f"(VehicleTruth4W.SteeringAngle_rad = {worst.value:.4f} at {worst.time_s:.3f} s) between the pedal at "
         f"{start:.3f} s and 1 m/s at {stop.time_s:.3f} s; R13-H allows {STEERING_MAX_DEG:.0f} deg")
 
 
@@ -92,4 +92,4 @@ def test_split_mu_adhesion_utilisation_within_r13h(abs_rig):
     start = _braking_start_s(rig)
     v0 = rig.scenario.run.initial_speed_mps
     rig.run_until(start)
-    rig.wait_for(sig("PlantTruth4W.VehicleSpeed_mps") <= 5.0, within_s=(v0 - 5.0) / (Z_MALS_MIN * G_MPS2))
+    rig.wait_for(sig("VehicleTruth4W.VehicleSpeed_mps") <= 5.0, within_s=(v0 - 5.0) / (Z_MALS_MIN * G_MPS2))

@@ -20,4 +20,4 @@ def test_no_activation_without_braking(abs_rig):
 def test_no_brake_torque_without_braking(abs_rig):
     """REQ-PAS-2: with the pedal released no brake torque reaches the wheel (rig's truth)."""
     rig = abs_rig(SCENARIO)
-    rig.assert_always(sig("PlantTruth.TorqueApplied_Nm") == 0, for_s=0.5)
+    rig.assert_always(sig("VehicleTruth.TorqueApplied_Nm") == 0, for_s=0.5)

@@ -6,8 +6,8 @@ origin and DTC panel), on the four-wheel rig's frames (``dbc/abs.dbc``):
 * the ECU's clock steps on BrakePressureCmd (one per cycle, first in the cycle, alive counter), re-anchored by
   EcuTiming, as BrakeCmd does on the quarter car; AbsVehicleState / AbsWheelStatus / AbsWheelSpeeds belong to the
   cycle of the command before them;
-* the rig's frames (WheelSpeedFront/Rear, Inertial, PlantTruth4W) are placed by receive time after the latest
-  ECU cycle; PlantTruth4W.SimTime_s (the vehicle's time since the run started, the unbraked rolling included)
+* the rig's frames (WheelSpeedFront/Rear, Inertial, VehicleTruth4W) are placed by receive time after the latest
+  ECU cycle; VehicleTruth4W.SimTime_s (the vehicle's time since the run started, the unbraked rolling included)
   sets the origin, so the axis is the one ``abs-hil view`` gives a finished run's ``trace.csv``.
 
 Entity paths are those of the finished run's dashboard (``plant_hil.dashboard.four_wheel``): speed (the ECU's
@@ -31,7 +31,7 @@ from plant_hil.dashboard.recorder import DashboardRecorder, _time_index
 
 #: the four-wheel rig's frames the dashboard decodes
 FRAMES: tuple[str, ...] = ("WheelSpeedFront", "WheelSpeedRear", "BrakePressureCmd", "Inertial", "AbsWheelSpeeds",
-                           "AbsVehicleState", "AbsWheelStatus", "AbsWheelStatusFd", "EcuTiming", "PlantTruth4W")
+                           "AbsVehicleState", "AbsWheelStatus", "AbsWheelStatusFd", "EcuTiming", "VehicleTruth4W")
 
 
 class FourWheelRecorder(DashboardRecorder):
@@ -75,7 +75,7 @@ class FourWheelBusListener(BusListener):
             codec.AbsVehicleState: self._vehicle_state, codec.AbsWheelStatus: self._wheel_status,
             codec.AbsWheelStatusFd: self._wheel_status_fd,
             codec.AbsWheelSpeeds: self._abs_wheel_speeds, codec.WheelSpeedFront: self._front,
-            codec.WheelSpeedRear: self._rear, codec.Inertial: self._inertial, codec.PlantTruth4W: self._truth4w,
+            codec.WheelSpeedRear: self._rear, codec.Inertial: self._inertial, codec.VehicleTruth4W: self._truth4w,
         }
 
     def _pressure_cmd(self, r: codec.BrakePressureCmd, rx: float) -> None:
@@ -136,10 +136,10 @@ class FourWheelBusListener(BusListener):
             "yaw/inertial_yaw_rate_radps": r.yaw_rate_radps, "ecu/accel_x_mps2": r.accel_x_mps2,
             "ecu/accel_y_mps2": r.accel_y_mps2})
 
-    def _truth4w(self, r: codec.PlantTruth4W, rx: float) -> None:
+    def _truth4w(self, r: codec.VehicleTruth4W, rx: float) -> None:
         # Lockstep: the truth of period k follows the ECU's command of cycle k, so the cycle is its exact time.
         t = self._truth_time(rx, r.sim_time_s)
-        self.batcher.add("PlantTruth4W", t, {
+        self.batcher.add("VehicleTruth4W", t, {
             "speed/true_mps": r.vehicle_speed_mps, "yaw/yaw_rate_radps": r.yaw_rate_radps,
             "yaw/steering_rad": r.steering_angle_rad, "yaw/lateral_offset_m": r.lateral_offset_m,
             "state/fallback": 1.0 if r.fallback_active else 0.0})

@@ -88,7 +88,7 @@ class EcuClock:
         cc = int(cycle_count)
         if self._timing_cc is None or self.fallback:
             # The first count is taken as is: a listener started after the first wrap (8.192 s) sees the ECU's
-            # cycle modulo 8192; the braking-start origin (PlantTruth) makes the axis right anyway.
+            # cycle modulo 8192; the braking-start origin (VehicleTruth) makes the axis right anyway.
             cycle = cc
         else:
             expected = (rx_s - self._timing_rx) / self.period_s

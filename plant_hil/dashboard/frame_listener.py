@@ -3,7 +3,7 @@
 The process around it (live bus, bus log, command line) is :mod:`plant_hil.dashboard.bus_listener`; nothing here
 is ever imported by the ECU (rerun would stall its loop).
 
-Frames (``dbc/abs.dbc``, decoded by ``ecu.comms.codec``): EcuStatus, EcuModelDebug, EcuTiming, PlantTruth,
+Frames (``dbc/abs.dbc``, decoded by ``ecu.comms.codec``): EcuStatus, EcuModelDebug, EcuTiming, VehicleTruth,
 BrakeCmd, WheelSpeed, and EcuSwitchEvent when the DBC has it.
 
 Time axis: "time since braking started" on the ECU's clock, like summary.json.
@@ -13,13 +13,13 @@ Time axis: "time since braking started" on the ECU's clock, like summary.json.
   ``previous + counter delta``, re-anchored by every EcuTiming, and EcuStatus / EcuModelDebug / EcuTiming /
   EcuSwitchEvent belong to the cycle of the BrakeCmd before them. ECU time = cycle x control period (the
   BrakeCmd cycle time of the DBC). Wraps (counter, cycle count) are resolved with the receive time.
-* Plant frames (WheelSpeed, PlantTruth) are placed by receive time after the latest ECU cycle.
-* Braking starts at plant time 0: PlantTruth.SimTime_s is the vehicle's time since braking started, so
-  ``origin = ECU time(PlantTruth) - SimTime_s`` (median of the first ``ORIGIN_FRAMES`` frames, rounded to a
+* Plant frames (WheelSpeed, VehicleTruth) are placed by receive time after the latest ECU cycle.
+* Braking starts at plant time 0: VehicleTruth.SimTime_s is the vehicle's time since braking started, so
+  ``origin = ECU time(VehicleTruth) - SimTime_s`` (median of the first ``ORIGIN_FRAMES`` frames, rounded to a
   period). In lockstep runs the ECU's cycle count is the sensor-sample index, so the axis equals summary.json's
   exactly; in real-time runs (vehicle pre-roll, ECU started first) it agrees to about a period. Samples from
   more than ``KEEP_BEFORE_BRAKING_S`` before braking (the ECU idling before the vehicle starts) are dropped.
-  Nothing is logged until the origin is known; with no PlantTruth within ``ORIGIN_WAIT_S`` of ECU time the
+  Nothing is logged until the origin is known; with no VehicleTruth within ``ORIGIN_WAIT_S`` of ECU time the
   raw ECU time is used (and said so).
 
 Samples go to the recorder in batches spanning >= ``MIN_BATCH_S`` of ECU time (one ``send_columns`` per column).
@@ -51,13 +51,13 @@ logger = logging.getLogger(__name__)
 #: Name of the optional switching-event frame (sent by the ECU in the cycle of each switch).
 SWITCH_EVENT_FRAME = "EcuSwitchEvent"
 #: Frames the dashboard decodes (all of them are in dbc/abs.dbc).
-BASE_FRAMES: tuple[str, ...] = ("WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming", "PlantTruth")
+BASE_FRAMES: tuple[str, ...] = ("WheelSpeed", "BrakeCmd", "EcuStatus", "EcuModelDebug", "EcuTiming", "VehicleTruth")
 SYNC_WAIT_S = 0.5
 #: Live mode: flush what is buffered when the bus has been quiet this long (wall time) [s].
 IDLE_FLUSH_S = 0.3
-#: PlantTruth frames whose (ECU time - SimTime) median gives the braking-start origin.
+#: VehicleTruth frames whose (ECU time - SimTime) median gives the braking-start origin.
 ORIGIN_FRAMES = 5
-#: Without PlantTruth for this much buffered ECU time, plot raw ECU time [s].
+#: Without VehicleTruth for this much buffered ECU time, plot raw ECU time [s].
 ORIGIN_WAIT_S = 10.0
 #: Samples older than this before braking started are not logged [s] (covers the vehicle's 50 ms pre-roll).
 KEEP_BEFORE_BRAKING_S = 0.1
@@ -107,7 +107,7 @@ class BusListener:
         self._active: int | None = None
         self._origin_offsets: list[float] = []
         self.origin_s: float | None = None  # ECU time at which braking started
-        self.origin_source = ""  # "PlantTruth" | "ECU time (no PlantTruth)"
+        self.origin_source = ""  # "VehicleTruth" | "ECU time (no VehicleTruth)"
         self.event_frames = 0  # EcuSwitchEvent frames seen: when > 0, status-change detection is off
         self.cpu_s: float | None = None  # live: the listener process's CPU time and wall time [s]
         self.wall_s: float | None = None
@@ -116,7 +116,7 @@ class BusListener:
         self.rejected = 0
         self._handlers: dict[type, Callable[[Any, float], None]] = {
             codec.WheelSpeed: self._wheel_speed, codec.BrakeCmd: self._brake_cmd, codec.EcuStatus: self._status,
-            codec.EcuModelDebug: self._model_debug, codec.EcuTiming: self._timing, codec.PlantTruth: self._truth,
+            codec.EcuModelDebug: self._model_debug, codec.EcuTiming: self._timing, codec.VehicleTruth: self._truth,
         }
         event_type = getattr(codec, SWITCH_EVENT_FRAME, None)
         if SWITCH_EVENT_FRAME in self.frame_names and event_type is not None:
@@ -199,8 +199,8 @@ class BusListener:
     def _maybe_flush(self) -> None:
         if self.origin_s is None:
             if self.batcher.span_s > ORIGIN_WAIT_S:
-                self._set_origin(0.0, "ECU time (no PlantTruth)")
-                self._log(f"bus_listener: no PlantTruth frame within {ORIGIN_WAIT_S:g} s of ECU time: the time "
+                self._set_origin(0.0, "ECU time (no VehicleTruth)")
+                self._log(f"bus_listener: no VehicleTruth frame within {ORIGIN_WAIT_S:g} s of ECU time: the time "
                           "axis is the ECU's own time, not time since braking started")
             else:
                 return
@@ -211,7 +211,7 @@ class BusListener:
         self.origin_s = origin_s
         self.origin_source = source
         self.batcher.origin_s = origin_s
-        self.batcher.keep_from_s = -KEEP_BEFORE_BRAKING_S if source == "PlantTruth" else -math.inf
+        self.batcher.keep_from_s = -KEEP_BEFORE_BRAKING_S if source == "VehicleTruth" else -math.inf
 
     def flush(self) -> None:
         """Log everything buffered (requires a known origin; :meth:`close` settles it)."""
@@ -227,9 +227,9 @@ class BusListener:
             self._drain_pending()
         if self.origin_s is None:
             if self._origin_offsets:
-                self._set_origin(self._median_origin(), "PlantTruth")
+                self._set_origin(self._median_origin(), "VehicleTruth")
             else:
-                self._set_origin(0.0, "ECU time (no PlantTruth)")
+                self._set_origin(0.0, "ECU time (no VehicleTruth)")
         if not self.batcher.empty:
             self.flush()
 
@@ -301,14 +301,14 @@ class BusListener:
         if self.origin_s is None and not self.clock.fallback:
             self._origin_offsets.append(t - sim_time_s)
             if len(self._origin_offsets) >= ORIGIN_FRAMES:
-                self._set_origin(self._median_origin(), "PlantTruth")
+                self._set_origin(self._median_origin(), "VehicleTruth")
         return t
 
-    def _truth(self, r: codec.PlantTruth, rx: float) -> None:
-        # Lockstep: the vehicle sends PlantTruth of period k after the ECU's command of cycle k, so the cycle
+    def _truth(self, r: codec.VehicleTruth, rx: float) -> None:
+        # Lockstep: the vehicle sends VehicleTruth of period k after the ECU's command of cycle k, so the cycle
         # is its exact ECU time (and origin = cycle - SimTime exactly). Real time: by timestamp.
         t = self._truth_time(rx, r.sim_time_s)
-        self.batcher.add("PlantTruth", t, {
+        self.batcher.add("VehicleTruth", t, {
             "vehicle_time_s": r.sim_time_s, "distance_m": r.stop_distance_m, "mu_true": r.mu_true,
             "slip_true": r.slip_true, "torque_applied_nm": r.torque_applied_nm,
             "fallback_active": 1.0 if r.fallback_active else 0.0,

@@ -5,7 +5,7 @@ wrong type or an impossible value is a :class:`~ecu.typed_config.ConfigError` na
 what was expected (``abs-hil`` exits 2 on it)::
 
     description = "..."
-    clock = "sim"              # times below: "sim" = PlantTruth.SimTime_s (s since braking started),
+    clock = "sim"              # times below: "sim" = VehicleTruth.SimTime_s (s since braking started),
                                #              "wall" = s since the vehicle started sending
     seed = 1                   # every random choice of the injector (bits flipped, babble payloads)
     node_exit_timeout_s = 5.0  # after stop_bus_server every node must exit (non-zero) within this

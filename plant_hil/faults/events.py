@@ -3,8 +3,8 @@
 The runner (``plant_hil.runs.runner.run``) owns the processes, so it executes the events in its wait loop; this
 module gives it the clock the plan's times are on:
 
-* ``sim``: a listen-only bus client that reads PlantTruth.SimTime_s (10 ms cycle): the time reported is the
-  newest truth frame seen, so an event fires at most one PlantTruth period plus one poll late (the event log
+* ``sim``: a listen-only bus client that reads VehicleTruth.SimTime_s (10 ms cycle): the time reported is the
+  newest truth frame seen, so an event fires at most one VehicleTruth period plus one poll late (the event log
   records the time it actually fired at);
 * ``wall``: seconds since the vehicle process was ready.
 """
@@ -33,7 +33,7 @@ class RunClock:
         if clock == "sim":
             from ecu.comms.bus import open_bus
 
-            self._bus = open_bus(bus_spec, can_filters=dbc.can_filters("PlantTruth"))
+            self._bus = open_bus(bus_spec, can_filters=dbc.can_filters("VehicleTruth"))
 
     def start_wall(self) -> None:
         """Mark t = 0 of the wall clock (the vehicle is ready)."""
@@ -53,7 +53,7 @@ class RunClock:
                 if msg is None:
                     break
                 res = codec.decode_plant_truth(msg)
-                if type(res) is codec.PlantTruth:
+                if type(res) is codec.VehicleTruth:
                     self.sim_s = res.sim_time_s
         except (can.CanError, OSError, ConnectionError) as exc:
             self.lost = f"{type(exc).__name__}: {exc}"
@@ -92,8 +92,8 @@ class EventRecord:
 def accepted_command_sim_times(bus_log, period_s: float) -> list[float]:
     """Simulated times of the BrakeCmd frames in a bus log that the vehicle's receiver would accept.
 
-    Sim time is reconstructed from the log itself: the newest PlantTruth.SimTime_s plus one period per
-    WheelSpeed frame since (the vehicle sends PlantTruth of period k, then WheelSpeed of period k + 1; a command
+    Sim time is reconstructed from the log itself: the newest VehicleTruth.SimTime_s plus one period per
+    WheelSpeed frame since (the vehicle sends VehicleTruth of period k, then WheelSpeed of period k + 1; a command
     after it is applied in period k + 1). After a real-time stall the vehicle integrates several periods per
     WheelSpeed frame, so these times can only be early: a latency computed from them is an upper bound.
     """
@@ -101,14 +101,14 @@ def accepted_command_sim_times(bus_log, period_s: float) -> list[float]:
 
     path = Path(bus_log)
     rx = codec.Receiver(["BrakeCmd"])
-    truth_id, wheel_id, cmd_id = (dbc.frame_id(n) for n in ("PlantTruth", "WheelSpeed", "BrakeCmd"))
+    truth_id, wheel_id, cmd_id = (dbc.frame_id(n) for n in ("VehicleTruth", "WheelSpeed", "BrakeCmd"))
     sim = math.nan
     out: list[float] = []
     for msg in log_reader(path):
         fid = msg.arbitration_id
         if fid == truth_id:
             res = codec.decode_plant_truth(msg)
-            if type(res) is codec.PlantTruth:
+            if type(res) is codec.VehicleTruth:
                 sim = res.sim_time_s
         elif fid == wheel_id:
             sim += period_s

@@ -10,7 +10,7 @@ It cannot remove or hold back a frame on a broadcast bus: drops, delays and reor
 (``[sensor_path]``/``[command_path]``, done in the vehicle's send/receive path by plant_hil.nodes.link_faults).
 Scheduled events (``[[events]]``) are the runner's (`abs-hil run --faults`); alone, this node ignores them.
 
-Time windows follow the plan's clock: ``sim`` is the vehicle's PlantTruth.SimTime_s, refined by the WheelSpeed
+Time windows follow the plan's clock: ``sim`` is the vehicle's VehicleTruth.SimTime_s, refined by the WheelSpeed
 frames seen since (one per period); ``wall`` counts from the first WheelSpeed frame seen.
 
 On exit it writes ``injector_report.json`` to --out (frames seen, frames sent per fault table).
@@ -82,13 +82,13 @@ class Injector:
         # One generator per source, drawn from the plan's seed: adding a source does not change the others.
         self.babblers = [_Babbler(i, f, random.Random(rng.getrandbits(64))) for i, f in enumerate(plan.babble)]
         self.corrupters = [_Corrupter(i, f, random.Random(rng.getrandbits(64))) for i, f in enumerate(plan.corrupt)]
-        self._ids = {dbc.frame_id(n): n for n in ("WheelSpeed", "BrakeCmd", "PlantTruth")}
+        self._ids = {dbc.frame_id(n): n for n in ("WheelSpeed", "BrakeCmd", "VehicleTruth")}
         self._wheel_id = dbc.frame_id("WheelSpeed")
-        self._truth_id = dbc.frame_id("PlantTruth")
+        self._truth_id = dbc.frame_id("VehicleTruth")
         self._period_s = dbc.cycle_time_s("WheelSpeed")
-        self._truth_sig = dbc.message("PlantTruth").get_signal_by_name("SimTime_s")
+        self._truth_sig = dbc.message("VehicleTruth").get_signal_by_name("SimTime_s")
         self.history: dict[str, deque] = {n: deque(maxlen=HISTORY) for n in ("WheelSpeed", "BrakeCmd")}
-        self.seen = {n: 0 for n in ("WheelSpeed", "BrakeCmd", "PlantTruth")}
+        self.seen = {n: 0 for n in ("WheelSpeed", "BrakeCmd", "VehicleTruth")}
         self._sim_base = math.nan
         self._since_truth = 0
         self._wall_t0: float | None = None
@@ -99,7 +99,7 @@ class Injector:
     def listen_frames(self) -> list[str]:
         names = {c.fault.frame for c in self.corrupters}
         if self.plan.clock == "sim":
-            names.add("PlantTruth")
+            names.add("VehicleTruth")
         names.add("WheelSpeed")  # the clock (sim refinement, wall start)
         return sorted(names)
 
@@ -121,7 +121,7 @@ class Injector:
         if name is None or msg.is_extended_id or msg.is_remote_frame or len(msg.data) != 8:
             return []
         self.seen[name] += 1
-        if name == "PlantTruth":
+        if name == "VehicleTruth":
             self._sim_base = self._truth_time(bytes(msg.data))
             self._since_truth = 0
             if math.isnan(self.first_sim_s):

@@ -4,7 +4,7 @@ The shape of ``plant_hil.nodes.vehicle_node.VehicleNode`` (and paced by the same
 ``plant_hil.nodes.vehicle_runtime.run_lockstep`` / ``run_realtime``): each period it sends what its sensors read,
 WheelSpeedFront (FL, FR, master-cylinder pressure) and WheelSpeedRear (RL, RR) every period and Inertial in the
 periods ``k % n == 0`` (n = its GenMsgCycleTime in periods), then integrates one period holding the four pressures
-of the newest valid BrakePressureCmd; PlantTruth4W at its cycle time. Without a valid command for
+of the newest valid BrakePressureCmd; VehicleTruth4W at its cycle time. Without a valid command for
 ``command_timeout_s``, or with one that says FailSafe or PressureCmdValid 0, ``veh.apply(None)``: the modulators
 pass the master-cylinder pressure through (conventional braking, counted as fallback periods).
 
@@ -54,7 +54,7 @@ class VehicleNode4W(VehicleNode):
         self.injector = None
         self.links = None
         self.stats = NodeStats()
-        self._truth_every = max(1, round(dbc.cycle_time_s("PlantTruth4W") / self.period_s))
+        self._truth_every = max(1, round(dbc.cycle_time_s("VehicleTruth4W") / self.period_s))
         self._inertial_every = inertial_every(self.period_s)
         self.alive_counter = 0
         self._period = 0  # frame pairs produced (the Inertial schedule: every n-th pair)
@@ -72,7 +72,7 @@ class VehicleNode4W(VehicleNode):
         self._encode_front = codec.frame_codec("WheelSpeedFront").encode
         self._encode_rear = codec.frame_codec("WheelSpeedRear").encode
         self._encode_inertial = codec.frame_codec("Inertial").encode
-        self._encode_truth = codec.frame_codec("PlantTruth4W").encode
+        self._encode_truth = codec.frame_codec("VehicleTruth4W").encode
         self._pressures = [0.0] * 4
         #: per-sensor faults applied to the measurements before they are encoded (plant_hil.faults.wheel_sensor)
         self.sensor_faults = sensor_faults

@@ -2,7 +2,7 @@
 
 Each control period the vehicle applies the latest valid BrakeCmd through its actuator (or, with no valid
 command for ``command_timeout_s``, or an ECU that says FailSafe, the driver's demand: conventional braking),
-integrates one period, and sends the WheelSpeed frame its sensor reads, plus PlantTruth at its DBC cycle time.
+integrates one period, and sends the WheelSpeed frame its sensor reads, plus VehicleTruth at its DBC cycle time.
 The loops that pace it, lockstep and real time, are ``plant_hil.nodes.vehicle_runtime``'s.
 
 * real time: paced by ``FixedRateLoop`` on wall-clock time; a short pre-roll (cruising, no brake demand) lets
@@ -108,7 +108,7 @@ class VehicleNode:
         self.injector = injector
         self.links: LinkFaults | None = None
         self.stats = NodeStats()
-        self._truth_every = max(1, round(dbc.cycle_time_s("PlantTruth") / self.period_s))
+        self._truth_every = max(1, round(dbc.cycle_time_s("VehicleTruth") / self.period_s))
         self.alive_counter = 0
         self.cmd: codec.BrakeCmd | None = None
         self.cmd_time_s = -1e9  # sim time of the last valid command

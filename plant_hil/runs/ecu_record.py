@@ -26,13 +26,13 @@ def switch_events_from_bus_log(bus_log: Path, period_s: float) -> list[dict]:
     """The EcuSwitchEvent frames of a bus log as ``EcuTrace.switch_events`` dicts, in order, plus
     ``switch_count`` and ``cycle_count`` as sent.
 
-    ``time_s`` is simulated time rebuilt from the log: the newest PlantTruth.SimTime_s plus one period per
+    ``time_s`` is simulated time rebuilt from the log: the newest VehicleTruth.SimTime_s plus one period per
     WheelSpeed frame the ECU's receive check would accept (an injector's copies are not counted), minus the
     cycles between the switch (its CycleCount) and the cycle that sent the frame (the last EcuTiming's
     CycleCount plus the BrakeCmds since: the ECU sends one per cycle). To a period in lockstep; in real time the ECU's
     cycles and the sensor's periods drift apart by a few, so it is good to a few ms.
     """
-    ids = {n: dbc.frame_id(n) for n in ("PlantTruth", "WheelSpeed", "BrakeCmd", "EcuTiming", "EcuSwitchEvent")}
+    ids = {n: dbc.frame_id(n) for n in ("VehicleTruth", "WheelSpeed", "BrakeCmd", "EcuTiming", "EcuSwitchEvent")}
     wheel_rx, cmd_rx = GuardedReceiver(["WheelSpeed"]), GuardedReceiver(["BrakeCmd"])
     sim = math.nan
     timing_cycle: int | None = None
@@ -40,9 +40,9 @@ def switch_events_from_bus_log(bus_log: Path, period_s: float) -> list[dict]:
     out: list[dict] = []
     for msg in log_reader(bus_log):
         fid = msg.arbitration_id
-        if fid == ids["PlantTruth"]:
+        if fid == ids["VehicleTruth"]:
             res = codec.decode_plant_truth(msg)
-            if type(res) is codec.PlantTruth:
+            if type(res) is codec.VehicleTruth:
                 sim = res.sim_time_s
         elif fid == ids["WheelSpeed"]:
             if type(wheel_rx.decode(msg)) is codec.WheelSpeed:

@@ -275,7 +275,7 @@ def fault_summary(faults: dict, vehicle_report: dict, vehicle_tr: dict, ecu_repo
             if len(after):
                 k["first_fallback_s"] = float(t[after[0]])
                 k["fallback_after_last_command_s"] = float(t[after[0]]) - k_last * period_s
-        # The same from the bus log (sim time rebuilt from PlantTruth + WheelSpeed count: early after a
+        # The same from the bus log (sim time rebuilt from VehicleTruth + WheelSpeed count: early after a
         # stall, so this one is an upper bound).
         if len(cmd_t):
             before = cmd_t[(cmd_t >= t_kill - 0.05)]

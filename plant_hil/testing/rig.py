@@ -319,7 +319,7 @@ class Rig(RigNodes):
         if name in self.il.frames:
             return RemoteFrame(self, self.il.frames[name]) if rt else self.il.frames[name]
         sender = dbc.message(name).senders
-        if self.config.plant == "vehicle" and "PLANT" in sender:
+        if self.config.plant == "vehicle" and "VEHICLE" in sender:
             return RemoteFrame(self, self.il.rewriter(name)) if rt else self.il.rewriter(name)
         raise RigError(f"{name} is sent by {', '.join(sender) or 'nobody'} in the DBC, not by this rig's "
                        f"{'vehicle' if self.config.plant == 'vehicle' else 'stimulus node'}; add it with "

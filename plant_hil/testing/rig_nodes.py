@@ -23,7 +23,7 @@ from plant_hil.vehicle.scenario import Scenario, resolve_scenario_path, scenario
 from plant_hil.vehicle.scenario4w import VEHICLE_KIND as FOUR_WHEEL
 from plant_hil.vehicle.scenario4w import FourWheelScenario, scenario4w_from_mapping
 
-_WATCHED = frozenset({"PlantTruth", "PlantTruth4W", "EcuTiming"})
+_WATCHED = frozenset({"VehicleTruth", "VehicleTruth4W", "EcuTiming"})
 
 
 @functools.cache
@@ -104,7 +104,7 @@ class RigNodes(RealTimeSide):
             self.scenario = scenario_from_mapping(data, source=str(path))
         # the frames that tell this rig's story: the ECU's command and the vehicle's ground truth
         self.command_frame = "BrakePressureCmd" if self.four_wheel else "BrakeCmd"
-        self.truth_frame = "PlantTruth4W" if self.four_wheel else "PlantTruth"
+        self.truth_frame = "VehicleTruth4W" if self.four_wheel else "VehicleTruth"
         self.vehicle_frames = (("WheelSpeedFront", "WheelSpeedRear", "Inertial") if self.four_wheel
                                else ("WheelSpeed",))
         self.period_s = self.scenario.run.control_period_s
@@ -346,7 +346,7 @@ class RigNodes(RealTimeSide):
         self._fail("ECU", what, t)
 
     def _watch_frame(self, name: str, decoded: dict, t: float) -> None:
-        """Events a frame shows: the vehicle's fallback (PlantTruth), an ECU restart (EcuTiming's cycle count)."""
+        """Events a frame shows: the vehicle's fallback (VehicleTruth), an ECU restart (EcuTiming's cycle count)."""
         if name == self.truth_frame:
             fb = bool(decoded.get("FallbackActive", 0))
             if fb != self._fallback:

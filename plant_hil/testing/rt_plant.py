@@ -55,7 +55,7 @@ def warm_up() -> None:
     costs more than a period and would be the plant's first overrun."""
     from plant_hil.testing.interaction import PeriodicFrame
 
-    for name in ("WheelSpeed", "PlantTruth"):
+    for name in ("WheelSpeed", "VehicleTruth"):
         src = PeriodicFrame(name)
         pf = PeriodicFrame(name)
         msg = src.build(0.0)

@@ -53,6 +53,7 @@ def split_name(name: str) -> tuple[str, str]:
         msg = dbc.message(frame)
     except dbc.DbcError as exc:
         raise SignalError(f"signal {name!r}: {exc}") from None
+    frame = msg.name  # the DBC's name of the frame (a former name in dbc.FRAME_ALIASES is the new one's)
     base, bracket, label = signal.partition("[")
     names = [s.name for s in msg.signals]
     if base not in names:
@@ -68,6 +69,12 @@ def split_name(name: str) -> tuple[str, str]:
             raise SignalError(f"signal {name!r}: {frame}.{base} channels: "
                               f"{', '.join(f'[{k}]' for k, v in labels.items() if v in sig.multiplexer_ids)}")
     return frame, signal
+
+
+def canonical_name(name: str) -> str:
+    """``"Frame.Signal"`` with the frame's name as the DBC has it (``"PlantTruth.X"`` -> ``"VehicleTruth.X"``)."""
+    frame, signal = split_name(name)
+    return f"{frame}.{signal}"
 
 
 @dataclass
@@ -145,8 +152,7 @@ class SignalStore:
             cur.value, cur.time_s, cur.frames = float(v), time_s, n
 
     def get(self, name: str) -> Sample | None:
-        split_name(name)
-        s = self.values.get(name)
+        s = self.values.get(canonical_name(name))
         return None if s is None else Sample(s.value, s.time_s, s.frames)
 
 
@@ -196,8 +202,7 @@ class Sig:
     """A DBC signal by name, for building conditions: ``sig("EcuStatus.EcuMode") == EcuMode.FAIL_SAFE``."""
 
     def __init__(self, name: str):
-        split_name(name)
-        self.name = name
+        self.name = canonical_name(name)
 
     def _cmp(self, op, sym: str, value) -> Condition:
         shown = f"{value.name} ({int(value)})" if isinstance(value, enum.Enum) else None
