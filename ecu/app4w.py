@@ -110,47 +110,37 @@ class Trace4W:
     """Per-cycle state of the four-channel ECU in a preallocated float64 buffer (``capacity`` cycles at most)."""
 
     def __init__(self, capacity: int) -> None:
+        import struct
+
         import numpy as np
 
         self.names = trace_columns_4w()
         self.capacity = capacity
+        ncol = len(self.names)
         # np.empty: the pages of rows never recorded are never touched (the capacity is the run's upper bound)
-        self._rows = np.empty((capacity, len(self.names)))
+        self._rows = np.empty((capacity, ncol))
+        # one row is one pack_into into the same bytes (native float64, as numpy's), not a numpy item assignment
+        # per column; numpy's stubs lack the buffer protocol, the array has it (C-contiguous)
+        self._buf = memoryview(self._rows).cast("B")  # type: ignore[arg-type]
+        self._pack_row = struct.Struct(f"={ncol}d").pack_into
+        self._row_bytes = 8 * ncol
         self.n = 0
         self.switch_events: list[dict[str, Any]] = []
 
     def record(self, time_s: float, app: FourWheelEcuApplication) -> None:
-        """Append one cycle (no-op once full)."""
+        """Append one cycle (no-op once full). Every value is stored as ``float(value)``: struct's ``d`` converts
+        bools and ints as ``float`` does."""
         k = self.n
         if k >= self.capacity:
             return
         a = app.abs4
-        row = self._rows[k]
-        row[0] = a.reference_speed_mps
-        row[1] = a.reference_accel_mps2
-        row[2] = a.accel_offset_mps2
-        row[3] = float(a.ebd_active)
-        row[4] = float(app.mode)
-        row[5] = float(int(a.degraded))
-        row[6] = float(a.abs_warning_lamp)
-        row[7] = float(a.ebd_warning_lamp)
-        row[8] = float(a.anchor_wheel)
-        row[9] = float(a.inertial_fault)
-        j = 10
-        for src in (a.abs_active, a.slip, a.mu_hat, a.active_model, a.radius_scale, a.sensor_fault,
-                    app.pressure_cmd_bar):
-            for i in range(4):
-                row[j] = float(src[i])
-                j += 1
-        row[j] = time_s
-        row[j + 1] = app.rig_period
-        row[j + 2] = app.pedal_pressure_bar
-        row[j + 3] = float(app.inertial_valid)
-        j += 4
-        for src in (app.wheel_speed_radps, app.wheel_valid):
-            for i in range(4):
-                row[j] = float(src[i])
-                j += 1
+        self._pack_row(self._buf, k * self._row_bytes,
+                       a.reference_speed_mps, a.reference_accel_mps2, a.accel_offset_mps2, a.ebd_active, app.mode,
+                       int(a.degraded), a.abs_warning_lamp, a.ebd_warning_lamp, a.anchor_wheel, a.inertial_fault,
+                       *a.abs_active, *a.slip, *a.mu_hat, *a.active_model, *a.radius_scale, *a.sensor_fault,
+                       *app.pressure_cmd_bar,
+                       time_s, app.rig_period, app.pedal_pressure_bar, app.inertial_valid,
+                       *app.wheel_speed_radps, *app.wheel_valid)
         self.n = k + 1
 
     def columns(self) -> dict[str, Any]:

@@ -5,7 +5,8 @@ application (``on_frame``, and one ``cycle`` per ``LockstepTick``, as ``ecu.runt
 queues the ECU's answers for the vehicle's next ``recv``. Frames are still encoded and decoded by the same codec
 (``ecu.comms.codec``) and pass the same receive filters as on a bus, so the run is bit-identical to the
 two-process lockstep run and to ``simulate(..., link=DbcLink())`` (tests/test_bus_run.py). Timestamps are set
-when a frame is handed over (python-can's wall clock, as a bus stamps it).
+when a frame is handed over (python-can's wall clock, as a bus stamps it); the LockstepTick, which runs the
+ECU's cycle at once and is read by nobody, gets none.
 
 Real time needs two processes (the GIL would couple the loops).
 """
@@ -62,11 +63,11 @@ class LockstepBus(can.BusABC):
         fid = msg.arbitration_id
         if fid not in self._to_ecu or msg.is_extended_id:
             return  # the ECU's receive filter
-        msg.timestamp = _wall()
         self.frames_to_ecu += 1
         if fid != self._tick_id:
+            msg.timestamp = _wall()
             self.app.on_frame(msg)
-        else:
+        else:  # the tick releases the cycle here and is read by nobody: no receive timestamp
             self.ecu_cycles += 1
             if self._list_cycle:
                 for out in self.app.cycle():
