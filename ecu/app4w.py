@@ -134,10 +134,11 @@ class Trace4W:
         if k >= self.capacity:
             return
         a = app.abs4
+        r = a.reference  # what abs4's reference_* / accel_offset / anchor / radius_scale properties read
         self._pack_row(self._buf, k * self._row_bytes,
-                       a.reference_speed_mps, a.reference_accel_mps2, a.accel_offset_mps2, a.ebd_active, app.mode,
-                       int(a.degraded), a.abs_warning_lamp, a.ebd_warning_lamp, a.anchor_wheel, a.inertial_fault,
-                       *a.abs_active, *a.slip, *a.mu_hat, *a.active_model, *a.radius_scale, *a.sensor_fault,
+                       r.speed_mps, r.accel_mps2, r.offset_mps2, a.ebd_active, app.mode,
+                       int(a.degraded), a.abs_warning_lamp, a.ebd_warning_lamp, r.anchor_wheel, a.inertial_fault,
+                       *a.abs_active, *a.slip, *a.mu_hat, *a.active_model, *r.radius_scale, *a.sensor_fault,
                        *app.pressure_cmd_bar,
                        time_s, app.rig_period, app.pedal_pressure_bar, app.inertial_valid,
                        *app.wheel_speed_radps, *app.wheel_valid)
