@@ -60,6 +60,33 @@ def test_passed_is_noop_only_for_passed_records():
     assert not node.dtc.passed_is_noop(recs)
 
 
+
+def _pass_all(node, recs) -> None:
+    for _ in range(256):  # the FDC counts down to -128 by fdc_pass_step
+        for r in recs:
+            node.dtc.report(node.d.dtcs[r.number].monitor, dtcmod.PASSED)
+
+
+def test_passed_is_noop_forgets_what_it_found_when_a_record_changes():
+    """Its answer for the same records is kept until a record changes: a clear, a new operation cycle, a failure
+    and another set of records are each seen at once."""
+    node = SteppedEcu(None, os.urandom(32)).node
+    dtc, recs = node.dtc, node._monitored
+    _pass_all(node, recs)
+    assert dtc.passed_is_noop(recs) and dtc.passed_is_noop(recs)
+    assert dtc.clear(0xFFFFFF)
+    assert not dtc.passed_is_noop(recs)
+    _pass_all(node, recs)
+    assert dtc.passed_is_noop(recs)
+    dtc.new_operation_cycle()
+    assert not dtc.passed_is_noop(recs)
+    _pass_all(node, recs)
+    assert dtc.passed_is_noop(recs)
+    others = tuple(r for r in dtc.records.values() if r not in recs)
+    assert others and not dtc.passed_is_noop(others)  # never reported: not passed, whatever recs were
+    dtc.report(node.d.dtcs[recs[-1].number].monitor, dtcmod.FAILED)  # one FDC step up, status unchanged yet
+    assert not dtc.passed_is_noop(recs)
+
 def test_in_process_link_skips_only_frames_nobody_receives():
     app = EcuApplication(ControllerConfig(), "acm")
     ws = codec.encode_wheel_speed(60.0, 20.0, 800.0, True, 0)

@@ -81,6 +81,10 @@ class DtcMemory:
         self.by_monitor = {d.monitor: self.records[n] for n, d in description.dtcs.items()}
         self.setting_enabled = True  # ControlDTCSetting
         self.dirty = False
+        #: bumped whenever a record's status or FDC changes (the records change through this class only)
+        self.generation = 0
+        self._passed_at = -1  # generation at which passed_is_noop last found ``_passed_records`` all passed
+        self._passed_records: Iterable[DtcRecord] | None = None
         self._last_write_s = -1e9
         self.load_error = ""
         self.operation_cycles = 0
@@ -125,19 +129,25 @@ class DtcMemory:
             if fdc <= -128:
                 fdc = -128
                 st &= ~(TF | TNCSLC | TNCTOC)
-        rec.fdc = fdc
+        if fdc != rec.fdc:
+            rec.fdc = fdc
+            self.generation += 1
         if st != rec.status:
             rec.status = st
             self.dirty = True
+            self.generation += 1
 
     def passed_is_noop(self, records: Iterable[DtcRecord]) -> bool:
         """True if a PASSED ``report`` would change none of ``records`` (each has passed: FDC at -128, and
         neither testFailed nor a testNotCompleted bit is set), or if DTC setting is off (reports are ignored)."""
         if not self.setting_enabled:
             return True
+        if records is self._passed_records and self._passed_at == self.generation:
+            return True  # no record changed since they were all found passed
         for rec in records:
             if rec.fdc != -128 or rec.status & _PASS_CLEARS:
                 return False
+        self._passed_records, self._passed_at = records, self.generation
         return True
 
     # ---------------------------------------------------------------- operation cycle
@@ -155,6 +165,7 @@ class DtcMemory:
             st = (st & ~(TFTOC | TF)) | TNCTOC
             rec.status = st
             rec.fdc = 0
+        self.generation += 1
         self.operation_cycles += 1
         self.dirty = True
         self.flush(now_s=None)
@@ -170,6 +181,7 @@ class DtcMemory:
             rec.status = STATUS_AFTER_CLEAR
             rec.fdc = rec.occurrence = rec.aging = 0
             rec.snapshot = None
+        self.generation += 1
         self.dirty = True
         self.flush(now_s=None)
         return True
