@@ -292,3 +292,20 @@ def test_echo_follows_the_counter_across_a_stall():
     assert node._resolve_echo(9, 10_000) == 4
     assert node._resolve_echo(11, 10_000) == 6
     assert node._resolve_echo(5, 10_000) == -1  # no frame carried counter 5
+
+
+@pytest.mark.parametrize("echo, arrival_ns, want", [(7, 39_000, 39), (7, 38_999, 23), (5, 37_000, 37),
+                                                    (5, 4_999, -1), (2, 100_000, 34)])
+def test_a_command_is_matched_to_the_frame_resolve_echo_names(echo, arrival_ns, want):
+    """A command taken without link faults: the newest frame on the wire is checked first, and any other is
+    found as ``_resolve_echo`` finds it (the same frame, or none)."""
+    node = VehicleNode(_short_scenario(), bus=None)
+    for i in range(40):  # frames 0..39 on the wire at 1000 * i ns; counter = i % 16
+        node._wire_ns[i] = 1000 * i
+        node._ctr_of_seq[i] = i % 16
+    node._last_wired = 39
+    assert node._resolve_echo(echo, arrival_ns) == want
+    assert node._take(codec.encode_brake_cmd(100.0, True, 1, 0, echo, True), arrival_ns, None)
+    applied = [i for i in range(40) if node._k_applied[i] != -1]
+    assert applied == ([] if want < 0 else [want])
+    assert (node.stats.answers, node.stats.echo_unmatched) == ((0, 1) if want < 0 else (1, 0))

@@ -294,7 +294,12 @@ class VehicleNode:
             st.no_echo += 1
             return True
         if seq is None:
-            seq = self._resolve_echo(res.sensor_counter_echo, arrival_ns)
+            echo, last = res.sensor_counter_echo, self._last_wired
+            # the usual answer names the newest frame on the wire: _resolve_echo's first candidate, taken here
+            if 0 <= last < self._cap and self._ctr_of_seq[last] == echo and 0 <= self._wire_ns[last] <= arrival_ns:
+                seq = last
+            else:
+                seq = self._resolve_echo(echo, arrival_ns)
         if seq < 0:
             st.echo_unmatched += 1
         elif seq < self._cap and self._k_applied[seq] == _NONE:
@@ -348,7 +353,8 @@ class VehicleNode:
         """
         path = self.links.command if self.links is not None else None
         if path is None:
-            self._take(msg, self._rx_ns(msg, self._clock()), None)
+            ts = getattr(msg, "timestamp", 0.0)  # _rx_ns, inlined: the clock is read only without a timestamp
+            self._take(msg, round(ts * 1e9) - self._wall_off_ns if ts else self._rx_ns(msg, self._clock()), None)
         else:
             self._receive(msg)
         if inject and self.injector is not None:
