@@ -227,6 +227,9 @@ class FourWheelEcuApplication(CommandFirstCycle):
         self._encode_speeds = codec.frame_codec("AbsWheelSpeeds").encode
         self._encode_status = codec.frame_codec("AbsWheelStatus").encode
         self._rest: list[can.Message] = []  # run_cycle's frames after the command (preallocated, reused)
+        self._dtc_states_last: tuple[tuple[str, bool], ...] = tuple(
+            (n, False) for n in ("wheel_sensor_fl", "wheel_sensor_fr", "wheel_sensor_rl", "wheel_sensor_rr",
+                                 "inertial_sensor"))  # dtc_states' last answer
 
     # ------------------------------------------------------------------ what the diagnostics ask
     @property
@@ -266,8 +269,15 @@ class FourWheelEcuApplication(CommandFirstCycle):
         """(DTC name, failed) of the four-channel monitors (dbc/abs_diag.toml): one per wheel-speed sensor and
         one for the inertial sensor; the core latches the faults."""
         f = self.abs4.sensor_fault
-        return (("wheel_sensor_fl", bool(f[0])), ("wheel_sensor_fr", bool(f[1])), ("wheel_sensor_rl", bool(f[2])),
-                ("wheel_sensor_rr", bool(f[3])), ("inertial_sensor", bool(self.abs4.inertial_fault)))
+        fl, fr, rl, rr, ine = bool(f[0]), bool(f[1]), bool(f[2]), bool(f[3]), bool(self.abs4.inertial_fault)
+        last = self._dtc_states_last
+        if (last[0][1] is fl and last[1][1] is fr and last[2][1] is rl and last[3][1] is rr
+                and last[4][1] is ine):
+            return last  # unchanged (the common cycle): the same tuple, nothing built
+        last = (("wheel_sensor_fl", fl), ("wheel_sensor_fr", fr), ("wheel_sensor_rl", rl), ("wheel_sensor_rr", rr),
+                ("inertial_sensor", ine))
+        self._dtc_states_last = last
+        return last
 
     def wheel_values(self, name: str) -> dict[str, float]:
         """The per-wheel live DIDs (dbc/abs_diag.toml, ``ecu.diag.node.WHEEL_DIDS``) by field name."""

@@ -84,3 +84,25 @@ def test_quarter_car_ecu_answers_request_out_of_range_for_the_wheel_dids():
     for name in WHEEL_DIDS:
         assert rdbi(node, DESC.did_by_name(name).id) == bytes([0x7F, 0x22, 0x31]), name
     assert rdbi(node, DESC.did_by_name("vehicle_speed").id)[0] == 0x62
+
+
+def test_dtc_states_follow_every_latched_fault_and_build_nothing_while_none_changes():
+    from ecu.build4w import build_four_wheel_ecu, load_four_wheel_ecu_config
+
+    app = build_four_wheel_ecu(load_four_wheel_ecu_config(None), "acm")
+    a = app.abs4
+    names = ("wheel_sensor_fl", "wheel_sensor_fr", "wheel_sensor_rl", "wheel_sensor_rr", "inertial_sensor")
+    first = app.dtc_states()
+    assert first == tuple((n, False) for n in names)
+    assert app.dtc_states() is first  # unchanged: the same answer, not a new one
+    for i, name in enumerate(names):  # each flag on its own, then off again
+        if i < 4:
+            a.sensor_fault[i] = True
+        else:
+            a.inertial_fault = True
+        assert app.dtc_states() == tuple((n, n == name) for n in names)
+        if i < 4:
+            a.sensor_fault[i] = False
+        else:
+            a.inertial_fault = False
+        assert app.dtc_states() == first
