@@ -3,7 +3,9 @@ ECU's secret, and a DAQ policy that keeps what arrives (the ECU's DAQ timestamps
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import subprocess
 import sys
 
@@ -23,7 +25,9 @@ PYXCP_TYPES = {"UBYTE": "U8", "SBYTE": "I8", "UWORD": "U16", "SWORD": "I16", "UL
 
 def master(spec: str, secret: bytes, policy=None) -> Master:
     """A pyxcp master on ``spec`` (``unixdgram:NAME``): the channel gets a user-space receive queue, as a CAN
-    adapter's receive buffer (the kernel queue of a Unix datagram socket holds 10 frames)."""
+    adapter's receive buffer (the kernel queue of a Unix datagram socket holds 10 frames). pyxcp opens its
+    python-can bus with ``can_filters`` for CAN_ID_SLAVE (XcpRes) itself; the unixdgram senders apply them, so
+    that queue holds the slave's packets only."""
     interface, _, channel = spec.partition(":")
     channel += ("&" if "?" in channel else "?") + "rx_queue_size=100000"  # a timed bus has ?bitrate= already
     app = create_application_from_config({
@@ -33,6 +37,29 @@ def master(spec: str, secret: bytes, policy=None) -> Master:
     }, log_level=logging.WARNING)
     set_application(app)  # pyxcp's DAQ processor asks for the application: else it parses sys.argv for one
     return Master("can", config=app, policy=policy)
+
+
+@contextlib.contextmanager
+def yielding_cpu(enabled: bool = True):
+    """The calling thread, and the threads it starts meanwhile (pyxcp's, the bus's reader), at SCHED_BATCH, restored
+    on exit (bench/xcp_daq_master.py --policy batch). Linux's fair scheduler wakes a batch task without preempting
+    the running one: a DTO the ECU sends then does not stop the ECU's cycle to run the master, but the master's
+    reader also waits for a CPU hog's time slice to end, longer than the 10 frames of its socket queue last: under
+    a foreign load it loses DTOs. So the tests' master keeps its normal policy. No privilege needed; where the
+    policy is missing or refused, nothing."""
+    prev = None
+    if enabled and hasattr(os, "SCHED_BATCH"):
+        try:
+            prev = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+        except OSError:
+            prev = None
+    try:
+        yield
+    finally:
+        if prev is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, *prev)
 
 
 def daq_list(name: str, event: int, quantities: list[Quantity]) -> DaqList:
