@@ -105,7 +105,7 @@ def test_a_closed_loop_stop_with_switches_is_bit_identical():
     sc = load_scenario("paper")
     cfg = sc.controller
     fast, ref = _pair(cfg, True)
-    cars = [PythonQuarterCar(sc.vehicle, sc.actuator, sc.run.control_period_s, sc.run.plant_substeps,
+    cars = [PythonQuarterCar(sc.vehicle, sc.actuator, sc.run.control_period_s, sc.run.vehicle_substeps,
                              sc.run.initial_speed_mps) for _ in range(2)]
     demand = sc.driver.brake_demand_nm
     switches = 0

@@ -249,7 +249,7 @@ def sine_pressure(veh):
 def test_substeps_converge(road, make_ctl):
     outs = []
     for n in (4, 32):
-        sc = scenario(road=road, run={"initial_speed_mps": 20.0, "plant_substeps": n})
+        sc = scenario(road=road, run={"initial_speed_mps": 20.0, "vehicle_substeps": n})
         veh = run(FourWheelVehicle(sc), make_ctl())
         assert veh.stopped
         outs.append((veh.distance_m, veh.outcome()["max_heading_rad"], veh.trace()))

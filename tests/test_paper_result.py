@@ -74,10 +74,10 @@ def test_torque_is_bounded_and_never_negative(paper_runs):
         assert res.trace["torque_applied_nm"].min() >= 0.0
 
 
-def test_plant_substeps_converge(paper_scenario):
+def test_vehicle_substeps_converge(paper_scenario):
     import dataclasses
 
-    fine = dataclasses.replace(paper_scenario, run=dataclasses.replace(paper_scenario.run, plant_substeps=64))
+    fine = dataclasses.replace(paper_scenario, run=dataclasses.replace(paper_scenario.run, vehicle_substeps=64))
     a = simulate(paper_scenario, "acm").summary
     b = simulate(fine, "acm").summary
     assert abs(a["iae"] - b["iae"]) / b["iae"] < 0.05, (a["iae"], b["iae"])

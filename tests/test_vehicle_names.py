@@ -8,6 +8,8 @@ import json
 import tomllib
 from pathlib import Path
 
+import pytest
+
 from plant_hil.jitter.measure import analyse_run
 from plant_hil.nodes import vehicle_files as files
 from plant_hil.nodes.vehicle_files import vehicle_dir, vehicle_file
@@ -54,3 +56,18 @@ def test_the_jitter_analysis_reads_a_folder_of_the_earlier_names(tmp_path):
     doc = analyse_run(tmp_path, 1_000_000, 500_000)
     assert doc["vehicle_frames"] == {"answers": 7} and doc["caught_up_periods"] == 3
     assert doc["vehicle_loop"] is None and doc["end_to_end"] is None
+
+
+def test_a_scenario_with_the_former_substeps_key_loads():
+    """run.plant_substeps is run.vehicle_substeps' former name: both loaders take it; both at once is refused."""
+    from ecu.typed_config import ConfigError
+    from plant_hil.vehicle.scenario import scenario_from_mapping
+    from plant_hil.vehicle.scenario4w import scenario4w_from_mapping
+
+    assert scenario_from_mapping({"run": {"plant_substeps": 8}}, source="a.toml").run.vehicle_substeps == 8
+    road = {"by": "time", "segments": [{"start": 0.0, "mu_peak": 0.9, "surface": "dry"}]}
+    four = scenario4w_from_mapping({"vehicle": "four_wheel", "road": road, "run": {"plant_substeps": 2}},
+                                   source="b.toml")
+    assert four.run.vehicle_substeps == 2
+    with pytest.raises(ConfigError, match=r"a\.toml: field 'run\.plant_substeps': expected only one of"):
+        scenario_from_mapping({"run": {"plant_substeps": 8, "vehicle_substeps": 4}}, source="a.toml")

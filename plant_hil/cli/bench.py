@@ -51,7 +51,7 @@ def core_figures(scenario, repeat: int = 5) -> dict:
 
     def vehicle_loop():
         car = QuarterCar(scenario.vehicle, scenario.actuator, scenario.run.control_period_s,
-                         scenario.run.plant_substeps, scenario.run.initial_speed_mps)
+                         scenario.run.vehicle_substeps, scenario.run.initial_speed_mps)
         adv = car.advance
         b, c, d, e = shape.b, shape.c, shape.d, shape.e
         for tq in torques:
@@ -62,7 +62,7 @@ def core_figures(scenario, repeat: int = 5) -> dict:
     for kind in ("acs", "acm"):
         res[f"offline_{kind}_rtf"] = [simulate(scenario, kind).summary["real_time_factor"] for _ in range(repeat)]
     res["steps"] = len(inputs)
-    res["vehicle_substeps"] = scenario.run.plant_substeps
+    res["vehicle_substeps"] = scenario.run.vehicle_substeps
     del r
     return res
 

@@ -150,7 +150,7 @@ def summarize(scenario: Scenario, kind: str, trace: dict[str, np.ndarray], outco
             "ecu_model": phase_margin_deg(cfg.lambda_1, cfg.actuator_tau_s, cfg.command_delay_max_s),
             "plant": phase_margin_deg(cfg.lambda_1, scenario.actuator.tau_s, cfg.command_delay_max_s)},
         "control_period_s": dt,
-        "plant_substeps": scenario.run.plant_substeps,
+        "vehicle_substeps": scenario.run.vehicle_substeps,
         "steps": int(len(trace["time_s"])),
         "simulated_s": sim_s,
         "gains": to_dict(cfg),

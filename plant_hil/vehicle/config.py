@@ -6,8 +6,10 @@ Defaults carry their sources (docs/sources.md); a scenario TOML may override any
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
+from typing import Any
 
-from ecu.typed_config import param
+from ecu.typed_config import ConfigError, param
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,11 +85,30 @@ class DriverParams:
 
 @dataclasses.dataclass(frozen=True)
 class RunParams:
-    """How the run is set up and measured."""
+    """How the run is set up and measured (``run_table`` takes a scenario's ``[run]`` with its former keys)."""
 
     initial_speed_mps: float = param(40.0, gt=0, le=70, unit="m/s",
                                      source="docs/sources.md: stops near the paper's 6.85 s window")
     window_s: float = param(6.85, gt=0, unit="s", source="paper Table 1: t in [0, 6.85]")
     max_time_s: float = param(20.0, gt=0, le=600, unit="s", source="bound on any run")
     control_period_s: float = param(1e-3, gt=0, le=0.05, unit="s", source="requirement: 1 ms control period")
-    plant_substeps: int = param(4, ge=1, le=1000, source="convergence checked in tests (4 vs 64 substeps)")
+    vehicle_substeps: int = param(4, ge=1, le=1000, source="convergence checked in tests (4 vs 64 substeps)")
+
+
+#: former keys of a scenario's [run] table -> their names now (a scenario written for an earlier release loads)
+RUN_KEY_ALIASES = {"plant_substeps": "vehicle_substeps"}
+
+
+def run_table(run: Any, *, source: str) -> Any:
+    """A scenario's ``[run]`` table with its former keys renamed (``RUN_KEY_ALIASES``); both names at once is a
+    ConfigError naming the two."""
+    if not isinstance(run, Mapping):
+        return run
+    out = dict(run)
+    for old, new in RUN_KEY_ALIASES.items():
+        if old in out:
+            if new in out:
+                raise ConfigError(source, f"run.{old}", f"only one of run.{old} and run.{new} (the same setting, "
+                                                         f"{old} its former name)")
+            out[new] = out.pop(old)
+    return out

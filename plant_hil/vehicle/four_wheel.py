@@ -147,7 +147,7 @@ class FourWheelVehicle:
         ch, br, mo, ty, dr, se, run = (sc.chassis, sc.brake, sc.modulator, sc.tyre, sc.driver, sc.sensor, sc.run)
         self.scenario = sc
         self.period_s = run.control_period_s
-        h = run.control_period_s / run.plant_substeps
+        h = run.control_period_s / run.vehicle_substeps
         self.braking_started_s = dr.brake_start_s
         self.max_periods = int(round((dr.brake_start_s + run.max_time_s) / run.control_period_s)) + 1
         self.k = 0
@@ -157,7 +157,7 @@ class FourWheelVehicle:
         st[S_VX] = run.initial_speed_mps
         st[S_STOP_T] = inf  # since braking started
         st[S_H] = h
-        st[S_N] = float(run.plant_substeps)
+        st[S_N] = float(run.vehicle_substeps)
         st[S_M], st[S_IZ], st[S_J] = ch.mass_kg, ch.yaw_inertia_kgm2, ch.wheel_inertia_kgm2
         st[S_TMAX] = br.torque_max_nm
         st[S_BETA] = 1.0 if mo.tau_s == 0.0 else 1.0 - exp(-h / mo.tau_s)

@@ -25,7 +25,7 @@ class VehicleSim:
         run = scenario.run
         self.scenario = scenario
         self.period_s = run.control_period_s
-        self.car = QuarterCar(scenario.vehicle, scenario.actuator, run.control_period_s, run.plant_substeps,
+        self.car = QuarterCar(scenario.vehicle, scenario.actuator, run.control_period_s, run.vehicle_substeps,
                               run.initial_speed_mps)
         self.sensor = WheelSpeedSensor(scenario.sensor)
         self.road = scenario.road

@@ -37,6 +37,7 @@ from plant_hil.vehicle.config import (
     SensorParams,
     SurfaceShape,
     VehicleParams,
+    run_table,
 )
 from plant_hil.vehicle.tyre import mf_peak_slip
 
@@ -132,6 +133,8 @@ class Scenario:
 def scenario_from_mapping(data: Mapping[str, Any], *, source: str) -> Scenario:
     """Validate a parsed scenario table; the controller period follows run.control_period_s unless given."""
     data = dict(data)
+    if "run" in data:
+        data["run"] = run_table(data["run"], source=source)
     run = data.get("run", {})
     ctrl = data.get("controller", {})
     if isinstance(run, Mapping) and isinstance(ctrl, Mapping) and "control_period_s" in run and "period_s" not in ctrl:

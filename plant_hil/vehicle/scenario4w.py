@@ -4,7 +4,7 @@ A scenario file::
 
     name = "paper_4w"
     vehicle = "four_wheel"          # required: marks a four-wheel scenario
-    [run]                           # RunParams (initial_speed_mps, max_time_s, plant_substeps, ...)
+    [run]                           # RunParams (initial_speed_mps, max_time_s, vehicle_substeps, ...)
     [road]                          # both sides: by + [[road.segments]] as in a quarter-car scenario
     by = "time"                     # segments count from the braking start (time s, or distance m)
     [[road.segments]]
@@ -33,7 +33,7 @@ from typing import Any
 from ecu.comms.can_fd import CanConfig
 from ecu.config import ControllerConfig
 from ecu.typed_config import ConfigError, from_mapping, load_toml, param
-from plant_hil.vehicle.config import RunParams
+from plant_hil.vehicle.config import RunParams, run_table
 from plant_hil.vehicle.four_wheel_config import (
     BrakeParams,
     ChassisParams,
@@ -157,7 +157,7 @@ def scenario4w_from_mapping(data: Mapping[str, Any], *, source: str) -> FourWhee
             if not isinstance(data[key], str):
                 raise ConfigError(source, key, "a string", data[key])
             kwargs[key] = data[key]
-    run = from_mapping(RunParams, data.get("run", {}), source=source, prefix="run.")
+    run = from_mapping(RunParams, run_table(data.get("run", {}), source=source), source=source, prefix="run.")
     kwargs["run"] = run
     kwargs["road"] = road_from_mapping(data.get("road"), source=source)
     for key, cls in _SECTIONS.items():
