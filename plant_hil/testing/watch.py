@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 from ecu.comms import dbc
 from ecu.errors import AbsHilError
+from plant_hil.testing.signals import channel_of
 
 #: Longest gap between two frames of a cyclic frame inside a checked window, in its cycles: one lost frame
 #: (two cycles) is tolerated, a third missing cycle is no data.
@@ -68,20 +69,6 @@ class Gap:
                 f"{self.cycle_s * 1e3:g} ms")
 
 
-@functools.cache
-def channels_of(frame: str) -> tuple[str, dict[str, int]] | None:
-    """A multiplexed frame's multiplexer signal and its channels (label -> value: the value names and the
-    numbers), None if the frame is not multiplexed."""
-    msg = dbc.message(frame)
-    sel = next((s for s in msg.signals if s.is_multiplexer), None)
-    if sel is None:
-        return None
-    ids = sorted({i for t in msg.signals for i in (t.multiplexer_ids or ())})
-    labels = {str(i): i for i in ids}
-    labels.update({str(label): int(v) for v, label in (sel.choices or {}).items() if int(v) in ids})
-    return sel.name, labels
-
-
 def _stream(signal: str) -> tuple[str, int | None, float, str] | None:
     """(frame, channel or None, cycle s, the channel's label) that a condition on ``signal`` ("Frame.Signal" or
     "Frame.Signal[CH]") needs, None where the frame is not cyclic."""
@@ -90,10 +77,12 @@ def _stream(signal: str) -> tuple[str, int | None, float, str] | None:
     if period is None:
         return None
     _, bracket, label = name.partition("[")
-    mux = channels_of(frame) if bracket else None
-    if mux is None or label[:-1] not in mux[1]:
+    msg = dbc.message(frame)
+    ch = channel_of(msg, label[:-1]) if bracket else None
+    if ch is None:
         return frame, None, period, ""
-    return frame, mux[1][label[:-1]], period * len(set(mux[1].values())), label[:-1]
+    channels = {i for t in msg.signals for i in (t.multiplexer_ids or ())}
+    return frame, ch, period * len(channels), label[:-1]
 
 
 class Coverage:
@@ -114,7 +103,7 @@ class Coverage:
                 continue
             key = f"{frame}[{label}]"
             self._channel[(frame, ch)] = key
-            self._mux[frame] = channels_of(frame)[0]  # type: ignore[index]
+            self._mux[frame] = next(s.name for s in dbc.message(frame).signals if s.is_multiplexer)
             self.period_s[key] = period
         self.last_s = dict.fromkeys(self.period_s, start_s)
         self.gap: Gap | None = None

@@ -48,6 +48,8 @@ def apply_limit_stop4w(scenario: FourWheelScenario, closed_form: bool = True) ->
     fz_top = (m * g * (ch.cog_to_rear_axle_m + mu_top * h) / wb / 2.0, m * g * ch.cog_to_front_axle_m / wb / 2.0)
     saturates = all((min(gains[i] * dr.pedal_target_bar, br.torque_max_nm) - j * g * mu_top / r) / r
                     >= max(wheels[i][3]) * fz_top[i >> 1] for i in range(4))
+    fz_static = tuple(m * g * (ch.cog_to_rear_axle_m if i < 2 else ch.cog_to_front_axle_m) / wb / 2.0
+                      for i in range(4))
     v = float(scenario.run.initial_speed_mps)
     x = t = 0.0
     pw = [0.0] * 4
@@ -68,8 +70,7 @@ def apply_limit_stop4w(scenario: FourWheelScenario, closed_form: bool = True) ->
             shift = m * a * h / wb / 2.0  # per wheel: the front gains, the rear loses
             force = 0.0
             for i in range(4):
-                fz = m * g * (ch.cog_to_rear_axle_m if i < 2 else ch.cog_to_front_axle_m) / wb / 2.0
-                fz = max(fz + shift if i < 2 else fz - shift, 0.0)
+                fz = max(fz_static[i] + shift if i < 2 else fz_static[i] - shift, 0.0)
                 brake = (min(gains[i] * pw[i], br.torque_max_nm) - j * a / r) / r
                 force += max(0.0, min(mus[i] * fz, brake))
             a_new = force / m
