@@ -24,6 +24,7 @@ from ecu.rt.rt_options import release_cpu_latency, request_cpu_latency
 from plant_hil.faults.events import RunClock
 from plant_hil.nodes.bus_server import BusServer
 from plant_hil.nodes.vehicle_files import VEHICLE_DIR
+from plant_hil.runs.bus_claim import BusClaim, claim_bus
 from plant_hil.runs.bus_report4w import build_report4w
 from plant_hil.runs.fault_schedule import Schedule, finish_fault_log, load_plan, raise_on_bus_stop_failure, toml_tables
 from plant_hil.runs.options import RunOptions
@@ -112,6 +113,7 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
     t_start = time.monotonic()
     fault_log: dict = {}
     spec: str | None = None
+    claim: BusClaim | None = None
     start_file = out / ".vehicle.start"  # the vehicle's release (see below)
     pm_qos_fd: int | None = None
     extra: dict = {}
@@ -127,6 +129,7 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
             server = BusServer(log_path=out / "bus_server.log").start()
             say(f"bus: python-can-remote server on {server.url} (pid {server.pid})")
         spec = _bus_spec_for(opts, server)
+        claim = claim_bus(spec, "run")  # a SocketCAN link: one run or rig at a time (BusInUse names the holder)
         if server is None:
             say(f"bus: {spec}")  # e.g. python -m can.logger -i unixdgram -c NAME joins it
         node_duration = str(_timeout_for(scenario, opts) + 30)
@@ -265,6 +268,8 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
         procs.stop_all()
         if server is not None:
             server.stop()
+        if claim is not None:
+            claim.release()
         if spec is not None:
             release_run_spec(spec)  # the run's own unixdgram channel: sockets a killed node left, the directory
     wall = time.monotonic() - t_start

@@ -11,6 +11,7 @@ import uuid
 from pathlib import Path
 
 from ecu.comms.bus import private_run_spec, release_run_spec, resolve_bus_spec
+from plant_hil.runs.bus_claim import claim_bus
 
 
 def default_bus() -> str | None:
@@ -29,7 +30,9 @@ class BusHost:
     Follows ``abs-hil run``: ``remote`` without a URL starts a python-can-remote server on 127.0.0.1 (free
     port); ``virtual`` and ``unixdgram`` get a channel of their own (``lockstep``: senders wait for room rather
     than drop, as in `abs-hil run --lockstep`); anything else (``socketcan:vcan0``, ``remote:URL``) is used as
-    it is.  A context manager; ``close()`` stops the server.
+    it is.  A SocketCAN link is claimed for the host's lifetime (``plant_hil.runs.bus_claim``): a second rig or
+    run on it at once is refused, naming the holder.  A context manager; ``close()`` stops the server and frees
+    the claim.
     """
 
     def __init__(self, spec: str | None = None, *, workdir: Path | None = None, lockstep: bool = False):
@@ -52,6 +55,7 @@ class BusHost:
             self.spec = private_run_spec(spec, lockstep=lockstep)
         else:
             self.spec = str(spec) if spec else str(parsed)
+        self.claim = claim_bus(self.spec, "test rig")
 
     def pids(self) -> list[int]:
         """The bus server's process, if this host started one."""
@@ -66,6 +70,8 @@ class BusHost:
             self.server.stop()
             self.server = None
         release_run_spec(self.spec)
+        if self.claim is not None:
+            self.claim.release()
 
     def __enter__(self) -> BusHost:
         return self
