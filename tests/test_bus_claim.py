@@ -77,13 +77,20 @@ def test_a_killed_holders_claim_is_freed_by_the_kernel(held):
     claim.release()
 
 
-def test_a_second_test_rig_on_the_link_is_refused(link):
-    with BusHost(link) as host:
+def test_a_second_test_rig_on_the_link_is_refused_while_the_first_runs(link):
+    with BusHost(link) as host, BusHost(link) as other:
+        host.acquire()  # what Rig.start does
         assert host.claim is not None and host.claim.held
         with pytest.raises(BusInUse, match="give this test rig a link of its own"):
-            BusHost(link)
-    assert not host.claim.held  # closed: the next rig may take it
-    BusHost(link).close()
+            other.acquire()
+        host.acquire()  # a second rig on the same host (one after another in a session) shares its claim
+        host.release()
+        assert host.claim is not None and host.claim.held
+        host.release()  # the last rig stopped: a run or another host may take the link between tests
+        assert host.claim is None
+        other.acquire()
+        assert other.claim is not None and other.claim.held
+    assert other.claim is None  # closed: freed
 
 
 def test_a_run_on_a_link_in_use_is_refused_before_anything_starts(held, tmp_path, capsys):
@@ -93,3 +100,13 @@ def test_a_run_on_a_link_in_use_is_refused_before_anything_starts(held, tmp_path
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and f"{link}: in use by another run or test rig, pid {p.pid}" in err, err
     assert not (out / "ecu").exists() and not (out / "vehicle").exists()
+
+
+def test_a_rig_on_a_link_in_use_fails_to_start_naming_the_holder(held, tmp_path):
+    from plant_hil.testing.rig import Rig, RigConfig
+
+    link, p = held
+    rig = Rig(RigConfig("paper", bus=link), workdir=tmp_path / "rig")
+    with pytest.raises(BusInUse, match=rf"{link}: in use by another run or test rig, pid {p.pid}"):
+        rig.start()
+    assert rig.closed and not (tmp_path / "rig" / "ecu").exists()

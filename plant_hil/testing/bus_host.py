@@ -11,7 +11,7 @@ import uuid
 from pathlib import Path
 
 from ecu.comms.bus import private_run_spec, release_run_spec, resolve_bus_spec
-from plant_hil.runs.bus_claim import claim_bus
+from plant_hil.runs.bus_claim import BusClaim, claim_bus
 
 
 def default_bus() -> str | None:
@@ -30,9 +30,10 @@ class BusHost:
     Follows ``abs-hil run``: ``remote`` without a URL starts a python-can-remote server on 127.0.0.1 (free
     port); ``virtual`` and ``unixdgram`` get a channel of their own (``lockstep``: senders wait for room rather
     than drop, as in `abs-hil run --lockstep`); anything else (``socketcan:vcan0``, ``remote:URL``) is used as
-    it is.  A SocketCAN link is claimed for the host's lifetime (``plant_hil.runs.bus_claim``): a second rig or
-    run on it at once is refused, naming the holder.  A context manager; ``close()`` stops the server and frees
-    the claim.
+    it is.  While a rig runs on it (``acquire()`` .. ``release()``), a SocketCAN link is claimed
+    (``plant_hil.runs.bus_claim``): a second rig or run on it at once is refused, naming the holder; between
+    rigs a session's host holds nothing, so a run may use the link then.  A context manager; ``close()`` stops
+    the server and frees the claim.
     """
 
     def __init__(self, spec: str | None = None, *, workdir: Path | None = None, lockstep: bool = False):
@@ -55,7 +56,22 @@ class BusHost:
             self.spec = private_run_spec(spec, lockstep=lockstep)
         else:
             self.spec = str(spec) if spec else str(parsed)
-        self.claim = claim_bus(self.spec, "test rig")
+        self.claim: BusClaim | None = None
+        self._users = 0
+
+    def acquire(self) -> None:
+        """A rig starts on this host: the link is claimed while any rig uses it (``BusInUse`` if another run or
+        rig holds it)."""
+        if self._users == 0:
+            self.claim = claim_bus(self.spec, "test rig")
+        self._users += 1
+
+    def release(self) -> None:
+        """A rig that ``acquire``d this host has stopped; the last one frees the claim."""
+        self._users = max(0, self._users - 1)
+        if self._users == 0 and self.claim is not None:
+            self.claim.release()
+            self.claim = None
 
     def pids(self) -> list[int]:
         """The bus server's process, if this host started one."""
@@ -70,8 +86,8 @@ class BusHost:
             self.server.stop()
             self.server = None
         release_run_spec(self.spec)
-        if self.claim is not None:
-            self.claim.release()
+        self._users = 1
+        self.release()
 
     def __enter__(self) -> BusHost:
         return self

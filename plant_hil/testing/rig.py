@@ -93,6 +93,7 @@ class Rig(RigNodes):
         self._ecu_cycle_count: int | None = None
         self.started = False
         self.closed = False
+        self._holds_host = False
         self._rt_init()
 
     def start(self) -> Rig:
@@ -103,6 +104,8 @@ class Rig(RigNodes):
             self._load()
             if self._host is None:
                 self._host = BusHost(self.config.bus, workdir=self.workdir, lockstep=self.mode == "lockstep")
+            self._host.acquire()  # a SocketCAN link: one rig or run at a time (BusInUse names the holder)
+            self._holds_host = True
             if self._host.in_process and self.mode != "lockstep":
                 raise RigError(f"bus {self._host.spec}: the in-process virtual bus runs lockstep only; use a "
                                f"cross-process bus (the default, or socketcan:vcan0) for real time")
@@ -460,6 +463,9 @@ class Rig(RigNodes):
         for bus in self._buses:
             shutdown_quietly(bus)
         self._buses.clear()
+        if self._holds_host and self._host is not None:
+            self._holds_host = False
+            self._host.release()
         if self._own_host and self._host is not None:
             self._host.close()
 
