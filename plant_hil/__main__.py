@@ -106,9 +106,9 @@ def _main(args: argparse.Namespace) -> int:
         print(f"abs-vehicle: error: --sensor-faults: only with a four-wheel scenario ({args.scenario} is not one)",
               file=sys.stderr)
         return 2
-    if four_wheel and (args.faults is not None or args.link_faults is not None):
-        print("abs-vehicle: error: --faults / --link-faults: not with a four-wheel scenario (the quarter car's "
-              "fault-insertion unit)", file=sys.stderr)
+    if four_wheel and args.link_faults is not None:
+        print("abs-vehicle: error: --link-faults: not with a four-wheel scenario (the quarter car's path faults: "
+              "drop, delay, reorder on WheelSpeed and BrakeCmd)", file=sys.stderr)
         return 2
     try:
         if four_wheel:
@@ -135,8 +135,8 @@ def _main(args: argparse.Namespace) -> int:
                   "its own: python -m plant_hil.faults.injector)", file=sys.stderr)
             return 2
         try:
-            injector = Injector(load_fault_plan(args.faults))
-        except ConfigError as exc:
+            injector = Injector(load_fault_plan(args.faults), "four_wheel" if four_wheel else "quarter_car")
+        except (ConfigError, ValueError) as exc:  # a bad file, or one written for the other vehicle's frames
             print(f"abs-vehicle: error: {exc}", file=sys.stderr)
             return 2
     sensor_faults = None
@@ -165,7 +165,8 @@ def _main(args: argparse.Namespace) -> int:
         from plant_hil.nodes.vehicle4w_node import VehicleNode4W
 
         node: VehicleNode = VehicleNode4W(scenario, bus, command_timeout_s=args.command_timeout_ms * 1e-3,
-                                          lockstep_timeout_s=answer_timeout_s, sensor_faults=sensor_faults)
+                                          lockstep_timeout_s=answer_timeout_s, sensor_faults=sensor_faults,
+                                          injector=injector)
     else:
         node = VehicleNode(scenario, bus, command_timeout_s=args.command_timeout_ms * 1e-3,
                            lockstep_timeout_s=answer_timeout_s, link_faults=faults, injector=injector)

@@ -25,7 +25,9 @@ from plant_hil.runs.runner import RunOptions, run
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO = data.folder("scenario") / "paper.toml"
-FAULT_FILES = sorted((data.folder("faults")).glob("*.toml"))
+# the quarter car's fault files (the four-wheel rig's: tests/test_fault_4w.py)
+FAULT_FILES = sorted(p for p in data.folder("faults").glob("*.toml")
+                     if getattr(load_fault_plan(p).vehicle_frames, "vehicle", "quarter_car") == "quarter_car")
 WHEEL_ID = dbc.frame_id("WheelSpeed")
 MAX_DELTA = e2e.config("WheelSpeed").max_delta_counter
 

@@ -19,7 +19,8 @@ what was expected (``abs-hil`` exits 2 on it)::
     start_s = 1.0              # window on `clock`; stop_s omitted = until the end
     stop_s = 2.0
 
-    [[corrupt]]                # faulty copies of observed E2E frames (WheelSpeed, BrakeCmd)
+    [[corrupt]]                # faulty copies of observed E2E frames (WheelSpeed, BrakeCmd; on the four-wheel
+                               # rig WheelSpeedFront, WheelSpeedRear, Inertial, BrakePressureCmd)
     frame = "WheelSpeed"
     kind = "bad_crc"           # bad_crc | bit_flip | wrong_dlc | out_of_range | stuck_counter | skip_counter
                                # | duplicate | replay
@@ -70,6 +71,7 @@ from typing import Any
 
 from ecu.typed_config import ConfigError, from_mapping, load_toml, param
 from plant_hil.faults.kinds import corrupt_kinds
+from plant_hil.faults.vehicle_frames import E2E_FRAMES, VehicleFrames, vehicle_of_frames
 
 CLOCKS = ("sim", "wall")
 PAYLOADS = ("random", "zeros", "ones")
@@ -81,8 +83,6 @@ ACTIONS = ("kill_ecu", "restart_ecu", "stop_bus_server")
 SIGNALS = ("KILL", "TERM")
 #: Tables handed to the vehicle's path-fault layer (plant_hil.nodes.link_faults) as they are.
 PATH_TABLES = ("sensor_path", "command_path")
-#: Frames the injector may copy: the E2E-protected control frames of the DBC.
-E2E_FRAMES = ("WheelSpeed", "BrakeCmd")
 
 
 def _check_window(start_s: float, stop_s: float | None) -> None:
@@ -92,7 +92,8 @@ def _check_window(start_s: float, stop_s: float | None) -> None:
 
 def _check_frame(frame: str) -> None:
     if frame not in E2E_FRAMES:
-        raise ValueError(f"frame: one of {list(E2E_FRAMES)} (the E2E-protected frames), got {frame!r}")
+        raise ValueError(f"frame: one of {list(E2E_FRAMES)} (the E2E-protected frames of the quarter car's or the "
+                         f"four-wheel rig's loop), got {frame!r}")
 
 
 @dataclass(frozen=True)
@@ -181,6 +182,7 @@ class FaultPlan:
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ValueError(f"clock: one of {list(CLOCKS)}, got {self.clock!r}")
+        vehicle_of_frames(self.frames)  # ValueError for a mix of the two vehicles' frames
         ecu_alive, last_t = True, -1.0
         for i, ev in enumerate(self.events):
             if ev.at_s < last_t:
@@ -205,6 +207,16 @@ class FaultPlan:
                                  f"SIGKILL), got {ev.signal!r}")
 
     # ---- queries
+    @property
+    def frames(self) -> set[str]:
+        """The frames the plan names (corrupt and babble tables)."""
+        return {c.frame for c in self.corrupt} | {b.frame for b in self.babble if b.frame}
+
+    @property
+    def vehicle_frames(self) -> VehicleFrames | None:
+        """The vehicle whose loop the named frames belong to (None: the plan names none, it fits either)."""
+        return vehicle_of_frames(self.frames)
+
     @property
     def injects(self) -> bool:
         """True if the plan needs the injector node on the bus."""

@@ -24,7 +24,8 @@ from plant_hil.can_logs import log_reader
 class RunClock:
     """Time on the plan's clock for the runner's wait loop. ``now_s()`` is NaN until the clock is known."""
 
-    def __init__(self, clock: str, bus_spec: str | None = None):
+    def __init__(self, clock: str, bus_spec: str | None = None, truth: str = "VehicleTruth"):
+        """``truth``: the frame whose SimTime_s is the simulated clock (VehicleTruth4W on the four-wheel rig)."""
         self.clock = clock
         self._t0: float | None = None
         self.sim_s = math.nan
@@ -33,7 +34,8 @@ class RunClock:
         if clock == "sim":
             from ecu.comms.bus import open_bus
 
-            self._bus = open_bus(bus_spec, can_filters=dbc.can_filters("VehicleTruth"))
+            self._bus = open_bus(bus_spec, can_filters=dbc.can_filters(truth))
+        self._truth = codec.frame_codec(truth)
 
     def start_wall(self) -> None:
         """Mark t = 0 of the wall clock (the vehicle is ready)."""
@@ -52,9 +54,10 @@ class RunClock:
                 msg = bus.recv(0.0)
                 if msg is None:
                     break
-                res = codec.decode_plant_truth(msg)
-                if type(res) is codec.VehicleTruth:
-                    self.sim_s = res.sim_time_s
+                res = self._truth.decode(msg)
+                sim = getattr(res, "sim_time_s", None)  # a RejectReason has none
+                if sim is not None:
+                    self.sim_s = sim
         except (can.CanError, OSError, ConnectionError) as exc:
             self.lost = f"{type(exc).__name__}: {exc}"
 

@@ -3,15 +3,17 @@
 A bus participant like any other ECU on the bus: it listens to the frames its faults need, and sends
 
 * babble: frames of one ID at a steady rate (a babbling node), whatever the traffic;
-* corrupt: right after a genuine WheelSpeed/BrakeCmd, a faulty copy (bad CRC, flipped bits, wrong DLC,
+* corrupt: right after a genuine frame of the ECU's loop (WheelSpeed/BrakeCmd; on the four-wheel rig
+  WheelSpeedFront/WheelSpeedRear/Inertial/BrakePressureCmd), a faulty copy (bad CRC, flipped bits, wrong DLC,
   out-of-range value with a valid CRC, stuck or skipped counter, duplicate, replay of an old frame).
 
 It cannot remove or hold back a frame on a broadcast bus: drops, delays and reordering are path faults
 (``[sensor_path]``/``[command_path]``, done in the vehicle's send/receive path by plant_hil.nodes.link_faults).
 Scheduled events (``[[events]]``) are the runner's (`abs-hil run --faults`); alone, this node ignores them.
 
-Time windows follow the plan's clock: ``sim`` is the vehicle's VehicleTruth.SimTime_s, refined by the WheelSpeed
-frames seen since (one per period); ``wall`` counts from the first WheelSpeed frame seen.
+Time windows follow the plan's clock: ``sim`` is the vehicle's VehicleTruth.SimTime_s (VehicleTruth4W's on the
+four-wheel rig), refined by the WheelSpeed (WheelSpeedFront) frames seen since (one per period); ``wall`` counts
+from the first of those frames seen. The frames per vehicle: ``plant_hil.faults.vehicle_frames``.
 
 On exit it writes ``injector_report.json`` to --out (frames seen, frames sent per fault table).
 Exit codes: 0 stopped (signal or --duration-s), 2 bad fault file or arguments, 3 bus lost.
@@ -38,6 +40,7 @@ from ecu.typed_config import ConfigError
 from plant_hil.faults import mutate
 from plant_hil.faults.config import BabbleFault, CorruptFault, FaultPlan, in_window, load_fault_plan
 from plant_hil.faults.kinds import CorruptContext, corrupt_kinds
+from plant_hil.faults.vehicle_frames import BY_VEHICLE, QUARTER_CAR, check_plan_vehicle, frames_for
 
 logger = logging.getLogger(__name__)
 
@@ -75,20 +78,28 @@ class _Corrupter:
 class Injector:
     """The injector's logic without the bus: ``on_frame`` and ``babble_due`` return the frames to send."""
 
-    def __init__(self, plan: FaultPlan):
+    def __init__(self, plan: FaultPlan, vehicle: str | None = None):
+        """``vehicle``: whose loop the injector is in ("quarter_car" / "four_wheel"); None: the vehicle of the
+        frames the plan names (the quarter car for a plan that names none)."""
         self.plan = plan
+        own = plan.vehicle_frames
+        if vehicle is not None:
+            check_plan_vehicle(plan.source, plan.frames, vehicle)
+            own = frames_for(vehicle)
+        self.frames = vf = own if own is not None else QUARTER_CAR
         self._kinds = corrupt_kinds()
         rng = random.Random(plan.seed)
         # One generator per source, drawn from the plan's seed: adding a source does not change the others.
         self.babblers = [_Babbler(i, f, random.Random(rng.getrandbits(64))) for i, f in enumerate(plan.babble)]
         self.corrupters = [_Corrupter(i, f, random.Random(rng.getrandbits(64))) for i, f in enumerate(plan.corrupt)]
-        self._ids = {dbc.frame_id(n): n for n in ("WheelSpeed", "BrakeCmd", "VehicleTruth")}
-        self._wheel_id = dbc.frame_id("WheelSpeed")
-        self._truth_id = dbc.frame_id("VehicleTruth")
-        self._period_s = dbc.cycle_time_s("WheelSpeed")
-        self._truth_sig = dbc.message("VehicleTruth").get_signal_by_name("SimTime_s")
-        self.history: dict[str, deque] = {n: deque(maxlen=HISTORY) for n in ("WheelSpeed", "BrakeCmd")}
-        self.seen = {n: 0 for n in ("WheelSpeed", "BrakeCmd", "VehicleTruth")}
+        self._truth_name = vf.truth
+        self._ids = {dbc.frame_id(n): n for n in (*vf.e2e, vf.truth)}
+        self._wheel_id = dbc.frame_id(vf.tick)
+        self._truth_id = dbc.frame_id(vf.truth)
+        self._period_s = dbc.cycle_time_s(vf.tick)
+        self._truth_sig = dbc.message(vf.truth).get_signal_by_name("SimTime_s")
+        self.history: dict[str, deque] = {n: deque(maxlen=HISTORY) for n in vf.e2e}
+        self.seen = {n: 0 for n in (*vf.e2e, vf.truth)}
         self._sim_base = math.nan
         self._since_truth = 0
         self._wall_t0: float | None = None
@@ -99,8 +110,8 @@ class Injector:
     def listen_frames(self) -> list[str]:
         names = {c.fault.frame for c in self.corrupters}
         if self.plan.clock == "sim":
-            names.add("VehicleTruth")
-        names.add("WheelSpeed")  # the clock (sim refinement, wall start)
+            names.add(self._truth_name)
+        names.add(self.frames.tick)  # the clock (sim refinement, wall start)
         return sorted(names)
 
     # ---- clock
@@ -121,7 +132,7 @@ class Injector:
         if name is None or msg.is_extended_id or msg.is_remote_frame or len(msg.data) != 8:
             return []
         self.seen[name] += 1
-        if name == "VehicleTruth":
+        if name == self._truth_name:
             self._sim_base = self._truth_time(bytes(msg.data))
             self._since_truth = 0
             if math.isnan(self.first_sim_s):
@@ -183,7 +194,8 @@ class Injector:
         return min(due) if due else math.inf
 
     def report(self) -> dict:
-        return {"faults": self.plan.source, "clock": self.plan.clock, "seed": self.plan.seed,
+        return {"faults": self.plan.source, "vehicle": self.frames.vehicle, "clock": self.plan.clock,
+                "seed": self.plan.seed,
                 "frames_seen": dict(self.seen),
                 "sim_time_seen_s": [None if math.isnan(self.first_sim_s) else self.first_sim_s,
                                     None if math.isnan(self.last_sim_s) else self.last_sim_s],
@@ -229,6 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 description="fault-injection node on the CAN bus (babble, corrupted copies, replays)")
     p.add_argument("--bus", default=None, help="remote[:URL] | socketcan[:vcan0] | virtual[:NAME]")
     p.add_argument("--faults", type=Path, required=True, help="fault file (TOML) or packaged name (soak, ...); see plant_hil/faults/config.py")
+    p.add_argument("--vehicle", choices=sorted(BY_VEHICLE), default=None,
+                   help="the vehicle whose loop this node is in (default: that of the frames the file names)")
     p.add_argument("--out", type=Path, default=None, help="folder for injector_report.json")
     p.add_argument("--duration-s", type=float, default=3600.0, help="upper bound on the run (s)")
     p.add_argument("--ready-file", type=Path, default=None, help="touched once the bus is open")
@@ -251,7 +265,11 @@ def main(argv: list[str] | None = None) -> int:
     if plan.events:
         print(f"abs-fault-injector: note: {len(plan.events)} scheduled event(s) in {plan.source} are executed by "
               f"`abs-hil run --faults`, not by this node", file=sys.stderr)
-    inj = Injector(plan)
+    try:
+        inj = Injector(plan, args.vehicle)
+    except ValueError as exc:
+        print(f"abs-fault-injector: error: {exc}", file=sys.stderr)
+        return 2
     from ecu.comms.bus import open_bus, shutdown_quietly
 
     try:

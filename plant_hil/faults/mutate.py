@@ -12,9 +12,7 @@ import random
 import can
 
 from ecu.comms import dbc, e2e
-
-# Physical signal pushed above its DBC maximum by ``out_of_range`` (raw all ones is above max for both).
-OUT_OF_RANGE_SIGNAL = {"WheelSpeed": "WheelSpeed_radps", "BrakeCmd": "BrakeTorqueCmd_Nm"}
+from plant_hil.faults.vehicle_frames import out_of_range_signal
 
 
 def _msg(arbitration_id: int, data: bytes | bytearray, dlc: int | None = None) -> can.Message:
@@ -60,14 +58,17 @@ def wrong_dlc(msg: can.Message, dlc: int) -> can.Message:
 
 
 def out_of_range(frame: str, msg: can.Message) -> can.Message:
-    """Next counter, valid CRC, one physical signal at raw all-ones (above its DBC maximum)."""
+    """Next counter, valid CRC, one physical signal at its largest raw value (all ones; a signed signal's largest
+    positive), which lies above its DBC maximum."""
     m = dbc.message(frame)
-    sig = m.get_signal_by_name(OUT_OF_RANGE_SIGNAL[frame])
-    raw_max = (1 << sig.length) - 1
+    sig = m.get_signal_by_name(out_of_range_signal(frame))
+    ones = (1 << sig.length) - 1
+    raw_max = (1 << (sig.length - 1)) - 1 if sig.is_signed else ones
     if raw_max * sig.scale + sig.offset <= sig.maximum:
-        raise ValueError(f"{frame}.{sig.name}: raw all-ones is within the DBC range; no out-of-range value exists")
+        raise ValueError(f"{frame}.{sig.name}: its largest raw value is within the DBC range; no out-of-range "
+                         f"value exists")
     value = int.from_bytes(msg.data, "little")
-    mask = raw_max << sig.start  # Intel order: the DBC start bit is the LSB position
+    mask = ones << sig.start  # Intel order: the DBC start bit is the LSB position
     value = (value & ~mask) | (raw_max << sig.start)
     data = value.to_bytes(len(msg.data), "little")
     return _msg(msg.arbitration_id, with_counter(frame, data, e2e.counter_of(msg.data) + 1))

@@ -10,8 +10,10 @@ pass the master-cylinder pressure through (conventional braking, counted as fall
 
 End-to-end latency is timed per WheelSpeedFront frame: BrakePressureCmd echoes its alive counter
 (``SensorCounterEcho``), matched as the quarter car's node does. Sensor faults per wheel-speed sensor and for the
-inertial sensor (``plant_hil.faults.wheel_sensor``) alter the measurements before they are encoded; link faults
-and the in-loop frame injector are the quarter car's (``VehicleNode``), not taken here.
+inertial sensor (``plant_hil.faults.wheel_sensor``) alter the measurements before they are encoded. In lockstep a
+fault file's injector (``plant_hil.faults.injector``, on the four-wheel rig's frames) runs in this loop on
+simulated time, as the quarter car's does: its copies follow each sensor frame and each command at once. The
+quarter car's path faults (``plant_hil.nodes.link_faults``) are not taken here.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import can
 from ecu.comms import codec, dbc
 from ecu.rt.wall_clock import wall_minus_monotonic_ns
 from ecu.rx_guard import GuardedReceiver
+from plant_hil.faults.injector import Injector
 from plant_hil.faults.wheel_sensor import SensorFaults
 from plant_hil.nodes.vehicle_node import NodeStats, VehicleNode
 from plant_hil.runs.dbc_link4w import inertial_every
@@ -40,7 +43,8 @@ class VehicleNode4W(VehicleNode):
     COMMAND_TYPE = _Cmd
 
     def __init__(self, scenario: FourWheelScenario, bus: can.BusABC, *, command_timeout_s: float = 0.005,
-                 lockstep_timeout_s: float = 2.0, sensor_faults: SensorFaults | None = None) -> None:
+                 lockstep_timeout_s: float = 2.0, sensor_faults: SensorFaults | None = None,
+                 injector: Injector | None = None) -> None:
         # Not VehicleNode.__init__: that builds the quarter car. The attributes below are the ones its methods use.
         self.scenario = scenario  # type: ignore[assignment]
         self.bus = bus
@@ -51,7 +55,9 @@ class VehicleNode4W(VehicleNode):
         self.command_timeout_s = command_timeout_s
         self.lockstep_timeout_s = lockstep_timeout_s
         self.link_config = None
-        self.injector = None
+        if injector is not None and injector.frames.vehicle != "four_wheel":
+            raise ValueError(f"injector: one on the four-wheel rig's frames, got one on the {injector.frames.vehicle}'s")
+        self.injector = injector
         self.links = None
         self.stats = NodeStats()
         self._truth_every = max(1, round(dbc.cycle_time_s("VehicleTruth4W") / self.period_s))
@@ -113,18 +119,27 @@ class VehicleNode4W(VehicleNode):
             self._produced_ns[seq] = self._clock()
             self._k_produced[seq] = veh.k
             self._payload[seq] = _from_bytes(front.data, "little", signed=True)
-        self._wire(front, seq)
-        self.bus.send(rear)
+        self._wire(front, seq)  # and the injector's copies of it
+        self._send_sensor(rear)
         if k % self._inertial_every == 0:
-            self.bus.send(self._encode_inertial((veh.accel_x_mps2, veh.accel_y_mps2, veh.yaw_rate_radps, ivalid[0],
-                                                 (k // self._inertial_every) & 0x0F)))
+            self._send_sensor(self._encode_inertial((veh.accel_x_mps2, veh.accel_y_mps2, veh.yaw_rate_radps,
+                                                     ivalid[0], (k // self._inertial_every) & 0x0F)))
         return 1
+
+    def _send_sensor(self, msg: can.Message) -> None:
+        self.bus.send(msg)
+        if self.injector is not None:
+            for bad in self._inject(msg):
+                self.bus.send(bad)
 
     def _send_truth(self, fallback: bool) -> None:
         veh = self.veh
-        self.bus.send(self._encode_truth((veh.time_s, veh.speed_mps, veh.yaw_rate_true_radps,
-                                          veh.steering_angle_rad, veh.lateral_offset_m, fallback)))
+        msg = self._encode_truth((veh.time_s, veh.speed_mps, veh.yaw_rate_true_radps, veh.steering_angle_rad,
+                                  veh.lateral_offset_m, fallback))
+        self.bus.send(msg)
         self.stats.sent_truth += 1
+        if self.injector is not None:
+            self._inject(msg)  # the injector's simulated clock
 
     def apply_period(self) -> None:
         """Integrate one period with the four pressures in force, or conventional braking (``apply(None)``)."""

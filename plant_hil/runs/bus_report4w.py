@@ -76,21 +76,44 @@ def _core_view(scenario: FourWheelScenario, ecu_report: dict[str, Any]) -> Simpl
                            radius_scale=core["radius_scale"], config=config)
 
 
+def _killed_by_plan(opts: RunOptions) -> bool:
+    if opts.faults is None:
+        return False
+    from plant_hil.faults.config import load_fault_plan
+
+    return load_fault_plan(opts.faults).ecu_dead_at_end
+
+
+def _unknown_core(scenario: FourWheelScenario) -> SimpleNamespace:
+    """``_core_view`` of an ECU that left no report: every value of its core unknown (None)."""
+    config = load_four_channel_config(dict(scenario.abs), source=f"{scenario.source or scenario.name}: [abs]")
+    none4 = [None] * 4
+    return SimpleNamespace(switches=none4, switch_events=[], reference=SimpleNamespace(anchors=None),
+                           sensor_fault=none4, inertial_fault=None, accel_offset_mps2=None, radius_scale=none4,
+                           config=config)
+
+
 def build_report4w(scenario: FourWheelScenario, opts: RunOptions, out: Path, wall_s: float,
                    extra: dict | None = None, pids: dict[int, str] | None = None) -> dict:
     """Merge the nodes' measurements into summary.json, trace.csv and timing.json; returns the summary."""
     vehicle_report = json.loads(vehicle_file(out, files.REPORT).read_text())
     ecu_path = out / "ecu" / "ecu_report.json"
-    if not ecu_path.exists():
+    killed = not ecu_path.exists() and _killed_by_plan(opts)
+    if not ecu_path.exists() and not killed:
         raise RunError(f"ECU wrote no report ({ecu_path})")
-    ecu_report = json.loads(ecu_path.read_text())
+    # a fault plan that ends with the ECU killed (kill -9): no report; what the ECU did is unknown here (the
+    # vehicle's record and the bus log stand), and the summary says so
+    ecu_report = {"outcome": "killed", "counters": {}} if killed else json.loads(ecu_path.read_text())
     vehicle_tr = read_trace(vehicle_dir(out), vehicle_file(out, files.TRACE).name)
     ecu_file = out / "ecu" / "ecu_trace.csv"
     ecu_tr = read_trace(out / "ecu", "ecu_trace.csv") if ecu_file.exists() else {}
     dt = scenario.run.control_period_s
     trace = merge_traces4w(vehicle_tr, ecu_tr, by_rig_period=(opts.mode == "realtime"))
     outcome = dict(vehicle_report["vehicle"], fallback_periods=vehicle_report["fallback_periods"])
-    summary = summarize4w(scenario, opts.controller, trace, outcome, _core_view(scenario, ecu_report), wall_s)
+    core = _unknown_core(scenario) if killed else _core_view(scenario, ecu_report)
+    summary = summarize4w(scenario, opts.controller, trace, outcome, core, wall_s)
+    summary["ecu_record"] = {"source": "none: the fault plan killed the ECU, which left no report" if killed
+                             else "ecu_report"}
     loop_s = vehicle_report.get("wall_s")
     summary["loop_wall_s"] = loop_s
     summary["loop_real_time_factor"] = summary["simulated_s"] / loop_s if loop_s else None

@@ -20,12 +20,23 @@ from plant_hil.runs.options import RunOptions
 from plant_hil.runs.processes import Child, ProcessSet, RunError, tail
 
 
-def load_plan(opts: RunOptions):
-    """The fault file, checked against the run it is used in (ConfigError -> exit 2)."""
+def load_plan(opts: RunOptions, vehicle: str = "quarter_car"):
+    """The fault file, checked against the run it is used in (ConfigError -> exit 2): ``vehicle`` is the
+    scenario's ("quarter_car" / "four_wheel"), whose loop's frames the file must name."""
     from plant_hil.faults.config import load_fault_plan
+    from plant_hil.faults.vehicle_frames import VehicleMismatch, check_plan_vehicle, frames_for
 
     plan = load_fault_plan(opts.faults)
     src = str(opts.faults)
+    try:
+        check_plan_vehicle(src, plan.frames, vehicle)
+    except VehicleMismatch:
+        raise ConfigError(src, "frame", f"frames of the loop of {Path(opts.scenario_path).name}, a "
+                                        f"{vehicle.replace('_', ' ')} scenario: {', '.join(frames_for(vehicle).e2e)}",
+                          sorted(plan.frames)) from None
+    if plan.path_tables and vehicle != "quarter_car":
+        raise ConfigError(src, plan.path_tables[0][0], "no path faults with a four-wheel scenario (drop, delay and "
+                                                       "reorder are the quarter car's link faults)")
     if opts.bus.startswith("virtual"):
         raise ConfigError(src, "<file>", "a multi-process bus (--bus remote or socketcan:vcan0) for a fault file: "
                                          "the virtual bus runs both nodes in one process, without injector or events")

@@ -156,7 +156,9 @@ def summarize4w(scenario: FourWheelScenario, kind: str, trace: dict[str, np.ndar
         "abs_first_active_s": float(trace["time_s"][regulating_idx[0]]) if regulating_idx.size else None,
         "abs_last_active_s": float(trace["time_s"][regulating_idx[-1]]) if regulating_idx.size else None,
         "anchors": abs4.reference.anchors,
-        "degraded_max": int(trace["degraded"].max()) if len(v) else 0,
+        # NaN where the ECU left no record of a period (killed by a fault plan): the periods it did record
+        "degraded_max": (int(np.nanmax(trace["degraded"])) if np.isfinite(trace["degraded"]).any()
+                         else None if len(v) else 0),
         "sensor_fault": dict(zip(WHEELS, abs4.sensor_fault)),
         "inertial_fault": abs4.inertial_fault,
         "fallback_periods": outcome.get("fallback_periods"),

@@ -87,10 +87,10 @@ def run(opts: RunOptions) -> dict:
     if opts.sensor_faults is not None and not four_wheel:
         raise RunError(f"--sensor-faults {opts.sensor_faults}: per-sensor faults of the four-wheel rig; "
                        f"{opts.scenario_path} is a quarter-car scenario (its faults: --faults)")
-    if four_wheel and (opts.faults is not None or opts.extra_vehicle_args):
-        what = "--faults" if opts.faults is not None else "vehicle options " + " ".join(opts.extra_vehicle_args)
-        raise RunError(f"{opts.scenario_path}: {what}: the quarter car's fault-insertion unit; a four-wheel "
-                       f"scenario takes per-sensor faults (--sensor-faults FILE)")
+    if four_wheel and opts.extra_vehicle_args:
+        raise RunError(f"{opts.scenario_path}: vehicle options {' '.join(opts.extra_vehicle_args)}: the quarter "
+                       f"car's fault-insertion unit; a four-wheel scenario takes per-sensor faults (--sensor-faults "
+                       f"FILE) and fault files on its own frames (--faults FILE)")
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
     with hold_out_dir(out, "abs-hil run"):  # a second run into this folder is refused while this one runs
@@ -99,7 +99,7 @@ def run(opts: RunOptions) -> dict:
 
 def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
     four_wheel = isinstance(scenario, FourWheelScenario)
-    plan = load_plan(opts) if opts.faults is not None else None
+    plan = load_plan(opts, "four_wheel" if four_wheel else "quarter_car") if opts.faults is not None else None
     if opts.bus.startswith("virtual"):
         from plant_hil.runs.inprocess import run_inprocess, run_inprocess4w
 
@@ -163,6 +163,7 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
         elif plan is not None and plan.injects:
             inj = procs.start("injector", ["-m", "plant_hil.faults.injector", "--bus", spec, "--faults",
                                            str(opts.faults), "--out", str(out / "injector"),
+                                           "--vehicle", "four_wheel" if four_wheel else "quarter_car",
                                            "--duration-s", node_duration], ready_timeout_s=opts.ready_timeout_s)
             say(f"faults: injector node (pid {inj.proc.pid}) from {opts.faults}")
         ecu_args = ["-m", "ecu", "--bus", spec, "--mode", opts.mode, "--controller", opts.controller,
@@ -180,7 +181,7 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
         ecu = procs.start("ecu", ecu_args, ready_timeout_s=opts.ready_timeout_s, defer_ready=True)
         say(f"ecu: {opts.controller.upper()} in {opts.mode} (pid {ecu.proc.pid}); vehicle: {scenario.name}")
         if plan is not None and plan.events:
-            clock = RunClock(plan.clock, spec)
+            clock = RunClock(plan.clock, spec, truth="VehicleTruth4W" if four_wheel else "VehicleTruth")
         if opts.rt and opts.mode == "realtime":
             # The vehicle's loop too: SCHED_FIFO below the ECU, above everything else. With the sleeping loop on
             # the ECU's CPU, so a stall of that CPU stalls both (the vehicle holds the command through it) instead
