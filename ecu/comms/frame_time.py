@@ -23,7 +23,8 @@ phases that sums to ``(nominal bits) Tn + (data bits) Td`` with BRS a nominal an
 
 Lengths include the 3-bit intermission: they are what a frame occupies of the bus, so back-to-back frames of
 these lengths are the bus at 100 % load. ``frame_bits`` is the reference (every bit laid out);
-``FrameTimer`` is the per-frame path of the timed bus (the same numbers; ``wire_bits_ns`` builds no ``FrameBits``).
+``FrameTimer`` is the per-frame path of the timed bus (the same numbers; ``wire_bits_ns`` builds no ``FrameBits``);
+``worst_case_bits`` is the longest frame of a data length, for the response-time analysis.
 """
 
 from __future__ import annotations
@@ -148,6 +149,35 @@ def frame_bits(arbitration_id: int, data: bytes, *, extended: bool = False, fd: 
     # nominal: arbitration part up to BRS, CRC delimiter onwards; data: after BRS up to the CRC field's end
     data_bits = stuffed - arb_stuffed + crc_field
     return FrameBits(arb_stuffed + _TAIL_BITS, data_bits, stuff)
+
+
+def worst_case_bits(data_len: int, *, extended: bool = False, fd: bool = False, brs: bool = False) -> FrameBits:
+    """Longest ``frame_bits`` of any data frame of ``data_len`` bytes in this format, whatever its identifier,
+    ESI and data: the frame layout above with the most dynamic stuff bits its stuffed region can hold.
+
+    A run of 5 equal bits is stuffed and the stuff bit starts the next run, so a region of L bits holds at most
+    one stuff bit after its 5th bit and one after every 4 more: floor((L - 1) / 4) when a stuff bit may follow
+    its last bit (Classical: SOF..CRC, L = 34 + 8 s with an 11-bit identifier, 54 + 8 s with a 29-bit one; Davis,
+    Burns, Bril, Lukkien 2007, eq. 15), floor((L - 2) / 4) when it may not (FD: SOF..data, L = 22 + 8 s or
+    41 + 8 s; the fixed stuff bit serves it). With BRS the time also depends on the phase a stuff bit is in:
+    ``nominal_bits`` holds the most the arbitration phase can hold (SOF..BRS, a stuff bit after BRS belongs to
+    the data phase), ``data_bits`` the rest of the frame's most, so ``BitTiming.frame_ns`` of the result bounds
+    every such frame's time (a stuff bit moved to the data phase is shorter, never longer)."""
+    fd_len = fd and data_len in FD_DLC_OF_LENGTH
+    if not (fd_len or (not fd and 0 <= data_len <= 8)):
+        check_frame(0, extended, data_len, fd, False)  # raises, naming what is allowed
+    if not fd:
+        region = (54 if extended else 34) + 8 * data_len
+        stuff = (region - 1) // 4
+        return FrameBits(region + stuff + _TAIL_BITS, 0, stuff)
+    n_arb = 36 if extended else 17  # SOF..BRS
+    region = n_arb + 1 + 4 + 8 * data_len  # ESI, DLC, data
+    stuff = (region - 2) // 4
+    crc_field = FD_CRC_FIELD_BITS[17 if data_len <= 16 else 21]
+    if not brs:
+        return FrameBits(region + stuff + crc_field + _TAIL_BITS, 0, stuff)
+    arb_stuff = (n_arb - 2) // 4
+    return FrameBits(n_arb + arb_stuff + _TAIL_BITS, region - n_arb + stuff - arb_stuff + crc_field, stuff)
 
 
 def _stuff(bits: list[int], stuff_after_last: bool) -> tuple[int, int]:

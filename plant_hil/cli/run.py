@@ -154,7 +154,8 @@ def run(args) -> int:
     if w:  # a timed bus (?bitrate=): what was on the wire (per frame: summary.json bus_wire, abs-hil jitter)
         print(f"bus: {w['bitrate_bps'] / 1000:g} kbit/s ({'counted' if w['wire'] == 'count' else 'timed'}), "
               f"measured load {100 * (w['load'] or 0):.1f} % (DBC worst case {100 * w['dbc_worst_case_load']:.1f} "
-              f"%), frames over the schedulability bound: {', '.join(w['over_rta_bound']) or 'none'}"
+              f"%), frames over the schedulability bound: {', '.join(w['over_rta_bound']) or 'none'} (bound for "
+              f"{sum(r.get('rta_bound_ns') is not None for r in w['by_id'].values())} of {len(w['by_id'])})"
               + (f", refused {w['rejected']}" if w["rejected"] else ""))
     if "faults" in s:
         print_fault_summary(s["faults"])

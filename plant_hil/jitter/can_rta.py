@@ -4,8 +4,9 @@
 ``period_ns``) with queueing jitter ``jitter_ns``, each node sending its highest-priority pending frame.
 
 For frame m (identifier order: lower wins), C its longest transmission (worst-case stuffing, intermission
-included: ``ecu.comms.dbc.frame_bits_worst_case``), B the longest frame of lower priority (it may have just
-started), hp(m) the frames of higher priority:
+included: ``ecu.comms.frame_time.worst_case_bits`` at the bus's ``BitTiming``; an FD frame with BRS its
+arbitration phase at the nominal rate, its data phase at the data rate), B the longest frame of lower priority
+(it may have just started; on a mixed bus a lower-priority FD frame's C), hp(m) the frames of higher priority:
 
     busy period t = B + sum over hep(m) of ceil((t + J_k) / T_k) C_k            (from t = C_m; eq. 12)
     instances  Q = ceil((t + J_m) / T_m)                                        (eq. 13)
@@ -63,18 +64,28 @@ def response_times(frames: list[CanFrame], bit_ns: float, horizon_ns: int = 10**
     return out
 
 
-def rig_frames(rig: str, bitrate_bps: int, untimed: set[int]) -> list[CanFrame]:
+def rig_frames(rig: str, bitrate_bps: int, untimed: set[int], data_bitrate_bps: int = 0,
+               fd: bool = False) -> list[CanFrame]:
     """The frames of DBC rig configuration ``rig`` that take wire time, at their DBC cycle times (an event
-    frame's cycle time is its minimum interval), with their worst-case transmission at ``bitrate_bps``."""
+    frame's cycle time is its minimum interval), with their worst-case transmission at ``bitrate_bps`` (and
+    ``data_bitrate_bps``, the data phase of an FD frame with BRS; 0: a Classical CAN bus). ``fd``: the rig sends
+    its CAN FD frames in place of the Classical ones they replace (``[can] fd``, ``ecu.comms.can_fd``). Frames
+    sent on request and rig-only frames are not in the schedule (as in ``dbc.bus_load``)."""
     from ecu.comms import dbc
+    from ecu.comms.can_fd import replaced_frames
+    from ecu.comms.frame_time import BitTiming, worst_case_bits
 
-    bit_ns = 1e9 / bitrate_bps
+    timing = BitTiming(bitrate_bps, data_bitrate_bps)
+    replaced = replaced_frames(fd)
     frames = []
-    for f in dbc.bus_load(bitrate_bps, rig=rig).frames:
-        if f.frame_id in untimed:
+    for name in dbc.rig_frames(rig, fd=fd):
+        msg = dbc.message(name)
+        if msg.frame_id in untimed or name in replaced or msg.send_type in (dbc.ON_REQUEST, dbc.RIG_ONLY):
             continue
-        frames.append(CanFrame(f.name, f.frame_id, round(f.period_s * 1e9), round(f.bits * bit_ns)))
-    return frames
+        brs = dbc.bitrate_switch(name) and timing.fd
+        bits = worst_case_bits(msg.length, extended=msg.is_extended_frame, fd=msg.is_fd, brs=brs)
+        frames.append(CanFrame(name, msg.frame_id, round(dbc.cycle_time_s(name) * 1e9), timing.frame_ns(bits)))
+    return sorted(frames, key=lambda f: f.frame_id)
 
 
 def daq_and_tester_frames(bitrate_bps: int, daq: object = None) -> list[CanFrame]:

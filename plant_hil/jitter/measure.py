@@ -387,7 +387,8 @@ def bus_wire_lines(wire: dict | None) -> list[str]:
     its worst response (send call to end of frame) and the CAN schedulability analysis' bound for it."""
     if not wire:
         return []
-    lines = [f"bus: {wire['bitrate_bps'] / 1000:g} kbit/s, measured load {100 * (wire['load'] or 0):.1f} % "
+    data = f" (data phase {wire['data_bitrate_bps'] / 1000:g} kbit/s)" if wire.get("data_bitrate_bps") else ""
+    lines = [f"bus: {wire['bitrate_bps'] / 1000:g} kbit/s{data}, measured load {100 * (wire['load'] or 0):.1f} % "
              f"(DBC worst case {100 * wire['dbc_worst_case_load']:.1f} %); per frame (us):",
              f"  {'id':>5}{'frames':>8}{'wire mean':>11}{'wire max':>10}{'queue mean':>12}{'queue max':>11}"
              f"{'response max':>14}{'bound':>8}"]

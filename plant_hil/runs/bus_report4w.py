@@ -102,7 +102,8 @@ def build_report4w(scenario: FourWheelScenario, opts: RunOptions, out: Path, wal
                     "kernels": {"ecu": ecu_report.get("kernels"), "vehicle": vehicle_report.get("kernels")},
                     # what each sender did not deliver, per receiver by name (the unixdgram bus's counts)
                     "bus_drops": bus_accounting(ecu_report, vehicle_report, pids or {}),
-                    "bus_wire": wire_summary(ecu_report, vehicle_report, opts.mode, dt, "FourWheel"),
+                    "bus_wire": wire_summary(ecu_report, vehicle_report, opts.mode, dt, "FourWheel",
+                                             scenario.can.fd),
                     **(extra or {})})
     write_summary(out, summary)
     write_traces(out, trace, opts.trace_format, opts.source_comment())

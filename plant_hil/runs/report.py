@@ -102,7 +102,8 @@ def bus_accounting(ecu_report: dict, vehicle_report: dict, pids: dict[int, str])
     return doc or None
 
 
-def wire_summary(ecu_report: dict, vehicle_report: dict, mode: str, period_s: float, rig: str) -> dict | None:
+def wire_summary(ecu_report: dict, vehicle_report: dict, mode: str, period_s: float, rig: str,
+                 fd: bool = False) -> dict | None:
     """What the run's two senders put on a timed bus (``?bitrate=``; None on any other bus): frames, bits, wire
     time and the measured load, per identifier with its wire time and (real time) its queueing delay.
 
@@ -110,8 +111,9 @@ def wire_summary(ecu_report: dict, vehicle_report: dict, mode: str, period_s: fl
     time it was measured on: in lockstep the simulated time, i.e. the vehicle's LockstepTick count x the period
     (one tick per period, the tick itself takes no wire time); in real time the span from the first frame's start
     to the last frame's end on the machine's monotonic clock. ``dbc_worst_case_load``: the DBC's figure for the
-    rig with worst-case stuffing over the same frames (those with wire time), which the measured load must not
-    exceed when every frame keeps its cycle time."""
+    rig with worst-case stuffing over the same frames (those with wire time and in the schedule), which the measured load must not
+    exceed when every frame keeps its cycle time. ``fd``: the rig sends its CAN FD frames (``[can] fd``), which
+    the analysis then schedules in place of the Classical frames they replace."""
     from ecu.comms import dbc
 
     senders = {name: (rep.get("bus_stats") or {}).get("wire") for name, rep in (("ecu", ecu_report),
@@ -140,12 +142,12 @@ def wire_summary(ecu_report: dict, vehicle_report: dict, mode: str, period_s: fl
         span_ns = max(ends) - min(starts) if starts else 0
         basis = "wall time from the first frame's start to the last frame's end"
     untimed = {dbc.frame_id(n) for n in dbc.untimed_frames()}
-    worst = dbc.bus_load(first["bitrate_bps"], rig=rig)
-    worst_load = sum(f.bits_per_s for f in worst.frames if f.frame_id not in untimed) / worst.bitrate_bps
-    # each frame's worst response by the analysis (plant_hil.jitter.can_rta) beside the measured one
+    # each frame's worst response by the analysis (plant_hil.jitter.can_rta) beside the measured one; the worst-case
+    # load is the same frames' (an FD frame's worst-case time in place of the Classical frame it replaces)
     from plant_hil.jitter.can_rta import response_times, rig_frames
 
-    frames = rig_frames(rig, first["bitrate_bps"], untimed)
+    frames = rig_frames(rig, first["bitrate_bps"], untimed, first["data_bitrate_bps"], fd)
+    worst_load = sum(f.tx_ns / f.period_ns for f in frames)
     analysed = response_times(frames, 1e9 / first["bitrate_bps"])
     bounds = {f"{f.frame_id:X}": analysed[f.name] for f in frames}
     for fid, acc in by_id.items():
