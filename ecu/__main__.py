@@ -108,7 +108,7 @@ def build_diag_node(args: argparse.Namespace, diag_cfg: DiagConfig,
     secret = load_secret(args.diag_secret, create=True)
     # background: DTC and calibration writes leave the real-time cycle (ecu.diag.nvm)
     return DiagNode(nvm=NvmStore(args.nvm, fsync=diag_cfg.nvm_fsync, background=True), secret=secret,
-                    config=diag_cfg, xcp=xcp_cfg)
+                    config=diag_cfg, xcp=xcp_cfg, can_fd=bool(getattr(args, "can_fd", False)))
 
 
 def load_can_config(path: Path | None) -> CanConfig:

@@ -17,8 +17,9 @@ from ecu.comms.unixbus_dir import split_channel
 
 #: The MTU of a SocketCAN interface that carries CAN FD frames (``struct canfd_frame``: 8 + 64 bytes).
 CANFD_MTU = 72
-#: The DBC's FD frame -> the Classical frame it replaces on an FD bus.
-FD_REPLACES = {"AbsWheelStatusFd": "AbsWheelStatus"}
+#: The DBC's FD frame -> the Classical frame it replaces on an FD bus (the four wheels' status; the ISO-TP link's
+#: physical request and response: ISO 15765-2 with 64-byte frames; functional requests stay single Classical frames).
+FD_REPLACES = {"AbsWheelStatusFd": "AbsWheelStatus", "DiagReqPhysFd": "DiagReqPhys", "DiagRespFd": "DiagResp"}
 SYS_CLASS_NET = Path("/sys/class/net")
 
 
@@ -65,6 +66,12 @@ def fd_open_kwargs(interface: str, channel: str, fd: bool, sys_class_net: Path =
 def replaced_frames(fd: bool) -> dict[str, str]:
     """Classical frame -> the FD frame sent in its place (empty on a Classical bus)."""
     return {classic: fd_name for fd_name, classic in FD_REPLACES.items()} if fd else {}
+
+
+def on_bus(name: str, fd: bool) -> str:
+    """The frame sent in place of Classical frame ``name`` on the rig's bus: its FD frame when ``fd`` and the DBC
+    has one, else ``name``."""
+    return replaced_frames(fd).get(name, name)
 
 
 def listener_open_kwargs(interface: str) -> dict[str, Any]:

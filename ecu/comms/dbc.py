@@ -245,9 +245,10 @@ def bitrate_switch(name: str) -> bool:
     return str(message_attribute(name, BRS_ATTRIBUTE, "1")) == "1"
 
 
-def on_request_frames() -> tuple[str, ...]:
-    """Frames sent on request only (the diagnostic ISO-TP link), by name."""
-    return tuple(n for n, m in messages().items() if m.send_type == ON_REQUEST)
+def on_request_frames(*, fd: bool = False) -> tuple[str, ...]:
+    """Frames sent on request only (the diagnostic ISO-TP link, XCP), by name; their CAN FD frames
+    (``fd_frames``) only with ``fd``, like ``rig_frames`` (the Classical bus loads count the Classical ones)."""
+    return tuple(n for n, m in messages().items() if m.send_type == ON_REQUEST and (fd or not m.is_fd))
 
 
 def bus_load(bitrate: int | None = None, *, on_request: bool = False, rig: str | None = None) -> BusLoad:

@@ -56,19 +56,20 @@ _MONITORS = ("sensor_timeout", "sensor_implausible", "e2e_crc", "e2e_counter", "
 class DiagNode:
     def __init__(self, *, nvm: NvmStore, secret: bytes, config: DiagConfig | None = None,
                  description: Description | None = None, clock: Callable[[], float] = time.monotonic,
-                 xcp: XcpConfig | None = None):
+                 xcp: XcpConfig | None = None, can_fd: bool = False):
         self.d = description or load_description()
         self.cfg = config or DiagConfig()
         self.clock = clock
         self.nvm = nvm
-        self.link = EcuIsoTpLink(self.d, tx_stmin_s=self.cfg.isotp_tx_stmin_s)
+        # can_fd: the bus is CAN FD ([can] fd): the physical ISO-TP link on the DBC's FD frames
+        self.link = EcuIsoTpLink(self.d, tx_stmin_s=self.cfg.isotp_tx_stmin_s, fd=can_fd)
         xcp_cfg = xcp or XcpConfig()
         self.xcp = XcpSlave(self.d, secret, config=xcp_cfg, max_attempts=self.cfg.security_max_attempts,
                             delay_s=self.cfg.security_delay_s, clock=clock) if xcp_cfg.enabled else None
         self._xcp_ids = self.xcp.rx_ids if self.xcp is not None else frozenset()
         self.rx_ids = self.link.rx_ids | self._xcp_ids
         #: the frames this node receives, by DBC name (the ECU process's bus filter)
-        self.rx_frames = (self.d.physical_request, self.d.functional_request) + (
+        self.rx_frames = (self.link.request_frame, self.d.functional_request) + (
             (self.xcp.cmd_frame,) if self.xcp is not None else ())
         self.dtc = DtcMemory(self.d, nvm, aging_threshold=self.cfg.aging_threshold_cycles,
                              min_interval_s=self.cfg.nvm_min_interval_s)

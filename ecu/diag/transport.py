@@ -11,6 +11,10 @@ flow control), so a long response is spread over cycles instead of bursting 585 
 
 Physical requests (DiagReqPhys) are answered on DiagResp; functional requests (DiagReqFunc) are single frames
 only (ISO 15765-2), received by a second, receive-only layer, and answered on DiagResp too.
+
+On a CAN FD bus (``fd``) the physical link is DiagReqPhysFd / DiagRespFd (``ecu.comms.can_fd.on_bus``): can-isotp
+in its CAN FD mode, frames of up to 64 bytes (TX_DL 64) with bit rate switching as the DBC says, padded to a CAN FD
+length of at least 8 bytes. Functional requests stay single Classical frames.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import can
 import isotp
 
 from ecu.comms import dbc
+from ecu.comms.can_fd import on_bus
 from ecu.diag.description import Description
 
 _RX_IDLE = isotp.TransportLayerLogic.RxState.IDLE
@@ -30,13 +35,25 @@ _TX_IDLE = isotp.TransportLayerLogic.TxState.IDLE
 
 def _to_isotp(msg: can.Message) -> isotp.CanMessage:
     return isotp.CanMessage(arbitration_id=msg.arbitration_id, data=bytes(msg.data), dlc=msg.dlc,
-                            extended_id=msg.is_extended_id)
+                            extended_id=msg.is_extended_id, is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch)
+
+
+def fd_params(response_frame: str) -> dict[str, object]:
+    """can-isotp's parameters of an ISO-TP link on CAN FD whose frames are DBC frame ``response_frame`` (its
+    length is the link's TX_DL, its ``CANFD_BRS`` the bit rate switch)."""
+    return {"can_fd": True, "tx_data_length": dbc.message(response_frame).length,
+            "bitrate_switch": dbc.bitrate_switch(response_frame)}
 
 
 class EcuIsoTpLink:
-    def __init__(self, description: Description, *, tx_stmin_s: float = 0.0008, max_rx_frames: int = 32):
-        self.req_id = dbc.frame_id(description.physical_request)
-        self.resp_id = dbc.frame_id(description.physical_response)
+    def __init__(self, description: Description, *, tx_stmin_s: float = 0.0008, max_rx_frames: int = 32,
+                 fd: bool = False):
+        #: the physical link's frames on this bus (their FD frames on a CAN FD bus)
+        self.request_frame = on_bus(description.physical_request, fd)
+        self.response_frame = on_bus(description.physical_response, fd)
+        self.fd = fd
+        self.req_id = dbc.frame_id(self.request_frame)
+        self.resp_id = dbc.frame_id(self.response_frame)
         self.func_id = dbc.frame_id(description.functional_request)
         self.rx_ids = frozenset((self.req_id, self.func_id))
         self._rx_phys: deque[isotp.CanMessage] = deque(maxlen=max_rx_frames)
@@ -49,7 +66,8 @@ class EcuIsoTpLink:
                   "rx_consecutive_frame_timeout": 1000, "max_frame_size": 4095, "blocking_send": False}
         mode = isotp.AddressingMode.Normal_11bits
         self.phys = isotp.TransportLayerLogic(
-            rxfn=self._rx_phys_fn, txfn=self._tx_fn, error_handler=self._on_error, params=params,
+            rxfn=self._rx_phys_fn, txfn=self._tx_fn, error_handler=self._on_error,
+            params={**params, **fd_params(self.response_frame)} if fd else params,
             address=isotp.Address(mode, rxid=self.req_id, txid=self.resp_id))
         self.func = isotp.TransportLayerLogic(
             rxfn=self._rx_func_fn, txfn=self._drop_fn, error_handler=self._on_error, params=params,
@@ -68,7 +86,7 @@ class EcuIsoTpLink:
             self.dropped_tx += 1
             return
         out.append(can.Message(arbitration_id=m.arbitration_id, data=m.data, dlc=len(m.data),
-                               is_extended_id=False))
+                               is_extended_id=False, is_fd=m.is_fd, bitrate_switch=m.bitrate_switch))
 
     def _drop_fn(self, m: isotp.CanMessage) -> None:
         # A functional "first frame" asks for flow control: functional requests are single frames only.

@@ -8,7 +8,8 @@
     abs-hil diag [--bus SPEC] routine ramp PEAK_NM RAMP_MS   # actuator test (standstill only)
     abs-hil diag [--bus SPEC] reset [hard|soft]
 
-``--bus`` takes what ``abs-hil run --bus`` takes (``remote:ws://127.0.0.1:PORT/``, ``socketcan:vcan0``); without
+``--fd``: the ECU runs with ``[can] fd = true``, so its ISO-TP link is on the DBC's CAN FD frames (DiagReqPhysFd /
+DiagRespFd, 64-byte frames); the bus must carry FD frames. ``--bus`` takes what ``abs-hil run --bus`` takes (``remote:ws://127.0.0.1:PORT/``, ``socketcan:vcan0``); without
 it the rig's default (python-can's CAN_INTERFACE/CAN_CHANNEL, $ABS_REMOTE_URL, vcan0, else the remote server on
 its default port 54701). Writes and routines need the ECU's SecurityAccess secret (``--secret``, default
 $ABS_DIAG_SECRET_FILE, else ~/.config/abs-hil/diag_secret, mode 0600). Exit codes: 0 done, 1 negative response
@@ -27,6 +28,8 @@ def register(sub) -> None:
     p.add_argument("--bus", default=None, help="bus spec as for `abs-hil run --bus` (default: the rig's default)")
     p.add_argument("--secret", type=Path, default=None, help="SecurityAccess secret file of the ECU (0600)")
     p.add_argument("--timeout-s", type=float, default=2.0, help="P2 timeout per request (s)")
+    p.add_argument("--fd", action="store_true",
+                   help="the bus is CAN FD and the ECU's [can] fd = true: ISO-TP on its 64-byte FD frames")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     s = p.add_subparsers(dest="diag_command", metavar="ACTION")
     s.add_parser("list", help="what the diagnostic description defines (no bus)")
@@ -78,6 +81,7 @@ def run(args) -> int:
     from can import CanError
     from udsoncan.exceptions import NegativeResponseException, TimeoutException
 
+    from ecu.comms.can_fd import FdBusError
     from ecu.diag.description import DescriptionError, load_description
     from ecu.diag.security import SecretError, load_secret
 
@@ -117,7 +121,7 @@ def run(args) -> int:
     from plant_hil.nodes import diag_tester as T
 
     try:
-        with T.open_tester(args.bus, secret=secret, p2_timeout_s=args.timeout_s) as tester:
+        with T.open_tester(args.bus, secret=secret, p2_timeout_s=args.timeout_s, fd=args.fd) as tester:
             c = tester.client
             cmd = args.diag_command
             if cmd == "dtc":
@@ -162,6 +166,8 @@ def run(args) -> int:
                    f"{resp.service.get_name() if resp.service else '?'}", 1)
     except TimeoutException as exc:
         return err(f"no answer from the ECU on bus {args.bus or 'default'} ({exc}); is `abs-ecu` running on that bus?", 3)
+    except FdBusError as exc:  # --fd on a bus that cannot carry FD frames: the message names the fix
+        return err(str(exc), 2)
     except (OSError, ConnectionError) as exc:
         return err(f"bus {args.bus or 'default'}: {exc}", 3)
     except CanError as exc:  # the bus (python-can's error tree, ecu.comms.errors.BusError included)

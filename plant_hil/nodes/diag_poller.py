@@ -1,6 +1,7 @@
 """A tester node that polls the ECU's live DIDs at a fixed rate (bench/diag_impact.py, soak-style checks).
 
     python -m plant_hil.nodes.diag_poller --bus SPEC --rate-hz 100 --out stats.json [--ready-file F] [--duration-s N]
+        [--fd]
 
 Each period one ReadDataByIdentifier of the live DIDs (slip, mu-hat, active model, ECU mode, vehicle speed);
 requests before the ECU is up simply time out and are counted. On SIGTERM it writes its counts to --out.
@@ -25,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration-s", type=float, default=600.0)
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--ready-file", type=Path, default=None)
+    p.add_argument("--fd", action="store_true", help="the ECU's ISO-TP link is on CAN FD ([can] fd = true)")
     p.add_argument("--dtc-every-s", type=float, default=0.0,
                    help="also read the DTCs (mask 0x2F) this often, e.g. for the dashboard's DTC panel (0: never)")
     a = p.parse_args(argv)
@@ -40,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     from plant_hil.nodes.diag_tester import read_dtcs
 
     stats = {"dtc_reads": 0, "requests": 0, "answered": 0, "timeouts": 0, "negative": 0, "late_periods": 0, "rtt_us": []}
-    with open_tester(a.bus, secret=None, p2_timeout_s=0.2, request_timeout_s=0.5) as t:
+    with open_tester(a.bus, secret=None, p2_timeout_s=0.2, request_timeout_s=0.5, fd=a.fd) as t:
         if a.ready_file:
             a.ready_file.write_text(str(time.time()))
         d = t.description

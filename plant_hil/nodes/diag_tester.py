@@ -4,7 +4,10 @@
 configuration: one ``DidCodec`` per DID (the same scaling code the ECU's server uses), the SecurityAccess
 algorithm (HMAC with the installation's secret, ``ecu.diag.security``), the snapshot and extended-data sizes.
 ``open_tester(bus)`` opens the bus with ``ecu.comms.bus.open_bus`` and runs can-isotp's threaded ``CanStack``
-under udsoncan's ``PythonIsoTpConnection`` (the tester may use threads; the ECU may not).
+under udsoncan's ``PythonIsoTpConnection`` (the tester may use threads; the ECU may not). ``open_tester(bus,
+fd=True)``: the bus is CAN FD (the ECU's ``[can] fd = true``), so the physical link is the DBC's FD frames
+(DiagReqPhysFd / DiagRespFd, ``ecu.comms.can_fd.on_bus``) with can-isotp in its CAN FD mode, as the ECU's
+(``ecu.diag.transport``); functional requests stay single Classical frames.
 
 High-level steps used by ``abs-hil diag`` and the tests: ``read_dids``, ``read_dtcs``, ``dtc_details``,
 ``clear_dtcs``, ``write_calibration`` (extended session + security + write + read back).
@@ -24,9 +27,11 @@ from udsoncan.configs import default_client_config
 from udsoncan.connections import PythonIsoTpConnection
 
 from ecu.comms import dbc
-from ecu.comms.bus import open_bus, shutdown_quietly
+from ecu.comms.bus import open_bus, resolve_bus_spec, shutdown_quietly
+from ecu.comms.can_fd import fd_open_kwargs, on_bus
 from ecu.diag.description import Description, Did, load_description
 from ecu.diag.security import SecretError, compute_key, load_secret
+from ecu.diag.transport import fd_params
 
 EXTENDED_SESSION = 0x03
 
@@ -71,9 +76,13 @@ def client_config(description: Description | None = None, *, secret: bytes | Non
     return cfg
 
 
-def isotp_params(description: Description) -> dict:
-    return {"tx_padding": description.padding, "tx_data_min_length": 8, "stmin": 0, "blocksize": 0,
-            "rx_flowcontrol_timeout": 2000, "rx_consecutive_frame_timeout": 2000, "max_frame_size": 4095}
+def isotp_params(description: Description, fd: bool = False) -> dict:
+    """can-isotp's parameters of the tester's link (``fd``: the physical link on CAN FD, as the ECU's)."""
+    params = {"tx_padding": description.padding, "tx_data_min_length": 8, "stmin": 0, "blocksize": 0,
+              "rx_flowcontrol_timeout": 2000, "rx_consecutive_frame_timeout": 2000, "max_frame_size": 4095}
+    if fd:
+        params.update(fd_params(on_bus(description.physical_request, True)))
+    return params
 
 
 @dataclass
@@ -99,8 +108,9 @@ class Tester:
 
 @contextlib.contextmanager
 def open_tester(bus_spec: str | None = None, *, secret: bytes | None | str = "auto",
-                description: Description | None = None, **timeouts) -> Iterator[Tester]:
-    """A connected udsoncan client on the rig's bus (``open_bus`` spec; None: the rig's default).
+                description: Description | None = None, fd: bool = False, **timeouts) -> Iterator[Tester]:
+    """A connected udsoncan client on the rig's bus (``open_bus`` spec; None: the rig's default); ``fd``: the bus
+    is CAN FD and the ECU's link on it too (``FdBusError`` for a bus that cannot carry FD frames).
 
     ``secret="auto"`` reads the installation's secret if it is there (needed only for writes/routines)."""
     d = description or load_description()
@@ -109,11 +119,16 @@ def open_tester(bus_spec: str | None = None, *, secret: bytes | None | str = "au
             secret = load_secret()
         except (SecretError, OSError):  # no usable secret: reads still work, writes/routines will be refused
             secret = None
-    bus = open_bus(bus_spec, can_filters=dbc.can_filters(d.physical_response))
+    request, response = on_bus(d.physical_request, fd), on_bus(d.physical_response, fd)
+    fd_kwargs: dict[str, Any] = {}
+    if fd:
+        spec = resolve_bus_spec(bus_spec)
+        fd_kwargs = fd_open_kwargs(spec.interface, spec.channel, True)
+    bus = open_bus(bus_spec, can_filters=dbc.can_filters(response), **fd_kwargs)
     try:
-        addr = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=dbc.frame_id(d.physical_request),
-                             rxid=dbc.frame_id(d.physical_response))
-        stack = isotp.CanStack(bus, address=addr, params=isotp_params(d))
+        addr = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=dbc.frame_id(request),
+                             rxid=dbc.frame_id(response))
+        stack = isotp.CanStack(bus, address=addr, params=isotp_params(d, fd))
         conn = PythonIsoTpConnection(stack)
         with Client(conn, config=client_config(d, secret=secret, **timeouts)) as client:
             yield Tester(client, d, bus, stack)
