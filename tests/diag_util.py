@@ -45,10 +45,11 @@ class SteppedEcu:
     """EcuApplication + DiagNode; ``step()`` = one 1 ms ECU cycle with an optional WheelSpeed sample."""
 
     def __init__(self, nvm_dir: Path | None, secret: bytes, *, diag: DiagConfig | None = None,
-                 config: ControllerConfig | None = None, kind: str = "acm"):
+                 config: ControllerConfig | None = None, kind: str = "acm", can_fd: bool = False):
         self.clock = SimClock()
         self.app = EcuApplication(config or ControllerConfig(), kind)
-        self.node = DiagNode(nvm=NvmStore(nvm_dir), secret=secret, config=diag or DiagConfig(), clock=self.clock)
+        self.node = DiagNode(nvm=NvmStore(nvm_dir), secret=secret, config=diag or DiagConfig(), clock=self.clock,
+                             can_fd=can_fd)
         self.app.attach_diagnostics(self.node)
         self.counter = 0
         self.speed_mps = 0.0
@@ -59,7 +60,7 @@ class SteppedEcu:
         self.to_tester: deque = deque()
         self.frames: list = []  # every non-diag frame the ECU sent in the last step
         self.torques: list[float] = []  # BrakeCmd torque of every cycle
-        self.diag_ids = {dbc.frame_id(DESC.physical_response)}
+        self.diag_ids = {self.node.link.resp_id}
 
     def wheel_frame(self) -> can.Message:
         omega = self.speed_mps * (1.0 - self.slip) / WHEEL_RADIUS_M
@@ -98,22 +99,26 @@ class SteppedConnection(BaseConnection):
         self.max_cycles = max_cycles
         self._open = False
         self.frames_to_ecu = 0
+        self.frames_from_ecu: list[can.Message] = []
+        link = ecu.node.link  # the ECU's physical link: its frames (FD ones with [can] fd) and format
         self.tl = isotp.TransportLayerLogic(
             rxfn=self._rx, txfn=self._tx,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=dbc.frame_id(DESC.physical_request),
-                                  rxid=dbc.frame_id(DESC.physical_response)),
-            params=isotp_params(DESC))
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=link.req_id, rxid=link.resp_id),
+            params=isotp_params(DESC, link.fd))
 
     def _rx(self, timeout):
         q = self.ecu.to_tester
         if not q:
             return None
         m = q.popleft()
-        return isotp.CanMessage(arbitration_id=m.arbitration_id, data=bytes(m.data), dlc=m.dlc)
+        self.frames_from_ecu.append(m)
+        return isotp.CanMessage(arbitration_id=m.arbitration_id, data=bytes(m.data), dlc=m.dlc, is_fd=m.is_fd,
+                                bitrate_switch=m.bitrate_switch)
 
     def _tx(self, m):
         self.frames_to_ecu += 1
-        self.ecu.app.on_frame(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False))
+        self.ecu.app.on_frame(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False,
+                                          is_fd=m.is_fd, bitrate_switch=m.bitrate_switch))
 
     def open(self):
         self._open = True

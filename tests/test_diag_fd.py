@@ -5,11 +5,13 @@ a Classical tester gets no answer from it, and a Classical ECU none on the FD fr
 from __future__ import annotations
 
 import math
+import random
 import threading
 
 import can
 import pytest
 from diag_bus_util import EcuProcess, Feeder, cross_process_bus
+from diag_util import SteppedEcu, make_client, write_secret
 from udsoncan.exceptions import TimeoutException
 
 from ecu.comms import dbc
@@ -118,3 +120,55 @@ def test_abs_hil_diag_fd(fd_rig, capsys, monkeypatch):
     # an FD link on a timed Classical CAN bus: bad input, one line naming the fix
     assert main(["diag", "--fd", "--bus", "unixdgram:nobody?bitrate=500k", "read", "slip"]) == 2
     assert "add a data phase" in capsys.readouterr().err
+
+
+def test_in_simulated_time_the_long_response_is_two_fd_frames_and_classical_is_unchanged(tmp_path):
+    """The ECU's link in one process (udsoncan through can-isotp on both ends, ECU cycles as the clock): the
+    same 87-byte response in 2 FD frames (a first frame of 64 bytes, the rest padded to an FD length), and in 13
+    Classical frames of 8 without ``[can] fd``."""
+    secret = write_secret(tmp_path / "s")
+    size = 1 + sum(2 + DESC.did_by_name(n).size for n in LONG)
+    for fd, resp_frame, expected in ((True, "DiagRespFd", 1 + math.ceil((size - 62) / 63)),
+                                     (False, "DiagResp", 1 + math.ceil((size - 6) / 7))):
+        ecu = SteppedEcu(None, secret, can_fd=fd)
+        client = make_client(ecu, secret)
+        values = read_dids(client, DESC, LONG)
+        assert values["part_number"] == "ABS-MMAC-0001"
+        frames = client.conn.frames_from_ecu
+        assert {m.arbitration_id for m in frames} == {dbc.frame_id(resp_frame)}
+        # the 11-byte request is one FD single frame, but a Classical first frame the ECU answers with flow control
+        fc = [m for m in frames if m.data[0] >> 4 == 3]
+        assert len(fc) == (0 if fd else 1)
+        got = [m for m in frames if m.data[0] >> 4 != 3]
+        assert len(got) == expected and got[0].data[0] >> 4 == 1, (fd, len(got))
+        assert all(m.is_fd == fd and m.bitrate_switch == fd for m in got)
+        assert all(len(m.data) == (64 if fd else 8) for m in got[:-1])  # every frame but the last is full
+        assert ecu.node.rx_frames[0] == ("DiagReqPhysFd" if fd else "DiagReqPhys")
+
+
+def test_fuzz_fd_iso_tp_frames_into_the_ecu(tmp_path):
+    """Random CAN FD frames (every FD length, random protocol control information) on the FD request identifier
+    and random Classical frames on the functional one: the ECU never raises, keeps its control output, and a
+    client reads a DID afterwards."""
+    rng = random.Random(15765)
+    secret = write_secret(tmp_path / "s")
+    ecu = SteppedEcu(None, secret, can_fd=True)
+    ecu.speed_mps, ecu.slip, ecu.demand_nm = 25.0, 0.1, 1500.0
+    req, func, brake = dbc.frame_id("DiagReqPhysFd"), dbc.frame_id("DiagReqFunc"), dbc.frame_id("BrakeCmd")
+    for i in range(3000):
+        if rng.random() < 0.8:
+            n, ident, fd = rng.choice(FD_LENGTHS), req, True
+        else:
+            n, ident, fd = rng.randint(0, 8), func, False
+        pci = rng.choice((0x00, 0x10, 0x20, 0x30, rng.getrandbits(8)))
+        data = bytes([pci | rng.getrandbits(4)] + [rng.getrandbits(8) for _ in range(max(0, n - 1))])[:n]
+        ecu.app.on_frame(can.Message(arbitration_id=ident, data=data, is_extended_id=False, is_fd=fd,
+                                     bitrate_switch=fd and rng.random() < 0.5))
+        if i % 3 == 0:
+            ecu.step()
+            assert any(m.arbitration_id == brake for m in ecu.frames)
+            ecu.to_tester.clear()
+    ecu.step(1100)  # past any half-received request's ISO-TP timeout (1 s)
+    ecu.to_tester.clear()
+    client = make_client(ecu, secret)
+    assert read_dids(client, DESC, ["part_number"])["part_number"] == "ABS-MMAC-0001"
