@@ -218,6 +218,7 @@ def bench_codec(n: int = 20000, reference: bool = False) -> dict:
         "AbsVehicleState": (38.125, -8.5, 5, False, True, False, 1, codec.EcuMode.ACTIVE, True, 4, False, 0.043,
                             17),
         "AbsWheelStatus": (2, 0.153, 0.18, 0.87, 3, True, False, 12, 1.024),
+        "AbsWheelStatusFd": (0.153, 0.18, 0.87, 3, True, False, 12, 1.024) * 4,  # CAN FD: 32 bytes, 32 fields
         "VehicleTruth4W": (6.85, 38.21, -0.123, 0.031, -0.45, False),
     }
     out = {}

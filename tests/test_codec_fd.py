@@ -57,8 +57,8 @@ def test_fd_layout_is_abs_wheel_status_per_wheel():
 
 def test_encode_is_fd_with_brs_and_equals_cantools():
     c, r = codec.frame_codec("AbsWheelStatusFd"), CantoolsFrameCodec("AbsWheelStatusFd")
-    # the C codec takes Classical frames only: the FD frame runs on its generated Python functions, which say why
-    assert c.native in ("not built", "longer than 8 bytes") and (c.encode, c.decode) == (c.py_encode, c.py_decode)
+    # the C codec takes the FD frame where it is built (else its generated Python functions run, and say why)
+    assert c.native in ("", "not built") and (c.native == "") == (c.encode != c.py_encode)
     rnd = random.Random(27)
     layout = codec.layouts()["AbsWheelStatusFd"][1]
     msg = dbc.message("AbsWheelStatusFd")

@@ -20,6 +20,9 @@ from ecu.comms import codec
 
 native = pytest.mark.skipif(codec.KERNEL != "compiled", reason="the C codec was not built here")
 HOT = ("WheelSpeed", "BrakeCmd", "EcuStatus", "EcuTiming", "EcuRxDiag", "LockstepTick")
+#: the frames compared path by path: the loops' own, and the CAN FD frame (32 bytes, 32 fields: read and written
+#: field by field, not as one 64-bit word)
+C_FRAMES = HOT + ("AbsWheelStatusFd",)
 
 
 def _enc(f, values):
@@ -54,6 +57,10 @@ def test_the_kernel_is_built_where_a_compiler_is():
         assert c.native == "", (name, c.native)
         assert type(c.encode).__name__ == "builtin_function_or_method"
     assert codec.frame_codec("EcuModelDebug").native  # multiplexed: Python, and it says why
+    fd = codec.frame_codec("AbsWheelStatusFd")  # the CAN FD frame too: its 32 bytes, is_fd and bitrate switch
+    assert fd.native == "" and type(fd.encode).__name__ == "builtin_function_or_method"
+    m = fd.encode(tuple(0.0 if k == codec.PHYS else 0 for _, _, k, _ in fd.layout))
+    assert (m.is_fd, m.bitrate_switch, m.dlc, len(m.data)) == (True, True, 32, 32)
     assert codec.frame_codec("EcuSwitchEvent").native
 
 
@@ -112,7 +119,7 @@ def _value_sets(name, rnd):
 
 
 @native
-@pytest.mark.parametrize("name", HOT)
+@pytest.mark.parametrize("name", C_FRAMES)
 def test_encode_is_the_python_codecs(name):
     c = codec.frame_codec(name)
     rnd = random.Random(name)
@@ -148,7 +155,7 @@ def test_enum_and_int_values_take_the_c_path():
 
 
 @native
-@pytest.mark.parametrize("name", HOT)
+@pytest.mark.parametrize("name", C_FRAMES)
 def test_decode_is_the_python_codecs_with_the_tracker_called_once(name):
     c = codec.frame_codec(name)
     rnd = random.Random(name + "d")

@@ -247,7 +247,8 @@ class FrameCodec:
                     msg.frame_id, bool(msg.is_extended_frame), msg.length, tables,
                     tuple(e2e_spec.data_ids) if e2e_spec is not None else None, c.encode, c.decode, can.Message,
                     tuple_cls, tuple(_REASONS[r] for r in ("UNKNOWN_ID", "DECODE_ERROR", "BAD_DLC", "BAD_CRC",
-                                                          "OUT_OF_RANGE")))
+                                                          "OUT_OF_RANGE")),
+                    bool(msg.is_fd), dbc.bitrate_switch(name))
                 self.encode, self.decode = frame.encode, frame.decode
 
 

@@ -337,7 +337,7 @@ _KINDS = {PHYS: 0, BOOL: 1, ENUM: 2, ROLL: 3}
 
 
 #: Fields per frame the C codec takes (frame_kernel.c's MAX_FIELDS).
-NATIVE_MAX_FIELDS = 16
+NATIVE_MAX_FIELDS = 64
 
 
 def native_tables(message: Message, fields: tuple[FieldSpec, ...], e2e: E2ESpec | None,
@@ -345,10 +345,11 @@ def native_tables(message: Message, fields: tuple[FieldSpec, ...], e2e: E2ESpec 
     """The field table of ``ecu.comms._native.frame_kernel.Frame`` (the C codec) for ``message``, read from the same
     cantools objects and by the same rules as the generated Python functions, or None and why the frame stays
     Python (what the C codec does not take: big-endian, float or multiplexed signals, integer scaling, signals
-    over 53 bits, frames over 8 bytes or over NATIVE_MAX_FIELDS fields, a conversion that is not a value table)."""
+    over 53 bits, Classical frames over 8 bytes, FD frames over 64, frames over NATIVE_MAX_FIELDS fields, a
+    conversion that is not a value table)."""
     signals = {s.name: s for s in message.signals}
-    if message.length > 8:
-        return None, "longer than 8 bytes"
+    if message.length > (64 if message.is_fd else 8):
+        return None, f"longer than {64 if message.is_fd else 8} bytes"
     if not 1 <= len(fields) <= NATIVE_MAX_FIELDS:
         return None, f"{len(fields)} fields (the C codec takes 1..{NATIVE_MAX_FIELDS})"
     if e2e is not None and (len(e2e.data_ids) != 16 or e2e.counter_byte != 1 or crc_signal not in signals

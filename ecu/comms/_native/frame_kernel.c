@@ -8,9 +8,11 @@
  * so every error, message and reject is the Python codec's by construction. Tested against it and against
  * cantools on 10^5 signal sets and raw payloads per frame (tests/test_codec_compiled.py, test_frame_kernel.py).
  *
- * Supported frames (the rest stay Python): little-endian integer signals of at most 53 bits in at most 8 bytes,
- * identity or linear scaling, no multiplexing, conversions none / bool / a value table, E2E profile 2 with the
- * CRC in byte 0 and the counter in the low nibble of byte 1.
+ * Supported frames (the rest stay Python): little-endian integer signals of at most 53 bits in at most 8 bytes
+ * (a CAN FD frame: at most 64), identity or linear scaling, no multiplexing, conversions none / bool / a value
+ * table, E2E profile 2 with the CRC in byte 0 and the counter in the low nibble of byte 1. A frame of up to 8
+ * bytes is one 64-bit word; a longer one is read and written field by field, each field through the at most 8
+ * bytes it spans (53 bits from any bit of a byte end within 60 bits), which is what Python's one int does.
  */
 
 #define PY_SSIZE_T_CLEAN
@@ -25,7 +27,8 @@
 #pragma clang fp contract(off)
 #endif
 
-#define MAX_FIELDS 16
+#define MAX_FIELDS 64
+#define MAX_LENGTH 64  /* a CAN FD frame's data */
 enum { PHYS = 0, BOOL = 1, ENUM = 2, ROLL = 3 };          /* encode policy */
 enum { SC_IDENTITY = 0, SC_LINEAR = 1 };                   /* cantools conversion */
 enum { CV_NONE = 0, CV_BOOL = 1, CV_TABLE = 2 };           /* decode conversion */
@@ -39,7 +42,7 @@ typedef struct {
 typedef struct {
     PyObject_HEAD
     long frame_id;
-    int is_extended, length, nfields, e2e;
+    int is_extended, length, nfields, e2e, is_fd, brs;
     Field f[MAX_FIELDS];
     uint8_t data_ids[16];
     PyObject *py_encode, *py_decode, *msg_type, *tuple_cls;
@@ -110,23 +113,27 @@ static int get_i(PyObject *t, Py_ssize_t i, int *out)
 }
 
 /* Frame(frame_id, is_extended, length, fields, data_ids or None, py_encode, py_decode, message_type, tuple_cls,
- *       reasons) with fields a tuple of (kind, scaling, conv, pos, bits, is_signed, dec_check, lo, hi, scale,
+ *       reasons[, is_fd, bitrate_switch]) with fields a tuple of (kind, scaling, conv, pos, bits, is_signed, dec_check, lo, hi, scale,
  *       offset, dec_lo, dec_hi, table or None) and reasons (UNKNOWN_ID, DECODE_ERROR, BAD_DLC, BAD_CRC,
  *       OUT_OF_RANGE). */
 static int frame_init(Frame *self, PyObject *args, PyObject *kwds)
 {
     long frame_id;
-    int is_ext, length;
+    int is_ext, length, is_fd = 0, brs = 0;
     PyObject *fields, *ids, *py_enc, *py_dec, *mtype, *tcls, *reasons;
-    if (!PyArg_ParseTuple(args, "lpiO!OOOOOO!", &frame_id, &is_ext, &length, &PyTuple_Type, &fields, &ids, &py_enc,
-                          &py_dec, &mtype, &tcls, &PyTuple_Type, &reasons))
+    if (!PyArg_ParseTuple(args, "lpiO!OOOOOO!|pp", &frame_id, &is_ext, &length, &PyTuple_Type, &fields, &ids,
+                          &py_enc, &py_dec, &mtype, &tcls, &PyTuple_Type, &reasons, &is_fd, &brs))
         return -1;
     frame_clear(self);
     Py_ssize_t n = PyTuple_GET_SIZE(fields);
-    if (length < 0 || length > 8 || n < 1 || n > MAX_FIELDS || PyTuple_GET_SIZE(reasons) != 5) {
-        PyErr_SetString(PyExc_ValueError, "Frame: length 0..8, 1..16 fields and 5 reject reasons");
+    if (length < 0 || length > (is_fd ? MAX_LENGTH : 8) || n < 1 || n > MAX_FIELDS
+            || PyTuple_GET_SIZE(reasons) != 5 || (brs && !is_fd)) {
+        PyErr_SetString(PyExc_ValueError, "Frame: length 0..8 (CAN FD: 0..64), 1..64 fields, 5 reject reasons, "
+                                          "bit rate switch only on CAN FD");
         return -1;
     }
+    self->is_fd = is_fd;
+    self->brs = brs;
     self->frame_id = frame_id;
     self->is_extended = is_ext;
     self->length = length;
@@ -321,16 +328,28 @@ static PyObject *frame_encode(Frame *self, PyObject *values)
     if (seq == NULL || PySequence_Fast_GET_SIZE(seq) != self->nfields)
         return PyObject_CallOneArg(self->py_encode, values);
     PyObject **items = PySequence_Fast_ITEMS(seq);
-    uint64_t word = 0;
-    for (int i = 0; i < self->nfields; i++) {
-        uint64_t raw;
-        if (!to_raw(&self->f[i], items[i], &raw))
-            return PyObject_CallOneArg(self->py_encode, values);
-        word |= raw << self->f[i].pos;
+    uint8_t d[MAX_LENGTH] = {0};
+    if (self->length <= 8) {
+        uint64_t word = 0;
+        for (int i = 0; i < self->nfields; i++) {
+            uint64_t raw;
+            if (!to_raw(&self->f[i], items[i], &raw))
+                return PyObject_CallOneArg(self->py_encode, values);
+            word |= raw << self->f[i].pos;
+        }
+        for (int i = 0; i < 8; i++)
+            d[i] = (uint8_t)(word >> (8 * i));
+    } else {
+        for (int i = 0; i < self->nfields; i++) {
+            uint64_t raw;
+            if (!to_raw(&self->f[i], items[i], &raw))
+                return PyObject_CallOneArg(self->py_encode, values);
+            const int b = self->f[i].pos >> 3;
+            const uint64_t v = raw << (self->f[i].pos & 7);  /* < 2^60: raw < 2^53 */
+            for (int k = 0; k < 8 && b + k < self->length; k++)
+                d[b + k] |= (uint8_t)(v >> (8 * k));
+        }
     }
-    uint8_t d[8];
-    for (int i = 0; i < 8; i++)
-        d[i] = (uint8_t)(word >> (8 * i));
     if (self->e2e)
         d[0] = crc_of(d, self->length, self->data_ids) ^ 0xFF;
     PyObject *data = PyByteArray_FromStringAndSize((const char *)d, self->length);
@@ -346,8 +365,9 @@ static PyObject *frame_encode(Frame *self, PyObject *values)
     if (set(m, s_timestamp, s_zero_float) < 0 || set(m, s_arbitration_id, self->frame_id_obj) < 0
             || set(m, s_is_extended_id, self->is_ext_obj) < 0 || set(m, s_is_remote_frame, Py_False) < 0
             || set(m, s_is_error_frame, Py_False) < 0 || set(m, s_channel, Py_None) < 0
-            || set(m, s_is_fd, Py_False) < 0 || set(m, s_is_rx, Py_False) < 0
-            || set(m, s_bitrate_switch, Py_False) < 0 || set(m, s_esi, Py_False) < 0 || set(m, s_data, data) < 0
+            || set(m, s_is_fd, self->is_fd ? Py_True : Py_False) < 0 || set(m, s_is_rx, Py_False) < 0
+            || set(m, s_bitrate_switch, self->brs ? Py_True : Py_False) < 0 || set(m, s_esi, Py_False) < 0
+            || set(m, s_data, data) < 0
             || set(m, s_dlc, self->dlc_obj) < 0) {
         Py_DECREF(data);
         Py_DECREF(m);
@@ -451,7 +471,7 @@ static PyObject *frame_decode(Frame *self, PyObject *const *args, Py_ssize_t nar
         Py_DECREF(data);
         return ret(self->r_bad_dlc);
     }
-    uint8_t buf[8] = {0};
+    uint8_t buf[MAX_LENGTH] = {0};
     memcpy(buf, d, (size_t)len);  /* a copy: the tracker below runs Python code, which could change the data */
     Py_DECREF(data);
     if (self->e2e) {
@@ -478,15 +498,26 @@ static PyObject *frame_decode(Frame *self, PyObject *const *args, Py_ssize_t nar
         }
     }
     uint64_t word = 0;
-    for (int i = 0; i < self->length; i++)
-        word |= (uint64_t)buf[i] << (8 * i);
+    const int one_word = self->length <= 8;
+    if (one_word)
+        for (int i = 0; i < self->length; i++)
+            word |= (uint64_t)buf[i] << (8 * i);
     /* First every field and its range check (the Python decode checks them all before it converts any), then
      * the conversions. */
     int64_t raws[MAX_FIELDS];
     double ps[MAX_FIELDS];
     for (int i = 0; i < self->nfields; i++) {
         const Field *f = &self->f[i];
-        const uint64_t u = (word >> f->pos) & ((1ULL << f->bits) - 1);
+        uint64_t u;
+        if (one_word) {
+            u = (word >> f->pos) & ((1ULL << f->bits) - 1);
+        } else {
+            const int b = f->pos >> 3;
+            uint64_t w = 0;
+            for (int k = 0; k < 8 && b + k < self->length; k++)
+                w |= (uint64_t)buf[b + k] << (8 * k);
+            u = (w >> (f->pos & 7)) & ((1ULL << f->bits) - 1);
+        }
         int64_t raw = (int64_t)u;
         if (f->is_signed && (u >> (f->bits - 1)) & 1)
             raw -= (int64_t)1 << f->bits;
