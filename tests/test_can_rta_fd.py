@@ -144,3 +144,67 @@ def test_a_real_time_run_on_a_timed_fd_bus_stays_within_every_bound(tmp_path):
     assert wire["over_rta_bound"] == []
     n = len(wire["by_id"])
     assert f"frames over the schedulability bound: none (bound for {n} of {n})" in r.stdout, r.stdout
+
+
+def _exact_worst(n: int, ext: bool, brs: bool, w_arb: float, w_data: float) -> tuple[float, int, bytes, bool]:
+    """The true worst case over every identifier, ESI and payload of an FD data frame of ``n`` bytes: dynamic
+    programming over the stuffing state (last bit, run length) through SOF..data, the fixed bits forced, each
+    stuff bit weighted by its phase (``w_arb`` in SOF..BRS, ``w_data`` after), no stuff bit after the last data
+    bit. Returns (weight, identifier, payload, esi) of a frame that reaches it, found by walking the choices back."""
+    fixed = [0] + [None] * 11 + ([1, 1] + [None] * 18 if ext else []) + [0] + ([] if ext else [0]) + [1, 0, int(brs)]
+    n_arb = len(fixed)
+    bits = fixed + [None] + [None] * 4 + [None] * (8 * n)  # ESI, DLC (set below), data
+    dlc = FD_LENGTHS.index(n)
+    for i in range(4):
+        bits[n_arb + 1 + i] = (dlc >> (3 - i)) & 1
+    neg = float("-inf")
+    # state: (last bit, run) -> best weight; back[i][state] = (previous state, bit chosen)
+    best = {(0, 1): 0.0}
+    back: list[dict] = [{(0, 1): (None, 0)}]
+    for i in range(1, len(bits)):
+        nxt: dict = {}
+        step: dict = {}
+        for (last, run), w in best.items():
+            for b in ((bits[i],) if bits[i] is not None else (0, 1)):
+                r = run + 1 if b == last else 1
+                gain, state = 0.0, (b, r)
+                if r == 5 and i < len(bits) - 1:  # stuffed: the complement starts the next run
+                    gain = w_arb if i < n_arb - 1 else w_data
+                    state = (1 - b, 1)
+                if w + gain > nxt.get(state, neg):
+                    nxt[state] = w + gain
+                    step[state] = ((last, run), b)
+        best, back = nxt, back + [step]
+    state = max(best, key=best.get)
+    weight = best[state]
+    chosen = []
+    for i in range(len(bits) - 1, 0, -1):
+        state, b = back[i][state]
+        chosen.append(b)
+    seq = [0] + chosen[::-1]
+    if ext:
+        ident = (int("".join(map(str, seq[1:12])), 2) << 18) | int("".join(map(str, seq[14:32])), 2)
+    else:
+        ident = int("".join(map(str, seq[1:12])), 2)
+    data_bits = seq[n_arb + 5:]
+    data = bytes(int("".join(map(str, data_bits[8 * k:8 * k + 8])), 2) for k in range(n))
+    return weight, ident, data, bool(seq[n_arb])
+
+
+def test_the_fd_worst_case_is_at_or_above_the_exact_one():
+    """The true longest frame of each FD length and format, found by search over all of them (not sampled), is
+    one ``frame_bits`` counts as such, and the bound is at or above it in bits and in time, by at most the 3
+    stuff bits the fixed header bits (RRS, IDE, FDF, res, BRS, DLC) rule out (1..3 by length and format)."""
+    for n in FD_LENGTHS:
+        for ext in (False, True):
+            for brs in (False, True):
+                bound = worst_case_bits(n, extended=ext, fd=True, brs=brs)
+                stuff, ident, data, esi = _exact_worst(n, ext, brs, 1.0, 1.0)
+                got = frame_bits(ident, data, extended=ext, fd=True, brs=brs, esi=esi)
+                assert got.stuff_bits == stuff, (n, ext, brs)
+                assert got.total_bits <= bound.total_bits <= got.total_bits + 3, (n, ext, brs, got, bound)
+                for t in TIMINGS:
+                    tn, td = 1e9 / t.bitrate_bps, 1e9 / t.data_bitrate_bps
+                    _, ident, data, esi = _exact_worst(n, ext, brs, tn, td if brs else tn)
+                    slow = frame_bits(ident, data, extended=ext, fd=True, brs=brs, esi=esi)
+                    assert t.frame_ns(slow) <= t.frame_ns(bound), (n, ext, brs, t)
