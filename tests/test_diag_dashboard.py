@@ -55,3 +55,40 @@ def test_dtc_panel_shows_what_a_tester_read(tmp_path):
     read_dtcs(client, 0x2F)  # two DTCs: a multi-frame response, reassembled without flow control of our own
     assert "e2e_crc_error" in sink.dtcs[-1][1] and "wheel_speed_signal_lost" in sink.dtcs[-1][1]
     assert listener._dtc_sniffer.lists_seen == 3
+
+
+def test_dtc_panel_reads_the_fd_link_of_an_ecu_on_can_fd(tmp_path):
+    """On a CAN FD bus the ECU answers on DiagRespFd (64-byte frames with BRS): the panel reads those too."""
+    import can
+
+    from ecu.comms import dbc
+
+    sink = Sink()
+    listener = BusListener(sink, wheel_radius_m=0.344)
+    ecu = SteppedEcu(None, write_secret(tmp_path / "s"), can_fd=True)
+    assert ecu.node.link.resp_id == dbc.frame_id("DiagRespFd")
+    client = make_client(ecu, None)
+    conn = client.conn
+    orig_rx = conn._rx
+    seen = []
+
+    def rx(timeout):
+        m = orig_rx(timeout)
+        if m is not None:
+            seen.append(m)
+            listener.handle(can.Message(arbitration_id=m.arbitration_id, data=m.data, is_extended_id=False,
+                                        is_fd=True, dlc=len(m.data)))
+        return m
+
+    conn.tl.rxfn = rx
+    ecu.speed_mps = 20.0
+    ecu.step(20)
+    ecu.sensor = False
+    ecu.step(20)
+    ecu.sensor, ecu.corrupt_crc = True, True
+    ecu.step(10)
+    read_dtcs(client, 0x2F)
+    assert seen and all(m.arbitration_id == dbc.frame_id("DiagRespFd") for m in seen)
+    text = sink.dtcs[-1][1]
+    assert "wheel_speed_signal_lost" in text and "e2e_crc_error" in text, text
+    assert listener._dtc_sniffer.lists_seen == 1

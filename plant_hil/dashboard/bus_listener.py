@@ -27,7 +27,7 @@ from typing import Any
 import can
 
 from ecu.comms import dbc
-from ecu.comms.can_fd import listener_open_kwargs
+from ecu.comms.can_fd import listener_open_kwargs, on_bus
 from ecu.comms.socket_buffer import enlarge_receive_buffer
 from ecu.log import configure_cli_logging
 from plant_hil.can_logs import log_reader
@@ -128,7 +128,9 @@ def listen(bus_spec: str | None, rrd_path: str | Path, *, viewer: str | None = N
         os.nice(nice)
     cpu0, wall0 = time.process_time(), time.monotonic()
     # Bus first (a wrong spec fails before anything is started or written); frames queue until we read them.
-    diag = (DIAG_RESPONSE_FRAME,) if DIAG_RESPONSE_FRAME in dbc.messages() else ()
+    # the ECU's physical responses, Classical and (where the DBC has it) CAN FD: the DTC panel reads either
+    diag = tuple(dict.fromkeys((DIAG_RESPONSE_FRAME, on_bus(DIAG_RESPONSE_FRAME, True)))) if (
+        DIAG_RESPONSE_FRAME in dbc.messages()) else ()
     bus = ecu_bus.open_bus(bus_spec, can_filters=dbc.can_filters(*frames, *diag),
                            **listener_open_kwargs(ecu_bus.resolve_bus_spec(bus_spec).interface))
     enlarge_receive_buffer(bus)  # SocketCAN: the backlog while the viewer draws stays in the kernel

@@ -1,7 +1,7 @@
 """The dashboard's DTC panel source: DTC lists read off the bus, passively.
 
 The dashboard is no tester (two testers on one physical address would answer each other's flow control): it
-listens to the ECU's diagnostic responses (DiagResp) with can-isotp in listen mode (no flow control of its own)
+listens to the ECU's diagnostic responses (DiagResp; DiagRespFd on a CAN FD bus) with can-isotp in listen mode (no flow control of its own)
 and, whenever a tester reads DTCs by status mask (ReadDTCInformation 0x02: ``abs-hil diag dtc``, or
 ``python -m plant_hil.nodes.diag_poller --dtc-every-s 1``), turns the response into one line of text for the panel.
 """
@@ -11,7 +11,9 @@ from __future__ import annotations
 import isotp
 
 from ecu.comms import dbc
+from ecu.comms.can_fd import on_bus
 from ecu.diag.description import Description, load_description
+from ecu.diag.transport import fd_params
 
 _BITS = ("TF", "TFTOC", "pending", "confirmed", "TNCSLC", "TFSLC", "TNCTOC", "WIR")
 
@@ -20,26 +22,48 @@ def status_text(status: int) -> str:
     return "|".join(n for i, n in enumerate(_BITS) if status >> i & 1) or "-"
 
 
+class _Link:
+    """One response frame's ISO-TP reassembly, in listen mode (no flow control of its own)."""
+
+    def __init__(self, resp_id: int, req_id: int, fd_frame: str | None):
+        self.resp_id = resp_id
+        self.fd = fd_frame is not None
+        self.frames: list = []
+        params: dict = {"listen_mode": True, "max_frame_size": 4095}
+        if fd_frame is not None:
+            params.update(fd_params(fd_frame))
+        self.tl = isotp.TransportLayerLogic(
+            rxfn=lambda timeout: self.frames.pop(0) if self.frames else None, txfn=lambda m: None,
+            address=isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=resp_id, txid=req_id), params=params)
+
+
 class DtcSniffer:
+    """Reads the ECU's physical responses on a Classical bus (DiagResp) and, where the DBC has it, on a CAN FD
+    bus (DiagRespFd, ``ecu.comms.can_fd``): whichever the ECU answers on."""
+
     def __init__(self, description: Description | None = None):
         self.d = description or load_description()
-        self.resp_id = dbc.frame_id(self.d.physical_response)
-        self._frames: list = []
+        req, resp = self.d.physical_request, self.d.physical_response
+        self.resp_id = dbc.frame_id(resp)
+        self._links = {self.resp_id: _Link(self.resp_id, dbc.frame_id(req), None)}
+        fd_resp = on_bus(resp, True)
+        if fd_resp != resp:
+            fid = dbc.frame_id(fd_resp)
+            self._links[fid] = _Link(fid, dbc.frame_id(on_bus(req, True)), fd_resp)
         self.lists_seen = 0
-        self.tl = isotp.TransportLayerLogic(
-            rxfn=self._rx, txfn=lambda m: None,
-            address=isotp.Address(isotp.AddressingMode.Normal_11bits, rxid=self.resp_id,
-                                  txid=dbc.frame_id(self.d.physical_request)),
-            params={"listen_mode": True, "max_frame_size": 4095})
 
-    def _rx(self, timeout):
-        return self._frames.pop(0) if self._frames else None
+    @property
+    def resp_ids(self) -> tuple[int, ...]:
+        """The response frames' IDs this sniffer reads (Classical first)."""
+        return tuple(self._links)
 
-    def feed(self, data: bytes, dlc: int) -> str | None:
-        """One DiagResp frame's data; the panel text when it completes a DTC-by-status-mask response."""
-        self._frames.append(isotp.CanMessage(arbitration_id=self.resp_id, data=bytes(data), dlc=dlc))
-        self.tl.process()
-        payload = self.tl.recv()
+    def feed(self, data: bytes, dlc: int, arbitration_id: int | None = None) -> str | None:
+        """One response frame's data (``arbitration_id``: which response frame; default DiagResp); the panel text
+        when it completes a DTC-by-status-mask response."""
+        link = self._links[self.resp_id if arbitration_id is None else arbitration_id]
+        link.frames.append(isotp.CanMessage(arbitration_id=link.resp_id, data=bytes(data), dlc=dlc, is_fd=link.fd))
+        link.tl.process()
+        payload = link.tl.recv()
         if payload is None or len(payload) < 3 or payload[0] != 0x59 or payload[1] != 0x02:
             return None
         self.lists_seen += 1

@@ -125,18 +125,18 @@ class BusListener:
             self._handlers[codec.EcuRxDiag] = self._rx_diag
         self.sink = sink
         self._dtc_sniffer = None  # DTC panel: ECU diagnostic responses read passively (dtc_sniffer)
-        self._diag_resp_id = -1
+        self._diag_resp_ids: frozenset[int] = frozenset()
         if DIAG_RESPONSE_FRAME in dbc.messages():
             from plant_hil.dashboard.dtc_sniffer import DtcSniffer
 
             self._dtc_sniffer = DtcSniffer()
-            self._diag_resp_id = self._dtc_sniffer.resp_id
+            self._diag_resp_ids = frozenset(self._dtc_sniffer.resp_ids)
 
     # -- per frame ------------------------------------------------------------------------------------------------
 
     def handle(self, msg: can.Message) -> None:
         """Decode one received frame and buffer its values (flushes batches as they fill)."""
-        if msg.arbitration_id == self._diag_resp_id:
+        if msg.arbitration_id in self._diag_resp_ids:
             self._diag_response(msg)
             return
         r = self.receiver.decode(msg)
@@ -164,7 +164,7 @@ class BusListener:
         self._maybe_flush()
 
     def _diag_response(self, msg: can.Message) -> None:
-        text = self._dtc_sniffer.feed(bytes(msg.data), msg.dlc)
+        text = self._dtc_sniffer.feed(bytes(msg.data), msg.dlc, msg.arbitration_id)
         log = getattr(self.sink, "log_dtcs", None)
         if text is None or log is None:
             return
