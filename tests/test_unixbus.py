@@ -16,6 +16,7 @@ import pytest
 from ecu.comms import codec, dbc
 from ecu.comms.bus import open_bus, resolve_bus_spec
 from ecu.comms.unixbus import UnixDatagramBus
+from ecu.comms.unixbus_dir import max_dgram_qlen
 from plant_hil import data
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,26 +71,91 @@ def test_receive_own_messages_filters_and_send_timestamps(channel):
     assert t0 <= got[0].timestamp <= t1
 
 
-def test_full_receive_queue_drops_are_counted_on_both_sides(channel):
-    with UnixDatagramBus(channel) as tx, UnixDatagramBus(channel) as rx:
+def read_late(tx, rx, rounds=200):
+    """What rx receives when it reads at last, with tx flushing its backlog between its reads (tx.recv(0): the
+    sender's next receive); bounded."""
+    got = []
+    for _ in range(rounds):
+        batch = frames(rx, 0.02)
+        got += batch
+        tx.recv(0.0)
+        if not batch and not tx.stats()["tx_backlog_waiting"]:
+            break
+    return got
+
+
+@pytest.mark.parametrize("backlog", [0, 50])
+def test_full_receive_queue_drops_are_counted_on_both_sides(channel, backlog):
+    with UnixDatagramBus(channel, tx_backlog=backlog) as tx, UnixDatagramBus(channel) as rx:
         n = 500
-        for i in range(n):  # rx does not read meanwhile: its kernel queue overflows
+        for i in range(n):  # rx does not read meanwhile: its kernel queue and then tx's backlog overflow
             tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=i.to_bytes(2, "little")))
-        got = frames(rx, 0.1)
+        got = read_late(tx, rx)
         tx.send(can.Message(arbitration_id=0x11, is_extended_id=False, data=b""))  # once there is room again
         got += frames(rx, 0.1)
         st_tx, st_rx = tx.stats(), rx.stats()
     assert len(got) < n  # something was dropped ...
     assert st_tx["tx_dropped"] > 0 and len(got) + st_tx["tx_dropped"] == n + 1  # ... and counted, never silently
+    assert st_tx["tx_dropped"] == n - max_dgram_qlen() - backlog  # what neither the queue nor the backlog held
+    assert st_tx["tx_backlog_overflowed"] == (st_tx["tx_dropped"] if backlog else 0)
     assert st_rx["rx_dropped"] == st_tx["tx_dropped"]  # the receiver sees the same gaps in the sequence numbers
     seq = [int.from_bytes(m.data, "little") for m in got if m.arbitration_id == 0x10]
-    assert seq == sorted(seq)
+    assert seq == list(range(max_dgram_qlen() + backlog))  # the first ones, in order
+
+
+def test_a_receiver_that_reads_late_gets_every_frame_in_order(channel):
+    """A full receive queue is no loss: the frame waits in the sender's backlog, as in a CAN controller's TX
+    queue, and goes out at the sender's next send or receive, behind those that waited before it."""
+    with UnixDatagramBus(channel) as tx, UnixDatagramBus(channel) as rx:
+        n = 300
+        for i in range(n):  # rx does not read meanwhile
+            tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=i.to_bytes(2, "little")))
+        got = read_late(tx, rx)
+        st_tx, st_rx = tx.stats(), rx.stats()
+    assert [int.from_bytes(m.data, "little") for m in got] == list(range(n))
+    assert st_tx["tx_dropped"] == 0 and st_rx["rx_dropped"] == 0
+    assert st_tx["tx_backlog_queued"] == n - max_dgram_qlen() and st_tx["tx_backlog_peak"] == n - max_dgram_qlen()
+    assert st_tx["tx_backlog_waiting"] == 0
+
+
+def test_frames_sent_while_others_wait_go_behind_them(channel):
+    """A periodic sender (one frame a cycle) and a receiver that reads only every 25 cycles, 40 times: every frame
+    arrives, in send order, no gap; the flush is the sender's own send (no receive in between)."""
+    with UnixDatagramBus(channel) as tx, UnixDatagramBus(channel) as rx:
+        got, k = [], 0
+        for _ in range(40):
+            for _ in range(25):
+                tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=k.to_bytes(2, "little")))
+                k += 1
+            while (m := rx.recv(0.0)) is not None:
+                got.append(int.from_bytes(m.data, "little"))
+        got += [int.from_bytes(m.data, "little") for m in read_late(tx, rx)]
+        st_tx, st_rx = tx.stats(), rx.stats()
+    assert got == list(range(k))
+    assert st_tx["tx_dropped"] == 0 and st_rx["rx_dropped"] == 0 and st_tx["tx_backlog_queued"] > 0
+
+
+def test_what_waits_for_a_receiver_that_leaves_is_counted(channel):
+    with UnixDatagramBus(channel) as tx:
+        rx = UnixDatagramBus(channel)
+        for _ in range(30):
+            tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=b"x"))
+        assert tx.stats()["tx_backlog_waiting"] == 30 - max_dgram_qlen()
+        rx.shutdown()  # leaves without reading
+        deadline = time.monotonic() + 5
+        while tx.peers() and time.monotonic() < deadline:  # tx notices at its next rescan
+            time.sleep(0.03)
+            tx.recv(0.0)
+            tx.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=b""))
+        st = tx.stats()
+    assert not tx.peers()
+    assert st["tx_backlog_waiting"] == 0 and st["tx_dropped"] == 30 - max_dgram_qlen()
 
 
 def test_leaving_sender_closes_the_drop_count(channel):
     rx = UnixDatagramBus(channel)
     try:
-        tx = UnixDatagramBus(channel)
+        tx = UnixDatagramBus(channel, tx_backlog=0)
         for _i in range(100):
             tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=b"x"))
         dropped = tx.stats()["tx_dropped"]
@@ -104,6 +170,7 @@ def test_leaving_sender_closes_the_drop_count(channel):
 _JOINER = """
 import sys, time
 from ecu.comms.unixbus import UnixDatagramBus
+from ecu.comms.unixbus_dir import max_dgram_qlen
 bus = UnixDatagramBus(sys.argv[1])
 print("READY", flush=True)
 time.sleep(60)

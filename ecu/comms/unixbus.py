@@ -13,8 +13,10 @@ server to crash or to hop through). CAN semantics:
   receiver again; ``receive_own_messages=True`` adds the sender's own frames to its receive queue;
 * ``timestamp`` is the sender's ``time.time()`` at send, carried in the datagram;
 * the receive queue is the socket's kernel queue, bounded by ``/proc/sys/net/unix/max_dgram_qlen`` datagrams
-  (10 by default); a sender never blocks on a slow receiver: a frame a full queue cannot take is dropped. Drops
-  are never silent: the sender counts them per peer (``stats()["tx_dropped"]``), and every datagram carries the
+  (10 by default); a sender never blocks on a slow receiver: a frame a full queue cannot take waits in the
+  sender's transmit backlog for that receiver, as in a CAN controller's TX queue, and goes out, in order, at the
+  sender's next send or receive (``ecu.comms.unixbus_backlog``; ``tx_backlog=N`` frames per receiver, 0: none).
+  A frame that finds the backlog full is dropped. Drops are never silent: the sender counts them per peer (``stats()["tx_dropped"]``), and every datagram carries the
   sender's sequence number for that receiver, so the receiver counts the gaps (``stats()["rx_dropped"]``, per
   sender in ``rx_dropped_by_sender``; a leaving sender's last sequence number closes the count). Optionally
   ``rx_queue_size=N`` adds a reader thread and a user-space queue of N frames (for loggers that may stall; a
@@ -43,7 +45,6 @@ import contextlib
 import errno
 import os
 import secrets
-import socket
 import sys
 import threading
 import time
@@ -55,9 +56,11 @@ from can.exceptions import CanInitializationError, CanOperationError
 from can.typechecking import CanFilters
 
 from ecu.comms import unixbus_filters as filters_
+from ecu.comms.unixbus_backlog import TX_BACKLOG_FRAMES, TxBacklog
 from ecu.comms.unixbus_dir import SUFFIX, channel_dir, channel_names, max_dgram_qlen, private_dir, split_channel
 from ecu.comms.unixbus_filters import Peer, Route, Spec
-from ecu.comms.unixbus_socket import bind_socket, connect_peer, set_recv_timeout
+from ecu.comms.unixbus_peers import _RESCAN_S, PeerSet  # noqa: F401 - _RESCAN_S: also this module's
+from ecu.comms.unixbus_socket import bind_socket, set_recv_timeout
 from ecu.comms.unixbus_stats import BusCounters
 from ecu.comms.unixbus_timed import TimedTx, channel_options
 from ecu.comms.unixbus_wire import (
@@ -78,24 +81,25 @@ INTERFACE_NAME = "unixdgram"
 _HDR_SIZE = HEADER.size
 
 _READER_SWITCH_INTERVAL_S = 0.0002
-_RESCAN_S = 0.02  # how often a sender looks at the directory's mtime
-_MTIME_SETTLE_NS = 50_000_000  # a directory mtime this recent may hide a second change in the same tick
 
 
-class UnixDatagramBus(BusCounters, can.BusABC):
-    """python-can bus ``unixdgram`` (see module doc). Extra arguments: ``rx_queue_size`` (0: none)."""
+class UnixDatagramBus(PeerSet, BusCounters, can.BusABC):
+    """python-can bus ``unixdgram`` (see module doc). Extra arguments: ``rx_queue_size`` (0: none),
+    ``tx_block_s``, ``tx_backlog`` (frames per receiver; also as channel options ``?name=value``)."""
 
     _flt: Spec = None
 
     def __init__(self, channel: str = "abs", can_filters: CanFilters | None = None,
                  receive_own_messages: bool = False, rx_queue_size: int = 0, tx_block_s: float = 0.0,
-                 sndbuf_bytes: int = 4 << 20, **kwargs: Any) -> None:
+                 sndbuf_bytes: int = 4 << 20, tx_backlog: int = TX_BACKLOG_FRAMES, **kwargs: Any) -> None:
         del kwargs  # bitrate, fd, ...: accepted and ignored (no physical layer)
         self.channel = str(channel)
         name, opts = split_channel(self.channel)
         timed = channel_options(self.channel, opts)  # ValueError for what it cannot take; None: an untimed bus
         tx_block_s = float(opts.get("tx_block_s", tx_block_s))
         rx_queue_size = int(opts.get("rx_queue_size", rx_queue_size))
+        self._backlog = TxBacklog(int(opts.get("tx_backlog", tx_backlog)))
+        self._waiting = self._backlog.waiting  # non-empty: frames wait for a full receiver (flushed at send/recv)
         #: > 0: a full receive queue makes send wait up to this long for room (lossless, for lockstep runs);
         #: 0 (default): the frame is dropped for that receiver and counted (a sender never waits)
         self.tx_block_s = tx_block_s
@@ -153,78 +157,6 @@ class UnixDatagramBus(BusCounters, can.BusABC):
                                             daemon=True)
             self._reader.start()
 
-    # ------------------------------------------------------------------------------------------ peers
-    def _connect(self, name: str) -> socket.socket | None:
-        """A socket connected to participant ``name``; None (and a stale file removed) if nobody is bound."""
-        sk, stale = connect_peer(str(self.directory / name), self._sndbuf)
-        if stale:
-            filters_.unpublish(self.directory, name)
-            self.peers_removed += 1
-        return sk
-
-    def _set_peers(self, peers: dict[str, Peer]) -> None:
-        self._peers = peers
-        self._routes = {}
-
-    def _scan(self, greet: bool = False) -> None:
-        d = self.directory
-        try:
-            st_mtime = os.stat(d).st_mtime_ns
-            names = os.listdir(d)
-        except OSError as exc:
-            raise CanOperationError(f"unixdgram: bus directory {d} is gone: {exc}") from exc
-        self._dir_mtime = st_mtime if time.time_ns() - st_mtime > _MTIME_SETTLE_NS else -1
-        old = self._peers
-        fresh: dict[str, Peer] = {}
-        new = []
-        listed = set(names)
-        for gone in [n for n in self._stalled if n not in listed]:
-            del self._stalled[gone]
-        for n in names:
-            if n.endswith(SUFFIX) and n != self._name and n not in self._stalled:
-                spec = filters_.read_published(d, n, listed)
-                peer = old.get(n)
-                if peer is None:
-                    sk = self._connect(n)
-                    if sk is None:
-                        continue
-                    peer = Peer(n, sk, spec)
-                    new.append(n)
-                peer.spec = spec
-                fresh[n] = peer
-        for n, peer in old.items():
-            if n not in fresh:
-                self.peers_removed += 1
-                peer.sock.close()
-        self._set_peers(fresh)
-        if greet or new:
-            for n in (list(fresh) if greet else new):
-                self._control_send(HELLO, n)
-
-    def _maybe_rescan(self, now: float) -> None:
-        self._next_scan = now + _RESCAN_S
-        try:
-            m = os.stat(self.directory).st_mtime_ns
-        except OSError:
-            m = -2
-        if m != self._dir_mtime:
-            self._scan()
-
-    def _remove_peer(self, name: str, unlink: bool) -> None:
-        peers = dict(self._peers)
-        peer = peers.pop(name, None)
-        if peer is None:
-            return
-        peer.sock.close()
-        self._set_peers(peers)
-        self.peers_removed += 1
-        if unlink:
-            try:
-                os.unlink(self.directory / name)  # nobody is bound to it: a crashed participant's socket file
-            except OSError:
-                pass
-            filters_.unpublish(self.directory, name)
-
     def _control_send(self, kind: int, name: str) -> bool:
         """Send a control datagram (HELLO) with the peer's next sequence number; a full queue loses it (counted
         apart from frames)."""
@@ -252,6 +184,8 @@ class UnixDatagramBus(BusCounters, can.BusABC):
             ts = time.time() - (time.monotonic_ns() - deliver_ns) * 1e-9
         if ts >= self._next_scan:
             self._maybe_rescan(ts)
+        if self._waiting:
+            self._flush()
         arb, ext = msg.arbitration_id, msg.is_extended_id
         key = arb | 1 << 31 if ext else arb
         to, skipped, stalled = self._routes.get(key) or filters_.cache_route(
@@ -264,6 +198,10 @@ class UnixDatagramBus(BusCounters, can.BusABC):
             seq = peer.seq
             peer.seq = (seq + 1) & 0xFFFFFFFF
             SEQ.pack_into(datagram, SEQ_AT, seq)
+            if peer.backlog:  # frames wait for this receiver: this one goes behind them (send order)
+                if not self._backlog.push(peer, datagram):
+                    self.tx_dropped[peer.name] += 1
+                continue
             try:
                 peer.send(datagram)
             except OSError as exc:
@@ -285,15 +223,24 @@ class UnixDatagramBus(BusCounters, can.BusABC):
         """A fan-out send failed: a full queue drops the frame (counted) unless ``tx_block_s`` lets it wait for
         room; a dead or gone peer is removed."""
         if isinstance(exc, BlockingIOError) or exc.errno == errno.EAGAIN:
-            if self.tx_block_s > 0 and self._send_waiting(name, datagram):
+            if self.tx_block_s > 0:
+                if not self._send_waiting(name, datagram):
+                    self.tx_dropped[name] += 1
                 return
-            self.tx_dropped[name] += 1
+            peer = self._peers.get(name)
+            if peer is None or not self._backlog.push(peer, datagram):
+                self.tx_dropped[name] += 1
         elif exc.errno in (errno.ECONNREFUSED, errno.ECONNRESET, errno.ENOTCONN, errno.EPIPE):
             self._remove_peer(name, unlink=True)  # the participant is gone (crashed: its file is stale)
         elif exc.errno in (errno.ENOENT, errno.ENOTDIR):
             self._remove_peer(name, unlink=False)
         else:
             raise CanOperationError(f"unixdgram: send to {self.directory / name} failed: {exc}") from exc
+
+    def _flush(self) -> None:
+        """Send what waits in the backlog (no wait); a receiver that turned out to be gone is removed."""
+        for peer, exc in self._backlog.flush():
+            self._send_error(peer.name, exc, b"")  # not EAGAIN: removes the peer (its backlog counted) or raises
 
     def _send_waiting(self, name: str, datagram: bytes | bytearray) -> bool:
         """Wait for room (poll on the connected socket: the kernel wakes it when that receiver's queue has room).
@@ -407,6 +354,8 @@ class UnixDatagramBus(BusCounters, can.BusABC):
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """python-can ``recv`` (same contract); without a local queue (no reader thread, no own frames waiting)
         it reads the socket directly and applies the filters here."""
+        if self._waiting:
+            self._flush()
         if self._rxq is not None or self._own:
             return super().recv(timeout)
         return self._read_one(timeout, self._flt)
@@ -469,12 +418,17 @@ class UnixDatagramBus(BusCounters, can.BusABC):
         filters_.unpublish(self.directory, self._name)
         for peer in list(self._peers.values()):
             try:
-                peer.sock.settimeout(0.2)  # a full queue gets a moment to take the last word
+                end = time.monotonic() + 0.2  # a full queue gets a moment to take what waits and the last word
+                while peer.backlog:
+                    peer.sock.settimeout(max(end - time.monotonic(), 1e-3))
+                    peer.sock.send(peer.backlog[0])
+                    peer.backlog.popleft()
+                peer.sock.settimeout(max(end - time.monotonic(), 1e-3))
                 peer.sock.send(HEADER.pack(BYE, 0, 0, 0, 0, time.time(), self._id, peer.seq))
             except OSError:
                 pass
             peer.sock.close()
-        self._set_peers({})
+        self._set_peers({})  # what could not go out is counted
         with contextlib.suppress(OSError):
             os.unlink(self.path)
         if self.timed is not None:

@@ -18,6 +18,7 @@ from one rescan interval after the change on; until then a sender may still send
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import os
@@ -111,9 +112,10 @@ def read_published(directory: Path, sock_name: str, names: Iterable[str]) -> Spe
 
 class Peer:
     """A participant this bus sends to: its socket (connected), its published filters and the sequence number of
-    the next frame sent to it (per peer: a frame its filters reject is no gap at the receiver)."""
+    the next frame sent to it (per peer: a frame its filters reject is no gap at the receiver), and the frames
+    that wait for room in its queue (``ecu.comms.unixbus_backlog``)."""
 
-    __slots__ = ("name", "sock", "send", "seq", "spec")
+    __slots__ = ("name", "sock", "send", "seq", "spec", "backlog")
 
     def __init__(self, name: str, sock: socket.socket, spec: Spec) -> None:
         self.name = name
@@ -121,6 +123,7 @@ class Peer:
         self.send: Callable[[Any], int] = sock.send
         self.seq = 0
         self.spec = spec
+        self.backlog: collections.deque[bytes] = collections.deque()
 
 
 #: a route: the peers a frame goes to, how many peers' filters reject it, the stalled peers that would take it

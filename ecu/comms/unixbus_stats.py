@@ -6,6 +6,7 @@ from __future__ import annotations
 import collections
 from typing import Any
 
+from ecu.comms.unixbus_backlog import TxBacklog
 from ecu.comms.unixbus_dir import max_dgram_qlen
 from ecu.comms.unixbus_filters import Peer, Spec
 from ecu.comms.unixbus_timed import TimedTx
@@ -18,6 +19,7 @@ class BusCounters:
     _stalled: dict[str, Spec]
     _id: int
     tx_block_s: float
+    _backlog: TxBacklog
     timed: TimedTx | None
 
     def _init_counters(self) -> None:
@@ -57,7 +59,7 @@ class BusCounters:
                 "peers": len(self._peers), "peers_removed": self.peers_removed, "tx_filtered": self.tx_filtered,
                 "peers_filtering": sum(p.spec is not None for p in self._peers.values()),
                 "tx_control_dropped": self.tx_control_dropped, "tx_waited": self.tx_waited,
-                "tx_block_s": self.tx_block_s,
+                "tx_block_s": self.tx_block_s, **self._backlog.report(),
                 "receive_queue_datagrams": max_dgram_qlen(), "id": f"{self._id:08x}",
                 "wire": self.timed.report() if self.timed is not None else None}
 
