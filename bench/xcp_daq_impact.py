@@ -77,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--speed-mps", type=float, default=55.0)
     p.add_argument("--no-timed", action="store_true", help="skip the run on the timed bus")
+    p.add_argument("--bus", default="unixdgram",
+                   help="the runs' bus (e.g. 'unixdgram:?tx_backlog=0': no transmit backlog, a full queue drops)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--master-policy", choices=("batch", "normal"), default="normal",
                    help="the DAQ master's scheduling policy (bench/xcp_daq_master.py --policy)")
@@ -89,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for i in range(a.pairs):
         for daq in ((False, True) if i % 2 == 0 else (True, False)):
-            rows.append(one_run(scen, work / f"run{len(rows)}", daq, "unixdgram", a.master_policy))
+            rows.append(one_run(scen, work / f"run{len(rows)}", daq, a.bus, a.master_policy))
             print(json.dumps(rows[-1]), flush=True)
     timed = None if a.no_timed else one_run(scen, work / "timed", True, "unixdgram:?bitrate=1000000", a.master_policy)
     if timed:

@@ -24,7 +24,7 @@ from ecu.comms.frame_time import BitTiming
 
 TIMING_OPTIONS = ("bitrate", "data_bitrate", "sample_point", "data_sample_point", "wire", "untimed_ids")
 #: every option a unixdgram channel takes (``NAME?key=value&...``; the first two: ``ecu.comms.unixbus``)
-CHANNEL_OPTIONS = ("tx_block_s", "rx_queue_size", *TIMING_OPTIONS)
+CHANNEL_OPTIONS = ("tx_block_s", "tx_backlog", "rx_queue_size", *TIMING_OPTIONS)
 WIRE_MODES = ("delay", "count")
 
 
