@@ -47,13 +47,14 @@ def scenario(folder: Path, seconds: float, speed_mps: float) -> Path:
     return path
 
 
-def one_run(scen: Path, out: Path, daq: bool, bus: str, policy: str = "normal") -> dict:
+def one_run(scen: Path, out: Path, daq: bool, bus: str, policy: str = "normal", rx_poll_s: float = 0.0) -> dict:
     from plant_hil.runs.runner import RunOptions, run
 
     out.mkdir(parents=True, exist_ok=True)
     stats_path = out / "xcp_daq.json"
     extra = [("xcp_daq", [str(REPO / "bench" / "xcp_daq_master.py"), "--bus", "{bus}", "--scenario", str(scen),
-                          "--out", str(stats_path), "--policy", policy])] if daq else []
+                          "--out", str(stats_path), "--policy", policy,
+                          "--rx-poll-s", str(rx_poll_s)])] if daq else []
     t0 = time.monotonic()
     summary = run(RunOptions(scenario_path=scen, out=out, mode="realtime", bus=bus, figures=False, progress=False,
                              record=False, extra_nodes=extra))
@@ -82,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--master-policy", choices=("batch", "normal"), default="normal",
                    help="the DAQ master's scheduling policy (bench/xcp_daq_master.py --policy)")
+    p.add_argument("--master-rx-poll-s", type=float, default=0.0,
+                   help="> 0: the master's bus reader polls its socket this often instead of waking per DTO")
     a = p.parse_args(argv)
     from ecu.xcp.bus_budget import worst_load_with_daq
 
@@ -91,9 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for i in range(a.pairs):
         for daq in ((False, True) if i % 2 == 0 else (True, False)):
-            rows.append(one_run(scen, work / f"run{len(rows)}", daq, a.bus, a.master_policy))
+            rows.append(one_run(scen, work / f"run{len(rows)}", daq, a.bus, a.master_policy, a.master_rx_poll_s))
             print(json.dumps(rows[-1]), flush=True)
-    timed = None if a.no_timed else one_run(scen, work / "timed", True, "unixdgram:?bitrate=1000000", a.master_policy)
+    timed = None if a.no_timed else one_run(scen, work / "timed", True, "unixdgram:?bitrate=1000000", a.master_policy,
+                                            a.master_rx_poll_s)
     if timed:
         print(json.dumps(timed), flush=True)
 

@@ -51,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration-s", type=float, default=600.0)
     p.add_argument("--policy", choices=("batch", "normal"), default="normal",
                    help="batch: the master's threads at SCHED_BATCH (tests/xcp_master.yielding_cpu), normal: as started")
+    p.add_argument("--rx-poll-s", type=float, default=0.0,
+                   help="> 0: the master's bus reader empties its socket this often (unixdgram rx_poll_s)")
     a = p.parse_args(argv)
     from pyxcp.types import XcpTimeoutError
     from xcp_master import Keep, daq_list, lost_and_late, master, yielding_cpu
@@ -70,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     while not secret_path().exists() and time.monotonic() - t0 < 60:  # the ECU creates it at its start
         time.sleep(0.1)
     stats["policy"] = a.policy
-    with yielding_cpu(a.policy == "batch"), master(a.bus, load_secret(), policy=daq) as x:
+    stats["rx_poll_s"] = a.rx_poll_s
+    with yielding_cpu(a.policy == "batch"), master(a.bus, load_secret(), policy=daq, rx_poll_s=a.rx_poll_s) as x:
         x.transport.timeout = 500_000_000  # ns: retry CONNECT every 0.5 s until the ECU is up
         while not stop() and time.monotonic() - t0 < 60:
             try:

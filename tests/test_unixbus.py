@@ -438,3 +438,30 @@ def test_generic_python_can_path_opens_interfaces_by_name(tmp_path, monkeypatch)
     for spec in ("pcan:PCAN_USBBUS1", "kvaser:0"):
         with pytest.raises(can.CanInitializationError, match=spec.split(":")[0]):
             open_bus(spec)
+
+
+def test_a_polling_reader_gets_every_frame_in_order(channel):
+    """rx_poll_s: the reader thread empties its socket every poll instead of waiting on it; a burst longer than
+    the socket queue between two polls waits in the sender's backlog, and every frame arrives, in order."""
+    with UnixDatagramBus(channel, rx_queue_size=1000, rx_poll_s=0.01) as rx, UnixDatagramBus(channel) as tx:
+        assert rx.rx_poll_s == 0.01
+        n, got = 200, []
+        for i in range(n):
+            tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=i.to_bytes(2, "little")))
+            if i % 50 == 49:
+                time.sleep(0.03)  # a few polls: the reader takes what the queue holds, tx's next send the rest
+        deadline = time.monotonic() + 10
+        while len(got) < n and time.monotonic() < deadline:
+            tx.recv(0.0)  # the sender's receive flushes its backlog as the reader makes room
+            got += [int.from_bytes(m.data, "little") for m in frames(rx, 0.02)]
+        st_tx, st_rx = tx.stats(), rx.stats()
+    assert got == list(range(n))
+    assert st_tx["tx_backlog_queued"] > 0 and st_tx["tx_dropped"] == 0 and st_rx["rx_dropped"] == 0
+
+
+def test_channel_options_name_the_backlog_and_the_poll(channel):
+    with UnixDatagramBus(channel + "?tx_backlog=7&rx_queue_size=10&rx_poll_s=0.002") as bus:
+        st = bus.stats()
+        assert st["tx_backlog_frames"] == 7 and bus.rx_poll_s == 0.002
+    with pytest.raises(ValueError, match="tx_backlog"):
+        UnixDatagramBus(channel, tx_backlog=-1)

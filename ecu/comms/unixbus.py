@@ -23,6 +23,8 @@ server to crash or to hop through). CAN semantics:
   frame a full queue cannot take is dropped and counted: ``rx_queue_dropped``, per sender in
   ``rx_queue_dropped_by_sender``; it costs a thread hand-off per frame, so the real-time nodes do not use it;
   it lowers the process's ``sys.setswitchinterval`` to 0.2 ms so that the thread gets the GIL in time).
+  ``rx_poll_s=S`` with it: the thread empties the socket every S seconds instead of waiting on it, as a USB CAN
+  adapter hands over its frames once per poll, so that a sender's frame wakes no one (its send is cheaper).
   ``tx_block_s=S`` instead makes a sender wait up to S seconds for room (poll on the connected socket) before
   it drops: lossless, for lockstep runs, where the run may go at the pace of its slowest participant. A peer
   that takes nothing for a whole wait has stopped reading (a hung logger): the sender drops it for good (it is
@@ -91,13 +93,15 @@ class UnixDatagramBus(PeerSet, BusCounters, can.BusABC):
 
     def __init__(self, channel: str = "abs", can_filters: CanFilters | None = None,
                  receive_own_messages: bool = False, rx_queue_size: int = 0, tx_block_s: float = 0.0,
-                 sndbuf_bytes: int = 4 << 20, tx_backlog: int = TX_BACKLOG_FRAMES, **kwargs: Any) -> None:
+                 sndbuf_bytes: int = 4 << 20, tx_backlog: int = TX_BACKLOG_FRAMES, rx_poll_s: float = 0.0,
+                 **kwargs: Any) -> None:
         del kwargs  # bitrate, fd, ...: accepted and ignored (no physical layer)
         self.channel = str(channel)
         name, opts = split_channel(self.channel)
         timed = channel_options(self.channel, opts)  # ValueError for what it cannot take; None: an untimed bus
         tx_block_s = float(opts.get("tx_block_s", tx_block_s))
         rx_queue_size = int(opts.get("rx_queue_size", rx_queue_size))
+        self.rx_poll_s = float(opts.get("rx_poll_s", rx_poll_s))  # > 0: the reader thread polls (rx_queue_size)
         self._backlog = TxBacklog(int(opts.get("tx_backlog", tx_backlog)))
         self._waiting = self._backlog.waiting  # non-empty: frames wait for a full receiver (flushed at send/recv)
         #: > 0: a full receive queue makes send wait up to this long for room (lossless, for lockstep runs);
@@ -389,14 +393,17 @@ class UnixDatagramBus(PeerSet, BusCounters, can.BusABC):
     def _reader_loop(self) -> None:
         rxq = self._rxq  # the reader thread runs only with a receive queue (set once, before it starts)
         assert rxq is not None
+        poll_s = self.rx_poll_s
         while not self._is_shutdown:
             try:
-                m = self._read_one(0.1, self._flt)  # python-can checks again: the same filters
+                m = self._read_one(0.0 if poll_s > 0 else 0.1, self._flt)  # python-can checks again: the same filters
             except CanOperationError:
                 if self._is_shutdown:
                     return
                 raise
             if m is None:
+                if poll_s > 0:
+                    time.sleep(poll_s)  # not waiting on the socket: no sender wakes this thread
                 continue
             with self._rx_cond:
                 if len(rxq) >= self._rxq_max:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import threading
 
 from ecu.comms.unixbus_filters import Peer
+from ecu.typed_config import ConfigError
 
 #: Frames that may wait per receiver before a new one is dropped. Source: the transmit queue length
 #: (``txqueuelen``) of 1000 frames that SocketCAN set-ups give a CAN interface for bursty senders (the kernel's
@@ -35,7 +36,7 @@ class TxBacklog:
 
     def __init__(self, limit: int = TX_BACKLOG_FRAMES) -> None:
         if limit < 0:
-            raise ValueError(f"unixdgram: tx_backlog={limit}; expected 0 (none) or a number of frames")
+            raise ConfigError("unixdgram", "tx_backlog", "0 (no backlog) or a number of frames per receiver", limit)
         self.limit = int(limit)
         #: the receivers that have frames waiting (by file name); empty on the path where nothing waits
         self.waiting: dict[str, Peer] = {}

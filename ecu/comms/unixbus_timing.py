@@ -24,7 +24,7 @@ from ecu.comms.frame_time import BitTiming
 
 TIMING_OPTIONS = ("bitrate", "data_bitrate", "sample_point", "data_sample_point", "wire", "untimed_ids")
 #: every option a unixdgram channel takes (``NAME?key=value&...``; the first two: ``ecu.comms.unixbus``)
-CHANNEL_OPTIONS = ("tx_block_s", "tx_backlog", "rx_queue_size", *TIMING_OPTIONS)
+CHANNEL_OPTIONS = ("tx_block_s", "tx_backlog", "rx_queue_size", "rx_poll_s", *TIMING_OPTIONS)
 WIRE_MODES = ("delay", "count")
 
 
@@ -185,7 +185,7 @@ def check_bus_options(spec: str) -> None:
     if unknown:
         raise ValueError(f"unixdgram: unknown channel option(s) {unknown} in {spec!r} "
                          f"(known: {', '.join(CHANNEL_OPTIONS)})")
-    for key in ("tx_block_s", "rx_queue_size"):
+    for key in ("tx_block_s", "tx_backlog", "rx_queue_size", "rx_poll_s"):
         if key in opts:
             try:
                 float(opts[key])
