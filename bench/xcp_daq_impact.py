@@ -5,8 +5,9 @@ N pairs of real-time bus runs (`abs-hil run` on the rig's default bus, a long ic
 the time), without and with an extra node (bench/xcp_daq_master.py: pyxcp, the DAQ lists started as soon as the
 ECU answers), the two kinds alternating so that slow drifts of the machine's load hit both alike. Per run: the
 ECU cycle's execution time p50 / p99 and wake lateness p99 (timing.json), the DAQ samples lost or out of order
-at the master; per kind the median over the runs and the ratio with/without DAQ (the issue's target: p50 at most
-+15 %). Then one run with DAQ on the timed bus at the DBC's bit rate (`unixdgram:?bitrate=1000000`): the measured
+at the master (whose bus reader empties its socket every 2 ms, ``--master-rx-poll-s``, as a USB CAN adapter
+hands over its frames); per kind the median over the runs and the ratio with/without DAQ (the issue's target:
+p50 at most +15 %). Then one run with DAQ on the timed bus at the DBC's bit rate (`unixdgram:?bitrate=1000000`): the measured
 bus load and the frames over their response-time bound, beside the analysis' worst case (ecu.xcp.bus_budget).
 
     .venv/bin/python bench/xcp_daq_impact.py                         # 2 pairs of 60 s + the timed run
@@ -83,8 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--master-policy", choices=("batch", "normal"), default="normal",
                    help="the DAQ master's scheduling policy (bench/xcp_daq_master.py --policy)")
-    p.add_argument("--master-rx-poll-s", type=float, default=0.0,
-                   help="> 0: the master's bus reader polls its socket this often instead of waking per DTO")
+    p.add_argument("--master-rx-poll-s", type=float, default=0.002,
+                   help="the master's bus reader empties its socket this often (a USB CAN adapter's poll) instead "
+                        "of waking for each DTO; 0: it waits on its socket")
     a = p.parse_args(argv)
     from ecu.xcp.bus_budget import worst_load_with_daq
 

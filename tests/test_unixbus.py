@@ -79,7 +79,7 @@ def read_late(tx, rx, rounds=200):
         batch = frames(rx, 0.02)
         got += batch
         tx.recv(0.0)
-        if not batch and not tx.stats()["tx_backlog_waiting"]:
+        if not batch and not tx.stats().get("tx_backlog_waiting"):
             break
     return got
 
@@ -444,7 +444,6 @@ def test_a_polling_reader_gets_every_frame_in_order(channel):
     """rx_poll_s: the reader thread empties its socket every poll instead of waiting on it; a burst longer than
     the socket queue between two polls waits in the sender's backlog, and every frame arrives, in order."""
     with UnixDatagramBus(channel, rx_queue_size=1000, rx_poll_s=0.01) as rx, UnixDatagramBus(channel) as tx:
-        assert rx.rx_poll_s == 0.01
         n, got = 200, []
         for i in range(n):
             tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=i.to_bytes(2, "little")))
@@ -457,6 +456,7 @@ def test_a_polling_reader_gets_every_frame_in_order(channel):
         st_tx, st_rx = tx.stats(), rx.stats()
     assert got == list(range(n))
     assert st_tx["tx_backlog_queued"] > 0 and st_tx["tx_dropped"] == 0 and st_rx["rx_dropped"] == 0
+    assert rx.rx_poll_s == 0.01
 
 
 def test_channel_options_name_the_backlog_and_the_poll(channel):
