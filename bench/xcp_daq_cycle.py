@@ -8,7 +8,7 @@ filters take BrakePressureCmd and a "master" whose filters take XcpRes (what pyx
 bit on the 1 ms event, 8 x 16 bit on the 10 ms event, timestamps on; ecu.xcp.bus_budget.ISSUE_DAQ), configured
 straight on the slave's DAQ processor; then one run with DAQ under cProfile, its top functions by own time.
 
-Usage: .venv/bin/python bench/xcp_daq_cycle.py [--rounds 3] [--profile-top 15] [--json F]
+Usage: .venv/bin/python bench/xcp_daq_cycle.py [--rounds 3] [--profile-top 15] [--json F] [--master-rx-poll-s 0.002]
 """
 
 from __future__ import annotations
@@ -144,12 +144,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--profile-top", type=int, default=15)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--master-rx-poll-s", type=float, default=0.0,
+                   help="> 0: the XcpRes listener's bus reader empties its socket this often (unixdgram rx_poll_s) "
+                        "instead of waiting on it, so that a DTO wakes no one")
     a = p.parse_args(argv)
     folder = Path(tempfile.mkdtemp(prefix="xcp_daq_cycle"))
     spec = f"unixdgram:{folder / 'bus'}"
-    listeners = [subprocess.Popen([sys.executable, "-c", _DRAIN.format(repo=str(_REPO), spec=spec, frame=f)],
+    poll = f"?rx_queue_size=100000&rx_poll_s={a.master_rx_poll_s}" if a.master_rx_poll_s > 0 else ""
+    listeners = [subprocess.Popen([sys.executable, "-c", _DRAIN.format(repo=str(_REPO), spec=spec + opts, frame=f)],
                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-                 for f in ("BrakePressureCmd", "XcpRes")]
+                 for f, opts in (("BrakePressureCmd", ""), ("XcpRes", poll))]
     rows = []
     try:
         for lp in listeners:
