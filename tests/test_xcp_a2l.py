@@ -1,4 +1,5 @@
-"""The A2L `abs-hil a2l` writes: it parses with pya2ldb (its IF_DATA against the XCP A2ML pya2ldb ships), it
+"""The A2L `abs-hil a2l` writes: it parses with pya2ldb (its IF_DATA by the A2ML block the file carries, which
+reads it as the XCP A2ML pya2ldb ships does), it
 describes what the ECU's slave serves (the same MEASUREMENTs and CHARACTERISTICs, XCP_ON_CAN with the DBC's
 identifiers), and every MEASUREMENT / CHARACTERISTIC address, read by SHORT_UPLOAD from the slave and converted
 with the A2L's own COMPU_METHOD, is the value the ECU holds."""
@@ -53,14 +54,25 @@ def expected_value(app, name: str) -> float:
                   "torque_cmd": [c.torque_cmd_nm for c in four.cores]}[m.group(1)][w])
 
 
-def load(path: Path):
-    """pya2ldb's database of the A2L, with the XCP A2ML of pya2ldb's examples spliced in for IF_DATA."""
+def load(path: Path, vendor_aml: bool = False):
+    """pya2ldb's database of the A2L; ``vendor_aml``: with its own A2ML block replaced by the XCP A2ML of
+    pya2ldb's examples (what a tool that brings its own schema reads it with)."""
+    if not vendor_aml:
+        return pya2l.import_a2l(str(path), in_memory=True, progress_bar=False, remove_existing=True,
+                                loglevel="ERROR")
     aml = (Path(pya2l.__file__).parent / "examples" / "vector.aml").read_text()
-    text = re.sub(r"(/begin MODULE [^\n]*\n)", lambda m: m.group(1) + aml + "\n", path.read_text(), count=1)
-    with_aml = path.with_name(path.stem + "_aml.a2l")
+    text, n = re.subn(r"/begin A2ML.*?/end A2ML", lambda m: aml, path.read_text(), count=1, flags=re.DOTALL)
+    assert n == 1
+    with_aml = path.with_name(path.stem + "_vendor_aml.a2l")
     with_aml.write_text(text)
     return pya2l.import_a2l(str(with_aml), in_memory=True, progress_bar=False, remove_existing=True,
                             loglevel="ERROR")
+
+
+def if_data(db) -> list[dict]:
+    """Every IF_DATA section of the A2L, parsed by the database's A2ML."""
+    parser = IfDataParser(db, loglevel="ERROR")
+    return [parser.parse(item.raw) for item in db.query(model.IfData).all()]
 
 
 def check(db, app, node) -> None:
@@ -68,10 +80,10 @@ def check(db, app, node) -> None:
     image = slave.image
     assert {m.name for m in db.query(model.Measurement).all()} == {q.name for q in image.measurements}
     assert {c.name for c in db.query(model.Characteristic).all()} == {q.name for q in image.characteristics}
+    assert "struct Protocol_Layer" in db.query(model.AMLSection).first().text  # the file's own A2ML
     xcp = {}
-    parser = IfDataParser(db, loglevel="ERROR")
-    for item in db.query(model.IfData).all():
-        for block in parser.parse(item.raw)["XCP"]:
+    for parsed in if_data(db):
+        for block in parsed["XCP"]:
             xcp.update(block)
     can = xcp["XCP_ON_CAN"][0][1]
     assert can["CAN_ID_MASTER"] == dbc.frame_id("XcpCmd") and can["CAN_ID_SLAVE"] == dbc.frame_id("XcpRes")
@@ -135,3 +147,14 @@ def test_get_id_names_the_a2l(tmp_path, scenario):
     main(["a2l", scenario, "--out", str(out)])
     assert re.search(r"/begin PROJECT (\w+)", out.read_text()).group(1) == ("abs_ecu" if scenario == "paper"
                                                                              else "abs_ecu_4w")
+
+
+@pytest.mark.parametrize("scenario", ["paper", "paper_4w"])
+def test_the_a2ml_block_reads_if_data_as_the_standard_xcp_a2ml_does(tmp_path, scenario):
+    """IF_DATA parsed by the A2L's own A2ML equals the parse by the XCP A2ML a tool brings (pya2ldb's example
+    of Vector's): every section, every value (the segment's pages, the protocol layer, DAQ, XCP_ON_CAN)."""
+    out = tmp_path / "x.a2l"
+    assert main(["a2l", scenario, "--out", str(out)]) == 0
+    own, vendor = if_data(load(out)), if_data(load(out, vendor_aml=True))
+    assert own == vendor
+    assert len(own) == 2 and all(section["XCP"] for section in own)

@@ -13,6 +13,7 @@ from typing import Any
 
 from ecu.comms import dbc
 from ecu.diag.description import Description
+from ecu.xcp.a2ml import a2ml
 from ecu.xcp.config import XcpConfig
 from ecu.xcp.daq import MAX_DTO, MAX_ODT_ENTRY_SIZE
 from ecu.xcp.memory import CAL_BASE, ID_BASE, MEAS_BASE, MemoryImage, Quantity
@@ -69,6 +70,7 @@ def render(app: Any, image: MemoryImage, config: XcpConfig, texts: dict[str, str
     w("  /end HEADER")
     kind = "four-channel" if hasattr(app, "abs4") else "quarter-car"
     w(f"  /begin MODULE {name} {_text(f'ABS ECU, {kind}, XCP on CAN')}")
+    out.extend("    " + line for line in a2ml(OPTIONAL_CMDS))  # the schema of the IF_DATA XCP below
     # ---------------------------------------------------------------- MOD_PAR: memory segments
     w(f"    /begin MOD_PAR {_text('ABS ECU emulator')}")
     w(f"      VERSION {_text(texts.get('ascii', ''))}")
