@@ -16,9 +16,10 @@ server to crash or to hop through). CAN semantics:
   (10 by default); a sender never blocks on a slow receiver: a frame a full queue cannot take waits in the
   sender's transmit backlog for that receiver, as in a CAN controller's TX queue, and goes out, in order, at the
   sender's next send or receive (``ecu.comms.unixbus_backlog``; ``tx_backlog=N`` frames per receiver, 0: none).
-  A frame that finds the backlog full is dropped. Drops are never silent: the sender counts them per peer (``stats()["tx_dropped"]``), and every datagram carries the
-  sender's sequence number for that receiver, so the receiver counts the gaps (``stats()["rx_dropped"]``, per
-  sender in ``rx_dropped_by_sender``; a leaving sender's last sequence number closes the count). Optionally
+  A frame that finds the backlog full is dropped. Drops are never silent: the sender counts them per peer
+  (``stats()["tx_dropped"]``), and every datagram carries the sender's sequence number for that receiver, so
+  the receiver counts the gaps (``stats()["rx_dropped"]``, per sender in ``rx_dropped_by_sender``; a leaving
+  sender's last sequence number closes the count). Optionally
   ``rx_queue_size=N`` adds a reader thread and a user-space queue of N frames (for loggers that may stall; a
   frame a full queue cannot take is dropped and counted: ``rx_queue_dropped``, per sender in
   ``rx_queue_dropped_by_sender``; it costs a thread hand-off per frame, so the real-time nodes do not use it;
@@ -105,7 +106,7 @@ class UnixDatagramBus(PeerSet, BusCounters, can.BusABC):
         self._backlog = TxBacklog(int(opts.get("tx_backlog", tx_backlog)))
         self._waiting = self._backlog.waiting  # non-empty: frames wait for a full receiver (flushed at send/recv)
         #: > 0: a full receive queue makes send wait up to this long for room (lossless, for lockstep runs);
-        #: 0 (default): the frame is dropped for that receiver and counted (a sender never waits)
+        #: 0 (default): the frame waits in the transmit backlog (a sender never waits)
         self.tx_block_s = tx_block_s
         self._sndbuf = int(sndbuf_bytes)
         self.directory = channel_dir(name)
@@ -224,8 +225,8 @@ class UnixDatagramBus(PeerSet, BusCounters, can.BusABC):
                 self._own.append(own)
 
     def _send_error(self, name: str, exc: OSError, datagram: bytes | bytearray) -> None:
-        """A fan-out send failed: a full queue drops the frame (counted) unless ``tx_block_s`` lets it wait for
-        room; a dead or gone peer is removed."""
+        """A fan-out send failed: a full queue puts the frame in that receiver's backlog (dropped and counted if
+        the backlog is full), or with ``tx_block_s`` makes it wait for room; a dead or gone peer is removed."""
         if isinstance(exc, BlockingIOError) or exc.errno == errno.EAGAIN:
             if self.tx_block_s > 0:
                 if not self._send_waiting(name, datagram):
