@@ -465,3 +465,34 @@ def test_channel_options_name_the_backlog_and_the_poll(channel):
         assert st["tx_backlog_frames"] == 7 and bus.rx_poll_s == 0.002
     with pytest.raises(ValueError, match="tx_backlog"):
         UnixDatagramBus(channel, tx_backlog=-1)
+
+
+def test_backlog_flushed_by_a_receiving_thread_keeps_order(channel):
+    """A master sends from one thread and receives in another (pyxcp): both flush the backlog; under one lock,
+    so that no frame is sent twice, skipped or reordered."""
+    import threading
+
+    with UnixDatagramBus(channel) as tx, UnixDatagramBus(channel) as rx:
+        done = threading.Event()
+
+        def receiving() -> None:
+            for _ in range(20_000):  # bounded: the sender is done long before
+                if done.is_set():
+                    return
+                tx.recv(0.0005)
+
+        t = threading.Thread(target=receiving)
+        t.start()
+        n, got = 600, []
+        try:
+            for i in range(n):
+                tx.send(can.Message(arbitration_id=0x10, is_extended_id=False, data=i.to_bytes(2, "little")))
+                if i % 20 == 0:  # rx reads now and then: the queue fills and empties
+                    got += [int.from_bytes(m.data, "little") for m in frames(rx, 0.0)]
+        finally:
+            done.set()
+            t.join(10)
+        got += [int.from_bytes(m.data, "little") for m in read_late(tx, rx)]
+        st_tx, st_rx = tx.stats(), rx.stats()
+    assert got == list(range(n))
+    assert st_tx["tx_dropped"] == 0 and st_rx["rx_dropped"] == 0 and st_tx["tx_backlog_queued"] > 0
