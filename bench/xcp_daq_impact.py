@@ -5,8 +5,9 @@ N pairs of real-time bus runs (`abs-hil run` on the rig's default bus, a long ic
 the time), without and with an extra node (bench/xcp_daq_master.py: pyxcp, the DAQ lists started as soon as the
 ECU answers), the two kinds alternating so that slow drifts of the machine's load hit both alike. Per run: the
 ECU cycle's execution time p50 / p99 and wake lateness p99 (timing.json), the DAQ samples lost or out of order
-at the master; per kind the median over the runs and the ratio with/without DAQ (the issue's target: p50 at most
-+15 %). Then one run with DAQ on the timed bus at the DBC's bit rate (`unixdgram:?bitrate=1000000`): the measured
+at the master (whose bus reader empties its socket every 2 ms, ``--master-rx-poll-s``, as a USB CAN adapter
+hands over its frames); per kind the median over the runs and the ratio with/without DAQ (the issue's target:
+p50 at most +15 %). Then one run with DAQ on the timed bus at the DBC's bit rate (`unixdgram:?bitrate=1000000`): the measured
 bus load and the frames over their response-time bound, beside the analysis' worst case (ecu.xcp.bus_budget).
 
     .venv/bin/python bench/xcp_daq_impact.py                         # 2 pairs of 60 s + the timed run
@@ -47,13 +48,14 @@ def scenario(folder: Path, seconds: float, speed_mps: float) -> Path:
     return path
 
 
-def one_run(scen: Path, out: Path, daq: bool, bus: str, policy: str = "normal") -> dict:
+def one_run(scen: Path, out: Path, daq: bool, bus: str, policy: str = "normal", rx_poll_s: float = 0.0) -> dict:
     from plant_hil.runs.runner import RunOptions, run
 
     out.mkdir(parents=True, exist_ok=True)
     stats_path = out / "xcp_daq.json"
     extra = [("xcp_daq", [str(REPO / "bench" / "xcp_daq_master.py"), "--bus", "{bus}", "--scenario", str(scen),
-                          "--out", str(stats_path), "--policy", policy])] if daq else []
+                          "--out", str(stats_path), "--policy", policy,
+                          "--rx-poll-s", str(rx_poll_s)])] if daq else []
     t0 = time.monotonic()
     summary = run(RunOptions(scenario_path=scen, out=out, mode="realtime", bus=bus, figures=False, progress=False,
                              record=False, extra_nodes=extra))
@@ -77,9 +79,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--speed-mps", type=float, default=55.0)
     p.add_argument("--no-timed", action="store_true", help="skip the run on the timed bus")
+    p.add_argument("--bus", default="unixdgram",
+                   help="the runs' bus (e.g. 'unixdgram:?tx_backlog=0': no transmit backlog, a full queue drops)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--master-policy", choices=("batch", "normal"), default="normal",
                    help="the DAQ master's scheduling policy (bench/xcp_daq_master.py --policy)")
+    p.add_argument("--master-rx-poll-s", type=float, default=0.002,
+                   help="the master's bus reader empties its socket this often (a USB CAN adapter's poll) instead "
+                        "of waking for each DTO; 0: it waits on its socket")
     a = p.parse_args(argv)
     from ecu.xcp.bus_budget import worst_load_with_daq
 
@@ -89,9 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for i in range(a.pairs):
         for daq in ((False, True) if i % 2 == 0 else (True, False)):
-            rows.append(one_run(scen, work / f"run{len(rows)}", daq, "unixdgram", a.master_policy))
+            rows.append(one_run(scen, work / f"run{len(rows)}", daq, a.bus, a.master_policy, a.master_rx_poll_s))
             print(json.dumps(rows[-1]), flush=True)
-    timed = None if a.no_timed else one_run(scen, work / "timed", True, "unixdgram:?bitrate=1000000", a.master_policy)
+    timed = None if a.no_timed else one_run(scen, work / "timed", True, "unixdgram:?bitrate=1000000", a.master_policy,
+                                            a.master_rx_poll_s)
     if timed:
         print(json.dumps(timed), flush=True)
 
