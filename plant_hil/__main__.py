@@ -7,7 +7,8 @@ arrival / applied times and period indices, see plant_hil.jitter.latency), vehic
 lateness/execution/period). ``--link-faults FILE.toml`` puts the delay/jitter/drop model of
 plant_hil.nodes.link_faults on the sensor and command paths (the vehicle is the rig's fault-insertion unit).
 A four-wheel scenario file (``vehicle = "four_wheel"``) runs the four-wheel vehicle
-(plant_hil.nodes.vehicle4w_node) on the four-wheel rig's frames instead.
+(plant_hil.nodes.vehicle4w_node) on the four-wheel rig's frames instead (its sensor path: each period's
+WheelSpeedFront + WheelSpeedRear + Inertial as one unit; its command path: BrakePressureCmd).
 Exit codes: 0 finished (vehicle stopped or max time), 1 stopped early by a signal, 2 bad input, 3 bus lost.
 """
 
@@ -106,10 +107,6 @@ def _main(args: argparse.Namespace) -> int:
         print(f"abs-vehicle: error: --sensor-faults: only with a four-wheel scenario ({args.scenario} is not one)",
               file=sys.stderr)
         return 2
-    if four_wheel and args.link_faults is not None:
-        print("abs-vehicle: error: --link-faults: not with a four-wheel scenario (the quarter car's path faults: "
-              "drop, delay, reorder on WheelSpeed and BrakeCmd)", file=sys.stderr)
-        return 2
     try:
         if four_wheel:
             from plant_hil.vehicle.scenario4w import load_scenario4w
@@ -166,7 +163,7 @@ def _main(args: argparse.Namespace) -> int:
 
         node: VehicleNode = VehicleNode4W(scenario, bus, command_timeout_s=args.command_timeout_ms * 1e-3,
                                           lockstep_timeout_s=answer_timeout_s, sensor_faults=sensor_faults,
-                                          injector=injector)
+                                          injector=injector, link_faults=faults)
     else:
         node = VehicleNode(scenario, bus, command_timeout_s=args.command_timeout_ms * 1e-3,
                            lockstep_timeout_s=answer_timeout_s, link_faults=faults, injector=injector)

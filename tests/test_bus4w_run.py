@@ -77,10 +77,11 @@ def test_the_bus_log_carries_the_four_wheel_frames_at_their_cycle_times(bus_run)
 
 
 def test_four_wheel_run_refuses_what_it_does_not_support(short_file, tmp_path):
-    # the quarter car's fault-insertion unit: a four-wheel scenario takes --sensor-faults instead
+    # a vehicle option of the quarter car's node: the four-wheel vehicle takes --link-faults (and --sensor-faults,
+    # --faults through the run's own options)
     opts = RunOptions(scenario_path=short_file, out=tmp_path, mode="lockstep", progress=False,
-                      faults=tmp_path / "kill_ecu.toml")
-    with pytest.raises(RunError, match="four-wheel scenario takes per-sensor faults"):
+                      extra_vehicle_args=["--preroll-s", "0.1"])
+    with pytest.raises(RunError, match="four-wheel scenario's vehicle takes --link-faults FILE"):
         run(dataclasses.replace(opts))
 
 

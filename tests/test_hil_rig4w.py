@@ -58,7 +58,8 @@ def test_bad_channel_names_say_what_exists(name, match):
 @pytest.mark.parametrize("kw, match", [
     ({"plant": "stimulus"}, r"runs with plant='vehicle'"),
     ({"mode": "realtime", "bus": None}, r"runs in lockstep in the rig"),
-    ({"link_faults": {"sensor_path": {"drop_prob": 0.1}}}, r"link_faults: the quarter car's"),
+    ({"plant": "none", "link_faults": {"sensor_path": {"drop_probability": 0.1}}},
+     r"link_faults: the vehicle's fault-insertion unit"),
     ({"ecu_overrides": {"abs": {"no_such_field": 1}}}, r"no_such_field"),
     ({"ecu_build": f"{BUILDS}:SilentEcu"}, r"not an ecu\.app4w\.FourWheelEcuApplication subclass"),
 ])

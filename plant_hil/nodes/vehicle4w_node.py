@@ -12,8 +12,15 @@ End-to-end latency is timed per WheelSpeedFront frame: BrakePressureCmd echoes i
 (``SensorCounterEcho``), matched as the quarter car's node does. Sensor faults per wheel-speed sensor and for the
 inertial sensor (``plant_hil.faults.wheel_sensor``) alter the measurements before they are encoded. In lockstep a
 fault file's injector (``plant_hil.faults.injector``, on the four-wheel rig's frames) runs in this loop on
-simulated time, as the quarter car's does: its copies follow each sensor frame and each command at once. The
-quarter car's path faults (``plant_hil.nodes.link_faults``) are not taken here.
+simulated time, as the quarter car's does: its copies follow each sensor frame and each command at once.
+
+The rig is the fault-insertion unit for timing here too (``link_faults``, ``plant_hil.nodes.link_faults``): the
+**sensor path** carries the period's WheelSpeedFront + WheelSpeedRear (and Inertial, in its periods) as one unit,
+as a harness delay holds every sensor frame of a period alike (one draw per period: delayed, reordered or dropped
+together, so the ECU never pairs a front frame with another period's rear one); the **command path** carries
+BrakePressureCmd. Same model and time bases as the quarter car's: whole periods on simulated time in lockstep
+(exact, repeatable), the cycle deadlines (sensor) and receive times (command) in real time. A delayed command's
+echo is resolved on arrival at the rig, before the delay, so the latency record counts the delay in full.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from ecu.rt.wall_clock import wall_minus_monotonic_ns
 from ecu.rx_guard import GuardedReceiver
 from plant_hil.faults.injector import Injector
 from plant_hil.faults.wheel_sensor import SensorFaults
+from plant_hil.nodes.link_faults import LinkFaultsConfig
 from plant_hil.nodes.vehicle_node import NodeStats, VehicleNode
 from plant_hil.runs.dbc_link4w import inertial_every
 from plant_hil.vehicle.four_wheel import FourWheelVehicle
@@ -44,7 +52,7 @@ class VehicleNode4W(VehicleNode):
 
     def __init__(self, scenario: FourWheelScenario, bus: can.BusABC, *, command_timeout_s: float = 0.005,
                  lockstep_timeout_s: float = 2.0, sensor_faults: SensorFaults | None = None,
-                 injector: Injector | None = None) -> None:
+                 injector: Injector | None = None, link_faults: LinkFaultsConfig | None = None) -> None:
         # Not VehicleNode.__init__: that builds the quarter car. The attributes below are the ones its methods use.
         self.scenario = scenario  # type: ignore[assignment]
         self.bus = bus
@@ -54,7 +62,7 @@ class VehicleNode4W(VehicleNode):
         self.period_ns = round(self.period_s * 1e9)
         self.command_timeout_s = command_timeout_s
         self.lockstep_timeout_s = lockstep_timeout_s
-        self.link_config = None
+        self.link_config = link_faults
         if injector is not None and injector.frames.vehicle != "four_wheel":
             raise ValueError(f"injector: one on the four-wheel rig's frames, got one on the {injector.frames.vehicle}'s")
         self.injector = injector
@@ -87,14 +95,11 @@ class VehicleNode4W(VehicleNode):
         self._ivalid = [True]
         self.alloc(self.veh.max_periods + 16)
 
-    def setup_links(self, lockstep: bool) -> None:
-        self._lockstep = lockstep
-        self.links = None
-
     # ------------------------------------------------------------------ frames
     def send_wheel(self, demand_override: float | None = None) -> int:
         """Produce this period's sensor frames (the pedal as measured: a four-wheel run rolls unbraked first, so
-        ``demand_override`` is not needed); returns the number of WheelSpeedFront frames put on the bus (1)."""
+        ``demand_override`` is not needed); returns how many periods' frames went on the bus now (1 without a
+        sensor path; with one 0 or more)."""
         del demand_override
         veh = self.veh
         veh.measure()
@@ -119,12 +124,30 @@ class VehicleNode4W(VehicleNode):
             self._produced_ns[seq] = self._clock()
             self._k_produced[seq] = veh.k
             self._payload[seq] = _from_bytes(front.data, "little", signed=True)
-        self._wire(front, seq)  # and the injector's copies of it
-        self._send_sensor(rear)
+        ine = None
         if k % self._inertial_every == 0:
-            self._send_sensor(self._encode_inertial((veh.accel_x_mps2, veh.accel_y_mps2, veh.yaw_rate_radps,
-                                                     ivalid[0], (k // self._inertial_every) & 0x0F)))
-        return 1
+            ine = self._encode_inertial((veh.accel_x_mps2, veh.accel_y_mps2, veh.yaw_rate_radps, ivalid[0],
+                                         (k // self._inertial_every) & 0x0F))
+        path = self.links.sensor if self.links is not None else None
+        if path is None:
+            self._wire_unit(front, rear, ine, seq)
+            return 1
+        # the period's frames as one unit; lockstep: simulated time, real time: this cycle's deadline (a delay of
+        # n periods leaves exactly n cycles later, as the quarter car's does)
+        now = self.sim_now_ns if self._lockstep else self.cycle_deadline_ns
+        path.push((front, rear, ine, seq), now)
+        sent = 0
+        for (f, r, i, s), _, _ in path.pop_ready(now):
+            self._wire_unit(f, r, i, s)
+            sent += 1
+        return sent
+
+    def _wire_unit(self, front: can.Message, rear: can.Message, ine: can.Message | None, seq: int) -> None:
+        """One period's sensor frames onto the bus, each followed by the injector's copies of it."""
+        self._wire(front, seq)  # the latency record's wire time, and the injector's copies
+        self._send_sensor(rear)
+        if ine is not None:
+            self._send_sensor(ine)
 
     def _send_sensor(self, msg: can.Message) -> None:
         self.bus.send(msg)

@@ -268,7 +268,7 @@ class VehicleNode:
         # has to span the ECU's response time, not the injected delays.
         peek = self._brake_codec.decode(msg)  # no counter check: that is the receiver's, after the path
         seq = self._resolve_echo(peek.sensor_counter_echo, rx) if (
-            type(peek) is codec.BrakeCmd and peek.sensor_echo_valid) else None
+            type(peek) is self.COMMAND_TYPE and peek.sensor_echo_valid) else None
         path.push((msg, rx, seq), self.sim_now_ns if self._lockstep else rx)
         return self.release_commands() > 0
 

@@ -1,5 +1,8 @@
 """A fault file in a bus run: checked against the run, its path faults handed to the vehicle, its events fired.
 
+Path faults (``[sensor_path]`` / ``[command_path]``) go to either vehicle as ``--link-faults``: the quarter car's
+paths carry WheelSpeed / BrakeCmd, the four-wheel vehicle's a period's sensor frames as one unit / BrakePressureCmd.
+
 ``load_plan`` checks the file against the run (ConfigError -> exit 2); ``Schedule`` executes the plan's events in
 the runner's wait loop (kill/restart the ECU, stop the bus server) and records what happened; ``finish_fault_log``
 adds the plan and the injector's report for ``plant_hil.runs.report``.
@@ -34,9 +37,6 @@ def load_plan(opts: RunOptions, vehicle: str = "quarter_car"):
         raise ConfigError(src, "frame", f"frames of the loop of {Path(opts.scenario_path).name}, a "
                                         f"{vehicle.replace('_', ' ')} scenario: {', '.join(frames_for(vehicle).e2e)}",
                           sorted(plan.frames)) from None
-    if plan.path_tables and vehicle != "quarter_car":
-        raise ConfigError(src, plan.path_tables[0][0], "no path faults with a four-wheel scenario (drop, delay and "
-                                                       "reorder are the quarter car's link faults)")
     if opts.bus.startswith("virtual"):
         raise ConfigError(src, "<file>", "a multi-process bus (--bus remote or socketcan:vcan0) for a fault file: "
                                          "the virtual bus runs both nodes in one process, without injector or events")
@@ -51,6 +51,20 @@ def load_plan(opts: RunOptions, vehicle: str = "quarter_car"):
             raise ConfigError(src, plan.path_tables[0][0], "path faults need plant_hil.nodes.link_faults (the "
                                                            "vehicle's --link-faults), which this tree lacks")
     return plan
+
+
+def check_vehicle_args4w(opts: RunOptions) -> None:
+    """A four-wheel run's vehicle options: ``--link-faults FILE`` (its path faults), checked before the run
+    (ConfigError naming the file and field -> exit 2); any other option of the quarter car's vehicle: RunError."""
+    from plant_hil.nodes.link_faults import load_link_faults
+
+    args = list(opts.extra_vehicle_args)
+    for i in range(0, len(args), 2):  # bounded: one option and its value per step
+        if args[i] != "--link-faults" or i + 1 >= len(args):
+            raise RunError(f"{opts.scenario_path}: vehicle options {' '.join(args)}: a four-wheel scenario's vehicle "
+                           f"takes --link-faults FILE (its path faults), per-sensor faults (--sensor-faults FILE) "
+                           f"and fault files on its own frames (--faults FILE)")
+        load_link_faults(args[i + 1])
 
 
 def toml_tables(tables: dict, comment: str) -> str:

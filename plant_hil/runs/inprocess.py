@@ -98,6 +98,16 @@ class LockstepBus(can.BusABC):
         return None
 
 
+def _link_faults(opts):
+    """The vehicle's ``--link-faults FILE`` among the run's vehicle options (None without one)."""
+    args = list(opts.extra_vehicle_args)
+    if "--link-faults" not in args:
+        return None
+    from plant_hil.nodes.link_faults import load_link_faults
+
+    return load_link_faults(args[args.index("--link-faults") + 1])
+
+
 def run_inprocess(scenario: Scenario, opts, build_report) -> dict:
     """Lockstep run of ``scenario`` in this thread; same outputs as the two-process run.
 
@@ -112,14 +122,8 @@ def run_inprocess(scenario: Scenario, opts, build_report) -> dict:
                          trace_capacity=int(scenario.run.max_time_s / ctrl_cfg.period_s) + 16)
     bus = LockstepBus(app, dbc.can_filters("WheelSpeed", "LockstepTick"), dbc.can_filters("BrakeCmd"),
                       channel=opts.bus)
-    link_faults = None
-    args = list(opts.extra_vehicle_args)
-    if "--link-faults" in args:
-        from plant_hil.nodes.link_faults import load_link_faults
-
-        link_faults = load_link_faults(args[args.index("--link-faults") + 1])
     t0 = time.monotonic()
-    node = VehicleNode(scenario, bus, link_faults=link_faults)
+    node = VehicleNode(scenario, bus, link_faults=_link_faults(opts))
     try:
         outcome = run_lockstep(node, lambda: False)
     finally:
@@ -153,7 +157,7 @@ def run_inprocess4w(scenario, opts, build_report4w) -> dict:
         from plant_hil.faults.wheel_sensor import load_sensor_faults
 
         faults = load_sensor_faults(opts.sensor_faults, scenario.run.control_period_s)
-    node = VehicleNode4W(scenario, bus, sensor_faults=faults)
+    node = VehicleNode4W(scenario, bus, sensor_faults=faults, link_faults=_link_faults(opts))
     try:
         outcome = run_lockstep(node, lambda: False)
     finally:

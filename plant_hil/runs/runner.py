@@ -26,7 +26,8 @@ from plant_hil.nodes.bus_server import BusServer
 from plant_hil.nodes.vehicle_files import VEHICLE_DIR
 from plant_hil.runs.bus_claim import BusClaim, claim_bus
 from plant_hil.runs.bus_report4w import build_report4w
-from plant_hil.runs.fault_schedule import Schedule, finish_fault_log, load_plan, raise_on_bus_stop_failure, toml_tables
+from plant_hil.runs.fault_schedule import (Schedule, check_vehicle_args4w, finish_fault_log, load_plan,
+                                          raise_on_bus_stop_failure, toml_tables)
 from plant_hil.runs.options import RunOptions
 from plant_hil.runs.out_lock import hold_out_dir
 from plant_hil.runs.processes import ProcessSet, RunError, tail
@@ -88,9 +89,7 @@ def run(opts: RunOptions) -> dict:
         raise RunError(f"--sensor-faults {opts.sensor_faults}: per-sensor faults of the four-wheel rig; "
                        f"{opts.scenario_path} is a quarter-car scenario (its faults: --faults)")
     if four_wheel and opts.extra_vehicle_args:
-        raise RunError(f"{opts.scenario_path}: vehicle options {' '.join(opts.extra_vehicle_args)}: the quarter "
-                       f"car's fault-insertion unit; a four-wheel scenario takes per-sensor faults (--sensor-faults "
-                       f"FILE) and fault files on its own frames (--faults FILE)")
+        check_vehicle_args4w(opts)  # --link-faults only, its file valid: RunError / ConfigError before the run
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
     with hold_out_dir(out, "abs-hil run"):  # a second run into this folder is refused while this one runs

@@ -137,9 +137,9 @@ class RigNodes(RealTimeSide):
         if cfg.mode != "lockstep" and cfg.plant != "none":  # "none": a replay drives the ECU, in either mode
             raise RigError("a four-wheel scenario runs in lockstep in the rig (its real-time rig is the quarter "
                            "car's; `abs-hil run --realtime` runs the four-wheel vehicle in real time)")
-        if cfg.link_faults:
-            raise RigError("link_faults: the quarter car's fault-insertion unit; the four-wheel vehicle takes "
-                           "sensor_faults (a wheel-sensor fault file)")
+        if cfg.link_faults and cfg.plant != "vehicle":
+            raise RigError(f"link_faults: the vehicle's fault-insertion unit; plant {cfg.plant!r} has none (use "
+                           "plant='vehicle')")
 
     @property
     def bus_spec(self) -> str:
@@ -249,7 +249,7 @@ class RigNodes(RealTimeSide):
 
                 faults = load_sensor_faults(self.config.sensor_faults, self.period_s)
             self.node = VehicleNode4W(self.scenario, tap, lockstep_timeout_s=self.config.answer_timeout_s,
-                                      sensor_faults=faults)
+                                      sensor_faults=faults, link_faults=self._link_faults())
             self._vehicle_tap = tap
             target = self._vehicle_loop
         elif self.config.plant == "vehicle":
