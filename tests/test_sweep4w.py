@@ -66,7 +66,7 @@ def test_a_bad_four_wheel_point_is_refused_naming_the_field(tmp_path):
     link = SPEC.replace('path = "chassis.mass_kg"\nvalues = [1093.3, 1421.29]',
                         'path = "link.command_path.delay_ms"\nvalues = [0.0, 2.0]')
     (tmp_path / "link.toml").write_text(link)
-    with pytest.raises(ConfigError, match="no link faults on a four-wheel scenario"):
+    with pytest.raises(ConfigError, match="no link faults in an offline four-wheel sweep .*sweep-latency"):
         list(expand(load_spec(tmp_path / "link.toml")))
 
 

@@ -1,6 +1,7 @@
 """`abs-hil sweep-latency SCENARIO.toml --latency-ms 0,1,2,5,10`: IAE and stopping distance against loop latency.
 
 Lockstep runs with a fixed delay injected by the rig (plant_hil.nodes.link_faults), for ACS and ACM; one figure.
+A four-wheel scenario sweeps the four-wheel rig's paths (remote backend only).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def register(sub) -> None:
                    help="where the delay goes: command (BrakeCmd, default), sensor (WheelSpeed) or split")
     p.add_argument("--controllers", default="acs,acm", help="comma list of acs, acm")
     p.add_argument("--backend", choices=("remote", "offline"), default="remote",
-                   help="remote: two processes in lockstep on the bus (reference); offline: FaultyLink, approximate")
+                   help="remote: two processes in lockstep on the bus (reference); offline: FaultyLink, approximate "
+                        "(quarter-car scenarios only)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>-latency-sweep)")
     p.set_defaults(func=run)
 
@@ -52,13 +54,17 @@ def run(args) -> int:
         return 2
     doc = run_sweep(args.scenario, lats, out, controllers=ctrls, path=args.path, backend=args.backend,
                     progress=lambda m: print(m, flush=True))
-    print(f"{'latency ms':>10}  " + "  ".join(f"{c.upper() + ' IAE':>9}  {c.upper() + ' stop m':>10}" for c in ctrls))
+    # four wheels: no slip IAE, the stop over the four-wheel physical limit instead
+    key, head = ("iae", "IAE") if doc.get("vehicle") != "four_wheel" else ("ratio_to_limit", "/lim")
+    print(f"{'latency ms':>10}  " + "  ".join(f"{c.upper() + ' ' + head:>9}  {c.upper() + ' stop m':>10}"
+                                            for c in ctrls))
     for lat in lats:
         row = []
         for c in ctrls:
             p = next(p for p in doc["points"] if p["controller"] == c and p["latency_ms"] == lat)
             stop = f"{p['stop_distance_m']:.2f}" if p["stop_distance_m"] is not None else "no stop"
-            row.append(f"{p['iae']:9.4f}  {stop:>10}")
+            merit = f"{p[key]:9.4f}" if p[key] is not None else f"{'-':>9}"
+            row.append(f"{merit}  {stop:>10}")
         print(f"{lat:>10g}  " + "  ".join(row))
     print(f"-> {out}/ (sweep.json, latency_sweep.png)")
     return 0

@@ -14,6 +14,13 @@ Backends: ``remote`` (two processes on the python-can-remote bus through ``plant
 not a sweep point: each one starts a bus server and two processes) or ``offline``, a thin wrapper over
 ``abs-hil sweep`` (``plant_hil.sweep``, link ``dbc``: ``FaultyLink`` through the DBC, seconds instead of minutes,
 approximate -- see FaultyLink's docstring; the points are stored in OUT/points/ like any sweep's).
+
+A four-wheel scenario (``vehicle = "four_wheel"``) sweeps the four-wheel rig's paths (the sensor path holds a
+period's WheelSpeedFront + WheelSpeedRear + Inertial as one unit, the command path BrakePressureCmd), ``remote``
+backend only: the offline four-wheel run has no faulty link (its ECU runs on every period's sample, the bus's ECU
+runs an empty cycle when no frame came, so an offline delay would not be the rig's). Its summary has no slip IAE
+(four slips); the point's figure of merit beside the stop is ``ratio_to_limit``, the stop over the four-wheel
+physical limit.
 """
 
 from __future__ import annotations
@@ -34,13 +41,14 @@ class SweepPoint:
     latency_ms: float
     sensor_delay_ms: float
     command_delay_ms: float
-    iae: float
+    iae: float | None  # slip IAE (quarter car); None on four wheels
     stop_distance_m: float | None
     stop_time_s: float | None
     fallback_periods: int | None
     measured_periods: dict | None  # lockstep end-to-end in periods (min/p50/max) as the vehicle recorded it
     expected_periods: int
     run_dir: str | None
+    ratio_to_limit: float | None = None  # four wheels: stop distance / the four-wheel physical limit
 
 
 def split_delay_ms(latency_ms: float, path: str, period_s: float) -> tuple[float, float]:
@@ -79,13 +87,22 @@ def _write_faults(path: Path, mapping: dict) -> Path:
 
 
 def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, controllers=("acs", "acm"),
-              path: str = "command", backend: str = "remote", progress=None) -> dict:
-    """Run every (controller, latency) point; writes sweep.json and latency_sweep.png into ``out``."""
+              path: str = "command", backend: str = "remote", progress=None, bus: str = "remote") -> dict:
+    """Run every (controller, latency) point; writes sweep.json and latency_sweep.png into ``out``.
+
+    ``bus``: the lockstep backend's bus (``remote`` as the CLI runs it; any ``abs-hil run --bus`` value, e.g.
+    ``virtual`` for both nodes in this process: the same nodes and lockstep loop, no processes)."""
+    from ecu.typed_config import ConfigError
     from plant_hil.nodes.link_faults import link_faults_from_mapping
     from plant_hil.vehicle.scenario import load_scenario, resolve_scenario_path
+    from plant_hil.vehicle.scenario4w import is_four_wheel_file, load_scenario4w
 
     scenario_path = resolve_scenario_path(scenario_path)
-    scenario = load_scenario(scenario_path)
+    four_wheel = is_four_wheel_file(scenario_path)
+    if four_wheel and backend == "offline":
+        raise ConfigError(str(scenario_path), "backend", "'remote' for a four-wheel scenario (its path faults are "
+                          "the bus rig's; the offline four-wheel run has no faulty link)", backend)
+    scenario = load_scenario4w(scenario_path) if four_wheel else load_scenario(scenario_path)
     period_s = scenario.run.control_period_s
     out.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda m: None)
@@ -112,7 +129,7 @@ def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, 
                 run_dir.mkdir(parents=True, exist_ok=True)
                 extra = [] if cfg.is_identity else ["--link-faults", str(_write_faults(run_dir / "link_faults.toml",
                                                                                         mapping))]
-                summary = run(RunOptions(scenario_path=scenario_path, out=run_dir, controller=kind, bus="remote",
+                summary = run(RunOptions(scenario_path=scenario_path, out=run_dir, controller=kind, bus=bus,
                                          mode="lockstep", record=False, figures=False, progress=False,
                                          extra_vehicle_args=extra))
                 rep = json.loads(vehicle_file(run_dir, REPORT).read_text())
@@ -123,15 +140,19 @@ def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, 
                                        f"{expected} periods; the vehicle measured {measured}")
                 fallback, rdir = summary.get("fallback_periods"), str(run_dir)
             else:
-                raise ValueError(f"backend: 'remote' or 'offline' (got {backend!r}); the in-process virtual bus "
-                                 "does not pass --link-faults to its vehicle yet")
-            p = SweepPoint(kind, float(lat), s_ms, c_ms, summary["iae"], summary["stop_distance_m"],
-                           summary["stop_time_s"], fallback, measured, expected, rdir)
+                raise ValueError(f"backend: 'remote' or 'offline' (got {backend!r}); for the in-process bus: "
+                                 "backend 'remote' with bus='virtual'")
+            p = SweepPoint(kind, float(lat), s_ms, c_ms, summary.get("iae"), summary["stop_distance_m"],
+                           summary["stop_time_s"], fallback, measured, expected, rdir,
+                           summary.get("ratio_to_limit"))
             points.append(p)
+            merit = (f"IAE {p.iae:.4f}" if p.iae is not None else
+                     f"stop/limit {p.ratio_to_limit:.4f}" if p.ratio_to_limit is not None else "stop/limit -")
             say(f"{kind.upper()} {lat:>5g} ms (sensor {s_ms:g} + command {c_ms:g}; {expected} periods"
                 + (f", measured {measured['min']}..{measured['max']}" if measured else "")
-                + f"): IAE {p.iae:.4f}, stop {p.stop_distance_m if p.stop_distance_m is None else round(p.stop_distance_m, 2)} m")
-    doc = {"scenario": scenario.name, "scenario_path": str(scenario_path), "period_s": period_s, "path": path,
+                + f"): {merit}, stop {p.stop_distance_m if p.stop_distance_m is None else round(p.stop_distance_m, 2)} m")
+    doc = {"scenario": scenario.name, "vehicle": "four_wheel" if four_wheel else "quarter_car",
+           "scenario_path": str(scenario_path), "period_s": period_s, "path": path,
            "backend": backend, "mode": "lockstep" if backend == "remote" else "offline",
            "latencies_ms": list(map(float, latencies_ms)), "points": [dataclasses.asdict(p) for p in points]}
     (out / "sweep.json").write_text(json.dumps(doc, indent=2) + "\n")
@@ -174,16 +195,23 @@ def sweep_figure(doc: dict, path: Path) -> Path:
     FigureCanvasAgg(fig)
     ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     styles = {"acs": ("tab:orange", "o", "ACS (single adaptive model)"), "acm": ("tab:blue", "s", "ACM (multiple models)")}
+    # four wheels: no slip IAE; the left panel is the stop over the four-wheel physical limit
+    merit = "iae" if any(p.get("iae") is not None for p in doc["points"]) else "ratio_to_limit"
     for kind in sorted({p["controller"] for p in doc["points"]}):
         pts = sorted((p for p in doc["points"] if p["controller"] == kind), key=lambda p: p["latency_ms"])
         color, marker, label = styles.get(kind, ("k", "x", kind))
         x = [p["latency_ms"] for p in pts]
-        ax1.plot(x, [p["iae"] for p in pts], marker=marker, color=color, label=label)
+        ax1.plot(x, [p.get(merit) if p.get(merit) is not None else float("nan") for p in pts], marker=marker,
+                 color=color, label=label)
         ax2.plot(x, [p["stop_distance_m"] if p["stop_distance_m"] is not None else float("nan") for p in pts],
                  marker=marker, color=color, label=label)
     ax1.set_xlabel("injected loop latency [ms]")
-    ax1.set_ylabel("IAE of slip [s]")
-    ax1.set_title("Slip tracking error (paper Table 1 measure)")
+    if merit == "iae":
+        ax1.set_ylabel("IAE of slip [s]")
+        ax1.set_title("Slip tracking error (paper Table 1 measure)")
+    else:
+        ax1.set_ylabel("stop distance / physical limit [-]")
+        ax1.set_title("Stop against the four-wheel physical limit")
     ax2.set_xlabel("injected loop latency [ms]")
     ax2.set_ylabel("stopping distance [m]")
     ax2.set_title("Stopping distance")

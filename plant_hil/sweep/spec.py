@@ -420,8 +420,9 @@ def _resolve4w(raw: dict, link_raw: dict, *, source: str) -> dict:
     from ecu.config4w import load_four_channel_config
 
     if link_raw:
-        raise ConfigError(source, LINK_PREFIX.rstrip("."), "no link faults on a four-wheel scenario (the quarter "
-                          "car's fault-insertion unit; sweep the four-wheel rig's own fields instead)", link_raw)
+        raise ConfigError(source, LINK_PREFIX.rstrip("."), "no link faults in an offline four-wheel sweep (the "
+                          "four-wheel rig's path faults run on the bus: `abs-hil sweep-latency SCENARIO_4W`, or a "
+                          "fault file's [sensor_path]/[command_path] in `abs-hil run --lockstep`)", link_raw)
     scenario = scenario4w_from_mapping(raw, source=source)
     load_four_channel_config(dict(scenario.abs), source=source, prefix="abs.")
     return scenario4w_to_dict(scenario)
