@@ -131,10 +131,24 @@ def test_sweep_latency_on_four_wheels_measures_the_injected_periods(short_stop, 
     assert (tmp_path / "sw" / "latency_sweep.png").stat().st_size > 10_000
 
 
+def test_the_offline_four_wheel_latency_sweep_equals_the_lockstep_rig(short_stop, tmp_path):
+    """The command path offline (DelayedCommandLink4W) is the lockstep rig's, to the bit."""
+    off = run_sweep(short_stop, [0.0, 2.0, 20.0], tmp_path / "off", controllers=("acm",), backend="offline")
+    bus = run_sweep(short_stop, [2.0], tmp_path / "bus", controllers=("acm",), bus="virtual")
+    p0, p2, p20 = off["points"]
+    (b2,) = bus["points"]
+    assert off["mode"] == "offline" and b2["measured_periods"]["min"] == b2["measured_periods"]["max"] == 2
+    for key in ("stop_distance_m", "stop_time_s", "fallback_periods", "ratio_to_limit"):
+        assert p2[key] == b2[key], key
+    assert [p["fallback_periods"] for p in off["points"]] == [0, 2, 20]
+    assert p0["stop_distance_m"] < p2["stop_distance_m"] < p20["stop_distance_m"]
+
+
 def test_what_the_four_wheel_paths_refuse_they_say_before_anything_starts(short_stop, tmp_path, capsys):
-    assert main(["sweep-latency", str(short_stop), "--backend", "offline", "--out", str(tmp_path / "o")]) == 2
+    assert main(["sweep-latency", str(short_stop), "--backend", "offline", "--path", "sensor",
+                 "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
-    assert "field 'backend'" in err and "'remote' for a four-wheel scenario" in err, err
+    assert "field 'path'" in err and "'command' for an offline four-wheel sweep" in err, err
     (tmp_path / "bad.toml").write_text("[command_path]\ndelay_ms = -1.0\n")
     with pytest.raises(ConfigError, match="command_path.delay_ms"):
         _run(short_stop, tmp_path / "r1", bus="unixdgram", link=str(tmp_path / "bad.toml"))

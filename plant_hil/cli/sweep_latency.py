@@ -1,7 +1,7 @@
 """`abs-hil sweep-latency SCENARIO.toml --latency-ms 0,1,2,5,10`: IAE and stopping distance against loop latency.
 
 Lockstep runs with a fixed delay injected by the rig (plant_hil.nodes.link_faults), for ACS and ACM; one figure.
-A four-wheel scenario sweeps the four-wheel rig's paths (remote backend only).
+A four-wheel scenario sweeps the four-wheel rig's paths (offline: the command path only).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def register(sub) -> None:
     p.add_argument("--controllers", default="acs,acm", help="comma list of acs, acm")
     p.add_argument("--backend", choices=("remote", "offline"), default="remote",
                    help="remote: two processes in lockstep on the bus (reference); offline: FaultyLink, approximate "
-                        "(quarter-car scenarios only)")
+                        "(four-wheel scenarios: the command path only, equal to the bus)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>-latency-sweep)")
     p.set_defaults(func=run)
 

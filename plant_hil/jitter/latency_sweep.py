@@ -16,11 +16,12 @@ not a sweep point: each one starts a bus server and two processes) or ``offline`
 approximate -- see FaultyLink's docstring; the points are stored in OUT/points/ like any sweep's).
 
 A four-wheel scenario (``vehicle = "four_wheel"``) sweeps the four-wheel rig's paths (the sensor path holds a
-period's WheelSpeedFront + WheelSpeedRear + Inertial as one unit, the command path BrakePressureCmd), ``remote``
-backend only: the offline four-wheel run has no faulty link (its ECU runs on every period's sample, the bus's ECU
-runs an empty cycle when no frame came, so an offline delay would not be the rig's). Its summary has no slip IAE
-(four slips); the point's figure of merit beside the stop is ``ratio_to_limit``, the stop over the four-wheel
-physical limit.
+period's WheelSpeedFront + WheelSpeedRear + Inertial as one unit, the command path BrakePressureCmd). Its
+``offline`` backend takes the command path only: ``simulate_4w`` with ``DelayedCommandLink4W``, equal to the
+lockstep rig bit for bit; a sensor-path delay has no offline equal (the bus's ECU runs an empty cycle when no
+frame came, the offline run updates its core every period), so ``sensor`` / ``split`` need ``remote``. Its summary
+has no slip IAE (four slips); the point's figure of merit beside the stop is ``ratio_to_limit``, the stop over the
+four-wheel physical limit.
 """
 
 from __future__ import annotations
@@ -99,16 +100,16 @@ def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, 
 
     scenario_path = resolve_scenario_path(scenario_path)
     four_wheel = is_four_wheel_file(scenario_path)
-    if four_wheel and backend == "offline":
-        raise ConfigError(str(scenario_path), "backend", "'remote' for a four-wheel scenario (its path faults are "
-                          "the bus rig's; the offline four-wheel run has no faulty link)", backend)
+    if four_wheel and backend == "offline" and path != "command":
+        raise ConfigError(str(scenario_path), "path", "'command' for an offline four-wheel sweep (a sensor-path "
+                          "delay has no offline equal: --backend remote runs it on the bus)", path)
     scenario = load_scenario4w(scenario_path) if four_wheel else load_scenario(scenario_path)
     period_s = scenario.run.control_period_s
     out.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda m: None)
     points: list[SweepPoint] = []
     offline_rows = _offline_rows(scenario_path, latencies_ms, out, controllers, path, period_s) \
-        if backend == "offline" else {}
+        if backend == "offline" and not four_wheel else {}
     for kind in controllers:
         for lat in latencies_ms:
             s_ms, c_ms = split_delay_ms(lat, path, period_s)
@@ -116,7 +117,10 @@ def run_sweep(scenario_path: Path, latencies_ms: Sequence[float], out: Path, *, 
             cfg = link_faults_from_mapping(mapping, source=f"sweep {lat:g} ms")
             expected = _periods(s_ms, period_s) + _periods(c_ms, period_s)
             run_dir = out / f"{kind}_{lat:g}ms"
-            if backend == "offline":
+            if backend == "offline" and four_wheel:
+                summary, measured, rdir = _offline4w(scenario, kind, c_ms), None, None
+                fallback = summary["fallback_periods"]
+            elif backend == "offline":
                 row = offline_rows[(kind, s_ms, c_ms)]
                 if row["error"]:
                     raise RuntimeError(f"{kind} {lat:g} ms: {row['error']}")
@@ -184,6 +188,14 @@ def _offline_rows(scenario_path, latencies_ms, out: Path, controllers, path: str
     run_sweep(spec, out, serial=True, progress=False)
     rows = read_table(out).to_pylist()
     return {(r["controller"], r["link.sensor_path.delay_ms"], r["link.command_path.delay_ms"]): r for r in rows}
+
+
+def _offline4w(scenario, kind: str, command_ms: float) -> dict:
+    """An offline four-wheel point: the command path held ``command_ms`` (the lockstep rig's numbers)."""
+    from plant_hil.runs.dbc_link4w import DelayedCommandLink4W
+    from plant_hil.runs.offline4w import simulate_4w
+
+    return simulate_4w(scenario, kind, link=DelayedCommandLink4W(command_ms, scenario.run.control_period_s)).summary
 
 
 def sweep_figure(doc: dict, path: Path) -> Path:

@@ -77,3 +77,40 @@ class DbcLink4W:
         out[0], out[1], out[2], out[3] = (cmd.pressure_cmd_fl_bar, cmd.pressure_cmd_fr_bar, cmd.pressure_cmd_rl_bar,
                                           cmd.pressure_cmd_rr_bar)
         return out
+
+
+class DelayedCommandLink4W:
+    """``DbcLink4W`` with the command path held a fixed ``command_delay_ms``: whole periods (lockstep rounding).
+
+    Exactly what the lockstep rig does with a fixed ``[command_path] delay_ms`` (``plant_hil.nodes.vehicle4w_node``):
+    the ECU sees every sensor frame on time, the vehicle takes the pressures computed n periods before and, in the
+    first n periods (no command yet), brakes conventionally (None). A sensor-path delay has no offline equal: the
+    bus's ECU runs an empty cycle when no frame came, the offline run updates its core every period.
+    """
+
+    def __init__(self, command_delay_ms: float, period_s: float = 1e-3) -> None:
+        from plant_hil.nodes.link_faults import delay_periods
+
+        self.inner = DbcLink4W(period_s)
+        self.to_ecu = self.inner.to_ecu
+        self.delay_periods = delay_periods(round(command_delay_ms * 1e6), round(period_s * 1e9))
+        n = self.delay_periods
+        self._ring = [[0.0] * 4 for _ in range(n)]  # preallocated: one slot per period in flight
+        self._held = [False] * n  # slot i holds a command (False: conventional braking, or not yet one)
+        self._i = 0
+        self._out = [0.0] * 4
+
+    def to_plant(self, pressure_cmd_bar: Sequence[float], mode: int) -> list[float] | None:
+        """The pressures decided ``delay_periods`` periods ago (None before the first, or where that was None)."""
+        cmd = self.inner.to_plant(pressure_cmd_bar, mode)
+        if not self.delay_periods:
+            return cmd
+        i = self._i
+        slot, out = self._ring[i], self._out
+        was = self._held[i]
+        out[0], out[1], out[2], out[3] = slot
+        if cmd is not None:
+            slot[0], slot[1], slot[2], slot[3] = cmd
+        self._held[i] = cmd is not None
+        self._i = (i + 1) % self.delay_periods
+        return out if was else None
