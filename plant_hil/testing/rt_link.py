@@ -6,6 +6,9 @@
   ``read - stamp`` is the tap's lateness.  A heartbeat record (``HEARTBEAT_ID``) every ``HEARTBEAT_S`` when no
   frame comes says how far the record is complete; a drop record (``DROP_ID``) that the bus lost frames to the
   tap (unixdgram counts them); a run-queue record (``RUNQ_ID``) how long the ECU process waited for a CPU.
+  The stall probes (``rt_probe``, one per CPU) write probe records (``PROBE_ID``) to the same pipe: a wake-up of
+  a probe that came late (its deadline as the stamp, its wake-up as the read time, the CPU as the dlc); they say
+  nothing of how far the tap has read.
 * Control messages, both ways, over a SOCK_SEQPACKET socket pair: one JSON object per message.  Test process
   -> plant: calls on the plant's frames (``frame``), a new periodic frame (``add``), the driver's demand
   (``demand``), a query (``sent``), each with the rig time it is due (``at_s``) and an ``id`` the plant acks with
@@ -31,6 +34,16 @@ RUNQ_ID = 0xFFFF_FFFD
 RUNQ_SAMPLE_S = 0.001
 RUNQ_REPORT_S = 10e-6
 HEARTBEAT_S = 0.005
+#: a stall probe's wake-up ``data`` ns (little endian) after its deadline ``stamp``, on CPU ``dlc``
+PROBE_ID = 0xFFFF_FFFC
+#: the probe's period: a CPU taken away for longer than this always delays one of its wake-ups (tuned here: its
+#: cost, docs/performance.md, against the 1 ms cycle of the ECU whose stalls it must see)
+PROBE_PERIOD_S = 0.001
+#: the least lateness a probe reports: below the tightest tolerance of a check (0.1 ms, BrakeCmd at +-10 %)
+PROBE_REPORT_S = 50e-6
+#: a probe also says how far it has measured its CPU (a record of lateness 0) this often, so that a verdict can
+#: wait for a CPU that is gone right now to come back and report it
+PROBE_PROGRESS_S = 0.005
 FLAG_EXTENDED = 1
 
 #: a plant period that starts later than this after its nominal time is reported (``late``); what a check

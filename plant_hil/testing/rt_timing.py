@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 from dataclasses import dataclass
 
 from ecu.comms import dbc
 from ecu.errors import AbsHilError
+from plant_hil.testing.rt_link import PROBE_PERIOD_S
 
 #: tap lateness that counts as a stall of the rig where the bus does not count what it lost (see the docstring)
 TAP_STALL_S = 0.02
@@ -46,7 +48,7 @@ class Inconclusive(AbsHilError):
 
 @dataclass(frozen=True)
 class Stall:
-    who: str  # "vehicle", "stimulus node", "tap", "ECU's host"
+    who: str  # "vehicle", "stimulus node", "tap", "ECU's host", "CPU 1"
     start_s: float  # rig time
     duration_s: float
     what: str
@@ -109,6 +111,13 @@ class RigTiming:
         ``waited_s`` before ``end_s``, which may reach back before the previous sample."""
         self.stalls.append(Stall(f"host of the {who}", min(start_s, end_s - waited_s), waited_s,
                                  "kept it waiting for a CPU", until_s=end_s))
+
+    def cpu_late(self, cpu: int, deadline_s: float, woke_s: float, late_s: float, period_s: float) -> None:
+        """The stall probe of ``cpu`` woke ``late_s`` after its deadline ``deadline_s`` (at ``woke_s``): the CPU
+        was taken from every node of the rig for at least that long, somewhere after the probe's previous
+        wake-up (up to a period before its deadline) and before ``woke_s``."""
+        self.stalls.append(Stall(f"CPU {cpu}", deadline_s - period_s, late_s,
+                                 "was taken from the rig (its stall probe woke late) for", until_s=woke_s))
 
     def summary(self, limit: int = 3) -> str:
         """The rig's own timing in one line (for a failure report: what the rig measured of itself)."""
@@ -182,3 +191,49 @@ class SensorSlots:
         over = self.excess(late)
         self.phase_s = late if self.phase_s is None else self.phase_s + self.gain * (late - self.phase_s)
         return over
+
+
+class CpuProbes:
+    """The rig's side of the probes: one per CPU the rig may run on, their records turned into stalls of the
+    rig's timing (``RigTiming.cpu_late``), and how far each has measured its CPU."""
+
+    def __init__(self, timing) -> None:
+        self.timing = timing
+        self.at_s: dict[int, float] = {}  # CPU -> rig time up to which its probe has measured it
+        self.period_s = PROBE_PERIOD_S
+
+    @staticmethod
+    def cpus() -> list[int]:
+        try:
+            return sorted(os.sched_getaffinity(0))
+        except (OSError, AttributeError):
+            return list(range(os.cpu_count() or 1))
+
+    def start(self, procs, fd: int, ready_timeout_s: float) -> None:
+        """Start a probe (``plant_hil.testing.rt_probe``) on every CPU, writing to ``fd`` (the tap's pipe), all
+        at once."""
+        children = [procs.start(f"probe{c}", ["-m", "plant_hil.testing.rt_probe", "--cpu", str(c), "--fd", str(fd),
+                                              "--period-s", repr(self.period_s)],
+                                ready_timeout_s=ready_timeout_s, defer_ready=True, pass_fds=(fd,))
+                    for c in self.cpus()]
+        for child in children:
+            procs.wait_ready(child)
+
+    def record(self, cpu: int, deadline_s: float, woke_s: float, data: bytes) -> None:
+        """A probe record on rig time (see rt_link)."""
+        if woke_s > self.at_s.get(cpu, -1e9):
+            self.at_s[cpu] = woke_s
+        late_s = int.from_bytes(data, "little") * 1e-9
+        if late_s > 0.0:
+            self.timing.cpu_late(cpu, deadline_s, woke_s, late_s, self.period_s)
+
+    def behind(self, end_s: float) -> list[int]:
+        """The CPUs whose probe has not yet measured up to ``end_s`` (a probe that never reported is not waited
+        for: it measures nothing, see the module docstring)."""
+        return [c for c, at in self.at_s.items() if at < end_s]
+
+    def gone(self, cpu: int, now_s: float) -> None:
+        """The probe of ``cpu`` has not reported since ``at_s[cpu]`` up to ``now_s``: the CPU was not there."""
+        at = self.at_s[cpu]
+        self.timing.cpu_late(cpu, at, now_s, max(0.0, now_s - at), self.period_s)
+        self.at_s[cpu] = now_s
