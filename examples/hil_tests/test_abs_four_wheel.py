@@ -4,6 +4,9 @@ wheels (it is told no speed), every wheel kept off lock, and the ECE R13-H split
 Scenarios (packaged): ``paper_4w``, full pedal from 36 m/s on the paper's road; ``r13h_split_mu``, R13-H Annex 6
 split adhesion, left wheels on dry tarmac (0.9), right on a wet-icy surface (0.2), full pedal from 30 m/s.
 Per-wheel values of the ECU's multiplexed AbsWheelStatus frame are named by channel: ``AbsWheelStatus.Slip[FL]``.
+
+The rig runs a four-wheel scenario in lockstep only (its real-time runs are `abs-hil run --realtime`), so these
+requirements run in lockstep also where the session runs in real time (``--abs-mode realtime``).
 """
 
 import math
@@ -11,6 +14,8 @@ import math
 import pytest
 
 from plant_hil.testing import sig
+
+pytestmark = pytest.mark.abs_mode("lockstep")
 
 WHEELS = ("FL", "FR", "RL", "RR")
 #: the reference speed within 2 % of the vehicle's: the slip error it causes is ~0.8x that (1 - slip), 0.016 at

@@ -19,7 +19,9 @@ def test_command_cycle_time_under_load(abs_rig):
     """REQ-TIM-1: BrakeCmd (1 ms) and EcuStatus (10 ms) keep their cycle within 10 % while another node floods
     the bus with 5000 frames/s."""
     rig = abs_rig(SCENARIO)
-    babbler = rig.send_periodic("EcuTiming", cycle_s=0.0002)  # a babbling node on ID 0x610
+    # a babbling node on ID 0x321 (a frame of the four-channel ECU, not on this bus): the ECU's own EcuTiming
+    # reports stay its own (the real-time rig reads its wake-up lateness from them)
+    babbler = rig.send_periodic("AbsVehicleState", cycle_s=0.0002)
     cmd = rig.monitor_cycle_time("BrakeCmd", tolerance=0.1)
     status = rig.monitor_cycle_time("EcuStatus", tolerance=0.1)
     rig.run_for(0.5)
