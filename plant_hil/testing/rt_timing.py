@@ -2,7 +2,10 @@
 
 The rig measures itself: the plant (vehicle or stimulus node, its own process) reports every period that started
 late (``plant_hil.testing.rt_link.REPORT_LATE_S`` or more, missed periods included), and the tap's records carry
-its lateness (read time - bus stamp) and the frames the bus lost to it.  Each is a :class:`Stall` on rig time.
+its lateness (read time - bus stamp) and the frames the bus lost to it.  The machine is measured too: a stall
+probe on every CPU (``plant_hil.testing.rt_probe``, SCHED_FIFO above every node of the rig) reports each wake-up
+it made late, the time that CPU was taken from all of them (a virtual machine's host preempting its vCPU, which
+no node sees as its own stall).  Each is a :class:`Stall` on rig time.
 
 The rule.  A check has a timing tolerance: a window check (``wait_for``, ``assert_always``, ``assert_never``)
 tolerates what its data coverage tolerates, one cycle of the fastest cyclic frame it reads beyond the nominal one
@@ -12,7 +15,9 @@ the window the check judged (from its start to its hit or its end), the check is
 the stimulus it claims was not delivered on time, or the data it judged was not measured on time.  A monitor is
 inconclusive when every one of its violations lies within two periods after such a stall, and fails when any
 violation does not.  A participant failure (the ECU exited, hung, fell silent, restarted) is a failure, never
-inconclusive.  The tap's lateness alone changes no stamp (frames carry the bus's stamp); it is a stall when the
+inconclusive.  An ECU that is late while no CPU was taken from the rig (every probe on time) and no node of the
+rig was late is late by itself: its violations fail (the probes run above the ECU, so its own load never makes
+them late).  The tap's lateness alone changes no stamp (frames carry the bus's stamp); it is a stall when the
 bus lost frames to the tap, or when it was more than ``TAP_STALL_S`` late (its queue may have overflowed
 where the bus does not count losses).
 """
