@@ -19,7 +19,8 @@ FD_N = 10_000
 
 
 def test_the_fd_frames_and_their_attributes():
-    assert dbc.fd_frames() == ("AbsWheelStatusFd", "DiagReqPhysFd", "DiagRespFd")  # the ISO-TP link on FD too
+    # the ISO-TP link and XCP on FD too
+    assert dbc.fd_frames() == ("AbsWheelStatusFd", "DiagReqPhysFd", "DiagRespFd", "XcpCmdFd", "XcpResFd")
     m = dbc.message("AbsWheelStatusFd")
     assert m.is_fd and not m.is_extended_frame and m.length == 32
     assert dbc.message_attribute("AbsWheelStatusFd", "VFrameFormat") == 14  # StandardCAN_FD's index

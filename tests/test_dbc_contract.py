@@ -39,6 +39,8 @@ DIAG_FRAMES = {"EcuRxDiag": 0.100}  # slow diagnostics
 ISOTP_FRAMES = {"DiagReqPhys", "DiagResp", "DiagReqFunc"}  # UDS over ISO-TP, on request (can-isotp packs them)
 ISOTP_FD_FRAMES = {"DiagReqPhysFd", "DiagRespFd"}  # the same on a CAN FD bus (64-byte FD frames), any rig
 XCP_FRAMES = {"XcpCmd", "XcpRes"}  # XCP on CAN, on request (ecu/xcp; DAQ packets counted in ecu/xcp/bus_budget.py)
+XCP_FD_FRAMES = {"XcpCmdFd", "XcpResFd"}  # XCP on CAN FD (MAX_CTO = MAX_DTO = 64), on a CAN FD bus, any rig
+ON_REQUEST_FD_FRAMES = ISOTP_FD_FRAMES | XCP_FD_FRAMES
 ON_REQUEST_FRAMES = ISOTP_FRAMES | XCP_FRAMES
 EVENT_FRAMES = {"EcuSwitchEvent"}  # sent on event; GenMsgCycleTime is their minimum interval
 UNIT_BY_SUFFIX = {"_radps": "rad/s", "_mps": "m/s", "_mps2": "m/s^2", "_Nm": "Nm", "_us": "us", "_s": "s",
@@ -55,11 +57,11 @@ def sig(frame: str, name: str):
 
 
 def test_frames_and_nodes(db):
-    assert {m.name for m in db.messages} == EXPECTED_FRAMES | ON_REQUEST_FRAMES | ISOTP_FD_FRAMES
+    assert {m.name for m in db.messages} == EXPECTED_FRAMES | ON_REQUEST_FRAMES | ON_REQUEST_FD_FRAMES
     assert set(codec.frame_names()) == EXPECTED_FRAMES, "every DBC frame but the ISO-TP/XCP ones needs a codec layout"
     assert {n.name for n in db.nodes} == {"ECU", "VEHICLE", "DASH", "FAULT", "TESTER"}
     assert set(dbc.on_request_frames()) == ON_REQUEST_FRAMES
-    assert set(dbc.on_request_frames(fd=True)) == ON_REQUEST_FRAMES | ISOTP_FD_FRAMES
+    assert set(dbc.on_request_frames(fd=True)) == ON_REQUEST_FRAMES | ON_REQUEST_FD_FRAMES
     assert dbc.message("XcpRes").senders == ["ECU"] and dbc.message("XcpCmd").senders == ["TESTER"]
     assert dbc.message("DiagResp").senders == ["ECU"]
     assert dbc.message("DiagReqPhys").senders == dbc.message("DiagReqFunc").senders == ["TESTER"]
@@ -80,8 +82,8 @@ def test_frames_and_nodes(db):
 
 def test_classic_can_8_bytes_11_bit(db):
     for m in db.messages:
-        assert not m.is_extended_frame and m.is_fd == (m.name in FD_FRAMES | ISOTP_FD_FRAMES), m.name
-        assert m.length == 8 or m.name in FD_FRAMES | ISOTP_FD_FRAMES, m.name
+        assert not m.is_extended_frame and m.is_fd == (m.name in FD_FRAMES | ON_REQUEST_FD_FRAMES), m.name
+        assert m.length == 8 or m.name in FD_FRAMES | ON_REQUEST_FD_FRAMES, m.name
         assert 0 <= m.frame_id <= 0x7FF, m.name
         assert m.comment, f"{m.name} has no comment"
 
@@ -89,14 +91,14 @@ def test_classic_can_8_bytes_11_bit(db):
 def test_every_frame_has_a_cycle_time(db):
     for m in db.messages:
         assert m.cycle_time and m.cycle_time > 0, f"{m.name}: no GenMsgCycleTime"
-        expected = ("OnEvent" if m.name in EVENT_FRAMES else "OnRequest" if m.name in ON_REQUEST_FRAMES | ISOTP_FD_FRAMES
+        expected = ("OnEvent" if m.name in EVENT_FRAMES else "OnRequest" if m.name in ON_REQUEST_FRAMES | ON_REQUEST_FD_FRAMES
                     else "NoMsgSendType" if m.name in RIG_ONLY_FRAMES else "Cyclic")
         assert m.send_type == expected, m.name
     for name in ONE_MS_FRAMES:
         assert dbc.cycle_time_s(name) == 0.001, name
     for name in ISOTP_FRAMES | ISOTP_FD_FRAMES:
         assert dbc.cycle_time_s(name) == 0.001, name  # minimum interval within one transfer
-    for name in XCP_FRAMES:  # a command and its response every 2 ms: one frame per ms, as a transfer
+    for name in XCP_FRAMES | XCP_FD_FRAMES:  # a command and its response every 2 ms: one frame per ms, as a transfer
         assert dbc.cycle_time_s(name) == 0.002, name
     for name in EXPECTED_FRAMES - set(ONE_MS_FRAMES) - set(DIAG_FRAMES) - RIG_ONLY_FRAMES:
         assert dbc.cycle_time_s(name) == 0.010, name
@@ -130,8 +132,8 @@ def test_rig_vehicle_attribute_names_each_frames_rig(db):
     assert {n for n, r in rigs.items() if r == "QuarterCar"} == QUARTER_FRAMES
     assert {n for n, r in rigs.items() if r == "FourWheel"} == FOUR_WHEEL_FRAMES | FD_FRAMES
     shared = set(rigs) - QUARTER_FRAMES - FOUR_WHEEL_FRAMES - FD_FRAMES
-    assert ISOTP_FD_FRAMES <= shared  # the diagnostic link of every rig
-    assert set(dbc.rig_frames("FourWheel")) == FOUR_WHEEL_FRAMES | shared - ISOTP_FD_FRAMES  # a Classical CAN bus
+    assert ON_REQUEST_FD_FRAMES <= shared  # the diagnostic and XCP links of every rig
+    assert set(dbc.rig_frames("FourWheel")) == FOUR_WHEEL_FRAMES | shared - ON_REQUEST_FD_FRAMES  # Classical CAN
     assert set(dbc.rig_frames("FourWheel", fd=True)) == FOUR_WHEEL_FRAMES | FD_FRAMES | shared
     with pytest.raises(dbc.DbcError, match="Tractor"):
         dbc.rig_frames("Tractor")

@@ -18,8 +18,10 @@ from ecu.comms.unixbus_dir import split_channel
 #: The MTU of a SocketCAN interface that carries CAN FD frames (``struct canfd_frame``: 8 + 64 bytes).
 CANFD_MTU = 72
 #: The DBC's FD frame -> the Classical frame it replaces on an FD bus (the four wheels' status; the ISO-TP link's
-#: physical request and response: ISO 15765-2 with 64-byte frames; functional requests stay single Classical frames).
-FD_REPLACES = {"AbsWheelStatusFd": "AbsWheelStatus", "DiagReqPhysFd": "DiagReqPhys", "DiagRespFd": "DiagResp"}
+#: physical request and response: ISO 15765-2 with 64-byte frames; functional requests stay single Classical frames;
+#: the XCP slave's command and response frames: XCP on CAN FD, MAX_CTO = MAX_DTO = 64).
+FD_REPLACES = {"AbsWheelStatusFd": "AbsWheelStatus", "DiagReqPhysFd": "DiagReqPhys", "DiagRespFd": "DiagResp",
+               "XcpCmdFd": "XcpCmd", "XcpResFd": "XcpRes"}
 SYS_CLASS_NET = Path("/sys/class/net")
 
 

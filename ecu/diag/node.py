@@ -65,7 +65,7 @@ class DiagNode:
         self.link = EcuIsoTpLink(self.d, tx_stmin_s=self.cfg.isotp_tx_stmin_s, fd=can_fd)
         xcp_cfg = xcp or XcpConfig()
         self.xcp = XcpSlave(self.d, secret, config=xcp_cfg, max_attempts=self.cfg.security_max_attempts,
-                            delay_s=self.cfg.security_delay_s, clock=clock) if xcp_cfg.enabled else None
+                            delay_s=self.cfg.security_delay_s, clock=clock, fd=can_fd) if xcp_cfg.enabled else None
         self._xcp_ids = self.xcp.rx_ids if self.xcp is not None else frozenset()
         self.rx_ids = self.link.rx_ids | self._xcp_ids
         #: the frames this node receives, by DBC name (the ECU process's bus filter)

@@ -4,7 +4,8 @@ The master builds the configuration with FREE_DAQ, ALLOC_DAQ, ALLOC_ODT, ALLOC_O
 standard's allocation sequence), SET_DAQ_PTR / WRITE_DAQ and SET_DAQ_LIST_MODE, then starts lists with
 START_STOP_DAQ_LIST / START_STOP_SYNCH. Identification field: absolute ODT numbers (one PID byte); the first ODT
 of a list with timestamps carries a 2-byte timestamp after its PID, in ECU cycles (GET_DAQ_RESOLUTION_INFO:
-unit 1 us, ticks = the cycle period in us). Every ODT is one DTO of at most ``MAX_DTO`` bytes on classic CAN.
+unit 1 us, ticks = the cycle period in us). Every ODT is one DTO of at most ``max_dto`` bytes (``MAX_DTO`` on
+classic CAN, ``MAX_DTO_FD`` on CAN FD), padded to a CAN FD length (``fd_length``) when longer than 8.
 
 ``sample(cycle, out, make)`` runs in the ECU cycle: for each running list whose event is due (and whose
 prescaler count is reached) it builds its ODTs into preallocated buffers (an entry that is one whole measurement
@@ -38,8 +39,22 @@ from ecu.xcp.protocol import (
 )
 
 MAX_DTO = 8  # XCP on CAN, classic CAN: one DTO per 8-byte frame
+MAX_DTO_FD = 64  # XCP on CAN FD: one DTO per frame of up to 64 bytes
 TIMESTAMP_BYTES = 2
 MAX_ODT_ENTRY_SIZE = MAX_DTO - 1  # an entry fits one ODT after its PID
+#: ISO 11898-1 CAN FD data lengths above 8 bytes (DLC 9..15)
+FD_LENGTHS = (12, 16, 20, 24, 32, 48, 64)
+
+
+def fd_length(n: int) -> int:
+    """The frame length of an ``n``-byte XCP packet: ``n`` up to 8, else the next CAN FD length (the rest is
+    padding, XCP on CAN FD)."""
+    if n <= 8:
+        return n
+    for length in FD_LENGTHS:
+        if n <= length:
+            return length
+    raise ValueError(f"an XCP packet of {n} bytes: a CAN FD frame holds 64")
 _TS = struct.Struct("<H")
 
 # allocation states: the standard's sequence FREE_DAQ -> ALLOC_DAQ -> ALLOC_ODT -> ALLOC_ODT_ENTRY
@@ -66,8 +81,11 @@ class DaqList:
 
 
 class DaqProcessor:
-    def __init__(self, image: MemoryImage, config: XcpConfig, events: list[tuple[str, int]]):
+    def __init__(self, image: MemoryImage, config: XcpConfig, events: list[tuple[str, int]],
+                 max_dto: int = MAX_DTO):
         self.image = image
+        self.max_dto = max_dto
+        self.max_entry_size = max_dto - 1  # an entry fits one ODT after its PID
         self.cfg = config
         self.events = events  # (name, every n cycles)
         self.lists: list[DaqList] = []
@@ -141,7 +159,7 @@ class DaqProcessor:
         lst, entries, i = self._ptr
         if i >= len(entries):
             raise XcpError(ERR_OUT_OF_RANGE, "WRITE_DAQ: past the last entry of the ODT")
-        if bit_offset != 0xFF or ext != 0 or not 1 <= size <= MAX_ODT_ENTRY_SIZE:
+        if bit_offset != 0xFF or ext != 0 or not 1 <= size <= self.max_entry_size:
             raise XcpError(ERR_OUT_OF_RANGE, f"WRITE_DAQ bit {bit_offset} size {size} ext {ext}")
         try:
             self.image.region(address, size, 0)
@@ -195,9 +213,9 @@ class DaqProcessor:
                     copied.append((buf, at, pos, size))
                     ranges.append((address, size))
                 pos += size
-            if pos > MAX_DTO:
-                raise XcpError(ERR_DAQ_CONFIG, f"ODT {j}: {pos} bytes, a DTO holds {MAX_DTO}")
-            data = bytearray(pos)
+            if pos > self.max_dto:
+                raise XcpError(ERR_DAQ_CONFIG, f"ODT {j}: {pos} bytes, a DTO holds {self.max_dto}")
+            data = bytearray(fd_length(pos))  # padded with 0x00 past the ODT's entries
             data[0] = first + j
             dtos.append((data, tuple(packed), tuple(copied)))
         lst.first_pid = first

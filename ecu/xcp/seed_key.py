@@ -33,8 +33,9 @@ _PART = 6  # seed / key bytes per classic-CAN frame (MAX_CTO 8 minus command and
 
 class SeedKey:
     def __init__(self, secret: bytes, seed_bytes: int, key_bytes: int, max_attempts: int, delay_s: float,
-                 random_bytes: Callable[[int], bytes] = os.urandom):
+                 random_bytes: Callable[[int], bytes] = os.urandom, part_bytes: int = _PART):
         self._secret = secret
+        self.part_bytes = part_bytes  # seed / key bytes per CTO: MAX_CTO minus command and length bytes
         self.seed_bytes = seed_bytes
         self.key_bytes = key_bytes
         self.max_attempts = max_attempts
@@ -55,7 +56,7 @@ class SeedKey:
         self._key_left = 0
 
     def get_seed(self, mode: int, resource: int, now_s: float) -> bytes:
-        """GET_SEED payload after the PID: remaining seed length, then up to 6 seed bytes."""
+        """GET_SEED payload after the PID: remaining seed length, then up to ``part_bytes`` seed bytes."""
         if mode == 0:
             if resource not in (RES_CAL_PAG, RES_DAQ, RES_STIM, RES_PGM):
                 raise XcpError(ERR_OUT_OF_RANGE, f"GET_SEED resource 0x{resource:02X}: one resource bit")
@@ -74,7 +75,7 @@ class SeedKey:
         else:
             raise XcpError(ERR_OUT_OF_RANGE, f"GET_SEED mode {mode}")
         left = len(self._seed) - self._seed_sent
-        part = self._seed[self._seed_sent:self._seed_sent + _PART]
+        part = self._seed[self._seed_sent:self._seed_sent + self.part_bytes]
         self._seed_sent += len(part)
         return bytes((left,)) + part
 
@@ -92,7 +93,7 @@ class SeedKey:
         elif length != self._key_left:
             self._resource = self._key_left = 0
             raise XcpError(ERR_SEQUENCE, f"UNLOCK length {length}: {self._key_left} key bytes remain")
-        part = key_part[:min(self._key_left, _PART)]
+        part = key_part[:min(self._key_left, self.part_bytes)]
         self._key += part
         self._key_left -= len(part)
         if self._key_left:

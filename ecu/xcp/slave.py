@@ -10,7 +10,9 @@ Driven like the UDS server (``ecu.diag.node.DiagNode`` calls it; no thread, no c
   at most one command (every ``command_interval_cycles``), then the DAQ lists' DTOs of this cycle into ``out``.
 
 Not connected, the slave is silent to every command but CONNECT (XCP part 2); a frame without a byte carries
-no command and is ignored. Memory: ``ecu.xcp.memory``;
+no command and is ignored. On a CAN FD bus (``fd``) it is XCP on CAN FD on the DBC's FD frames (XcpCmdFd /
+XcpResFd, ``ecu.comms.can_fd.on_bus``): MAX_CTO = MAX_DTO = 64, a packet longer than 8 bytes padded with 0x00 to
+the next CAN FD length, the same commands and errors. Memory: ``ecu.xcp.memory``;
 DAQ: ``ecu.xcp.daq``; seed and key: ``ecu.xcp.seed_key``; the standard's byte layouts are in ``_handle_*``.
 """
 
@@ -25,19 +27,21 @@ from typing import Any, Protocol
 
 import can
 
-from ecu.comms.codec import _new_message  # the codec's can.Message constructor without argument checks
+from ecu.comms.can_fd import on_bus
+from ecu.comms.codec import _fd_message_factory, _new_message  # can.Message constructors without argument checks
 from ecu.config import ControllerConfig
 from ecu.diag.calibration import CalibrationRejected, CalibrationStore, check_value
 from ecu.diag.description import Description
 from ecu.diag.nvm import NvmStore
 from ecu.xcp import protocol as p
 from ecu.xcp.config import XcpConfig
-from ecu.xcp.daq import MAX_DTO, MAX_ODT_ENTRY_SIZE, TIMESTAMP_BYTES, DaqProcessor
+from ecu.xcp.daq import MAX_DTO, MAX_DTO_FD, TIMESTAMP_BYTES, DaqProcessor, fd_length
 from ecu.xcp.memory import MemoryImage
 from ecu.xcp.protocol import XcpError
 from ecu.xcp.seed_key import PROTECTED, SeedKey
 
-MAX_CTO = 8
+MAX_CTO = 8  # XCP on CAN, classic CAN: one CTO per 8-byte frame
+MAX_CTO_FD = 64  # XCP on CAN FD: one CTO per frame of up to 64 bytes
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 #: DAQ events (name, period in s): what the A2L lists and GET_DAQ_EVENT_INFO answers
@@ -82,16 +86,21 @@ def image_texts(description: Description, app: Any) -> dict[str, str]:
 
 class XcpSlave:
     def __init__(self, description: Description, secret: bytes, *, config: XcpConfig | None = None,
-                 max_attempts: int = 3, delay_s: float = 10.0, clock: Callable[[], float] = lambda: 0.0):
+                 max_attempts: int = 3, delay_s: float = 10.0, clock: Callable[[], float] = lambda: 0.0,
+                 fd: bool = False):
         from ecu.comms import dbc
 
         self.cfg = config or XcpConfig()
         self.d = description
         self.clock = clock
-        self.cmd_frame, self.res_frame = "XcpCmd", "XcpRes"
+        self.fd = fd
+        self.max_cto, self.max_dto = (MAX_CTO_FD, MAX_DTO_FD) if fd else (MAX_CTO, MAX_DTO)
+        self.cmd_frame, self.res_frame = on_bus("XcpCmd", fd), on_bus("XcpRes", fd)
         self.cmd_id, self.res_id = dbc.frame_id(self.cmd_frame), dbc.frame_id(self.res_frame)
         self.rx_ids = frozenset({self.cmd_id})
-        self.security = SeedKey(secret, self.cfg.seed_bytes, description.key_bytes, max_attempts, delay_s)
+        self._new = _fd_message_factory(dbc.bitrate_switch(self.res_frame)) if fd else _new_message
+        self.security = SeedKey(secret, self.cfg.seed_bytes, description.key_bytes, max_attempts, delay_s,
+                                part_bytes=self.max_cto - 2)
         self._queue: deque[bytes] = deque(maxlen=4)  # a master waits for each response: 4 is plenty
         self.connected = False
         self.ecu_page = self.xcp_page = 0
@@ -118,7 +127,7 @@ class XcpSlave:
         period = float(app.config.period_s)
         self.image = MemoryImage(app, self.d, image_texts(self.d, app))
         self.events = [(name, max(1, round(t / period))) for name, t in EVENTS]
-        self.daq = DaqProcessor(self.image, self.cfg, self.events)
+        self.daq = DaqProcessor(self.image, self.cfg, self.events, self.max_dto)
         self.ticks_us = max(1, round(period * 1e6))
 
     @property
@@ -178,10 +187,11 @@ class XcpSlave:
             daq.sample(cycle, out, self._dto)
 
     def _dto(self, dlc: int, data: bytearray) -> can.Message:
-        return _new_message(self.res_id, False, False, dlc, data)
+        return self._new(self.res_id, False, False, dlc, data)
 
     def _msg(self, payload: bytes) -> can.Message:
-        return _new_message(self.res_id, False, False, len(payload), bytearray(payload))
+        n = fd_length(len(payload))  # the same on classic CAN (at most 8 bytes); padding 0x00 on CAN FD
+        return self._new(self.res_id, False, False, n, bytearray(payload) + bytearray(n - len(payload)))
 
     # ------------------------------------------------------------------ one command
     def handle(self, cmd: bytes) -> bytes | None:
@@ -217,7 +227,7 @@ class XcpSlave:
                 self.security.relock()
             resource = p.RES_CAL_PAG | p.RES_DAQ
             comm_mode = 0x80 | 0x40  # OPTIONAL (GET_COMM_MODE_INFO), SLAVE_BLOCK_MODE; Intel, byte granularity
-            return bytes((p.PID_RES, resource, comm_mode, MAX_CTO)) + _U16.pack(MAX_DTO) + bytes(
+            return bytes((p.PID_RES, resource, comm_mode, self.max_cto)) + _U16.pack(self.max_dto) + bytes(
                 (p.PROTOCOL_LAYER_VERSION, p.TRANSPORT_LAYER_VERSION))
         if code == p.DISCONNECT:
             self._disconnect()
@@ -261,8 +271,8 @@ class XcpSlave:
             return bytes((p.PID_RES, p.CHECKSUM_CRC_32, 0, 0)) + _U32.pack(zlib.crc32(data))
         if code == p.DOWNLOAD:
             n = c[1]
-            if n > MAX_CTO - 2:
-                raise XcpError(p.ERR_OUT_OF_RANGE, f"DOWNLOAD of {n} bytes: at most {MAX_CTO - 2} per CTO")
+            if n > self.max_cto - 2:
+                raise XcpError(p.ERR_OUT_OF_RANGE, f"DOWNLOAD of {n} bytes: at most {self.max_cto - 2} per CTO")
             if len(c) < 2 + n:
                 raise XcpError(p.ERR_CMD_SYNTAX, f"DOWNLOAD of {n} bytes in a {len(c)}-byte CTO")
             return self._download(self._mta, bytes(c[2:2 + n]), advance=True)
@@ -271,7 +281,7 @@ class XcpSlave:
             self._check_ext(c[3])
             if n == 0 or len(c) < 8 + n:
                 raise XcpError(p.ERR_OUT_OF_RANGE, f"SHORT_DOWNLOAD of {n} bytes: needs a {8 + n}-byte CTO, "
-                                                   f"MAX_CTO is {MAX_CTO}")
+                                                   f"MAX_CTO is {self.max_cto}")
             return self._download(_U32.unpack_from(c, 4)[0], bytes(c[8:8 + n]), advance=False)
         if code in (p.SET_CAL_PAGE, p.GET_CAL_PAGE, p.COPY_CAL_PAGE):
             return self._pages(c)
@@ -302,7 +312,8 @@ class XcpSlave:
         image.set_page(1, self.reference_config())
 
     def _upload(self, address: int, n: int, *, block: bool) -> bytes:
-        if n == 0 or (not block and n > MAX_CTO - 1):
+        step = self.max_cto - 1
+        if n == 0 or (not block and n > step):
             raise XcpError(p.ERR_OUT_OF_RANGE, f"upload of {n} bytes")
         image = self._image()
         self._refresh_pages()
@@ -311,9 +322,9 @@ class XcpSlave:
         data = image.read(address, n, self.xcp_page)
         if block:
             self._mta = address + n
-        first, rest = data[:MAX_CTO - 1], data[MAX_CTO - 1:]
-        for i in range(0, len(rest), MAX_CTO - 1):  # slave block mode: the rest in frames of their own
-            self._block.append(bytes((p.PID_RES,)) + rest[i:i + MAX_CTO - 1])
+        first, rest = data[:step], data[step:]
+        for i in range(0, len(rest), step):  # slave block mode: the rest in frames of their own
+            self._block.append(bytes((p.PID_RES,)) + rest[i:i + step])
         return bytes((p.PID_RES,)) + first
 
     def _download(self, address: int, data: bytes, *, advance: bool) -> bytes | None:
@@ -453,7 +464,7 @@ class XcpSlave:
                 + bytes((0, 0x30))
         if code == p.GET_DAQ_RESOLUTION_INFO:  # timestamps: 2 bytes, not fixed, unit 1 us x ticks = one cycle
             ts_mode = (p.TIMESTAMP_UNIT_1US << 4) | TIMESTAMP_BYTES
-            return bytes((p.PID_RES, 1, MAX_ODT_ENTRY_SIZE, 1, 0, ts_mode)) + _U16.pack(self.ticks_us)
+            return bytes((p.PID_RES, 1, daq.max_entry_size, 1, 0, ts_mode)) + _U16.pack(self.ticks_us)
         if code == p.GET_DAQ_EVENT_INFO:
             event = _U16.unpack_from(c, 2)[0]
             if event >= len(self.events):
