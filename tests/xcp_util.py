@@ -1,5 +1,6 @@
 """In-process XCP rig for tests: the stepped ECU of tests/diag_util.py with its XCP slave, and a master that
-sends one CTO and runs ECU cycles until the answer arrives (simulated time, deterministic)."""
+sends one CTO and runs ECU cycles until the answer arrives (simulated time, deterministic). On an ECU with
+``can_fd`` it is the CAN FD master: XcpCmdFd / XcpResFd, FD frames, seed and key in parts of MAX_CTO - 2."""
 
 from __future__ import annotations
 
@@ -20,6 +21,12 @@ class XcpStepper:
 
     def __init__(self, ecu: SteppedEcu, secret: bytes, max_cycles: int = 50):
         self.ecu = ecu
+        slave = ecu.node.xcp
+        self.fd = slave is not None and slave.fd
+        self.cmd_id = dbc.frame_id("XcpCmdFd") if self.fd else CMD_ID
+        self.res_id = dbc.frame_id("XcpResFd") if self.fd else RES_ID
+        self.part = 62 if self.fd else 6  # seed / key bytes per CTO: MAX_CTO - 2
+        self.frames: list[can.Message] = []  # every XCP frame the slave sent
         self.secret = secret
         self.max_cycles = max_cycles
         self.dtos: list[tuple[int, bytes]] = []  # (ECU cycle, packet) of every DAQ packet seen
@@ -28,9 +35,11 @@ class XcpStepper:
     def _collect(self) -> list[bytes]:
         got = []
         for m in self.ecu.frames:
-            if m.arbitration_id == RES_ID:
+            if m.arbitration_id == self.res_id:
                 data = bytes(m.data)
-                assert len(data) == m.dlc <= 8
+                assert len(data) == m.dlc <= (64 if self.fd else 8)
+                assert m.is_fd == m.bitrate_switch == self.fd
+                self.frames.append(m)
                 if data[0] >= p.PID_EV:
                     got.append(data)
                 else:
@@ -38,7 +47,8 @@ class XcpStepper:
         return got
 
     def send(self, data: bytes) -> None:
-        self.ecu.app.on_frame(can.Message(arbitration_id=CMD_ID, data=data, is_extended_id=False))
+        self.ecu.app.on_frame(can.Message(arbitration_id=self.cmd_id, data=data, is_extended_id=False,
+                                          is_fd=self.fd, bitrate_switch=self.fd))
 
     def cmd(self, data: bytes, *, frames: int = 1) -> bytes | None:
         """Send one CTO; the response (block mode: ``frames`` response packets joined after their PIDs)."""
@@ -69,20 +79,20 @@ class XcpStepper:
         """GET_SEED (both parts) + UNLOCK (in parts); the protection status after it."""
         r = self.cmd(bytes((p.GET_SEED, 0, resource)))
         assert r is not None and r[0] == p.PID_RES, r
-        total, seed = r[1], r[2:2 + min(r[1], 6)]
+        total, seed = r[1], r[2:2 + min(r[1], self.part)]
         while len(seed) < total:
             r = self.cmd(bytes((p.GET_SEED, 1, resource)))
             assert r is not None and r[0] == p.PID_RES, r
-            seed += r[2:2 + min(r[1], 6)]
+            seed += r[2:2 + min(r[1], self.part)]
         key = compute_key(self.secret, resource, seed, 16)
         left = len(key)
         status = -1
         while key:
-            r = self.cmd(bytes((p.UNLOCK, left)) + key[:6])
+            r = self.cmd(bytes((p.UNLOCK, left)) + key[:self.part])
             assert r is not None and r[0] == p.PID_RES, r
             status = r[1]
-            left -= len(key[:6])
-            key = key[6:]
+            left -= len(key[:self.part])
+            key = key[self.part:]
         return status
 
     def short_upload(self, address: int, n: int) -> bytes:
