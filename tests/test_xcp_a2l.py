@@ -20,6 +20,7 @@ from test_bus4w import Feeder
 
 from ecu.comms import dbc
 from ecu.diag.nvm import NvmStore
+from ecu.xcp import bus_budget
 from ecu.xcp import protocol as p
 from ecu.xcp.memory import DTYPES
 from plant_hil.cli.main import main
@@ -158,3 +159,30 @@ def test_the_a2ml_block_reads_if_data_as_the_standard_xcp_a2ml_does(tmp_path, sc
     own, vendor = if_data(load(out)), if_data(load(out, vendor_aml=True))
     assert own == vendor
     assert len(own) == 2 and all(section["XCP"] for section in own)
+
+
+def test_an_fd_scenario_gives_the_xcp_on_can_fd_a2l(tmp_path):
+    """With the scenario's ``[can] fd = true`` the A2L is the FD slave's: the FD frames, MAX_CTO / MAX_DTO 64, ODT
+    entries of up to 63 bytes, and the CAN_FD block (read by the file's own A2ML) that the slave's CONNECT and
+    GET_DAQ_RESOLUTION_INFO agree with."""
+    from plant_hil.vehicle.scenario import resolve_scenario_path
+
+    scen = tmp_path / "fd_4w.toml"
+    scen.write_text(resolve_scenario_path(Path("paper_4w")).read_text() + "\n[can]\nfd = true\n")
+    out = tmp_path / "fd.a2l"
+    assert main(["a2l", str(scen), "--out", str(out)]) == 0
+    xcp: dict = {}
+    for parsed in if_data(load(out)):
+        for block in parsed["XCP"]:
+            xcp.update(block)
+    can = xcp["XCP_ON_CAN"][0][1]
+    assert can["CAN_ID_MASTER"] == dbc.frame_id("XcpCmdFd") and can["CAN_ID_SLAVE"] == dbc.frame_id("XcpResFd")
+    assert can["CAN_FD"] == [{"MAX_DLC": 64, "CAN_FD_DATA_TRANSFER_BAUDRATE": bus_budget.FD_DATA_BITRATE_BPS}]
+    ecu = SteppedEcu(None, os.urandom(32), kind="acm", can_fd=True)
+    slave = ecu.node.xcp
+    r = slave.handle(bytes((p.CONNECT, 0)))
+    assert xcp["PROTOCOL_LAYER"][8:10] == [r[3], struct.unpack_from("<H", r, 4)[0]] == [64, 64]
+    assert xcp["DAQ"][8] == slave.daq.max_entry_size == 63
+    classic = tmp_path / "classic.a2l"
+    assert main(["a2l", "paper_4w", "--out", str(classic)]) == 0
+    assert "CAN_FD" not in classic.read_text().split("/end A2ML")[1]

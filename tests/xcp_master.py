@@ -15,6 +15,7 @@ from pyxcp.daq_stim import DaqList, DaqOnlinePolicy
 from pyxcp.master import Master
 
 from ecu.comms import dbc
+from ecu.comms.can_fd import on_bus
 from ecu.diag.security import compute_key
 from ecu.xcp.memory import Quantity
 
@@ -23,19 +24,21 @@ PYXCP_TYPES = {"UBYTE": "U8", "SBYTE": "I8", "UWORD": "U16", "SWORD": "I16", "UL
                "FLOAT32_IEEE": "F32"}
 
 
-def master(spec: str, secret: bytes, policy=None, rx_poll_s: float = 0.0) -> Master:
+def master(spec: str, secret: bytes, policy=None, rx_poll_s: float = 0.0, fd: bool = False) -> Master:
     """A pyxcp master on ``spec`` (``unixdgram:NAME``): the channel gets a user-space receive queue, as a CAN
     adapter's receive buffer (the kernel queue of a Unix datagram socket holds 10 frames). pyxcp opens its
     python-can bus with ``can_filters`` for CAN_ID_SLAVE (XcpRes) itself; the unixdgram senders apply them, so
     that queue holds the slave's packets only. ``rx_poll_s`` > 0: its reader thread empties the socket that often
-    instead of waking for each packet (unixdgram ``rx_poll_s``, as a USB CAN adapter's poll)."""
+    instead of waking for each packet (unixdgram ``rx_poll_s``, as a USB CAN adapter's poll). ``fd``: XCP on CAN
+    FD, pyxcp's ``fd`` on the DBC's FD frames (XcpCmdFd / XcpResFd), as an ECU with ``[can] fd = true`` speaks it."""
     interface, _, channel = spec.partition(":")
     channel += ("&" if "?" in channel else "?") + "rx_queue_size=100000"  # a timed bus has ?bitrate= already
     if rx_poll_s > 0:
         channel += f"&rx_poll_s={rx_poll_s}"
+    cmd, res = on_bus("XcpCmd", fd), on_bus("XcpRes", fd)
     app = create_application_from_config({
-        "Transport": {"CAN": {"interface": interface, "channel": channel,
-                              "can_id_master": dbc.frame_id("XcpCmd"), "can_id_slave": dbc.frame_id("XcpRes")}},
+        "Transport": {"CAN": {"interface": interface, "channel": channel, "fd": fd,
+                              "can_id_master": dbc.frame_id(cmd), "can_id_slave": dbc.frame_id(res)}},
         "General": {"seed_n_key_function": lambda resource, seed: compute_key(secret, resource, seed, 16)},
     }, log_level=logging.WARNING)
     set_application(app)  # pyxcp's DAQ processor asks for the application: else it parses sys.argv for one

@@ -4,7 +4,10 @@ PROJECT / MODULE, MOD_PAR (the three MEMORY_SEGMENTs with the calibration segmen
 (Intel byte order), one COMPU_METHOD per conversion, the RECORD_LAYOUTs of the CHARACTERISTICs, a MEASUREMENT per
 live value and a CHARACTERISTIC per calibration value at their ``ecu.xcp.memory`` addresses (limits: the typed
 config's bounds within the raw type's range, as the UDS write checks them), and IF_DATA XCP: PROTOCOL_LAYER,
-DAQ with its two EVENTs, XCP_ON_CAN with the DBC's identifiers and bit rate. ``abs-hil a2l --out FILE`` writes it.
+DAQ with its two EVENTs, XCP_ON_CAN with the DBC's identifiers and bit rate. On a CAN FD bus (``fd``: the
+scenario's ``[can] fd``) MAX_CTO / MAX_DTO 64, ODT entries of up to 63 bytes, and XCP_ON_CAN names the FD frames
+(XcpCmdFd / XcpResFd) and carries the CAN_FD block of XCP on CAN FD (MAX_DLC 64, the data phase's bit rate).
+``abs-hil a2l --out FILE`` writes it.
 """
 
 from __future__ import annotations
@@ -12,12 +15,14 @@ from __future__ import annotations
 from typing import Any
 
 from ecu.comms import dbc
+from ecu.comms.can_fd import on_bus
 from ecu.diag.description import Description
 from ecu.xcp.a2ml import a2ml
+from ecu.xcp.bus_budget import FD_DATA_BITRATE_BPS
 from ecu.xcp.config import XcpConfig
-from ecu.xcp.daq import MAX_DTO, MAX_ODT_ENTRY_SIZE
+from ecu.xcp.daq import MAX_DTO, MAX_DTO_FD
 from ecu.xcp.memory import CAL_BASE, ID_BASE, MEAS_BASE, MemoryImage, Quantity
-from ecu.xcp.slave import EVENTS, MAX_CTO, a2l_name, image_texts
+from ecu.xcp.slave import EVENTS, MAX_CTO, MAX_CTO_FD, a2l_name, image_texts
 
 #: the commands of ecu.xcp.slave beyond CONNECT, DISCONNECT, GET_STATUS and SYNCH (PROTOCOL_LAYER OPTIONAL_CMD)
 OPTIONAL_CMDS = ("GET_COMM_MODE_INFO", "GET_ID", "GET_SEED", "UNLOCK", "SET_MTA", "UPLOAD", "SHORT_UPLOAD",
@@ -49,15 +54,16 @@ def _format(q: Quantity) -> str:
     return f"%{8 + decimals}.{decimals}"
 
 
-def a2l_text(app: Any, description: Description, config: XcpConfig | None = None) -> str:
+def a2l_text(app: Any, description: Description, config: XcpConfig | None = None, fd: bool = False) -> str:
     """The A2L of ``app``'s ECU (quarter-car or four-channel, its controller's model bank): the memory image
-    its XCP slave builds (``ecu.xcp.slave.XcpSlave.attach``), described."""
+    its XCP slave builds (``ecu.xcp.slave.XcpSlave.attach``), described; ``fd``: its bus is CAN FD."""
     texts = image_texts(description, app)
-    return render(app, MemoryImage(app, description, texts), config or XcpConfig(), texts)
+    return render(app, MemoryImage(app, description, texts), config or XcpConfig(), texts, fd)
 
 
-def render(app: Any, image: MemoryImage, config: XcpConfig, texts: dict[str, str]) -> str:
-    """The A2L text of ``app``'s ECU kind (``image``: its memory image)."""
+def render(app: Any, image: MemoryImage, config: XcpConfig, texts: dict[str, str], fd: bool = False) -> str:
+    """The A2L text of ``app``'s ECU kind (``image``: its memory image; ``fd``: XCP on CAN FD)."""
+    max_cto, max_dto = (MAX_CTO_FD, MAX_DTO_FD) if fd else (MAX_CTO, MAX_DTO)
     name = a2l_name(app)
     period_s = float(app.config.period_s)
     ticks_us = max(1, round(period_s * 1e6))
@@ -103,7 +109,7 @@ def render(app: Any, image: MemoryImage, config: XcpConfig, texts: dict[str, str
     # ---------------------------------------------------------------- IF_DATA XCP
     xcp_ver = "0x0100"
     w("    /begin IF_DATA XCP")
-    w(f"      /begin PROTOCOL_LAYER {xcp_ver} 2000 2000 2000 2000 2000 2000 2000 {MAX_CTO} {MAX_DTO}"
+    w(f"      /begin PROTOCOL_LAYER {xcp_ver} 2000 2000 2000 2000 2000 2000 2000 {max_cto} {max_dto}"
       " BYTE_ORDER_MSB_LAST ADDRESS_GRANULARITY_BYTE")
     for cmd in OPTIONAL_CMDS:
         w(f"        OPTIONAL_CMD {cmd}")
@@ -111,7 +117,7 @@ def render(app: Any, image: MemoryImage, config: XcpConfig, texts: dict[str, str
     w("      /end PROTOCOL_LAYER")
     w(f"      /begin DAQ DYNAMIC {config.max_daq_lists} {len(EVENTS)} 0 OPTIMISATION_TYPE_DEFAULT "
       f"ADDRESS_EXTENSION_DAQ IDENTIFICATION_FIELD_TYPE_ABSOLUTE GRANULARITY_ODT_ENTRY_SIZE_DAQ_BYTE "
-      f"{MAX_ODT_ENTRY_SIZE} NO_OVERLOAD_INDICATION")
+      f"{max_dto - 1} NO_OVERLOAD_INDICATION")
     w("        PRESCALER_SUPPORTED")
     w(f"        /begin TIMESTAMP_SUPPORTED {ticks_us} SIZE_WORD UNIT_1US /end TIMESTAMP_SUPPORTED")
     for i, (event, t_s) in enumerate(EVENTS):
@@ -122,9 +128,14 @@ def render(app: Any, image: MemoryImage, config: XcpConfig, texts: dict[str, str
     w("      /end DAQ")
     w("      /begin PAG 1 /end PAG")
     w(f"      /begin XCP_ON_CAN {xcp_ver}")
-    w(f"        CAN_ID_MASTER 0x{dbc.frame_id('XcpCmd'):X}")
-    w(f"        CAN_ID_SLAVE 0x{dbc.frame_id('XcpRes'):X}")
+    w(f"        CAN_ID_MASTER 0x{dbc.frame_id(on_bus('XcpCmd', fd)):X}")
+    w(f"        CAN_ID_SLAVE 0x{dbc.frame_id(on_bus('XcpRes', fd)):X}")
     w(f"        BAUDRATE {dbc.bitrate_bps()}")
+    if fd:  # XCP on CAN FD: frames up to 64 bytes, any CTO of up to 8 bytes as its length (no MAX_DLC_REQUIRED)
+        w("        /begin CAN_FD")
+        w(f"          MAX_DLC {max_dto}")
+        w(f"          CAN_FD_DATA_TRANSFER_BAUDRATE {FD_DATA_BITRATE_BPS}")
+        w("        /end CAN_FD")
     w("      /end XCP_ON_CAN")
     w("    /end IF_DATA")
     # ---------------------------------------------------------------- conversions and layouts

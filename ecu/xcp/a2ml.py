@@ -4,7 +4,7 @@ tool reads them from the file itself rather than from an A2ML of its own.
 It declares what the A2L uses, with the layout, nesting and enumeration values of the XCP 1.x protocol and XCP
 on CAN A2ML (ASAM MCD-1 XCP, part 2 and the CAN transport layer part): the common parameters (SEGMENT with
 CHECKSUM and PAGE at a memory segment; PROTOCOL_LAYER, DAQ with timestamps and events, PAG at the module) and
-XCP_ON_CAN with its own overriding common parameters, so that a tool reads the same values as with the standard's
+XCP_ON_CAN with its own overriding common parameters and its CAN_FD block, so that a tool reads the same values as with the standard's
 full A2ML. The OPTIONAL_CMD values are the
 command codes of ``ecu.xcp.protocol``, the commands the slave answers.
 """
@@ -120,6 +120,20 @@ def a2ml(optional_cmds: tuple[str, ...]) -> list[str]:
       "BAUDRATE" ulong;
       "SAMPLE_POINT" uchar;
       "MAX_DLC_REQUIRED";
+      "MAX_BUS_LOAD" ulong;
+      block "CAN_FD" struct {{
+        taggedstruct {{
+          "MAX_DLC" uint;  /* 8, 12, 16, 20, 24, 32, 48 or 64 */
+          "CAN_FD_DATA_TRANSFER_BAUDRATE" ulong;  /* [Hz] */
+          "SAMPLE_POINT" uchar;
+          "BTL_CYCLES" uchar;
+          "SJW" uchar;
+          "SYNC_EDGE" enum {{ "SINGLE" = 1, "DUAL" = 2 }};
+          "MAX_DLC_REQUIRED";
+          "SECONDARY_SAMPLE_POINT" uchar;
+          "TRANSCEIVER_DELAY_COMPENSATION" enum {{ "OFF" = 0, "ON" = 1 }};
+        }};
+      }};
     }};
   }};
   block "IF_DATA" taggedunion if_data {{

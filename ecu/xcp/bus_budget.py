@@ -8,7 +8,9 @@ per event. The command link (XcpCmd / XcpRes responses) is already in the DBC's 
 ``ecu.comms.dbc.worst_rig_load``.
 
 ``ISSUE_DAQ`` is the measurement of the rig's acceptance test: 2 measurements on the 1 ms event and 8 on the
-10 ms event, 16-bit fixed point (the ECU's integer MEASUREMENTs, ``ecu.xcp.memory``).
+10 ms event, 16-bit fixed point (the ECU's integer MEASUREMENTs, ``ecu.xcp.memory``). On CAN FD (XCP on CAN FD,
+MAX_DTO 64) all 8 go on the 1 ms event (``ISSUE_DAQ_FD``): one DTO of 1 + 2 + 16 bytes, padded to the CAN FD
+length 20, whose time on the wire ``fd_daq_load`` counts at the arbitration and data bit rates (BRS).
 """
 
 from __future__ import annotations
@@ -16,15 +18,25 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from ecu.comms import dbc
-from ecu.xcp.daq import MAX_DTO, TIMESTAMP_BYTES
+from ecu.comms.frame_time import BitTiming, worst_case_bits
+from ecu.xcp.daq import MAX_DTO, TIMESTAMP_BYTES, fd_length
 
 #: (event period in s, byte sizes of the measurements on it)
 DaqConfig = Sequence[tuple[float, Sequence[int]]]
 ISSUE_DAQ: DaqConfig = ((0.001, (2, 2)), (0.010, (2,) * 8))
+ISSUE_DAQ_FD: DaqConfig = ((0.001, (2,) * 8), (0.010, (2, 2)))
+#: the data phase of the rig's CAN FD bus when it is timed (docs/bus.md: ``unixdgram:?bitrate=..&data_bitrate=2M``)
+FD_DATA_BITRATE_BPS = 2_000_000
 
 
-def odts_needed(sizes: Sequence[int], timestamps: bool = True) -> int:
+def odts_needed(sizes: Sequence[int], timestamps: bool = True, max_dto: int = MAX_DTO) -> int:
     """ODTs (= DTO frames per event) for measurements of ``sizes`` bytes, first fit decreasing."""
+    return len(odt_bytes(sizes, timestamps, max_dto))
+
+
+def odt_bytes(sizes: Sequence[int], timestamps: bool = True, max_dto: int = MAX_DTO) -> list[int]:
+    """The packet length of each ODT (PID, timestamp in the first, its entries) for measurements of ``sizes``
+    bytes packed first fit decreasing into DTOs of ``max_dto`` bytes."""
     free: list[int] = []
     for size in sorted(sizes, reverse=True):
         for i, room in enumerate(free):
@@ -32,14 +44,14 @@ def odts_needed(sizes: Sequence[int], timestamps: bool = True) -> int:
                 free[i] -= size
                 break
         else:
-            room = MAX_DTO - 1 - (TIMESTAMP_BYTES if timestamps and not free else 0)
-            if size > MAX_DTO - 1:
-                raise ValueError(f"a {size}-byte measurement does not fit a {MAX_DTO}-byte DTO")
+            room = max_dto - 1 - (TIMESTAMP_BYTES if timestamps and not free else 0)
+            if size > max_dto - 1:
+                raise ValueError(f"a {size}-byte measurement does not fit a {max_dto}-byte DTO")
             if size > room:  # the timestamped first ODT cannot take it: it stays as small as it is
                 free.append(room)
-                room = MAX_DTO - 1
+                room = max_dto - 1
             free.append(room - size)
-    return len(free)
+    return [max_dto - room for room in free]
 
 
 def daq_frames(config: DaqConfig = ISSUE_DAQ) -> list[tuple[str, float]]:
@@ -55,6 +67,18 @@ def daq_load(config: DaqConfig = ISSUE_DAQ, bitrate: int | None = None) -> float
     rate = bitrate or dbc.bitrate_bps()
     bits = dbc.frame_bits_worst_case(MAX_DTO)
     return sum(bits / period_s for _, period_s in daq_frames(config)) / rate
+
+
+def fd_daq_load(config: DaqConfig = ISSUE_DAQ_FD, bitrate: int | None = None,
+                data_bitrate: int = FD_DATA_BITRATE_BPS, max_dto: int = 64) -> float:
+    """Load (0..1) of the configuration's DTOs as CAN FD frames with BRS (XcpResFd), each padded to its CAN FD
+    length, at worst-case stuffing: arbitration phase at ``bitrate`` (the DBC's), data phase at ``data_bitrate``."""
+    timing = BitTiming(bitrate or dbc.bitrate_bps(), data_bitrate)
+    busy_ns = 0.0
+    for period_s, sizes in config:
+        for n in odt_bytes(sizes, True, max_dto):
+            busy_ns += timing.frame_ns(worst_case_bits(fd_length(n), fd=True, brs=True)) / period_s
+    return busy_ns * 1e-9
 
 
 def worst_load_with_daq(config: DaqConfig = ISSUE_DAQ, bitrate: int | None = None) -> tuple[str, float]:

@@ -5,7 +5,8 @@
 
 Generated from the ECU itself (ecu.xcp.a2l): the addresses of the memory image its XCP slave serves, the
 conversions and limits of the typed configuration and the diagnostic description, IF_DATA XCP with XCP_ON_CAN
-(the DBC's identifiers and bit rate). The measurements depend on the ECU kind and its model bank: pass the
+(the DBC's identifiers and bit rate; with the scenario's `[can] fd = true` XCP on CAN FD: the FD frames, MAX_CTO /
+MAX_DTO 64 and the CAN_FD block). The measurements depend on the ECU kind and its model bank: pass the
 scenario (and --controller) the run uses. Exit codes: 0 written, 2 bad input.
 """
 
@@ -39,10 +40,13 @@ def build_ecu(scenario: Path, controller: str):
 
 
 def run(args) -> int:
+    from ecu.__main__ import load_can_config
     from ecu.diag.description import load_description
     from ecu.xcp.a2l import a2l_text
+    from plant_hil.vehicle.scenario import resolve_scenario_path
 
     app = build_ecu(args.scenario, args.controller)
-    args.out.write_text(a2l_text(app, load_description()))
+    fd = load_can_config(resolve_scenario_path(args.scenario)).fd  # the ECU's [can] fd, as `abs-hil run` gives it
+    args.out.write_text(a2l_text(app, load_description(), fd=fd))
     print(f"{args.out}: A2L of the {'four-channel' if hasattr(app, 'abs4') else 'quarter-car'} ECU")
     return 0
