@@ -12,6 +12,10 @@ bus load and the frames over their response-time bound, beside the analysis' wor
 
     .venv/bin/python bench/xcp_daq_impact.py                         # 2 pairs of 60 s + the timed run
     .venv/bin/python bench/xcp_daq_impact.py --pairs 3 --seconds 60 --json /tmp/xcp_daq.json
+    .venv/bin/python bench/xcp_daq_impact.py --fd          # XCP on CAN FD: [can] fd = true, all 8 at 1 ms
+
+``--fd``: the scenario with ``[can] fd = true`` and the master on XCP on CAN FD (bench/xcp_daq_master.py --fd:
+ecu.xcp.bus_budget.ISSUE_DAQ_FD), the timed run on an FD bus (data phase at ``FD_DATA_BITRATE_BPS``).
 
 Bounded by the runner's own timeout per run. Shared 2-core machine: compare only within one invocation.
 """
@@ -32,7 +36,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-def scenario(folder: Path, seconds: float, speed_mps: float) -> Path:
+def scenario(folder: Path, seconds: float, speed_mps: float, fd: bool = False) -> Path:
     """ice_4w at its 1 kHz for ``seconds`` s, from ``speed_mps`` (at about 1 m/s^2 on ice: a stop that long)."""
     from ecu.typed_config import load_toml
     from plant_hil.jitter.measure import dump_toml
@@ -42,20 +46,23 @@ def scenario(folder: Path, seconds: float, speed_mps: float) -> Path:
     run = dict(data["run"])
     run.update(initial_speed_mps=speed_mps, max_time_s=seconds, window_s=max(float(run.get("window_s", 0)), seconds))
     data["run"] = run
-    path = folder / "ice_long_4w.toml"
+    if fd:
+        data["can"] = {"fd": True}
+    path = folder / ("ice_long_4w_fd.toml" if fd else "ice_long_4w.toml")
     path.write_text(dump_toml(data))
     load_scenario4w(path)  # ConfigError naming the file if the copy is not valid
     return path
 
 
-def one_run(scen: Path, out: Path, daq: bool, bus: str, policy: str = "normal", rx_poll_s: float = 0.0) -> dict:
+def one_run(scen: Path, out: Path, daq: bool, bus: str, policy: str = "normal", rx_poll_s: float = 0.0,
+            fd: bool = False) -> dict:
     from plant_hil.runs.runner import RunOptions, run
 
     out.mkdir(parents=True, exist_ok=True)
     stats_path = out / "xcp_daq.json"
     extra = [("xcp_daq", [str(REPO / "bench" / "xcp_daq_master.py"), "--bus", "{bus}", "--scenario", str(scen),
                           "--out", str(stats_path), "--policy", policy,
-                          "--rx-poll-s", str(rx_poll_s)])] if daq else []
+                          "--rx-poll-s", str(rx_poll_s)] + (["--fd"] if fd else []))] if daq else []
     t0 = time.monotonic()
     summary = run(RunOptions(scenario_path=scen, out=out, mode="realtime", bus=bus, figures=False, progress=False,
                              record=False, extra_nodes=extra))
@@ -87,19 +94,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--master-rx-poll-s", type=float, default=0.002,
                    help="the master's bus reader empties its socket this often (a USB CAN adapter's poll) instead "
                         "of waking for each DTO; 0: it waits on its socket")
+    p.add_argument("--fd", action="store_true", help="XCP on CAN FD: [can] fd = true, all 8 at 1 ms")
     a = p.parse_args(argv)
-    from ecu.xcp.bus_budget import worst_load_with_daq
+    from ecu.xcp.bus_budget import FD_DATA_BITRATE_BPS, fd_daq_load, worst_load_with_daq
 
     work = Path(tempfile.mkdtemp(prefix="xcp_daq_impact"))
     os.environ["ABS_DIAG_SECRET_FILE"] = str(work / "diag_secret")  # the ECUs create it, the master reads it
-    scen = scenario(work, a.seconds, a.speed_mps)
+    scen = scenario(work, a.seconds, a.speed_mps, a.fd)
     rows = []
     for i in range(a.pairs):
         for daq in ((False, True) if i % 2 == 0 else (True, False)):
-            rows.append(one_run(scen, work / f"run{len(rows)}", daq, a.bus, a.master_policy, a.master_rx_poll_s))
+            rows.append(one_run(scen, work / f"run{len(rows)}", daq, a.bus, a.master_policy, a.master_rx_poll_s,
+                                a.fd))
             print(json.dumps(rows[-1]), flush=True)
-    timed = None if a.no_timed else one_run(scen, work / "timed", True, "unixdgram:?bitrate=1000000", a.master_policy,
-                                            a.master_rx_poll_s)
+    timed_bus = "unixdgram:?bitrate=1000000" + (f"&data_bitrate={FD_DATA_BITRATE_BPS}" if a.fd else "")
+    timed = None if a.no_timed else one_run(scen, work / "timed", True, timed_bus, a.master_policy,
+                                            a.master_rx_poll_s, a.fd)
     if timed:
         print(json.dumps(timed), flush=True)
 
@@ -114,11 +124,16 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows + ([timed] if timed else []):
         if r["daq"]:
             x = r["xcp"] or {}
-            print(f"DAQ {x.get('daq_s', 0):.1f} s: 1 ms list {x.get('list0')}, 10 ms list {x.get('list1')}"
+            print(f"DAQ {x.get('daq_s', 0):.1f} s (odts {x.get('odts')}): 1 ms list {x.get('list0')}, "
+                  f"10 ms list {x.get('list1')}"
                   + (f", bus load {100 * r['bus_load']:.1f} %, over RTA bound {r['over_rta_bound']}"
                      if r.get("bus_load") is not None else ""))
-    rig, worst = worst_load_with_daq()
-    print(f"analysis: worst case on the {rig} rig with a tester transfer and this DAQ = {100 * worst:.1f} %")
+    if a.fd:  # the DTOs alone: the FD rig's cyclic frames are the timed run's measured load
+        worst = fd_daq_load()
+        print(f"analysis: the FD DAQ's DTOs at worst-case stuffing = {100 * worst:.1f} % of the bus")
+    else:
+        rig, worst = worst_load_with_daq()
+        print(f"analysis: worst case on the {rig} rig with a tester transfer and this DAQ = {100 * worst:.1f} %")
     if a.json:
         a.json.write_text(json.dumps({"rows": rows, "timed": timed, "analysis_worst_load": worst}, indent=2) + "\n")
     return 0

@@ -9,7 +9,9 @@ default file), sets up 2 measurements on the 1 ms event and 8 on the 10 ms event
 quarter car: slip and torque, then its other integer values), starts them, and on SIGTERM (or --duration-s)
 stops them and writes the counts: samples per list, samples lost between the first and the last (from the ECU's
 DAQ timestamps), samples out of order. ``--policy batch`` runs its threads at SCHED_BATCH, so that its wake-ups
-do not preempt the ECU (and it loses DTOs under a foreign load: tests/xcp_master.yielding_cpu).
+do not preempt the ECU (and it loses DTOs under a foreign load: tests/xcp_master.yielding_cpu). ``--fd``: XCP on
+CAN FD against an ECU with ``[can] fd = true`` (ecu.xcp.bus_budget.ISSUE_DAQ_FD: the 8 wheel measurements of the
+four-channel ECU on the 1 ms event, reference speed and mu-hat FL on the 10 ms event).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ for p in (str(REPO), str(REPO / "tests")):
         sys.path.insert(0, p)
 
 
-def measurements(scenario: Path, controller: str) -> tuple[list, list]:
+def measurements(scenario: Path, controller: str, fd: bool = False) -> tuple[list, list]:
     from ecu.diag.description import load_description
     from ecu.xcp.memory import MemoryImage
     from plant_hil.cli.a2l import build_ecu
@@ -35,8 +37,9 @@ def measurements(scenario: Path, controller: str) -> tuple[list, list]:
     q = {m.name: m for m in MemoryImage(app, load_description(), {}).measurements}
     if hasattr(app, "abs4"):
         wheels = ("fl", "fr", "rl", "rr")
-        return ([q["reference_speed_mps"], q["mu_hat_fl"]],
-                [q[f"slip_{w}"] for w in wheels] + [q[f"pressure_cmd_{w}_bar"] for w in wheels])
+        two = [q["reference_speed_mps"], q["mu_hat_fl"]]
+        eight = [q[f"slip_{w}"] for w in wheels] + [q[f"pressure_cmd_{w}_bar"] for w in wheels]
+        return (eight, two) if fd else (two, eight)
     return ([q["slip"], q["torque_cmd_nm"]],
             [q[n] for n in ("mu_hat", "slip_setpoint", "vehicle_speed_mps", "active_model", "ecu_mode")])
 
@@ -53,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="batch: the master's threads at SCHED_BATCH (tests/xcp_master.yielding_cpu), normal: as started")
     p.add_argument("--rx-poll-s", type=float, default=0.0,
                    help="> 0: the master's bus reader empties its socket this often (unixdgram rx_poll_s)")
+    p.add_argument("--fd", action="store_true", help="XCP on CAN FD: the ECU runs with [can] fd = true")
     a = p.parse_args(argv)
     from pyxcp.types import XcpTimeoutError
     from xcp_master import Keep, daq_list, lost_and_late, master, yielding_cpu
@@ -62,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
 
     die_with_parent()
     stop = StopFlag()
-    fast, slow = measurements(a.scenario, a.controller)
+    fast, slow = measurements(a.scenario, a.controller, a.fd)
     lists = [daq_list("fast", 0, fast), daq_list("slow", 1, slow)]
     daq = Keep(lists)
     stats: dict = {"connected": False}
@@ -73,7 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(0.1)
     stats["policy"] = a.policy
     stats["rx_poll_s"] = a.rx_poll_s
-    with yielding_cpu(a.policy == "batch"), master(a.bus, load_secret(), policy=daq, rx_poll_s=a.rx_poll_s) as x:
+    stats["fd"] = a.fd
+    with yielding_cpu(a.policy == "batch"), master(a.bus, load_secret(), policy=daq, rx_poll_s=a.rx_poll_s,
+                                                        fd=a.fd) as x:
         x.transport.timeout = 500_000_000  # ns: retry CONNECT every 0.5 s until the ECU is up
         while not stop() and time.monotonic() - t0 < 60:
             try:
@@ -103,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
                 stats["stop_error"] = f"{type(exc).__name__}: {exc}"
     for i, (rows, period_ns) in enumerate(((daq.rows[0], 1_000_000), (daq.rows[1], 10_000_000))):
         lost, late = lost_and_late(rows, period_ns)
-        stats[f"list{i}"] = {"samples": len(rows), "lost": lost, "late": late}
+        stats[f"list{i}"] = {"samples": len(rows), "lost": lost, "late": late,
+                             "dtos": len(rows) * stats.get("odts", [0, 0])[i]}  # one DTO per ODT per sample
     a.out.write_text(json.dumps(stats))
     return 0
 
