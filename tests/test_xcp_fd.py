@@ -176,3 +176,46 @@ def test_an_fd_xcp_frame_is_refused_by_a_classical_can_bus(rig, tmp_path):
             tx.send(frame)
         assert rx.recv(0.05) is None
         assert tx.stats()["wire"]["rejected"] == {"fd_on_classic_bus": 1}
+
+
+def test_fuzz_fd_commands_of_up_to_64_bytes(tmp_path):
+    """10^5 random and truncated CTOs of up to 64 bytes into the FD slave: every answer a positive response of at most
+    MAX_CTO bytes or a listed error (silence only while not connected); every frame it sends (responses, block
+    uploads, the DTOs of whatever DAQ the fuzz started) an FD frame of a CAN FD length; the link answers after."""
+    import random
+
+    from tests.test_xcp_fuzz import CODES
+    from tests.test_xcp_fuzz import frame as classic_frame
+
+    rng = random.Random(64)
+    rig = stepper(tmp_path, True)
+    slave = rig.ecu.node.xcp
+    answers = {"positive": 0, "error": 0, "silent": 0}
+    for i in range(100_000):
+        cmd = classic_frame(rng)
+        if rng.random() < 0.3:  # FD-long: a command code and up to 63 parameter bytes
+            cmd = bytes((rng.choice(CODES),)) + bytes(rng.getrandbits(8) for _ in range(rng.randrange(0, 64)))
+        connected = slave.connected
+        resp = slave.handle(cmd)
+        if resp is None and slave._job is not None:
+            slave.begin_cycle()
+            resp, slave._held = slave._held[0], None
+        if resp is None:
+            assert not cmd or (not connected and cmd[0] != p.CONNECT), cmd.hex()
+            answers["silent"] += 1
+            continue
+        assert 1 <= len(resp) <= 64, cmd.hex()
+        if resp[0] == p.PID_ERR:
+            assert len(resp) == 2 and resp[1] in p.ERROR_CODES, (cmd.hex(), resp.hex())
+            answers["error"] += 1
+        else:
+            assert resp[0] == p.PID_RES, (cmd.hex(), resp.hex())
+            answers["positive"] += 1
+        m = slave._msg(resp)
+        assert m.is_fd and len(m.data) == m.dlc and m.dlc in VALID_LENGTHS and bytes(m.data[:len(resp)]) == resp
+        if i % 500 == 0:
+            rig.run(1)  # the frames it sends are checked by the stepper (FD, BRS, length <= 64)
+            assert all(len(f.data) in VALID_LENGTHS for f in rig.frames)
+            assert all(len(d) in VALID_LENGTHS for _, d in rig.dtos)
+    assert answers["positive"] > 1000 and answers["error"] > 10000 and answers["silent"] > 1000, answers
+    assert slave.handle(bytes((p.CONNECT, 0)))[:4] == bytes((p.PID_RES, p.RES_CAL_PAG | p.RES_DAQ, 0xC0, 64))
