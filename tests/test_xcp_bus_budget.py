@@ -50,3 +50,45 @@ def test_response_times_with_daq_and_a_tester_link():
                 assert bounds[f.name] is not None, (rig, f.name)
                 if f.name != "tester link":  # a transfer's frames have no deadline of one interval
                     assert bounds[f.name] <= f.period_ns, (rig, hex(link_id), f.name, bounds[f.name])
+
+
+def test_the_fd_daq_packs_eight_at_1_ms_in_one_dto_and_costs_less_than_classic():
+    """XCP on CAN FD (MAX_DTO 64): the 8 measurements of the 1 ms event in one 19-byte ODT, sent as a 20-byte FD
+    frame with BRS, the 2 of the 10 ms event in one of 7; the load counts those frame lengths at the arbitration
+    and data bit rates and is below the Classical acceptance DAQ's, which carries a quarter of the 1 ms data."""
+    from ecu.comms.frame_time import BitTiming, worst_case_bits
+
+    assert bus_budget.odt_bytes([2] * 8, max_dto=64) == [19] and bus_budget.odt_bytes([2, 2], max_dto=64) == [7]
+    assert bus_budget.odts_needed([2] * 31, max_dto=64) == 2  # 61 bytes beside the timestamp, then 63
+    assert bus_budget.odt_bytes([2] * 8) == [7, 7, 7]  # Classical: unchanged
+    timing = BitTiming(dbc.bitrate_bps(), bus_budget.FD_DATA_BITRATE_BPS)
+    want_ns = 1000 * timing.frame_ns(worst_case_bits(20, fd=True, brs=True)) + \
+        100 * timing.frame_ns(worst_case_bits(7, fd=True, brs=True))
+    assert bus_budget.fd_daq_load() == pytest.approx(want_ns * 1e-9)
+    assert bus_budget.fd_daq_load() < bus_budget.daq_load()
+
+
+def test_the_fd_slaves_dtos_are_within_the_worst_case_frame(tmp_path):
+    """The DTOs the FD slave sends for ISSUE_DAQ_FD's 1 ms list take no longer on the wire than the budget's frame."""
+    import struct
+
+    from ecu.comms.frame_time import BitTiming, frame_bits, worst_case_bits
+    from ecu.xcp import protocol as p
+    from tests.test_xcp_fd import _alloc_one_odt, meas, stepper
+
+    rig = stepper(tmp_path, True)
+    rig.connect()
+    rig.unlock(p.RES_DAQ)
+    names = ["slip", "slip_setpoint", "mu_hat", "torque_cmd_nm", "vehicle_speed_mps"]
+    qs = [meas(rig, n) for n in names] * 2
+    assert [q.size for q in qs[:8]] == [2] * 8
+    assert _alloc_one_odt(rig, [(q.address, q.size) for q in qs[:8]]) == bytes((0xFF, 0))
+    rig.frames.clear()
+    rig.run(20)
+    dtos = [m for m in rig.frames if m.data[0] < p.PID_EV]
+    assert len(dtos) == 20 and {len(m.data) for m in dtos} == {20}
+    timing = BitTiming(dbc.bitrate_bps(), bus_budget.FD_DATA_BITRATE_BPS)
+    bound = timing.frame_ns(worst_case_bits(20, fd=True, brs=True))
+    for m in dtos:
+        assert timing.frame_ns(frame_bits(m.arbitration_id, bytes(m.data), fd=True, brs=True)) <= bound
+        assert struct.unpack_from("<H", m.data, 1)[0] > 0
