@@ -109,7 +109,7 @@ def test_uploads_and_downloads_in_64_byte_packets(rig):
     assert rig.ecu.app.config.target_slip == pytest.approx(0.15)
     # DOWNLOAD of up to 62 bytes a CTO; 63 is out of range
     rig.cmd(bytes((p.SET_MTA, 0, 0, 0)) + struct.pack("<I", target.address))
-    assert rig.cmd(bytes((p.DOWNLOAD, 63)) + bytes(63)) == bytes((p.PID_ERR, p.ERR_OUT_OF_RANGE))
+    assert rig.cmd(bytes((p.DOWNLOAD, 63)) + bytes(62)) == bytes((p.PID_ERR, p.ERR_OUT_OF_RANGE))  # 64 bytes
     assert rig.cmd(bytes((p.DOWNLOAD, 2)) + struct.pack("<H", 1800)) == b"\xff"
     assert rig.ecu.app.config.target_slip == pytest.approx(0.18)
 
@@ -164,6 +164,19 @@ def test_eight_measurements_in_one_padded_dto_every_cycle(rig):
     cycle, last = rig.dtos[-1]
     at = 3 + sum(q.size for q in qs[:-1])
     assert struct.unpack_from("<I", last, at)[0] == cycle  # cycle_count as sampled, at its place in the ODT
+
+
+def test_a_classical_ecu_refuses_an_fd_frame_on_its_command_frame(tmp_path):
+    """On a Classical CAN bus an FD frame is no frame of the bus: the slave takes no command from it, of any
+    length, and counts it; the Classical CONNECT after it is answered."""
+    rig = stepper(tmp_path, False)
+    slave = rig.ecu.node.xcp
+    for n in (2, 8, 12, 64):
+        rig.ecu.app.on_frame(can.Message(arbitration_id=dbc.frame_id("XcpCmd"), data=bytes((p.CONNECT, 0)) + bytes(
+            n - 2), is_extended_id=False, is_fd=True, bitrate_switch=True))
+    rig.run(10)
+    assert rig.responses == [] and not slave.connected and slave.rejected == 4
+    assert xt.ConnectResponse.parse(rig.connect()[1:], **INTEL).maxCto == 8
 
 
 def test_an_fd_xcp_frame_is_refused_by_a_classical_can_bus(rig, tmp_path):

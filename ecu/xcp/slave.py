@@ -10,7 +10,7 @@ Driven like the UDS server (``ecu.diag.node.DiagNode`` calls it; no thread, no c
   at most one command (every ``command_interval_cycles``), then the DAQ lists' DTOs of this cycle into ``out``.
 
 Not connected, the slave is silent to every command but CONNECT (XCP part 2); a frame without a byte carries
-no command and is ignored. On a CAN FD bus (``fd``) it is XCP on CAN FD on the DBC's FD frames (XcpCmdFd /
+no command and is ignored; an FD frame on a Classical CAN bus is refused (``rejected``), as every FD frame is there. On a CAN FD bus (``fd``) it is XCP on CAN FD on the DBC's FD frames (XcpCmdFd /
 XcpResFd, ``ecu.comms.can_fd.on_bus``): MAX_CTO = MAX_DTO = 64, a packet longer than 8 bytes padded with 0x00 to
 the next CAN FD length, the same commands and errors. Memory: ``ecu.xcp.memory``;
 DAQ: ``ecu.xcp.daq``; seed and key: ``ecu.xcp.seed_key``; the standard's byte layouts are in ``_handle_*``.
@@ -117,6 +117,7 @@ class XcpSlave:
         self.daq: DaqProcessor | None = None
         self._cycle = 0
         self.commands = 0
+        self.rejected = 0  # frames refused before any command: FD on a Classical bus, longer than MAX_CTO
         self.errors: dict[int, int] = {}
 
     # ------------------------------------------------------------------ attach
@@ -152,6 +153,9 @@ class XcpSlave:
 
     # ------------------------------------------------------------------ hooks from the ECU cycle
     def on_frame(self, msg: can.Message) -> None:
+        if (msg.is_fd and not self.fd) or len(msg.data) > self.max_cto:
+            self.rejected += 1  # an FD frame on a Classical CAN bus, or longer than MAX_CTO: no CTO of this bus
+            return
         self._queue.append(bytes(msg.data))
 
     def begin_cycle(self) -> None:
