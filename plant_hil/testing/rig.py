@@ -66,6 +66,7 @@ class Rig(RigNodes):
         self.store = SignalStore()
         self.il = InteractionLayer(seed=config.seed)
         self.monitors: list = []
+        self._monitor_until = math.inf  # monitors take frames they judge at or before it (rt_rig settling)
         self.frames: list[tuple[float, can.Message]] = []  # every frame observed, in order
         self._cv = threading.Condition()
         self._req: Request | None = None
@@ -403,8 +404,11 @@ class Rig(RigNodes):
 
     def check_monitors(self) -> None:
         """AssertionError listing every monitor with violations (times of the offending frames)."""
+        end = self.now_s
+        if self.mode == "realtime":
+            self._settle_monitors_rt(end)
         with self._cv:
-            end = self.now_s
+            self._monitor_until = math.inf
             bad = []
             failing = []
             for m in self.monitors:

@@ -447,8 +447,9 @@ class RigNodes(RealTimeSide):
         self.frames.append((t, msg))
         res = self.store.update(msg, t)
         tm = t if monitor_t is None else monitor_t
-        for m in self.monitors:
-            m.on_frame(msg, tm)
+        if tm <= self._monitor_until:  # beyond it while the real-time record settles before a judgment
+            for m in self.monitors:
+                m.on_frame(msg, tm)
         if res is not None and res[0] in _WATCHED and res[0] not in self.il.frames:  # not a frame the test sends
             self._watch_frame(res[0], res[1], t)
         r = self._req

@@ -44,6 +44,10 @@ from plant_hil.testing.rt_timing import CpuProbes, RigTiming, SensorSlots, signa
 from plant_hil.testing.rt_verdicts import ACK_TIMEOUT_S, HORIZON_S, RealTimeVerdicts
 from plant_hil.testing.watch import RigEvent
 
+#: how far beyond a monitor's end the real-time record is read before it is judged: the answer to the window's
+#: last sensor frame (up to the sensor-lateness tolerance, 1 ms, plus the ECU's response) is stamped after it
+MONITOR_SETTLE_S = 0.003
+
 #: an ECU that sends no BrakeCmd for this long of rig time while the WheelSpeed frames keep coming has stopped
 #: answering (hung or silent); a rig stall over the same time explains it instead
 SILENT_S = 0.1
@@ -340,6 +344,20 @@ class RealTimeSide(RealTimeVerdicts):
                 req.done = True
                 self._req = None
         return req
+
+    def _settle_monitors_rt(self, end: float) -> None:
+        """Before the monitors are judged up to ``end``: consume the record ``MONITOR_SETTLE_S`` beyond it, the
+        monitors taking only frames they judge at or before ``end``. A BrakeCmd is judged at its stamp less its
+        sensor frame's lateness, so the answer to the last sensor frame of the window can be stamped after ``end``;
+        without this its interval would be judged open (a timeout) while the record beyond ``end`` also holds the
+        stall that explains it."""
+        from plant_hil.testing.rig_config import Request
+
+        self._monitor_until = end
+        try:
+            self._advance_rt(Request(end, end + MONITOR_SETTLE_S, 0, None, None))
+        except RigError:
+            pass  # the record ends earlier (the rig ended): the monitors judge what there is
 
     def _poll_procs(self) -> None:
         """The ECU's exit is fatal; so is the plant's or the tap's before the rig closes."""
