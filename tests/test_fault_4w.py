@@ -9,9 +9,9 @@ import json
 from pathlib import Path
 
 import pytest
+from fault_util import EXPECTED, drive, reject_counts
 
 from ecu.comms import codec
-from ecu.comms.reject import RejectReason as R
 from plant_hil import data
 from plant_hil.cli.main import main
 from plant_hil.faults.config import load_fault_plan, plan_from_mapping
@@ -36,34 +36,11 @@ def _genuine(frame: str, k: int):
     return enc((60.0 + k % 50, 61.0, 30.0, 31.0, True, 1, c, c, True))  # BrakePressureCmd
 
 
-def _drive(table: dict, frame: str, n: int = 2003):
-    """A genuine stream of ``frame`` and the injector's copies into one receiver (the sim clock on
-    VehicleTruth4W every 10 frames); returns (receiver, injector, accepted payloads, genuine payloads)."""
-    inj = Injector(plan_from_mapping(table, source="<test>"), "four_wheel")
-    rx = codec.Receiver([frame])
+def _drive(table: dict, frame: str):
+    """A genuine stream of ``frame`` and the injector's copies into one receiver, the sim clock on VehicleTruth4W."""
     truth = codec.frame_codec("VehicleTruth4W").encode
-    genuine, accepted = set(), []
-    for k in range(n):
-        t = k * 1e-3
-        if k % 10 == 0:
-            assert inj.on_frame(truth((t, 25.0, 0.0, 0.0, 0.0, False)), t) == []
-        g = _genuine(frame, k)
-        genuine.add(bytes(g.data))
-        for m in [g, *inj.on_frame(g, t)]:
-            if not isinstance(rx.decode(m), R):
-                accepted.append(bytes(m.data))
-    return rx, inj, accepted, genuine
-
-
-EXPECTED = {  # kind: (extra fields, reject counts per copy sent), as for the quarter car's frames
-    "bad_crc": ({}, {"BAD_CRC": 1}),
-    "bit_flip": ({"bits": 3}, {"BAD_CRC": 1}),
-    "wrong_dlc": ({"dlc": 5}, {"BAD_DLC": 1}),
-    "out_of_range": ({}, {"OUT_OF_RANGE": 1, "COUNTER_REPEATED": 1}),
-    "skip_counter": ({}, {"COUNTER_SKIPPED": 2}),
-    "duplicate": ({}, {"COUNTER_REPEATED": 1}),
-    "replay": ({"age_frames": 4}, {"COUNTER_SKIPPED": 2}),
-}
+    return drive(table, frame, lambda k: _genuine(frame, k),
+                 lambda k: truth((k * 1e-3, 25.0, 0.0, 0.0, 0.0, False)), vehicle="four_wheel")
 
 
 @pytest.mark.parametrize("frame", FOUR_WHEEL.e2e)
@@ -74,8 +51,7 @@ def test_each_fault_kind_on_the_four_wheel_frames_is_rejected_by_its_cause(kind,
                                                                   **extra}]}, frame)
     sent = inj.report()["sent"][0]["sent"]
     assert inj.report()["vehicle"] == "four_wheel" and sent >= 190
-    assert {r.name: rx.reject_counts[r] for r in R if rx.reject_counts[r]} == {
-        cause: n * sent for cause, n in per_copy.items()}
+    assert reject_counts(rx) == {cause: n * sent for cause, n in per_copy.items()}
     assert set(accepted) <= genuine  # no copy got through
 
 

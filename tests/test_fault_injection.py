@@ -16,6 +16,7 @@ from pathlib import Path
 import can
 import pytest
 from crccheck.crc import Crc8Autosar
+from fault_util import EXPECTED, drive, reject_counts
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -131,47 +132,18 @@ def test_combination_errors_exit_2(repo, tmp_path):
 
 
 # ------------------------------------------------------------------------------ what each fault does (exact)
-def _genuine_stream(n: int, frame: str = "WheelSpeed"):
-    for k in range(n):
-        if frame == "WheelSpeed":
-            yield codec.encode_wheel_speed(100.0 + 0.01 * k, 35.0, 1500.0, True, k & 0x0F)
-        else:
-            yield codec.encode_brake_cmd(800.0 + k % 50, True, codec.EcuMode.ACTIVE, k & 0x0F)
+def _genuine(frame: str, k: int) -> can.Message:
+    if frame == "WheelSpeed":
+        return codec.encode_wheel_speed(100.0 + 0.01 * k, 35.0, 1500.0, True, k & 0x0F)
+    return codec.encode_brake_cmd(800.0 + k % 50, True, codec.EcuMode.ACTIVE, k & 0x0F)
 
 
 def _drive(plan_table: dict, frame: str = "WheelSpeed", n: int = 2003):
-    """Genuine stream + the injector's copies into one receiver; returns (receiver, injector, accepted)."""
-    plan = plan_from_mapping(plan_table, source="<test>")
-    inj = Injector(plan)
-    rx = codec.Receiver([frame])
-    genuine = set()
-    accepted = []
-    t = 0.0
-    for k, g in enumerate(_genuine_stream(n, frame)):
-        if k % 10 == 0:  # the sim clock: VehicleTruth every 10 periods
-            inj.on_frame(codec.encode_plant_truth(k * 1e-3, 0.0, 0.9, 0.1, 100.0, False), t)
-        genuine.add(bytes(g.data))
-        for m in [g, *inj.on_frame(g, t)]:
-            res = rx.decode(m)
-            if not isinstance(res, R):
-                accepted.append(bytes(m.data))
-        t += 1e-3
-    return rx, inj, accepted, genuine
+    """Genuine stream + the injector's copies into one receiver (the sim clock on VehicleTruth)."""
+    return drive(plan_table, frame, lambda k: _genuine(frame, k),
+                 lambda k: codec.encode_plant_truth(k * 1e-3, 0.0, 0.9, 0.1, 100.0, False), n=n)
 
 
-def _counts(rx) -> dict:
-    return {r.name: rx.reject_counts[r] for r in R if rx.reject_counts[r]}
-
-
-EXPECTED = {  # kind: (extra fields, reject counts per copy sent)
-    "bad_crc": ({}, {"BAD_CRC": 1}),
-    "bit_flip": ({"bits": 3}, {"BAD_CRC": 1}),
-    "wrong_dlc": ({"dlc": 5}, {"BAD_DLC": 1}),
-    "out_of_range": ({}, {"OUT_OF_RANGE": 1, "COUNTER_REPEATED": 1}),
-    "skip_counter": ({}, {"COUNTER_SKIPPED": 2}),
-    "duplicate": ({}, {"COUNTER_REPEATED": 1}),
-    "replay": ({"age_frames": 4}, {"COUNTER_SKIPPED": 2}),
-}
 
 
 @pytest.mark.parametrize("frame", ["WheelSpeed", "BrakeCmd"])
@@ -182,7 +154,7 @@ def test_each_fault_kind_is_rejected_by_its_cause(kind, frame):
                                                                   **extra}]}, frame)
     sent = inj.report()["sent"][0]["sent"]
     assert sent >= 190
-    assert _counts(rx) == {cause: n * sent for cause, n in per_copy.items()}
+    assert reject_counts(rx) == {cause: n * sent for cause, n in per_copy.items()}
     # Only genuine frames were ever accepted: no copy got through.
     assert set(accepted) <= genuine
 
@@ -190,7 +162,7 @@ def test_each_fault_kind_is_rejected_by_its_cause(kind, frame):
 def test_stuck_counter_copies_carry_only_genuine_content():
     rx, inj, accepted, genuine = _drive({"corrupt": [{"frame": "WheelSpeed", "kind": "stuck_counter",
                                                       "every_n": 3}]})
-    c = _counts(rx)
+    c = reject_counts(rx)
     assert c.get("COUNTER_REPEATED", 0) + c.get("COUNTER_SKIPPED", 0) > 300
     # A stuck copy can pass the counter check (its value lands in the window by chance): its content is real.
     def content(d):
@@ -206,7 +178,7 @@ def test_windows_and_probability():
     rep = inj.report()["sent"]
     assert rep[0]["sent"] == 500  # exactly the genuine frames inside [0.5, 1.0) s of simulated time
     assert 120 < rep[1]["sent"] < 280  # ~10 % of ~2000, seeded
-    assert _counts(rx) == {"BAD_CRC": 500, "BAD_DLC": rep[1]["sent"]}
+    assert reject_counts(rx) == {"BAD_CRC": 500, "BAD_DLC": rep[1]["sent"]}
     assert sum(1 for k in range(2003) if 0.5 <= k * 1e-3 < 1.0) == 500
 
 
@@ -214,7 +186,7 @@ def test_same_seed_same_faults():
     table = {"seed": 9, "corrupt": [{"frame": "WheelSpeed", "kind": "bit_flip", "bits": 2, "probability": 0.2}]}
     a = _drive(table, n=500)
     b = _drive(table, n=500)
-    assert a[1].report()["sent"] == b[1].report()["sent"] and _counts(a[0]) == _counts(b[0])
+    assert a[1].report()["sent"] == b[1].report()["sent"] and reject_counts(a[0]) == reject_counts(b[0])
 
 
 def test_babble_rate_and_bound():
