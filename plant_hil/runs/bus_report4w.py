@@ -76,14 +76,6 @@ def _core_view(scenario: FourWheelScenario, ecu_report: dict[str, Any]) -> Simpl
                            radius_scale=core["radius_scale"], config=config)
 
 
-def _killed_by_plan(opts: RunOptions) -> bool:
-    if opts.faults is None:
-        return False
-    from plant_hil.faults.config import load_fault_plan
-
-    return load_fault_plan(opts.faults).ecu_dead_at_end
-
-
 def _unknown_core(scenario: FourWheelScenario) -> SimpleNamespace:
     """``_core_view`` of an ECU that left no report: every value of its core unknown (None)."""
     config = load_four_channel_config(dict(scenario.abs), source=f"{scenario.source or scenario.name}: [abs]")
@@ -93,16 +85,16 @@ def _unknown_core(scenario: FourWheelScenario) -> SimpleNamespace:
                            config=config)
 
 
-def build_report4w(scenario: FourWheelScenario, opts: RunOptions, out: Path, wall_s: float,
+def build_report4w(scenario: FourWheelScenario, opts: RunOptions, out: Path, wall_s: float, faults: dict | None = None,
                    extra: dict | None = None, pids: dict[int, str] | None = None) -> dict:
     """Merge the nodes' measurements into summary.json, trace.csv and timing.json; returns the summary."""
     vehicle_report = json.loads(vehicle_file(out, files.REPORT).read_text())
     ecu_path = out / "ecu" / "ecu_report.json"
-    killed = not ecu_path.exists() and _killed_by_plan(opts)
+    killed = not ecu_path.exists() and faults is not None  # as the quarter car's build_report
     if not ecu_path.exists() and not killed:
         raise RunError(f"ECU wrote no report ({ecu_path})")
-    # a fault plan that ends with the ECU killed (kill -9): no report; what the ECU did is unknown here (the
-    # vehicle's record and the bus log stand), and the summary says so
+    # a fault plan's kill -9: no report; what the ECU did is unknown here (the vehicle's record and the bus log
+    # stand), and the summary says so
     ecu_report = {"outcome": "killed", "counters": {}} if killed else json.loads(ecu_path.read_text())
     vehicle_tr = read_trace(vehicle_dir(out), vehicle_file(out, files.TRACE).name)
     ecu_file = out / "ecu" / "ecu_trace.csv"

@@ -277,6 +277,7 @@ def _run(opts: RunOptions, scenario: Scenario | FourWheelScenario, out) -> dict:
         fault_log = finish_fault_log(plan, out, fault_log)
     pids = {c.proc.pid: c.name for c in procs.children}  # the bus's peers by name in the drop counts
     if isinstance(scenario, FourWheelScenario):
-        return build_report4w(scenario, opts, out, wall, extra=extra, pids=pids)
+        return build_report4w(scenario, opts, out, wall, fault_log if plan is not None else None, extra=extra,
+                              pids=pids)
     return build_report(scenario, opts, out, wall, fault_log if plan is not None else None, extra=extra, pids=pids)
 
