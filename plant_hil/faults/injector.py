@@ -92,10 +92,8 @@ class Injector:
         # One generator per source, drawn from the plan's seed: adding a source does not change the others.
         self.babblers = [_Babbler(i, f, random.Random(rng.getrandbits(64))) for i, f in enumerate(plan.babble)]
         self.corrupters = [_Corrupter(i, f, random.Random(rng.getrandbits(64))) for i, f in enumerate(plan.corrupt)]
-        self._truth_name = vf.truth
         self._ids = {dbc.frame_id(n): n for n in (*vf.e2e, vf.truth)}
         self._wheel_id = dbc.frame_id(vf.tick)
-        self._truth_id = dbc.frame_id(vf.truth)
         self._period_s = dbc.cycle_time_s(vf.tick)
         self._truth_sig = dbc.message(vf.truth).get_signal_by_name("SimTime_s")
         self.history: dict[str, deque] = {n: deque(maxlen=HISTORY) for n in vf.e2e}
@@ -110,7 +108,7 @@ class Injector:
     def listen_frames(self) -> list[str]:
         names = {c.fault.frame for c in self.corrupters}
         if self.plan.clock == "sim":
-            names.add(self._truth_name)
+            names.add(self.frames.truth)
         names.add(self.frames.tick)  # the clock (sim refinement, wall start)
         return sorted(names)
 
@@ -132,7 +130,7 @@ class Injector:
         if name is None or msg.is_extended_id or msg.is_remote_frame or len(msg.data) != 8:
             return []
         self.seen[name] += 1
-        if name == self._truth_name:
+        if name == self.frames.truth:
             self._sim_base = self._truth_time(bytes(msg.data))
             self._since_truth = 0
             if math.isnan(self.first_sim_s):

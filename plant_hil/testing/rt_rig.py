@@ -38,7 +38,7 @@ import can
 
 from ecu.comms import dbc
 from plant_hil.testing import rt_link
-from plant_hil.testing.rig_config import RigError
+from plant_hil.testing.rig_config import Request, RigError
 from plant_hil.testing.rig_files import dumps
 from plant_hil.testing.rt_timing import CpuProbes, RigTiming, SensorSlots, signal_bit
 from plant_hil.testing.rt_verdicts import ACK_TIMEOUT_S, HORIZON_S, RealTimeVerdicts
@@ -351,8 +351,6 @@ class RealTimeSide(RealTimeVerdicts):
         sensor frame's lateness, so the answer to the last sensor frame of the window can be stamped after ``end``;
         without this its interval would be judged open (a timeout) while the record beyond ``end`` also holds the
         stall that explains it."""
-        from plant_hil.testing.rig_config import Request
-
         self._monitor_until = end
         try:
             self._advance_rt(Request(end, end + MONITOR_SETTLE_S, 0, None, None))
@@ -408,8 +406,6 @@ class RealTimeSide(RealTimeVerdicts):
                                                       f"{kw.get('call', '')} {(t - at_s) * 1e3:.1f} ms after the "
                                                       f"cursor at {at_s:.3f} s (the test process was late); the "
                                                       f"checks after it count from {t:.3f} s"))
-            from plant_hil.testing.rig_config import Request
-
             self._advance_rt(Request(self._cursor, t, 0, None, None))
         return reply
 
