@@ -57,6 +57,32 @@ def test_a_sensor_frame_is_judged_against_the_phase_the_ecu_expects_it_at():
     assert slots.frame(200 * P + 0.8 * P, 200 & 0x0F) == pytest.approx(0.4 * P, abs=1e-9)
 
 
+def test_a_command_that_repeats_its_echo_names_the_sensor_frame_its_cycle_missed():
+    """The ECU's echo is its own record of which frame each cycle took: a cycle that ran at its deadline without
+    the new frame repeats the previous echo, and the frame that came after it is the sensor's stall (its
+    lateness beyond the usual phase), whatever the rig estimates the ECU's deadline to be; a command answering a
+    new frame, or a frame on its phase that the ECU did not take (rejected), makes no stall beyond ~0."""
+    slots = SensorSlots(P, gain=0.125)
+    for k in range(50):
+        slots.frame(k * P + 0.05 * P, k & 0x0F)
+        assert slots.answer(k & 0x0F) is None  # each command answers its own frame
+        assert slots.missed_by_newest() is None
+    # cycle 50 runs at the ECU's deadline without frame 50 (the echo repeats 49), which comes 0.25 P late
+    assert slots.answer(49 & 0x0F) is None  # the frame has not come yet
+    slots.frame(50 * P + 0.30 * P, 50 & 0x0F)
+    phase_point, over = slots.missed_by_newest()
+    assert over == pytest.approx(0.25 * P, abs=1e-9) and phase_point == pytest.approx(50 * P + 0.05 * P, abs=1e-9)
+    assert slots.answer(50 & 0x0F) is None  # the next command answers it: a new frame
+    slots.frame(51 * P + 0.05 * P, 51 & 0x0F)
+    assert slots.missed_by_newest() is None  # reported once
+    assert slots.answer(51 & 0x0F) is None
+    # the frame came before the command that repeated the echo (the ECU did not take it in time): named at once
+    phase_s = slots.phase_s  # (it tracked the late frame 50 a little)
+    slots.frame(52 * P + 0.28 * P, 52 & 0x0F)
+    phase_point, over = slots.answer(51 & 0x0F)
+    assert over == pytest.approx(0.28 * P - phase_s, abs=1e-9) and phase_point + over == pytest.approx(52.28 * P)
+    assert slots.answer(51 & 0x0F) is None  # a second repeat: that frame was named already, wait for the next
+
 def test_a_stall_beyond_the_tolerance_inside_the_window_and_only_there_is_inconclusive():
     timing = RigTiming()
     timing.plant_late("vehicle", 0.200, 0.004)
@@ -168,7 +194,9 @@ def test_stalled(abs_rig):
         time.sleep(0.06)
         os.kill(pid, signal.SIGCONT)
     threading.Thread(target=stall, daemon=True).start()
-    rig.assert_always(sig("BrakeCmd.EcuMode") != EcuMode.FAIL_SAFE, for_s=0.4)
+    # the window is long: the test process may read the record well behind the wall clock on a loaded machine,
+    # and the stall must still fall inside it (the panic stop lasts about 1.7 s)
+    rig.assert_always(sig("BrakeCmd.EcuMode") != EcuMode.FAIL_SAFE, for_s=1.2)
 '''
 
 

@@ -93,7 +93,10 @@ def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float =
             if on_cycle is not None:
                 on_cycle(k, deadline_ns)
             if k < state["pre"]:
-                # Cruising before braking starts: the car is not integrated, the sensor frames flow.
+                # Cruising before braking starts: the car is not integrated, the sensor frames flow (their
+                # counter counts the slots here too, a stall's skipped ones included, see below).
+                if state["prev_k"] >= 0 and k - state["prev_k"] > 1:
+                    node.alive_counter = (node.alive_counter + k - state["prev_k"] - 1) & 0x0F
                 node.drain()
                 node.send_wheel(demand_override=0.0)
                 state["prev_k"] = k
@@ -120,9 +123,10 @@ def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float =
                 node.stats.stalls += 1
                 if steps - 1 > node.stats.longest_stall_periods:
                     node.stats.longest_stall_periods = steps - 1
-                # The alive counter counts sensor periods: the periods integrated without a frame show as
-                # lost frames to the ECU (E2E: a jump beyond max delta is rejected once, then resynced).
-                node.alive_counter = (node.alive_counter + min(steps, max_catch_up) - 1) & 0x0F
+                # The alive counter counts sensor periods (slots): the periods skipped without a frame, also
+                # those beyond the catch-up's bound, show as lost frames to the ECU (E2E: a jump beyond max
+                # delta is rejected once, then resynced), and a receiver can tell each frame's slot from it.
+                node.alive_counter = (node.alive_counter + steps - 1) & 0x0F
             node.send_wheel()
         except (can.CanError, OSError, ConnectionError) as exc:
             node.stats.error = f"{type(exc).__name__}: {exc}"

@@ -67,10 +67,13 @@ class CycleTimeMonitor(_Base):
         self.min_seen_s = float("inf")
         self._eps = 1e-9
 
-    def on_frame(self, msg, time_s: float) -> None:
+    def on_frame(self, msg, time_s: float, stamp_s: float | None = None) -> None:
+        """``time_s``: the time the interval is timed at; ``stamp_s``: the frame's own time on the bus, where a
+        violation is placed (real time: the rig times a command net of its sensor frame's lateness)."""
         if msg.arbitration_id != self.arbitration_id or time_s < self.start_s:
             return
         self.frames_seen += 1
+        at = time_s if stamp_s is None else stamp_s
         last = self.last_s
         self.last_s = time_s
         if last is None:
@@ -79,9 +82,9 @@ class CycleTimeMonitor(_Base):
         self.max_seen_s = max(self.max_seen_s, dt)
         self.min_seen_s = min(self.min_seen_s, dt)
         if dt < self.min_s - self._eps:
-            self.violations.append(Violation(time_s, f"interval {dt * 1e3:.3f} ms < {self.min_s * 1e3:.3f} ms"))
+            self.violations.append(Violation(at, f"interval {dt * 1e3:.3f} ms < {self.min_s * 1e3:.3f} ms"))
         elif dt > self.max_s + self._eps:
-            self.violations.append(Violation(time_s, f"interval {dt * 1e3:.3f} ms > {self.max_s * 1e3:.3f} ms"))
+            self.violations.append(Violation(at, f"interval {dt * 1e3:.3f} ms > {self.max_s * 1e3:.3f} ms"))
 
     def finish(self, end_s: float) -> None:
         """At the end of the test: a frame missing for longer than ``max_s`` is one more violation, and a monitor
@@ -112,7 +115,7 @@ class E2EMonitor(_Base):
         self.coverage = Coverage([frame], start_s)
         self._gaps_seen = 0
 
-    def on_frame(self, msg, time_s: float) -> None:
+    def on_frame(self, msg, time_s: float, stamp_s: float | None = None) -> None:
         if msg.arbitration_id != self.arbitration_id or time_s < self.start_s:
             return
         self.frames_seen += 1
@@ -120,7 +123,7 @@ class E2EMonitor(_Base):
         self._take_gap()
         res = self.receiver.decode(msg)
         if type(res) is codec.RejectReason:
-            self.violations.append(Violation(time_s, res.name))
+            self.violations.append(Violation(time_s if stamp_s is None else stamp_s, res.name))
             self.by_reason[res.name] = self.by_reason.get(res.name, 0) + 1
 
     def _take_gap(self) -> None:

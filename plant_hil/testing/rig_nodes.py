@@ -449,7 +449,7 @@ class RigNodes(RealTimeSide):
         tm = t if monitor_t is None else monitor_t
         if tm <= self._monitor_until:  # beyond it while the real-time record settles before a judgment
             for m in self.monitors:
-                m.on_frame(msg, tm)
+                m.on_frame(msg, tm, t)
         if res is not None and res[0] in _WATCHED and res[0] not in self.il.frames:  # not a frame the test sends
             self._watch_frame(res[0], res[1], t)
         r = self._req

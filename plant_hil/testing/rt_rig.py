@@ -18,7 +18,9 @@ after it count from the stimulus, as the lockstep rig's start at the period afte
 Cycle-time monitors time a frame that answers a sensor frame (BrakeCmd: ``SensorEchoValid``,
 ``SensorCounterEcho``) net of that sensor frame's lateness against its period slot: the ECU's cycle follows its
 sensor frames (``ecu.rt.sensor_sync``), so the vehicle process's send jitter would otherwise be counted as the
-ECU's; the monitor then measures what a bench with an exact sensor clock would.
+ECU's; the monitor then measures what a bench with an exact sensor clock would.  A violation is placed at the
+frame's own stamp, where the rig's stalls are.  A command that repeats its predecessor's echo ran at the ECU's
+deadline without a new sensor frame: the frame that missed it is the sensor's stall (``SensorSlots.answer``).
 
 The rig's own timing (``plant_hil.testing.rt_timing``, the CPUs' stall probes ``rt_probe``) decides when a check
 is inconclusive (``plant_hil.testing.rt_verdicts``).
@@ -252,7 +254,11 @@ class RealTimeSide(RealTimeVerdicts):
                 self._last_cmd_s = t
                 (vb, vs), (eb, es) = signal_bit("BrakeCmd", "SensorEchoValid"), signal_bit("BrakeCmd", "SensorCounterEcho")
                 if dlc > max(vb, eb) and (data[vb] >> vs) & 1:  # it answers the sensor frame it echoes
-                    monitor_t = t - self._sensor_slots.late_s[(data[eb] >> es) & 0x0F]
+                    echo = (data[eb] >> es) & 0x0F
+                    monitor_t = t - self._sensor_slots.late_s[echo]
+                    missed = self._sensor_slots.answer(echo)
+                    if missed is not None and missed[1] <= self._sensor_deadline_s:  # (later ones are counted)
+                        timing.sensor_late(self._plant_name, *missed)
             elif fid == self._timing_id and "EcuTiming" not in self.il.frames:  # the ECU's, not the test's
                 self._ecu_window(t, msg)
             elif fid == self._wheel_id:
@@ -260,7 +266,8 @@ class RealTimeSide(RealTimeVerdicts):
                 cb, cs = signal_bit("WheelSpeed", "AliveCounter")
                 if dlc > cb:
                     over = self._sensor_slots.frame(t, (data[cb] >> cs) & 0x0F)
-                    if over > self._sensor_deadline_s:
+                    # later than the ECU waits, or (the ECU's own record) after it ran that cycle without it
+                    if over > self._sensor_deadline_s or self._sensor_slots.missed_by_newest() is not None:
                         timing.sensor_late(self._plant_name, t - over, over)
                 if t >= 0:
                     if self._first_wheel_s is None:

@@ -164,7 +164,14 @@ class SensorSlots:
     counter values of the slots it missed): the latest slot not after the frame that is as many slots after the
     previous frame's as the counter advanced (mod 16).  So a frame up to 16 periods late gets its own slot, not
     the nearest one (which would make a frame late by more than half a period early).  Where the counter cannot
-    count slots (the test froze or corrupted it) the frame is taken in the latest slot not after it."""
+    count slots (the test froze or corrupted it) the frame is taken in the latest slot not after it.
+
+    The ECU says which sensor frame each command answers (its echo of the frame's counter).  A command that
+    echoes the same frame as the one before it comes from a cycle that ran at the ECU's own deadline without a
+    new frame: the frame of that period was not there in time, however late the rig's estimate of the ECU's
+    deadline makes it (:meth:`answer` and :meth:`frame` return that frame's lateness as a *missed* cycle, so the
+    rig counts it as the sensor's stall; a frame on its phase that the ECU rejected stays a stall of ~0, which no
+    check tolerates less than)."""
 
     def __init__(self, period_s: float, gain: float) -> None:
         self.period_s = period_s
@@ -174,6 +181,9 @@ class SensorSlots:
         #: the sensor's usual lateness, tracked as the ECU's phase lock tracks it (first order, ``gain`` per frame):
         #: the ECU expects its frames there, so only a frame late beyond it can miss its cycle
         self.phase_s: float | None = None
+        self._echo: int | None = None  # the sensor counter the previous command echoed
+        self._newest: tuple[int, float, float, bool] | None = None  # (counter, slot s, over s, reported) of the newest frame
+        self._missed = False  # a command ran without a new frame and the frame it missed has not come yet
 
     def excess(self, late_s: float) -> float:
         """How much later than the sensor's usual phase a frame ``late_s`` after its slot is (before tracking it)."""
@@ -195,7 +205,29 @@ class SensorSlots:
         self.late_s[counter & 0x0F] = late
         over = self.excess(late)
         self.phase_s = late if self.phase_s is None else self.phase_s + self.gain * (late - self.phase_s)
+        self._newest = (counter & 0x0F, t_s - over, over, self._missed)
+        self._missed = False
         return over
+
+    def missed_by_newest(self) -> tuple[float, float] | None:
+        """(its phase point, its lateness beyond it) if the newest frame came after the ECU ran the cycle it
+        should have released without it (see the class docstring), else None."""
+        n = self._newest
+        return (n[1], n[2]) if n is not None and n[3] else None
+
+    def answer(self, echo: int) -> tuple[float, float] | None:
+        """A command echoing sensor counter ``echo``: (phase point, lateness) of a frame it shows the ECU's
+        cycle missed, if that frame has already come (else it is reported with the frame, by
+        :meth:`missed_by_newest`); None if the command answers a new frame."""
+        repeated, self._echo = echo == self._echo, echo
+        if not repeated:
+            return None
+        n = self._newest
+        if n is not None and n[0] != echo and not n[3]:
+            self._newest = (n[0], n[1], n[2], True)
+            return n[1], n[2]
+        self._missed = True
+        return None
 
 
 class CpuProbes:
