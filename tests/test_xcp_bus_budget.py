@@ -92,3 +92,36 @@ def test_the_fd_slaves_dtos_are_within_the_worst_case_frame(tmp_path):
     for m in dtos:
         assert timing.frame_ns(frame_bits(m.arbitration_id, bytes(m.data), fd=True, brs=True)) <= bound
         assert struct.unpack_from("<H", m.data, 1)[0] > 0
+
+
+def test_response_times_with_the_fd_daq_and_an_fd_tester_link():
+    """On a CAN FD bus (data phase 2 Mbit/s) the rig sends its FD frames, the tester link is a 64-byte FD frame
+    (XCP on CAN FD or UDS on FD) and the DTOs are XcpResFd frames of their ODTs' CAN FD lengths (ISSUE_DAQ_FD: all 8
+    measurements on the 1 ms event).  Each alone, and on the quarter car both, leave every cyclic frame and every
+    DTO bounded within its period; on the four-wheel rig a transfer at one 64-byte frame per ms and that DAQ
+    together ask more than the bus has (docs/known-limits.md)."""
+    bitrate, data_bitrate = dbc.bitrate_bps(), bus_budget.FD_DATA_BITRATE_BPS
+    untimed = {dbc.frame_id(n) for n in dbc.untimed_frames()}
+    added = daq_and_tester_frames(bitrate, data_bitrate_bps=data_bitrate, fd=True)
+    classic = {f.name: f for f in daq_and_tester_frames(bitrate)}
+    assert [f.name for f in added] == ["tester link", "XcpDaq0.0", "XcpDaq1.0"]
+    assert {f.frame_id for f in added[1:]} == {dbc.frame_id("XcpResFd")}
+    # the 20-byte DTO of 8 measurements with BRS: less than two Classical frames; the 64-byte link frame: more
+    assert added[1].tx_ns < 2 * classic["XcpDaq0.0"].tx_ns and added[0].tx_ns > classic["tester link"].tx_ns
+    link, daq = added[:1], added[1:]
+    for rig in dbc.rig_configurations():
+        cyclic = rig_frames(rig, bitrate, untimed, data_bitrate, fd=True)
+        cases = [("DAQ", daq)] + [(name, [dataclasses.replace(link[0], frame_id=dbc.frame_id(name))])
+                                  for name in ("XcpCmdFd", "DiagReqPhysFd")]
+        if rig != "FourWheel":
+            cases.append(("both", link + daq))
+        else:
+            both = cyclic + link + daq
+            assert sum(f.tx_ns / f.period_ns for f in both) > 1.0
+        for what, extra in cases:
+            frames = cyclic + extra
+            bounds = response_times(frames, 1e9 / bitrate)
+            for f in frames:
+                assert bounds[f.name] is not None, (rig, what, f.name)
+                if f.name != "tester link":
+                    assert bounds[f.name] <= f.period_ns, (rig, what, f.name, bounds[f.name])

@@ -88,21 +88,35 @@ def rig_frames(rig: str, bitrate_bps: int, untimed: set[int], data_bitrate_bps: 
     return sorted(frames, key=lambda f: f.frame_id)
 
 
-def daq_and_tester_frames(bitrate_bps: int, daq: object = None) -> list[CanFrame]:
+def daq_and_tester_frames(bitrate_bps: int, daq: object = None, *, data_bitrate_bps: int = 0,
+                          fd: bool = False) -> list[CanFrame]:
     """What a tester and XCP DAQ add to a rig's frames: the tester link as one frame per its minimum interval
     at the highest-priority on-request identifier (a UDS transfer or XCP commands, ``ecu.comms.dbc
     .diagnostic_load``), and one frame per DTO of the DAQ configuration ``daq`` (default: the rig's acceptance
-    measurement, ``ecu.xcp.bus_budget.ISSUE_DAQ``) on the XCP response identifier at its event's period."""
+    measurement, ``ecu.xcp.bus_budget.ISSUE_DAQ``, or ``ISSUE_DAQ_FD`` with ``fd``) on the XCP response
+    identifier at its event's period.  ``fd``: the link and the DTOs are the CAN FD ones (XcpResFd, each DTO its
+    ODT's length padded to a CAN FD length, MAX_DTO 64; the tester link a 64-byte FD frame), with bit rate
+    switching to ``data_bitrate_bps`` where the DBC says so."""
     from ecu.comms import dbc
+    from ecu.comms.frame_time import BitTiming, worst_case_bits
     from ecu.xcp import bus_budget
+    from ecu.xcp.daq import fd_length
 
-    bit_ns = 1e9 / bitrate_bps
-    tx = round(dbc.frame_bits_worst_case(8) * bit_ns)
-    link = min(dbc.on_request_frames(), key=dbc.frame_id)
-    interval_s = min(dbc.cycle_time_s(n) for n in dbc.on_request_frames() if dbc.message(n).length)
-    frames = [CanFrame("tester link", dbc.frame_id(link), round(interval_s * 1e9), tx)]
-    config = bus_budget.ISSUE_DAQ if daq is None else daq
-    res_id = dbc.frame_id("XcpRes")
-    frames += [CanFrame(name, res_id, round(period_s * 1e9), tx)
-               for name, period_s in bus_budget.daq_frames(config)]  # type: ignore[arg-type]
+    timing = BitTiming(bitrate_bps, data_bitrate_bps)
+
+    def tx_ns(name: str, length: int) -> int:
+        brs = dbc.bitrate_switch(name) and timing.fd
+        return round(timing.frame_ns(worst_case_bits(length, fd=dbc.message(name).is_fd, brs=brs)))
+
+    links = [n for n in dbc.on_request_frames(fd=fd) if dbc.message(n).is_fd == fd]
+    link = min(links, key=dbc.frame_id)
+    interval_s = min(dbc.cycle_time_s(n) for n in links if dbc.message(n).length)
+    frames = [CanFrame("tester link", dbc.frame_id(link), round(interval_s * 1e9), tx_ns(link, dbc.message(link).length))]
+    res = "XcpResFd" if fd else "XcpRes"
+    config = (bus_budget.ISSUE_DAQ_FD if fd else bus_budget.ISSUE_DAQ) if daq is None else daq
+    max_dto = 64 if fd else bus_budget.MAX_DTO
+    for k, (period_s, sizes) in enumerate(config):  # type: ignore[attr-defined]
+        for j, n in enumerate(bus_budget.odt_bytes(sizes, True, max_dto)):
+            frames.append(CanFrame(f"XcpDaq{k}.{j}", dbc.frame_id(res), round(period_s * 1e9),
+                                   tx_ns(res, fd_length(n) if fd else dbc.message(res).length)))
     return frames
