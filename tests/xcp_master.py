@@ -25,16 +25,17 @@ PYXCP_TYPES = {"UBYTE": "U8", "SBYTE": "I8", "UWORD": "U16", "SWORD": "I16", "UL
 
 
 def master(spec: str, secret: bytes, policy=None, rx_poll_s: float = 0.0, fd: bool = False) -> Master:
-    """A pyxcp master on ``spec`` (``unixdgram:NAME``): the channel gets a user-space receive queue, as a CAN
+    """A pyxcp master on ``spec`` (``unixdgram:NAME``, or ``socketcan:vcan0``): a unixdgram channel gets a user-space receive queue, as a CAN
     adapter's receive buffer (the kernel queue of a Unix datagram socket holds 10 frames). pyxcp opens its
     python-can bus with ``can_filters`` for CAN_ID_SLAVE (XcpRes) itself; the unixdgram senders apply them, so
     that queue holds the slave's packets only. ``rx_poll_s`` > 0: its reader thread empties the socket that often
     instead of waking for each packet (unixdgram ``rx_poll_s``, as a USB CAN adapter's poll). ``fd``: XCP on CAN
     FD, pyxcp's ``fd`` on the DBC's FD frames (XcpCmdFd / XcpResFd), as an ECU with ``[can] fd = true`` speaks it."""
     interface, _, channel = spec.partition(":")
-    channel += ("&" if "?" in channel else "?") + "rx_queue_size=100000"  # a timed bus has ?bitrate= already
-    if rx_poll_s > 0:
-        channel += f"&rx_poll_s={rx_poll_s}"
+    if interface == "unixdgram":  # (a SocketCAN link is the kernel's: its socket buffer is the adapter's)
+        channel += ("&" if "?" in channel else "?") + "rx_queue_size=100000"  # a timed bus has ?bitrate= already
+        if rx_poll_s > 0:
+            channel += f"&rx_poll_s={rx_poll_s}"
     cmd, res = on_bus("XcpCmd", fd), on_bus("XcpRes", fd)
     app = create_application_from_config({
         "Transport": {"CAN": {"interface": interface, "channel": channel, "fd": fd,
