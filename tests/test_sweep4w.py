@@ -66,8 +66,37 @@ def test_a_bad_four_wheel_point_is_refused_naming_the_field(tmp_path):
     link = SPEC.replace('path = "chassis.mass_kg"\nvalues = [1093.3, 1421.29]',
                         'path = "link.command_path.delay_ms"\nvalues = [0.0, 2.0]')
     (tmp_path / "link.toml").write_text(link)
-    with pytest.raises(ConfigError, match="no link faults in an offline four-wheel sweep .*sweep-latency"):
-        list(expand(load_spec(tmp_path / "link.toml")))
+    with pytest.raises(ConfigError, match="link.*\"dbc\" for a command delay on four wheels"):
+        list(expand(load_spec(tmp_path / "link.toml")))  # the delay is the bus's: through the DBC frames
+    for path, value, field in (("link.sensor_path.delay_ms", "2.0", "link.sensor_path"),
+                               ("link.command_path.drop_probability", "0.1", "link.command_path.drop_probability")):
+        other = SPEC.replace('path = "chassis.mass_kg"\nvalues = [1093.3, 1421.29]', f'path = "{path}"\nvalues = [{value}]')
+        (tmp_path / "other.toml").write_text(other)
+        with pytest.raises(ConfigError, match=f"{field}.*offline four-wheel sweep .*sweep-latency"):
+            list(expand(load_spec(tmp_path / "other.toml", link="dbc")))
+
+
+def test_a_four_wheel_sweep_over_a_command_delay_equals_the_lockstep_sweep_latency_backend(tmp_path):
+    """`link.command_path.delay_ms` on four wheels (link dbc): each point's stop is the offline delayed-command
+    run's (plant_hil.runs.dbc_link4w.DelayedCommandLink4W, bit for bit the lockstep bus's), and a longer delay
+    gives a different stop."""
+    from plant_hil.runs.dbc_link4w import DelayedCommandLink4W
+
+    spec = SPEC.replace('path = "chassis.mass_kg"\nvalues = [1093.3, 1421.29]',
+                        'path = "link.command_path.delay_ms"\nvalues = [0.0, 10.0]')
+    (tmp_path / "delay.toml").write_text(spec)
+    out = tmp_path / "out"
+    assert main(["sweep", str(tmp_path / "delay.toml"), "--out", str(out), "--serial", "--no-progress",
+                 "--link", "dbc"]) == 0
+    rows = [r for r in read_table(out).to_pylist() if r["controller"] == "acm"]
+    assert [r["link.command_path.delay_ms"] for r in rows] == [0.0, 10.0]
+    for r in rows:
+        assert r["error"] is None, r["error"]
+        sc = scenario4w_from_mapping(json.loads(r["config_json"])["scenario"], source="t")
+        want = simulate_4w(sc, "acm", link=DelayedCommandLink4W(r["link.command_path.delay_ms"],
+                                                                sc.run.control_period_s)).summary
+        assert r["stop_distance_m"] == want["stop_distance_m"] and r["steps"] == want["steps"]
+    assert rows[0]["stop_distance_m"] != rows[1]["stop_distance_m"]
 
 
 def test_the_shipped_four_wheel_robustness_sweep_validates():

@@ -159,7 +159,11 @@ def _metrics4w(task: PointTask) -> dict:
 
     scenario = scenario4w_from_mapping(task.scenario, source=f"point {task.hash[:12]}")
     link = None
-    if task.link == "dbc":
+    if task.link_faults is not None:  # a fixed command delay (plant_hil.sweep.spec: all a four-wheel point takes)
+        from plant_hil.runs.dbc_link4w import DelayedCommandLink4W
+
+        link = DelayedCommandLink4W(task.link_faults["command_path"]["delay_ms"], scenario.run.control_period_s)
+    elif task.link == "dbc":
         from plant_hil.runs.dbc_link4w import DbcLink4W
 
         link = DbcLink4W(scenario.run.control_period_s)

@@ -400,29 +400,45 @@ def apply_values(raw: dict, link_raw: dict, values, *, source: str, where: str) 
 
 def _resolve(raw: dict, link_raw: dict, *, source: str) -> tuple[dict, dict | None]:
     """Validate; (resolved scenario table with every default explicit, resolved link faults or None if none)."""
-    if raw.get("vehicle") == VEHICLE_KIND:
-        return _resolve4w(raw, link_raw, source=source), None
-    scenario = scenario_from_mapping(raw, source=source)
     try:
         faults = link_faults_from_mapping(link_raw, source=source)
     except ConfigError as exc:  # its field paths are relative to the link table
         raise ConfigError(source, LINK_PREFIX + exc.field_path, exc.expected) from None
-    lf = None
-    if not faults.is_identity:
-        d = faults.to_dict()
-        d.pop("source", None)
-        lf = d
-    return to_dict(scenario), lf
+    if raw.get("vehicle") == VEHICLE_KIND:
+        _offline_link4w(faults, source=source)
+        return _resolve4w(raw, source=source), (None if faults.is_identity else _link_dict(faults))
+    scenario = scenario_from_mapping(raw, source=source)
+    return to_dict(scenario), (None if faults.is_identity else _link_dict(faults))
 
 
-def _resolve4w(raw: dict, link_raw: dict, *, source: str) -> dict:
+def _link_dict(faults) -> dict:
+    d = faults.to_dict()
+    d.pop("source", None)
+    return d
+
+
+def _offline_link4w(faults, *, source: str) -> None:
+    """What an offline four-wheel point can take of the link faults: a fixed command-path delay, which the
+    offline run reproduces bit for bit (``plant_hil.runs.dbc_link4w.DelayedCommandLink4W``, as `abs-hil
+    sweep-latency`'s offline backend); the other faults have no offline equal on four wheels (a sensor frame the
+    bus's ECU misses gives an empty cycle; the offline core updates every period)."""
+    where = "the four-wheel rig's path faults run on the bus: `abs-hil sweep-latency SCENARIO_4W`, or a fault " \
+            "file's [sensor_path]/[command_path] in `abs-hil run --lockstep`"
+    if not faults.sensor_path.is_identity:
+        raise ConfigError(source, LINK_PREFIX + "sensor_path", f"no sensor-path faults in an offline four-wheel "
+                          f"sweep ({where})", faults.sensor_path)
+    cmd = faults.command_path
+    for name, value, none in (("jitter_ms", cmd.jitter_ms if cmd.jitter != "none" else 0.0, 0.0),
+                              ("drop_probability", cmd.drop_probability, 0.0), ("reorder", cmd.reorder, False)):
+        if value != none:
+            raise ConfigError(source, f"{LINK_PREFIX}command_path.{name}", f"only a fixed delay_ms on the command "
+                              f"path in an offline four-wheel sweep ({where})", value)
+
+
+def _resolve4w(raw: dict, *, source: str) -> dict:
     """A four-wheel point: the scenario and its ECU's ``[abs]`` table validated as ``abs-hil run`` does."""
     from ecu.config4w import load_four_channel_config
 
-    if link_raw:
-        raise ConfigError(source, LINK_PREFIX.rstrip("."), "no link faults in an offline four-wheel sweep (the "
-                          "four-wheel rig's path faults run on the bus: `abs-hil sweep-latency SCENARIO_4W`, or a "
-                          "fault file's [sensor_path]/[command_path] in `abs-hil run --lockstep`)", link_raw)
     scenario = scenario4w_from_mapping(raw, source=source)
     load_four_channel_config(dict(scenario.abs), source=source, prefix="abs.")
     return scenario4w_to_dict(scenario)
@@ -435,7 +451,11 @@ def resolve_point(spec: SweepSpec, base: int, values) -> tuple[dict, dict | None
     desc = ", ".join(f"axis[{axis_of.get(p, '?')}] {p} = {v!r}" for p, v in values)
     src = f"{spec.source} (base[{base}] {b.name}{': ' + desc if desc else ''})"
     raw, link_raw = apply_values(b.raw, b.link_raw, values, source=src, where="")
-    return _resolve(raw, link_raw, source=src)
+    scenario, lf = _resolve(raw, link_raw, source=src)
+    if lf is not None and raw.get("vehicle") == VEHICLE_KIND and spec.link != "dbc":
+        raise ConfigError(spec.source, "link", "\"dbc\" for a command delay on four wheels (the delay is the "
+                          "lockstep bus's, through the DBC frames; `--link dbc`)", spec.link)
+    return scenario, lf
 
 
 def expand(spec: SweepSpec, limit: int | None = None) -> Iterator[Point]:
