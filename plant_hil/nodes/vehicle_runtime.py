@@ -144,7 +144,10 @@ def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float =
         node.stats.error = f"{type(exc).__name__}: {exc}"
         return "bus_lost", loop.run(lambda k, d: False, n_cycles=1)
     node.receiver.reset_counters()
-    record = loop.run(cycle)
+    # slots on whole periods of the monotonic clock (the loop's): a rig's stall probes wake half a period
+    # after them (plant_hil.testing.rt_link.PROBE_PHASE), away from the sensor frame and its answer
+    period_ns = round(node.period_s * 1e9)
+    record = loop.run(cycle, t0_ns=(time.monotonic_ns() // period_ns + 2) * period_ns)
     if node.stats.error:
         return "bus_lost", record
     return ("finished" if node.veh.finished else "stopped"), record

@@ -39,6 +39,10 @@ PROBE_ID = 0xFFFF_FFFC
 #: the probe's period: a CPU taken away for longer than this always delays one of its wake-ups (tuned here: its
 #: cost, docs/performance.md, against the 1 ms cycle of the ECU whose stalls it must see)
 PROBE_PERIOD_S = 0.001
+#: the probe wakes this far into its period, on whole periods of CLOCK_MONOTONIC, where the plant starts its
+#: slots (``plant_hil.nodes.vehicle_runtime.run_realtime``): half a period away from the sensor frame and the
+#: ECU's answer to it, so that its own wake-up (tens of us at a priority above the ECU's) does not delay them
+PROBE_PHASE = 0.5
 #: the least lateness a probe reports: below the tightest tolerance of a check (0.1 ms, BrakeCmd at +-10 %)
 PROBE_REPORT_S = 50e-6
 #: a probe also says how far it has measured its CPU (a record of lateness 0) this often, so that a verdict can

@@ -25,7 +25,7 @@ import sys
 import time
 
 from ecu.process_guard import StopFlag, die_with_parent
-from plant_hil.testing.rt_link import PROBE_ID, PROBE_PERIOD_S, PROBE_PROGRESS_S, PROBE_REPORT_S, RECORD
+from plant_hil.testing.rt_link import PROBE_ID, PROBE_PERIOD_S, PROBE_PHASE, PROBE_PROGRESS_S, PROBE_REPORT_S, RECORD
 
 #: the wake-up lateness (ns, little endian) in the record's data
 _LATE = struct.Struct("<Q")
@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(fd: int, cpu: int, period_s: float, stop) -> None:
-    """Wake every ``period_s`` at absolute deadlines until ``stop()``; write a record for each late wake-up."""
+    """Wake every ``period_s`` at absolute deadlines (``PROBE_PHASE`` into each whole period of the monotonic
+    clock) until ``stop()``; write a record for each late wake-up."""
     period_ns = int(period_s * 1e9)
     report_ns = int(PROBE_REPORT_S * 1e9)
     mono, sleep, write = time.monotonic_ns, time.sleep, os.write
@@ -72,7 +73,8 @@ def run(fd: int, cpu: int, period_s: float, stop) -> None:
     late = bytearray(8)
     pack, pack_late = RECORD.pack_into, _LATE.pack_into
     progress_ns = int(PROBE_PROGRESS_S * 1e9)
-    deadline = mono() + period_ns
+    # on whole periods of the monotonic clock plus PROBE_PHASE: the plant's slots start on whole periods
+    deadline = (mono() // period_ns + 1) * period_ns + int(PROBE_PHASE * period_ns)
     reported = 0
     try:
         while not stop():
