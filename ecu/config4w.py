@@ -221,6 +221,22 @@ class FourChannelConfig:
         0.14, gt=0, lt=0.5,
         source="the first centre target on high grip: 99 % of the dry and 96-97 % of the wet curve's peak force, "
                "where the paper's 0.2 gives 99.9 % and 91 %")
+    seek_seed_filter_s: float = param(
+        0.005, gt=0, unit="s",
+        source="low-pass of the deceleration and the front slip in the seed's periods (one filter, the same lag): "
+               "the accelerometer's noise of 0.05 m/s^2 to ~0.015 m/s^2, the slip's rise of ~0.01 per 5 ms")
+    seek_seed_peak_drop_frac: float = param(
+        0.02, gt=0, lt=0.5,
+        source="the filtered deceleration ended the seed this share below its highest value: the first pressure "
+               "build passed the force-slip curve's peak, at the slip of that highest value, which becomes the "
+               "centre when it is below seek_seed_high_grip (a sharp peak: wet, 0.09); 2 % is ~10x the filtered "
+               "noise, and a flat peak (dry: 99.5 % of the force from slip 0.13 to 0.24) seldom drops that far")
+    seek_seed_sharp_min: float = param(
+        0.12, gt=0, lt=0.5,
+        source="the lowest centre the first build's peak sets: the paper's controller tracks a low target with a "
+               "steady slip deficit while its mu-hat adapts to a car off its calibration (measured: target 0.08 "
+               "held slip 0.04 with the mass +30 % on wet; 0.10 and 0.11 lost on the robustness_4w rows mass +30 % "
+               "and brake gain -25 %, 0.12 on none); at 0.12 the wet curve keeps ~98 % of its peak")
     seek_resonance_ratio: float = param(
         2.0, gt=0,
         source="the slip's swing over a dither period above this many times the dither's own swing: the dither "

@@ -119,3 +119,45 @@ def test_the_search_starts_from_the_grip_the_deceleration_shows(decel_mps2: floa
     assert [pk.target(i, True, 30.0) for i in (2, 3)] == [getattr(cfg, seed)] * 2  # the rear follows its side
     pk.begin(n + 1, False, False, (0.8, 0.8))  # the pedal released: the next stop seeds afresh
     assert not pk.seeded and pk.targets == [pk.target0] * 4
+
+
+def _first_build(b: float, c: float, d: float, e: float) -> tuple[PeakSeek, FourChannelConfig]:
+    """The seed's periods of a panic application: the front slip rises from 0.03 by 0.0025 per period (the pressure
+    build), the car's deceleration is the front axle on its curve and the rear at the same slip."""
+    cfg = FourChannelConfig()
+    pk = PeakSeek(cfg, ControllerConfig())
+    n = round(cfg.seek_seed_delay_s / cfg.period_s)
+    for k in range(1, n + 1):
+        pk.begin(k, True, True, (0.8, 0.8))
+        s = 0.03 + 0.0025 * k
+        bl = b * s
+        mu = d * math.sin(c * math.atan(bl - e * (bl - math.atan(bl))))
+        pk.record(s, G * mu, FRONT_SHARE, 30.0)
+        pk.end()
+    assert pk.seeded
+    return pk, cfg
+
+
+def test_a_first_build_past_a_sharp_peak_seeds_the_search_at_its_slip() -> None:
+    """Wet (peak slip 0.088): the deceleration peaked and fell while the slip rose to 0.28: the centre starts at
+    that slip, floored at seek_seed_sharp_min, below the high-grip seed that would cost ~3 % of the force there."""
+    pk, cfg = _first_build(12.0, 2.3, 0.82, 1.0)
+    assert cfg.seek_seed_sharp_min < cfg.seek_seed_high_grip
+    assert pk.targets[:2] == [cfg.seek_seed_sharp_min] * 2
+    cfg2 = FourChannelConfig(seek_seed_sharp_min=0.05)  # no floor in the way: the peak's own slip, + the filter's lag
+    pk2 = PeakSeek(cfg2, ControllerConfig())
+    n = round(cfg2.seek_seed_delay_s / cfg2.period_s)
+    for k in range(1, n + 1):
+        pk2.begin(k, True, True, (0.8, 0.8))
+        s = 0.03 + 0.0025 * k
+        pk2.record(s, G * _mf(s, 12.0, 2.3, 0.82), FRONT_SHARE, 30.0)
+        pk2.end()
+    assert 0.08 <= pk2.targets[0] <= 0.10
+
+
+@pytest.mark.parametrize("shape", [(10.0, 1.9, 0.9, 0.97), (4.0, 2.0, 0.9, 1.0)])
+def test_a_flat_or_unpassed_peak_keeps_the_high_grip_seed(shape: tuple[float, float, float, float]) -> None:
+    """Dry (peak slip 0.18, flat: the deceleration did not fall 2 % by slip 0.28) and a curve still rising at the
+    seed's end (peak slip 0.39): the first build found no sharp peak, the centre starts at seek_seed_high_grip."""
+    pk, cfg = _first_build(*shape)
+    assert pk.targets[:2] == [cfg.seek_seed_high_grip] * 2

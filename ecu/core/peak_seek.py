@@ -10,7 +10,13 @@ peak:
   with both front wheels in ABS (after a start, a road change or a released pedal) the car's mean deceleration
   over them picks ``seek_seed_low_grip`` (below ``seek_seed_decel_split_mps2``, 0.4 g: snow and ice, whose Magic
   Formula peaks lie at slip 0.31-0.39) or ``seek_seed_high_grip`` (wet and dry, 0.09 and 0.18) as the centre, and
-  the gradient search goes on from there.  Until then the centre is the controller's ``target_slip``.  The
+  the gradient search goes on from there.  On high grip the first pressure build also shows a sharp peak: the
+  deceleration and the front slip through one low-pass (``seek_seed_filter_s``, the same lag for both), and when
+  the filtered deceleration ends the seed ``seek_seed_peak_drop_frac`` below its highest value, the build passed the
+  curve's peak at the slip of that highest value, which becomes the centre if it is below the high-grip seed (at
+  least ``seek_seed_sharp_min``: the slip loop tracks a lower target with a deficit on a car off its calibration).
+  A flat peak (dry) or one not yet passed keeps the high-grip seed.  Until then the centre is the controller's
+  ``target_slip``.  The
   deceleration measures the grip with no tyre model, brake gain or modulator in it (the front cores' mu-hat needs
   their estimator to have converged, which a slow modulator delays).
 * **Dither.**  While a front wheel is in ABS above ``seek_min_speed_mps`` its core's target is the centre target
@@ -50,6 +56,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from math import exp
 
 from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig
@@ -88,9 +95,16 @@ class PyPeakSeek:
         self._seed_n = int(round(c.seek_seed_delay_s / c.period_s))
         self._seed_decel = c.seek_seed_decel_split_mps2
         self._seed_low, self._seed_high = c.seek_seed_low_grip, c.seek_seed_high_grip
+        self._k_seed = 1.0 - exp(-c.period_s / c.seek_seed_filter_s)
+        self._seed_drop = c.seek_seed_peak_drop_frac
+        self._seed_sharp = c.seek_seed_sharp_min
         self.seeded = False  # the centre started from the grip measured since the last (re)start
         self._entered = 0  # periods recorded since the last (re)start, up to the seed's
         self._seed_d = 0.0  # their sum of the deceleration
+        self._seed_df = 0.0  # the deceleration and the front slip through one filter (the same lag)
+        self._seed_sf = 0.0
+        self._seed_dmax = 0.0  # the filtered deceleration's highest value and the filtered slip then
+        self._seed_smax = 0.0
         self.targets = [self.target0] * 4
         self.on = False  # seeking this period (braking, the inertial sensor alive, not split mu)
         self.high = True  # the dither's half
@@ -149,11 +163,27 @@ class PyPeakSeek:
         if not self.seeded:
             self._entered += 1
             self._seed_d += decel_mps2
+            if self._entered == 1:
+                self._seed_df = decel_mps2
+                self._seed_sf = slip_front
+            else:
+                self._seed_df += self._k_seed * (decel_mps2 - self._seed_df)
+                self._seed_sf += self._k_seed * (slip_front - self._seed_sf)
+            if self._seed_df > self._seed_dmax:
+                self._seed_dmax = self._seed_df
+                self._seed_smax = self._seed_sf
             if self._entered >= self._seed_n:
                 # the grip the car's deceleration shows picks the start of the search: a low-grip road's peak lies
                 # at a high slip (snow, ice), a high-grip road's at a low one (dry, wet); the search then starts
                 # afresh from there
-                lam = self._seed_low if self._seed_d / self._entered < self._seed_decel else self._seed_high
+                if self._seed_d / self._entered < self._seed_decel:
+                    lam = self._seed_low
+                else:
+                    lam = self._seed_high
+                    if self._seed_df < (1.0 - self._seed_drop) * self._seed_dmax and self._seed_smax < lam:
+                        # the deceleration rose to a maximum and fell again while the slip grew: the first pressure
+                        # build passed the peak of the force-slip curve there (a sharp peak, e.g. wet)
+                        lam = self._seed_smax if self._seed_smax > self._seed_sharp else self._seed_sharp
                 lam = self._lo if lam < self._lo else (self._top if lam > self._top else lam)
                 self.targets[0] = self.targets[1] = lam
                 self.seeded = True
@@ -177,6 +207,7 @@ class PyPeakSeek:
         self.seeded = False
         self._entered = 0
         self._seed_d = 0.0
+        self._seed_df = self._seed_sf = self._seed_dmax = self._seed_smax = 0.0
 
     def _clear(self) -> None:
         self.quiet = False

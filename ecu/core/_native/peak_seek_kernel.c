@@ -24,6 +24,7 @@ typedef struct {
     PyObject_HEAD
     double n_min, frac, gain, step, lo, hi, top, v_min, road_change, resonance, split_ratio, split_low, target0;
     double n, s, d, share, seed_decel, seed_low, seed_high, seed_d;
+    double k_seed, seed_drop, seed_sharp, seed_df, seed_sf, seed_dmax, seed_smax;
     int nh, phase, seed_n, entered;
     char enabled, quiet, on, high, seeded;
     PyObject *targets, *halves;
@@ -41,7 +42,9 @@ static PyMemberDef seek_members[] = {
     D("_d", d), D("_share", share), I("_nh", nh), I("_phase", phase), B("enabled", enabled), B("quiet", quiet),
     B("on", on), B("high", high), O("targets", targets), O("_halves", halves), D("_seed_decel", seed_decel),
     D("_seed_low", seed_low), D("_seed_high", seed_high), D("_seed_d", seed_d), I("_seed_n", seed_n),
-    I("_entered", entered), B("seeded", seeded),
+    I("_entered", entered), B("seeded", seeded), D("_k_seed", k_seed), D("_seed_drop", seed_drop),
+    D("_seed_sharp", seed_sharp), D("_seed_df", seed_df), D("_seed_sf", seed_sf), D("_seed_dmax", seed_dmax),
+    D("_seed_smax", seed_smax),
     {NULL}
 };
 
@@ -132,6 +135,7 @@ static void unseed(Seek *self)
     self->seeded = 0;
     self->entered = 0;
     self->seed_d = 0.0;
+    self->seed_df = self->seed_sf = self->seed_dmax = self->seed_smax = 0.0;
 }
 
 static PyObject *seek_begin(Seek *self, PyObject *const *args, Py_ssize_t nargsf, PyObject *kwnames)
@@ -242,8 +246,26 @@ static PyObject *seek_record(Seek *self, PyObject *const *args, Py_ssize_t nargs
             return NULL;
         self->entered += 1;
         self->seed_d += decel;
+        if (self->entered == 1) {
+            self->seed_df = decel;
+            self->seed_sf = slip;
+        } else {
+            self->seed_df += self->k_seed * (decel - self->seed_df);
+            self->seed_sf += self->k_seed * (slip - self->seed_sf);
+        }
+        if (self->seed_df > self->seed_dmax) {
+            self->seed_dmax = self->seed_df;
+            self->seed_smax = self->seed_sf;
+        }
         if (self->entered >= self->seed_n) {
-            double lam = self->seed_d / self->entered < self->seed_decel ? self->seed_low : self->seed_high;
+            double lam;
+            if (self->seed_d / self->entered < self->seed_decel) {
+                lam = self->seed_low;
+            } else {
+                lam = self->seed_high;
+                if (self->seed_df < (1.0 - self->seed_drop) * self->seed_dmax && self->seed_smax < lam)
+                    lam = self->seed_smax > self->seed_sharp ? self->seed_smax : self->seed_sharp;
+            }
             lam = lam < self->lo ? self->lo : (lam > self->top ? self->top : lam);
             if (put(self->targets, 0, lam) < 0 || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
                 return NULL;
