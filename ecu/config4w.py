@@ -248,6 +248,16 @@ class FourChannelConfig:
         source="below it the targets freeze, the dither stops and no target is below target_slip: the slip loop's "
                "input gain r / (J v) grows as 1 / v and the paper's controller, tuned at its target_slip, rings at "
                "a low target on a sharp peak (measured on wet below ~8 m/s); tuned here")
+    anchor_recover_lead_frac: float = param(
+        0.5, ge=0,
+        source="after a re-anchoring the freed rear wheel leaves select-low until its slip is back: its own core's "
+               "pressure, at most this share above the other rear wheel's; held at the other's it creeps up the flat "
+               "top of a low-mu curve for seconds (measured on ice: slip 0.03 -> 0.25 in 2 s); tuned here")
+    anchor_recover_slip_frac: float = param(
+        0.8, gt=0, le=1.0,
+        source="the freed rear wheel is back under select-low once its slip reaches this share of the other rear "
+               "wheel's (the pressure step back to the lower one then meets a wheel still below its target); tuned "
+               "here")
     sensor_timeout_cycles: int = param(10, ge=1, le=1000,
                                        source="10 ms without a valid wheel-speed sample: the wheel-slip time constant")
     lost_sensor_pressure_frac: float = param(

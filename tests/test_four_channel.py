@@ -310,3 +310,34 @@ def test_hand_back_to_the_driver_is_a_ramp():
     assert rise[-1] == 150.0
     for a, b in zip([outs[k_off - 1]] + rise, rise):
         assert b - a <= step + 1e-9
+
+
+def test_a_reanchored_rear_wheel_spins_back_down_on_its_own_pressure():
+    """After a re-anchoring the freed rear wheel leaves select-low, at most anchor_recover_lead_frac above the
+    other rear wheel's pressure, until its slip is back: on ice that returns it to its slip in a fraction of the
+    seconds it creeps up the flat top of the curve at the other wheel's pressure, and the stop is shorter."""
+    import dataclasses
+
+    import numpy as np
+
+    from plant_hil.runs.offline4w import simulate_4w
+    from plant_hil.vehicle.scenario4w import load_scenario4w
+
+    sc = load_scenario4w("ice_4w")
+    runs = {}
+    for lead in (0.5, 0.0):
+        s = dataclasses.replace(sc, abs={**dict(sc.abs), "anchor_recover_lead_frac": lead})
+        runs[lead] = simulate_4w(s, "acm")
+    tr = runs[0.5].trace
+    p_rl, p_rr = tr["ecu_pressure_cmd_bar_rl"], tr["ecu_pressure_cmd_bar_rr"]
+    free = (tr["anchor_wheel"] < 0) & (tr["abs_active_rl"] > 0.5) & (tr["abs_active_rr"] > 0.5)
+    apart = free & (np.abs(p_rl - p_rr) > 1e-9)
+    assert runs[0.5].summary["anchors"] >= 1 and apart.any()  # the recovery ran
+    hi, lo = np.maximum(p_rl, p_rr)[apart], np.minimum(p_rl, p_rr)[apart]
+    assert np.all(hi <= 1.5 * lo + 1e-9)  # bounded above the other wheel's
+    t0 = runs[0.0].trace  # no lead: select-low holds the freed wheel at the other's pressure
+    free0 = (t0["anchor_wheel"] < 0) & (t0["abs_active_rl"] > 0.5) & (t0["abs_active_rr"] > 0.5)
+    assert runs[0.0].summary["anchors"] >= 1
+    assert np.array_equal(t0["ecu_pressure_cmd_bar_rl"][free0], t0["ecu_pressure_cmd_bar_rr"][free0])
+    assert runs[0.5].summary["stop_distance_m"] < runs[0.0].summary["stop_distance_m"]
+    assert max(runs[0.5].summary["lock_longest_s"].values()) <= 0.02

@@ -29,7 +29,8 @@ compiled = pytest.mark.skipif(four_channel.KERNEL != "compiled", reason="the com
 _STATE = ("pressure_cmd_bar", "slip", "mu_hat", "active_model", "abs_active", "sensor_fault", "switches",
           "switch_events", "load_n", "_wheel_ok", "_missing", "_zero_run", "_release_run", "_core_p", "_held",
           "_handback", "_lead", "_gov", "inertial_fault", "_inertial_missing", "_ax", "_ay", "ebd_active",
-          "_ebd_limit", "degraded", "abs_warning_lamp", "ebd_warning_lamp", "mode", "cycle", "_prev_anchor")
+          "_ebd_limit", "degraded", "abs_warning_lamp", "ebd_warning_lamp", "mode", "cycle", "_prev_anchor",
+          "_recover")
 _REF = ("speed_mps", "accel_mps2", "offset_mps2", "anchor_wheel", "anchors", "drift_bound_mps", "wheel_speed_mps",
         "radius_scale", "_wheel_accel")
 _CORE = ("slip", "mu_hat", "theta_hat", "theta_ls", "v_est", "active_model", "torque_cmd_nm", "mode", "slip_target")
@@ -97,7 +98,8 @@ _RUNS = [("paper_4w", {}, None), ("split_distance_4w", {}, None), ("r13h_split_m
          ("r13h_split_mu", {"front_strategy": "select_low"}, None),
          ("r13h_split_mu", {"front_strategy": "individual"}, None), ("wet_ice_4w", {}, None),
          ("paper_4w", {}, [(1200, 2)]), ("paper_4w", {}, [(1200, 2), (1600, 0)]),
-         ("paper_4w", {}, [(1200, 0), (1300, 1)]), ("ice_4w", {}, [(1100, "inertial")])]
+         ("paper_4w", {}, [(1200, 0), (1300, 1)]), ("ice_4w", {}, [(1100, "inertial")]),
+         ("ice_4w", {"reference": {"anchor_drift_frac": 0.0005}}, None)]  # re-anchors and their recovery
 
 
 @compiled

@@ -39,7 +39,8 @@ typedef struct {
     double dt, car_r, decel_max, fz_shift, fz_nom, core_r, ax_max, abs_min_v, yaw_min_v, idle, lost_frac;
     double anchor_frac, anchor_inertia, yaw_step, lead_max, ebd_dump, ebd_rise, handback_step, held_margin;
     double split_slip, split_ratio, split_low, gov_down, gov_up, ebd_limit, ax, ay, ebd_on, ebd_diff_dump;
-    int release_n, timeout_n, inertial_timeout_n, zero_n, front, inertial_missing, cycle, prev_anchor;
+    int release_n, timeout_n, inertial_timeout_n, zero_n, front, inertial_missing, cycle, prev_anchor, recover;
+    double recover_lead, recover_slip;
     char split_on, inertial_fault, ebd_active, abs_warning_lamp, ebd_warning_lamp;
     PyObject *degraded, *mode, *cores, *reference, *seek, *gain, *fz_static, *thresholds, *switch_events;
     PyObject *lead, *gov, *degraded_members, *modes;
@@ -63,7 +64,8 @@ static PyMemberDef abs_members[] = {
     D("_ax", ax), D("_ay", ay), D("_ebd_on", ebd_on), D("_ebd_diff_dump", ebd_diff_dump),
     I("_release_n", release_n), I("_timeout_n", timeout_n), I("_inertial_timeout_n", inertial_timeout_n),
     I("_zero_n", zero_n), I("_front", front), I("_inertial_missing", inertial_missing), I("cycle", cycle),
-    I("_prev_anchor", prev_anchor),
+    I("_prev_anchor", prev_anchor), I("_recover", recover), D("_recover_lead", recover_lead),
+    D("_recover_slip", recover_slip),
     B("_split_on", split_on), B("inertial_fault", inertial_fault), B("ebd_active", ebd_active),
     B("abs_warning_lamp", abs_warning_lamp), B("ebd_warning_lamp", ebd_warning_lamp),
     O("degraded", degraded), O("mode", mode), O("cores", cores), O("reference", reference), O("seek", seek),
@@ -516,6 +518,8 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
         if ((r1 = call0(core, s_sample_gap)) == NULL)
             goto done;
         Py_DECREF(r1);
+        if (pw >= 2)
+            self->recover = (int)pw;
     }
     self->prev_anchor = (int)aw;
     const double on_slip = th[0], on_decel = th[1], on_decel_slip = th[2], off_slip = th[3], off_accel = th[4];
@@ -715,7 +719,20 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
     const int rear_abs = P.active[2] || P.active[3];
     if (deg <= 1 && rear_abs) {
         double lo = P.out[2] < P.out[3] ? P.out[2] : P.out[3];
-        P.out[2] = P.out[3] = lo;
+        int rc = self->recover;
+        const double m0 = P.mu[0], m1 = P.mu[1], sr = self->split_ratio, sl = self->split_low;
+        if (rc >= 0 && (rc > 3 || deg != 0 || aw >= 0 || !P.active[rc]
+                        || P.slip[rc] >= self->recover_slip * P.slip[rc ^ 1]
+                        || (m0 >= sr * m1 && m1 <= sl) || (m1 >= sr * m0 && m0 <= sl)))
+            rc = self->recover = -1;
+        if (rc >= 0) {
+            /* the re-anchored rear wheel spins back down on its own core's pressure, bounded above the other's */
+            P.out[rc ^ 1] = lo;
+            const double top = lo * self->recover_lead;
+            if (P.out[rc] > top)
+                P.out[rc] = top;
+        } else
+            P.out[2] = P.out[3] = lo;
         self->ebd_active = 0;
         self->ebd_limit = lo;
     } else if (deg <= 2 && braking) {
