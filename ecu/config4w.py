@@ -196,9 +196,11 @@ class FourChannelConfig:
                                  source="lowest slip target: the peak slip of a Magic Formula tyre on dry to ice is "
                                         "0.09-0.39; below 0.05 the wheel-speed noise is the signal")
     seek_slip_max: float = param(
-        0.35, gt=0, lt=0.5,
-        source="highest slip target (the dither's top): the slip loop overshoots a step of the target by up to "
-               "~0.1, and above 0.5 a wheel counts as locking; the ice curve keeps 99 % of its peak at 0.3")
+        0.42, gt=0, lt=0.5,
+        source="highest slip target (the dither's top; the centre's top is 0.42 / 1.1 = 0.38, the ice curve's "
+               "peak slip 0.39: at 0.35 the centre stopped at 0.32, 99.5 % of the ice peak force); above 0.5 a "
+               "wheel counts as locking: measured the highest slip above 2 m/s on ice_4w, wet_ice_4w and every "
+               "robustness_4w row 0.39-0.43")
     seek_road_change_frac: float = param(
         0.25, gt=0, le=1.0,
         source="the two low halves of a gradient's stencil 0.2 s apart differ by more than this share of the mean "
