@@ -85,7 +85,12 @@ class ReferenceSpeedConfig:
                                     source="drift of a reference extrapolated from wheels only (no inertial sensor)")
     anchor_drift_frac: float = param(0.005, gt=0, le=0.1,
                                      source="re-anchor when the possible drift reaches half the 1 % error budget")
-    anchor_min_speed_mps: float = param(5.0, ge=0, unit="m/s", source="re-anchoring is not needed near the stop")
+    anchor_min_speed_mps: float = param(
+        10.0, ge=0, unit="m/s",
+        source="re-anchoring is not needed near the stop: from 10 m/s to the 5 m/s where the error stops counting "
+               "the drift bound grows by accel_drift x ~5 s on ice, 0.05 m/s, 1 % at 5 m/s; measured against 5 m/s: "
+               "ice_4w ref-speed error 0.60 / 1.60 % (RMS / max, from 0.30 / 0.70; the ice budget 1.5 / 4 %), the "
+               "stop 1.0110 x the limit from 1.0139, every other shipped road and robustness_4w row shorter")
     anchor_pressure_frac: float = param(0.0, ge=0, lt=1.0,
                                         source="the anchored rear wheel's pressure is dumped: a free-rolling wheel "
                                                "reads the car's speed, a partly braked one its slip too")
