@@ -90,8 +90,10 @@ def test_the_compiled_update_is_bit_identical(steps, ok_bias):
 @pytest.mark.parametrize("inertial_ok", [True, False])
 def test_a_long_stop_with_re_anchoring_is_bit_identical(inertial_ok):
     """Braked wheels slipping 4 % at -6 m/s^2 from 30 m/s: nothing observes the speed, so the drift bound grows
-    and the rear wheels are re-anchored in turn (with the inertial sensor or from the wheels alone)."""
-    fast, ref = _pair()
+    and the rear wheels are re-anchored in turn (with the inertial sensor or from the wheels alone; down to 5 m/s,
+    as the inertial sensor's slow drift reaches the threshold only below the default 10 m/s in these 4 s)."""
+    cfg = FourChannelConfig()
+    fast, ref = _pair(dataclasses.replace(cfg, reference=dataclasses.replace(cfg.reference, anchor_min_speed_mps=5.0)))
     dt = FourChannelConfig().period_s
     v = 30.0
     ok = [True] * 4

@@ -41,9 +41,9 @@ Per period, in this order:
    sensor's a_x, offset removed), the rear wheels take their side's front target; ``targets`` there.
 6. **Rear axle select-low:** while a rear wheel is in ABS, both rear wheels get the lower of their pressures (the
    rear axle keeps its side force: the car stays stable).  Off split mu (the front mu-hat as in 8.), a rear wheel
-   a re-anchoring (9.) freed gets its core's pressure, at most ``anchor_recover_lead_frac`` above the other's,
-   until its slip is back at ``anchor_recover_slip_frac`` of the other's: held at the other's it would creep up
-   a low-mu curve's flat top for seconds (the brake torque barely above the tyre's).
+   a re-anchoring (9.) freed gets its core's pressure, at most ``anchor_recover_lead_frac`` above the other's
+   (which keeps at most its pressure of then), until its slip is back at ``anchor_recover_slip_frac`` of the
+   other's: at the other's it would creep up a low-mu curve's flat top for seconds.
 7. **EBD** while no rear wheel is in ABS: a rear slip ``ebd_slip_diff_on`` above the mean front slip holds the rear
    pressure, ``ebd_slip_diff_dump`` above lowers it at ``ebd_dump_rate_bar_per_s``; once the difference is below
    ``ebd_slip_diff_on`` again the limit rises at ``ebd_rise_rate_bar_per_s`` until the driver's pressure is reached.
@@ -220,7 +220,7 @@ class PyFourChannelAbs(RearEbd):
         self.mode = EcuMode.PASSIVE
         self.cycle = 0
         self._prev_anchor = -1
-        self._recover = -1
+        self._recover, self._recover_cap = -1, 0.0  # the freed rear wheel; the other's pressure then (its cap)
 
     @property
     def reference_speed_mps(self) -> float:
@@ -324,6 +324,7 @@ class PyFourChannelAbs(RearEbd):
             self.cores[pw].sample_gap()
             if pw >= 2:
                 self._recover = pw
+                self._recover_cap = out[pw ^ 1]
         self._prev_anchor = aw
         on_slip, on_decel, on_decel_slip, off_slip, off_accel = self._thresholds
         pk = self.seek
@@ -414,15 +415,14 @@ class PyFourChannelAbs(RearEbd):
             lo = out[2] if out[2] < out[3] else out[3]
             rc = self._recover
             m0, m1, sr, sl = mu_hat[0], mu_hat[1], self._split_ratio, self._split_low
-            if rc >= 0 and (deg != 0 or aw >= 0 or not active[rc] or slips[rc] >= self._recover_slip * slips[rc ^ 1]
-                            or (m0 >= sr * m1 and m1 <= sl) or (m1 >= sr * m0 and m0 <= sl)):
+            if rc >= 0 and (deg or aw >= 0 or not active[rc] or slips[rc] >= self._recover_slip * slips[rc ^ 1] or
+                            (m0 >= sr * m1 and m1 <= sl) or (m1 >= sr * m0 and m0 <= sl)):
                 rc = self._recover = -1
             if rc >= 0:
                 # the re-anchored rear wheel spins back down on its own core's pressure (module docstring, 6.)
-                out[rc ^ 1] = lo
+                out[rc ^ 1] = lo = lo if lo < self._recover_cap else self._recover_cap
                 top = lo * self._recover_lead
-                if out[rc] > top:
-                    out[rc] = top
+                out[rc] = out[rc] if out[rc] < top else top
             else:
                 out[2] = out[3] = lo
             self.ebd_active = False

@@ -40,7 +40,7 @@ typedef struct {
     double anchor_frac, anchor_inertia, yaw_step, lead_max, ebd_dump, ebd_rise, handback_step, held_margin;
     double split_slip, split_ratio, split_low, gov_down, gov_up, ebd_limit, ax, ay, ebd_on, ebd_diff_dump;
     int release_n, timeout_n, inertial_timeout_n, zero_n, front, inertial_missing, cycle, prev_anchor, recover;
-    double recover_lead, recover_slip;
+    double recover_lead, recover_slip, recover_cap;
     char split_on, inertial_fault, ebd_active, abs_warning_lamp, ebd_warning_lamp;
     PyObject *degraded, *mode, *cores, *reference, *seek, *gain, *fz_static, *thresholds, *switch_events;
     PyObject *lead, *gov, *degraded_members, *modes;
@@ -65,7 +65,7 @@ static PyMemberDef abs_members[] = {
     I("_release_n", release_n), I("_timeout_n", timeout_n), I("_inertial_timeout_n", inertial_timeout_n),
     I("_zero_n", zero_n), I("_front", front), I("_inertial_missing", inertial_missing), I("cycle", cycle),
     I("_prev_anchor", prev_anchor), I("_recover", recover), D("_recover_lead", recover_lead),
-    D("_recover_slip", recover_slip),
+    D("_recover_slip", recover_slip), D("_recover_cap", recover_cap),
     B("_split_on", split_on), B("inertial_fault", inertial_fault), B("ebd_active", ebd_active),
     B("abs_warning_lamp", abs_warning_lamp), B("ebd_warning_lamp", ebd_warning_lamp),
     O("degraded", degraded), O("mode", mode), O("cores", cores), O("reference", reference), O("seek", seek),
@@ -518,8 +518,10 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
         if ((r1 = call0(core, s_sample_gap)) == NULL)
             goto done;
         Py_DECREF(r1);
-        if (pw >= 2)
+        if (pw >= 2) {
             self->recover = (int)pw;
+            self->recover_cap = P.out[pw ^ 1];
+        }
     }
     self->prev_anchor = (int)aw;
     const double on_slip = th[0], on_decel = th[1], on_decel_slip = th[2], off_slip = th[3], off_accel = th[4];
@@ -727,6 +729,7 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
             rc = self->recover = -1;
         if (rc >= 0) {
             /* the re-anchored rear wheel spins back down on its own core's pressure, bounded above the other's */
+            lo = lo < self->recover_cap ? lo : self->recover_cap;
             P.out[rc ^ 1] = lo;
             const double top = lo * self->recover_lead;
             if (P.out[rc] > top)
