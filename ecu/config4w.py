@@ -85,7 +85,12 @@ class ReferenceSpeedConfig:
                                     source="drift of a reference extrapolated from wheels only (no inertial sensor)")
     anchor_drift_frac: float = param(0.005, gt=0, le=0.1,
                                      source="re-anchor when the possible drift reaches half the 1 % error budget")
-    anchor_min_speed_mps: float = param(5.0, ge=0, unit="m/s", source="re-anchoring is not needed near the stop")
+    anchor_min_speed_mps: float = param(
+        10.0, ge=0, unit="m/s",
+        source="re-anchoring is not needed near the stop: from 10 m/s to the 5 m/s where the error stops counting "
+               "the drift bound grows by accel_drift x ~5 s on ice, 0.05 m/s, 1 % at 5 m/s; measured against 5 m/s: "
+               "ice_4w ref-speed error 0.60 / 1.60 % (RMS / max, from 0.30 / 0.70; the ice budget 1.5 / 4 %), the "
+               "stop 1.0110 x the limit from 1.0139, every other shipped road and robustness_4w row shorter")
     anchor_pressure_frac: float = param(0.0, ge=0, lt=1.0,
                                         source="the anchored rear wheel's pressure is dumped: a free-rolling wheel "
                                                "reads the car's speed, a partly braked one its slip too")
@@ -196,9 +201,11 @@ class FourChannelConfig:
                                  source="lowest slip target: the peak slip of a Magic Formula tyre on dry to ice is "
                                         "0.09-0.39; below 0.05 the wheel-speed noise is the signal")
     seek_slip_max: float = param(
-        0.35, gt=0, lt=0.5,
-        source="highest slip target (the dither's top): the slip loop overshoots a step of the target by up to "
-               "~0.1, and above 0.5 a wheel counts as locking; the ice curve keeps 99 % of its peak at 0.3")
+        0.42, gt=0, lt=0.5,
+        source="highest slip target (the dither's top; the centre's top is 0.42 / 1.1 = 0.38, the ice curve's "
+               "peak slip 0.39: at 0.35 the centre stopped at 0.32, 99.5 % of the ice peak force); above 0.5 a "
+               "wheel counts as locking: measured the highest slip above 2 m/s on ice_4w, wet_ice_4w and every "
+               "robustness_4w row 0.39-0.43")
     seek_road_change_frac: float = param(
         0.25, gt=0, le=1.0,
         source="the two low halves of a gradient's stencil 0.2 s apart differ by more than this share of the mean "
@@ -221,6 +228,22 @@ class FourChannelConfig:
         0.14, gt=0, lt=0.5,
         source="the first centre target on high grip: 99 % of the dry and 96-97 % of the wet curve's peak force, "
                "where the paper's 0.2 gives 99.9 % and 91 %")
+    seek_seed_filter_s: float = param(
+        0.005, gt=0, unit="s",
+        source="low-pass of the deceleration and the front slip in the seed's periods (one filter, the same lag): "
+               "the accelerometer's noise of 0.05 m/s^2 to ~0.015 m/s^2, the slip's rise of ~0.01 per 5 ms")
+    seek_seed_peak_drop_frac: float = param(
+        0.02, gt=0, lt=0.5,
+        source="the filtered deceleration ended the seed this share below its highest value: the first pressure "
+               "build passed the force-slip curve's peak, at the slip of that highest value, which becomes the "
+               "centre when it is below seek_seed_high_grip (a sharp peak: wet, 0.09); 2 % is ~10x the filtered "
+               "noise, and a flat peak (dry: 99.5 % of the force from slip 0.13 to 0.24) seldom drops that far")
+    seek_seed_sharp_min: float = param(
+        0.12, gt=0, lt=0.5,
+        source="the lowest centre the first build's peak sets: the paper's controller tracks a low target with a "
+               "steady slip deficit while its mu-hat adapts to a car off its calibration (measured: target 0.08 "
+               "held slip 0.04 with the mass +30 % on wet; 0.10 and 0.11 lost on the robustness_4w rows mass +30 % "
+               "and brake gain -25 %, 0.12 on none); at 0.12 the wet curve keeps ~98 % of its peak")
     seek_resonance_ratio: float = param(
         2.0, gt=0,
         source="the slip's swing over a dither period above this many times the dither's own swing: the dither "
@@ -232,6 +255,16 @@ class FourChannelConfig:
         source="below it the targets freeze, the dither stops and no target is below target_slip: the slip loop's "
                "input gain r / (J v) grows as 1 / v and the paper's controller, tuned at its target_slip, rings at "
                "a low target on a sharp peak (measured on wet below ~8 m/s); tuned here")
+    anchor_recover_lead_frac: float = param(
+        0.5, ge=0,
+        source="after a re-anchoring the freed rear wheel leaves select-low until its slip is back: its own core's "
+               "pressure, at most this share above the other rear wheel's; held at the other's it creeps up the flat "
+               "top of a low-mu curve for seconds (measured on ice: slip 0.03 -> 0.25 in 2 s); tuned here")
+    anchor_recover_slip_frac: float = param(
+        0.8, gt=0, le=1.0,
+        source="the freed rear wheel is back under select-low once its slip reaches this share of the other rear "
+               "wheel's (the pressure step back to the lower one then meets a wheel still below its target); tuned "
+               "here")
     sensor_timeout_cycles: int = param(10, ge=1, le=1000,
                                        source="10 ms without a valid wheel-speed sample: the wheel-slip time constant")
     lost_sensor_pressure_frac: float = param(
