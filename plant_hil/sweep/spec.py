@@ -412,16 +412,12 @@ def _resolve(raw: dict, link_raw: dict, *, source: str) -> tuple[dict, dict | No
 
 
 def _link_dict(faults) -> dict:
-    d = faults.to_dict()
-    d.pop("source", None)
-    return d
+    return {k: v for k, v in faults.to_dict().items() if k != "source"}
 
 
 def _offline_link4w(faults, *, source: str) -> None:
-    """What an offline four-wheel point can take of the link faults: a fixed command-path delay, which the
-    offline run reproduces bit for bit (``plant_hil.runs.dbc_link4w.DelayedCommandLink4W``, as `abs-hil
-    sweep-latency`'s offline backend); the other faults have no offline equal on four wheels (a sensor frame the
-    bus's ECU misses gives an empty cycle; the offline core updates every period)."""
+    """An offline four-wheel point takes a fixed command-path delay (``dbc_link4w.DelayedCommandLink4W``, bit for
+    bit the bus's); other faults have no offline equal on four wheels (docs/failsafe-and-faults.md)."""
     where = "the four-wheel rig's path faults run on the bus: `abs-hil sweep-latency SCENARIO_4W`, or a fault " \
             "file's [sensor_path]/[command_path] in `abs-hil run --lockstep`"
     if not faults.sensor_path.is_identity:
