@@ -87,12 +87,29 @@ class EcuTrace:
         k = self.n
         if k >= self.capacity:
             return
+        row = getattr(ctrl, "trace_row", None)  # the compiled controller writes its row itself (controller_kernel.c)
+        if row is not None:
+            to = row(self._bytes, k * self._row_bytes, time_s, self._n_v)
+            if to >= 0:
+                if to:
+                    self._switch_event(time_s, to, ctrl.switch_delta_v)
+                self.n = k + 1
+                self._count[0] = k + 1  # after the row: a reader never sees a row that is not complete
+                return
+        self._pack_python(k, time_s, ctrl)
+
+    def _switch_event(self, time_s: float, to: int, dv: float) -> None:
+        self.switch_events.append({"time_s": time_s, "from": self._last_model, "to": to, "delta_v": dv})
+        self._last_model = to
+
+    def _pack_python(self, k: int, time_s: float, ctrl: AbsController) -> None:
+        """``record``'s row packed here, attribute by attribute (the Python controller, or a bank size other than
+        the trace's)."""
         ve = ctrl.v_est
         to = ctrl.switched_to
         if to:
             dv = ctrl.switch_delta_v
-            self.switch_events.append({"time_s": time_s, "from": self._last_model, "to": to, "delta_v": dv})
-            self._last_model = to
+            self._switch_event(time_s, to, dv)
         else:
             dv = 0.0
         if len(ve) == self._n_v:

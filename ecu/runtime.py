@@ -103,24 +103,32 @@ def _cycle_fn(app: EcuApp, bus: can.BusABC, state: dict[str, Any], stop: Callabl
     wait already did), compute and send the command, then the cycle's bookkeeping and its frames
     (``run_cycle``). A bus error ends the run (``state["error"]``)."""
     send, run_cycle = bus.send, _run_cycle(app)
+    # The previous cycle's slot, wake time and execution time are closure variables, not dict items: the cycle
+    # reads and writes them on its own time.
+    prev_k = -1
+    prev_wake = prev_exec = 0
 
     def cycle(k: int, ref_ns: int) -> bool:
+        nonlocal prev_k, prev_wake, prev_exec
         if state["error"]:
             return False
         wake = clock()
-        if state["prev_k"] >= 0 and k != state["prev_k"] + 1:
-            app.overruns += 1
-        period = wake - state["prev_wake"] if state["prev_k"] >= 0 else 0
+        if prev_k >= 0:
+            if k != prev_k + 1:
+                app.overruns += 1
+            period = wake - prev_wake
+        else:
+            period = 0
         try:
             if drain_limit is not None:
                 _drain(bus, app, drain_limit)
-            run_cycle(send, wake - ref_ns, state["prev_exec"], period)  # the command first, at once
+            run_cycle(send, wake - ref_ns, prev_exec, period)  # the command first, at once
         except (can.CanError, OSError, ConnectionError) as exc:
             state["error"] = f"{type(exc).__name__}: {exc}"
             return False
-        state["prev_k"] = k
-        state["prev_wake"] = wake
-        state["prev_exec"] = clock() - wake
+        prev_k = k
+        prev_wake = wake
+        prev_exec = clock() - wake
         return not stop()
 
     return cycle
@@ -148,7 +156,7 @@ def run_realtime(app: EcuApp, bus: can.BusABC, *, duration_s: float, stop: Calla
     n = max(1, int(duration_s / period_s))
     loop = FixedRateLoop(period_s, n, mode=mode, precise_margin_s=precise_margin_s)
     clock = time.monotonic_ns
-    state: dict[str, Any] = {"prev_k": -1, "prev_wake": 0, "prev_exec": 0, "error": ""}
+    state: dict[str, Any] = {"error": ""}
     record = loop.run(_cycle_fn(app, bus, state, stop, clock, drain_limit=max_frames_per_cycle))
     return _outcome(record, state)
 
@@ -169,7 +177,7 @@ def _run_synced(app: EcuApp, bus: can.BusABC, *, duration_s: float, stop: Callab
     wheel_id = dbc.frame_id(sync_name)
     sync_tracker = receiver.trackers[sync_name]  # accepted frames of the releasing frame alone
     wall_off = wall_minus_monotonic_ns()
-    state: dict[str, Any] = {"prev_k": -1, "prev_wake": 0, "prev_exec": 0, "error": "", "multi": 0}
+    state: dict[str, Any] = {"error": "", "multi": 0}
 
     try:
         fd = bus.fileno()  # wait in select(): microsecond timeouts (a socket timeout is rounded up to 1 ms)

@@ -34,7 +34,7 @@ STATUS_AFTER_CLEAR = TNCSLC | TNCTOC
 AVAILABILITY_MASK = 0xFF
 
 FAILED, PASSED, NOT_RUN = 1, -1, 0
-_PASS_CLEARS = TF | TNCSLC | TNCTOC  # the bits a PASSED report at FDC -128 clears
+PASS_CLEARS = TF | TNCSLC | TNCTOC  # the bits a PASSED report at FDC -128 clears
 _BLOCK = "dtc_memory"
 
 
@@ -110,6 +110,8 @@ class DtcMemory:
             return
         rec = self.by_monitor[monitor]
         st = rec.status
+        if result != FAILED and rec.fdc == -128 and not st & PASS_CLEARS:
+            return  # a PASSED on a passed record changes nothing (the else branch below would leave it as it is)
         if result == FAILED:
             fdc = (rec.fdc if rec.fdc > 0 else 0) + rec._fail_step  # jump up from a passed state
             if fdc >= 127:
@@ -145,7 +147,7 @@ class DtcMemory:
         if records is self._passed_records and self._passed_at == self.generation:
             return True  # no record changed since they were all found passed
         for rec in records:
-            if rec.fdc != -128 or rec.status & _PASS_CLEARS:
+            if rec.fdc != -128 or rec.status & PASS_CLEARS:
                 return False
         self._passed_records, self._passed_at = records, self.generation
         return True

@@ -74,6 +74,8 @@ class DiagNode:
         self.dtc = DtcMemory(self.d, nvm, aging_threshold=self.cfg.aging_threshold_cycles,
                              min_interval_s=self.cfg.nvm_min_interval_s)
         self._monitored = tuple(self.dtc.by_monitor[m] for m in _MONITORS if m in self.dtc.by_monitor)
+        #: the records of _MONITORS in that order (their objects never change: the DTC memory updates them in place)
+        self._monitor_records = tuple(self.dtc.by_monitor[m] for m in _MONITORS)
         self.calibration = CalibrationStore(self.d, nvm)
         self.server = UdsServer(self.d, self.cfg, self.dtc, nvm, secret, self, now_s=clock())
         ident = nvm.read("identity")
@@ -181,30 +183,39 @@ class DiagNode:
                 and rc[_OOR] == prev[_OOR] and rc[_NF] == prev[_NF] and self.dtc.passed_is_noop(self._monitored)):
             self._prev_accepted = accepted
             return
+        # Otherwise (a monitor failed, or one recovers: the cycles after an overrun or a rejected frame while its
+        # DTC debounces back), each monitor reports; a PASSED on a record that has passed changes nothing and is
+        # skipped here (dtc.DtcMemory.report returns at once for it too), so that one recovering monitor costs one
+        # report a cycle, not five.
         valid = (accepted - self._prev_accepted) - (invalid - self._prev_invalid) > 0
         sup = app.supervisor
         report = self.dtc.report
         snap = self.snapshot_values
+        pass_clears = dtcmod.PASS_CLEARS
+        t_rec, i_rec, c_rec, n_rec, o_rec = self._monitor_records
         if sup.failsafe:
             report("sensor_timeout", dtcmod.FAILED, snap)
-        elif sup.started and valid:
+        elif sup.started and valid and (t_rec.fdc != -128 or t_rec.status & pass_clears):
             report("sensor_timeout", dtcmod.PASSED)
         bad = (invalid != self._prev_invalid or rc[_R.OUT_OF_RANGE] != prev[_R.OUT_OF_RANGE]
                or rc[_R.NON_FINITE] != prev[_R.NON_FINITE])
         if bad:
             report("sensor_implausible", dtcmod.FAILED, snap)
-        elif valid:
+        elif valid and (i_rec.fdc != -128 or i_rec.status & pass_clears):
             report("sensor_implausible", dtcmod.PASSED)
         if rc[_R.BAD_CRC] != prev[_R.BAD_CRC]:
             report("e2e_crc", dtcmod.FAILED, snap)
-        elif valid:
+        elif valid and (c_rec.fdc != -128 or c_rec.status & pass_clears):
             report("e2e_crc", dtcmod.PASSED)
         if rc[_R.COUNTER_REPEATED] != prev[_R.COUNTER_REPEATED] or rc[_R.COUNTER_SKIPPED] != prev[_R.COUNTER_SKIPPED]:
             report("e2e_counter", dtcmod.FAILED, snap)
-        elif valid:
+        elif valid and (n_rec.fdc != -128 or n_rec.status & pass_clears):
             report("e2e_counter", dtcmod.PASSED)
         overruns = app.overruns
-        report("loop_overrun", dtcmod.FAILED if overruns != self._prev_overruns else dtcmod.PASSED, snap)
+        if overruns != self._prev_overruns:
+            report("loop_overrun", dtcmod.FAILED, snap)
+        elif o_rec.fdc != -128 or o_rec.status & pass_clears:
+            report("loop_overrun", dtcmod.PASSED, snap)
         self._prev_overruns = overruns
         self._prev_accepted = accepted
         self._prev_invalid = invalid

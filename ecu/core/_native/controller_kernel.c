@@ -18,6 +18,7 @@
 #include <Python.h>
 #include <structmember.h>
 #include <math.h>
+#include <string.h>
 
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
@@ -504,7 +505,84 @@ static PyObject *ctrl_update(Controller *self, PyObject *const *args, Py_ssize_t
     return PyFloat_FromDouble(u);
 }
 
+/* trace_row(buffer, offset, time_s, n_v): the row ecu.measurement.EcuTrace.record packs with struct "=<n>d" (the
+ * columns of ecu.measurement.ecu_columns + STREAM_EXTRA), written at byte ``offset`` of the writable ``buffer``
+ * straight from the state: time_s, slip, mu_hat, theta_ls, v_est (n_v values), active_model, torque_cmd_nm, u_a,
+ * u_s, mode, slip_target, shape, ls_trusted (1.0 / 0.0), ls_spread, ls_bias, torque_est_nm, switched_to and
+ * switch_delta_v (0.0 without a switch). Each value is the double struct's "d" makes of the same attribute (an
+ * int converts exactly). Returns switched_to, or -1 with nothing written when v_est does not hold n_v values
+ * (the caller then packs its own row). */
+static PyObject *ctrl_trace_row(Controller *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "trace_row(buffer, offset, time_s, n_v) takes 4 arguments");
+        return NULL;
+    }
+    const Py_ssize_t offset = PyLong_AsSsize_t(args[1]);
+    if (offset == -1 && PyErr_Occurred())
+        return NULL;
+    const double time_s = PyFloat_AsDouble(args[2]);
+    if (time_s == -1.0 && PyErr_Occurred())
+        return NULL;
+    const Py_ssize_t n_v = PyLong_AsSsize_t(args[3]);
+    if (n_v == -1 && PyErr_Occurred())
+        return NULL;
+    PyObject *ve = self->v_est;
+    if (ve == NULL || !PyList_Check(ve) || PyList_GET_SIZE(ve) != n_v)
+        return PyLong_FromLong(-1);
+    const Py_ssize_t ncol = 4 + n_v + 13;
+    double row[4 + 64 + 13];
+    if (n_v > 64)
+        return PyLong_FromLong(-1);
+    Py_ssize_t c = 0;
+    row[c++] = time_s;
+    row[c++] = self->slip;
+    row[c++] = self->mu_hat;
+    row[c++] = self->theta_ls;
+    for (Py_ssize_t i = 0; i < n_v; i++) {
+        const double v = PyFloat_AsDouble(PyList_GET_ITEM(ve, i));
+        if (v == -1.0 && PyErr_Occurred())
+            return NULL;
+        row[c++] = v;
+    }
+    if (self->mode == NULL) {
+        PyErr_SetString(PyExc_AttributeError, "mode");
+        return NULL;
+    }
+    const double mode = PyFloat_AsDouble(self->mode);
+    if (mode == -1.0 && PyErr_Occurred())
+        return NULL;
+    const int to = self->switched_to;
+    row[c++] = (double)self->active_model;
+    row[c++] = self->torque_cmd_nm;
+    row[c++] = self->u_a;
+    row[c++] = self->u_s;
+    row[c++] = mode;
+    row[c++] = self->slip_target;
+    row[c++] = (double)self->shape;
+    row[c++] = self->ls_trusted ? 1.0 : 0.0;
+    row[c++] = self->ls_spread;
+    row[c++] = self->ls_bias;
+    row[c++] = self->torque_est_nm;
+    row[c++] = (double)to;
+    row[c++] = to ? self->switch_delta_v : 0.0;
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[0], &view, PyBUF_WRITABLE) < 0)
+        return NULL;
+    if (offset < 0 || offset > view.len - (Py_ssize_t)(ncol * sizeof(double))) {
+        PyBuffer_Release(&view);
+        PyErr_SetString(PyExc_ValueError, "trace_row: the row does not fit the buffer at that offset");
+        return NULL;
+    }
+    memcpy((char *)view.buf + offset, row, (size_t)ncol * sizeof(double));
+    PyBuffer_Release(&view);
+    return PyLong_FromLong(to);
+}
+
 static PyMethodDef ctrl_methods[] = {
+    {"trace_row", (PyCFunction)(void (*)(void))ctrl_trace_row, METH_FASTCALL,
+     PyDoc_STR("trace_row(buffer, offset, time_s, n_v): the ECU trace's row of this state written into buffer at "
+               "offset (ecu.measurement.EcuTrace.record); returns switched_to, or -1 if v_est has not n_v values.")},
     {"update", (PyCFunction)(void (*)(void))ctrl_update, METH_FASTCALL,
      PyDoc_STR("update(wheel_speed_radps, vehicle_speed_mps, brake_demand_nm): one control period; returns the "
                "brake torque command in N m (see PyAbsController.update, to which it is bit-identical).")},
