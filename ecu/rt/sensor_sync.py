@@ -179,14 +179,21 @@ class SensorSyncedLoop:
                     if arrival >= 0:
                         break
             wake = clock()
+            if arrival < 0:
+                release = deadline
+            elif arrival < opens:
+                release = opens  # it was waiting when the window opened: released at the opening
+            else:
+                release = arrival if arrival <= wake else wake
+            keep_going = cycle_fn(k, release)
+            end = clock()
+            # The loop's own bookkeeping (counts, the phase lock) once the cycle has sent its command: none of it
+            # is on the way from the release to the command, and the next window is computed from it below.
             if arrival >= 0:
                 released += 1
-                err = arrival - nominal
                 if arrival < opens:
-                    early += 1  # it was waiting when the window opened: released at the opening
-                    release = opens
-                else:
-                    release = arrival if arrival <= wake else wake
+                    early += 1
+                err = arrival - nominal
                 corr = int(gain * err)
                 if corr > max_step:
                     corr = max_step
@@ -198,10 +205,7 @@ class SensorSyncedLoop:
                 phase_a[i] = err
             else:
                 timeouts += 1
-                release = deadline
                 phase_a[i] = PHASE_NONE
-            keep_going = cycle_fn(k, release)
-            end = clock()
             lateness_a[i] = wake - release
             dlate_a[i] = wake - deadline
             execution_a[i] = end - wake
