@@ -32,6 +32,9 @@ _WHEEL = "WheelSpeed"
 _WheelSpeed = codec.WheelSpeed
 _ACTIVE = EcuMode.ACTIVE
 _FAILSAFE = EcuMode.FAILSAFE
+# EcuStatus.FaultFlags bits as plain ints: an IntFlag's member read and its | each cost ~0.15-1 us in the cycle
+_F_TIMEOUT, _F_BAD_FRAMES, _F_OVERRUN = (int(f) for f in (codec.FaultFlag.SENSOR_TIMEOUT, codec.FaultFlag.BAD_FRAMES,
+                                                         codec.FaultFlag.OVERRUN))
 
 
 #: The ECU's cyclic status frames, in the order their transmission offsets are assigned.
@@ -295,15 +298,15 @@ class EcuApplication(CommandFirstCycle):
 
     def _status_frame(self) -> can.Message:
         ctrl = self.ctrl
-        flags = codec.FaultFlag.NONE
+        flags = 0
         if self.supervisor.failsafe:
-            flags |= codec.FaultFlag.SENSOR_TIMEOUT
+            flags |= _F_TIMEOUT
         rejected = self.receiver.rejected
         if rejected != self._rejected_at_status:  # DBC: rejected frames seen in this status window
-            flags |= codec.FaultFlag.BAD_FRAMES
+            flags |= _F_BAD_FRAMES
             self._rejected_at_status = rejected
         if self.overruns:
-            flags |= codec.FaultFlag.OVERRUN
+            flags |= _F_OVERRUN
         # slip_target = "peak": the target follows the identified surface, and ActiveModel (0..4 on the bus) carries
         # that surface, 1 + its index in [controller] surfaces (0 before the first switch); the full bank index
         # is in the ECU trace and the switch events.
@@ -311,7 +314,7 @@ class EcuApplication(CommandFirstCycle):
         if ctrl.config.slip_target == "peak" and ctrl.multiple_models and model:
             model = min(ctrl.shape + 1, 4)
         return codec.encode_ecu_status(ctrl.slip, ctrl.slip_target, ctrl.mu_hat, model,
-                                       int(self._mode), int(flags), self.overruns, self.receiver.rejected)
+                                       int(self._mode), flags, self.overruns, rejected)
 
     def _debug_frame(self) -> can.Message:
         i = self._debug_index

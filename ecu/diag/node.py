@@ -43,6 +43,8 @@ from ecu.xcp.slave import XcpSlave
 
 RAMP_NEVER, RAMP_RUNNING, RAMP_COMPLETED, RAMP_STOPPED, RAMP_ABORTED = range(5)
 _R = RejectReason
+# the reasons the monitors read, as plain ints: an IntEnum member's class attribute costs ~0.15 us a read, and the
+# monitors read each several times a cycle
 _CRC, _REP, _SKIP, _OOR, _NF = (int(r) for r in (_R.BAD_CRC, _R.COUNTER_REPEATED, _R.COUNTER_SKIPPED,
                                                    _R.OUT_OF_RANGE, _R.NON_FINITE))
 #: live DIDs of the four-channel ECU only (``wheel_values`` of ecu.app4w); other ECUs do not support them
@@ -197,17 +199,16 @@ class DiagNode:
             report("sensor_timeout", dtcmod.FAILED, snap)
         elif sup.started and valid and (t_rec.fdc != -128 or t_rec.status & pass_clears):
             report("sensor_timeout", dtcmod.PASSED)
-        bad = (invalid != self._prev_invalid or rc[_R.OUT_OF_RANGE] != prev[_R.OUT_OF_RANGE]
-               or rc[_R.NON_FINITE] != prev[_R.NON_FINITE])
+        bad = invalid != self._prev_invalid or rc[_OOR] != prev[_OOR] or rc[_NF] != prev[_NF]
         if bad:
             report("sensor_implausible", dtcmod.FAILED, snap)
         elif valid and (i_rec.fdc != -128 or i_rec.status & pass_clears):
             report("sensor_implausible", dtcmod.PASSED)
-        if rc[_R.BAD_CRC] != prev[_R.BAD_CRC]:
+        if rc[_CRC] != prev[_CRC]:
             report("e2e_crc", dtcmod.FAILED, snap)
         elif valid and (c_rec.fdc != -128 or c_rec.status & pass_clears):
             report("e2e_crc", dtcmod.PASSED)
-        if rc[_R.COUNTER_REPEATED] != prev[_R.COUNTER_REPEATED] or rc[_R.COUNTER_SKIPPED] != prev[_R.COUNTER_SKIPPED]:
+        if rc[_REP] != prev[_REP] or rc[_SKIP] != prev[_SKIP]:
             report("e2e_counter", dtcmod.FAILED, snap)
         elif valid and (n_rec.fdc != -128 or n_rec.status & pass_clears):
             report("e2e_counter", dtcmod.PASSED)
@@ -219,8 +220,7 @@ class DiagNode:
         self._prev_overruns = overruns
         self._prev_accepted = accepted
         self._prev_invalid = invalid
-        for r in (_R.BAD_CRC, _R.COUNTER_REPEATED, _R.COUNTER_SKIPPED, _R.OUT_OF_RANGE, _R.NON_FINITE):
-            prev[r] = rc[r]
+        prev[_CRC], prev[_REP], prev[_SKIP], prev[_OOR], prev[_NF] = rc[_CRC], rc[_REP], rc[_SKIP], rc[_OOR], rc[_NF]
 
     # ------------------------------------------------------------------ EcuPort (what the server asks)
     def snapshot_values(self) -> dict[int, float]:
