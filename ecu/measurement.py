@@ -53,7 +53,8 @@ class EcuTrace:
         self._last_model = 0
         self.stream_path = stream_path
         self._mm = None
-        # One row is written by one struct call (the columns in ecu_columns + STREAM_EXTRA order), not per column.
+        # One row is written by one call (the columns in ecu_columns + STREAM_EXTRA order), not per column: the
+        # compiled controller's trace_row, else (the Python controller) one struct pack.
         self._pack_row = struct.Struct(f"={ncol}d").pack_into
         self._row_bytes = 8 * ncol
         if stream_path is None:
