@@ -92,6 +92,8 @@ class EcuApplication(CommandFirstCycle):
         self._debug_every, self._debug_at = sched["EcuModelDebug"]
         self._timing_every, self._timing_at = sched["EcuTiming"]
         self._rxdiag_every, self._rxdiag_at = sched["EcuRxDiag"]
+        self._schedule = tuple(sched.values())  # (every, offset) of each frame
+        self._periodic_due = 0  # the first cycle _periodic_frames must see (it sets the next)
         # Switch events: queued in the cycle of the switch, sent at most once per DBC cycle time (min interval);
         # a bounded ring, preallocated: (cycle, from, to, delta_v) per slot.
         self._event_every = max(1, round(dbc.cycle_time_s("EcuSwitchEvent") / period))
@@ -249,7 +251,7 @@ class EcuApplication(CommandFirstCycle):
             self._win_exec = exec_ns
         if period_ns > self._win_period:
             self._win_period = period_ns
-        if self.status_frames:
+        if self.status_frames and (k >= self._periodic_due or self._events_n):
             self._periodic_frames(k, out)
         diag = self.diag
         if diag is not None:
@@ -276,6 +278,8 @@ class EcuApplication(CommandFirstCycle):
             out.append(codec.encode_ecu_timing(self._win_late / 1e3, self._win_exec / 1e3, self._win_period / 1e3,
                                                k))
             self._win_late = self._win_exec = self._win_period = 0
+        # the next cycle with a status frame due (every cycle in between skips this call: one compare)
+        self._periodic_due = k + 1 + min((at - k - 1) % every for every, at in self._schedule)
 
     def _queue_switch(self, from_model: int, to_model: int, delta_v: float) -> None:
         """Queue an EcuSwitchEvent of this cycle; with the ring full the oldest is dropped (counted; the

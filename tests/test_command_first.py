@@ -167,3 +167,26 @@ def test_a_cycle_override_still_takes_effect_in_the_loops_and_on_the_link():
     finally:
         bus.shutdown()
     assert all(m is not None and codec.decode_brake_cmd(m).alive_counter == 0 for m in got)
+
+
+def test_each_status_frame_is_sent_in_exactly_its_scheduled_cycles():
+    """The cycle calls the status-frame builder only in cycles with a frame due (it keeps the next such cycle):
+    each periodic frame still goes out in exactly the cycles k with k % every == offset, none elsewhere, also
+    after the status frames were off for a while."""
+    from ecu.app import periodic_schedule
+
+    app = EcuApplication(ControllerConfig(), "acm", trace_capacity=0)
+    sched = periodic_schedule(app.config.period_s)
+    ids = {dbc.frame_id(name): name for name in sched}
+    sent: dict[str, list[int]] = {name: [] for name in sched}
+    cycles = 450
+    for k in range(cycles):
+        app.status_frames = not 120 <= k < 163  # off for a stretch that ends between two due cycles
+        app.on_frame(_wheel_frame(k & 0x0F, 60.0))
+        for msg in app.cycle():
+            if msg.arbitration_id in ids:
+                sent[ids[msg.arbitration_id]].append(k)
+    for name, (every, at) in sched.items():
+        want = [k for k in range(at, cycles, every) if not 120 <= k < 163]
+        assert sent[name] == want, name
+    assert len(sent["EcuRxDiag"]) >= 4

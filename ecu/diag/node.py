@@ -99,6 +99,7 @@ class DiagNode:
         self._prev_rc = [0] * (max(_R) + 1)
         self.resets = 0
         self.handled = 0
+        self._handler = self._handle  # bound once: end_cycle hands it to the link every cycle
 
     @property
     def app(self) -> DiagnosedEcu:
@@ -151,14 +152,15 @@ class DiagNode:
         if lateness_ns > self._lateness_max_ns:
             self._lateness_max_ns = lateness_ns
         self._monitors(app)
-        now = self.clock()
         server = self.server
+        now = -1.0  # the clock is read only for work that needs it (the common cycle has none)
         if server.session != DEFAULT_SESSION:  # tick() (S3) has nothing to do in the default session
+            now = self.clock()
             server.tick(now)
-        self.handled += self.link.service(out, self._handle)
+        self.handled += self.link.service(out, self._handler)
         dtc = self.dtc
         if dtc.dirty:  # flush() writes nothing otherwise
-            dtc.flush(now)
+            dtc.flush(self.clock() if now < 0.0 else now)
         if self.xcp is not None:
             self.xcp.end_cycle(app, out, lateness_ns)
 
