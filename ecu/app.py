@@ -32,6 +32,9 @@ _WHEEL = "WheelSpeed"
 _WheelSpeed = codec.WheelSpeed
 _ACTIVE = EcuMode.ACTIVE
 _FAILSAFE = EcuMode.FAILSAFE
+# EcuStatus.FaultFlags bits as plain ints: an IntFlag's member read and its | each cost ~0.15-1 us in the cycle
+_F_TIMEOUT, _F_BAD_FRAMES, _F_OVERRUN = (int(f) for f in (codec.FaultFlag.SENSOR_TIMEOUT, codec.FaultFlag.BAD_FRAMES,
+                                                         codec.FaultFlag.OVERRUN))
 
 
 #: The ECU's cyclic status frames, in the order their transmission offsets are assigned.
@@ -89,6 +92,8 @@ class EcuApplication(CommandFirstCycle):
         self._debug_every, self._debug_at = sched["EcuModelDebug"]
         self._timing_every, self._timing_at = sched["EcuTiming"]
         self._rxdiag_every, self._rxdiag_at = sched["EcuRxDiag"]
+        self._schedule = tuple(sched.values())  # (every, offset) of each frame
+        self._periodic_due = 0  # the first cycle _periodic_frames must see (it sets the next)
         # Switch events: queued in the cycle of the switch, sent at most once per DBC cycle time (min interval);
         # a bounded ring, preallocated: (cycle, from, to, delta_v) per slot.
         self._event_every = max(1, round(dbc.cycle_time_s("EcuSwitchEvent") / period))
@@ -246,7 +251,7 @@ class EcuApplication(CommandFirstCycle):
             self._win_exec = exec_ns
         if period_ns > self._win_period:
             self._win_period = period_ns
-        if self.status_frames:
+        if self.status_frames and (k >= self._periodic_due or self._events_n):
             self._periodic_frames(k, out)
         diag = self.diag
         if diag is not None:
@@ -273,6 +278,8 @@ class EcuApplication(CommandFirstCycle):
             out.append(codec.encode_ecu_timing(self._win_late / 1e3, self._win_exec / 1e3, self._win_period / 1e3,
                                                k))
             self._win_late = self._win_exec = self._win_period = 0
+        # the next cycle with a status frame due (every cycle in between skips this call: one compare)
+        self._periodic_due = k + 1 + min((at - k - 1) % every for every, at in self._schedule)
 
     def _queue_switch(self, from_model: int, to_model: int, delta_v: float) -> None:
         """Queue an EcuSwitchEvent of this cycle; with the ring full the oldest is dropped (counted; the
@@ -295,15 +302,15 @@ class EcuApplication(CommandFirstCycle):
 
     def _status_frame(self) -> can.Message:
         ctrl = self.ctrl
-        flags = codec.FaultFlag.NONE
+        flags = 0
         if self.supervisor.failsafe:
-            flags |= codec.FaultFlag.SENSOR_TIMEOUT
+            flags |= _F_TIMEOUT
         rejected = self.receiver.rejected
         if rejected != self._rejected_at_status:  # DBC: rejected frames seen in this status window
-            flags |= codec.FaultFlag.BAD_FRAMES
+            flags |= _F_BAD_FRAMES
             self._rejected_at_status = rejected
         if self.overruns:
-            flags |= codec.FaultFlag.OVERRUN
+            flags |= _F_OVERRUN
         # slip_target = "peak": the target follows the identified surface, and ActiveModel (0..4 on the bus) carries
         # that surface, 1 + its index in [controller] surfaces (0 before the first switch); the full bank index
         # is in the ECU trace and the switch events.
@@ -311,7 +318,7 @@ class EcuApplication(CommandFirstCycle):
         if ctrl.config.slip_target == "peak" and ctrl.multiple_models and model:
             model = min(ctrl.shape + 1, 4)
         return codec.encode_ecu_status(ctrl.slip, ctrl.slip_target, ctrl.mu_hat, model,
-                                       int(self._mode), int(flags), self.overruns, self.receiver.rejected)
+                                       int(self._mode), flags, self.overruns, rejected)
 
     def _debug_frame(self) -> can.Message:
         i = self._debug_index
