@@ -7,19 +7,20 @@ of a list with timestamps carries a 2-byte timestamp after its PID, in ECU cycle
 unit 1 us, ticks = the cycle period in us). Every ODT is one DTO of at most ``max_dto`` bytes (``MAX_DTO`` on
 classic CAN, ``MAX_DTO_FD`` on CAN FD), padded to a CAN FD length (``fd_length``) when longer than 8.
 
-``sample(cycle, out, make)`` runs in the ECU cycle: for each running list whose event is due (and whose
-prescaler count is reached) it builds its ODTs into preallocated buffers (an entry that is one whole measurement
-is packed straight from the ECU's state, any other is copied from the refreshed memory image) and appends
-``make(dlc, data)`` of each DTO to ``out``. The work is bounded by the allocation limits (``XcpConfig``).
+``sample(cycle, out)`` runs in the ECU cycle: for each running list whose event is due (and whose prescaler
+count is reached) it refreshes the measurements that list copies from the memory image (only those) and runs
+the list's sampler, compiled at START (``ecu.xcp.daq_plan``: an entry that is one whole measurement is packed
+straight from the ECU's state, any other copied from the image), which appends ``make(dlc, data)`` of each DTO
+to ``out``. The work is bounded by the allocation limits (``XcpConfig``).
 """
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Callable
 from typing import Any
 
 from ecu.xcp.config import XcpConfig
+from ecu.xcp.daq_plan import Copied, OdtPlan, Packed, Sampler, compile_list
 from ecu.xcp.memory import MemoryImage
 from ecu.xcp.protocol import (
     ERR_ACCESS_DENIED,
@@ -55,7 +56,7 @@ def fd_length(n: int) -> int:
         if n <= length:
             return length
     raise ValueError(f"an XCP packet of {n} bytes: a CAN FD frame holds 64")
-_TS = struct.Struct("<H")
+_TS_FMT = "H"  # TIMESTAMP_BYTES
 
 # allocation states: the standard's sequence FREE_DAQ -> ALLOC_DAQ -> ALLOC_ODT -> ALLOC_ODT_ENTRY
 _FREED, _DAQ, _ODT, _ENTRY = range(4)
@@ -73,17 +74,16 @@ class DaqList:
         self.first_pid = 0
         self.count = 0  # prescaler counter
         self.every = 1  # cycles between two events of the list's event channel
-        # built at start: per DTO its buffer, the packers of whole measurements (packer, offset) and the copies
-        # of anything else (image buffer, offset there, offset in the DTO, size); the refreshers those read
-        self.dtos: list[tuple[bytearray, tuple[tuple[Callable[[bytearray, int], None], int], ...],
-                              tuple[tuple[bytearray | bytes, int, int, int], ...]]] = []
+        # built at start: the compiled sampler of its ODTs, the refreshers of what its copied entries read
+        self.sampler: Sampler | None = None
         self.refresh: tuple[Callable[[], None], ...] = ()
 
 
 class DaqProcessor:
     def __init__(self, image: MemoryImage, config: XcpConfig, events: list[tuple[str, int]],
-                 max_dto: int = MAX_DTO):
+                 make: Callable[[int, bytearray], Any], max_dto: int = MAX_DTO):
         self.image = image
+        self.make = make  # (frame length, data) -> the DTO's frame
         self.max_dto = max_dto
         self.max_entry_size = max_dto - 1  # an entry fits one ODT after its PID
         self.cfg = config
@@ -199,28 +199,26 @@ class DaqProcessor:
         first = self._first_pid(lst)
         if first + len(lst.odts) - 1 > MAX_DAQ_PID:
             raise XcpError(ERR_DAQ_CONFIG, "more ODTs than DTO identifiers")
-        dtos = []
+        plans = []
         ranges = []
         for j, odt in enumerate(lst.odts):
             pos = 1 + (TIMESTAMP_BYTES if j == 0 and lst.mode & MODE_TIMESTAMP else 0)
-            packed, copied = [], []
+            entries: list[Packed | Copied] = []
             for address, size in odt:
-                packer = self.image.packer_at(address, size)
-                if packer is not None:
-                    packed.append((packer, pos))
+                conv = self.image.conversion_at(address, size)
+                if conv is not None:
+                    entries.append(Packed(pos, conv))
                 else:
                     buf, at = self.image.region(address, size, 0)
-                    copied.append((buf, at, pos, size))
+                    entries.append(Copied(pos, buf, at, size))
                     ranges.append((address, size))
                 pos += size
             if pos > self.max_dto:
                 raise XcpError(ERR_DAQ_CONFIG, f"ODT {j}: {pos} bytes, a DTO holds {self.max_dto}")
-            data = bytearray(fd_length(pos))  # padded with 0x00 past the ODT's entries
-            data[0] = first + j
-            dtos.append((data, tuple(packed), tuple(copied)))
+            plans.append(OdtPlan(first + j, fd_length(pos), entries))  # padded with 0x00 past the entries
         lst.first_pid = first
         lst.every = self.events[lst.event][1]
-        lst.dtos = dtos
+        lst.sampler = compile_list(plans, bool(lst.mode & MODE_TIMESTAMP), self.make, _TS_FMT)
         lst.refresh = self.image.refreshers_for(ranges)
 
     def start_stop(self, mode: int, daq: int) -> int:
@@ -272,9 +270,9 @@ class DaqProcessor:
             self._stop(lst)
 
     # ------------------------------------------------------------------ the ECU cycle
-    def sample(self, cycle: int, out: list[Any], make: Callable[[int, bytearray], Any]) -> None:
-        """Append ``make(dlc, data)`` of the DTOs of the lists whose event is due in ``cycle`` to ``out``
-        (timestamp: the cycle, mod 2^16)."""
+    def sample(self, cycle: int, out: list[Any]) -> None:
+        """Append the DTOs of the lists whose event is due in ``cycle`` to ``out`` (timestamp: the cycle,
+        mod 2^16)."""
         for lst in self.running:
             if cycle % lst.every:
                 continue
@@ -285,14 +283,4 @@ class DaqProcessor:
                 lst.count = 0
             for r in lst.refresh:
                 r()
-            stamp = lst.mode & MODE_TIMESTAMP
-            for data, packed, copied in lst.dtos:
-                if stamp:
-                    _TS.pack_into(data, 1, cycle & 0xFFFF)
-                    stamp = 0
-                for pack, pos in packed:
-                    pack(data, pos)
-                for buf, at, pos, size in copied:
-                    data[pos:pos + size] = buf[at:at + size]
-                out.append(make(len(data), bytearray(data)))
-                self.dtos_sent += 1
+            self.dtos_sent += lst.sampler(cycle, out)  # type: ignore[misc]  # set at START

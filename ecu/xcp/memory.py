@@ -37,6 +37,7 @@ DTYPES = {"UBYTE": "B", "SBYTE": "b", "UWORD": "H", "SWORD": "h", "ULONG": "I", 
           "FLOAT32_IEEE": "f"}
 _DID_TYPES = {"u8": "UBYTE", "u16": "UWORD", "i16": "SWORD", "u32": "ULONG", "i32": "SLONG"}
 _WHEELS = ("fl", "fr", "rl", "rr")
+F32_MAX = 3.4e38  # a float measurement saturates here (FLOAT32_IEEE holds up to 3.40282e38)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +82,41 @@ class _Source:
     scale: float = 1.0
     unit: str = ""
     comment: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Conversion:
+    """How a measurement's value becomes its raw bytes: ``get()`` now, as ``fmt`` (a struct code, little endian);
+    an integer is ``get() / scale`` rounded half to even and saturated to [``lo``, ``hi``] (NaN: 0), a float
+    saturated to the FLOAT32 range (NaN: 0.0). ``pack_into`` is the definition; ``ecu.xcp.daq_plan`` compiles
+    the same steps into a DAQ list's sampler (tests/test_xcp_daq_plan.py: the same bytes)."""
+
+    get: Callable[[], float]
+    fmt: str  # a value of DTYPES
+    st: struct.Struct  # "<" + fmt
+    inv_scale: float  # 1 / scale (integers)
+    lo: int  # raw limits (integers)
+    hi: int
+    is_float: bool
+
+    @staticmethod
+    def of(s: _Source) -> Conversion:
+        q = Quantity(s.name, 0, s.dtype, s.scale)
+        lo, hi = q.raw_limits()
+        fmt = DTYPES[s.dtype]
+        return Conversion(s.getter, fmt, struct.Struct("<" + fmt), 1.0 / s.scale, lo, hi, q.is_float)
+
+    def pack_into(self, buf: bytearray, pos: int) -> None:
+        """Pack the value now into (``buf``, ``pos``)."""
+        if self.is_float:
+            v = float(self.get())
+            self.st.pack_into(buf, pos, v if -F32_MAX < v < F32_MAX else (0.0 if v != v else math.copysign(F32_MAX, v)))
+            return
+        x = float(self.get()) * self.inv_scale
+        if x != x:
+            x = 0.0
+        lo, hi = self.lo, self.hi
+        self.st.pack_into(buf, pos, lo if x <= lo else hi if x >= hi else round(x))
 
 
 def _elem(seq: Callable[[], Any], k: int) -> Callable[[], float]:
@@ -190,42 +226,21 @@ class MemoryImage:
         placed = _layout(measurement_sources(app), MEAS_BASE)
         self.measurements: list[Quantity] = []
         self._refreshers: list[Callable[[], None]] = []
-        self._packers: dict[tuple[int, int], Callable[[bytearray, int], None]] = {}
+        self._conversions: dict[tuple[int, int], Conversion] = {}
         self._meas = bytearray(sum(struct.calcsize("<" + DTYPES[s.dtype]) for s, _ in placed))
         for s, a in placed:
             q = Quantity(s.name, a, s.dtype, s.scale, 0.0, s.unit, 0.0, 0.0, s.comment)
             lo, hi = q.physical_limits()
             self.measurements.append(dataclasses.replace(q, lower=lo, upper=hi))
-            packer = self._packer(s)
-            self._packers[(a, q.size)] = packer
-            self._refreshers.append(functools.partial(packer, self._meas, a - MEAS_BASE))
+            conv = Conversion.of(s)
+            self._conversions[(a, q.size)] = conv
+            self._refreshers.append(functools.partial(conv.pack_into, self._meas, a - MEAS_BASE))
         self.meas_size = len(self._meas)
 
-    @staticmethod
-    def _packer(s: _Source) -> Callable[[bytearray, int], None]:
-        """A function that packs the source's value now into (buffer, offset)."""
-        pack_into = struct.Struct("<" + DTYPES[s.dtype]).pack_into
-        get = s.getter
-        if s.dtype.startswith("FLOAT"):
-            def pack_float(buf: bytearray, pos: int) -> None:
-                v = float(get())
-                pack_into(buf, pos, v if -3.4e38 < v < 3.4e38 else (0.0 if v != v else math.copysign(3.4e38, v)))
-            return pack_float
-        q = Quantity(s.name, 0, s.dtype, s.scale)
-        lo, hi = q.raw_limits()
-        inv = 1.0 / s.scale
-
-        def pack_int(buf: bytearray, pos: int) -> None:
-            x = float(get()) * inv
-            if x != x:
-                x = 0.0
-            pack_into(buf, pos, lo if x <= lo else hi if x >= hi else round(x))
-        return pack_int
-
-    def packer_at(self, address: int, size: int) -> Callable[[bytearray, int], None] | None:
-        """The packer of the measurement at exactly (``address``, ``size``), if there is one: a DAQ entry that is
-        one whole measurement is packed straight into its DTO."""
-        return self._packers.get((address, size))
+    def conversion_at(self, address: int, size: int) -> Conversion | None:
+        """The conversion of the measurement at exactly (``address``, ``size``), if there is one: a DAQ entry that
+        is one whole measurement is packed straight into its DTO (``ecu.xcp.daq_plan``)."""
+        return self._conversions.get((address, size))
 
     # ------------------------------------------------------------------ refresh
     def refresh_all(self) -> None:

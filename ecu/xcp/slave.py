@@ -19,6 +19,7 @@ DAQ: ``ecu.xcp.daq``; seed and key: ``ecu.xcp.seed_key``; the standard's byte la
 from __future__ import annotations
 
 import dataclasses
+import functools
 import struct
 import zlib
 from collections import deque
@@ -128,7 +129,8 @@ class XcpSlave:
         period = float(app.config.period_s)
         self.image = MemoryImage(app, self.d, image_texts(self.d, app))
         self.events = [(name, max(1, round(t / period))) for name, t in EVENTS]
-        self.daq = DaqProcessor(self.image, self.cfg, self.events, self.max_dto)
+        self.daq = DaqProcessor(self.image, self.cfg, self.events, functools.partial(self._new, self.res_id, False, False),
+                                self.max_dto)
         self.ticks_us = max(1, round(period * 1e6))
 
     @property
@@ -188,10 +190,7 @@ class XcpSlave:
                 out.append(self._msg(resp))
         daq = self.daq
         if daq is not None and daq.running:
-            daq.sample(cycle, out, self._dto)
-
-    def _dto(self, dlc: int, data: bytearray) -> can.Message:
-        return self._new(self.res_id, False, False, dlc, data)
+            daq.sample(cycle, out)
 
     def _msg(self, payload: bytes) -> can.Message:
         n = fd_length(len(payload))  # the same on classic CAN (at most 8 bytes); padding 0x00 on CAN FD

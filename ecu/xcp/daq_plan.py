@@ -1,0 +1,112 @@
+"""The compiled sampler of one DAQ list: at START, its ODTs become one generated Python function.
+
+``compile_list(odts, stamp, make)`` returns ``sample(cycle, out) -> int``, which appends the list's DTOs of this
+cycle to ``out`` (``make(length, data)`` of each, in ODT order) and returns how many. Per ODT the generated code
+reads each whole measurement's value (``Conversion.get``), converts it inline with the steps of
+``Conversion.pack_into`` (the definition: scale, NaN to 0, saturation, round half to even; a float saturated to
+the FLOAT32 range), packs PID, timestamp and all values with one precompiled ``struct.Struct`` into a fresh
+zero-filled bytearray of the DTO's frame length (its padding), and copies the bytes of any other entry (part of
+a measurement, a calibration value, a constant) from the memory image, which the caller has refreshed. No loop
+over entries and no call per entry beyond the value's getter; a fresh buffer per DTO because a receiver may
+keep the frame (an in-process bus, a test's list). tests/test_xcp_daq_plan.py: byte for byte what the memory
+image holds at the entries' addresses.
+
+The generated source uses only numbers and names bound here (no text from the master); ``source`` on the
+returned function is the code, for a reader.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import struct
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from ecu.xcp.memory import F32_MAX, Conversion
+
+
+@dataclasses.dataclass(frozen=True)
+class Packed:
+    """A DTO entry that is one whole measurement: converted and packed at ``pos``."""
+
+    pos: int
+    conv: Conversion
+
+
+@dataclasses.dataclass(frozen=True)
+class Copied:
+    """A DTO entry copied from the memory image: ``size`` bytes of ``buf`` at ``at`` to ``pos``."""
+
+    pos: int
+    buf: bytearray | bytes
+    at: int
+    size: int
+
+
+@dataclasses.dataclass(frozen=True)
+class OdtPlan:
+    """One ODT: its PID, its frame length (``fd_length`` of its bytes: padding past them), its entries."""
+
+    pid: int
+    length: int
+    entries: Sequence[Packed | Copied]
+
+
+Sampler = Callable[[int, list[Any]], int]
+
+
+def compile_list(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearray], Any],
+                 timestamp_fmt: str = "H") -> Sampler:
+    """The sampler of a DAQ list of ``odts`` (``stamp``: the first ODT carries the cycle, mod 2^16, after its PID
+    as ``timestamp_fmt``)."""
+    env: dict[str, Any] = {"make": make, "copysign": math.copysign, "F32_MAX": F32_MAX, "round": round,
+                           "float": float, "bytearray": bytearray}
+    lines = ["def sample(cycle, out):", "    append = out.append"]
+    n = 0
+    for j, odt in enumerate(odts):
+        fmt, args = ["<B"], [str(odt.pid)]
+        pos = 1
+        if j == 0 and stamp:
+            fmt.append(timestamp_fmt)
+            args.append("cycle & 0xFFFF")
+            pos += struct.calcsize("<" + timestamp_fmt)
+        copies = []
+        for e in sorted(odt.entries, key=lambda e: e.pos):
+            if e.pos < pos:
+                raise ValueError(f"ODT {odt.pid}: entry at {e.pos} overlaps the one before")
+            if e.pos > pos:
+                fmt.append(f"{e.pos - pos}x")
+            if isinstance(e, Packed):
+                c, v = e.conv, f"v{n}"
+                env[f"g{n}"] = c.get
+                if c.is_float:
+                    lines += [f"    {v} = float(g{n}())",
+                              f"    if not -F32_MAX < {v} < F32_MAX:",
+                              f"        {v} = 0.0 if {v} != {v} else copysign(F32_MAX, {v})"]
+                else:
+                    lo, hi = c.lo, c.hi
+                    lines += [f"    x = float(g{n}()) * {c.inv_scale!r}",
+                              "    if x != x:",
+                              "        x = 0.0",
+                              f"    {v} = {lo} if x <= {lo} else {hi} if x >= {hi} else round(x)"]
+                fmt.append(c.fmt)
+                args.append(v)
+                pos = e.pos + c.st.size
+            else:
+                env[f"b{n}"] = e.buf
+                copies.append(f"    d[{e.pos}:{e.pos + e.size}] = b{n}[{e.at}:{e.at + e.size}]")
+                fmt.append(f"{e.size}x")
+                pos = e.pos + e.size
+            n += 1
+        if pos > odt.length:
+            raise ValueError(f"ODT {odt.pid}: {pos} bytes in a {odt.length}-byte frame")
+        env[f"p{j}"] = struct.Struct("".join(fmt)).pack_into
+        lines += [f"    d = bytearray({odt.length})",
+                  f"    p{j}(d, 0, {', '.join(args)})"] + copies + [f"    append(make({odt.length}, d))"]
+    lines.append(f"    return {len(odts)}")
+    source = "\n".join(lines) + "\n"
+    exec(compile(source, "<ecu.xcp.daq_plan>", "exec"), env)  # noqa: S102 - numbers and bound names only
+    sample: Sampler = env["sample"]
+    sample.source = source  # type: ignore[attr-defined]
+    return sample

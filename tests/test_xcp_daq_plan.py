@@ -1,0 +1,170 @@
+"""The compiled DAQ sampler (ecu.xcp.daq_plan) gives byte for byte the DTOs its definition gives: each whole
+measurement as ``Conversion.pack_into`` packs it, every other entry the memory image's bytes at its address, the
+rest of the frame 0x00."""
+
+from __future__ import annotations
+
+import math
+import random
+import struct
+import time
+
+import pytest
+
+from ecu.build4w import four_wheel_ecu
+from ecu.diag.config import DiagConfig
+from ecu.diag.node import DiagNode
+from ecu.diag.nvm import NvmStore
+from ecu.xcp.daq import MAX_DTO, MAX_DTO_FD, TIMESTAMP_BYTES, fd_length
+from ecu.xcp.daq_plan import Copied, OdtPlan, Packed, compile_list
+from ecu.xcp.memory import CAL_BASE, DTYPES, ID_BASE, MEAS_BASE, Conversion
+from ecu.xcp.protocol import MODE_TIMESTAMP, XcpError
+from plant_hil.vehicle.scenario import resolve_scenario_path
+
+#: values that probe every branch of the conversion: NaN, infinities, beyond every raw range, exact halves
+#: (round half to even), both signs of zero, the FLOAT32 limit
+AWKWARD = [math.nan, math.inf, -math.inf, 0.0, -0.0, 1e300, -1e300, 3.4e38, -3.4e38, 3.5e38, 0.5, 1.5, 2.5, -0.5,
+           -2.5, 32767.4, 32767.5, -32768.5, 65535.5, 1e-9, 4294967295.5, -2147483648.5, 127.5, -128.5, 255.5]
+
+
+def _msg(n: int, data: bytearray) -> tuple[int, bytes]:
+    return n, bytes(data)
+
+
+@pytest.mark.parametrize("fmt", sorted(set(DTYPES.values())))
+def test_each_conversion_packs_as_its_definition(fmt):
+    rng = random.Random(fmt)
+    for scale in (1.0, 0.1, 0.01, 1e-3, 1e-4, 3.0):
+        value = [0.0]
+        lo, hi = (0, 0) if fmt == "f" else _raw_limits(fmt)
+        conv = Conversion(lambda: value[0], fmt, struct.Struct("<" + fmt), 1.0 / scale, lo, hi, fmt == "f")
+        size = conv.st.size
+        sample = compile_list([OdtPlan(7, fd_length(1 + size), [Packed(1, conv)])], False, _msg)
+        for v in AWKWARD + [rng.uniform(-1e6, 1e6) for _ in range(200)] + [rng.uniform(-3, 3) for _ in range(200)]:
+            value[0] = v
+            out: list[tuple[int, bytes]] = []
+            assert sample(0, out) == 1
+            ref = bytearray(fd_length(1 + size))
+            ref[0] = 7
+            conv.pack_into(ref, 1)
+            assert out == [(len(ref), bytes(ref))], (fmt, scale, v, sample.source)  # type: ignore[attr-defined]
+
+
+def _raw_limits(fmt: str) -> tuple[int, int]:
+    n = 8 * struct.calcsize(fmt)
+    return (-(1 << (n - 1)), (1 << (n - 1)) - 1) if fmt.islower() else (0, (1 << n) - 1)
+
+
+@pytest.fixture(scope="module")
+def ecu(tmp_path_factory):
+    app = four_wheel_ecu(resolve_scenario_path("paper_4w"), "acm")
+    app.attach_diagnostics(DiagNode(nvm=NvmStore(tmp_path_factory.mktemp("nvm") / "nvm"), secret=b"t" * 16,
+                                    config=DiagConfig(), clock=time.monotonic))
+    return app
+
+
+def _scramble(app, rng: random.Random) -> None:
+    """The ECU's measured state set to values of every kind (plain lists of the four-channel core)."""
+    a = app.abs4
+    for seq in (a.slip, a.mu_hat, app.pressure_cmd_bar):
+        for i in range(4):
+            seq[i] = rng.choice(AWKWARD + [rng.uniform(-2, 2), rng.uniform(0, 500)])
+    for i in range(4):
+        a.active_model[i] = rng.randrange(0, 300)
+    app.cycle_count = rng.randrange(0, 1 << 33)
+
+
+def _entries(image, rng: random.Random, room: int) -> list[tuple[int, int]]:
+    """Random ODT entries filling at most ``room`` bytes: whole measurements, parts of them, calibration bytes
+    and constants (what a master may WRITE_DAQ)."""
+    out = []
+    while room > 0 and len(out) < 6:
+        kind = rng.random()
+        if kind < 0.5:
+            q = rng.choice(image.measurements)
+            address, size = q.address, q.size
+        elif kind < 0.75:
+            address, size = MEAS_BASE + rng.randrange(image.meas_size - 1), rng.randrange(1, 4)
+            size = min(size, MEAS_BASE + image.meas_size - address)
+        elif kind < 0.9:
+            address, size = CAL_BASE + rng.randrange(image.cal_size - 1), 1
+        else:
+            address, size = ID_BASE, 2
+        if size > room:
+            break
+        out.append((address, size))
+        room -= size
+    return out or [(image.measurements[-1].address, 1)]
+
+
+@pytest.mark.parametrize("max_dto", [MAX_DTO, MAX_DTO_FD])
+def test_compiled_lists_send_what_the_image_holds(ecu, max_dto):
+    """Random DAQ lists on the real ECU's memory image: each DTO is PID, timestamp (first ODT, if on), then the
+    image's bytes at each entry's address once the image is refreshed, padded to its frame length."""
+    daq = ecu.diag.xcp.daq
+    image = daq.image
+    saved = daq.max_dto, daq.max_entry_size, daq.make
+    daq.max_dto, daq.max_entry_size, daq.make = max_dto, max_dto - 1, _msg
+    rng = random.Random(max_dto)
+    try:
+        for trial in range(60):
+            daq.free()
+            n_lists = rng.randrange(1, 4)
+            daq.alloc_daq(n_lists)
+            shapes = [rng.randrange(1, 4) for _ in range(n_lists)]
+            stamps = [rng.random() < 0.6 for _ in range(n_lists)]
+            for i, n in enumerate(shapes):
+                daq.alloc_odt(i, n)
+            layout: dict[tuple[int, int], list[tuple[int, int]]] = {}
+            for i, n in enumerate(shapes):
+                for j in range(n):
+                    room = max_dto - 1 - (TIMESTAMP_BYTES if j == 0 and stamps[i] else 0)
+                    layout[(i, j)] = _entries(image, rng, min(room, daq.max_entry_size))
+                    daq.alloc_entries(i, j, len(layout[(i, j)]))
+            for (i, j), entries in layout.items():
+                daq.set_ptr(i, j, 0)
+                for address, size in entries:
+                    daq.write(0xFF, size, 0, address)
+            for i in range(n_lists):
+                daq.set_mode(MODE_TIMESTAMP if stamps[i] else 0, i, 0, 1, 0)
+                daq.start_stop(1, i)
+            for _ in range(5):
+                _scramble(ecu, rng)
+                out: list[tuple[int, bytes]] = []
+                daq.sample(ecu.cycle_count, out)
+                image.refresh_all()
+                want = []
+                pid = 0
+                for i, n in enumerate(shapes):
+                    for j in range(n):
+                        head = bytes((pid,)) + (struct.pack("<H", ecu.cycle_count & 0xFFFF)
+                                                if j == 0 and stamps[i] else b"")
+                        body = head + b"".join(image.read(a, s, 0) for a, s in layout[(i, j)])
+                        want.append((fd_length(len(body)), body + bytes(fd_length(len(body)) - len(body))))
+                        pid += 1
+                assert out == want, (trial, layout)
+    finally:
+        daq.free()
+        daq.max_dto, daq.max_entry_size, daq.make = saved
+
+
+def test_an_overlapping_or_oversized_plan_is_refused():
+    conv = Conversion(lambda: 1.0, "H", struct.Struct("<H"), 1.0, 0, 65535, False)
+    with pytest.raises(ValueError, match="overlaps"):
+        compile_list([OdtPlan(0, 8, [Packed(1, conv), Packed(2, conv)])], False, _msg)
+    with pytest.raises(ValueError, match="frame"):
+        compile_list([OdtPlan(0, 2, [Packed(1, conv)])], False, _msg)
+    with pytest.raises(ValueError, match="overlaps"):
+        compile_list([OdtPlan(0, 8, [Copied(1, b"abc", 0, 2)])], True, _msg)  # the timestamp's bytes
+
+
+def test_write_daq_outside_the_image_is_still_refused(ecu):
+    daq = ecu.diag.xcp.daq
+    daq.free()
+    daq.alloc_daq(1)
+    daq.alloc_odt(0, 1)
+    daq.alloc_entries(0, 0, 1)
+    daq.set_ptr(0, 0, 0)
+    with pytest.raises(XcpError):
+        daq.write(0xFF, 2, 0, 0x10)
+    daq.free()
