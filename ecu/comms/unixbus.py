@@ -72,8 +72,6 @@ from ecu.comms.unixbus_wire import (
     FRAME,
     HEADER,
     HELLO,
-    SEQ,
-    SEQ_AT,
     SEQ_MOD,
     flags_of,
     own_copy,
@@ -197,12 +195,11 @@ class UnixDatagramBus(PeerSet, BusCounters, can.BusABC):
             self._routes, key, self._peers.values(), self._stalled, arb, bool(ext))
         if to:  # else no peer takes it: nothing to build
             data = msg.data
-            datagram = bytearray(HEADER.pack(FRAME, flags_of(msg), msg.dlc, len(data), arb, ts, self._id, 0))
-            datagram += data
+            flags, dlc, n, sender = flags_of(msg), msg.dlc, len(data), self._id
         for peer in to:
             seq = peer.seq
             peer.seq = (seq + 1) & 0xFFFFFFFF
-            SEQ.pack_into(datagram, SEQ_AT, seq)
+            datagram = HEADER.pack(FRAME, flags, dlc, n, arb, ts, sender, seq) + data  # one build per receiver
             if peer.backlog:  # frames wait for this receiver: this one goes behind them (send order)
                 if not self._backlog.push(peer, datagram):
                     self.tx_dropped[peer.name] += 1
