@@ -325,6 +325,6 @@ class DiagNode:
                 "requests": self.server.requests, "nrc_counts": {f"0x{k:02X}": v for k, v in self.server.nrc_counts.items()},
                 "isotp_errors": self.link.errors, "resets": self.resets, "nvm_writes": self.nvm.writes,
                 "xcp": None if self.xcp is None else {"commands": self.xcp.commands, "errors": {
-                    f"0x{k:02X}": v for k, v in self.xcp.errors.items()},
+                    f"0x{k:02X}": v for k, v in self.xcp.errors.items()}, "rejected": self.xcp.rejected,
                     "dtos": self.xcp.daq.dtos_sent if self.xcp.daq is not None else 0},
                 "nvm_write_errors": dict(self.nvm.write_errors)}
