@@ -7,8 +7,9 @@ Addresses (address extension 0, byte granularity, Intel byte order), fixed per E
 * ``CAL_BASE``: segment 0, the CHARACTERISTICs: the calibration DIDs of ``dbc/abs_diag.toml`` with the
   same raw type and scaling, page 0 the working page (RAM, what the ECU runs on), page 1 the reference page
   (flash: the TOML values with the NVM calibration block over them);
-* ``MEAS_BASE``: the MEASUREMENTs, packed from the ECU's state by precompiled ``struct.Struct.pack_into`` into
-  one preallocated bytearray when they are read (UPLOAD, a DAQ event that samples them).
+* ``MEAS_BASE``: the MEASUREMENTs, packed from the ECU's state (``Conversion.pack_into``) into one preallocated
+  bytearray when they are read (UPLOAD, a DAQ entry that copies part of one); a DAQ entry that is one whole
+  measurement is packed straight into its DTO by its list's compiled sampler (``ecu.xcp.daq_plan``).
 
 Integer measurements are fixed point (physical = raw * scale + offset) as on a real ECU: eight of them fit three
 classic-CAN DTOs where eight floats need five (the bus budget, docs/xcp.md). A value beyond its raw range
