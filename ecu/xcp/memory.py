@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import operator
 import struct
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -120,10 +121,11 @@ class Conversion:
         self.st.pack_into(buf, pos, lo if x <= lo else hi if x >= hi else round(x))
 
 
-def _elem(seq: Callable[[], Any], k: int) -> Callable[[], float]:
-    """Element ``k`` of the sequence ``seq()`` returns (looked up at every read: a calibration write replaces
-    the controller objects)."""
-    return lambda: float(seq()[k])
+def _item(obj: Any, path: str, k: int) -> Callable[[], float]:
+    """Element ``k`` of the sequence at the attribute ``path`` (dotted) of ``obj``, looked up at every read (a
+    calibration write replaces the controller objects); one Python call per read (DAQ samples it every cycle)."""
+    get = operator.attrgetter(path)
+    return lambda: float(get(obj)[k])
 
 
 def _core_attr(four: Any, w: int, name: str) -> Callable[[], float]:
@@ -151,18 +153,18 @@ def measurement_sources(app: Any) -> list[_Source]:
                     "vehicle speed of the last sample"))
         for i in range(len(app.ctrl.v_est)):
             label = "adaptive estimate" if i == 0 else f"model {i}"
-            add(_Source(f"v_est_{i}", "FLOAT32_IEEE", _elem(lambda: app.ctrl.v_est, i), 1.0, "-",
+            add(_Source(f"v_est_{i}", "FLOAT32_IEEE", _item(app, "ctrl.v_est", i), 1.0, "-",
                         f"Lyapunov function estimate V of the {label} (eq. 42)"))
     else:
         for w, name in enumerate(_WHEELS):
-            add(_Source(f"slip_{name}", "SWORD", _elem(lambda: four.slip, w), 1e-4, "-", f"slip {name.upper()}"))
-            add(_Source(f"mu_hat_{name}", "UWORD", _elem(lambda: four.mu_hat, w), 1e-3, "-",
+            add(_Source(f"slip_{name}", "SWORD", _item(four, "slip", w), 1e-4, "-", f"slip {name.upper()}"))
+            add(_Source(f"mu_hat_{name}", "UWORD", _item(four, "mu_hat", w), 1e-3, "-",
                         f"estimated friction {name.upper()}"))
-            add(_Source(f"active_model_{name}", "UBYTE", _elem(lambda: four.active_model, w), 1.0, "",
+            add(_Source(f"active_model_{name}", "UBYTE", _item(four, "active_model", w), 1.0, "",
                         f"active model {name.upper()} (0 = adaptive estimate)"))
             add(_Source(f"torque_cmd_{name}_nm", "UWORD", _core_attr(four, w, "torque_cmd_nm"), 0.1, "Nm",
                         f"brake torque the core of {name.upper()} commands"))
-            add(_Source(f"pressure_cmd_{name}_bar", "UWORD", _elem(lambda: app.pressure_cmd_bar, w), 0.1, "bar",
+            add(_Source(f"pressure_cmd_{name}_bar", "UWORD", _item(app, "pressure_cmd_bar", w), 0.1, "bar",
                         f"pressure command {name.upper()} on the bus"))
         add(_Source("reference_speed_mps", "UWORD", lambda: four.reference_speed_mps, 0.01, "m/s",
                     "reference (vehicle) speed estimated from the wheels"))
