@@ -9,6 +9,7 @@ bit on the 1 ms event, 8 x 16 bit on the 10 ms event, timestamps on; ecu.xcp.bus
 straight on the slave's DAQ processor; then one run with DAQ under cProfile, its top functions by own time.
 
 Usage: .venv/bin/python bench/xcp_daq_cycle.py [--rounds 3] [--profile-top 15] [--json F] [--master-rx-poll-s 0.002]
+       [--pace-s 0.001]
 """
 
 from __future__ import annotations
@@ -58,9 +59,11 @@ _DRAIN = ("import sys, select\nsys.path.insert(0, {repo!r})\nfrom ecu.comms.bus 
 class TimedLink(LockstepBus):
     """The in-process link; each ECU cycle timed with its frames sent on ``out`` (a real bus)."""
 
-    def __init__(self, app, out, capacity: int) -> None:
+    def __init__(self, app, out, capacity: int, pace_s: float = 0.0) -> None:
         super().__init__(app, dbc.can_filters(*FourWheelEcuApplication.rx_frames, "LockstepTick"),
                          dbc.can_filters("BrakePressureCmd"), channel="bench")
+        self._pace_ns = round(pace_s * 1e9)  # > 0: one cycle per pace_s at most (the bus's real rate)
+        self._next_ns = 0
         app.status_frames = True  # the real-time ECU sends its broadcasts
         self._out_send = out.send
         self.ns = np.zeros(capacity, dtype=np.int64)
@@ -76,6 +79,11 @@ class TimedLink(LockstepBus):
         if fid != self._tick_id or fid not in self._to_ecu:
             super().send(msg, timeout)
             return
+        if self._pace_ns:
+            now = _perf()
+            if now < self._next_ns:
+                time.sleep((self._next_ns - now) / 1e9)
+            self._next_ns = max(now, self._next_ns) + self._pace_ns
         c0, t0 = _cpu(), _perf()
         self.app.run_cycle(self._send_both)
         t1, c1 = _perf(), _cpu()
@@ -110,8 +118,8 @@ def start_daq(app) -> None:
         daq.start_stop(1, i)
 
 
-def one_run(bus_spec: str, daq: bool, folder: Path,
-            profile: cProfile.Profile | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | None = None,
+            pace_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, int]:
     path = resolve_scenario_path("paper_4w")
     sc = load_scenario4w(path)
     app = four_wheel_ecu(path, "acm")
@@ -120,7 +128,7 @@ def one_run(bus_spec: str, daq: bool, folder: Path,
     if daq:
         start_daq(app)
     out = open_bus(bus_spec)
-    link = TimedLink(app, out, 20_000)
+    link = TimedLink(app, out, 20_000, pace_s)
     try:
         if profile is not None:
             profile.enable()
@@ -147,6 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--master-rx-poll-s", type=float, default=0.0,
                    help="> 0: the XcpRes listener's bus reader empties its socket this often (unixdgram rx_poll_s) "
                         "instead of waiting on it, so that a DTO wakes no one")
+    p.add_argument("--pace-s", type=float, default=0.0,
+                   help="> 0: at most one ECU cycle per this many s (0.001: the rig's rate, so that the listeners "
+                        "see the bus's frame rate and the cycle starts from a sleep); 0: as fast as lockstep goes, "
+                        "which sends DTOs several times faster than the rig and fills a polling master's socket")
     a = p.parse_args(argv)
     folder = Path(tempfile.mkdtemp(prefix="xcp_daq_cycle"))
     spec = f"unixdgram:{folder / 'bus'}"
@@ -160,8 +172,8 @@ def main(argv: list[str] | None = None) -> int:
             assert lp.stdout is not None and lp.stdout.readline().strip() == "up"
         print(f"load {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; ECU cycle + its sends, us")
         for r in range(max(1, a.rounds)):
-            off, off_cpu, _ = one_run(spec, False, folder)
-            on, on_cpu, dtos = one_run(spec, True, folder)
+            off, off_cpu, _ = one_run(spec, False, folder, pace_s=a.pace_s)
+            on, on_cpu, dtos = one_run(spec, True, folder, pace_s=a.pace_s)
             row = {"without": stats(off, off_cpu), "with": stats(on, on_cpu), "dtos": dtos}
             row["p50_ratio"] = row["with"]["p50_us"] / row["without"]["p50_us"]
             row["cpu_p50_ratio"] = row["with"]["cpu_p50_us"] / row["without"]["cpu_p50_us"]
@@ -172,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{d['cpu_p50_us']:.1f}; {dtos} DTOs); p50 ratio {row['p50_ratio']:.2f}, cpu {row['cpu_p50_ratio']:.2f}")
         if a.profile_top:
             prof = cProfile.Profile()
-            one_run(spec, True, folder, prof)
+            one_run(spec, True, folder, prof, a.pace_s)
             s = io.StringIO()
             pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(a.profile_top)
             print(s.getvalue())
