@@ -4,6 +4,7 @@ rest of the frame 0x00."""
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 import struct
@@ -37,7 +38,8 @@ def test_each_conversion_packs_as_its_definition(fmt):
     for scale in (1.0, 0.1, 0.01, 1e-3, 1e-4, 3.0):
         value = [0.0]
         lo, hi = (0, 0) if fmt == "f" else _raw_limits(fmt)
-        conv = Conversion(lambda: value[0], fmt, struct.Struct("<" + fmt), 1.0 / scale, lo, hi, fmt == "f")
+        conv = Conversion(functools.partial(value.__getitem__, 0), fmt, struct.Struct("<" + fmt), 1.0 / scale,
+                          lo, hi, fmt == "f")
         size = conv.st.size
         sample = compile_list([OdtPlan(7, fd_length(1 + size), [Packed(1, conv)])], False, _msg)
         for v in AWKWARD + [rng.uniform(-1e6, 1e6) for _ in range(200)] + [rng.uniform(-3, 3) for _ in range(200)]:
