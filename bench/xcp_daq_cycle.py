@@ -9,7 +9,7 @@ bit on the 1 ms event, 8 x 16 bit on the 10 ms event, timestamps on; ecu.xcp.bus
 straight on the slave's DAQ processor; then one run with DAQ under cProfile, its top functions by own time.
 
 Usage: .venv/bin/python bench/xcp_daq_cycle.py [--rounds 3] [--profile-top 15] [--json F] [--master-rx-poll-s 0.002]
-       [--pace-s 0.001]
+       [--pace-s 0.001] [--interleave]
 """
 
 from __future__ import annotations
@@ -64,11 +64,18 @@ class TimedLink(LockstepBus):
                          dbc.can_filters("BrakePressureCmd"), channel="bench")
         self._pace_ns = round(pace_s * 1e9)  # > 0: one cycle per pace_s at most (the bus's real rate)
         self._next_ns = 0
+        self.daq_on = np.zeros(capacity, dtype=bool)  # per timed cycle: did its DAQ lists run
+        self._lists: list = []  # --interleave: the started lists, stopped and started again every 10 cycles
         app.status_frames = True  # the real-time ECU sends its broadcasts
         self._out_send = out.send
         self.ns = np.zeros(capacity, dtype=np.int64)
         self.cpu_ns = np.zeros(capacity, dtype=np.int64)  # the thread's processor time: without preemptions
         self.n = 0
+
+    def interleave(self) -> None:
+        """From now on the started DAQ lists run in blocks of 10 cycles, every other block (each block holds one
+        10 ms event), so that one run times cycles with and without DAQ under the same load."""
+        self._lists = list(self.app.diag.xcp.daq.running)
 
     def _send_both(self, msg) -> None:
         self._out_send(msg)
@@ -84,12 +91,21 @@ class TimedLink(LockstepBus):
             if now < self._next_ns:
                 time.sleep((self._next_ns - now) / 1e9)
             self._next_ns = max(now, self._next_ns) + self._pace_ns
+        daq = self.app.diag.xcp.daq
+        if self._lists and self.app.cycle_count % 10 == 0:
+            on = (self.app.cycle_count // 10) % 2 == 1
+            for lst in self._lists:  # no recompilation: the plans of START stay
+                if on:
+                    daq._start(lst)
+                else:
+                    daq._stop(lst)
         c0, t0 = _cpu(), _perf()
         self.app.run_cycle(self._send_both)
         t1, c1 = _perf(), _cpu()
         if self.n < len(self.ns):
             self.ns[self.n] = t1 - t0
             self.cpu_ns[self.n] = c1 - c0
+            self.daq_on[self.n] = bool(daq.running)
             self.n += 1
 
 
@@ -119,7 +135,7 @@ def start_daq(app) -> None:
 
 
 def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | None = None,
-            pace_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, int]:
+            pace_s: float = 0.0, interleave: bool = False) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     path = resolve_scenario_path("paper_4w")
     sc = load_scenario4w(path)
     app = four_wheel_ecu(path, "acm")
@@ -129,6 +145,8 @@ def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | 
         start_daq(app)
     out = open_bus(bus_spec)
     link = TimedLink(app, out, 20_000, pace_s)
+    if interleave:
+        link.interleave()
     try:
         if profile is not None:
             profile.enable()
@@ -138,7 +156,7 @@ def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | 
             profile.disable()
         link.shutdown()
         shutdown_quietly(out)
-    return link.ns[:link.n], link.cpu_ns[:link.n], app.diag.xcp.daq.dtos_sent
+    return link.ns[:link.n], link.cpu_ns[:link.n], app.diag.xcp.daq.dtos_sent, link.daq_on[:link.n]
 
 
 def stats(ns: np.ndarray, cpu_ns: np.ndarray) -> dict:
@@ -159,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="> 0: at most one ECU cycle per this many s (0.001: the rig's rate, so that the listeners "
                         "see the bus's frame rate and the cycle starts from a sleep); 0: as fast as lockstep goes, "
                         "which sends DTOs several times faster than the rig and fills a polling master's socket")
+    p.add_argument("--interleave", action="store_true",
+                   help="one run per round, its DAQ lists stopped and started in blocks of 10 cycles: cycles with "
+                        "and without DAQ under the same load (and the same vehicle state)")
     a = p.parse_args(argv)
     folder = Path(tempfile.mkdtemp(prefix="xcp_daq_cycle"))
     spec = f"unixdgram:{folder / 'bus'}"
@@ -172,8 +193,12 @@ def main(argv: list[str] | None = None) -> int:
             assert lp.stdout is not None and lp.stdout.readline().strip() == "up"
         print(f"load {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; ECU cycle + its sends, us")
         for r in range(max(1, a.rounds)):
-            off, off_cpu, _ = one_run(spec, False, folder, pace_s=a.pace_s)
-            on, on_cpu, dtos = one_run(spec, True, folder, pace_s=a.pace_s)
+            if a.interleave:
+                ns, cpu, dtos, flag = one_run(spec, True, folder, pace_s=a.pace_s, interleave=True)
+                off, off_cpu, on, on_cpu = ns[~flag], cpu[~flag], ns[flag], cpu[flag]
+            else:
+                off, off_cpu, _, _ = one_run(spec, False, folder, pace_s=a.pace_s)
+                on, on_cpu, dtos, _ = one_run(spec, True, folder, pace_s=a.pace_s)
             row = {"without": stats(off, off_cpu), "with": stats(on, on_cpu), "dtos": dtos}
             row["p50_ratio"] = row["with"]["p50_us"] / row["without"]["p50_us"]
             row["cpu_p50_ratio"] = row["with"]["cpu_p50_us"] / row["without"]["cpu_p50_us"]
