@@ -7,8 +7,9 @@ Addresses (address extension 0, byte granularity, Intel byte order), fixed per E
 * ``CAL_BASE``: segment 0, the CHARACTERISTICs: the calibration DIDs of ``dbc/abs_diag.toml`` with the
   same raw type and scaling, page 0 the working page (RAM, what the ECU runs on), page 1 the reference page
   (flash: the TOML values with the NVM calibration block over them);
-* ``MEAS_BASE``: the MEASUREMENTs, packed from the ECU's state by precompiled ``struct.Struct.pack_into`` into
-  one preallocated bytearray when they are read (UPLOAD, a DAQ event that samples them).
+* ``MEAS_BASE``: the MEASUREMENTs, packed from the ECU's state (``Conversion.pack_into``) into one preallocated
+  bytearray when they are read (UPLOAD, a DAQ entry that copies part of one); a DAQ entry that is one whole
+  measurement is packed straight into its DTO by its list's compiled sampler (``ecu.xcp.daq_plan``).
 
 Integer measurements are fixed point (physical = raw * scale + offset) as on a real ECU: eight of them fit three
 classic-CAN DTOs where eight floats need five (the bus budget, docs/xcp.md). A value beyond its raw range
@@ -20,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import operator
 import struct
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -37,6 +39,7 @@ DTYPES = {"UBYTE": "B", "SBYTE": "b", "UWORD": "H", "SWORD": "h", "ULONG": "I", 
           "FLOAT32_IEEE": "f"}
 _DID_TYPES = {"u8": "UBYTE", "u16": "UWORD", "i16": "SWORD", "u32": "ULONG", "i32": "SLONG"}
 _WHEELS = ("fl", "fr", "rl", "rr")
+F32_MAX = 3.4e38  # a float measurement saturates here (FLOAT32_IEEE holds up to 3.40282e38)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,10 +86,46 @@ class _Source:
     comment: str = ""
 
 
-def _elem(seq: Callable[[], Any], k: int) -> Callable[[], float]:
-    """Element ``k`` of the sequence ``seq()`` returns (looked up at every read: a calibration write replaces
-    the controller objects)."""
-    return lambda: float(seq()[k])
+@dataclasses.dataclass(frozen=True)
+class Conversion:
+    """How a measurement's value becomes its raw bytes: ``get()`` now, as ``fmt`` (a struct code, little endian);
+    an integer is ``get() / scale`` rounded half to even and saturated to [``lo``, ``hi``] (NaN: 0), a float
+    saturated to the FLOAT32 range (NaN: 0.0). ``pack_into`` is the definition; ``ecu.xcp.daq_plan`` compiles
+    the same steps into a DAQ list's sampler (tests/test_xcp_daq_plan.py: the same bytes)."""
+
+    get: Callable[[], float]
+    fmt: str  # a value of DTYPES
+    st: struct.Struct  # "<" + fmt
+    inv_scale: float  # 1 / scale (integers)
+    lo: int  # raw limits (integers)
+    hi: int
+    is_float: bool
+
+    @staticmethod
+    def of(s: _Source) -> Conversion:
+        q = Quantity(s.name, 0, s.dtype, s.scale)
+        lo, hi = q.raw_limits()
+        fmt = DTYPES[s.dtype]
+        return Conversion(s.getter, fmt, struct.Struct("<" + fmt), 1.0 / s.scale, lo, hi, q.is_float)
+
+    def pack_into(self, buf: bytearray, pos: int) -> None:
+        """Pack the value now into (``buf``, ``pos``)."""
+        if self.is_float:
+            v = float(self.get())
+            self.st.pack_into(buf, pos, v if -F32_MAX < v < F32_MAX else (0.0 if v != v else math.copysign(F32_MAX, v)))
+            return
+        x = float(self.get()) * self.inv_scale
+        if x != x:
+            x = 0.0
+        lo, hi = self.lo, self.hi
+        self.st.pack_into(buf, pos, lo if x <= lo else hi if x >= hi else round(x))
+
+
+def _item(obj: Any, path: str, k: int) -> Callable[[], float]:
+    """Element ``k`` of the sequence at the attribute ``path`` (dotted) of ``obj``, looked up at every read (a
+    calibration write replaces the controller objects); one Python call per read (DAQ samples it every cycle)."""
+    get = operator.attrgetter(path)
+    return lambda: float(get(obj)[k])
 
 
 def _core_attr(four: Any, w: int, name: str) -> Callable[[], float]:
@@ -114,18 +153,18 @@ def measurement_sources(app: Any) -> list[_Source]:
                     "vehicle speed of the last sample"))
         for i in range(len(app.ctrl.v_est)):
             label = "adaptive estimate" if i == 0 else f"model {i}"
-            add(_Source(f"v_est_{i}", "FLOAT32_IEEE", _elem(lambda: app.ctrl.v_est, i), 1.0, "-",
+            add(_Source(f"v_est_{i}", "FLOAT32_IEEE", _item(app, "ctrl.v_est", i), 1.0, "-",
                         f"Lyapunov function estimate V of the {label} (eq. 42)"))
     else:
         for w, name in enumerate(_WHEELS):
-            add(_Source(f"slip_{name}", "SWORD", _elem(lambda: four.slip, w), 1e-4, "-", f"slip {name.upper()}"))
-            add(_Source(f"mu_hat_{name}", "UWORD", _elem(lambda: four.mu_hat, w), 1e-3, "-",
+            add(_Source(f"slip_{name}", "SWORD", _item(four, "slip", w), 1e-4, "-", f"slip {name.upper()}"))
+            add(_Source(f"mu_hat_{name}", "UWORD", _item(four, "mu_hat", w), 1e-3, "-",
                         f"estimated friction {name.upper()}"))
-            add(_Source(f"active_model_{name}", "UBYTE", _elem(lambda: four.active_model, w), 1.0, "",
+            add(_Source(f"active_model_{name}", "UBYTE", _item(four, "active_model", w), 1.0, "",
                         f"active model {name.upper()} (0 = adaptive estimate)"))
             add(_Source(f"torque_cmd_{name}_nm", "UWORD", _core_attr(four, w, "torque_cmd_nm"), 0.1, "Nm",
                         f"brake torque the core of {name.upper()} commands"))
-            add(_Source(f"pressure_cmd_{name}_bar", "UWORD", _elem(lambda: app.pressure_cmd_bar, w), 0.1, "bar",
+            add(_Source(f"pressure_cmd_{name}_bar", "UWORD", _item(app, "pressure_cmd_bar", w), 0.1, "bar",
                         f"pressure command {name.upper()} on the bus"))
         add(_Source("reference_speed_mps", "UWORD", lambda: four.reference_speed_mps, 0.01, "m/s",
                     "reference (vehicle) speed estimated from the wheels"))
@@ -190,42 +229,21 @@ class MemoryImage:
         placed = _layout(measurement_sources(app), MEAS_BASE)
         self.measurements: list[Quantity] = []
         self._refreshers: list[Callable[[], None]] = []
-        self._packers: dict[tuple[int, int], Callable[[bytearray, int], None]] = {}
+        self._conversions: dict[tuple[int, int], Conversion] = {}
         self._meas = bytearray(sum(struct.calcsize("<" + DTYPES[s.dtype]) for s, _ in placed))
         for s, a in placed:
             q = Quantity(s.name, a, s.dtype, s.scale, 0.0, s.unit, 0.0, 0.0, s.comment)
             lo, hi = q.physical_limits()
             self.measurements.append(dataclasses.replace(q, lower=lo, upper=hi))
-            packer = self._packer(s)
-            self._packers[(a, q.size)] = packer
-            self._refreshers.append(functools.partial(packer, self._meas, a - MEAS_BASE))
+            conv = Conversion.of(s)
+            self._conversions[(a, q.size)] = conv
+            self._refreshers.append(functools.partial(conv.pack_into, self._meas, a - MEAS_BASE))
         self.meas_size = len(self._meas)
 
-    @staticmethod
-    def _packer(s: _Source) -> Callable[[bytearray, int], None]:
-        """A function that packs the source's value now into (buffer, offset)."""
-        pack_into = struct.Struct("<" + DTYPES[s.dtype]).pack_into
-        get = s.getter
-        if s.dtype.startswith("FLOAT"):
-            def pack_float(buf: bytearray, pos: int) -> None:
-                v = float(get())
-                pack_into(buf, pos, v if -3.4e38 < v < 3.4e38 else (0.0 if v != v else math.copysign(3.4e38, v)))
-            return pack_float
-        q = Quantity(s.name, 0, s.dtype, s.scale)
-        lo, hi = q.raw_limits()
-        inv = 1.0 / s.scale
-
-        def pack_int(buf: bytearray, pos: int) -> None:
-            x = float(get()) * inv
-            if x != x:
-                x = 0.0
-            pack_into(buf, pos, lo if x <= lo else hi if x >= hi else round(x))
-        return pack_int
-
-    def packer_at(self, address: int, size: int) -> Callable[[bytearray, int], None] | None:
-        """The packer of the measurement at exactly (``address``, ``size``), if there is one: a DAQ entry that is
-        one whole measurement is packed straight into its DTO."""
-        return self._packers.get((address, size))
+    def conversion_at(self, address: int, size: int) -> Conversion | None:
+        """The conversion of the measurement at exactly (``address``, ``size``), if there is one: a DAQ entry that
+        is one whole measurement is packed straight into its DTO (``ecu.xcp.daq_plan``)."""
+        return self._conversions.get((address, size))
 
     # ------------------------------------------------------------------ refresh
     def refresh_all(self) -> None:
