@@ -193,22 +193,7 @@ class UnixDatagramBus(PeerSet, BusCounters, can.BusABC):
         key = arb | 1 << 31 if ext else arb
         to, skipped, stalled = self._routes.get(key) or filters_.cache_route(
             self._routes, key, self._peers.values(), self._stalled, arb, bool(ext))
-        if len(to) == 1:  # one receiver (a real-time node's frames): its sequence number packed with the header
-            peer = to[0]
-            seq = peer.seq
-            peer.seq = (seq + 1) & 0xFFFFFFFF
-            data = msg.data
-            one = HEADER.pack(FRAME, flags_of(msg), msg.dlc, len(data), arb, ts, self._id, seq) + data
-            if peer.backlog:  # frames wait for this receiver: this one goes behind them (send order)
-                if not self._backlog.push(peer, one):
-                    self.tx_dropped[peer.name] += 1
-            else:
-                try:
-                    peer.send(one)
-                except OSError as exc:
-                    self._send_error(peer.name, exc, one)
-            to = ()
-        elif to:  # else no peer takes it: nothing to build
+        if to:  # else no peer takes it: nothing to build
             data = msg.data
             flags, dlc, n, sender = flags_of(msg), msg.dlc, len(data), self._id
         for peer in to:
