@@ -241,7 +241,7 @@ def test_vehicle_holds_its_command_through_its_own_stall_counts_it_and_still_fal
         def __init__(self, period_s, n, mode="sleep"):
             pass
 
-        def run(self, cycle):
+        def run(self, cycle, t0_ns=None):
             for k in ks:
                 if not cycle(k, 0):
                     break
