@@ -257,3 +257,39 @@ def test_vehicle_holds_its_command_through_its_own_stall_counts_it_and_still_fal
     assert (st.stalls, st.longest_stall_periods, st.caught_up_periods, st.held_command_periods) == (1, 7, 7, 7)
     assert seen[pre + 8] == 0, "the stall's periods ran on the held command, no fallback"
     assert seen[pre + 19] > 0, "no command while the vehicle ran: conventional braking after the timeout"
+
+
+def test_the_vehicles_alive_counter_counts_the_slots_a_stall_skipped_also_before_braking(monkeypatch):
+    """The WheelSpeed alive counter counts slots: a stall that skips deadlines in the pre-roll (cruising) or
+    after braking started advances it by the slots skipped, so a receiver tells each frame's slot from it (the
+    real-time rig's slot estimate, plant_hil.testing.rt_timing.SensorSlots, relies on it)."""
+    import plant_hil.nodes.vehicle_node as vn
+    import plant_hil.nodes.vehicle_runtime as vr
+    from ecu.comms import codec
+    from plant_hil.vehicle.scenario import load_scenario
+
+    sent = []
+
+    class FakeBus:
+        def send(self, msg):
+            if msg.arbitration_id == codec.frame_codec("WheelSpeed").frame_id:
+                sent.append(codec.decode_wheel_speed(msg).alive_counter)
+
+        def recv(self, timeout=None):
+            return None
+
+    pre = 50
+    ks = [0, 1, 2, 9, 10] + list(range(pre, pre + 2)) + [pre + 7, pre + 8]  # stalls of 6, 37 and 4 slots
+
+    class ScriptedLoop:
+        def __init__(self, period_s, n, mode="sleep"):
+            pass
+
+        def run(self, cycle, t0_ns=None):
+            for k in ks:
+                if not cycle(k, 0):
+                    break
+
+    monkeypatch.setattr(vr, "FixedRateLoop", ScriptedLoop)
+    vr.run_realtime(vn.VehicleNode(load_scenario("paper"), FakeBus()), lambda: False)
+    assert sent == [k & 0x0F for k in ks]
