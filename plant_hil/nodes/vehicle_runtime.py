@@ -74,9 +74,11 @@ def run_lockstep(node: VehicleNode, stop: Callable[[], bool]) -> str:
 
 
 def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float = 0.05,
-                 mode: str = "sleep", on_cycle: Callable[[int, int], None] | None = None) -> tuple[str, LoopRecord]:
+                 mode: str = "sleep", on_cycle: Callable[[int, int], None] | None = None,
+                 after_cycle: Callable[[], None] | None = None) -> tuple[str, LoopRecord]:
     """Wall-clock paced run; returns the outcome and the loop's timing record.  ``on_cycle(k, deadline_ns)``, if
-    given, runs at the start of every cycle (slot ``k``; the first ``preroll_s`` of slots cruise)."""
+    given, runs at the start of every cycle (slot ``k``; the first ``preroll_s`` of slots cruise), and
+    ``after_cycle()`` after the cycle's sensor frame went out."""
     n_pre = int(round(preroll_s / node.period_s))
     # Slots to spare (the run ends when the vehicle does): stalls skip deadlines, and a catch-up integrates at
     # most max_catch_up periods at once, so an overloaded vehicle needs more slots than periods.
@@ -100,6 +102,8 @@ def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float =
                 node.drain()
                 node.send_wheel(demand_override=0.0)
                 state["prev_k"] = k
+                if after_cycle is not None:
+                    after_cycle()
                 return not stop()
             # After skipped deadlines (a stall), integrate the missed periods too, so simulated time keeps
             # pace with the wall clock; the ECU sees the gap as lost WheelSpeed frames.
@@ -128,6 +132,8 @@ def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float =
                 # delta is rejected once, then resynced), and a receiver can tell each frame's slot from it.
                 node.alive_counter = (node.alive_counter + steps - 1) & 0x0F
             node.send_wheel()
+            if after_cycle is not None:
+                after_cycle()
         except (can.CanError, OSError, ConnectionError) as exc:
             node.stats.error = f"{type(exc).__name__}: {exc}"
             return False

@@ -121,8 +121,14 @@ class Plant:
             send_msg(self.control, ev="at", t_s=t)
         if self.pending:
             self._apply(t)
+        if self.node is None:  # the stimulus node: its frames are all there is
+            self.send_due()
+
+    def send_due(self) -> None:
+        """The frames the test added (``il``) due in this period; in the vehicle after its own sensor frame, so
+        that a babbler sharing its process does not move the sensor frame's phase (the ECU follows that phase)."""
         if self.il.frames:
-            for msg in self.il.due(t):
+            for msg in self.il.due(self.t_s):
                 self.bus.send(msg)
 
     def _apply(self, t: float) -> None:
@@ -214,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.plant == "vehicle":
             from plant_hil.nodes.vehicle_runtime import run_realtime
 
-            outcome, _ = run_realtime(plant.node, stop, preroll_s=args.preroll_s, on_cycle=plant.on_cycle)
+            outcome, _ = run_realtime(plant.node, stop, preroll_s=args.preroll_s, on_cycle=plant.on_cycle,
+                                      after_cycle=plant.send_due)
             veh = plant.node.veh
             send_msg(control, ev="end", outcome=outcome, sim_s=veh.time_s, stopped=bool(veh.car.stopped))
         else:
