@@ -17,7 +17,6 @@ import argparse
 import json
 import socket
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.process_guard import StopFlag, die_with_parent
 from ecu.rt.fixed_rate_loop import FixedRateLoop
 from plant_hil.testing.interaction import InteractionLayer
-from plant_hil.testing.rt_link import PROGRESS_PERIODS, REPORT_LATE_S, recv_msg, send_msg
+from plant_hil.testing.rt_link import PROGRESS_PERIODS, REPORT_LATE_S, send_msg
 from plant_hil.vehicle.scenario import load_scenario
 
 
@@ -83,7 +82,8 @@ class Plant:
         self.period_s = period_s
         self.n_pre = n_pre
         self.pending: list[dict] = []
-        self.lock = threading.Lock()
+        self._rx_buf = bytearray(1 << 20)  # a request's largest datagram (rt_link.recv_msg's bound)
+        self._closed = False
         self.node = None
         self.bus: can.BusABC | None = None
         self.t_s = -n_pre * period_s  # rig time of the current period
@@ -91,17 +91,26 @@ class Plant:
         self._period_ns = int(round(period_s * 1e9))
         self._late_ns = int(REPORT_LATE_S * 1e9)
 
-    def listen(self) -> None:
-        """Control thread: requests are queued for the loop, which applies them at their period."""
-        while True:
+    def poll_control(self) -> None:
+        """The test's requests that came since the last period, queued for the period they are due at.  Read in
+        the loop without waiting (a control thread would hold the interpreter when the loop wakes: a request
+        then made the period it arrived in late by half a period), into a buffer allocated once (with the
+        memory locked, a fresh receive buffer of its size is faulted in on every call)."""
+        if self._closed:
+            return
+        buf, recv_into = self._rx_buf, self.control.recv_into
+        for _ in range(64):  # bounded per period: a burst of requests is taken over several
             try:
-                msg = recv_msg(self.control)
+                n = recv_into(buf, 0, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return
             except OSError:
+                self._closed = True
                 return
-            if msg is None:
+            if not n:  # the test process closed its end
+                self._closed = True
                 return
-            with self.lock:
-                self.pending.append(msg)
+            self.pending.append(json.loads(buf[:n]))
 
     def on_cycle(self, k: int, deadline_ns: int) -> None:
         """Start of period slot ``k``: timing, due requests, the interaction layer's due frames."""
@@ -119,6 +128,7 @@ class Plant:
         self._prev_k = k
         if k % PROGRESS_PERIODS == 0:
             send_msg(self.control, ev="at", t_s=t)
+        self.poll_control()
         if self.pending:
             self._apply(t)
         if self.node is None:  # the stimulus node: its frames are all there is
@@ -132,9 +142,8 @@ class Plant:
                 self.bus.send(msg)
 
     def _apply(self, t: float) -> None:
-        with self.lock:
-            due = [m for m in self.pending if m.get("at_s", -1e9) <= t + 1e-9]
-            self.pending = [m for m in self.pending if m.get("at_s", -1e9) > t + 1e-9]
+        due = [m for m in self.pending if m.get("at_s", -1e9) <= t + 1e-9]
+        self.pending = [m for m in self.pending if m.get("at_s", -1e9) > t + 1e-9]
         for m in due:
             reply: dict = {"ev": "ack", "id": m.get("id"), "t_s": t}
             try:
@@ -214,7 +223,6 @@ def main(argv: list[str] | None = None) -> int:
 
             rt = apply_rt_options(cpu=args.cpu, fifo_priority=args.priority, lock_memory=True, freeze_gc=True,
                                   cpu_latency_us=args.cpu_latency_us if args.cpu_latency_us >= 0 else None)
-        threading.Thread(target=plant.listen, name="rt-plant-control", daemon=True).start()
         if args.ready_file:
             args.ready_file.write_text(json.dumps(rt.to_dict() if rt is not None else {}))
         if args.plant == "vehicle":
