@@ -215,6 +215,24 @@ def test_ecu_realtime_loop_answers_every_sensor_frame_on_a_real_bus():
     assert app.supervisor.entered >= 1, "and fails safe by its rule"
 
 
+def scripted_loop(ks, after=None):
+    """A stand-in for FixedRateLoop that runs the cycle at the slots ``ks`` (a stall skips the ones left out),
+    calling ``after(k)`` after each."""
+
+    class ScriptedLoop:
+        def __init__(self, period_s, n, mode="sleep"):
+            pass
+
+        def run(self, cycle, t0_ns=None):
+            for k in ks:
+                if not cycle(k, 0):
+                    break
+                if after is not None:
+                    after(k)
+
+    return ScriptedLoop
+
+
 def test_vehicle_holds_its_command_through_its_own_stall_counts_it_and_still_falls_back_when_the_ecu_is_silent(
         monkeypatch, repo):
     """A stall of the vehicle's process (deadlines skipped) is integrated on the command in force without ageing
@@ -237,18 +255,7 @@ def test_vehicle_holds_its_command_through_its_own_stall_counts_it_and_still_fal
     ks = list(range(pre + 1)) + [pre + 8] + list(range(pre + 9, pre + 20))  # a stall skipping 7 deadlines
     seen = {}
 
-    class ScriptedLoop:
-        def __init__(self, period_s, n, mode="sleep"):
-            pass
-
-        def run(self, cycle, t0_ns=None):
-            for k in ks:
-                if not cycle(k, 0):
-                    break
-                seen[k] = node.stats.fallback_periods
-            return None
-
-    monkeypatch.setattr(vr, "FixedRateLoop", ScriptedLoop)
+    monkeypatch.setattr(vr, "FixedRateLoop", scripted_loop(ks, lambda k: seen.__setitem__(k, node.stats.fallback_periods)))
     node = vn.VehicleNode(load_scenario("paper"), FakeBus(), command_timeout_s=0.005)
     node.cmd = codec.decode_brake_cmd(codec.encode_brake_cmd(500.0, True, int(EcuMode.ACTIVE), 0, 0, True))
     node.cmd_time_s = 0.0
@@ -281,15 +288,6 @@ def test_the_vehicles_alive_counter_counts_the_slots_a_stall_skipped_also_before
     pre = 50
     ks = [0, 1, 2, 9, 10] + list(range(pre, pre + 2)) + [pre + 7, pre + 8]  # stalls of 6, 37 and 4 slots
 
-    class ScriptedLoop:
-        def __init__(self, period_s, n, mode="sleep"):
-            pass
-
-        def run(self, cycle, t0_ns=None):
-            for k in ks:
-                if not cycle(k, 0):
-                    break
-
-    monkeypatch.setattr(vr, "FixedRateLoop", ScriptedLoop)
+    monkeypatch.setattr(vr, "FixedRateLoop", scripted_loop(ks))
     vr.run_realtime(vn.VehicleNode(load_scenario("paper"), FakeBus()), lambda: False)
     assert sent == [k & 0x0F for k in ks]

@@ -94,44 +94,39 @@ def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float =
         try:
             if on_cycle is not None:
                 on_cycle(k, deadline_ns)
-            if k < state["pre"]:
-                # Cruising before braking starts: the car is not integrated, the sensor frames flow (their
-                # counter counts the slots here too, a stall's skipped ones included, see below).
-                if state["prev_k"] >= 0 and k - state["prev_k"] > 1:
-                    node.alive_counter = (node.alive_counter + k - state["prev_k"] - 1) & 0x0F
-                node.drain()
-                node.send_wheel(demand_override=0.0)
-                state["prev_k"] = k
-                if after_cycle is not None:
-                    after_cycle()
-                return not stop()
-            # After skipped deadlines (a stall), integrate the missed periods too, so simulated time keeps
-            # pace with the wall clock; the ECU sees the gap as lost WheelSpeed frames.
             steps = k - state["prev_k"] if state["prev_k"] >= 0 else 1
             state["prev_k"] = k
-            node.drain()
-            n_int = min(max(steps, 1), max_catch_up)
-            for j in range(n_int):
-                node.apply_period()
-                if node.veh.finished:
-                    return False
-                if j < n_int - 1 and node.cmd is not None:
-                    # A period integrated after a stall of the rig: the vehicle was not there to receive a
-                    # command, so the one in force is held (the valves hold their state) and does not age
-                    # towards the command timeout. The stall is counted (stalls, caught_up_periods,
-                    # held_command_periods); a command missing while the vehicle ran still falls back.
-                    node.cmd_time_s += node.period_s
-                    node.stats.held_command_periods += 1
             if steps > 1:
-                node.stats.caught_up_periods += steps - 1
-                node.stats.stalls += 1
-                if steps - 1 > node.stats.longest_stall_periods:
-                    node.stats.longest_stall_periods = steps - 1
-                # The alive counter counts sensor periods (slots): the periods skipped without a frame, also
-                # those beyond the catch-up's bound, show as lost frames to the ECU (E2E: a jump beyond max
-                # delta is rejected once, then resynced), and a receiver can tell each frame's slot from it.
+                # The alive counter counts sensor periods (slots), in the pre-roll too: the periods skipped
+                # without a frame, also those beyond the catch-up's bound, show as lost frames to the ECU (E2E:
+                # a jump beyond max delta is rejected once, then resynced), and a receiver can tell each frame's
+                # slot from it.
                 node.alive_counter = (node.alive_counter + steps - 1) & 0x0F
-            node.send_wheel()
+            node.drain()
+            if k < state["pre"]:
+                # Cruising before braking starts: the car is not integrated, the sensor frames flow.
+                node.send_wheel(demand_override=0.0)
+            else:
+                # After skipped deadlines (a stall), integrate the missed periods too, so simulated time keeps
+                # pace with the wall clock; the ECU sees the gap as lost WheelSpeed frames.
+                n_int = min(steps, max_catch_up)
+                for j in range(n_int):
+                    node.apply_period()
+                    if node.veh.finished:
+                        return False
+                    if j < n_int - 1 and node.cmd is not None:
+                        # A period integrated after a stall of the rig: the vehicle was not there to receive a
+                        # command, so the one in force is held (the valves hold their state) and does not age
+                        # towards the command timeout. The stall is counted (stalls, caught_up_periods,
+                        # held_command_periods); a command missing while the vehicle ran still falls back.
+                        node.cmd_time_s += node.period_s
+                        node.stats.held_command_periods += 1
+                if steps > 1:
+                    node.stats.caught_up_periods += steps - 1
+                    node.stats.stalls += 1
+                    if steps - 1 > node.stats.longest_stall_periods:
+                        node.stats.longest_stall_periods = steps - 1
+                node.send_wheel()
             if after_cycle is not None:
                 after_cycle()
         except (can.CanError, OSError, ConnectionError) as exc:
