@@ -83,6 +83,43 @@ def test_a_command_that_repeats_its_echo_names_the_sensor_frame_its_cycle_missed
     assert over == pytest.approx(0.28 * P - phase_s, abs=1e-9) and phase_point + over == pytest.approx(52.28 * P)
     assert slots.answer(51 & 0x0F) is None  # a second repeat: that frame was named already, wait for the next
 
+def test_a_command_is_timed_net_of_its_frames_lateness_only_where_the_frame_released_its_cycle():
+    """A frame that released the cycle (the command left within the ECU's deadline span of it) moved the command
+    by its lateness: timed net of it. A command of a cycle the frame did not release (it waited in the socket for
+    a schedule a cycle behind, or the cycle ran at the ECU's deadline) keeps the frame's jitter out: timed net of
+    the usual phase only, so its interval is the ECU's own (~1 ms), not 1 ms minus the frame's jitter."""
+    slots = SensorSlots(P, gain=0.125)
+    for k in range(100):
+        slots.frame(k * P + 0.1 * P, k & 0x0F)
+    phase = slots.phase_s
+    assert phase == pytest.approx(0.1 * P, abs=1e-9)
+    # released: frame 100 comes 0.2 P into its slot, the command 0.08 P after it
+    slots.frame(100 * P + 0.2 * P, 100 & 0x0F)
+    assert slots.command_time(100.28 * P, 100 & 0x0F, 0.3 * P) == pytest.approx(100.08 * P, abs=1e-12)
+    # not released: the ECU's schedule is half a period behind; frames 101 (on phase) and 102 (0.1 P later than
+    # usual) wait for it, and the two commands 1.0 P apart stay 1.0 P apart
+    slots.frame(101 * P + 0.1 * P, 101 & 0x0F)
+    a = slots.command_time(101.6 * P, 101 & 0x0F, 0.3 * P)
+    slots.frame(102 * P + 0.2 * P, 102 & 0x0F)
+    b = slots.command_time(102.6 * P, 102 & 0x0F, 0.3 * P)
+    assert b - a == pytest.approx(P, abs=0.02 * P)  # (the usual phase tracks the later frame a little)
+    assert a == pytest.approx(101.6 * P - slots.phase_s, abs=0.02 * P)
+
+
+def test_a_vehicle_stall_that_jumps_the_alive_counter_explains_the_ecus_resynchronisation_after_it():
+    """The stall is the rig's; so are the frames the ECU refuses after it (the counter jumped beyond its max
+    delta) until it follows the new sequence: a violation there follows the stall, one after it does not."""
+    timing = RigTiming()
+    timing.plant_late("vehicle", 0.050, 0.002, refused_s=4 * P)
+    assert timing.explains(0.0551, P, 0.0001) is not None  # 3 periods after the stall ended
+    assert timing.explains(0.0585, P, 0.0001) is None  # beyond the refusal (and the 2 periods up to a violation)
+    assert str(timing.stalls[0]).startswith("the vehicle ran late by 2.0 ms at 0.050 s, then the ECU refused")
+    assert "until 0.056 s" in str(timing.stalls[0])
+    plain = RigTiming()
+    plain.plant_late("vehicle", 0.050, 0.002)
+    assert plain.explains(0.0551, P, 0.0001) is None
+
+
 def test_a_stall_beyond_the_tolerance_inside_the_window_and_only_there_is_inconclusive():
     timing = RigTiming()
     timing.plant_late("vehicle", 0.200, 0.004)
@@ -136,10 +173,12 @@ def _stall(pid: int, after_s: float, for_s: float) -> threading.Thread:
     """SIGSTOP ``pid`` after ``after_s`` for ``for_s`` (wall): a stall of the rig, as a preemption would be."""
     def run():
         time.sleep(after_s)
+        th.stopped_wall = time.time()
         os.kill(pid, signal.SIGSTOP)
         time.sleep(for_s)
         os.kill(pid, signal.SIGCONT)
     th = threading.Thread(target=run, daemon=True)
+    th.stopped_wall = None
     th.start()
     return th
 
@@ -151,11 +190,15 @@ def test_a_stalled_vehicle_makes_the_check_inconclusive_never_failed(tmp_path):
     with Rig(RigConfig(PANIC, mode="realtime"), workdir=tmp_path) as rig:
         rig.wait_for(sig("BrakeCmd.EcuMode") == EcuMode.ACTIVE, within_s=0.5)
         th = _stall(rig.plant_child.proc.pid, 0.02, 0.06)
+        th.join()
+        # the window from the rig's cursor past the stall's end (a loaded test process reads the record behind the
+        # wall clock the stall was timed on)
+        until_s = th.stopped_wall + 0.06 - rig._t0_wall + 0.1
+        assert until_s < 1.3, f"the test process lagged the rig by {until_s - rig.now_s:.2f} s: the stop is over"
         with pytest.raises(Inconclusive, match=r"^inconclusive: the vehicle ran late by (\d\d|1\d\d)\.\d ms at "
                                                r"\d\.\d{3} s.*beyond the 1 ms this check tolerates, in the window "
                                                r"\d\.\d{3}\.\.\d\.\d{3} s of BrakeCmd\.EcuMode != FAIL_SAFE"):
-            rig.assert_always(sig("BrakeCmd.EcuMode") != EcuMode.FAIL_SAFE, for_s=0.4)
-        th.join()
+            rig.assert_always(sig("BrakeCmd.EcuMode") != EcuMode.FAIL_SAFE, for_s=max(0.4, until_s - rig.now_s))
         # what the check saw was the ECU's fail-safe on the missing frames: without the rule, a false failure
         assert any(s.value == EcuMode.FAIL_SAFE for s in rig.history("BrakeCmd.EcuMode", start_s=0.0))
 

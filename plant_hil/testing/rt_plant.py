@@ -51,7 +51,8 @@ class RewritingBus:
 
 def warm_up() -> None:
     """Run the rewrite and disturbance paths once before the loop: their first call (the codec's, the mutations')
-    costs more than a period and would be the plant's first overrun."""
+    costs more than a period and would be the plant's first overrun; and build every DBC frame once, so that a
+    frame the test adds costs its period ~50 us, not its codec's first build."""
     from plant_hil.testing.interaction import PeriodicFrame
 
     for name in ("WheelSpeed", "VehicleTruth"):
@@ -70,7 +71,17 @@ def warm_up() -> None:
                 pf.rewrite(msg, 0.0)
         pf.rewrite(msg, 0.0)
         pf.due(0.0)
+    from ecu.comms import dbc
+
+    for name in dbc.messages():  # any frame a test may add: its codec built once here (~2 ms for all)
+        PeriodicFrame(name).build(0.0)
     json.loads(json.dumps({"op": "frame", "args": [1.0], "kw": {}}))
+
+
+#: Requests that act on this period's sensor frame or on the vehicle's integration: applied at the period's start.
+#: From the first due request of another op on (a frame the test adds, a query of what a frame sent), the due
+#: requests are applied after the sensor frame went out, still in the order they came.
+_BEFORE_SENSOR = frozenset({"frame", "demand"})
 
 
 class Plant:
@@ -130,20 +141,33 @@ class Plant:
             send_msg(self.control, ev="at", t_s=t)
         self.poll_control()
         if self.pending:
-            self._apply(t)
+            self._apply(t, before_sensor=True)
         if self.node is None:  # the stimulus node: its frames are all there is
             self.send_due()
 
     def send_due(self) -> None:
-        """The frames the test added (``il``) due in this period; in the vehicle after its own sensor frame, so
-        that a babbler sharing its process does not move the sensor frame's phase (the ECU follows that phase)."""
+        """The requests that do not change this period's sensor frame, then the frames the test added (``il``)
+        due in this period; in the vehicle after its own sensor frame, so that a babbler sharing its process (or
+        the first build of its codec) does not move the sensor frame's phase (the ECU follows that phase)."""
+        if self.pending:
+            self._apply(self.t_s, before_sensor=False)
         if self.il.frames:
             for msg in self.il.due(self.t_s):
                 self.bus.send(msg)
 
-    def _apply(self, t: float) -> None:
-        due = [m for m in self.pending if m.get("at_s", -1e9) <= t + 1e-9]
-        self.pending = [m for m in self.pending if m.get("at_s", -1e9) > t + 1e-9]
+    def _apply(self, t: float, before_sensor: bool) -> None:
+        """The pending requests due by ``t``, in the order they came; ``before_sensor``: only those up to the
+        first one whose op is not in ``_BEFORE_SENSOR``."""
+        due: list[dict] = []
+        later: list[dict] = []
+        held = False  # a due request waits for the sensor frame: so do all due after it
+        for m in self.pending:
+            if m.get("at_s", -1e9) > t + 1e-9:
+                later.append(m)
+                continue
+            held = held or (before_sensor and m.get("op") not in _BEFORE_SENSOR)
+            (later if held else due).append(m)
+        self.pending = later
         for m in due:
             reply: dict = {"ev": "ack", "id": m.get("id"), "t_s": t}
             try:

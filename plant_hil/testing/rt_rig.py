@@ -147,6 +147,22 @@ class RealTimeSide(RealTimeVerdicts):
         return {n: {s: v for s, v in pf.values.items() if s not in (e2e.CRC_SIGNAL, e2e.COUNTER_SIGNAL)}
                 for n, pf in self.il.frames.items()}
 
+    def _refused_after(self, late_s: float) -> float:
+        """How long after a vehicle period ``late_s`` late the ECU refuses its sensor frames: a period that skips
+        n deadlines jumps the alive counter by n + 1 (it counts slots); beyond the frame's E2E max delta the
+        receive check follows the new sequence only after ``resync_frames`` frames in it, and the cycle after
+        the first accepted one is the first the frames release on their phase again.  0 for the stimulus node
+        (its frames are the test's)."""
+        if self.config.plant != "vehicle":
+            return 0.0
+        from ecu.comms import e2e
+
+        skipped = int(late_s / self.period_s + 1e-6)
+        cfg = e2e.config("WheelSpeed")
+        if cfg is None or skipped + 1 <= cfg.max_delta_counter:
+            return 0.0
+        return (self.ecu_safety.resync_frames + 1) * self.period_s
+
     @property
     def _sensor_deadline_s(self) -> float:
         """A sensor frame later than this after its slot may miss the ECU cycle it should release (the ECU's
@@ -207,7 +223,8 @@ class RealTimeSide(RealTimeVerdicts):
                 elif ev == "at":
                     self._plant_at_s = float(msg["t_s"])
                 elif ev == "late":
-                    self.timing.plant_late(self._plant_name, float(msg["t_s"]), float(msg["late_s"]))
+                    late_s = float(msg["late_s"])
+                    self.timing.plant_late(self._plant_name, float(msg["t_s"]), late_s, self._refused_after(late_s))
                 elif ev == "end" and not self._closing:
                     end_s = time.time() - (self._t0_wall or time.time())
                     self._rt_end_s = end_s
@@ -255,7 +272,7 @@ class RealTimeSide(RealTimeVerdicts):
                 (vb, vs), (eb, es) = signal_bit("BrakeCmd", "SensorEchoValid"), signal_bit("BrakeCmd", "SensorCounterEcho")
                 if dlc > max(vb, eb) and (data[vb] >> vs) & 1:  # it answers the sensor frame it echoes
                     echo = (data[eb] >> es) & 0x0F
-                    monitor_t = t - self._sensor_slots.late_s[echo]
+                    monitor_t = self._sensor_slots.command_time(t, echo, self._sensor_deadline_s)
                     missed = self._sensor_slots.answer(echo)
                     if missed is not None and missed[1] <= self._sensor_deadline_s:  # (later ones are counted)
                         timing.sensor_late(self._plant_name, *missed)

@@ -59,12 +59,17 @@ class Stall:
     what: str
     #: where the stall lies somewhere in a span it was reported for (the ECU's 10 ms EcuTiming window), its end
     until_s: float | None = None
+    #: what the stall caused after it, up to ``until_s`` (then the stall itself is at ``start_s``)
+    then: str = ""
 
     @property
     def end_s(self) -> float:
         return self.start_s + self.duration_s if self.until_s is None else self.until_s
 
     def __str__(self) -> str:
+        if self.then and self.until_s is not None:
+            return (f"the {self.who} {self.what} {self.duration_s * 1e3:.1f} ms at {self.start_s:.3f} s, then "
+                    f"{self.then} until {self.until_s:.3f} s")
         where = (f"at {self.start_s:.3f} s" if self.until_s is None
                  else f"in {self.start_s:.3f}..{self.until_s:.3f} s")
         return f"the {self.who} {self.what} {self.duration_s * 1e3:.1f} ms {where}"
@@ -78,9 +83,17 @@ class RigTiming:
         self.tap_late_max_s = 0.0
         self.plant_late_max_s = 0.0
 
-    def plant_late(self, who: str, start_s: float, late_s: float) -> None:
+    def plant_late(self, who: str, start_s: float, late_s: float, refused_s: float = 0.0) -> None:
+        """The plant's period at ``start_s`` ran ``late_s`` late.  ``refused_s`` > 0: the deadlines it skipped
+        jumped the sensor frame's alive counter beyond the receiver's max delta, so the ECU refuses the frames
+        of the new sequence until it resynchronises on it, this long after the stall: the stall's too."""
         self.plant_late_max_s = max(self.plant_late_max_s, late_s)
-        self.stalls.append(Stall(who, start_s, late_s, "ran late by"))
+        if refused_s > 0.0:
+            self.stalls.append(Stall(who, start_s, late_s, "ran late by", start_s + late_s + refused_s,
+                                     "the ECU refused its sensor frames (the alive counter jumped over the slots "
+                                     "it skipped) and resynchronised"))
+        else:
+            self.stalls.append(Stall(who, start_s, late_s, "ran late by"))
 
     def tap_record(self, stamp_s: float, read_s: float) -> None:
         late = read_s - stamp_s
@@ -178,6 +191,7 @@ class SensorSlots:
         self.gain = gain
         self._ref: tuple[int, int] | None = None  # (slot, counter) of the previous frame
         self.late_s = [0.0] * 16  # by alive counter: the newest frame's lateness
+        self.arrival_s = [-1e9] * 16  # by alive counter: the newest frame's rig time
         #: the sensor's usual lateness, tracked as the ECU's phase lock tracks it (first order, ``gain`` per frame):
         #: the ECU expects its frames there, so only a frame late beyond it can miss its cycle
         self.phase_s: float | None = None
@@ -203,6 +217,7 @@ class SensorSlots:
         self._ref = (slot, counter)
         late = t_s - slot * self.period_s
         self.late_s[counter & 0x0F] = late
+        self.arrival_s[counter & 0x0F] = t_s
         over = self.excess(late)
         self.phase_s = late if self.phase_s is None else self.phase_s + self.gain * (late - self.phase_s)
         self._newest = (counter & 0x0F, t_s - over, over, self._missed)
@@ -214,6 +229,18 @@ class SensorSlots:
         should have released without it (see the class docstring), else None."""
         n = self._newest
         return (n[1], n[2]) if n is not None and n[3] else None
+
+    def command_time(self, t_s: float, echo: int, released_within_s: float) -> float:
+        """The time a command at ``t_s`` echoing sensor counter ``echo`` is timed at: net of the frame's lateness
+        against its slot where the frame released the cycle (the command left within ``released_within_s`` of
+        it: the ECU waited for it, so the frame's lateness is the sensor's, not the ECU's); else net of the
+        sensor's usual lateness only.  A cycle that ran at the ECU's own deadline, or one its frame waited for
+        in the socket (the ECU's schedule a cycle behind, catching up), was not moved by that frame's
+        lateness: subtracting it would put the sensor's jitter into the ECU's interval."""
+        e = echo & 0x0F
+        if t_s - self.arrival_s[e] <= released_within_s:
+            return t_s - self.late_s[e]
+        return t_s - (0.0 if self.phase_s is None else self.phase_s)
 
     def answer(self, echo: int) -> tuple[float, float] | None:
         """A command echoing sensor counter ``echo``: (phase point, lateness) of a frame it shows the ECU's
