@@ -9,7 +9,7 @@ bit on the 1 ms event, 8 x 16 bit on the 10 ms event, timestamps on; ecu.xcp.bus
 straight on the slave's DAQ processor; then one run with DAQ under cProfile, its top functions by own time.
 
 Usage: .venv/bin/python bench/xcp_daq_cycle.py [--rounds 3] [--profile-top 15] [--json F] [--master-rx-poll-s 0.002]
-       [--pace-s 0.001] [--interleave]
+       [--pace-s 0.001] [--interleave] [--fresh-dtos]
 """
 
 from __future__ import annotations
@@ -109,14 +109,17 @@ class TimedLink(LockstepBus):
             self.n += 1
 
 
-def start_daq(app) -> None:
-    """The acceptance configuration on the slave's DAQ processor (what pyxcp's DAQ setup commands build)."""
+def start_daq(app, reuse: bool = True) -> None:
+    """The acceptance configuration on the slave's DAQ processor (what pyxcp's DAQ setup commands build).
+    ``reuse``: one frame per ODT refilled at each event, as the ECU process runs it (False: a fresh frame per
+    DTO, the slave's default)."""
     q = {m.name: m for m in MemoryImage(app, load_description(), {}).measurements}
     wheels = ("fl", "fr", "rl", "rr")
     fast = [q["reference_speed_mps"], q["mu_hat_fl"]]
     slow = [q[f"slip_{w}"] for w in wheels] + [q[f"pressure_cmd_{w}_bar"] for w in wheels]
     daq = app.diag.xcp.daq
     daq.free()
+    daq.reuse_frames = reuse  # safe here: every frame goes to a unixdgram send, or to the vehicle if it takes it
     odts = [[fast], [slow[:2], slow[2:5], slow[5:]]]  # 7 bytes each with PID (and timestamp in the first)
     daq.alloc_daq(2)
     for i, lst in enumerate(odts):
@@ -135,14 +138,14 @@ def start_daq(app) -> None:
 
 
 def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | None = None,
-            pace_s: float = 0.0, interleave: bool = False) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+            pace_s: float = 0.0, interleave: bool = False, reuse: bool = True) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     path = resolve_scenario_path("paper_4w")
     sc = load_scenario4w(path)
     app = four_wheel_ecu(path, "acm")
     app.attach_diagnostics(DiagNode(nvm=NvmStore(folder / "nvm"), secret=b"bench" * 4, config=DiagConfig(),
                                     clock=time.monotonic))
     if daq:
-        start_daq(app)
+        start_daq(app, reuse)
     out = open_bus(bus_spec)
     link = TimedLink(app, out, 20_000, pace_s)
     if interleave:
@@ -180,7 +183,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--interleave", action="store_true",
                    help="one run per round, its DAQ lists stopped and started in blocks of 10 cycles: cycles with "
                         "and without DAQ under the same load (and the same vehicle state)")
+    p.add_argument("--fresh-dtos", action="store_true",
+                   help="a fresh frame per DTO (the slave's default) instead of one per ODT refilled in place (what "
+                        "the ECU process runs)")
     a = p.parse_args(argv)
+    reuse = not a.fresh_dtos
     folder = Path(tempfile.mkdtemp(prefix="xcp_daq_cycle"))
     spec = f"unixdgram:{folder / 'bus'}"
     poll = f"?rx_queue_size=100000&rx_poll_s={a.master_rx_poll_s}" if a.master_rx_poll_s > 0 else ""
@@ -194,11 +201,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"load {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; ECU cycle + its sends, us")
         for r in range(max(1, a.rounds)):
             if a.interleave:
-                ns, cpu, dtos, flag = one_run(spec, True, folder, pace_s=a.pace_s, interleave=True)
+                ns, cpu, dtos, flag = one_run(spec, True, folder, pace_s=a.pace_s, interleave=True, reuse=reuse)
                 off, off_cpu, on, on_cpu = ns[~flag], cpu[~flag], ns[flag], cpu[flag]
             else:
                 off, off_cpu, _, _ = one_run(spec, False, folder, pace_s=a.pace_s)
-                on, on_cpu, dtos, _ = one_run(spec, True, folder, pace_s=a.pace_s)
+                on, on_cpu, dtos, _ = one_run(spec, True, folder, pace_s=a.pace_s, reuse=reuse)
             row = {"without": stats(off, off_cpu), "with": stats(on, on_cpu), "dtos": dtos}
             row["p50_ratio"] = row["with"]["p50_us"] / row["without"]["p50_us"]
             row["cpu_p50_ratio"] = row["with"]["cpu_p50_us"] / row["without"]["cpu_p50_us"]
@@ -209,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{d['cpu_p50_us']:.1f}; {dtos} DTOs); p50 ratio {row['p50_ratio']:.2f}, cpu {row['cpu_p50_ratio']:.2f}")
         if a.profile_top:
             prof = cProfile.Profile()
-            one_run(spec, True, folder, prof, a.pace_s)
+            one_run(spec, True, folder, prof, a.pace_s, reuse=reuse)
             s = io.StringIO()
             pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(a.profile_top)
             print(s.getvalue())

@@ -1,8 +1,8 @@
 """The Python work XCP DAQ adds to one four-channel ECU cycle, measured so that a shared machine's load hardly moves
 it: the XCP slave's ``end_cycle`` (the acceptance DAQ's sampling, ecu.xcp.bus_budget.ISSUE_DAQ: 2 x 16 bit on
 the 1 ms event, 8 x 16 bit on the 10 ms event, timestamps on) and the ``unixdgram`` send of its DTOs, over blocks
-of 10 cycles (13 DTOs), the best of ``--repeat`` timings of ``--blocks`` blocks each, without and with DAQ,
-alternating. The receiver is a real participant (its published filter takes XcpRes, as pyxcp's does); only its
+of 10 cycles (13 DTOs), the best of ``--repeat`` timings of ``--blocks`` blocks each, without DAQ, with DAQ as
+the ECU process runs it (one frame per ODT, refilled in place) and with a fresh frame per DTO, alternating. The receiver is a real participant (its published filter takes XcpRes, as pyxcp's does); only its
 socket's ``send`` is replaced by one that returns at once, so the kernel's part of a send (a few us on this VM,
 ``bench/bus_wire.py``) is left out and what is left is the code this process runs.
 
@@ -69,24 +69,27 @@ def main(argv: list[str] | None = None) -> int:
                 for m in out:
                     send(m)
 
-        best = {False: float("inf"), True: float("inf")}
+        kinds = ("off", "fresh", "reused")  # without DAQ; a fresh frame per DTO; one per ODT (the ECU process)
+        best = dict.fromkeys(kinds, float("inf"))
         dtos = 0
         for _ in range(max(1, a.rounds)):
-            for daq in (False, True):
-                if daq:
-                    start_daq(app)
-                else:
+            for kind in kinds:
+                if kind == "off":
                     slave.daq.free()
+                else:
+                    start_daq(app, reuse=kind == "reused")
                 before = slave.daq.dtos_sent
                 t = min(timeit.repeat(block, number=a.blocks, repeat=a.repeat)) / (10 * a.blocks)
-                best[daq] = min(best[daq], t)
-                if daq:
+                best[kind] = min(best[kind], t)
+                if kind != "off":
                     dtos = slave.daq.dtos_sent - before
         per_cycle = dtos / (10 * a.blocks * a.repeat)
+        us = {k: v * 1e6 for k, v in best.items()}
         print(f"load {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; per ECU cycle, best of {a.repeat} x "
-              f"{a.blocks} blocks of 10 cycles: XCP end_cycle + DTO sends without DAQ {best[False] * 1e6:.2f} us, "
-              f"with DAQ {best[True] * 1e6:.2f} us ({per_cycle:.2f} DTOs a cycle): DAQ adds "
-              f"{(best[True] - best[False]) * 1e6:.2f} us of Python (the socket send left out)")
+              f"{a.blocks} blocks of 10 cycles: XCP end_cycle + DTO sends without DAQ {us['off']:.2f} us, "
+              f"with DAQ {us['reused']:.2f} us ({per_cycle:.2f} DTOs a cycle; {us['fresh']:.2f} us with a fresh "
+              f"frame per DTO): DAQ adds {us['reused'] - us['off']:.2f} us of Python ({us['fresh'] - us['off']:.2f} "
+              f"fresh; the socket send left out)")
     finally:
         shutdown_quietly(ecu_bus)
         shutdown_quietly(master)

@@ -197,6 +197,9 @@ def _serve(args: argparse.Namespace, app: EcuApp, node: DiagNode | None, sync_cf
     """The ECU process after its configuration: diagnostics attached, RT options, bus, loop, outputs."""
     if node is not None:
         app.attach_diagnostics(node)
+        daq = node.xcp.daq if node.xcp is not None else None
+        if daq is not None:  # this process's frames go to a python-can bus only, which copies them in send
+            daq.reuse_frames = True
     rt_report = None
     if args.rt:
         import os

@@ -99,14 +99,26 @@ def _entries(image, rng: random.Random, room: int) -> list[tuple[int, int]]:
     return out or [(image.measurements[-1].address, 1)]
 
 
+class _Frame:
+    """A frame that keeps the buffer it is given (what a reused DTO frame must do)."""
+
+    __slots__ = ("n", "data")
+
+    def __init__(self, n: int, data: bytearray) -> None:
+        self.n, self.data = n, data
+
+
+@pytest.mark.parametrize("reuse", [False, True])
 @pytest.mark.parametrize("max_dto", [MAX_DTO, MAX_DTO_FD])
-def test_compiled_lists_send_what_the_image_holds(ecu, max_dto):
+def test_compiled_lists_send_what_the_image_holds(ecu, max_dto, reuse):
     """Random DAQ lists on the real ECU's memory image: each DTO is PID, timestamp (first ODT, if on), then the
-    image's bytes at each entry's address once the image is refreshed, padded to its frame length."""
+    image's bytes at each entry's address once the image is refreshed, padded to its frame length; with frames
+    reused, the same at every event, in each ODT's one frame."""
     daq = ecu.diag.xcp.daq
     image = daq.image
-    saved = daq.max_dto, daq.max_entry_size, daq.make
-    daq.max_dto, daq.max_entry_size, daq.make = max_dto, max_dto - 1, _msg
+    saved = daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames
+    daq.max_dto, daq.max_entry_size, daq.reuse_frames = max_dto, max_dto - 1, reuse
+    daq.make = _Frame if reuse else _msg
     rng = random.Random(max_dto)
     try:
         for trial in range(60):
@@ -130,10 +142,15 @@ def test_compiled_lists_send_what_the_image_holds(ecu, max_dto):
             for i in range(n_lists):
                 daq.set_mode(MODE_TIMESTAMP if stamps[i] else 0, i, 0, 1, 0)
                 daq.start_stop(1, i)
+            frames = None
             for _ in range(5):
                 _scramble(ecu, rng)
-                out: list[tuple[int, bytes]] = []
-                daq.sample(ecu.cycle_count, out)
+                got: list = []
+                daq.sample(ecu.cycle_count, got)
+                if reuse:
+                    assert frames is None or all(a is b for a, b in zip(got, frames, strict=True))
+                    frames = got
+                out = [(f.n, bytes(f.data)) for f in got] if reuse else got
                 image.refresh_all()
                 want = []
                 pid = 0
@@ -147,7 +164,13 @@ def test_compiled_lists_send_what_the_image_holds(ecu, max_dto):
                 assert out == want, (trial, layout)
     finally:
         daq.free()
-        daq.max_dto, daq.max_entry_size, daq.make = saved
+        daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames = saved
+
+
+def test_a_reused_frame_must_keep_its_buffer():
+    conv = Conversion(lambda: 1.0, "H", struct.Struct("<H"), 1.0, 0, 65535, False)
+    with pytest.raises(ValueError, match="buffer"):
+        compile_list([OdtPlan(0, 3, [Packed(1, conv)])], False, _msg, reuse=True)  # a tuple of a copy
 
 
 def test_an_overlapping_or_oversized_plan_is_refused():

@@ -94,6 +94,10 @@ class DaqProcessor:
         self._ptr: tuple[DaqList, list[tuple[int, int]], int] | None = None
         self.running: list[DaqList] = []
         self.dtos_sent = 0
+        #: each ODT's DTO frame made once at START and refilled at each event (``ecu.xcp.daq_plan``, reuse): set
+        #: only by an owner whose every consumer of the frames copies or reads them within the cycle (the ECU
+        #: process: a python-can bus copies in ``send``); off, a fresh frame per DTO (a list a caller may keep)
+        self.reuse_frames = False
 
     # ------------------------------------------------------------------ allocation
     def _check_idle(self) -> None:
@@ -218,7 +222,7 @@ class DaqProcessor:
             plans.append(OdtPlan(first + j, fd_length(pos), entries))  # padded with 0x00 past the entries
         lst.first_pid = first
         lst.every = self.events[lst.event][1]
-        lst.sampler = compile_list(plans, bool(lst.mode & MODE_TIMESTAMP), self.make, _TS_FMT)
+        lst.sampler = compile_list(plans, bool(lst.mode & MODE_TIMESTAMP), self.make, _TS_FMT, self.reuse_frames)
         lst.refresh = self.image.refreshers_for(ranges)
 
     def start_stop(self, mode: int, daq: int) -> int:

@@ -4,12 +4,15 @@
 cycle to ``out`` (``make(length, data)`` of each, in ODT order) and returns how many. Per ODT the generated code
 reads each whole measurement's value (``Conversion.get``), converts it inline with the steps of
 ``Conversion.pack_into`` (the definition: scale, NaN to 0, saturation, round half to even; a float saturated to
-the FLOAT32 range), packs PID, timestamp and all values with one precompiled ``struct.Struct`` into a fresh
-zero-filled bytearray of the DTO's frame length (its padding), and copies the bytes of any other entry (part of
-a measurement, a calibration value, a constant) from the memory image, which the caller has refreshed. No loop
-over entries and no call per entry beyond the value's getter; a fresh buffer per DTO because a receiver may
-keep the frame (an in-process bus, a test's list). tests/test_xcp_daq_plan.py: byte for byte what the memory
-image holds at the entries' addresses.
+the FLOAT32 range), packs PID, timestamp and all values with one precompiled ``struct.Struct`` into the DTO's
+zero-filled bytearray of its frame length (its padding), and copies the bytes of any other entry (part of a
+measurement, a calibration value, a constant) from the memory image, which the caller has refreshed. No loop
+over entries and no call per entry beyond the value's getter. By default each DTO is a fresh frame with a fresh
+buffer, because a receiver may keep the frame (an in-process bus, a cycle's list, a test's list); with
+``reuse=True`` each ODT's frame is made once, here, and refilled in place at every event of the list (nothing
+allocated per DTO), which is right only for a caller whose every consumer copies or has read the frame before
+the list's next event (the ECU process: a python-can bus copies the frame's bytes in ``send``).
+tests/test_xcp_daq_plan.py: byte for byte what the memory image holds at the entries' addresses, either way.
 
 The generated source uses only numbers and names bound here (no text from the master); ``source`` on the
 returned function is the code, for a reader.
@@ -57,15 +60,17 @@ Sampler = Callable[[int, list[Any]], int]
 
 
 def compile_list(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearray], Any],
-                 timestamp_fmt: str = "H") -> Sampler:
+                 timestamp_fmt: str = "H", reuse: bool = False) -> Sampler:
     """The sampler of a DAQ list of ``odts`` (``stamp``: the first ODT carries the cycle, mod 2^16, after its PID
-    as ``timestamp_fmt``)."""
+    as ``timestamp_fmt``). ``reuse``: one frame per ODT, made now, refilled in place at each event (module doc;
+    ``make`` must then return a frame whose ``data`` is the bytearray it was given)."""
     env: dict[str, Any] = {"make": make, "copysign": math.copysign, "F32_MAX": F32_MAX, "round": round,
                            "float": float, "bytearray": bytearray}
     lines = ["def sample(cycle, out):", "    append = out.append"]
     n = 0
     for j, odt in enumerate(odts):
         fmt, args = ["<B"], [str(odt.pid)]
+        buf = f"d{j}" if reuse else "d"  # the DTO's bytes: its own frame's buffer, or a fresh one
         pos = 1
         if j == 0 and stamp:
             fmt.append(timestamp_fmt)
@@ -95,15 +100,23 @@ def compile_list(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, byte
                 pos = e.pos + c.st.size
             else:
                 env[f"b{n}"] = e.buf
-                copies.append(f"    d[{e.pos}:{e.pos + e.size}] = b{n}[{e.at}:{e.at + e.size}]")
+                copies.append(f"    {buf}[{e.pos}:{e.pos + e.size}] = b{n}[{e.at}:{e.at + e.size}]")
                 fmt.append(f"{e.size}x")
                 pos = e.pos + e.size
             n += 1
         if pos > odt.length:
             raise ValueError(f"ODT {odt.pid}: {pos} bytes in a {odt.length}-byte frame")
-        env[f"p{j}"] = struct.Struct("".join(fmt)).pack_into
-        lines += [f"    d = bytearray({odt.length})",
-                  f"    p{j}(d, 0, {', '.join(args)})"] + copies + [f"    append(make({odt.length}, d))"]
+        env[f"p{j}"] = struct.Struct("".join(fmt)).pack_into  # writes 0x00 to its pad bytes, the copies' too
+        if reuse:
+            data = bytearray(odt.length)  # the padding past the struct stays 0x00
+            frame = make(odt.length, data)
+            if getattr(frame, "data", None) is not data:
+                raise ValueError(f"ODT {odt.pid}: a reused frame must hold the buffer make() was given")
+            env[f"m{j}"], env[buf] = frame, data
+            lines += [f"    p{j}({buf}, 0, {', '.join(args)})"] + copies + [f"    append(m{j})"]
+        else:
+            lines += [f"    d = bytearray({odt.length})",
+                      f"    p{j}(d, 0, {', '.join(args)})"] + copies + [f"    append(make({odt.length}, d))"]
     lines.append(f"    return {len(odts)}")
     source = "\n".join(lines) + "\n"
     exec(compile(source, "<ecu.xcp.daq_plan>", "exec"), env)  # noqa: S102 - numbers and bound names only
