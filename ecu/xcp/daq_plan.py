@@ -2,20 +2,22 @@
 
 ``compile_list(odts, stamp, make)`` returns ``sample(cycle, out) -> int``, which appends the list's DTOs of this
 cycle to ``out`` (``make(length, data)`` of each, in ODT order) and returns how many. Per ODT the generated code
-reads each whole measurement's value (``Conversion.get``), converts it inline with the steps of
-``Conversion.pack_into`` (the definition: scale, NaN to 0, saturation, round half to even; a float saturated to
-the FLOAT32 range), packs PID, timestamp and all values with one precompiled ``struct.Struct`` into the DTO's
+reads each whole measurement's value (``Conversion.get``; a getter of ``ecu.xcp.memory`` that carries its
+expression, ``inline``, is read by that expression written into the code, not called), converts it inline with
+the steps of ``Conversion.pack_into`` (the definition: scale, NaN to 0, saturation, round half to even; a float
+saturated to the FLOAT32 range), packs PID, timestamp and all values with one precompiled ``struct.Struct`` into the DTO's
 zero-filled bytearray of its frame length (its padding), and copies the bytes of any other entry (part of a
 measurement, a calibration value, a constant) from the memory image, which the caller has refreshed. No loop
-over entries and no call per entry beyond the value's getter. By default each DTO is a fresh frame with a fresh
-buffer, because a receiver may keep the frame (an in-process bus, a cycle's list, a test's list); with
-``reuse=True`` each ODT's frame is made once, here, and refilled in place at every event of the list (nothing
+over entries and no call per entry beyond a getter that is not inline. By default each DTO is a fresh frame
+with a fresh buffer, because a receiver may keep the frame (an in-process bus, a cycle's list, a test's list);
+with ``reuse=True`` each ODT's frame is made once, here, and refilled in place at every event of the list (nothing
 allocated per DTO), which is right only for a caller whose every consumer copies or has read the frame before
 the list's next event (the ECU process: a python-can bus copies the frame's bytes in ``send``).
 tests/test_xcp_daq_plan.py: byte for byte what the memory image holds at the entries' addresses, either way.
 
-The generated source uses only numbers and names bound here (no text from the master); ``source`` on the
-returned function is the code, for a reader.
+The generated source uses only numbers, names bound here and the getters' expressions of ``ecu.xcp.memory``
+(attribute names and constant indexes written there; no text from the master); ``source`` on the returned
+function is the code, for a reader.
 """
 
 from __future__ import annotations
@@ -84,14 +86,18 @@ def compile_list(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, byte
                 fmt.append(f"{e.pos - pos}x")
             if isinstance(e, Packed):
                 c, v = e.conv, f"v{n}"
-                env[f"g{n}"] = c.get
+                inline = getattr(c.get, "inline", None)  # (root, expression) of an ecu.xcp.memory getter
+                if inline is not None:
+                    env[f"o{n}"], read = inline[0], inline[1].format(o=f"o{n}")
+                else:
+                    env[f"g{n}"], read = c.get, f"g{n}()"
                 if c.is_float:
-                    lines += [f"    {v} = float(g{n}())",
+                    lines += [f"    {v} = float({read})",
                               f"    if not -F32_MAX < {v} < F32_MAX:",
                               f"        {v} = 0.0 if {v} != {v} else copysign(F32_MAX, {v})"]
                 else:
                     lo, hi = c.lo, c.hi
-                    lines += [f"    x = float(g{n}()) * {c.inv_scale!r}",
+                    lines += [f"    x = float({read}) * {c.inv_scale!r}",
                               "    if x != x:",
                               "        x = 0.0",
                               f"    {v} = {lo} if x <= {lo} else {hi} if x >= {hi} else round(x)"]

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import operator
 import struct
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -121,19 +120,15 @@ class Conversion:
         self.st.pack_into(buf, pos, lo if x <= lo else hi if x >= hi else round(x))
 
 
-def _item(obj: Any, path: str, k: int) -> Callable[[], float]:
-    """Element ``k`` of the sequence at the attribute ``path`` (dotted) of ``obj``, looked up at every read (a
-    calibration write replaces the controller objects); one Python call per read (DAQ samples it every cycle)."""
-    get = operator.attrgetter(path)
-    return lambda: float(get(obj)[k])
-
-
-def _core_attr(four: Any, w: int, name: str) -> Callable[[], float]:
-    return lambda: float(getattr(four.cores[w], name))
-
-
-def _core_v(four: Any, w: int, k: int) -> Callable[[], float]:
-    return lambda: float(four.cores[w].v_est[k])
+def _read(root: Any, expr: str) -> Callable[[], Any]:
+    """The getter of ``expr``: Python over ``{o}``, the object ``root``, made of attribute names and constant
+    indexes only (from this module, never from a master), looked up at every read (a calibration write replaces
+    the controller objects). Its ``inline`` attribute is (``root``, ``expr``): a DAQ list's compiled sampler
+    (``ecu.xcp.daq_plan``) writes the same expression into its code instead of a call per value."""
+    fn = eval(compile(f"lambda: {expr.format(o='o')}", "<ecu.xcp.memory>", "eval"), {"o": root})  # noqa: S307
+    setattr(fn, "inline", (root, expr))  # noqa: B010 - an attribute of a function object
+    getter: Callable[[], Any] = fn
+    return getter
 
 
 def measurement_sources(app: Any) -> list[_Source]:
@@ -143,41 +138,41 @@ def measurement_sources(app: Any) -> list[_Source]:
     add = src.append
     four = getattr(app, "abs4", None)
     if four is None:
-        add(_Source("slip", "SWORD", lambda: app.ctrl.slip, 1e-4, "-", "wheel slip the controller sees"))
-        add(_Source("slip_setpoint", "SWORD", lambda: app.ctrl.slip_target, 1e-4, "-", "slip the controller holds"))
-        add(_Source("mu_hat", "UWORD", lambda: app.ctrl.mu_hat, 1e-3, "-", "estimated road friction"))
-        add(_Source("active_model", "UBYTE", lambda: app.ctrl.active_model, 1.0, "",
+        add(_Source("slip", "SWORD", _read(app, "{o}.ctrl.slip"), 1e-4, "-", "wheel slip the controller sees"))
+        add(_Source("slip_setpoint", "SWORD", _read(app, "{o}.ctrl.slip_target"), 1e-4, "-", "slip the controller holds"))
+        add(_Source("mu_hat", "UWORD", _read(app, "{o}.ctrl.mu_hat"), 1e-3, "-", "estimated road friction"))
+        add(_Source("active_model", "UBYTE", _read(app, "{o}.ctrl.active_model"), 1.0, "",
                     "0 = adaptive estimate, i = model i of the bank"))
-        add(_Source("torque_cmd_nm", "UWORD", lambda: app.ctrl.torque_cmd_nm, 0.1, "Nm", "commanded brake torque"))
-        add(_Source("vehicle_speed_mps", "UWORD", lambda: app.vehicle_speed_mps, 0.01, "m/s",
+        add(_Source("torque_cmd_nm", "UWORD", _read(app, "{o}.ctrl.torque_cmd_nm"), 0.1, "Nm", "commanded brake torque"))
+        add(_Source("vehicle_speed_mps", "UWORD", _read(app, "{o}.vehicle_speed_mps"), 0.01, "m/s",
                     "vehicle speed of the last sample"))
         for i in range(len(app.ctrl.v_est)):
             label = "adaptive estimate" if i == 0 else f"model {i}"
-            add(_Source(f"v_est_{i}", "FLOAT32_IEEE", _item(app, "ctrl.v_est", i), 1.0, "-",
+            add(_Source(f"v_est_{i}", "FLOAT32_IEEE", _read(app, f"{{o}}.ctrl.v_est[{i}]"), 1.0, "-",
                         f"Lyapunov function estimate V of the {label} (eq. 42)"))
     else:
         for w, name in enumerate(_WHEELS):
-            add(_Source(f"slip_{name}", "SWORD", _item(four, "slip", w), 1e-4, "-", f"slip {name.upper()}"))
-            add(_Source(f"mu_hat_{name}", "UWORD", _item(four, "mu_hat", w), 1e-3, "-",
+            add(_Source(f"slip_{name}", "SWORD", _read(four, f"{{o}}.slip[{w}]"), 1e-4, "-", f"slip {name.upper()}"))
+            add(_Source(f"mu_hat_{name}", "UWORD", _read(four, f"{{o}}.mu_hat[{w}]"), 1e-3, "-",
                         f"estimated friction {name.upper()}"))
-            add(_Source(f"active_model_{name}", "UBYTE", _item(four, "active_model", w), 1.0, "",
+            add(_Source(f"active_model_{name}", "UBYTE", _read(four, f"{{o}}.active_model[{w}]"), 1.0, "",
                         f"active model {name.upper()} (0 = adaptive estimate)"))
-            add(_Source(f"torque_cmd_{name}_nm", "UWORD", _core_attr(four, w, "torque_cmd_nm"), 0.1, "Nm",
+            add(_Source(f"torque_cmd_{name}_nm", "UWORD", _read(four, f"{{o}}.cores[{w}].torque_cmd_nm"), 0.1, "Nm",
                         f"brake torque the core of {name.upper()} commands"))
-            add(_Source(f"pressure_cmd_{name}_bar", "UWORD", _item(app, "pressure_cmd_bar", w), 0.1, "bar",
+            add(_Source(f"pressure_cmd_{name}_bar", "UWORD", _read(app, f"{{o}}.pressure_cmd_bar[{w}]"), 0.1, "bar",
                         f"pressure command {name.upper()} on the bus"))
-        add(_Source("reference_speed_mps", "UWORD", lambda: four.reference_speed_mps, 0.01, "m/s",
+        add(_Source("reference_speed_mps", "UWORD", _read(four, "{o}.reference_speed_mps"), 0.01, "m/s",
                     "reference (vehicle) speed estimated from the wheels"))
-        add(_Source("reference_accel_mps2", "SWORD", lambda: four.reference_accel_mps2, 0.01, "m/s^2",
+        add(_Source("reference_accel_mps2", "SWORD", _read(four, "{o}.reference_accel_mps2"), 0.01, "m/s^2",
                     "reference deceleration"))
         for w, name in enumerate(_WHEELS):
             for i in range(len(four.cores[w].v_est)):
                 label = "adaptive estimate" if i == 0 else f"model {i}"
-                add(_Source(f"v_est_{name}_{i}", "FLOAT32_IEEE", _core_v(four, w, i), 1.0,
+                add(_Source(f"v_est_{name}_{i}", "FLOAT32_IEEE", _read(four, f"{{o}}.cores[{w}].v_est[{i}]"), 1.0,
                             "-", f"V estimate of the {label}, {name.upper()} (eq. 42)"))
-    add(_Source("ecu_mode", "UBYTE", lambda: int(app.mode), 1.0, "", "0 passive, 1 active, 2 fail-safe"))
-    add(_Source("cycle_count", "ULONG", lambda: app.cycle_count, 1.0, "", "ECU cycles since start"))
-    add(_Source("overruns", "ULONG", lambda: app.overruns, 1.0, "", "cycles that missed their deadline"))
+    add(_Source("ecu_mode", "UBYTE", _read(app, "int({o}.mode)"), 1.0, "", "0 passive, 1 active, 2 fail-safe"))
+    add(_Source("cycle_count", "ULONG", _read(app, "{o}.cycle_count"), 1.0, "", "ECU cycles since start"))
+    add(_Source("overruns", "ULONG", _read(app, "{o}.overruns"), 1.0, "", "cycles that missed their deadline"))
     return src
 
 
