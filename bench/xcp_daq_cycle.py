@@ -138,7 +138,8 @@ def start_daq(app, reuse: bool = True) -> None:
 
 
 def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | None = None,
-            pace_s: float = 0.0, interleave: bool = False, reuse: bool = True) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
+            pace_s: float = 0.0, interleave: bool = False,
+            reuse: bool = True) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     path = resolve_scenario_path("paper_4w")
     sc = load_scenario4w(path)
     app = four_wheel_ecu(path, "acm")

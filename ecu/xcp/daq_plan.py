@@ -3,16 +3,16 @@
 ``compile_list(odts, stamp, make)`` returns ``sample(cycle, out) -> int``, which appends the list's DTOs of this
 cycle to ``out`` (``make(length, data)`` of each, in ODT order) and returns how many. Per ODT the generated code
 reads each whole measurement's value (``Conversion.get``; a getter of ``ecu.xcp.memory`` that carries its
-expression, ``inline``, is read by that expression written into the code, not called), converts it inline with
-the steps of ``Conversion.pack_into`` (the definition: scale, NaN to 0, saturation, round half to even; a float
-saturated to the FLOAT32 range), packs PID, timestamp and all values with one precompiled ``struct.Struct`` into the DTO's
-zero-filled bytearray of its frame length (its padding), and copies the bytes of any other entry (part of a
-measurement, a calibration value, a constant) from the memory image, which the caller has refreshed. No loop
-over entries and no call per entry beyond a getter that is not inline. By default each DTO is a fresh frame
-with a fresh buffer, because a receiver may keep the frame (an in-process bus, a cycle's list, a test's list);
-with ``reuse=True`` each ODT's frame is made once, here, and refilled in place at every event of the list (nothing
-allocated per DTO), which is right only for a caller whose every consumer copies or has read the frame before
-the list's next event (the ECU process: a python-can bus copies the frame's bytes in ``send``).
+expression, ``inline``, is read by that expression written into the code, not called), converts it inline with the
+steps of ``Conversion.pack_into`` (the definition: scale, NaN to 0, saturation, round half to even; a float
+saturated to the FLOAT32 range), packs PID, timestamp and all values with one precompiled ``struct.Struct`` into the
+DTO's zero-filled bytearray of its frame length (its padding), and copies the bytes of any other entry (part of a
+measurement, a calibration value, a constant) from the memory image, which the caller has refreshed. No loop over
+entries and no call per entry beyond a getter that is not inline. By default each DTO is a fresh frame with a fresh
+buffer, because a receiver may keep the frame (an in-process bus, a cycle's list, a test's list); with
+``reuse=True`` each ODT's frame is made once, here, and refilled in place at every event of the list (nothing
+allocated per DTO), which is right only for a caller whose every consumer copies or has read the frame before the
+list's next event (the ECU process: a python-can bus copies the frame's bytes in ``send``).
 tests/test_xcp_daq_plan.py: byte for byte what the memory image holds at the entries' addresses, either way.
 
 The generated source uses only numbers, names bound here and the getters' expressions of ``ecu.xcp.memory``
