@@ -94,7 +94,7 @@ class ReferenceSpeedConfig:
     anchor_pressure_frac: float = param(0.0, ge=0, lt=1.0,
                                         source="the anchored rear wheel's pressure is dumped: a free-rolling wheel "
                                                "reads the car's speed, a partly braked one its slip too")
-    anchor_max_s: float = param(0.5, gt=0, unit="s",
+    anchor_max_s: float = param(0.3, gt=0, unit="s",
                                 source="bound on the under-braking (its cost in distance): on ice at 10 m/s a free "
                                        "wheel's spin-up time constant is J v / (r^2 dF/dlambda) ~ 80 ms")
     anchor_settle_window_s: float = param(0.05, gt=0, unit="s",

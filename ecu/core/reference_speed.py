@@ -60,6 +60,9 @@ KERNEL = "compiled" if _kernel is not None else "python"
 
 _SPIKE_RESYNC = 5
 _ANCHOR_MEASURE_CYCLES = 10
+#: highest ratio of two successive closings read as an exponential decay: a time constant of at most 4.5 spans
+#: (0.22 s for the 50 ms window; a free wheel on ice at 15 m/s: ~0.12 s), the rest of the gap at most 4 closings
+_ANCHOR_DECAY_MAX = 0.8
 _DECEL_MAX_MPS2 = 1.2 * 9.81
 
 
@@ -113,6 +116,7 @@ class PyReferenceSpeed:
         self._anchor_max_n = max(self._anchor_min_n + 1, int(round(c.anchor_max_s / self._dt)))
         self._k_anchor = min(1.0, c.anchor_gain_per_s * self._dt)
         self._gap_ring = [0.0] * max(2, int(round(c.anchor_settle_window_s / self._dt)))
+        self._close_ring = [0.0] * len(self._gap_ring)  # the gap's closing over each span, one span ago
         self._settle_mps = c.anchor_settle_accel_mps2 * c.anchor_settle_window_s
         self._a_beta = min(1.0, self._dt / c.accel_filter_tau_s)
         self._wa_beta = min(1.0, self._dt / config.wheel_accel_tau_s)
@@ -289,6 +293,8 @@ class PyReferenceSpeed:
         slot = n % len(ring)
         closing = gap - ring[slot]  # how much the wheel caught up with the estimate over the ring's span
         ring[slot] = gap
+        before = self._close_ring[slot]  # the closing over the span before
+        self._close_ring[slot] = closing
         self._anchor_n = n = n + 1
         if self._anchor_measure == 0:
             settled = n > len(ring) and n >= self._anchor_min_n and closing < self._settle_mps
@@ -296,8 +302,16 @@ class PyReferenceSpeed:
                 self._anchor_measure = 1
                 self._v_before = v
             elif n >= self._anchor_max_n:
-                # not settled: the wheel may still be below the car; it can only lift the estimate
-                if gap > 0.0:
+                # not settled: the wheel is still below the car.  A free wheel on the linear part of the tyre curve
+                # closes its slip exponentially (time constant J v / (r^2 dF/dlambda)), so two spans' closings give
+                # the rest of the gap: closing q / (1 - q), q their ratio.  Where they do not show that decay (noise,
+                # a wheel still on the curve's flat top) the wheel only lifts the estimate.  The correction is never
+                # more than the drift the estimate can have had.
+                q = closing / before if n > 2 * len(ring) and before > 0.0 and closing > 0.0 else 1.0
+                err = gap + closing * q / (1.0 - q) if q <= _ANCHOR_DECAY_MAX else 2.0 * self.drift_bound_mps + 1.0
+                if -self.drift_bound_mps <= err <= self.drift_bound_mps:
+                    v += err
+                elif gap > 0.0:
                     v += gap
                 self._end_anchor(w)
             return v

@@ -26,6 +26,7 @@
 
 #define SPIKE_RESYNC 5
 #define ANCHOR_MEASURE_CYCLES 10
+#define ANCHOR_DECAY_MAX 0.8 /* reference_speed._ANCHOR_DECAY_MAX */
 static const double DECEL_MAX_MPS2 = 1.2 * 9.81;
 
 typedef struct {
@@ -45,7 +46,7 @@ typedef struct {
     int impl_n, anchor_min_n, anchor_max_n;
     /* the per-wheel lists */
     PyObject *wheel_speed_mps, *radius_scale, *spike, *prev, *spike_run, *above_run, *prev_v, *wheel_accel, *tmp;
-    PyObject *gap_ring;
+    PyObject *gap_ring, *close_ring;
 } Ref;
 
 #define D(name, field) {name, T_DOUBLE, offsetof(Ref, field), 0, NULL}
@@ -68,27 +69,28 @@ static PyMemberDef ref_members[] = {
     I("_impl_n", impl_n), I("_anchor_min_n", anchor_min_n), I("_anchor_max_n", anchor_max_n),
     O("wheel_speed_mps", wheel_speed_mps), O("radius_scale", radius_scale), O("spike", spike), O("_prev", prev),
     O("_spike_run", spike_run), O("_above_run", above_run), O("_prev_v", prev_v), O("_wheel_accel", wheel_accel),
-    O("_tmp", tmp), O("_gap_ring", gap_ring),
+    O("_tmp", tmp), O("_gap_ring", gap_ring), O("_close_ring", close_ring),
     {NULL}
 };
 
 static PyObject **ref_lists(Ref *self, int i)
 {
     PyObject **all[] = {&self->wheel_speed_mps, &self->radius_scale, &self->spike, &self->prev, &self->spike_run,
-                        &self->above_run, &self->prev_v, &self->wheel_accel, &self->tmp, &self->gap_ring};
-    return i < 10 ? all[i] : NULL;
+                        &self->above_run, &self->prev_v, &self->wheel_accel, &self->tmp, &self->gap_ring,
+                        &self->close_ring};
+    return i < 11 ? all[i] : NULL;
 }
 
 static int ref_traverse(Ref *self, visitproc visit, void *arg)
 {
-    for (int i = 0; i < 10; i++)
+    for (int i = 0; i < 11; i++)
         Py_VISIT(*ref_lists(self, i));
     return 0;
 }
 
 static int ref_clear(Ref *self)
 {
-    for (int i = 0; i < 10; i++)
+    for (int i = 0; i < 11; i++)
         Py_CLEAR(*ref_lists(self, i));
     return 0;
 }
@@ -281,6 +283,11 @@ static double anchor(Ref *self, Period *P, double v, int inertial_ok)
     double closing = gap - old;
     if (put_double(ring, slot, gap, old) < 0)
         return -1.0;
+    double before = PyFloat_AsDouble(PyList_GET_ITEM(self->close_ring, slot));
+    if (before == -1.0 && PyErr_Occurred())
+        return -1.0;
+    if (put_double(self->close_ring, slot, closing, before) < 0)
+        return -1.0;
     self->anchor_n = n = n + 1;
     if (self->anchor_measure == 0) {
         int settled = n > len && n >= self->anchor_min_n && closing < self->settle_mps;
@@ -288,7 +295,12 @@ static double anchor(Ref *self, Period *P, double v, int inertial_ok)
             self->anchor_measure = 1;
             self->v_before = v;
         } else if (n >= self->anchor_max_n) {
-            if (gap > 0.0)
+            /* not settled: the rest of an exponential spin-up from two spans' closings (PyReferenceSpeed._anchor) */
+            double q = n > 2 * len && before > 0.0 && closing > 0.0 ? closing / before : 1.0;
+            double err = q <= ANCHOR_DECAY_MAX ? gap + closing * q / (1.0 - q) : 2.0 * self->drift_bound_mps + 1.0;
+            if (-self->drift_bound_mps <= err && err <= self->drift_bound_mps)
+                v += err;
+            else if (gap > 0.0)
                 v += gap;
             end_anchor(self, w);
         }
@@ -356,7 +368,8 @@ static PyObject *ref_update(Ref *self, PyObject *const *args, Py_ssize_t nargs)
     }
     if (!is_list(self->wheel_speed_mps, 4) || !is_list(self->radius_scale, 4) || !is_list(self->spike, 4)
             || !is_list(self->prev, 4) || !is_list(self->spike_run, 4) || !is_list(self->above_run, 4)
-            || !is_list(self->prev_v, 4) || !is_list(self->wheel_accel, 4) || !is_list(self->gap_ring, 2)) {
+            || !is_list(self->prev_v, 4) || !is_list(self->wheel_accel, 4) || !is_list(self->gap_ring, 2)
+            || !is_list(self->close_ring, PyList_GET_SIZE(self->gap_ring))) {
         PyErr_SetString(PyExc_RuntimeError, "ReferenceSpeed: its per-wheel lists are not as built");
         return NULL;
     }
