@@ -94,9 +94,13 @@ class ReferenceSpeedConfig:
     anchor_pressure_frac: float = param(0.0, ge=0, lt=1.0,
                                         source="the anchored rear wheel's pressure is dumped: a free-rolling wheel "
                                                "reads the car's speed, a partly braked one its slip too")
-    anchor_max_s: float = param(0.3, gt=0, unit="s",
-                                source="bound on the under-braking (its cost in distance): on ice at 10 m/s a free "
-                                       "wheel's spin-up time constant is J v / (r^2 dF/dlambda) ~ 80 ms")
+    anchor_max_s: float = param(
+        0.3, gt=0, unit="s",
+        source="bound on the under-braking (its cost in distance): on ice at 10 m/s a free wheel's spin-up time "
+               "constant is J v / (r^2 dF/dlambda) ~ 80 ms, at 15 m/s ~ 120 ms, and from slip 0.35 it settles in "
+               "~0.5 s; cut from 0.5 s, the rest of the spin-up extrapolated (ReferenceSpeed): measured "
+               "wet_ice_4w 1.0601 -> 1.0566 x the limit (ref-speed error 0.33 / 0.76 -> 0.51 / 1.43 %, the ice "
+               "budget 1.5 / 4 %), ice_4w 1.0110 -> 1.0084, every robustness_4w row shorter")
     anchor_settle_window_s: float = param(0.05, gt=0, unit="s",
                                           source="window of the spin-up test: wheel-speed noise 0.007 m/s over 50 ms "
                                                  "is 0.15 m/s^2")

@@ -7,6 +7,7 @@ import math
 import random
 
 from ecu.config4w import FourChannelConfig
+from ecu.core import reference_speed as ref_mod
 from ecu.core.reference_speed import ReferenceSpeed
 
 R = 0.344
@@ -182,3 +183,49 @@ def test_wheels_only_reference_without_the_inertial_sensor():
     errs = [abs(e - v) / v for v, e in res if v > 5.0]
     assert max(errs) < 0.03  # the accelerometer's garbage (offset 5 m/s^2) is not used
     assert ref.offset_mps2 == 0.0
+
+
+def test_an_unsettled_anchor_takes_the_rest_of_the_spin_up():
+    """Ice, the estimate drifting high (an offset grown after learning), and an anchored wheel that spins up from
+    slip 0.3 with the 0.12 s time constant of a free wheel on ice at ~15 m/s: it has not settled at anchor_max_s.
+    The rest of its exponential spin-up corrects the estimate down; a wheel that could only lift it (the decay
+    ratio out of reach) leaves the drift in.  The compiled update does the same, bit for bit."""
+    speed, t_b = _rolling_then_braking(decel=1.0, v0=25.0)
+    n = int(14.0 / DT)
+
+    def run(cls):
+        ref = cls(FourChannelConfig())
+        _run(ref, t_b, speed, offset=0.05)
+        start: dict[int, int] = {}
+        seen = []
+
+        def slip(k, i):
+            if ref.anchor_wheel == i:
+                k0 = start.setdefault(ref.anchors, k)
+                return 0.3 * math.exp(-(k - k0) * DT / 0.12)
+            return 0.3
+
+        ended: list[int] = []  # the period the first anchor ended in
+
+        def hook(k, w):
+            seen.append(ref._anchor_n)
+            if ref.anchors and not ended:
+                ended.append(k - t_b)
+
+        res = _run(ref, n, speed, slip=slip, offset=0.058, braking=lambda k: True, abs_any=lambda k: True,
+                   start=t_b, wheel_hook=hook)
+        v, e = res[ended[0]]  # just after the first anchor
+        return res, ref.anchors, max(seen), (e - v) / v
+
+    res, anchors, longest, err = run(ref_mod.PyReferenceSpeed)
+    assert anchors >= 1 and longest == ref_mod.PyReferenceSpeed(FourChannelConfig())._anchor_max_n
+    fast, _, _, _ = run(ReferenceSpeed)
+    assert [e for _, e in fast] == [e for _, e in res]
+    decay_max = ref_mod._ANCHOR_DECAY_MAX
+    try:
+        ref_mod._ANCHOR_DECAY_MAX = 0.0
+        _, _, _, err_lift = run(ref_mod.PyReferenceSpeed)
+    finally:
+        ref_mod._ANCHOR_DECAY_MAX = decay_max
+    # the drift before the anchor was ~0.4 %: the rest of the spin-up takes most of it out, a lift none
+    assert abs(err) < 0.1 * err_lift and err_lift > 0.003

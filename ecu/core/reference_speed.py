@@ -35,8 +35,12 @@ No ABS ECU is told the car's speed.  The estimate here combines the rules produc
   under-braked: :attr:`anchor_wheel` names it and the four-channel logic scales its pressure by
   ``anchor_pressure_frac``.  After ``anchor_min_s`` and once its spin-up has ended (over the last
   ``anchor_settle_window_s`` it closed its gap to the estimate at less than ``anchor_settle_accel_mps2``), the
-  free-rolling wheel sets the estimate (gain ``anchor_gain_per_s`` for 10 periods); a wheel not settled after
-  ``anchor_max_s`` may still be below the car's speed and only lifts the estimate.  The drift bound then restarts.
+  free-rolling wheel sets the estimate (gain ``anchor_gain_per_s`` for 10 periods).  A wheel not settled after
+  ``anchor_max_s`` is still below the car's speed: a free wheel on the linear part of its tyre curve closes its slip
+  exponentially, so the closings of the last two settle windows (ratio q, at most 0.8) give the rest of the gap,
+  ``closing q / (1 - q)``, and the estimate takes that correction if it is within the drift bound (the estimate
+  cannot be off by more); otherwise (a wheel still coming off the curve's flat top, noise) the wheel only lifts the
+  estimate.  The drift bound then restarts.
   The cost is that wheel's braking force for at most ``anchor_max_s`` per anchor (measured on the shipped
   scenarios: 0.1 m on a 93 m dry stop, ~1 m on a 220 m ice stop, which it takes from 1.5 % to 0.3 % worst error).
 """
