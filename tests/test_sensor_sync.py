@@ -74,6 +74,9 @@ def test_phase_lock_converges_with_bounded_correction_and_every_frame_gets_its_o
     ph = rec.phase_ns
     measured = ph[ph != PHASE_NONE]
     assert np.all(np.abs(measured[-100:]) <= 1_000), "locked: the frame arrives where the schedule expects it"
+    # acquired on the first frame: from the second released cycle on, each frame comes where the schedule expects it
+    assert np.all(np.abs(measured[1:]) <= 1_000), measured[:5]
+    assert abs(rec.sync["acquisition_ns"]) <= P
     # bounded correction: the schedule moves at most max_correction_periods per cycle
     assert rec.sync["max_correction_applied_ns"] <= round(SyncConfig().max_correction_periods * P)
     frames = [j for _, j in bus.taken]
@@ -82,6 +85,20 @@ def test_phase_lock_converges_with_bounded_correction_and_every_frame_gets_its_o
     assert len(ks) == len(set(ks)), "never two frames in one cycle (the older one would go unanswered)"
     assert frames == list(range(frames[0], frames[0] + len(frames))), "no frame skipped"
     assert rec.skipped_cycles == 0 and rec.overruns == 0
+
+
+def test_frames_queued_before_the_loop_ran_are_taken_one_per_cycle_and_the_schedule_acquires_a_future_phase():
+    """Five frames waited in the socket since before the loop started: the acquisition does not put the next
+    window in the past (no skipped deadline, no burst), and each queued frame gets its own cycle, in order (the
+    backlog then drains at the bounded correction's pace: the ECU never runs faster than its period)."""
+    bus = FakeSensorBus(first_ns=-5 * P + 300_000)
+    rec = run_fake(bus, 200)
+    frames = [j for _, j in bus.taken]
+    assert frames[:8] == list(range(8)) and frames == list(range(len(frames)))
+    ks = [k for k, _ in bus.taken]
+    assert len(ks) == len(set(ks))
+    assert rec.skipped_cycles == 0 and rec.overruns == 0
+    assert -P < rec.sync["acquisition_ns"] <= 0  # its phase error (-5.7 P) taken whole periods later: a future window
 
 
 def test_a_lost_frame_gives_an_on_time_cycle_at_the_ecus_own_deadline_and_the_lock_holds():

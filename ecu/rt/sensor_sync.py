@@ -17,7 +17,9 @@ activating the runnable), with a timeout so a lost frame still gives a cycle. Th
   phase); if none comes by the deadline the cycle runs there anyway, on time, without a sample (the sensor
   supervision counts it; after ``sensor_timeout_cycles`` of them the fail-safe path runs). The controller's
   dt is the sensor period either way (it counts samples by their alive counter, never wall time).
-* **Phase lock**: per released cycle the phase error ``arrival - nominal_k`` (arrival = the frame's bus
+* **Acquisition**: the first frame that releases a cycle sets ``offset`` so that the next nominal point is where
+  that frame's phase puts it (its phase error, taken to the nearest whole period): the schedule starts locked.
+* **Phase lock**: per released cycle after it the phase error ``arrival - nominal_k`` (arrival = the frame's bus
   timestamp) moves ``offset`` by ``gain * error``, clamped to ``max_correction_periods`` per cycle, so the
   window stays centred on the sensor's phase and a wake-up jitter of up to the window's half-widths can never
   put two frames in one cycle. No correction on a timed-out cycle (nothing was measured).
@@ -165,6 +167,8 @@ class SensorSyncedLoop:
         offset = 0
         k = i = overruns = skipped = released = timeouts = early = 0
         max_abs_corr = 0
+        acquired = False
+        acquisition = 0
         prev_wake = 0
         stopped_by = "n_cycles"
         while k < n_cycles:
@@ -194,14 +198,28 @@ class SensorSyncedLoop:
                 if arrival < opens:
                     early += 1
                 err = arrival - nominal
-                corr = int(gain * err)
-                if corr > max_step:
-                    corr = max_step
-                elif corr < -max_step:
-                    corr = -max_step
-                offset += corr
-                if abs(corr) > max_abs_corr:
-                    max_abs_corr = abs(corr)
+                if acquired:
+                    corr = int(gain * err)
+                    if corr > max_step:
+                        corr = max_step
+                    elif corr < -max_step:
+                        corr = -max_step
+                    offset += corr
+                    if abs(corr) > max_abs_corr:
+                        max_abs_corr = abs(corr)
+                else:
+                    # Acquisition: the first frame sets the schedule's phase outright, as a FlexRay node's startup
+                    # or an AUTOSAR time base's first synchronisation sets its time: the next nominal point one
+                    # period after this frame (whole periods later if that window has already opened: a frame
+                    # that waited in the socket since before the loop ran); the bounded correction then tracks a
+                    # locked phase. Bounded from the start, an arbitrary phase took up to 25 cycles to pull in,
+                    # and a frame near the window's edge meanwhile could put two frames in one cycle.
+                    acquisition = err
+                    behind = end - (t0 + (k + 1) * period + offset + err - w_open)
+                    if behind > 0:
+                        acquisition += (behind // period + 1) * period
+                    offset += acquisition
+                    acquired = True
                 phase_a[i] = err
             else:
                 timeouts += 1
@@ -236,7 +254,7 @@ class SensorSyncedLoop:
         sync = {"mode": "sensor", "config": dataclasses.asdict(self.config),
                 "window_open_ns": w_open, "deadline_after_nominal_ns": w_close, "max_correction_ns": max_step,
                 "released_by_frame": released, "timed_out": timeouts, "frame_waiting_at_open": early,
-                "final_offset_ns": offset, "max_correction_applied_ns": max_abs_corr,
+                "final_offset_ns": offset, "acquisition_ns": acquisition, "max_correction_applied_ns": max_abs_corr,
                 "phase_error_second_half_p50_ns": int(np.median(tail)) if tail.size else None,
                 "phase_error_second_half_max_abs_ns": int(np.max(np.abs(tail))) if tail.size else None}
         return LoopRecord(
