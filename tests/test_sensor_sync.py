@@ -308,3 +308,40 @@ def test_the_vehicles_alive_counter_counts_the_slots_a_stall_skipped_also_before
     monkeypatch.setattr(vr, "FixedRateLoop", scripted_loop(ks))
     vr.run_realtime(vn.VehicleNode(load_scenario("paper"), FakeBus()), lambda: False)
     assert sent == [k & 0x0F for k in ks]
+
+
+@pytest.mark.parametrize("four_wheel", [False, True])
+def test_the_pre_rolls_rehearsal_brakes_a_spare_vehicle_and_leaves_the_run_as_it_was(monkeypatch, four_wheel):
+    """The last pre-roll periods brake a spare vehicle of the same scenario (the braking path warm for the first
+    real braking period): the spare moves, the run's vehicle does not, nothing more goes on the bus, and the
+    braking periods after it are the same as a run without the rehearsal."""
+    import plant_hil.nodes.vehicle_runtime as vr
+    from plant_hil.nodes.vehicle4w_node import VehicleNode4W
+    from plant_hil.nodes.vehicle_node import VehicleNode
+    from plant_hil.vehicle.scenario import load_scenario
+    from plant_hil.vehicle.scenario4w import load_scenario4w
+
+    def run(periods: int):
+        sent = []
+
+        class FakeBus:
+            def send(self, msg):
+                sent.append((msg.arbitration_id, bytes(msg.data)))
+
+            def recv(self, timeout=None):
+                return None
+
+        monkeypatch.setattr(vr, "REHEARSAL_PERIODS", periods)
+        pre = 50
+        monkeypatch.setattr(vr, "FixedRateLoop", scripted_loop(list(range(pre + 30))))
+        node = (VehicleNode4W(load_scenario4w("paper_4w"), FakeBus()) if four_wheel
+                else VehicleNode(load_scenario("paper"), FakeBus()))
+        vr.run_realtime(node, lambda: False)
+        return node, sent
+
+    node, sent = run(20)
+    plain, plain_sent = run(0)
+    assert node._spare is not None and node._spare.k == 20, "the spare braked once in each of the last 20 periods"
+    assert plain._spare.k == 0
+    assert sent == plain_sent and node.veh.k == plain.veh.k == 30
+    assert node.veh.time_s == plain.veh.time_s

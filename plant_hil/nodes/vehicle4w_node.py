@@ -93,6 +93,7 @@ class VehicleNode4W(VehicleNode):
         self._w = [0.0] * 4
         self._valid = [True] * 4
         self._ivalid = [True]
+        self._spare: FourWheelVehicle | None = None  # type: ignore[assignment]
         self.alloc(self.veh.max_periods + 16)
 
     # ------------------------------------------------------------------ frames
@@ -155,10 +156,15 @@ class VehicleNode4W(VehicleNode):
             for bad in self._inject(msg):
                 self.bus.send(bad)
 
+    def _truth_frame(self, veh: FourWheelVehicle, fallback: bool) -> can.Message:  # type: ignore[override]
+        return self._encode_truth((veh.time_s, veh.speed_mps, veh.yaw_rate_true_radps, veh.steering_angle_rad,
+                                   veh.lateral_offset_m, fallback))
+
+    def _brake_spare(self, spare: FourWheelVehicle) -> None:  # type: ignore[override]
+        spare.apply(None)  # conventional braking: the driver's pressure on all four
+
     def _send_truth(self, fallback: bool) -> None:
-        veh = self.veh
-        msg = self._encode_truth((veh.time_s, veh.speed_mps, veh.yaw_rate_true_radps, veh.steering_angle_rad,
-                                  veh.lateral_offset_m, fallback))
+        msg = self._truth_frame(self.veh, fallback)
         self.bus.send(msg)
         self.stats.sent_truth += 1
         if self.injector is not None:

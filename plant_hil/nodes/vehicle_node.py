@@ -122,6 +122,7 @@ class VehicleNode:
         self._brake_codec = codec.frame_codec("BrakeCmd")
         self.brake_id = self._brake_codec.frame_id
         self._encode_wheel = codec.frame_codec("WheelSpeed").encode
+        self._spare: VehicleSim | None = None  # real time: the pre-roll's rehearsal vehicle (rehearse)
         self.alloc(self.veh.max_periods + 16)
 
     # ------------------------------------------------------------------ bookkeeping
@@ -205,11 +206,13 @@ class VehicleNode:
             for bad in self._inject(msg):
                 self.bus.send(bad)
 
-    def _send_truth(self, fallback: bool) -> None:
-        veh = self.veh
+    def _truth_frame(self, veh: VehicleSim, fallback: bool) -> can.Message:
         car = veh.car
-        msg = codec.encode_plant_truth(veh.time_s, car.distance_m, veh.mu_true, car.slip_now(),
-                                       car.actuator.torque_nm, fallback)
+        return codec.encode_plant_truth(veh.time_s, car.distance_m, veh.mu_true, car.slip_now(),
+                                        car.actuator.torque_nm, fallback)
+
+    def _send_truth(self, fallback: bool) -> None:
+        msg = self._truth_frame(self.veh, fallback)
         self.bus.send(msg)
         self.stats.sent_truth += 1
         if self.injector is not None:
@@ -319,6 +322,27 @@ class VehicleNode:
                 break
             self._receive(msg)
         self.release_commands()
+
+    # ------------------------------------------------------------------ real time: the pre-roll's rehearsal
+    def prepare_rehearsal(self) -> None:
+        """Build the spare vehicle ``rehearse`` brakes (before the loop: building it costs more than a period)."""
+        self._spare = type(self.veh)(self.scenario)
+
+    def rehearse(self) -> None:
+        """One braking period of the spare vehicle, its truth frame encoded, nothing sent: run in the last
+        periods of the pre-roll, after their sensor frame, it leaves the braking path's code and data warm, so
+        the first real braking period costs about a warm one (in-process after a 0.8 ms sleep: 55-66 us against
+        95-135 us cold), not enough later to make its sensor frame miss the ECU's deadline 0.3 periods after its
+        phase."""
+        spare = self._spare
+        if spare is None or spare.finished:
+            return
+        self._truth_frame(spare, True)
+        self._brake_spare(spare)
+        spare.measure()
+
+    def _brake_spare(self, spare: VehicleSim) -> None:
+        spare.apply(spare.brake_demand_nm, False, 0, True)
 
     def apply_period(self) -> None:
         """Integrate one period with the command in force, or conventional braking."""

@@ -73,6 +73,10 @@ def run_lockstep(node: VehicleNode, stop: Callable[[], bool]) -> str:
 
 
 
+#: pre-roll periods (the last ones) that rehearse a braking period on a spare vehicle (VehicleNode.rehearse)
+REHEARSAL_PERIODS = 20
+
+
 def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float = 0.05,
                  mode: str = "sleep", on_cycle: Callable[[int, int], None] | None = None,
                  after_cycle: Callable[[], None] | None = None) -> tuple[str, LoopRecord]:
@@ -85,6 +89,7 @@ def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float =
     n = 2 * (n_pre + node.veh.max_periods + 1) + 1000
     node.alloc(n + 16)
     node.setup_links(lockstep=False)
+    node.prepare_rehearsal()
     loop = FixedRateLoop(node.period_s, n, mode=mode)
     state = {"pre": n_pre, "prev_k": -1}
     max_catch_up = 50  # periods integrated in one cycle after a stall (bounded work)
@@ -104,8 +109,11 @@ def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float =
                 node.alive_counter = (node.alive_counter + steps - 1) & 0x0F
             node.drain()
             if k < state["pre"]:
-                # Cruising before braking starts: the car is not integrated, the sensor frames flow.
+                # Cruising before braking starts: the car is not integrated, the sensor frames flow; the last
+                # periods rehearse a braking period on a spare car after their frame (node.rehearse).
                 node.send_wheel(demand_override=0.0)
+                if state["pre"] - k <= REHEARSAL_PERIODS:
+                    node.rehearse()
             else:
                 # After skipped deadlines (a stall), integrate the missed periods too, so simulated time keeps
                 # pace with the wall clock; the ECU sees the gap as lost WheelSpeed frames.
