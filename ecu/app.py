@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import can
 
-from ecu.command_first import CommandFirstCycle
+from ecu.command_first import CommandFirstCycle, cycles_to_next_due
 from ecu.comms import codec, dbc
 from ecu.config import ControllerConfig
 from ecu.core.controller import AbsController, EcuMode
@@ -67,6 +67,7 @@ def periodic_schedule(period_s: float) -> dict[str, tuple[int, int]]:
             for i, (name, every) in enumerate(zip(PERIODIC_FRAMES, everies))}
 
 
+
 class EcuApplication(CommandFirstCycle):
     """One ABS ECU: controller ``kind`` ('acs' | 'acm'), its calibration and its safety settings."""
 
@@ -94,6 +95,7 @@ class EcuApplication(CommandFirstCycle):
         self._rxdiag_every, self._rxdiag_at = sched["EcuRxDiag"]
         self._schedule = tuple(sched.values())  # (every, offset) of each frame
         self._periodic_due = 0  # the first cycle _periodic_frames must see (it sets the next)
+        self._due_after = cycles_to_next_due(self._schedule)
         # Switch events: queued in the cycle of the switch, sent at most once per DBC cycle time (min interval);
         # a bounded ring, preallocated: (cycle, from, to, delta_v) per slot.
         self._event_every = max(1, round(dbc.cycle_time_s("EcuSwitchEvent") / period))
@@ -279,7 +281,9 @@ class EcuApplication(CommandFirstCycle):
                                                k))
             self._win_late = self._win_exec = self._win_period = 0
         # the next cycle with a status frame due (every cycle in between skips this call: one compare)
-        self._periodic_due = k + 1 + min((at - k - 1) % every for every, at in self._schedule)
+        due = self._due_after
+        self._periodic_due = k + 1 + (due[k % len(due)] if due is not None else
+                                      min((at - k - 1) % every for every, at in self._schedule))
 
     def _queue_switch(self, from_model: int, to_model: int, delta_v: float) -> None:
         """Queue an EcuSwitchEvent of this cycle; with the ring full the oldest is dropped (counted; the

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import can
 
-from ecu.command_first import CommandFirstCycle
+from ecu.command_first import CommandFirstCycle, cycles_to_next_due
 from ecu.comms import codec, dbc
 from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig
@@ -186,6 +186,10 @@ class FourWheelEcuApplication(CommandFirstCycle):
         self._status_every, self._status_at = sched["AbsWheelStatus"]
         self._timing_every, self._timing_at = sched["EcuTiming"]
         self._rxdiag_every, self._rxdiag_at = sched["EcuRxDiag"]
+        # the next cycle with a broadcast due (the cycles in between skip _periodic_frames: one compare)
+        self._periodic_due = 0
+        self._schedule = tuple(sched.values())
+        self._due_after = cycles_to_next_due(self._schedule)
         inertial_every = max(1, round(dbc.cycle_time_s(_INERTIAL) / period))
         #: cycles without an accepted valid Inertial frame after which InertialValid reads 0 on the bus
         self._inertial_late = 2 * inertial_every
@@ -315,11 +319,12 @@ class FourWheelEcuApplication(CommandFirstCycle):
     # ------------------------------------------------------------------ rx
     def on_frame(self, msg: can.Message) -> None:
         """Validate one received frame; keeps the newest accepted one of each kind for this cycle. Never raises."""
-        if self._diag_ids and getattr(msg, "arbitration_id", None) in self._diag_ids:
+        fid = getattr(msg, "arbitration_id", None)
+        if self._diag_ids and fid in self._diag_ids:
             assert self.diag is not None
             self.diag.on_frame(msg)
             return
-        if getattr(msg, "arbitration_id", None) in self._not_for_us and not getattr(msg, "is_extended_id", True):
+        if fid in self._not_for_us and not getattr(msg, "is_extended_id", True):
             return  # the acceptance filter: a contract frame not addressed to the ECU is not received at all
         res = self.receiver.decode(msg)
         t = type(res)
@@ -404,7 +409,7 @@ class FourWheelEcuApplication(CommandFirstCycle):
             self._win_exec = exec_ns
         if period_ns > self._win_period:
             self._win_period = period_ns
-        if self.status_frames:
+        if self.status_frames and k >= self._periodic_due:
             self._periodic_frames(k, out)
         diag = self.diag
         if diag is not None:
@@ -425,6 +430,9 @@ class FourWheelEcuApplication(CommandFirstCycle):
             out.append(codec.encode_ecu_timing(self._win_late / 1e3, self._win_exec / 1e3, self._win_period / 1e3,
                                                k))
             self._win_late = self._win_exec = self._win_period = 0
+        due = self._due_after
+        self._periodic_due = k + 1 + (due[k % len(due)] if due is not None else
+                                      min((at - k - 1) % every for every, at in self._schedule))
 
     def _state_frame(self) -> can.Message:
         a = self.abs4

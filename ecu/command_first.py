@@ -8,9 +8,20 @@ collects the same frames in a list, command first.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import can
+
+
+def cycles_to_next_due(schedule: tuple[tuple[int, int], ...]) -> tuple[int, ...] | None:
+    """For each k mod the schedule's common period: cycles after k until the next cycle with a frame due (0: the
+    next cycle), ``min((at - k - 1) % every)`` over the ``(every, offset)`` pairs, which depends on k only through
+    k mod every; None if the common period is too long to tabulate."""
+    span = math.lcm(*(every for every, _ in schedule))
+    if span > 100_000:
+        return None
+    return tuple(min((at - k - 1) % every for every, at in schedule) for k in range(span))
 
 
 class CommandFirstCycle:

@@ -189,10 +189,12 @@ class GuardedReceiver:
                         self.implausible += 1
                         return self._reject(_OUT_OF_RANGE)
                     self._last_values[fid] = res
-                tracker.lost += d - 1
+                if d != 1:
+                    tracker.lost += d - 1
                 tracker.last = counter
-                tracker.chain_last = None
-                tracker.chain_len = 0
+                if tracker.chain_len:  # 0 exactly when chain_last is None (accept, reject and reset keep it so)
+                    tracker.chain_last = None
+                    tracker.chain_len = 0
                 tracker.accepted += 1
                 self.accepted += 1
                 return res

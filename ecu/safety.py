@@ -76,7 +76,7 @@ def wheel_speed_plausibility(config: SafetyConfig) -> Callable[[Sequence[float],
     w_step, v_step = config.max_wheel_step_radps, config.max_speed_step_mps
 
     def plausible(prev: Sequence[float], new: Sequence[float], periods: int) -> bool:
-        return bool(abs(new[0] - prev[0]) <= w_step * periods and abs(new[1] - prev[1]) <= v_step * periods)
+        return abs(new[0] - prev[0]) <= w_step * periods and abs(new[1] - prev[1]) <= v_step * periods
 
     return plausible
 

@@ -97,6 +97,7 @@ class DiagNode:
         self._lateness_max_ns = 0
         self._prev_accepted = self._prev_invalid = self._prev_overruns = 0
         self._prev_rc = [0] * (max(_R) + 1)
+        self._prev_rejected = 0  # receiver.rejected when _prev_rc was last brought up to date
         self.resets = 0
         self.handled = 0
         self._handler = self._handle  # bound once: end_cycle hands it to the link every cycle
@@ -172,20 +173,26 @@ class DiagNode:
         states = self._dtc_states
         if states is not None:  # the four-channel ECU's per-sensor monitors, reported when their result changes
             now_states = states()
-            if now_states != self._prev_states:
+            if now_states is not self._prev_states and now_states != self._prev_states:
                 for name, failed in now_states:
                     self.dtc.report(name, dtcmod.FAILED if failed else dtcmod.PASSED, self.snapshot_values)
                 self._prev_states = now_states
-        rc = app.receiver.reject_counts
+        receiver = app.receiver
+        rc = receiver.reject_counts
         prev = self._prev_rc
-        accepted = app.receiver.accepted
+        accepted = receiver.accepted
+        rejected = receiver.rejected
         invalid = app.sensor_invalid
         # The common cycle: nothing failed, and every monitored DTC has passed already, so that each report
-        # below would be a PASSED that changes nothing (dtc.DtcMemory.passed_is_noop): skip them.
+        # below would be a PASSED that changes nothing (dtc.DtcMemory.passed_is_noop): skip them. The counts
+        # only grow and ``rejected`` is their sum, so an unchanged total means unchanged monitored counts.
         if (invalid == self._prev_invalid and app.overruns == self._prev_overruns and not app.supervisor.failsafe
-                and rc[_CRC] == prev[_CRC] and rc[_REP] == prev[_REP] and rc[_SKIP] == prev[_SKIP]
-                and rc[_OOR] == prev[_OOR] and rc[_NF] == prev[_NF] and self.dtc.passed_is_noop(self._monitored)):
+                and (rejected == self._prev_rejected or (
+                    rc[_CRC] == prev[_CRC] and rc[_REP] == prev[_REP] and rc[_SKIP] == prev[_SKIP]
+                    and rc[_OOR] == prev[_OOR] and rc[_NF] == prev[_NF]))
+                and self.dtc.passed_is_noop(self._monitored)):
             self._prev_accepted = accepted
+            self._prev_rejected = rejected
             return
         # Otherwise (a monitor failed, or one recovers: the cycles after an overrun or a rejected frame while its
         # DTC debounces back), each monitor reports; a PASSED on a record that has passed changes nothing and is
@@ -223,6 +230,7 @@ class DiagNode:
         self._prev_accepted = accepted
         self._prev_invalid = invalid
         prev[_CRC], prev[_REP], prev[_SKIP], prev[_OOR], prev[_NF] = rc[_CRC], rc[_REP], rc[_SKIP], rc[_OOR], rc[_NF]
+        self._prev_rejected = rejected
 
     # ------------------------------------------------------------------ EcuPort (what the server asks)
     def snapshot_values(self) -> dict[int, float]:

@@ -128,7 +128,20 @@ class VehicleNode4W(VehicleNode):
         if k % self._inertial_every == 0:
             ine = self._encode_inertial((veh.accel_x_mps2, veh.accel_y_mps2, veh.yaw_rate_radps, ivalid[0],
                                          (k // self._inertial_every) & 0x0F))
-        path = self.links.sensor if self.links is not None else None
+        links = self.links
+        if links is None and self.injector is None:  # _wire_unit, inlined (a perfect link, no copies)
+            if seq < self._cap:
+                self._wire_ns[seq] = self._clock()
+            if seq > self._last_wired:
+                self._last_wired = seq
+            send = self.bus.send
+            send(front)
+            st.sent_wheel += 1
+            send(rear)
+            if ine is not None:
+                send(ine)
+            return 1
+        path = links.sensor if links is not None else None
         if path is None:
             self._wire_unit(front, rear, ine, seq)
             return 1

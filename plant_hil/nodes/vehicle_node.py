@@ -180,7 +180,19 @@ class VehicleNode:
             self._produced_ns[seq] = self._clock()
             self._k_produced[seq] = self.veh.k
             self._payload[seq] = _from_bytes(msg.data, "little", signed=True)
-        path = self.links.sensor if self.links is not None else None
+        links = self.links
+        if links is None:  # _wire, inlined (the common case: a perfect link)
+            if seq < self._cap:
+                self._wire_ns[seq] = self._clock()
+            if seq > self._last_wired:
+                self._last_wired = seq
+            self.bus.send(msg)
+            st.sent_wheel += 1
+            if self.injector is not None:
+                for bad in self._inject(msg):
+                    self.bus.send(bad)
+            return 1
+        path = links.sensor
         if path is None:
             self._wire(msg, seq)
             return 1
@@ -325,12 +337,13 @@ class VehicleNode:
         veh = self.veh
         cmd = self.cmd
         stale = veh.k * veh.period_s - self.cmd_time_s > self.command_timeout_s + 1e-12  # veh.time_s
-        if cmd is None or stale or int(cmd.ecu_mode) == FAILSAFE:
+        mode = int(cmd.ecu_mode) if cmd is not None else 0
+        if cmd is None or stale or mode == FAILSAFE:
             fb = True
             torque, abs_active, mode = veh.brake_demand_nm, False, FAILSAFE if cmd is not None else 0
         else:
             fb = False
-            abs_active, mode = cmd.abs_active, int(cmd.ecu_mode)
+            abs_active = cmd.abs_active
             # An ECU that is not modulating leaves the driver's pressure through (open inlet valves): passive
             # or still waiting for its first sensor frame, the wheel gets the driver's demand.
             torque = cmd.brake_torque_cmd_nm if abs_active else veh.brake_demand_nm

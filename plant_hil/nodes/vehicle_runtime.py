@@ -35,14 +35,15 @@ def run_lockstep(node: VehicleNode, stop: Callable[[], bool]) -> str:
     period_ns = node.period_ns
     links = node.links  # fixed for the run (setup_links above)
     send_wheel, answer, apply = node.send_wheel, node.answer, node.apply_period
+    injector = node.injector  # fixed for the run
     while not veh.finished:
         if stop():
             return "stopped"
         node.sim_now_ns = veh.k * period_ns
         if links is not None:
             node.release_commands()  # delayed commands due this period
-        if node.injector is not None:
-            for bad in node.injector.babble_due(node.sim_now_ns * 1e-9):  # babble on simulated time
+        if injector is not None:
+            for bad in injector.babble_due(node.sim_now_ns * 1e-9):  # babble on simulated time
                 send(bad)
                 if bad.arbitration_id == brake_id:
                     node.answer(bad, inject=False)  # our own receiver hears it too

@@ -58,6 +58,7 @@ class LockstepBus(can.BusABC):
         self.frames_to_ecu = self.frames_to_vehicle = self.ecu_cycles = 0
         # a build that overrides cycle() alone: its cycle's list, sent when it returns (ecu.app.overrides_cycle_only)
         self._list_cycle = overrides_cycle_only(type(app))
+        self._deliver = self._to_vehicle  # bound once: run_cycle's send, every cycle
         # Nobody but the vehicle is on this link: the ECU's status frames would be built to be dropped here.
         if not self._to_vehicle_ids & _status_ids():
             app.status_frames = False
@@ -77,7 +78,7 @@ class LockstepBus(can.BusABC):
                 for out in self.app.cycle():
                     self._to_vehicle(out)
             else:
-                self.app.run_cycle(self._to_vehicle)  # the command first, as ecu.runtime sends it
+                self.app.run_cycle(self._deliver)  # the command first, as ecu.runtime sends it
 
     def _to_vehicle(self, out: can.Message) -> None:
         """An ECU frame onto the link: queued for the vehicle if its receive filter lets it through."""
