@@ -10,6 +10,7 @@ Contraction into fused multiply-adds is off, so each kernel stays bit-identical 
 with FMA (aarch64).
 """
 
+import glob
 import shutil
 from pathlib import Path
 
@@ -45,7 +46,8 @@ KERNELS = {
 
 
 def _kernel(package, name):
-    return Extension(f"{package}._native.{name}", [f"{package.replace('.', '/')}/_native/{name}.c"],
+    native = f"{package.replace('.', '/')}/_native"
+    return Extension(f"{package}._native.{name}", [f"{native}/{name}.c"], depends=sorted(glob.glob(f"{native}/*.h")),
                      extra_compile_args=_FLAGS, optional=True)
 
 

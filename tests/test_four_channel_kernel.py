@@ -132,3 +132,63 @@ def test_a_state_that_is_not_as_built_is_refused():
         a.update([50.0] * 4, [True] * 4, 10.0, 0.0, 0.0, 0.0)
     with pytest.raises(TypeError):
         a.update([50.0] * 4, [True] * 4, "10", 0.0, 0.0, 0.0, True)
+
+
+class _PythonCalledCore(four_channel.AbsController):
+    """A core whose update a subclass overrides: the compiled logic must call it through Python."""
+
+    calls = 0
+
+    def update(self, wheel_speed_radps: float, vehicle_speed_mps: float, brake_demand_nm: float) -> float:
+        type(self).calls += 1
+        return super().update(wheel_speed_radps, vehicle_speed_mps, brake_demand_nm)
+
+
+class _PythonCalledSeek(four_channel.PeakSeek):
+    """A peak seeking whose methods a subclass overrides: the compiled logic must call them through Python."""
+
+    calls = 0
+
+    def target(self, i: int, active: bool, v_ref: float) -> float:
+        type(self).calls += 1
+        return super().target(i, active, v_ref)
+
+    def end(self) -> None:
+        type(self).calls += 1
+        super().end()
+
+
+@compiled
+@pytest.mark.parametrize("slip_target", ["fixed", "peak"])
+@pytest.mark.parametrize("seek", [False, True])
+def test_cores_called_in_c_and_through_python_give_the_same_floats(slip_target, seek):
+    """The compiled logic calls a compiled core and peak seeking on C values (controller_api.h, peak_seek_api.h) and
+    any other (a subclass's or an instance's own method) through Python: the same floats either way, and the
+    overrides are called."""
+    cfg, ctrl = FourChannelConfig(peak_seek=seek), ControllerConfig(slip_target=slip_target)
+    direct, by_class, by_instance = (FourChannelAbs(cfg, ctrl) for _ in range(3))
+    by_class.cores = [_PythonCalledCore(ctrl, multiple_models=True) for _ in range(4)]
+    by_class.seek = _PythonCalledSeek(cfg, ctrl)
+    by_class.reset()
+    wrapped = [0]
+    for core in by_instance.cores:
+        def update(w: float, v: float, d: float, _bound=core.update) -> float:
+            wrapped[0] += 1
+            return _bound(w, v, d)
+        core.update = update
+    _PythonCalledCore.calls = _PythonCalledSeek.calls = 0
+    r = cfg.car.wheel_radius_m
+    rng = np.random.default_rng(7)
+    v, engaged = 30.0, 0
+    for k in range(600):
+        slip = [0.02 + 0.2 * rng.random() if k > 100 else 0.0 for _ in range(4)]
+        w = [v * (1.0 - s) / r for s in slip]
+        out = [repr(a.update(w, [True] * 4, 80.0 if k > 100 else 0.0, -7.0 if k > 100 else 0.0, 0.0, 0.0, True))
+               for a in (direct, by_class, by_instance)]
+        assert out[0] == out[1] == out[2], k
+        assert _state(direct) == _state(by_class) == _state(by_instance), k
+        v = max(v - (0.07 if k > 100 else 0.0), 2.0)
+        engaged += any(direct.abs_active)
+    assert _PythonCalledCore.calls > 0 and wrapped[0] > 0
+    assert (_PythonCalledSeek.calls > 0) == seek
+    assert engaged > 0  # the cores regulated: their commands, not only the driver's, were compared

@@ -20,6 +20,8 @@
 #include <math.h>
 #include <string.h>
 
+#include "controller_api.h"
+
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
 #endif
@@ -357,51 +359,38 @@ static int switching_one_shape(Controller *self, PyObject *est, int adapting, do
 }
 
 /* update(wheel_speed_radps, vehicle_speed_mps, brake_demand_nm) -> torque command, N m */
-static PyObject *ctrl_update(Controller *self, PyObject *const *args, Py_ssize_t nargs)
+/* The one-shape update on doubles (ctrl_update without its argument parsing): 0 with the command in *u_out, or
+ * -1 with an exception set. */
+static int ctrl_step(Controller *self, double w, double v, double demand, double *u_out)
 {
-    if (nargs != 3) {
-        PyErr_Format(PyExc_TypeError, "update() takes 3 arguments (wheel_speed_radps, vehicle_speed_mps, "
-                     "brake_demand_nm), got %zd", nargs);
-        return NULL;
-    }
-    if (self->peak) {  /* several regressor shapes: the Python update */
-        PyObject *call[4] = {(PyObject *)self, args[0], args[1], args[2]};
-        return PyObject_VectorcallMethod(s_reference_update, call, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-    }
-    double in[3];
-    for (int i = 0; i < 3; i++) {
-        in[i] = PyFloat_AsDouble(args[i]);
-        if (in[i] == -1.0 && PyErr_Occurred())
-            return NULL;
-    }
     if (check_state(self) < 0)
-        return NULL;
-    const double w = in[0], v = in[1], demand = in[2];
+        return -1;
     PyObject *est = (self->estimator != NULL && self->estimator != Py_None) ? self->estimator : NULL;
     if (!(w - w == 0.0 && v - v == 0.0 && demand - demand == 0.0)) {
         self->rejected_inputs += 1;
         if (est != NULL) {  /* sample_gap() */
             PyObject *res = call_est(self, s_gap);
             if (res == NULL)
-                return NULL;
+                return -1;
             Py_DECREF(res);
         }
         double u = self->torque_cmd_nm;
         if (demand == demand && u > demand)
             u = demand > 0.0 ? demand : 0.0;
-        return PyFloat_FromDouble(u);
+        *u_out = u;
+        return 0;
     }
     const double r = self->r;
     const double v_den = v > self->v_floor ? v : self->v_floor;
     if (v_den == 0.0) {
         zero_division();
-        return NULL;
+        return -1;
     }
     const double slip = (v - w * r) / v_den;
     self->slip = slip;
     double t_est;
     if (actuator_model(self, &t_est) < 0)
-        return NULL;
+        return -1;
     self->torque_est_nm = t_est;
     double limit = demand < self->torque_max ? demand : self->torque_max;
     if (limit < 0.0)
@@ -411,27 +400,27 @@ static PyObject *ctrl_update(Controller *self, PyObject *const *args, Py_ssize_t
     const double jw = self->j;
     if (jw * v_den == 0.0) {
         zero_division();
-        return NULL;
+        return -1;
     }
     const double b = r / (jw * v_den);  /* input_gain */
     double sb, sc, se;
     PyObject *sh = PyTuple_GET_ITEM(self->shapes, 0);
     if (item_double(sh, 0, &sb) < 0 || item_double(sh, 1, &sc) < 0 || item_double(sh, 2, &se) < 0)
-        return NULL;
+        return -1;
     const double bl = sb * slip;  /* mf_shape */
     const double ang = sc * atan(bl - se * (bl - atan(bl)));
     if (isinf(ang)) {
         PyErr_SetString(PyExc_ValueError, "math domain error");
-        return NULL;
+        return -1;
     }
     const double g = sin(ang);
     if (self->m == 0.0 || jw == 0.0) {
         zero_division();
-        return NULL;
+        return -1;
     }
     double phi = -(self->fz / v_den) * ((1.0 - slip) / self->m + r * r / jw) * g;  /* regressor */
     if (set_list_item(self->phis, 0, phi) < 0)
-        return NULL;
+        return -1;
     self->phi = phi;
     if (est != NULL) {
         PyObject *a[5] = {est, PyFloat_FromDouble(slip), PyFloat_FromDouble(phi), PyFloat_FromDouble(b * t_est),
@@ -442,7 +431,7 @@ static PyObject *ctrl_update(Controller *self, PyObject *const *args, Py_ssize_t
         for (int i = 1; i < 5; i++)
             Py_XDECREF(a[i]);
         if (res == NULL)
-            return NULL;
+            return -1;
         Py_DECREF(res);
     }
     if (v < self->v_min || limit <= 0.0) {
@@ -451,13 +440,14 @@ static PyObject *ctrl_update(Controller *self, PyObject *const *args, Py_ssize_t
         self->error = 0.0;
         self->u_a = self->u_s = 0.0;
         self->torque_cmd_nm = limit;
-        return PyFloat_FromDouble(limit);
+        *u_out = limit;
+        return 0;
     }
     set_mode(self, self->mode_active);
     const int adapting = v >= self->v_adapt;
     if (est != NULL) {
         if (switching_one_shape(self, est, adapting, self->slip_target - slip) < 0)
-            return NULL;
+            return -1;
         phi = self->phi;
     }
     const double e = self->slip_target - slip;
@@ -466,7 +456,7 @@ static PyObject *ctrl_update(Controller *self, PyObject *const *args, Py_ssize_t
     self->mu_hat = theta;
     if (b == 0.0) {
         zero_division();
-        return NULL;
+        return -1;
     }
     const double u_a = (-phi * theta + self->l1 * e) / b;  /* adaptive_control */
     double u_s = 0.0;  /* supervisory_control */
@@ -502,6 +492,31 @@ static PyObject *ctrl_update(Controller *self, PyObject *const *args, Py_ssize_t
             th = self->tmin;
         self->theta_hat = th;
     }
+    *u_out = u;
+    return 0;
+}
+
+
+static PyObject *ctrl_update(Controller *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 3) {
+        PyErr_Format(PyExc_TypeError, "update() takes 3 arguments (wheel_speed_radps, vehicle_speed_mps, "
+                     "brake_demand_nm), got %zd", nargs);
+        return NULL;
+    }
+    if (self->peak) {  /* several regressor shapes: the Python update */
+        PyObject *call[4] = {(PyObject *)self, args[0], args[1], args[2]};
+        return PyObject_VectorcallMethod(s_reference_update, call, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    }
+    double in[3];
+    for (int i = 0; i < 3; i++) {
+        in[i] = PyFloat_AsDouble(args[i]);
+        if (in[i] == -1.0 && PyErr_Occurred())
+            return NULL;
+    }
+    double u;
+    if (ctrl_step(self, in[0], in[1], in[2], &u) < 0)
+        return NULL;
     return PyFloat_FromDouble(u);
 }
 
@@ -603,6 +618,46 @@ static PyTypeObject ControllerType = {
     .tp_members = ctrl_members,
 };
 
+/* ------------------------------------------------------------------ the C API (controller_api.h) */
+
+static int api_update(PyObject *obj, double w, double v, double demand, double *u_out)
+{
+    Controller *self = (Controller *)obj;
+    if (!self->peak)
+        return ctrl_step(self, w, v, demand, u_out);
+    /* several regressor shapes: the Python update, as ctrl_update calls it */
+    PyObject *a1 = PyFloat_FromDouble(w), *a2 = PyFloat_FromDouble(v), *a3 = PyFloat_FromDouble(demand);
+    PyObject *res = NULL;
+    if (a1 != NULL && a2 != NULL && a3 != NULL) {
+        PyObject *call[4] = {obj, a1, a2, a3};
+        res = PyObject_VectorcallMethod(s_reference_update, call, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+    }
+    Py_XDECREF(a1);
+    Py_XDECREF(a2);
+    Py_XDECREF(a3);
+    if (res == NULL)
+        return -1;
+    *u_out = PyFloat_AsDouble(res);
+    Py_DECREF(res);
+    return (*u_out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static void api_outputs(PyObject *obj, double *slip, double *mu_hat, int *active_model, int *switched_to)
+{
+    Controller *self = (Controller *)obj;
+    *slip = self->slip;
+    *mu_hat = self->mu_hat;
+    *active_model = self->active_model;
+    *switched_to = self->switched_to;
+}
+
+static void api_set_slip_target(PyObject *obj, double slip_target)
+{
+    ((Controller *)obj)->slip_target = slip_target;
+}
+
+static ControllerApi controller_api = {&ControllerType, api_update, api_outputs, api_set_slip_target};
+
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "ecu.core._native.controller_kernel",
@@ -628,6 +683,12 @@ PyMODINIT_FUNC PyInit_controller_kernel(void)
     Py_INCREF(&ControllerType);
     if (PyModule_AddObject(mod, "AbsControllerCore", (PyObject *)&ControllerType) < 0) {
         Py_DECREF(&ControllerType);
+        Py_DECREF(mod);
+        return NULL;
+    }
+    PyObject *cap = PyCapsule_New(&controller_api, CONTROLLER_API_CAPSULE, NULL);
+    if (cap == NULL || PyModule_AddObject(mod, "_C_API", cap) < 0) {
+        Py_XDECREF(cap);
         Py_DECREF(mod);
         return NULL;
     }

@@ -18,6 +18,9 @@
 #include <structmember.h>
 #include <string.h>
 
+#include "controller_api.h"
+#include "peak_seek_api.h"
+
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
 #endif
@@ -228,6 +231,104 @@ static PyObject *call0(PyObject *obj, PyObject *name)
 {
     PyObject *args[1] = {obj};
     return PyObject_VectorcallMethod(name, args, 1 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+}
+
+/* The compiled controller's C API, when its module is built: a core that is an AbsControllerCore whose update and
+ * outputs are the compiled ones (no subclass or instance overrides them) is called on doubles and read from its
+ * struct; any other core through its Python methods and attributes. Both give the same values. */
+static const ControllerApi *ctrl_api;
+#define N_CORE_NAMES 6
+static PyObject *core_names[N_CORE_NAMES], *core_descrs[N_CORE_NAMES];
+
+static void load_controller_api(void)
+{
+    ctrl_api = (const ControllerApi *)PyCapsule_Import(CONTROLLER_API_CAPSULE, 0);
+    if (ctrl_api == NULL) {
+        PyErr_Clear();
+        return;
+    }
+    for (int k = 0; k < N_CORE_NAMES; k++) {
+        core_descrs[k] = PyDict_GetItemWithError(ctrl_api->type->tp_dict, core_names[k]);
+        if (core_descrs[k] == NULL) {
+            PyErr_Clear();
+            ctrl_api = NULL;
+            return;
+        }
+        Py_INCREF(core_descrs[k]);
+    }
+}
+
+static int compiled_core(PyObject *core)  /* 1: the C API applies; 0: call it through Python; -1: error */
+{
+    if (ctrl_api == NULL || !PyObject_TypeCheck(core, ctrl_api->type))
+        return 0;
+    PyTypeObject *t = Py_TYPE(core);
+    for (int k = 0; k < N_CORE_NAMES; k++)
+        if (_PyType_Lookup(t, core_names[k]) != core_descrs[k])
+            return 0;
+    PyObject **dict = _PyObject_GetDictPtr(core);
+    if (dict != NULL && *dict != NULL) {  /* an instance attribute named update hides the method */
+        PyObject *o = PyDict_GetItemWithError(*dict, core_names[0]);
+        if (o != NULL)
+            return 0;
+        if (PyErr_Occurred())
+            return -1;
+    }
+    return 1;
+}
+
+/* The same for the peak seeking: a PeakSeekCore whose methods and flags no subclass or instance overrides. */
+static const PeakSeekApi *seek_api;
+#define N_SEEK_NAMES 6
+static PyObject *seek_names[N_SEEK_NAMES], *seek_descrs[N_SEEK_NAMES];
+
+static void load_seek_api(void)
+{
+    seek_api = (const PeakSeekApi *)PyCapsule_Import(PEAK_SEEK_API_CAPSULE, 0);
+    if (seek_api == NULL) {
+        PyErr_Clear();
+        return;
+    }
+    for (int k = 0; k < N_SEEK_NAMES; k++) {
+        seek_descrs[k] = PyDict_GetItemWithError(seek_api->type->tp_dict, seek_names[k]);
+        if (seek_descrs[k] == NULL) {
+            PyErr_Clear();
+            seek_api = NULL;
+            return;
+        }
+        Py_INCREF(seek_descrs[k]);
+    }
+}
+
+static int compiled_seek(PyObject *pk)  /* 1: the C API applies; 0: call it through Python; -1: error */
+{
+    if (seek_api == NULL || !PyObject_TypeCheck(pk, seek_api->type))
+        return 0;
+    PyTypeObject *t = Py_TYPE(pk);
+    for (int k = 0; k < N_SEEK_NAMES; k++)
+        if (_PyType_Lookup(t, seek_names[k]) != seek_descrs[k])
+            return 0;
+    PyObject **dict = _PyObject_GetDictPtr(pk);
+    if (dict != NULL && *dict != NULL)  /* an instance attribute named like a method hides it */
+        for (int k = 0; k < 4; k++) {
+            if (PyDict_GetItemWithError(*dict, seek_names[k]) != NULL)
+                return 0;
+            if (PyErr_Occurred())
+                return -1;
+        }
+    return 1;
+}
+
+static int seek_flag(PyObject *pk, int fast, int which)  /* pk.enabled (0) or pk.on (1): 0/1, or -1 */
+{
+    if (fast)
+        return seek_api->flag(pk, which);
+    PyObject *o = PyObject_GetAttr(pk, which ? s_on : s_enabled);
+    if (o == NULL)
+        return -1;
+    int t = PyObject_IsTrue(o);
+    Py_DECREF(o);
+    return t;
 }
 
 /* what one period works on: the lists' items */
@@ -525,17 +626,17 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
     }
     self->prev_anchor = (int)aw;
     const double on_slip = th[0], on_decel = th[1], on_decel_slip = th[2], off_slip = th[3], off_accel = th[4];
-    int seek;
-    {
-        PyObject *en = PyObject_GetAttr(pk, s_enabled);
-        if (en == NULL)
+    const int fast_seek = compiled_seek(pk);
+    if (fast_seek < 0)
+        goto done;
+    int seek = seek_flag(pk, fast_seek, 0);
+    if (seek < 0)
+        goto done;
+    if (seek && fast_seek) {
+        if (seek_api->begin(pk, self->cycle, braking, P.active[0] || P.active[1], P.mu[0], P.mu[1], inertial_ok) < 0
+                || (seek = seek_api->flag(pk, 1)) < 0)
             goto done;
-        seek = PyObject_IsTrue(en);
-        Py_DECREF(en);
-        if (seek < 0)
-            goto done;
-    }
-    if (seek) {
+    } else if (seek) {
         PyObject *cyc = PyLong_FromLong(self->cycle);
         if (cyc == NULL)
             goto done;
@@ -549,12 +650,7 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
         if (r1 == NULL)
             goto done;
         Py_DECREF(r1);
-        PyObject *on = PyObject_GetAttr(pk, s_on);
-        if (on == NULL)
-            goto done;
-        seek = PyObject_IsTrue(on);
-        Py_DECREF(on);
-        if (seek < 0)
+        if ((seek = seek_flag(pk, 0, 1)) < 0)
             goto done;
     }
     const double fz_nom = self->fz_nom, core_r = self->core_r, held_margin = self->held_margin;
@@ -577,14 +673,18 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
             continue;
         double s = fz / fz_nom;
         PyObject *core = PyList_GET_ITEM(self->cores, i);
-        PyObject *en = PyObject_GetAttr(pk, s_enabled);
-        if (en == NULL)
+        const int fast = compiled_core(core);
+        if (fast < 0)
             goto done;
-        int enabled = PyObject_IsTrue(en);
-        Py_DECREF(en);
+        const int enabled = seek_flag(pk, fast_seek, 0);
         if (enabled < 0)
             goto done;
-        if (enabled) {
+        if (enabled && fast_seek && fast) {
+            double t;
+            if (seek_api->target(pk, i, P.active[i], v_ref, &t) < 0)
+                goto done;
+            ctrl_api->set_slip_target(core, t);
+        } else if (enabled) {
             PyObject *idx = PyLong_FromLong(i);
             if (idx == NULL)
                 goto done;
@@ -593,7 +693,15 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
             Py_DECREF(idx);
             if (target == NULL)
                 goto done;
-            int rc = PyObject_SetAttr(core, s_slip_target, target);
+            int rc;
+            if (fast) {
+                double t;
+                rc = as_double(target, &t);
+                if (rc == 0)
+                    ctrl_api->set_slip_target(core, t);
+            } else {
+                rc = PyObject_SetAttr(core, s_slip_target, target);
+            }
             Py_DECREF(target);
             if (rc < 0)
                 goto done;
@@ -603,55 +711,78 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
         double vw;
         if (as_double(PyList_GET_ITEM(v_wheel, i), &vw) < 0)
             goto done;
-        PyObject *a1 = PyFloat_FromDouble(vw / core_r), *a3 = PyFloat_FromDouble(demand * g / s);
-        if (a1 == NULL || a3 == NULL) {
-            Py_XDECREF(a1);
-            Py_XDECREF(a3);
-            goto done;
-        }
-        PyObject *uargs[4] = {core, a1, v_ref_o, a3};
-        PyObject *u_o = PyObject_VectorcallMethod(s_update, uargs, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-        Py_DECREF(a1);
-        Py_DECREF(a3);
-        if (u_o == NULL)
-            goto done;
-        double u;
-        int rc = as_double(u_o, &u);
-        Py_DECREF(u_o);
-        if (rc < 0)
-            goto done;
-        double p = u * s / g;
-        P.core_p[i] = p;
-        PyObject *slip_o = PyObject_GetAttr(core, s_slip), *mu_o = PyObject_GetAttr(core, s_mu_hat);
-        PyObject *model_o = PyObject_GetAttr(core, s_active_model), *sw_o = PyObject_GetAttr(core, s_switched_to);
-        if (slip_o == NULL || mu_o == NULL || model_o == NULL || sw_o == NULL || as_double(slip_o, &P.slip[i]) < 0
-                || as_double(mu_o, &P.mu[i]) < 0) {
-            Py_XDECREF(slip_o);
-            Py_XDECREF(mu_o);
-            Py_XDECREF(model_o);
-            Py_XDECREF(sw_o);
-            goto done;
-        }
-        double slip = P.slip[i];
-        list_set(L[L_SLIP], i, slip_o);
-        list_set(L[L_MU], i, mu_o);
-        list_set(L[L_MODEL], i, model_o);
-        int switched = PyObject_IsTrue(sw_o);
-        if (switched < 0) {
-            Py_DECREF(sw_o);
-            goto done;
-        }
-        if (switched) {
-            P.switches[i] += 1;
-            PyObject *ev = Py_BuildValue("(iiO)", self->cycle, i, sw_o);
-            if (ev == NULL || PyList_Append(self->switch_events, ev) < 0) {
-                Py_XDECREF(ev);
+        double u, slip;
+        if (fast) {
+            double mu;
+            int model, switched;
+            if (ctrl_api->update(core, vw / core_r, v_ref, demand * g / s, &u) < 0)
+                goto done;
+            ctrl_api->outputs(core, &slip, &mu, &model, &switched);
+            P.slip[i] = slip;
+            P.mu[i] = mu;
+            if (put_double(L[L_SLIP], i, slip) < 0 || put_double(L[L_MU], i, mu) < 0
+                    || put_long(L[L_MODEL], i, model) < 0)
+                goto done;
+            if (switched) {
+                P.switches[i] += 1;
+                PyObject *ev = Py_BuildValue("(iii)", self->cycle, i, switched);
+                if (ev == NULL || PyList_Append(self->switch_events, ev) < 0) {
+                    Py_XDECREF(ev);
+                    goto done;
+                }
+                Py_DECREF(ev);
+            }
+        } else {
+            PyObject *a1 = PyFloat_FromDouble(vw / core_r), *a3 = PyFloat_FromDouble(demand * g / s);
+            if (a1 == NULL || a3 == NULL) {
+                Py_XDECREF(a1);
+                Py_XDECREF(a3);
+                goto done;
+            }
+            PyObject *uargs[4] = {core, a1, v_ref_o, a3};
+            PyObject *u_o = PyObject_VectorcallMethod(s_update, uargs, 4 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+            Py_DECREF(a1);
+            Py_DECREF(a3);
+            if (u_o == NULL)
+                goto done;
+            int rc = as_double(u_o, &u);
+            Py_DECREF(u_o);
+            if (rc < 0)
+                goto done;
+            PyObject *slip_o = PyObject_GetAttr(core, s_slip), *mu_o = PyObject_GetAttr(core, s_mu_hat);
+            PyObject *model_o = PyObject_GetAttr(core, s_active_model);
+            PyObject *sw_o = PyObject_GetAttr(core, s_switched_to);
+            if (slip_o == NULL || mu_o == NULL || model_o == NULL || sw_o == NULL
+                    || as_double(slip_o, &P.slip[i]) < 0 || as_double(mu_o, &P.mu[i]) < 0) {
+                Py_XDECREF(slip_o);
+                Py_XDECREF(mu_o);
+                Py_XDECREF(model_o);
+                Py_XDECREF(sw_o);
+                goto done;
+            }
+            slip = P.slip[i];
+            list_set(L[L_SLIP], i, slip_o);
+            list_set(L[L_MU], i, mu_o);
+            list_set(L[L_MODEL], i, model_o);
+            int switched = PyObject_IsTrue(sw_o);
+            if (switched < 0) {
                 Py_DECREF(sw_o);
                 goto done;
             }
-            Py_DECREF(ev);
+            if (switched) {
+                P.switches[i] += 1;
+                PyObject *ev = Py_BuildValue("(iiO)", self->cycle, i, sw_o);
+                if (ev == NULL || PyList_Append(self->switch_events, ev) < 0) {
+                    Py_XDECREF(ev);
+                    Py_DECREF(sw_o);
+                    goto done;
+                }
+                Py_DECREF(ev);
+            }
+            Py_DECREF(sw_o);
         }
-        Py_DECREF(sw_o);
+        double p = u * s / g;
+        P.core_p[i] = p;
         double wa;
         if (as_double(PyList_GET_ITEM(w_acc, i), &wa) < 0)
             goto done;
@@ -680,9 +811,16 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
         if (attr_double(ref, s_offset_mps2, &off) < 0)
             goto done;
         double *ld = P.load;
-        PyObject *x1 = PyFloat_FromDouble(0.5 * (P.slip[0] + P.slip[1]));
-        PyObject *x2 = PyFloat_FromDouble(off - self->ax);
-        PyObject *x3 = PyFloat_FromDouble((ld[0] + ld[1]) / (ld[0] + ld[1] + ld[2] + ld[3]));
+        const double sf = 0.5 * (P.slip[0] + P.slip[1]), dc = off - self->ax;
+        const double share = (ld[0] + ld[1]) / (ld[0] + ld[1] + ld[2] + ld[3]);
+        if (fast_seek) {
+            if (seek_api->record(pk, sf, dc, share, v_ref) < 0)
+                goto done;
+            goto recorded;
+        }
+        PyObject *x1 = PyFloat_FromDouble(sf);
+        PyObject *x2 = PyFloat_FromDouble(dc);
+        PyObject *x3 = PyFloat_FromDouble(share);
         if (x1 == NULL || x2 == NULL || x3 == NULL) {
             Py_XDECREF(x1);
             Py_XDECREF(x2);
@@ -698,6 +836,7 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
             goto done;
         Py_DECREF(r2);
     }
+recorded:
     for (int i = 0; i < 4; i++) {
         double hb = P.handback[i];
         if (hb >= 0.0) {
@@ -798,14 +937,13 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
     for (int i = 0; i < 4; i++)
         P.held[i] = (P.active[i] && P.out[i] < P.core_p[i] - 1e-9 && i != aw) ? P.out[i] : NOT_HELD;
     {
-        PyObject *en = PyObject_GetAttr(pk, s_enabled);
-        if (en == NULL)
-            goto done;
-        int enabled = PyObject_IsTrue(en);
-        Py_DECREF(en);
+        const int enabled = seek_flag(pk, fast_seek, 0);
         if (enabled < 0)
             goto done;
-        if (enabled) {
+        if (enabled && fast_seek) {
+            if (seek_api->end(pk) < 0)
+                goto done;
+        } else if (enabled) {
             PyObject *r1 = call0(pk, s_end);
             if (r1 == NULL)
                 goto done;
@@ -872,6 +1010,12 @@ PyMODINIT_FUNC PyInit_four_channel_kernel(void)
     INTERN(s_wheel_accel_mps2, "wheel_accel_mps2"); INTERN(s_anchor_wheel, "anchor_wheel");
     INTERN(s_offset_mps2, "offset_mps2"); INTERN(s_enabled, "enabled"); INTERN(s_on, "on");
     INTERN(s_begin, "begin"); INTERN(s_target, "target"); INTERN(s_record, "record"); INTERN(s_end, "end");
+    INTERN(core_names[0], "update"); INTERN(core_names[1], "slip_target"); INTERN(core_names[2], "slip");
+    INTERN(core_names[3], "mu_hat"); INTERN(core_names[4], "active_model"); INTERN(core_names[5], "switched_to");
+    INTERN(seek_names[0], "begin"); INTERN(seek_names[1], "target"); INTERN(seek_names[2], "record");
+    INTERN(seek_names[3], "end"); INTERN(seek_names[4], "enabled"); INTERN(seek_names[5], "on");
+    load_controller_api();
+    load_seek_api();
     if (PyType_Ready(&AbsType) < 0)
         return NULL;
     PyObject *mod = PyModule_Create(&kernel_module);

@@ -13,6 +13,8 @@
 #include <math.h>
 #include <string.h>
 
+#include "peak_seek_api.h"
+
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
 #endif
@@ -138,6 +140,32 @@ static void unseed(Seek *self)
     self->seed_df = self->seed_sf = self->seed_dmax = self->seed_smax = 0.0;
 }
 
+/* begin on C values (its arguments parsed; mu_hat's first two items m0, m1): 0, or -1 with an exception set */
+static int begin_d(PyObject *obj, long cycle, int braking, int front_active, double m0, double m1, int inertial_ok)
+{
+    Seek *self = (Seek *)obj;
+    if (check_state(self) < 0)
+        return -1;
+    int split = front_active && ((m0 >= self->split_ratio * m1 && m1 <= self->split_low)
+                                 || (m1 >= self->split_ratio * m0 && m0 <= self->split_low));
+    int on = braking && inertial_ok && !split;
+    if (!on) {
+        if (set_targets0(self) < 0)
+            return -1;
+        if (self->on && clear_halves(self) < 0)
+            return -1;
+        unseed(self);
+    }
+    self->on = (char)on;
+    long period = 2L * self->nh;
+    long phase = cycle % period;
+    if (phase < 0)
+        phase += period;  /* Python's modulo */
+    self->phase = (int)phase;
+    self->high = self->phase < self->nh;
+    return 0;
+}
+
 static PyObject *seek_begin(Seek *self, PyObject *const *args, Py_ssize_t nargsf, PyObject *kwnames)
 {
     Py_ssize_t nargs = PyVectorcall_NARGS(nargsf);
@@ -150,8 +178,6 @@ static PyObject *seek_begin(Seek *self, PyObject *const *args, Py_ssize_t nargsf
         PyErr_SetString(PyExc_TypeError, "begin(cycle, braking, front_active, mu_hat, inertial_ok=True)");
         return NULL;
     }
-    if (check_state(self) < 0)
-        return NULL;
     long cycle = PyLong_AsLong(args[0]);
     if (cycle == -1 && PyErr_Occurred())
         return NULL;
@@ -171,26 +197,41 @@ static PyObject *seek_begin(Seek *self, PyObject *const *args, Py_ssize_t nargsf
     int rc = as_double(o0, &m0) < 0 || as_double(o1, &m1) < 0;
     Py_DECREF(o0);
     Py_DECREF(o1);
-    if (rc)
+    if (rc || begin_d((PyObject *)self, cycle, braking, front_active, m0, m1, inertial_ok) < 0)
         return NULL;
-    int split = front_active && ((m0 >= self->split_ratio * m1 && m1 <= self->split_low)
-                                 || (m1 >= self->split_ratio * m0 && m0 <= self->split_low));
-    int on = braking && inertial_ok && !split;
-    if (!on) {
-        if (set_targets0(self) < 0)
-            return NULL;
-        if (self->on && clear_halves(self) < 0)
-            return NULL;
-        unseed(self);
-    }
-    self->on = (char)on;
-    long period = 2L * self->nh;
-    long phase = cycle % period;
-    if (phase < 0)
-        phase += period;  /* Python's modulo */
-    self->phase = (int)phase;
-    self->high = self->phase < self->nh;
     Py_RETURN_NONE;
+}
+
+/* target on C values: 0 with the slip target in *out, or -1 with an exception set */
+static int target_d(PyObject *obj, long i, int active, double v_ref, double *out)
+{
+    Seek *self = (Seek *)obj;
+    if (check_state(self) < 0)
+        return -1;
+    if (!self->on) {
+        *out = self->target0;
+        return 0;
+    }
+    if (i < 0 || i > 3) {
+        PyErr_SetString(PyExc_IndexError, "PeakSeek.target: the wheel is 0..3");
+        return -1;
+    }
+    if (i >= 2)
+        put_item(self->targets, i, PyList_GET_ITEM(self->targets, i - 2));
+    double lam;
+    if (get(self->targets, i, &lam) < 0)
+        return -1;
+    if (v_ref < self->v_min) {
+        *out = lam > self->target0 ? lam : self->target0;
+        return 0;
+    }
+    if (active && i < 2 && !self->quiet) {
+        lam = self->high ? lam * (1.0 + self->frac) : lam * (1.0 - self->frac);
+        if (lam > self->hi)
+            lam = self->hi;
+    }
+    *out = lam;
+    return 0;
 }
 
 static PyObject *seek_target(Seek *self, PyObject *const *args, Py_ssize_t nargs)
@@ -211,39 +252,21 @@ static PyObject *seek_target(Seek *self, PyObject *const *args, Py_ssize_t nargs
         return NULL;
     }
     int active = PyObject_IsTrue(args[1]);
-    double v_ref;
-    if (active < 0 || as_double(args[2], &v_ref) < 0)
+    double v_ref, lam;
+    if (active < 0 || as_double(args[2], &v_ref) < 0 || target_d((PyObject *)self, i, active, v_ref, &lam) < 0)
         return NULL;
-    if (i >= 2)
-        put_item(self->targets, i, PyList_GET_ITEM(self->targets, i - 2));
-    double lam;
-    if (get(self->targets, i, &lam) < 0)
-        return NULL;
-    if (v_ref < self->v_min)
-        return PyFloat_FromDouble(lam > self->target0 ? lam : self->target0);
-    if (active && i < 2 && !self->quiet) {
-        lam = self->high ? lam * (1.0 + self->frac) : lam * (1.0 - self->frac);
-        if (lam > self->hi)
-            lam = self->hi;
-    }
     return PyFloat_FromDouble(lam);
 }
 
-static PyObject *seek_record(Seek *self, PyObject *const *args, Py_ssize_t nargs)
+/* record on C values: 0, or -1 with an exception set */
+static int record_d(PyObject *obj, double slip, double decel, double share, double v_ref)
 {
-    if (nargs != 4) {
-        PyErr_SetString(PyExc_TypeError, "record(slip_front, decel_mps2, front_share, v_ref) takes 4 arguments");
-        return NULL;
-    }
-    double slip, decel, share, v_ref;
-    if (as_double(args[0], &slip) < 0 || as_double(args[1], &decel) < 0 || as_double(args[2], &share) < 0
-            || as_double(args[3], &v_ref) < 0)
-        return NULL;
+    Seek *self = (Seek *)obj;
     if (v_ref < self->v_min)
-        Py_RETURN_NONE;
+        return 0;
     if (!self->seeded) {
         if (check_state(self) < 0)
-            return NULL;
+            return -1;
         self->entered += 1;
         self->seed_d += decel;
         if (self->entered == 1) {
@@ -268,17 +291,31 @@ static PyObject *seek_record(Seek *self, PyObject *const *args, Py_ssize_t nargs
             }
             lam = lam < self->lo ? self->lo : (lam > self->top ? self->top : lam);
             if (put(self->targets, 0, lam) < 0 || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
-                return NULL;
+                return -1;
             self->seeded = 1;
             if (clear_halves(self) < 0)
-                return NULL;
+                return -1;
         }
-        Py_RETURN_NONE;
+        return 0;
     }
     self->n += 1.0;
     self->s += slip;
     self->d += decel;
     self->share += share;
+    return 0;
+}
+
+
+static PyObject *seek_record(Seek *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "record(slip_front, decel_mps2, front_share, v_ref) takes 4 arguments");
+        return NULL;
+    }
+    double slip, decel, share, v_ref;
+    if (as_double(args[0], &slip) < 0 || as_double(args[1], &decel) < 0 || as_double(args[2], &share) < 0
+            || as_double(args[3], &v_ref) < 0 || record_d((PyObject *)self, slip, decel, share, v_ref) < 0)
+        return NULL;
     Py_RETURN_NONE;
 }
 
@@ -344,19 +381,33 @@ static int step_targets(Seek *self)
     return 0;
 }
 
-static PyObject *seek_end(Seek *self, PyObject *Py_UNUSED(ignored))
+/* end: 0, or -1 with an exception set */
+static int end_d(PyObject *obj)
 {
+    Seek *self = (Seek *)obj;
     if (check_state(self) < 0)
-        return NULL;
+        return -1;
     if (!self->on)
-        Py_RETURN_NONE;
+        return 0;
     if (self->phase == self->nh - 1 || self->phase == 2 * self->nh - 1) {
         if (push_half(self) < 0)
-            return NULL;
+            return -1;
         if (self->phase == 2 * self->nh - 1 && step_targets(self) < 0)
-            return NULL;
+            return -1;
     }
+    return 0;
+}
+
+static PyObject *seek_end(Seek *self, PyObject *Py_UNUSED(ignored))
+{
+    if (end_d((PyObject *)self) < 0)
+        return NULL;
     Py_RETURN_NONE;
+}
+
+static int flags_d(PyObject *obj, int which)
+{
+    return which ? ((Seek *)obj)->on : ((Seek *)obj)->enabled;
 }
 
 static PyMethodDef seek_methods[] = {
@@ -384,6 +435,8 @@ static PyTypeObject SeekType = {
     .tp_members = seek_members,
 };
 
+static PeakSeekApi peak_seek_api = {&SeekType, begin_d, target_d, record_d, end_d, flags_d};
+
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "ecu.core._native.peak_seek_kernel",
@@ -402,6 +455,12 @@ PyMODINIT_FUNC PyInit_peak_seek_kernel(void)
     Py_INCREF(&SeekType);
     if (PyModule_AddObject(mod, "PeakSeekCore", (PyObject *)&SeekType) < 0) {
         Py_DECREF(&SeekType);
+        Py_DECREF(mod);
+        return NULL;
+    }
+    PyObject *cap = PyCapsule_New(&peak_seek_api, PEAK_SEEK_API_CAPSULE, NULL);
+    if (cap == NULL || PyModule_AddObject(mod, "_C_API", cap) < 0) {
+        Py_XDECREF(cap);
         Py_DECREF(mod);
         return NULL;
     }
