@@ -158,17 +158,29 @@ class _PythonCalledSeek(four_channel.PeakSeek):
         super().end()
 
 
+class _PythonCalledReference(four_channel.ReferenceSpeed):
+    """A reference speed whose update a subclass overrides: the compiled logic must call it through Python."""
+
+    calls = 0
+
+    def update(self, wheel_speed_radps, wheel_ok, accel_x_mps2, accel_y_mps2, inertial_ok, braking, abs_any):
+        type(self).calls += 1
+        return super().update(wheel_speed_radps, wheel_ok, accel_x_mps2, accel_y_mps2, inertial_ok, braking,
+                              abs_any)
+
+
 @compiled
 @pytest.mark.parametrize("slip_target", ["fixed", "peak"])
 @pytest.mark.parametrize("seek", [False, True])
 def test_cores_called_in_c_and_through_python_give_the_same_floats(slip_target, seek):
-    """The compiled logic calls a compiled core and peak seeking on C values (controller_api.h, peak_seek_api.h) and
-    any other (a subclass's or an instance's own method) through Python: the same floats either way, and the
-    overrides are called."""
+    """The compiled logic calls a compiled core, peak seeking and reference speed on C values (controller_api.h,
+    peak_seek_api.h, reference_api.h) and any other (a subclass's or an instance's own method) through Python:
+    the same floats either way, and the overrides are called."""
     cfg, ctrl = FourChannelConfig(peak_seek=seek), ControllerConfig(slip_target=slip_target)
     direct, by_class, by_instance = (FourChannelAbs(cfg, ctrl) for _ in range(3))
     by_class.cores = [_PythonCalledCore(ctrl, multiple_models=True) for _ in range(4)]
     by_class.seek = _PythonCalledSeek(cfg, ctrl)
+    by_class.reference = _PythonCalledReference(cfg)
     by_class.reset()
     wrapped = [0]
     for core in by_instance.cores:
@@ -176,7 +188,7 @@ def test_cores_called_in_c_and_through_python_give_the_same_floats(slip_target, 
             wrapped[0] += 1
             return _bound(w, v, d)
         core.update = update
-    _PythonCalledCore.calls = _PythonCalledSeek.calls = 0
+    _PythonCalledCore.calls = _PythonCalledSeek.calls = _PythonCalledReference.calls = 0
     r = cfg.car.wheel_radius_m
     rng = np.random.default_rng(7)
     v, engaged = 30.0, 0
@@ -189,6 +201,6 @@ def test_cores_called_in_c_and_through_python_give_the_same_floats(slip_target, 
         assert _state(direct) == _state(by_class) == _state(by_instance), k
         v = max(v - (0.07 if k > 100 else 0.0), 2.0)
         engaged += any(direct.abs_active)
-    assert _PythonCalledCore.calls > 0 and wrapped[0] > 0
+    assert _PythonCalledCore.calls > 0 and _PythonCalledReference.calls > 0 and wrapped[0] > 0
     assert (_PythonCalledSeek.calls > 0) == seek
     assert engaged > 0  # the cores regulated: their commands, not only the driver's, were compared

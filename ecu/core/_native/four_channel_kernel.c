@@ -20,6 +20,7 @@
 
 #include "controller_api.h"
 #include "peak_seek_api.h"
+#include "reference_api.h"
 
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
@@ -331,6 +332,47 @@ static int seek_flag(PyObject *pk, int fast, int which)  /* pk.enabled (0) or pk
     return t;
 }
 
+/* The same for the reference speed: a ReferenceSpeedCore whose update and published attributes are its own. */
+static const ReferenceApi *ref_api;
+#define N_REF_NAMES 7
+static PyObject *ref_names[N_REF_NAMES], *ref_descrs[N_REF_NAMES];
+
+static void load_ref_api(void)
+{
+    ref_api = (const ReferenceApi *)PyCapsule_Import(REFERENCE_API_CAPSULE, 0);
+    if (ref_api == NULL) {
+        PyErr_Clear();
+        return;
+    }
+    for (int k = 0; k < N_REF_NAMES; k++) {
+        ref_descrs[k] = PyDict_GetItemWithError(ref_api->type->tp_dict, ref_names[k]);
+        if (ref_descrs[k] == NULL) {
+            PyErr_Clear();
+            ref_api = NULL;
+            return;
+        }
+        Py_INCREF(ref_descrs[k]);
+    }
+}
+
+static int compiled_ref(PyObject *ref)  /* 1: the C API applies; 0: call it through Python; -1: error */
+{
+    if (ref_api == NULL || !PyObject_TypeCheck(ref, ref_api->type))
+        return 0;
+    PyTypeObject *t = Py_TYPE(ref);
+    for (int k = 0; k < N_REF_NAMES; k++)
+        if (_PyType_Lookup(t, ref_names[k]) != ref_descrs[k])
+            return 0;
+    PyObject **dict = _PyObject_GetDictPtr(ref);
+    if (dict != NULL && *dict != NULL) {  /* an instance attribute named update hides the method */
+        if (PyDict_GetItemWithError(*dict, ref_names[0]) != NULL)
+            return 0;
+        if (PyErr_Occurred())
+            return -1;
+    }
+    return 1;
+}
+
 /* what one period works on: the lists' items */
 typedef struct {
     double out[4], slip[4], load[4], core_p[4], held[4], handback[4], lead[2], gov[2], mu[4];
@@ -510,9 +552,17 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
     const double pedal = (pedal_in == pedal_in && pedal_in > 0.0) ? pedal_in : 0.0;
     const int braking = pedal > self->idle;
     /* 1. sensor supervision */
-    double ref_speed;
-    if (attr_double(ref, s_speed_mps, &ref_speed) < 0)
+    const int fast_ref = compiled_ref(ref);
+    if (fast_ref < 0)
         return NULL;
+    RefState rs;
+    double ref_speed;
+    if (fast_ref) {
+        ref_api->state(ref, &rs);
+        ref_speed = rs.speed_mps;
+    } else if (attr_double(ref, s_speed_mps, &ref_speed) < 0) {
+        return NULL;
+    }
     const int zero_check = !braking && ref_speed > ZERO_REF_MPS;
     for (int i = 0; i < 4; i++) {
         double w = w_in[i];
@@ -537,13 +587,18 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
             && yaw - yaw == 0.0) {
         int n = self->inertial_missing + 1;
         if (n <= self->inertial_timeout_n && !self->inertial_fault) {
-            PyObject *f = PyFloat_FromDouble(ref_speed + 0.5 * (double)n * self->dt * (ax - self->ax));
-            if (f == NULL)
-                return NULL;
-            int rc = PyObject_SetAttr(ref, s_speed_mps, f);
-            Py_DECREF(f);
-            if (rc < 0)
-                return NULL;
+            const double corrected = ref_speed + 0.5 * (double)n * self->dt * (ax - self->ax);
+            if (fast_ref) {
+                ref_api->set_speed(ref, corrected);
+            } else {
+                PyObject *f = PyFloat_FromDouble(corrected);
+                if (f == NULL)
+                    return NULL;
+                int rc = PyObject_SetAttr(ref, s_speed_mps, f);
+                Py_DECREF(f);
+                if (rc < 0)
+                    return NULL;
+            }
         }
         self->inertial_missing = 0;
         self->ax = ax;
@@ -575,35 +630,50 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
         put_bool(L[L_FAULT], i, P.fault[i]);
     }
     const int abs_any = P.active[0] || P.active[1] || P.active[2] || P.active[3];
-    PyObject *ax_o = PyFloat_FromDouble(self->ax), *ay_o = PyFloat_FromDouble(self->ay);
-    if (ax_o == NULL || ay_o == NULL) {
-        Py_XDECREF(ax_o);
-        Py_XDECREF(ay_o);
-        return NULL;
-    }
-    PyObject *rargs[8] = {ref, wheel_speed, L[L_OK], ax_o, ay_o, PyBool_FromLong(inertial_ok),
-                          PyBool_FromLong(braking), PyBool_FromLong(abs_any)};
-    PyObject *v_ref_o = PyObject_VectorcallMethod(s_update, rargs, 8 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
-    Py_DECREF(ax_o);
-    Py_DECREF(ay_o);
-    Py_DECREF(rargs[5]);
-    Py_DECREF(rargs[6]);
-    Py_DECREF(rargs[7]);
-    if (v_ref_o == NULL)
-        return NULL;
-    PyObject *v_wheel = NULL, *w_acc = NULL, *result = NULL;
+    PyObject *v_wheel = NULL, *w_acc = NULL, *result = NULL, *v_ref_o = NULL;
     double v_ref, a;
     long aw;
-    if (as_double(v_ref_o, &v_ref) < 0 || attr_double(ref, s_accel_mps2, &a) < 0
-            || attr_long(ref, s_anchor_wheel, &aw) < 0)
-        goto done;
+    if (fast_ref) {
+        if (ref_api->update(ref, w_in, P.ok, self->ax, self->ay, inertial_ok, braking, abs_any, &v_ref) < 0)
+            return NULL;
+        if ((v_ref_o = PyFloat_FromDouble(v_ref)) == NULL)
+            return NULL;
+        ref_api->state(ref, &rs);
+        a = rs.accel_mps2;
+        aw = rs.anchor_wheel;
+        v_wheel = rs.wheel_speed_mps;
+        w_acc = rs.wheel_accel_mps2;
+        Py_INCREF(v_wheel);
+        Py_INCREF(w_acc);
+    } else {
+        PyObject *ax_o = PyFloat_FromDouble(self->ax), *ay_o = PyFloat_FromDouble(self->ay);
+        if (ax_o == NULL || ay_o == NULL) {
+            Py_XDECREF(ax_o);
+            Py_XDECREF(ay_o);
+            return NULL;
+        }
+        PyObject *rargs[8] = {ref, wheel_speed, L[L_OK], ax_o, ay_o, PyBool_FromLong(inertial_ok),
+                              PyBool_FromLong(braking), PyBool_FromLong(abs_any)};
+        v_ref_o = PyObject_VectorcallMethod(s_update, rargs, 8 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
+        Py_DECREF(ax_o);
+        Py_DECREF(ay_o);
+        Py_DECREF(rargs[5]);
+        Py_DECREF(rargs[6]);
+        Py_DECREF(rargs[7]);
+        if (v_ref_o == NULL)
+            return NULL;
+        if (as_double(v_ref_o, &v_ref) < 0 || attr_double(ref, s_accel_mps2, &a) < 0
+                || attr_long(ref, s_anchor_wheel, &aw) < 0)
+            goto done;
+        if (!(v_wheel = PyObject_GetAttr(ref, s_wheel_speed_mps))
+                || !(w_acc = PyObject_GetAttr(ref, s_wheel_accel_mps2)))
+            goto done;
+    }
     if (a < -self->decel_max)
         a = -self->decel_max;
     else if (a > 0.0)
         a = 0.0;
     const double shift = self->fz_shift * a;
-    if (!(v_wheel = PyObject_GetAttr(ref, s_wheel_speed_mps)) || !(w_acc = PyObject_GetAttr(ref, s_wheel_accel_mps2)))
-        goto done;
     const int regulate = deg <= 1 && braking && v_ref >= self->abs_min_v;
     const long pw = self->prev_anchor;
     if (pw >= 0 && pw != aw) {
@@ -808,8 +878,12 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
     }
     if (seek && P.active[0] && P.active[1] && P.held[0] == NOT_HELD && P.held[1] == NOT_HELD && aw < 0) {
         double off;
-        if (attr_double(ref, s_offset_mps2, &off) < 0)
+        if (fast_ref) {
+            ref_api->state(ref, &rs);
+            off = rs.offset_mps2;
+        } else if (attr_double(ref, s_offset_mps2, &off) < 0) {
             goto done;
+        }
         double *ld = P.load;
         const double sf = 0.5 * (P.slip[0] + P.slip[1]), dc = off - self->ax;
         const double share = (ld[0] + ld[1]) / (ld[0] + ld[1] + ld[2] + ld[3]);
@@ -966,7 +1040,7 @@ recorded:
 done:
     Py_XDECREF(v_wheel);
     Py_XDECREF(w_acc);
-    Py_DECREF(v_ref_o);
+    Py_XDECREF(v_ref_o);
     return result;
 }
 
@@ -1014,7 +1088,11 @@ PyMODINIT_FUNC PyInit_four_channel_kernel(void)
     INTERN(core_names[3], "mu_hat"); INTERN(core_names[4], "active_model"); INTERN(core_names[5], "switched_to");
     INTERN(seek_names[0], "begin"); INTERN(seek_names[1], "target"); INTERN(seek_names[2], "record");
     INTERN(seek_names[3], "end"); INTERN(seek_names[4], "enabled"); INTERN(seek_names[5], "on");
+    INTERN(ref_names[0], "update"); INTERN(ref_names[1], "speed_mps"); INTERN(ref_names[2], "accel_mps2");
+    INTERN(ref_names[3], "offset_mps2"); INTERN(ref_names[4], "anchor_wheel");
+    INTERN(ref_names[5], "wheel_speed_mps"); INTERN(ref_names[6], "wheel_accel_mps2");
     load_controller_api();
+    load_ref_api();
     load_seek_api();
     if (PyType_Ready(&AbsType) < 0)
         return NULL;

@@ -17,6 +17,8 @@
 #include <math.h>
 #include <string.h>
 
+#include "reference_api.h"
+
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
 #endif
@@ -359,39 +361,29 @@ static int store(Ref *self, Period *P)
 
 /* ------------------------------------------------------------------ update */
 
-static PyObject *ref_update(Ref *self, PyObject *const *args, Py_ssize_t nargs)
+static int check_lists(Ref *self)
 {
-    if (nargs != 7) {
-        PyErr_SetString(PyExc_TypeError, "update(wheel_speed_radps, wheel_ok, accel_x_mps2, accel_y_mps2, "
-                        "inertial_ok, braking, abs_any) takes 7 arguments");
-        return NULL;
-    }
     if (!is_list(self->wheel_speed_mps, 4) || !is_list(self->radius_scale, 4) || !is_list(self->spike, 4)
             || !is_list(self->prev, 4) || !is_list(self->spike_run, 4) || !is_list(self->above_run, 4)
             || !is_list(self->prev_v, 4) || !is_list(self->wheel_accel, 4) || !is_list(self->gap_ring, 2)
             || !is_list(self->close_ring, PyList_GET_SIZE(self->gap_ring))) {
         PyErr_SetString(PyExc_RuntimeError, "ReferenceSpeed: its per-wheel lists are not as built");
-        return NULL;
+        return -1;
     }
-    Period P;
-    for (int i = 0; i < 4; i++)
-        if (seq_double(args[0], i, &P.w[i]) < 0 || seq_truth(args[1], i, &P.ok[i]) < 0)
-            return NULL;
-    const double ax = PyFloat_AsDouble(args[2]);
-    if (ax == -1.0 && PyErr_Occurred())
-        return NULL;
-    const double ay = PyFloat_AsDouble(args[3]);
-    if (ay == -1.0 && PyErr_Occurred())
-        return NULL;
-    const int inertial_ok = PyObject_IsTrue(args[4]), braking = PyObject_IsTrue(args[5]);
-    const int abs_any = PyObject_IsTrue(args[6]);
-    if (inertial_ok < 0 || braking < 0 || abs_any < 0)
-        return NULL;
+    return 0;
+}
+
+/* The update on C values (ref_update without its argument parsing; P holds the wheel speeds and wheel_ok):
+ * 0 with the reference speed in *v_out, or -1 with an exception set. */
+static int ref_step(Ref *self, Period *P_in, double ax, double ay, int inertial_ok, int braking, int abs_any,
+                    double *v_out)
+{
+    Period P = *P_in;
     if (load_doubles(self->wheel_speed_mps, P.vw, 4) < 0 || load_doubles(self->radius_scale, P.scale, 4) < 0
             || load_doubles(self->prev, P.prev, 4) < 0 || load_doubles(self->prev_v, P.prev_v, 4) < 0
             || load_doubles(self->wheel_accel, P.wacc, 4) < 0 || load_ints(self->spike_run, P.spike_run) < 0
             || load_ints(self->above_run, P.above) < 0)
-        return NULL;
+        return -1;
     memcpy(P.vw0, P.vw, sizeof P.vw);
     memcpy(P.scale0, P.scale, sizeof P.scale);
     memcpy(P.prev0, P.prev, sizeof P.prev);
@@ -437,8 +429,9 @@ static PyObject *ref_update(Ref *self, PyObject *const *args, Py_ssize_t nargs)
             self->speed_mps = best;
         }
         if (store(self, &P) < 0)
-            return NULL;
-        return PyFloat_FromDouble(self->speed_mps);
+            return -1;
+        *v_out = self->speed_mps;
+        return 0;
     }
     const double v_old = self->speed_mps;
     double v = v_old;
@@ -519,7 +512,7 @@ static PyObject *ref_update(Ref *self, PyObject *const *args, Py_ssize_t nargs)
         self->since_anchor = stable_now ? 0 : self->since_anchor + 1;
         v = anchor(self, &P, v, inertial_ok);
         if (PyErr_Occurred())
-            return NULL;
+            return -1;
     }
     if (v < 0.0)
         v = 0.0;
@@ -531,9 +524,56 @@ static PyObject *ref_update(Ref *self, PyObject *const *args, Py_ssize_t nargs)
         self->a_hold = a > 0.0 ? 0.0 : (a < -DECEL_MAX_MPS2 ? -DECEL_MAX_MPS2 : a);
     }
     if (store(self, &P) < 0)
+        return -1;
+    *v_out = v;
+    return 0;
+}
+
+static PyObject *ref_update(Ref *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 7) {
+        PyErr_SetString(PyExc_TypeError, "update(wheel_speed_radps, wheel_ok, accel_x_mps2, accel_y_mps2, "
+                        "inertial_ok, braking, abs_any) takes 7 arguments");
+        return NULL;
+    }
+    if (check_lists(self) < 0)
+        return NULL;
+    Period P;
+    for (int i = 0; i < 4; i++)
+        if (seq_double(args[0], i, &P.w[i]) < 0 || seq_truth(args[1], i, &P.ok[i]) < 0)
+            return NULL;
+    const double ax = PyFloat_AsDouble(args[2]);
+    if (ax == -1.0 && PyErr_Occurred())
+        return NULL;
+    const double ay = PyFloat_AsDouble(args[3]);
+    if (ay == -1.0 && PyErr_Occurred())
+        return NULL;
+    const int inertial_ok = PyObject_IsTrue(args[4]), braking = PyObject_IsTrue(args[5]);
+    const int abs_any = PyObject_IsTrue(args[6]);
+    if (inertial_ok < 0 || braking < 0 || abs_any < 0)
+        return NULL;
+    double v;
+    if (ref_step(self, &P, ax, ay, inertial_ok, braking, abs_any, &v) < 0)
         return NULL;
     return PyFloat_FromDouble(v);
 }
+
+static PyObject *ref_get_wheel_accel(Ref *self, void *Py_UNUSED(closure))
+{
+    if (self->wheel_accel == NULL) {
+        PyErr_SetString(PyExc_AttributeError, "_wheel_accel");
+        return NULL;
+    }
+    Py_INCREF(self->wheel_accel);
+    return self->wheel_accel;
+}
+
+static PyGetSetDef ref_getset[] = {
+    {"wheel_accel_mps2", (getter)ref_get_wheel_accel, NULL,
+     PyDoc_STR("Filtered circumferential acceleration of each corrected wheel speed (m/s^2): _wheel_accel, as "
+               "PyReferenceSpeed.wheel_accel_mps2."), NULL},
+    {NULL}
+};
 
 static PyMethodDef ref_methods[] = {
     {"update", (PyCFunction)(void (*)(void))ref_update, METH_FASTCALL,
@@ -555,7 +595,42 @@ static PyTypeObject RefType = {
     .tp_clear = (inquiry)ref_clear,
     .tp_methods = ref_methods,
     .tp_members = ref_members,
+    .tp_getset = ref_getset,
 };
+
+/* ------------------------------------------------------------------ the C API (reference_api.h) */
+
+static int api_update(PyObject *obj, const double *w, const int *ok, double ax, double ay, int inertial_ok,
+                      int braking, int abs_any, double *v_out)
+{
+    Ref *self = (Ref *)obj;
+    if (check_lists(self) < 0)
+        return -1;
+    Period P;
+    for (int i = 0; i < 4; i++) {
+        P.w[i] = w[i];
+        P.ok[i] = ok[i];
+    }
+    return ref_step(self, &P, ax, ay, inertial_ok, braking, abs_any, v_out);
+}
+
+static void api_state(PyObject *obj, RefState *out)
+{
+    Ref *self = (Ref *)obj;
+    out->speed_mps = self->speed_mps;
+    out->accel_mps2 = self->accel_mps2;
+    out->offset_mps2 = self->offset_mps2;
+    out->anchor_wheel = self->anchor_wheel;
+    out->wheel_speed_mps = self->wheel_speed_mps;
+    out->wheel_accel_mps2 = self->wheel_accel;
+}
+
+static void api_set_speed(PyObject *obj, double speed_mps)
+{
+    ((Ref *)obj)->speed_mps = speed_mps;
+}
+
+static ReferenceApi reference_api = {&RefType, api_update, api_state, api_set_speed};
 
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
@@ -575,6 +650,12 @@ PyMODINIT_FUNC PyInit_reference_kernel(void)
     Py_INCREF(&RefType);
     if (PyModule_AddObject(mod, "ReferenceSpeedCore", (PyObject *)&RefType) < 0) {
         Py_DECREF(&RefType);
+        Py_DECREF(mod);
+        return NULL;
+    }
+    PyObject *cap = PyCapsule_New(&reference_api, REFERENCE_API_CAPSULE, NULL);
+    if (cap == NULL || PyModule_AddObject(mod, "_C_API", cap) < 0) {
+        Py_XDECREF(cap);
         Py_DECREF(mod);
         return NULL;
     }
