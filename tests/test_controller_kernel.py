@@ -99,6 +99,22 @@ def test_the_compiled_update_is_bit_identical(steps, multiple_models, window, dw
 
 
 @compiled
+@pytest.mark.skipif(ls.ParameterErrorEstimator is ls.PyParameterErrorEstimator, reason="no compiled estimator")
+@settings(max_examples=200, deadline=None)
+@given(steps=st.lists(_sample, min_size=1, max_size=80), window=st.sampled_from([2, 10]),
+       dwell_s=st.sampled_from([0.0, 0.005]))
+def test_the_compiled_estimator_called_in_c_gives_the_same_floats(steps, window, dwell_s):
+    """With the compiled estimator the compiled update calls it on doubles (estimator_api.h), the Python update
+    through its methods and attributes: the same floats."""
+    base = ControllerConfig()
+    cfg = dataclasses.replace(base, window_s=window * base.period_s, switch_dwell_s=dwell_s, excitation_min=1e-12)
+    fast, ref = AbsController(cfg, True), PyAbsController(cfg, True)
+    assert type(fast._estimator) is type(ref._estimator) is ls.ParameterErrorEstimator
+    assert _state(fast) == _state(ref)
+    _drive(fast, ref, steps)
+
+
+@compiled
 def test_a_closed_loop_stop_with_switches_is_bit_identical():
     """Each controller brakes its own quarter car on the paper's road (dry, wet-icy from 1 s to 4 s): the switch,
     clipping and projection paths, compared sample by sample."""

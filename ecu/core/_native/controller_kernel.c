@@ -21,6 +21,7 @@
 #include <string.h>
 
 #include "controller_api.h"
+#include "estimator_api.h"
 
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
@@ -173,6 +174,49 @@ static int check_state(Controller *self)
     return 0;
 }
 
+/* The compiled estimator's C API, when its module is built: an estimator that is a ParameterErrorEstimatorCore
+ * whose update and results no subclass overrides is called on doubles; any other through its Python methods and
+ * attributes. Both give the same values. */
+static const EstimatorApi *est_api;
+#define N_EST_NAMES 6
+static PyObject *est_names[N_EST_NAMES], *est_descrs[N_EST_NAMES];
+
+static void load_estimator_api(void)
+{
+    est_api = (const EstimatorApi *)PyCapsule_Import(ESTIMATOR_API_CAPSULE, 0);
+    if (est_api == NULL) {
+        PyErr_Clear();
+        return;
+    }
+    for (int k = 0; k < N_EST_NAMES; k++) {
+        est_descrs[k] = PyDict_GetItemWithError(est_api->type->tp_dict, est_names[k]);
+        if (est_descrs[k] == NULL) {
+            PyErr_Clear();
+            est_api = NULL;
+            return;
+        }
+        Py_INCREF(est_descrs[k]);
+    }
+}
+
+static int compiled_est(PyObject *est)  /* 1: the C API applies; 0: call it through Python; -1: error */
+{
+    if (est_api == NULL || !PyObject_TypeCheck(est, est_api->type))
+        return 0;
+    PyTypeObject *t = Py_TYPE(est);
+    for (int k = 0; k < N_EST_NAMES; k++)
+        if (_PyType_Lookup(t, est_names[k]) != est_descrs[k])
+            return 0;
+    PyObject **dict = _PyObject_GetDictPtr(est);
+    if (dict != NULL && *dict != NULL) {  /* an instance attribute named update hides the method */
+        if (PyDict_GetItemWithError(*dict, est_names[0]) != NULL)
+            return 0;
+        if (PyErr_Occurred())
+            return -1;
+    }
+    return 1;
+}
+
 static PyObject *call_est(Controller *self, PyObject *name)
 {
     PyObject *args[1] = {self->estimator};
@@ -267,7 +311,7 @@ static int get_double_attr(PyObject *o, PyObject *name, double *out)
 }
 
 /* PyAbsController._switching (probe/dwell bookkeeping, the window test) then _switching_one_shape. */
-static int switching_one_shape(Controller *self, PyObject *est, int adapting, double e)
+static int switching_one_shape(Controller *self, PyObject *est, int fast, int adapting, double e)
 {
     if (self->dwell_left > 0)
         self->dwell_left -= 1;
@@ -283,7 +327,9 @@ static int switching_one_shape(Controller *self, PyObject *est, int adapting, do
         }
     }
     int full = 0;
-    if (adapting) {
+    if (adapting && fast) {
+        full = est_api->window_full(est);
+    } else if (adapting) {
         PyObject *wf = PyObject_GetAttr(est, s_window_full);
         if (wf == NULL)
             return -1;
@@ -297,19 +343,24 @@ static int switching_one_shape(Controller *self, PyObject *est, int adapting, do
         self->ls_trusted = 0;
         return fill_nan(self->v_est);
     }
-    double th, r, bias, exc;
-    PyObject *l1 = est_list_item0(est, s_theta_all, &th);
-    if (l1 == NULL)
-        return -1;
-    Py_DECREF(l1);
-    PyObject *l2 = est_list_item0(est, s_resid_all, &r);
-    if (l2 == NULL)
-        return -1;
-    Py_DECREF(l2);
-    PyObject *l3 = est_list_item0(est, s_bias_all, &bias);
-    if (l3 == NULL)
-        return -1;
-    Py_DECREF(l3);
+    double th, r, bias, exc = 0.0;
+    if (fast) {
+        if (est_api->results(est, &th, &r, &bias, &exc) < 0)
+            return -1;
+    } else {
+        PyObject *l1 = est_list_item0(est, s_theta_all, &th);
+        if (l1 == NULL)
+            return -1;
+        Py_DECREF(l1);
+        PyObject *l2 = est_list_item0(est, s_resid_all, &r);
+        if (l2 == NULL)
+            return -1;
+        Py_DECREF(l2);
+        PyObject *l3 = est_list_item0(est, s_bias_all, &bias);
+        if (l3 == NULL)
+            return -1;
+        Py_DECREF(l3);
+    }
     self->theta_ls = th;
     if (r < 0.0) {  /* math.sqrt of a negative number */
         PyErr_SetString(PyExc_ValueError, "math domain error");
@@ -342,7 +393,7 @@ static int switching_one_shape(Controller *self, PyObject *est, int adapting, do
             best_v = v;
         }
     }
-    if (get_double_attr(est, s_excitation, &exc) < 0)
+    if (!fast && get_double_attr(est, s_excitation, &exc) < 0)
         return -1;
     const int trusted = exc >= self->exc_min && bias <= self->bias_max && self->ls_lo <= th && th <= self->ls_hi
                         && r <= self->spread2_max;
@@ -422,7 +473,13 @@ static int ctrl_step(Controller *self, double w, double v, double demand, double
     if (set_list_item(self->phis, 0, phi) < 0)
         return -1;
     self->phi = phi;
-    if (est != NULL) {
+    const int fast = est != NULL ? compiled_est(est) : 0;
+    if (fast < 0)
+        return -1;
+    if (fast) {
+        if (est_api->update(est, slip, phi, b * t_est, b * self->torque_unc_nm) < 0)
+            return -1;
+    } else if (est != NULL) {
         PyObject *a[5] = {est, PyFloat_FromDouble(slip), PyFloat_FromDouble(phi), PyFloat_FromDouble(b * t_est),
                           PyFloat_FromDouble(b * self->torque_unc_nm)};
         PyObject *res = NULL;
@@ -446,7 +503,7 @@ static int ctrl_step(Controller *self, double w, double v, double demand, double
     set_mode(self, self->mode_active);
     const int adapting = v >= self->v_adapt;
     if (est != NULL) {
-        if (switching_one_shape(self, est, adapting, self->slip_target - slip) < 0)
+        if (switching_one_shape(self, est, fast, adapting, self->slip_target - slip) < 0)
             return -1;
         phi = self->phi;
     }
@@ -675,6 +732,13 @@ PyMODINIT_FUNC PyInit_controller_kernel(void)
             || !(s_excitation = PyUnicode_InternFromString("excitation"))
             || !(s_reference_update = PyUnicode_InternFromString("_reference_update")))
         return NULL;
+    est_names[0] = s_update;
+    est_names[1] = s_window_full;
+    est_names[2] = s_theta_all;
+    est_names[3] = s_resid_all;
+    est_names[4] = s_bias_all;
+    est_names[5] = s_excitation;
+    load_estimator_api();
     if (PyType_Ready(&ControllerType) < 0)
         return NULL;
     PyObject *mod = PyModule_Create(&kernel_module);

@@ -17,6 +17,8 @@
 #include <structmember.h>
 #include <math.h>
 
+#include "estimator_api.h"
+
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
 #endif
@@ -377,6 +379,52 @@ static PyTypeObject EstimatorType = {
     .tp_getset = est_getset,
 };
 
+/* ------------------------------------------------------------------ the C API (estimator_api.h) */
+
+static int api_update(PyObject *obj, double slip, double phi, double bu, double bu_unc)
+{
+    Estimator *self = (Estimator *)obj;
+    if (self->mem == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "estimator: not initialised");
+        return -1;
+    }
+    if (!lists_intact(self))
+        return -1;
+    if (self->k != 1) {
+        PyErr_SetString(PyExc_ValueError, "update(): the estimator has several shapes; use update_shapes()");
+        return -1;
+    }
+    return push(self, slip, &phi, bu, bu_unc) < 0 ? -1 : 0;
+}
+
+static int api_window_full(PyObject *obj)
+{
+    Estimator *self = (Estimator *)obj;
+    return self->mem != NULL && self->count == self->n;
+}
+
+static int api_results(PyObject *obj, double *theta, double *resid, double *bias, double *excitation)
+{
+    Estimator *self = (Estimator *)obj;
+    if (self->mem == NULL || !lists_intact(self)) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_RuntimeError, "estimator: not initialised");
+        return -1;
+    }
+    if (self->k < 1) {
+        PyErr_SetString(PyExc_IndexError, "list index out of range");
+        return -1;
+    }
+    if (as_double(PyList_GET_ITEM(self->theta_all, 0), theta) < 0
+            || as_double(PyList_GET_ITEM(self->resid_all, 0), resid) < 0
+            || as_double(PyList_GET_ITEM(self->bias_all, 0), bias) < 0)
+        return -1;
+    *excitation = self->excitation;
+    return 0;
+}
+
+static EstimatorApi estimator_api = {&EstimatorType, api_update, api_window_full, api_results};
+
 static struct PyModuleDef kernel_module = {
     PyModuleDef_HEAD_INIT,
     .m_name = "ecu.core._native.estimator_kernel",
@@ -395,6 +443,12 @@ PyMODINIT_FUNC PyInit_estimator_kernel(void)
     if (PyModule_AddObject(mod, "ParameterErrorEstimatorCore", (PyObject *)&EstimatorType) < 0
             || PyModule_AddIntConstant(mod, "RESUM_EVERY", RESUM_EVERY) < 0) {
         Py_DECREF(&EstimatorType);
+        Py_DECREF(mod);
+        return NULL;
+    }
+    PyObject *cap = PyCapsule_New(&estimator_api, ESTIMATOR_API_CAPSULE, NULL);
+    if (cap == NULL || PyModule_AddObject(mod, "_C_API", cap) < 0) {
+        Py_XDECREF(cap);
         Py_DECREF(mod);
         return NULL;
     }
