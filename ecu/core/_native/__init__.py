@@ -9,6 +9,12 @@
   (tests/test_four_channel_kernel.py).
 - ``peak_seek_kernel.c``: ``ecu/core/peak_seek.py`` ``PyPeakSeek`` (tests/test_peak_seek_kernel.py).
 
+The compiled estimator, controller, reference speed and peak seeking also export a C API (a capsule ``_C_API``,
+declared in ``estimator_api.h``, ``controller_api.h``, ``reference_api.h``, ``peak_seek_api.h``): the controller
+calls its estimator, and the four-channel logic its cores, reference speed and peak seeking, on C values through
+it, without a Python call and the float objects of its arguments; one whose method a subclass or an instance
+overrides is called through Python (the same floats, tests/test_four_channel_kernel.py).
+
 setup.py builds each (``ecu.core._native.<name>``) where a C compiler is found; the ``.pyi`` beside it is its type
 stub. The Python module imports its kernel and runs its reference without it or with ``ABS_HIL_KERNELS=python``
 (its ``KERNEL`` says which runs; ``ecu.kernels.kernels()`` lists them all). Build outputs never enter git.

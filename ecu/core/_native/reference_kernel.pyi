@@ -3,5 +3,7 @@
 from collections.abc import Sequence
 
 class ReferenceSpeedCore:
+    @property
+    def wheel_accel_mps2(self) -> list[float]: ...
     def update(self, wheel_speed_radps: Sequence[float], wheel_ok: Sequence[bool], accel_x_mps2: float,
                accel_y_mps2: float, inertial_ok: bool, braking: bool, abs_any: bool) -> float: ...
