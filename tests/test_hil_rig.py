@@ -129,6 +129,21 @@ def test_cycle_time_monitor_timeout_at_the_end():
     assert m.count == 1 and "timeout" in m.violations[0].what
 
 
+def test_e2e_monitor_covers_the_frames_bus_stamps_not_the_cycle_times_net_ones():
+    """Real time hands a BrakeCmd to the monitors at its net-of-lateness time and at its bus stamp: a command
+    timed earlier than it was stamped (two sensor frames 1.5 ms late released their cycles) is no gap on the bus,
+    so no NO_DATA (timed at the net times, the 3 ms from frame 9 to frame 12 would be one)."""
+    from plant_hil.testing.monitors import E2EMonitor
+
+    m = E2EMonitor("BrakeCmd")
+    for k in range(20):
+        stamp = k * 1e-3 + 1e-4
+        net = stamp - (1.5e-3 if k in (10, 11) else 0.0)
+        m.on_frame(codec.encode_brake_cmd(0, False, 0, k & 0x0F), net, stamp)
+    m.finish(0.0201)
+    assert m.frames_seen == 20 and m.ok, m.violations
+
+
 def test_e2e_monitor_counts_the_injected_bad_frames(tmp_path):
     """7 WheelSpeed frames with a wrong CRC, then a frozen counter for 4: the E2E monitor counts 7 BAD_CRC and 4
     COUNTER_REPEATED at the right times, and the ECU's own RxDiag agrees on the CRCs."""

@@ -116,14 +116,18 @@ class E2EMonitor(_Base):
         self._gaps_seen = 0
 
     def on_frame(self, msg, time_s: float, stamp_s: float | None = None) -> None:
-        if msg.arbitration_id != self.arbitration_id or time_s < self.start_s:
+        """Judged at the frame's own bus stamp where there is one: what this monitor covers is whether and when
+        frames were on the bus (a command's net-of-lateness time, ``time_s`` in real time, is the cycle-time
+        monitor's)."""
+        at = time_s if stamp_s is None else stamp_s
+        if msg.arbitration_id != self.arbitration_id or at < self.start_s:
             return
         self.frames_seen += 1
-        self.coverage.on_frame(self.frame, time_s)
+        self.coverage.on_frame(self.frame, at)
         self._take_gap()
         res = self.receiver.decode(msg)
         if type(res) is codec.RejectReason:
-            self.violations.append(Violation(time_s if stamp_s is None else stamp_s, res.name))
+            self.violations.append(Violation(at, res.name))
             self.by_reason[res.name] = self.by_reason.get(res.name, 0) + 1
 
     def _take_gap(self) -> None:
