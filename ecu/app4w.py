@@ -109,19 +109,23 @@ def axle_plausibility(max_step_radps: float) -> Any:
 class Trace4W:
     """Per-cycle state of the four-channel ECU in a preallocated float64 buffer (``capacity`` cycles at most)."""
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, populate_rows: int = 40_000) -> None:
         import struct
 
         import numpy as np
 
+        from ecu.measurement import anonymous_buffer
+
         self.names = trace_columns_4w()
         self.capacity = capacity
         ncol = len(self.names)
-        # np.empty: the pages of rows never recorded are never touched (the capacity is the run's upper bound)
-        self._rows = np.empty((capacity, ncol))
+        # on small pages, the first 40 s faulted in now: the pages of rows never recorded are never touched (the
+        # capacity is the run's upper bound), and no cycle zeroes a huge page (ecu.measurement.anonymous_buffer)
+        self._mm = anonymous_buffer(8 * ncol * capacity, 8 * ncol * populate_rows)
+        self._rows = np.frombuffer(self._mm, dtype=np.float64, count=capacity * ncol).reshape(capacity, ncol)
         # one row is one pack_into into the same bytes (native float64, as numpy's), not a numpy item assignment
-        # per column; numpy's stubs lack the buffer protocol, the array has it (C-contiguous)
-        self._buf = memoryview(self._rows).cast("B")  # type: ignore[arg-type]
+        # per column
+        self._buf = memoryview(self._mm)
         self._pack_row = struct.Struct(f"={ncol}d").pack_into
         self._row_bytes = 8 * ncol
         self.n = 0

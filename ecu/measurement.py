@@ -184,6 +184,35 @@ def _populate_for_writing(mm: Any, size: int) -> None:
         view.release()
 
 
+def anonymous_buffer(size: int, populate: int) -> Any:
+    """A zeroed anonymous memory map of ``size`` bytes for a preallocated record, on 4 KiB pages, its first
+    ``populate`` bytes faulted in now.
+
+    Where transparent huge pages serve a buffer (THP "always", or "madvise", as on this VM, for numpy's large
+    arrays, which numpy advises for huge pages), the first write into each fresh 2 MiB has the kernel zero a whole
+    huge page in the cycle: measured 2.4-3.7 ms in the four-wheel ECU's trace (``np.empty``), once every 5243 rows
+    of 400 bytes, each such cycle leaving sensor frames unanswered. ``MADV_NOHUGEPAGE`` keeps the rows beyond
+    ``populate`` on small pages (a first write there costs about a microsecond)."""
+    import errno
+    import mmap
+
+    mm = mmap.mmap(-1, max(size, mmap.PAGESIZE))
+    if hasattr(mmap, "MADV_NOHUGEPAGE"):
+        mm.madvise(mmap.MADV_NOHUGEPAGE)
+    n = min(size, populate)
+    if n > 0:
+        try:
+            mm.madvise(getattr(mmap, "MADV_POPULATE_WRITE", _MADV_POPULATE_WRITE), 0, n)
+        except OSError as exc:
+            if exc.errno != errno.EINVAL:  # EINVAL: a kernel older than 5.14: touch each page instead
+                raise
+            view = memoryview(mm)
+            for off in range(0, n, mmap.PAGESIZE):
+                view[off] = 0
+            view.release()
+    return mm
+
+
 def read_stream(path: str | os.PathLike[str]) -> tuple[dict[str, np.ndarray], list[dict[str, Any]]]:
     """Read an ECU trace stream (``EcuTrace(stream_path=...)``), complete or cut short by ``kill -9``.
 

@@ -4,6 +4,9 @@ whatever its type (float, bool, int, IntEnum), in the column order of ``trace_co
 from __future__ import annotations
 
 import math
+from pathlib import Path
+
+import pytest
 
 from ecu.app4w import APP_SCALAR_COLUMNS, SCALAR_COLUMNS, Trace4W
 from ecu.build4w import build_four_wheel_ecu, load_four_wheel_ecu_config
@@ -71,3 +74,42 @@ def test_a_full_trace_records_no_more_rows():
         app.trace.record(0.001 * k, app)
     assert app.trace.n == 2
     assert list(app.trace.columns()["ecu_time_s"]) == [0.0, 0.001]
+
+
+def _smaps_entry(addr: int) -> dict[str, str]:
+    with open("/proc/self/smaps") as fh:
+        lines = fh.read().splitlines()
+    for i, line in enumerate(lines):
+        head = line.split()[0]
+        if "-" in head and not head.endswith(":"):
+            lo, hi = (int(x, 16) for x in head.split("-"))
+            if lo <= addr < hi:
+                entry = {}
+                for rest in lines[i + 1:]:
+                    if "-" in rest.split()[0] and not rest.split()[0].endswith(":"):
+                        break
+                    k, _, v = rest.partition(":")
+                    entry[k.strip()] = v.strip()
+                return entry
+    raise AssertionError(f"no mapping holds {addr:#x}")
+
+
+_THP = Path("/sys/kernel/mm/transparent_hugepage/enabled")
+
+
+@pytest.mark.skipif(not _THP.exists() or "[never]" in _THP.read_text(),
+                    reason="no transparent huge pages here: every buffer is on small pages")
+def test_the_four_wheel_trace_rows_are_on_small_pages_and_the_first_ones_faulted_in():
+    """Where THP serves numpy's large arrays, an array's first write into each 2 MiB zeroes a huge page in the
+    cycle (2-4 ms in the ECU's loop): the trace's rows are in a mapping that is not THP-eligible, and the rows it
+    populates are resident."""
+    import numpy as np
+
+    from ecu.app4w import Trace4W
+
+    big = np.empty((20_000, 50))  # numpy's own large allocation, for contrast: advised for huge pages
+    big_entry = _smaps_entry(big[10_000].ctypes.data)  # (the kernel splits off the unaligned start of it)
+    tr = Trace4W(20_000, populate_rows=10_000)
+    entry = _smaps_entry(tr._rows[10_000].ctypes.data)
+    assert entry["THPeligible"] == "0", (entry, big_entry.get("THPeligible"))
+    assert int(entry["Rss"].split()[0]) * 1024 >= 10_000 * tr._row_bytes, entry
