@@ -210,12 +210,12 @@ class SensorSyncedLoop:
                 else:
                     # Acquisition: the first frame sets the schedule's phase outright, as a FlexRay node's startup
                     # or an AUTOSAR time base's first synchronisation sets its time: the next nominal point one
-                    # period after this frame (whole periods later if that window has already opened: a frame
-                    # that waited in the socket since before the loop ran); the bounded correction then tracks a
-                    # locked phase. Bounded from the start, an arbitrary phase took up to 25 cycles to pull in,
-                    # and a frame near the window's edge meanwhile could put two frames in one cycle.
+                    # period after this frame (whole periods later if that cycle's deadline has already passed: a
+                    # frame that waited in the socket since before the loop ran); the bounded correction then
+                    # tracks a locked phase. Bounded from the start, an arbitrary phase took up to 25 cycles to
+                    # pull in, and a frame near the window's edge meanwhile could put two frames in one cycle.
                     acquisition = err
-                    behind = end - (t0 + (k + 1) * period + offset + err - w_open)
+                    behind = end - (t0 + (k + 1) * period + offset + err + w_close)
                     if behind > 0:
                         acquisition += (behind // period + 1) * period
                     offset += acquisition
