@@ -41,10 +41,10 @@ from ecu.diag.description import load_description  # noqa: E402
 from ecu.diag.node import DiagNode  # noqa: E402
 from ecu.diag.nvm import NvmStore  # noqa: E402
 from ecu.xcp.memory import MemoryImage  # noqa: E402
-from ecu.xcp.protocol import MODE_TIMESTAMP  # noqa: E402
 from plant_hil.nodes.vehicle4w_node import VehicleNode4W  # noqa: E402
 from plant_hil.nodes.vehicle_runtime import run_lockstep  # noqa: E402
 from plant_hil.runs.inprocess import LockstepBus  # noqa: E402
+from plant_hil.testing.xcp_daq import program_daq  # noqa: E402
 from plant_hil.vehicle.scenario import resolve_scenario_path  # noqa: E402
 from plant_hil.vehicle.scenario4w import load_scenario4w  # noqa: E402
 
@@ -118,23 +118,9 @@ def start_daq(app, reuse: bool = True) -> None:
     fast = [q["reference_speed_mps"], q["mu_hat_fl"]]
     slow = [q[f"slip_{w}"] for w in wheels] + [q[f"pressure_cmd_{w}_bar"] for w in wheels]
     daq = app.diag.xcp.daq
-    daq.free()
     daq.reuse_frames = reuse  # safe here: every frame goes to a unixdgram send, or to the vehicle if it takes it
     odts = [[fast], [slow[:2], slow[2:5], slow[5:]]]  # 7 bytes each with PID (and timestamp in the first)
-    daq.alloc_daq(2)
-    for i, lst in enumerate(odts):
-        daq.alloc_odt(i, len(lst))
-    for i, lst in enumerate(odts):
-        for j, entries in enumerate(lst):
-            daq.alloc_entries(i, j, len(entries))
-    for i, lst in enumerate(odts):
-        for j, entries in enumerate(lst):
-            daq.set_ptr(i, j, 0)
-            for m in entries:
-                daq.write(0xFF, m.size, 0, m.address)
-        daq.set_mode(MODE_TIMESTAMP, i, i, 1, 0)
-    for i in range(len(odts)):
-        daq.start_stop(1, i)
+    program_daq(daq, odts)
 
 
 def one_run(bus_spec: str, daq: bool, folder: Path, profile: cProfile.Profile | None = None,

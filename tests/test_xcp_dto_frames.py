@@ -16,7 +16,7 @@ from ecu.diag.description import load_description
 from ecu.diag.node import DiagNode
 from ecu.diag.nvm import NvmStore
 from ecu.xcp.memory import MemoryImage
-from ecu.xcp.protocol import MODE_TIMESTAMP
+from plant_hil.testing.xcp_daq import program_daq
 from plant_hil.vehicle.scenario import resolve_scenario_path
 
 CYCLES = 40
@@ -37,22 +37,8 @@ def _start(app, reuse: bool) -> None:
     slow = [q[f"slip_{w}"] for w in wheels] + [q[f"pressure_cmd_{w}_bar"] for w in wheels]
     odts = [[[q["reference_speed_mps"], q["mu_hat_fl"]]], [slow[:2], slow[2:5], slow[5:]]]
     daq = app.diag.xcp.daq
-    daq.free()
     daq.reuse_frames = reuse
-    daq.alloc_daq(len(odts))
-    for i, lst in enumerate(odts):
-        daq.alloc_odt(i, len(lst))
-    for i, lst in enumerate(odts):
-        for j, entries in enumerate(lst):
-            daq.alloc_entries(i, j, len(entries))
-    for i, lst in enumerate(odts):
-        for j, entries in enumerate(lst):
-            daq.set_ptr(i, j, 0)
-            for m in entries:
-                daq.write(0xFF, m.size, 0, m.address)
-        daq.set_mode(MODE_TIMESTAMP, i, i, 1, 0)
-    for i in range(len(odts)):
-        daq.start_stop(1, i)
+    program_daq(daq, odts)
 
 
 def _vary(app, rng: random.Random) -> None:
