@@ -114,6 +114,66 @@ def test_the_compiled_estimator_called_in_c_gives_the_same_floats(steps, window,
     _drive(fast, ref, steps)
 
 
+class _EstimatorUpdateOverridden(ls.ParameterErrorEstimator):
+    """A subclass's own update: the compiled controller must call it through Python."""
+
+    calls = 0
+
+    def update(self, slip: float, phi: float, bu: float, bu_unc: float = 0.0) -> None:
+        type(self).calls += 1
+        super().update(slip, phi, bu, bu_unc)
+
+
+class _EstimatorAttributeOverridden(ls.ParameterErrorEstimator):
+    """A subclass's own window_full (an attribute, not a method): the compiled controller must read it through
+    Python."""
+
+    calls = 0
+
+    @property
+    def window_full(self) -> bool:
+        type(self).calls += 1
+        return bool(super().window_full)
+
+
+class _EstimatorWithDict(ls.ParameterErrorEstimator):
+    """A subclass with an instance dict, so that an instance's own update can hide the method."""
+
+
+@compiled
+@pytest.mark.skipif(ls.ParameterErrorEstimator is ls.PyParameterErrorEstimator, reason="no compiled estimator")
+def test_an_estimator_whose_methods_or_attributes_are_overridden_is_called_through_python():
+    """The compiled update calls the compiled estimator on doubles only where Python would run the compiled type's
+    own methods and attributes (api_guard.h): a subclass's update, a subclass's window_full and an instance's own
+    update are called, and the floats are those of the estimator called on doubles."""
+    cfg = ControllerConfig()
+    wrapped = [0]
+    by_instance = _EstimatorWithDict(cfg.period_s, cfg.filter_a, cfg.window_samples, 1)
+
+    def update(slip: float, phi: float, bu: float, bu_unc: float = 0.0, _bound=by_instance.update) -> None:
+        wrapped[0] += 1
+        _bound(slip, phi, bu, bu_unc)
+
+    by_instance.update = update
+    estimators = [_EstimatorUpdateOverridden(cfg.period_s, cfg.filter_a, cfg.window_samples, 1),
+                  _EstimatorAttributeOverridden(cfg.period_s, cfg.filter_a, cfg.window_samples, 1), by_instance]
+    _EstimatorUpdateOverridden.calls = _EstimatorAttributeOverridden.calls = 0
+    called = [0, 0, 0]  # by the controller's update only (_state reads the attributes from Python too)
+    for i, est in enumerate(estimators):
+        direct, other = AbsController(cfg, True), AbsController(cfg, True)
+        assert type(direct._estimator) is ls.ParameterErrorEstimator
+        other._estimator = est
+        for k in range(300):
+            v = 25.0 - 0.01 * k
+            before = _EstimatorUpdateOverridden.calls + _EstimatorAttributeOverridden.calls + wrapped[0]
+            out = [ctrl.update(0.9 * v / direct._r, v, 1500.0) for ctrl in (direct, other)]
+            called[i] += _EstimatorUpdateOverridden.calls + _EstimatorAttributeOverridden.calls + wrapped[0] - before
+            assert repr(out[0]) == repr(out[1]), k
+            assert _state(direct) == _state(other), k
+        assert direct._estimator.window_full  # the window filled: its results, not only its NaNs, were compared
+    assert all(n > 0 for n in called), called
+
+
 @compiled
 def test_a_closed_loop_stop_with_switches_is_bit_identical():
     """Each controller brakes its own quarter car on the paper's road (dry, wet-icy from 1 s to 4 s): the switch,

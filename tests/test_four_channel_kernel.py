@@ -182,12 +182,22 @@ def test_cores_called_in_c_and_through_python_give_the_same_floats(slip_target, 
     by_class.seek = _PythonCalledSeek(cfg, ctrl)
     by_class.reference = _PythonCalledReference(cfg)
     by_class.reset()
-    wrapped = [0]
+    wrapped = {"core": 0, "seek": 0, "reference": 0}
     for core in by_instance.cores:
         def update(w: float, v: float, d: float, _bound=core.update) -> float:
-            wrapped[0] += 1
+            wrapped["core"] += 1
             return _bound(w, v, d)
         core.update = update
+    # an instance's own method hides any of the compiled methods, not only the first the guard names
+    def record(*args: float, _bound=by_instance.seek.record) -> None:
+        wrapped["seek"] += 1
+        _bound(*args)
+    by_instance.seek.record = record
+
+    def ref_update(*args: object, _bound=by_instance.reference.update) -> float:
+        wrapped["reference"] += 1
+        return _bound(*args)
+    by_instance.reference.update = ref_update
     _PythonCalledCore.calls = _PythonCalledSeek.calls = _PythonCalledReference.calls = 0
     r = cfg.car.wheel_radius_m
     rng = np.random.default_rng(7)
@@ -201,6 +211,7 @@ def test_cores_called_in_c_and_through_python_give_the_same_floats(slip_target, 
         assert _state(direct) == _state(by_class) == _state(by_instance), k
         v = max(v - (0.07 if k > 100 else 0.0), 2.0)
         engaged += any(direct.abs_active)
-    assert _PythonCalledCore.calls > 0 and _PythonCalledReference.calls > 0 and wrapped[0] > 0
-    assert (_PythonCalledSeek.calls > 0) == seek
+    assert _PythonCalledCore.calls > 0 and _PythonCalledReference.calls > 0
+    assert wrapped["core"] > 0 and wrapped["reference"] > 0
+    assert (_PythonCalledSeek.calls > 0) == seek and (wrapped["seek"] > 0) == seek
     assert engaged > 0  # the cores regulated: their commands, not only the driver's, were compared

@@ -22,6 +22,7 @@
 
 #include "controller_api.h"
 #include "estimator_api.h"
+#include "api_guard.h"
 
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
@@ -175,47 +176,13 @@ static int check_state(Controller *self)
 }
 
 /* The compiled estimator's C API, when its module is built: an estimator that is a ParameterErrorEstimatorCore
- * whose update and results no subclass overrides is called on doubles; any other through its Python methods and
- * attributes. Both give the same values. */
+ * whose update and results no subclass or instance overrides (api_guard.h) is called on doubles; any other through
+ * its Python methods and attributes. Both give the same values. */
 static const EstimatorApi *est_api;
-#define N_EST_NAMES 6
-static PyObject *est_names[N_EST_NAMES], *est_descrs[N_EST_NAMES];
-
-static void load_estimator_api(void)
-{
-    est_api = (const EstimatorApi *)PyCapsule_Import(ESTIMATOR_API_CAPSULE, 0);
-    if (est_api == NULL) {
-        PyErr_Clear();
-        return;
-    }
-    for (int k = 0; k < N_EST_NAMES; k++) {
-        est_descrs[k] = PyDict_GetItemWithError(est_api->type->tp_dict, est_names[k]);
-        if (est_descrs[k] == NULL) {
-            PyErr_Clear();
-            est_api = NULL;
-            return;
-        }
-        Py_INCREF(est_descrs[k]);
-    }
-}
-
-static int compiled_est(PyObject *est)  /* 1: the C API applies; 0: call it through Python; -1: error */
-{
-    if (est_api == NULL || !PyObject_TypeCheck(est, est_api->type))
-        return 0;
-    PyTypeObject *t = Py_TYPE(est);
-    for (int k = 0; k < N_EST_NAMES; k++)
-        if (_PyType_Lookup(t, est_names[k]) != est_descrs[k])
-            return 0;
-    PyObject **dict = _PyObject_GetDictPtr(est);
-    if (dict != NULL && *dict != NULL) {  /* an instance attribute named update hides the method */
-        if (PyDict_GetItemWithError(*dict, est_names[0]) != NULL)
-            return 0;
-        if (PyErr_Occurred())
-            return -1;
-    }
-    return 1;
-}
+static ApiGuard est_guard = {
+    .capsule = ESTIMATOR_API_CAPSULE,
+    .names = {"update", "window_full", "theta_all", "resid_all", "bias_all", "excitation"},
+};
 
 static PyObject *call_est(Controller *self, PyObject *name)
 {
@@ -473,7 +440,7 @@ static int ctrl_step(Controller *self, double w, double v, double demand, double
     if (set_list_item(self->phis, 0, phi) < 0)
         return -1;
     self->phi = phi;
-    const int fast = est != NULL ? compiled_est(est) : 0;
+    const int fast = est != NULL ? api_guard_applies(&est_guard, est) : 0;
     if (fast < 0)
         return -1;
     if (fast) {
@@ -732,13 +699,8 @@ PyMODINIT_FUNC PyInit_controller_kernel(void)
             || !(s_excitation = PyUnicode_InternFromString("excitation"))
             || !(s_reference_update = PyUnicode_InternFromString("_reference_update")))
         return NULL;
-    est_names[0] = s_update;
-    est_names[1] = s_window_full;
-    est_names[2] = s_theta_all;
-    est_names[3] = s_resid_all;
-    est_names[4] = s_bias_all;
-    est_names[5] = s_excitation;
-    load_estimator_api();
+    if (API_GUARD_IMPORT(est_guard, EstimatorApi, est_api) < 0)
+        return NULL;
     if (PyType_Ready(&ControllerType) < 0)
         return NULL;
     PyObject *mod = PyModule_Create(&kernel_module);

@@ -21,6 +21,7 @@
 #include "controller_api.h"
 #include "peak_seek_api.h"
 #include "reference_api.h"
+#include "api_guard.h"
 
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
@@ -235,90 +236,20 @@ static PyObject *call0(PyObject *obj, PyObject *name)
 }
 
 /* The compiled controller's C API, when its module is built: a core that is an AbsControllerCore whose update and
- * outputs are the compiled ones (no subclass or instance overrides them) is called on doubles and read from its
- * struct; any other core through its Python methods and attributes. Both give the same values. */
+ * outputs are the compiled ones (no subclass or instance overrides them; api_guard.h) is called on doubles and read
+ * from its struct; any other core through its Python methods and attributes. Both give the same values. */
 static const ControllerApi *ctrl_api;
-#define N_CORE_NAMES 6
-static PyObject *core_names[N_CORE_NAMES], *core_descrs[N_CORE_NAMES];
-
-static void load_controller_api(void)
-{
-    ctrl_api = (const ControllerApi *)PyCapsule_Import(CONTROLLER_API_CAPSULE, 0);
-    if (ctrl_api == NULL) {
-        PyErr_Clear();
-        return;
-    }
-    for (int k = 0; k < N_CORE_NAMES; k++) {
-        core_descrs[k] = PyDict_GetItemWithError(ctrl_api->type->tp_dict, core_names[k]);
-        if (core_descrs[k] == NULL) {
-            PyErr_Clear();
-            ctrl_api = NULL;
-            return;
-        }
-        Py_INCREF(core_descrs[k]);
-    }
-}
-
-static int compiled_core(PyObject *core)  /* 1: the C API applies; 0: call it through Python; -1: error */
-{
-    if (ctrl_api == NULL || !PyObject_TypeCheck(core, ctrl_api->type))
-        return 0;
-    PyTypeObject *t = Py_TYPE(core);
-    for (int k = 0; k < N_CORE_NAMES; k++)
-        if (_PyType_Lookup(t, core_names[k]) != core_descrs[k])
-            return 0;
-    PyObject **dict = _PyObject_GetDictPtr(core);
-    if (dict != NULL && *dict != NULL) {  /* an instance attribute named update hides the method */
-        PyObject *o = PyDict_GetItemWithError(*dict, core_names[0]);
-        if (o != NULL)
-            return 0;
-        if (PyErr_Occurred())
-            return -1;
-    }
-    return 1;
-}
+static ApiGuard core_guard = {
+    .capsule = CONTROLLER_API_CAPSULE,
+    .names = {"update", "slip_target", "slip", "mu_hat", "active_model", "switched_to"},
+};
 
 /* The same for the peak seeking: a PeakSeekCore whose methods and flags no subclass or instance overrides. */
 static const PeakSeekApi *seek_api;
-#define N_SEEK_NAMES 6
-static PyObject *seek_names[N_SEEK_NAMES], *seek_descrs[N_SEEK_NAMES];
-
-static void load_seek_api(void)
-{
-    seek_api = (const PeakSeekApi *)PyCapsule_Import(PEAK_SEEK_API_CAPSULE, 0);
-    if (seek_api == NULL) {
-        PyErr_Clear();
-        return;
-    }
-    for (int k = 0; k < N_SEEK_NAMES; k++) {
-        seek_descrs[k] = PyDict_GetItemWithError(seek_api->type->tp_dict, seek_names[k]);
-        if (seek_descrs[k] == NULL) {
-            PyErr_Clear();
-            seek_api = NULL;
-            return;
-        }
-        Py_INCREF(seek_descrs[k]);
-    }
-}
-
-static int compiled_seek(PyObject *pk)  /* 1: the C API applies; 0: call it through Python; -1: error */
-{
-    if (seek_api == NULL || !PyObject_TypeCheck(pk, seek_api->type))
-        return 0;
-    PyTypeObject *t = Py_TYPE(pk);
-    for (int k = 0; k < N_SEEK_NAMES; k++)
-        if (_PyType_Lookup(t, seek_names[k]) != seek_descrs[k])
-            return 0;
-    PyObject **dict = _PyObject_GetDictPtr(pk);
-    if (dict != NULL && *dict != NULL)  /* an instance attribute named like a method hides it */
-        for (int k = 0; k < 4; k++) {
-            if (PyDict_GetItemWithError(*dict, seek_names[k]) != NULL)
-                return 0;
-            if (PyErr_Occurred())
-                return -1;
-        }
-    return 1;
-}
+static ApiGuard seek_guard = {
+    .capsule = PEAK_SEEK_API_CAPSULE,
+    .names = {"begin", "target", "record", "end", "enabled", "on"},
+};
 
 static int seek_flag(PyObject *pk, int fast, int which)  /* pk.enabled (0) or pk.on (1): 0/1, or -1 */
 {
@@ -334,44 +265,11 @@ static int seek_flag(PyObject *pk, int fast, int which)  /* pk.enabled (0) or pk
 
 /* The same for the reference speed: a ReferenceSpeedCore whose update and published attributes are its own. */
 static const ReferenceApi *ref_api;
-#define N_REF_NAMES 7
-static PyObject *ref_names[N_REF_NAMES], *ref_descrs[N_REF_NAMES];
-
-static void load_ref_api(void)
-{
-    ref_api = (const ReferenceApi *)PyCapsule_Import(REFERENCE_API_CAPSULE, 0);
-    if (ref_api == NULL) {
-        PyErr_Clear();
-        return;
-    }
-    for (int k = 0; k < N_REF_NAMES; k++) {
-        ref_descrs[k] = PyDict_GetItemWithError(ref_api->type->tp_dict, ref_names[k]);
-        if (ref_descrs[k] == NULL) {
-            PyErr_Clear();
-            ref_api = NULL;
-            return;
-        }
-        Py_INCREF(ref_descrs[k]);
-    }
-}
-
-static int compiled_ref(PyObject *ref)  /* 1: the C API applies; 0: call it through Python; -1: error */
-{
-    if (ref_api == NULL || !PyObject_TypeCheck(ref, ref_api->type))
-        return 0;
-    PyTypeObject *t = Py_TYPE(ref);
-    for (int k = 0; k < N_REF_NAMES; k++)
-        if (_PyType_Lookup(t, ref_names[k]) != ref_descrs[k])
-            return 0;
-    PyObject **dict = _PyObject_GetDictPtr(ref);
-    if (dict != NULL && *dict != NULL) {  /* an instance attribute named update hides the method */
-        if (PyDict_GetItemWithError(*dict, ref_names[0]) != NULL)
-            return 0;
-        if (PyErr_Occurred())
-            return -1;
-    }
-    return 1;
-}
+static ApiGuard ref_guard = {
+    .capsule = REFERENCE_API_CAPSULE,
+    .names = {"update", "speed_mps", "accel_mps2", "offset_mps2", "anchor_wheel", "wheel_speed_mps",
+              "wheel_accel_mps2"},
+};
 
 /* what one period works on: the lists' items */
 typedef struct {
@@ -552,7 +450,7 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
     const double pedal = (pedal_in == pedal_in && pedal_in > 0.0) ? pedal_in : 0.0;
     const int braking = pedal > self->idle;
     /* 1. sensor supervision */
-    const int fast_ref = compiled_ref(ref);
+    const int fast_ref = api_guard_applies(&ref_guard, ref);
     if (fast_ref < 0)
         return NULL;
     RefState rs;
@@ -696,7 +594,7 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
     }
     self->prev_anchor = (int)aw;
     const double on_slip = th[0], on_decel = th[1], on_decel_slip = th[2], off_slip = th[3], off_accel = th[4];
-    const int fast_seek = compiled_seek(pk);
+    const int fast_seek = api_guard_applies(&seek_guard, pk);
     if (fast_seek < 0)
         goto done;
     int seek = seek_flag(pk, fast_seek, 0);
@@ -743,7 +641,7 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
             continue;
         double s = fz / fz_nom;
         PyObject *core = PyList_GET_ITEM(self->cores, i);
-        const int fast = compiled_core(core);
+        const int fast = api_guard_applies(&core_guard, core);
         if (fast < 0)
             goto done;
         const int enabled = seek_flag(pk, fast_seek, 0);
@@ -1084,16 +982,10 @@ PyMODINIT_FUNC PyInit_four_channel_kernel(void)
     INTERN(s_wheel_accel_mps2, "wheel_accel_mps2"); INTERN(s_anchor_wheel, "anchor_wheel");
     INTERN(s_offset_mps2, "offset_mps2"); INTERN(s_enabled, "enabled"); INTERN(s_on, "on");
     INTERN(s_begin, "begin"); INTERN(s_target, "target"); INTERN(s_record, "record"); INTERN(s_end, "end");
-    INTERN(core_names[0], "update"); INTERN(core_names[1], "slip_target"); INTERN(core_names[2], "slip");
-    INTERN(core_names[3], "mu_hat"); INTERN(core_names[4], "active_model"); INTERN(core_names[5], "switched_to");
-    INTERN(seek_names[0], "begin"); INTERN(seek_names[1], "target"); INTERN(seek_names[2], "record");
-    INTERN(seek_names[3], "end"); INTERN(seek_names[4], "enabled"); INTERN(seek_names[5], "on");
-    INTERN(ref_names[0], "update"); INTERN(ref_names[1], "speed_mps"); INTERN(ref_names[2], "accel_mps2");
-    INTERN(ref_names[3], "offset_mps2"); INTERN(ref_names[4], "anchor_wheel");
-    INTERN(ref_names[5], "wheel_speed_mps"); INTERN(ref_names[6], "wheel_accel_mps2");
-    load_controller_api();
-    load_ref_api();
-    load_seek_api();
+    if (API_GUARD_IMPORT(core_guard, ControllerApi, ctrl_api) < 0
+            || API_GUARD_IMPORT(ref_guard, ReferenceApi, ref_api) < 0
+            || API_GUARD_IMPORT(seek_guard, PeakSeekApi, seek_api) < 0)
+        return NULL;
     if (PyType_Ready(&AbsType) < 0)
         return NULL;
     PyObject *mod = PyModule_Create(&kernel_module);
