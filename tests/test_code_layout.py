@@ -189,3 +189,35 @@ def test_the_c_kernels_sit_in_native_subpackages_beside_their_python_references(
                    and any(isinstance(t, ast.Name) and t.id == "KERNELS" for t in n.targets))
     built = sorted(f"{pkg.replace('.', '/')}/_native/{name}.c" for pkg, names in kernels.items() for name in names)
     assert built == sorted(c_files), f"setup.py KERNELS {built} != the C files {sorted(c_files)}"
+
+
+def test_the_sdist_ships_every_header_a_kernel_includes(tmp_path):
+    """A wheel built from the sdist compiles the kernels: every file a kernel's C source (or a header of it)
+    includes by quotes is in the sdist. setup.py builds the kernels as optional extensions, so a missing header
+    would not fail the install but leave the user on the Python references."""
+    import re
+    import subprocess
+    import sys
+    import tarfile
+
+    tracked = [f for f in _tracked_files() if f.startswith(PACKAGES)]
+    sources = [f for f in tracked if f.endswith((".c", ".h"))]
+    assert any(f.endswith(".h") for f in sources), "no kernel header found: the check is broken"
+    needed = set()
+    for f in sources:
+        for name in re.findall(r'^\s*#\s*include\s+"([^"]+)"', (REPO / f).read_text(), flags=re.M):
+            needed.add((Path(f).parent / name).as_posix())
+    assert needed, "no quoted include found: the check is broken"
+    assert needed <= set(tracked), f"included but not tracked: {sorted(needed - set(tracked))}"
+    src = tmp_path / "src"
+    for f in _tracked_files():  # the checkout as committed, not its build outputs
+        (src / f).parent.mkdir(parents=True, exist_ok=True)
+        (src / f).write_bytes((REPO / f).read_bytes())
+    proc = subprocess.run([sys.executable, "setup.py", "-q", "sdist", "-d", str(tmp_path / "dist")], cwd=src,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (sdist,) = (tmp_path / "dist").glob("*.tar.gz")
+    with tarfile.open(sdist) as tar:
+        shipped = {n.split("/", 1)[1] for n in tar.getnames() if "/" in n}
+    missing = sorted(needed - shipped)
+    assert not missing, f"{sdist.name} lacks headers its kernels include (MANIFEST.in): {missing}"
