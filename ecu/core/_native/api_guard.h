@@ -18,7 +18,7 @@
 #include <Python.h>
 #include <stddef.h>
 
-#define API_GUARD_MAX_NAMES 8
+#define API_GUARD_MAX_NAMES 8  /* a call site's names at most (the compiler warns on an initializer with more) */
 
 typedef struct {
     /* given by the call site */
@@ -30,7 +30,9 @@ typedef struct {
     int n_names;
     PyObject *name[API_GUARD_MAX_NAMES];     /* names[k], interned */
     PyObject *descr[API_GUARD_MAX_NAMES];    /* the type's own descriptor of names[k] (a reference held) */
-    char hidable[API_GUARD_MAX_NAMES];       /* 1: a non-data descriptor (a method), hidden by an instance attribute */
+    int n_methods;
+    PyObject *method[API_GUARD_MAX_NAMES];   /* the names of non-data descriptors (methods): an instance's own
+                                              * attribute of such a name hides it */
 } ApiGuard;
 
 /* Imports g's capsule and looks its names up on the API's type (kept type_offset bytes into the API struct).
@@ -40,6 +42,7 @@ static int api_guard_import(ApiGuard *g, size_t type_offset)
 {
     g->api = NULL;
     g->type = NULL;
+    g->n_methods = 0;
     for (g->n_names = 0; g->n_names < API_GUARD_MAX_NAMES && g->names[g->n_names] != NULL; g->n_names++)
         if (!(g->name[g->n_names] = PyUnicode_InternFromString(g->names[g->n_names])))
             return -1;
@@ -59,8 +62,10 @@ static int api_guard_import(ApiGuard *g, size_t type_offset)
         }
         Py_INCREF(d);
         g->descr[k] = d;
-        g->hidable[k] = Py_TYPE(d)->tp_descr_set == NULL;
     }
+    for (int k = 0; k < g->n_names; k++)
+        if (Py_TYPE(g->descr[k])->tp_descr_set == NULL)
+            g->method[g->n_methods++] = g->name[k];
     g->type = type;
     g->api = api;
     return 0;
@@ -72,20 +77,19 @@ static int api_guard_import(ApiGuard *g, size_t type_offset)
     (api_guard_import(&(guard), offsetof(Api, type)) < 0 ? -1 : ((out) = (const Api *)(guard).api, 0))
 
 /* 1: obj's guarded calls go to the API's C functions; 0: they go through Python; -1: an error is set. */
-static int api_guard_applies(const ApiGuard *g, PyObject *obj)
+static inline int api_guard_applies(const ApiGuard *g, PyObject *obj)
 {
     if (g->api == NULL || !PyObject_TypeCheck(obj, g->type))
         return 0;
     PyTypeObject *t = Py_TYPE(obj);
-    for (int k = 0; k < g->n_names; k++)
+    const int n_names = g->n_names, n_methods = g->n_methods;
+    for (int k = 0; k < n_names; k++)
         if (_PyType_Lookup(t, g->name[k]) != g->descr[k])
             return 0;
     PyObject **dict = _PyObject_GetDictPtr(obj);
     if (dict != NULL && *dict != NULL)
-        for (int k = 0; k < g->n_names; k++) {
-            if (!g->hidable[k])
-                continue;
-            if (PyDict_GetItemWithError(*dict, g->name[k]) != NULL)
+        for (int k = 0; k < n_methods; k++) {
+            if (PyDict_GetItemWithError(*dict, g->method[k]) != NULL)
                 return 0;
             if (PyErr_Occurred())
                 return -1;
