@@ -12,8 +12,9 @@
 The compiled estimator, controller, reference speed and peak seeking also export a C API (a capsule ``_C_API``,
 declared in ``estimator_api.h``, ``controller_api.h``, ``reference_api.h``, ``peak_seek_api.h``): the controller
 calls its estimator, and the four-channel logic its cores, reference speed and peak seeking, on C values through
-it, without a Python call and the float objects of its arguments; one whose method a subclass or an instance
-overrides is called through Python (the same floats, tests/test_four_channel_kernel.py).
+it, without a Python call and the float objects of its arguments; one whose method or attribute a subclass or an
+instance overrides is called through Python (the same floats, tests/test_four_channel_kernel.py,
+tests/test_controller_kernel.py). The one check of that, shared by the callers, is ``api_guard.h``.
 
 setup.py builds each (``ecu.core._native.<name>``) where a C compiler is found; the ``.pyi`` beside it is its type
 stub. The Python module imports its kernel and runs its reference without it or with ``ABS_HIL_KERNELS=python``
