@@ -215,3 +215,32 @@ def test_cores_called_in_c_and_through_python_give_the_same_floats(slip_target, 
     assert wrapped["core"] > 0 and wrapped["reference"] > 0
     assert (_PythonCalledSeek.calls > 0) == seek and (wrapped["seek"] > 0) == seek
     assert engaged > 0  # the cores regulated: their commands, not only the driver's, were compared
+
+
+class _HookedCore(four_channel.AbsController):
+    """A core whose subclass hooks every attribute access: the compiled logic must not bypass the hook."""
+
+    reads = 0
+
+    def __getattribute__(self, name: str) -> object:
+        type(self).reads += 1
+        return super().__getattribute__(name)
+
+
+@compiled
+def test_a_core_that_hooks_attribute_access_is_called_through_python():
+    """A subclass with its own __getattribute__ sees the compiled logic's accesses (Python's, not the C API's),
+    with the same floats as the compiled cores."""
+    cfg, ctrl = FourChannelConfig(), ControllerConfig()
+    direct, hooked = FourChannelAbs(cfg, ctrl), FourChannelAbs(cfg, ctrl)
+    hooked.cores = [_HookedCore(ctrl, multiple_models=True) for _ in range(4)]
+    hooked.reset()
+    r, v = cfg.car.wheel_radius_m, 30.0
+    _HookedCore.reads = 0
+    for k in range(200):
+        w = [v * (1.0 - (0.15 if k > 50 else 0.0)) / r] * 4
+        out = [repr(a.update(w, [True] * 4, 80.0 if k > 50 else 0.0, -7.0 if k > 50 else 0.0, 0.0, 0.0, True))
+               for a in (direct, hooked)]
+        assert out[0] == out[1], k
+        v = max(v - 0.07, 2.0)
+    assert _HookedCore.reads > 200  # every update read at least its method through the hook

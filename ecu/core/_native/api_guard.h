@@ -2,7 +2,7 @@
  * four_channel_kernel.c into the controller's, the reference speed's and the peak seeking's; the *_api.h headers).
  *
  * The C function is called only where Python would run that very function, so the results are the same bit for bit
- * either way: the object is an instance of the API's type (or of a subclass); each name the caller uses (methods it
+ * either way: the object is an instance of the API's type (or of a subclass that hooks no attribute access); each name the caller uses (methods it
  * calls, attributes it reads or writes through the API) resolves on the object's type to the descriptor the
  * compiled type defines (no subclass overrides it); and the instance's own attributes hide none of the methods. A
  * method is a non-data descriptor, which an instance attribute of its name hides in Python's attribute lookup; a
@@ -82,6 +82,10 @@ static inline int api_guard_applies(const ApiGuard *g, PyObject *obj)
     if (g->api == NULL || !PyObject_TypeCheck(obj, g->type))
         return 0;
     PyTypeObject *t = Py_TYPE(obj);
+    /* a subclass's __getattribute__ / __getattr__ / __setattr__ (a slot of its own) sees every attribute access
+     * Python makes; the C functions would bypass it */
+    if (t != g->type && (t->tp_getattro != g->type->tp_getattro || t->tp_setattro != g->type->tp_setattro))
+        return 0;
     const int n_names = g->n_names, n_methods = g->n_methods;
     for (int k = 0; k < n_names; k++)
         if (_PyType_Lookup(t, g->name[k]) != g->descr[k])
