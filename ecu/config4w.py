@@ -248,6 +248,13 @@ class FourChannelConfig:
                "steady slip deficit while its mu-hat adapts to a car off its calibration (measured: target 0.08 "
                "held slip 0.04 with the mass +30 % on wet; 0.10 and 0.11 lost on the robustness_4w rows mass +30 % "
                "and brake gain -25 %, 0.12 on none); at 0.12 the wet curve keeps ~98 % of its peak")
+    seek_seed_unpassed_max: float = param(
+        0.24, gt=0, lt=0.5,
+        source="the highest centre a first build that did not pass the peak sets: when the filtered deceleration "
+               "still rose (or held within seek_seed_peak_drop_frac) while the slip went beyond "
+               "seek_seed_high_grip, the peak lies at or beyond the slip of its highest value, which becomes the "
+               "centre (dry peaks at 0.18, 0.14 gives 99.4 % of it); 0.24 is where the dry curve is back at "
+               "99.5 %; at most seek_seed_high_grip turns this off")
     seek_resonance_ratio: float = param(
         2.0, gt=0,
         source="the slip's swing over a dither period above this many times the dither's own swing: the dither "

@@ -23,6 +23,12 @@ def _mf(slip: float, b: float, c: float, d: float) -> float:
     return d * math.sin(c * math.atan(math.atan(b * slip)))
 
 
+def _mf_e(slip: float, b: float, c: float, d: float, e: float) -> float:
+    """Magic Formula with its curvature E (the dry shape of the plant: 0.97)."""
+    bl = b * slip
+    return d * math.sin(c * math.atan(bl - e * (bl - math.atan(bl))))
+
+
 def _run(b: float, c: float, d: float, seconds: float, drift_mps3: float = 0.0,
          pk: PeakSeek | None = None) -> list[float]:
     cfg = FourChannelConfig()
@@ -155,9 +161,59 @@ def test_a_first_build_past_a_sharp_peak_seeds_the_search_at_its_slip() -> None:
     assert 0.08 <= pk2.targets[0] <= 0.10
 
 
-@pytest.mark.parametrize("shape", [(10.0, 1.9, 0.9, 0.97), (4.0, 2.0, 0.9, 1.0)])
-def test_a_flat_or_unpassed_peak_keeps_the_high_grip_seed(shape: tuple[float, float, float, float]) -> None:
-    """Dry (peak slip 0.18, flat: the deceleration did not fall 2 % by slip 0.28) and a curve still rising at the
-    seed's end (peak slip 0.39): the first build found no sharp peak, the centre starts at seek_seed_high_grip."""
-    pk, cfg = _first_build(*shape)
-    assert pk.targets[:2] == [cfg.seek_seed_high_grip] * 2
+def test_a_first_build_that_did_not_pass_the_peak_seeds_the_search_where_the_force_was_highest() -> None:
+    """Dry (peak slip 0.18, flat: the deceleration did not fall 2 % by slip 0.28): the build swept the slip from 0.03
+    through the high-grip seed with the force still rising there, so the centre starts at the slip of the highest
+    filtered deceleration, near the curve's peak (the filter lags both signals alike), not at 0.14 below it."""
+    pk, cfg = _first_build(10.0, 1.9, 0.9, 0.97)
+    assert cfg.seek_seed_high_grip < 0.16 <= pk.targets[0] <= 0.20 <= cfg.seek_seed_unpassed_max
+    assert pk.targets[1] == pk.targets[0]
+
+
+def test_a_curve_still_rising_at_the_build_s_end_seeds_at_most_the_unpassed_bound() -> None:
+    """A curve that peaks at slip 0.39 still rises at the build's 0.28: its highest force lies at the build's top,
+    and the centre is that, at most seek_seed_unpassed_max; a bound at or below the high-grip seed turns the rule
+    off (the high-grip seed, as a sharp peak's floor does not lift it)."""
+    pk, cfg = _first_build(4.0, 2.0, 0.9, 1.0)
+    assert pk.targets[:2] == [cfg.seek_seed_unpassed_max] * 2
+    cfg2 = FourChannelConfig(seek_seed_unpassed_max=0.1)
+    pk2 = PeakSeek(cfg2, ControllerConfig())
+    n = round(cfg2.seek_seed_delay_s / cfg2.period_s)
+    for k in range(1, n + 1):
+        pk2.begin(k, True, True, (0.8, 0.8))
+        s = 0.03 + 0.0025 * k
+        pk2.record(s, G * _mf_e(s, 10.0, 1.9, 0.9, 0.97), FRONT_SHARE, 30.0)
+        pk2.end()
+    assert pk2.targets[:2] == [cfg2.seek_seed_high_grip] * 2
+
+
+def _seed_after_road_change(s0: float, fresh: bool) -> float:
+    """The seed of a dry build from slip ``s0`` (up by 0.0025 per period), after a road change's restart (``fresh``
+    False) or the pedal's application."""
+    cfg = FourChannelConfig()
+    pk = PeakSeek(cfg, ControllerConfig())
+    if not fresh:
+        lam = pk.target0
+        pk.seeded = True
+        pk._halves[:] = [1.0, lam, 2.0, FRONT_SHARE, 1.0, lam, 5.0, FRONT_SHARE, 1.0, lam, 8.0, FRONT_SHARE]
+        pk.begin(1, True, True, (0.8, 0.8))
+        pk._step_targets()  # ice -> dry: the search restarts
+        assert not pk.seeded
+    n = round(cfg.seek_seed_delay_s / cfg.period_s)
+    for k in range(1, n + 1):
+        pk.begin(k, True, True, (0.8, 0.8))
+        s = s0 + 0.0025 * k
+        pk.record(s, G * _mf_e(s, 10.0, 1.9, 0.9, 0.97), FRONT_SHARE, 30.0)
+        pk.end()
+    assert pk.seeded
+    return float(pk.targets[0])
+
+
+def test_only_the_pedal_s_build_from_below_the_seed_moves_it_up() -> None:
+    """After a road change the rear wheels reach the new surface a wheelbase after the front ones, so the car's
+    deceleration rises with them, not with the front slip: the same dry build seeds at the high-grip seed; so does
+    a build that began above the seed (it swept nothing below it)."""
+    cfg = FourChannelConfig()
+    assert _seed_after_road_change(0.03, fresh=True) > cfg.seek_seed_high_grip
+    assert _seed_after_road_change(0.03, fresh=False) == cfg.seek_seed_high_grip
+    assert _seed_after_road_change(0.15, fresh=True) == cfg.seek_seed_high_grip

@@ -30,7 +30,7 @@ from plant_hil.vehicle.scenario4w import load_scenario4w
 compiled = pytest.mark.skipif(seek_mod.KERNEL != "compiled", reason="the compiled peak seeking was not built here")
 
 _STATE = ("targets", "on", "high", "quiet", "_phase", "_n", "_s", "_d", "_share", "_halves", "seeded", "_entered",
-          "_seed_d", "_seed_df", "_seed_sf", "_seed_dmax", "_seed_smax")
+          "_seed_d", "_seed_df", "_seed_sf", "_seed_dmax", "_seed_smax", "_seed_s0", "_fresh")
 
 
 def _state(pk) -> str:

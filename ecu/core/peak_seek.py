@@ -98,13 +98,16 @@ class PyPeakSeek:
         self._k_seed = 1.0 - exp(-c.period_s / c.seek_seed_filter_s)
         self._seed_drop = c.seek_seed_peak_drop_frac
         self._seed_sharp = c.seek_seed_sharp_min
+        self._seed_unpassed = c.seek_seed_unpassed_max
         self.seeded = False  # the centre started from the grip measured since the last (re)start
+        self._fresh = True  # that (re)start was the pedal's application, not a road change under the stop
         self._entered = 0  # periods recorded since the last (re)start, up to the seed's
         self._seed_d = 0.0  # their sum of the deceleration
         self._seed_df = 0.0  # the deceleration and the front slip through one filter (the same lag)
         self._seed_sf = 0.0
         self._seed_dmax = 0.0  # the filtered deceleration's highest value and the filtered slip then
         self._seed_smax = 0.0
+        self._seed_s0 = 0.0  # the front slip when the seed's periods began
         self.targets = [self.target0] * 4
         self.on = False  # seeking this period (braking, the inertial sensor alive, not split mu)
         self.high = True  # the dither's half
@@ -166,6 +169,7 @@ class PyPeakSeek:
             if self._entered == 1:
                 self._seed_df = decel_mps2
                 self._seed_sf = slip_front
+                self._seed_s0 = slip_front
             else:
                 self._seed_df += self._k_seed * (decel_mps2 - self._seed_df)
                 self._seed_sf += self._k_seed * (slip_front - self._seed_sf)
@@ -180,10 +184,18 @@ class PyPeakSeek:
                     lam = self._seed_low
                 else:
                     lam = self._seed_high
-                    if self._seed_df < (1.0 - self._seed_drop) * self._seed_dmax and self._seed_smax < lam:
+                    if self._seed_df < (1.0 - self._seed_drop) * self._seed_dmax:
                         # the deceleration rose to a maximum and fell again while the slip grew: the first pressure
                         # build passed the peak of the force-slip curve there (a sharp peak, e.g. wet)
-                        lam = self._seed_smax if self._seed_smax > self._seed_sharp else self._seed_sharp
+                        if self._seed_smax < lam:
+                            lam = self._seed_smax if self._seed_smax > self._seed_sharp else self._seed_sharp
+                    elif self._fresh and self._seed_smax > lam and self._seed_unpassed > lam and self._seed_s0 < lam:
+                        # the build swept the slip from below the seed to beyond it and the deceleration still rose
+                        # (or held): the curve's peak lies at or beyond the slip of its highest value (a flat peak,
+                        # e.g. dry). Only on the pedal's build: after a road change the rear wheels reach the new
+                        # surface a wheelbase later, so the car's deceleration still moves with them, not with the
+                        # front slip alone
+                        lam = self._seed_smax if self._seed_smax < self._seed_unpassed else self._seed_unpassed
                 lam = self._lo if lam < self._lo else (self._top if lam > self._top else lam)
                 self.targets[0] = self.targets[1] = lam
                 self.seeded = True
@@ -205,9 +217,10 @@ class PyPeakSeek:
 
     def _unseed(self) -> None:
         self.seeded = False
+        self._fresh = True
         self._entered = 0
         self._seed_d = 0.0
-        self._seed_df = self._seed_sf = self._seed_dmax = self._seed_smax = 0.0
+        self._seed_df = self._seed_sf = self._seed_dmax = self._seed_smax = self._seed_s0 = 0.0
 
     def _clear(self) -> None:
         self.quiet = False
@@ -238,6 +251,7 @@ class PyPeakSeek:
                 self.targets[i] = self.target0
             self.quiet = False
             self._unseed()
+            self._fresh = False
             return
         ds = h[5] - 0.5 * (h[1] + h[9])
         lam = self.targets[0]

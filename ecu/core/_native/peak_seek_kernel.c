@@ -26,9 +26,9 @@ typedef struct {
     PyObject_HEAD
     double n_min, frac, gain, step, lo, hi, top, v_min, road_change, resonance, split_ratio, split_low, target0;
     double n, s, d, share, seed_decel, seed_low, seed_high, seed_d;
-    double k_seed, seed_drop, seed_sharp, seed_df, seed_sf, seed_dmax, seed_smax;
+    double k_seed, seed_drop, seed_sharp, seed_unpassed, seed_df, seed_sf, seed_dmax, seed_smax, seed_s0;
     int nh, phase, seed_n, entered;
-    char enabled, quiet, on, high, seeded;
+    char enabled, quiet, on, high, seeded, fresh;
     PyObject *targets, *halves;
 } Seek;
 
@@ -44,9 +44,9 @@ static PyMemberDef seek_members[] = {
     D("_d", d), D("_share", share), I("_nh", nh), I("_phase", phase), B("enabled", enabled), B("quiet", quiet),
     B("on", on), B("high", high), O("targets", targets), O("_halves", halves), D("_seed_decel", seed_decel),
     D("_seed_low", seed_low), D("_seed_high", seed_high), D("_seed_d", seed_d), I("_seed_n", seed_n),
-    I("_entered", entered), B("seeded", seeded), D("_k_seed", k_seed), D("_seed_drop", seed_drop),
-    D("_seed_sharp", seed_sharp), D("_seed_df", seed_df), D("_seed_sf", seed_sf), D("_seed_dmax", seed_dmax),
-    D("_seed_smax", seed_smax),
+    I("_entered", entered), B("seeded", seeded), B("_fresh", fresh), D("_k_seed", k_seed), D("_seed_drop", seed_drop),
+    D("_seed_sharp", seed_sharp), D("_seed_unpassed", seed_unpassed), D("_seed_df", seed_df), D("_seed_sf", seed_sf), D("_seed_dmax", seed_dmax),
+    D("_seed_smax", seed_smax), D("_seed_s0", seed_s0),
     {NULL}
 };
 
@@ -135,9 +135,10 @@ static int clear_halves(Seek *self)
 static void unseed(Seek *self)
 {
     self->seeded = 0;
+    self->fresh = 1;
     self->entered = 0;
     self->seed_d = 0.0;
-    self->seed_df = self->seed_sf = self->seed_dmax = self->seed_smax = 0.0;
+    self->seed_df = self->seed_sf = self->seed_dmax = self->seed_smax = self->seed_s0 = 0.0;
 }
 
 /* begin on C values (its arguments parsed; mu_hat's first two items m0, m1): 0, or -1 with an exception set */
@@ -272,6 +273,7 @@ static int record_d(PyObject *obj, double slip, double decel, double share, doub
         if (self->entered == 1) {
             self->seed_df = decel;
             self->seed_sf = slip;
+            self->seed_s0 = slip;
         } else {
             self->seed_df += self->k_seed * (decel - self->seed_df);
             self->seed_sf += self->k_seed * (slip - self->seed_sf);
@@ -286,8 +288,13 @@ static int record_d(PyObject *obj, double slip, double decel, double share, doub
                 lam = self->seed_low;
             } else {
                 lam = self->seed_high;
-                if (self->seed_df < (1.0 - self->seed_drop) * self->seed_dmax && self->seed_smax < lam)
-                    lam = self->seed_smax > self->seed_sharp ? self->seed_smax : self->seed_sharp;
+                if (self->seed_df < (1.0 - self->seed_drop) * self->seed_dmax) {
+                    if (self->seed_smax < lam)
+                        lam = self->seed_smax > self->seed_sharp ? self->seed_smax : self->seed_sharp;
+                } else if (self->seed_smax > lam && self->seed_unpassed > lam && self->seed_s0 < lam
+                           && self->fresh) {
+                    lam = self->seed_smax < self->seed_unpassed ? self->seed_smax : self->seed_unpassed;
+                }
             }
             lam = lam < self->lo ? self->lo : (lam > self->top ? self->top : lam);
             if (put(self->targets, 0, lam) < 0 || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
@@ -350,6 +357,7 @@ static int step_targets(Seek *self)
             return -1;
         self->quiet = 0;
         unseed(self);
+        self->fresh = 0;
         return 0;
     }
     double ds = h[5] - 0.5 * (h[1] + h[9]);
