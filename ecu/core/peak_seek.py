@@ -15,8 +15,11 @@ peak:
   the filtered deceleration ends the seed ``seek_seed_peak_drop_frac`` below its highest value, the build passed the
   curve's peak at the slip of that highest value, which becomes the centre if it is below the high-grip seed (at
   least ``seek_seed_sharp_min``: the slip loop tracks a lower target with a deficit on a car off its calibration).
-  A flat peak (dry) or one not yet passed keeps the high-grip seed.  Until then the centre is the controller's
-  ``target_slip``.  The
+  A build that swept the slip from below the high-grip seed to beyond it with the filtered deceleration still
+  rising (or within the drop: a flat peak, dry) shows the peak at or beyond the slip of that highest value, which
+  becomes the centre, at most ``seek_seed_unpassed_max``; only on the pedal's build (after a road change the rear
+  wheels reach the new surface a wheelbase later and move the deceleration with them, not with the front slip).
+  Until then the centre is the controller's ``target_slip``.  The
   deceleration measures the grip with no tyre model, brake gain or modulator in it (the front cores' mu-hat needs
   their estimator to have converged, which a slow modulator delays).
 * **Dither.**  While a front wheel is in ABS above ``seek_min_speed_mps`` its core's target is the centre target
