@@ -3,7 +3,7 @@ pyproject.toml.
 
 Each kernel's C source is in a ``_native`` subpackage beside its Python reference (``KERNELS`` below).
 ``optional=True``: a machine without a C compiler still installs, and runs the Python step instead (the same
-numbers, slower; ``KERNEL`` in ecu.comms.codec, ecu.comms.frame_time, ecu.core.controller,
+numbers, slower; ``KERNEL`` in ecu.comms.codec, ecu.comms.frame_time, ecu.rx_guard, ecu.core.controller,
 ecu.core.lyapunov_switching, ecu.core.reference_speed, ecu.core.four_channel,
 ecu.core.peak_seek, plant_hil.vehicle.model and plant_hil.vehicle.four_wheel says which one runs).
 Contraction into fused multiply-adds is off, so each kernel stays bit-identical to its Python reference on targets
@@ -38,6 +38,7 @@ _FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math"]
 #: Package -> its compiled kernels: each is PACKAGE/_native/NAME.c, built as PACKAGE._native.NAME, beside the Python
 #: reference in PACKAGE it is bit-identical to (the _native package's docstring names them).
 KERNELS = {
+    "ecu": ("rx_guard_kernel",),
     "ecu.comms": ("frame_kernel", "wire_kernel"),
     "ecu.core": ("controller_kernel", "estimator_kernel", "reference_kernel", "four_channel_kernel",
                  "peak_seek_kernel"),

@@ -41,7 +41,7 @@ from ecu.config4w import FourChannelConfig
 from ecu.core.controller import EcuMode
 from ecu.core.four_channel import FourChannelAbs
 from ecu.diag.calibration import rebuild_controller
-from ecu.rx_guard import GuardedReceiver
+from ecu.rx_guard import GuardedReceiver, Plausibility, StepCheck
 from ecu.safety import SafetyConfig, SensorSupervisor
 
 if TYPE_CHECKING:
@@ -86,24 +86,12 @@ def periodic_schedule_4w(period_s: float) -> dict[str, tuple[int, int]]:
             for i, (name, every) in enumerate(zip(PERIODIC_FRAMES_4W, everies))}
 
 
-def axle_plausibility(max_step_radps: float) -> Any:
+def axle_plausibility(max_step_radps: float) -> dict[str, Plausibility]:
     """Check of a WheelSpeedFront/Rear frame against the last accepted one of its axle, ``periods`` sensor
     periods earlier: a wheel valid in both that moved more than ``max_step_radps`` per period is implausible
     (``SafetyConfig.max_wheel_step_radps``: 10x the fastest real wheel deceleration). Front and rear frames carry
-    their two speeds in fields 0, 1 and their valid bits in the fields ``valid_at`` (3, 4 front; 2, 3 rear)."""
-
-    def check(valid_at: tuple[int, int]) -> Any:
-        a, b = valid_at
-
-        def plausible(prev: Any, new: Any, periods: int) -> bool:
-            step = max_step_radps * periods
-            if prev[a] and new[a] and abs(new[0] - prev[0]) > step:
-                return False
-            return not (prev[b] and new[b] and abs(new[1] - prev[1]) > step)
-
-        return plausible
-
-    return {_FRONT: check((3, 4)), _REAR: check((2, 3))}
+    their two speeds in fields 0, 1 and their valid bits in fields 3, 4 (front) and 2, 3 (rear)."""
+    return {_FRONT: StepCheck(max_step_radps, ((0, 3), (1, 4))), _REAR: StepCheck(max_step_radps, ((0, 2), (1, 3)))}
 
 
 class Trace4W:

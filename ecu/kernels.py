@@ -7,13 +7,16 @@ bisecting a difference).
 
 from __future__ import annotations
 
+from ecu import rx_guard
 from ecu.comms import codec, frame_time
 from ecu.core import controller, four_channel, lyapunov_switching, peak_seek, reference_speed
 
 
 def kernels() -> dict[str, str]:
-    """Part -> "compiled" or "python": the codec's hot frames, the controller's one-shape update, the estimator,
-    the four-channel ECU's logic, reference speed and peak seeking, the timed bus's per-frame bit count."""
-    return {"codec": codec.KERNEL, "controller": controller.KERNEL, "estimator": lyapunov_switching.KERNEL,
+    """Part -> "compiled" or "python": the codec's hot frames, the guarded receive check, the controller's
+    one-shape update, the estimator, the four-channel ECU's logic, reference speed and peak seeking, the timed
+    bus's per-frame bit count."""
+    return {"codec": codec.KERNEL, "rx_guard": rx_guard.KERNEL, "controller": controller.KERNEL,
+            "estimator": lyapunov_switching.KERNEL,
             "four_channel": four_channel.KERNEL,
             "reference_speed": reference_speed.KERNEL, "peak_seek": peak_seek.KERNEL, "frame_time": frame_time.KERNEL}

@@ -20,17 +20,33 @@ Only then is the frame accepted and the counter committed. What E2E profile 2 ca
 stays possible: a CRC-valid copy whose counter lands 1..max delta ahead (``stuck_counter`` by chance, a replay
 of 16 n - 1 or 16 n - 2 frames, which ``plant_hil.faults.config`` refuses), or ``resync_frames`` forged frames in
 sequence with each other between two genuine ones.
+
+Compiled: ``ecu/_native/rx_guard_kernel.c`` runs ``decode`` and the trackers (one C call per frame), with
+the same verdicts, counters and state; this module is its reference, and runs where it is not built or with
+``ABS_HIL_KERNELS=python`` (``KERNEL`` says which; tests/test_rx_guard_kernel.py compares them frame by frame).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+import os
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import can
 
 from ecu.comms import codec, e2e
 from ecu.comms.codec import RejectReason
+
+try:  # the C receive check (setup.py builds it where a C compiler is found)
+    from ecu._native import rx_guard_kernel as _kernel
+except ImportError:  # pragma: no cover - depends on the install
+    _kernel = None  # type: ignore[assignment]
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # the Python reference only (A/B runs)
+    _kernel = None  # type: ignore[assignment]
+
+#: Whether GuardedReceiver decodes in C ("compiled", rx_guard_kernel.c) or in Python ("python").
+KERNEL = "compiled" if _kernel is not None else "python"
 
 _REPEATED = RejectReason.COUNTER_REPEATED
 _SKIPPED = RejectReason.COUNTER_SKIPPED
@@ -40,6 +56,24 @@ _DECODE_ERROR = RejectReason.DECODE_ERROR
 
 #: plausibility(previous accepted values, new values, sensor periods between them) -> True if possible
 Plausibility = Callable[[tuple[Any, ...], tuple[Any, ...], int], bool]
+
+
+@dataclass(frozen=True, slots=True)
+class StepCheck:
+    """A plausibility check: a value valid in both frames that moved more than ``max_step`` per sensor period is
+    implausible. ``pairs``: (index of the value, index of its valid bit) in the frame's value tuple. The C receive
+    check runs it without calling Python where the values are floats and the valid bits bools (what the codec
+    decodes); anything else calls this ``__call__``, the reference. Frozen: the C check reads it once."""
+
+    max_step: float
+    pairs: tuple[tuple[int, int], ...]
+
+    def __call__(self, prev: tuple[Any, ...], new: tuple[Any, ...], periods: int) -> bool:
+        step = self.max_step * periods
+        for value, valid in self.pairs:
+            if prev[valid] and new[valid] and abs(new[value] - prev[value]) > step:
+                return False
+        return True
 
 
 class SequenceTracker:
@@ -136,15 +170,23 @@ class GuardedReceiver:
     ``reset_counters``) with the decision order of the module docstring.
 
     ``plausibility``: frame name -> check of a new frame against the last accepted one of that frame.
+    ``compiled``: decode in C (rx_guard_kernel.c; its trackers are then the C ones, with the same attributes and
+    methods), or in this class's Python (the reference); default: where the kernel is built (``KERNEL``).
     """
 
     def __init__(self, frames: Iterable[str], max_delta: int | None = None, resync_frames: int = 3,
-                 plausibility: dict[str, Plausibility] | None = None) -> None:
+                 plausibility: Mapping[str, Plausibility] | None = None, compiled: bool | None = None) -> None:
         names = tuple(frames)
         codecs = {n: codec.frame_codec(n) for n in names}
         self._by_id = {c.frame_id: c for c in codecs.values()}
-        self.trackers: dict[str, SequenceTracker] = {
+        compiled = _kernel is not None if compiled is None else compiled
+        if compiled and _kernel is None:
+            raise RuntimeError("GuardedReceiver(compiled=True): rx_guard_kernel is not built or ABS_HIL_KERNELS=python")
+        self.trackers: dict[str, Any] = {  # SequenceTracker, or its C twin rx_guard_kernel.Tracker
             n: SequenceTracker.for_frame(n, max_delta, resync_frames) for n, c in codecs.items() if c.e2e is not None}
+        if compiled:
+            self.trackers = {n: _kernel.Tracker(t.max_delta, t.modulus, t.resync_frames, _REPEATED, _SKIPPED)
+                             for n, t in self.trackers.items()}
         self._tracker_by_id = {c.frame_id: self.trackers.get(n) for n, c in codecs.items()}
         plausibility = plausibility or {}
         self._plaus_by_id = {codecs[n].frame_id: f for n, f in plausibility.items()}
@@ -156,6 +198,12 @@ class GuardedReceiver:
         self.rejected = 0
         self.implausible = 0  # also counted as OUT_OF_RANGE (the DBC's EcuRxDiag has no slot of its own)
         self.reject_counts = [0] * (max(RejectReason) + 1)
+        if compiled:
+            # the C decode counts in this instance's __dict__ (accepted, rejected, implausible, reject_counts) and
+            # shares _last_values: every attribute reads as with the Python decode
+            self._native = _kernel.Receiver(self._route, vars(self), self._last_values, RejectReason,
+                                            (_DECODE_ERROR, _UNKNOWN_ID, _OUT_OF_RANGE), StepCheck)
+            self.decode = self._native.decode  # type: ignore[method-assign]
 
     def _reject(self, reason: RejectReason) -> RejectReason:
         self.rejected += 1

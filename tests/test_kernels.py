@@ -43,11 +43,13 @@ def test_each_compiled_kernel_is_the_native_module_beside_its_reference():
     holds its Python reference (setup.py's KERNELS; the layout test checks the sources)."""
     from pathlib import Path
 
+    from ecu import rx_guard
     from ecu.comms import codec, frame_time
     from ecu.core import controller, four_channel, lyapunov_switching, peak_seek, reference_speed
     from plant_hil.vehicle import four_wheel
 
-    loaded = {(codec, "frame_kernel"): codec._frame_kernel, (frame_time, "wire_kernel"): frame_time._wire_kernel,
+    loaded = {(codec, "frame_kernel"): codec._frame_kernel, (rx_guard, "rx_guard_kernel"): rx_guard._kernel,
+              (frame_time, "wire_kernel"): frame_time._wire_kernel,
               (controller, "controller_kernel"): controller._kernel,
               (lyapunov_switching, "estimator_kernel"): lyapunov_switching._kernel,
               (reference_speed, "reference_kernel"): reference_speed._kernel,
