@@ -54,6 +54,11 @@ _FRONT, _REAR, _INERTIAL = "WheelSpeedFront", "WheelSpeedRear", "Inertial"
 #: What the four-channel ECU receives (besides diagnostics and the lockstep tick).
 RX_FRAMES = (_FRONT, _REAR, _INERTIAL)
 _Front, _Rear, _Inertial = codec.WheelSpeedFront, codec.WheelSpeedRear, codec.Inertial
+#: The field order ``command`` unpacks the accepted frames in (tests/test_four_channel.py checks the codec's).
+_FRONT_FIELDS = ("wheel_speed_fl_radps", "wheel_speed_fr_radps", "master_cyl_pressure_bar", "wheel_valid_fl",
+                 "wheel_valid_fr", "pressure_valid", "alive_counter")
+_REAR_FIELDS = ("wheel_speed_rl_radps", "wheel_speed_rr_radps", "wheel_valid_rl", "wheel_valid_rr", "rig_period",
+                "alive_counter")
 _FAILSAFE = EcuMode.FAILSAFE
 
 #: The four-channel ECU's cyclic broadcast/status frames, in the order their transmission offsets are assigned.
@@ -343,19 +348,21 @@ class FourWheelEcuApplication(CommandFirstCycle):
         w, valid = self.wheel_speed_radps, self.wheel_valid
         front, rear, ine = self._front, self._rear, self._inertial
         self._front = self._rear = self._inertial = None
-        valid[0] = valid[1] = valid[2] = valid[3] = False
+        # an accepted frame is unpacked whole, in its value tuple's field order (_FRONT_FIELDS, _REAR_FIELDS)
         if front is not None:
-            w[0], w[1] = front.wheel_speed_fl_radps, front.wheel_speed_fr_radps
-            valid[0], valid[1] = front.wheel_valid_fl, front.wheel_valid_fr
-            if front.pressure_valid:
-                self.pedal_pressure_bar = front.master_cyl_pressure_bar
-            self.sensor_invalid += (not front.wheel_valid_fl) + (not front.wheel_valid_fr)
-            self._last_echo = front.alive_counter
+            w[0], w[1], pedal, valid[0], valid[1], pedal_valid, self._last_echo = front
+            if pedal_valid:
+                self.pedal_pressure_bar = pedal
+            if not (valid[0] and valid[1]):
+                self.sensor_invalid += (not valid[0]) + (not valid[1])
+        else:
+            valid[0] = valid[1] = False
         if rear is not None:
-            w[2], w[3] = rear.wheel_speed_rl_radps, rear.wheel_speed_rr_radps
-            valid[2], valid[3] = rear.wheel_valid_rl, rear.wheel_valid_rr
-            self.sensor_invalid += (not rear.wheel_valid_rl) + (not rear.wheel_valid_rr)
-            self.rig_period = rear.rig_period
+            w[2], w[3], valid[2], valid[3], self.rig_period, _ = rear
+            if not (valid[2] and valid[3]):
+                self.sensor_invalid += (not valid[2]) + (not valid[3])
+        else:
+            valid[2] = valid[3] = False
         fresh = front is not None or rear is not None
         if fresh:
             self.samples += 1
@@ -373,15 +380,15 @@ class FourWheelEcuApplication(CommandFirstCycle):
         self.inertial_valid = self._inertial_age <= self._inertial_late
         sup = self.supervisor
         failsafe = sup.step(fresh)
-        a = self.abs4
         p = self.pressure_cmd_bar
-        if sup.started:
-            cmd = a.update(w, valid, self.pedal_pressure_bar, acc[0], acc[1], acc[2], ine_ok)
-            p[0], p[1], p[2], p[3] = cmd[0], cmd[1], cmd[2], cmd[3]
+        started = sup.started
+        if started:
+            a = self.abs4
+            p[0], p[1], p[2], p[3] = a.update(w, valid, self.pedal_pressure_bar, acc[0], acc[1], acc[2], ine_ok)
             self._mode = _FAILSAFE if failsafe else a.mode
         # else power-up, no wheel-speed frame yet: the core does not run (its sensor timeouts would latch faults
         # of sensors that have not spoken yet); Passive, and the modulator passes the driver's pressure through
-        command_valid = sup.started and not failsafe
+        command_valid = started and not failsafe
         echo = self._last_echo
         msg = self._encode_cmd((p[0], p[1], p[2], p[3], command_valid, int(self._mode), self._tx_counter,
                                 echo or 0, echo is not None))

@@ -341,3 +341,12 @@ def test_a_reanchored_rear_wheel_spins_back_down_on_its_own_pressure():
     assert np.array_equal(t0["ecu_pressure_cmd_bar_rl"][free0], t0["ecu_pressure_cmd_bar_rr"][free0])
     assert runs[0.5].summary["stop_distance_m"] < runs[0.0].summary["stop_distance_m"]
     assert max(runs[0.5].summary["lock_longest_s"].values()) <= 0.02
+
+
+def test_the_application_unpacks_the_wheel_frames_in_their_codec_field_order():
+    """ecu.app4w's command unpacks an accepted WheelSpeedFront / WheelSpeedRear whole: in the codec's order."""
+    from ecu import app4w
+    from ecu.comms import codec
+
+    assert codec.WheelSpeedFront._fields == app4w._FRONT_FIELDS
+    assert codec.WheelSpeedRear._fields == app4w._REAR_FIELDS
