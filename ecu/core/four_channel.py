@@ -68,11 +68,11 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from enum import IntEnum
 
 from ecu.config import ControllerConfig
 from ecu.config4w import FRONT_STRATEGIES, FourChannelConfig
 from ecu.core.controller import AbsController, EcuMode
+from ecu.core.degraded import Degraded
 from ecu.core.ebd import RearEbd
 from ecu.core.peak_seek import PeakSeek
 from ecu.core.reference_speed import ReferenceSpeed
@@ -91,15 +91,6 @@ _ZERO_SPEED_MPS = 0.5
 _ZERO_REF_MPS = 5.0
 _LOAD_SCALE_MIN = 0.2
 _NOT_HELD = 1e9
-
-
-class Degraded(IntEnum):
-    """What is left of the braking functions."""
-
-    NORMAL = 0
-    REDUCED_ABS = 1  # one wheel-speed sensor lost: ABS on the others, its wheel copies the other of its axle
-    EBD_ONLY = 2
-    NO_FUNCTION = 3  # conventional braking (fail-safe)
 
 
 _DEGRADED = tuple(Degraded)
