@@ -266,6 +266,21 @@ class FourChannelConfig:
         source="below it the targets freeze, the dither stops and no target is below target_slip: the slip loop's "
                "input gain r / (J v) grows as 1 / v and the paper's controller, tuned at its target_slip, rings at "
                "a low target on a sharp peak (measured on wet below ~8 m/s); tuned here")
+    low_speed_floor_frac: float = param(
+        0.9, ge=0, le=1.0,
+        source="below the controller's adaptation_min_speed_mps a wheel in ABS gets at least this share of its mean "
+               "command above it (ecu.core.low_speed_floor; 0: off): a core whose mu-hat froze low settles at a "
+               "small slip (wet: 0.02 at ~40 bar where the regulated stop held ~70); tuned here on wet_4w and its "
+               "off-calibration rows (robustness_4w's on wet): 0.9 shortened every one (wet 1.0401 -> 1.0393 x the "
+               "limit), 0.95 lengthened the brake gain +25 % row, 1.0 shortened the nominal one less (1.0398)")
+    low_speed_floor_s: float = param(
+        0.2, gt=0, unit="s",
+        source="time constant of that mean (and the least time it must have learned): two dither periods of the "
+               "peak seeking, a few cycles of the slip loop")
+    low_speed_floor_release_slip: float = param(
+        0.3, gt=0, lt=1.0,
+        source="the floor lets go of a wheel whose slip passes this (or whose deceleration passes the -a "
+               "threshold activate_decel_mps2): it is heading to a lock, its core's command returns")
     anchor_recover_lead_frac: float = param(
         0.5, ge=0,
         source="after a re-anchoring the freed rear wheel leaves select-low until its slip is back: its own core's "

@@ -10,7 +10,7 @@ import pytest
 from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig, load_four_channel_config
 from ecu.core.controller import EcuMode
-from ecu.core.four_channel import Degraded, FourChannelAbs
+from ecu.core.four_channel import Degraded, FourChannelAbs, PyFourChannelAbs
 from ecu.typed_config import ConfigError
 
 R = 0.344
@@ -341,3 +341,45 @@ def test_a_reanchored_rear_wheel_spins_back_down_on_its_own_pressure():
     assert np.array_equal(t0["ecu_pressure_cmd_bar_rl"][free0], t0["ecu_pressure_cmd_bar_rr"][free0])
     assert runs[0.5].summary["stop_distance_m"] < runs[0.0].summary["stop_distance_m"]
     assert max(runs[0.5].summary["lock_longest_s"].values()) <= 0.02
+
+
+def test_the_low_speed_floor_holds_a_share_of_the_regulated_pressure_until_a_lock_threatens():
+    cfg, ctrl = FourChannelConfig(), ControllerConfig()
+    a = PyFourChannelAbs(cfg, ctrl)
+    v_hi, v_lo = ctrl.adaptation_min_speed_mps + 2.0, ctrl.adaptation_min_speed_mps - 0.5
+    on_decel = -cfg.activate_decel_mps2
+    active, slips, w_acc = [True] * 4, [0.2] * 4, [0.0] * 4
+    n_learn = int(round(cfg.low_speed_floor_s / cfg.period_s))
+    for _ in range(n_learn):  # the regulated stop above the speed: 70 bar on every wheel
+        out = [70.0] * 4
+        a._floor(out, 150.0, v_hi, active, slips, w_acc, on_decel, -1)
+        assert out == [70.0] * 4  # above the speed the floor only learns
+    out = [40.0, 40.0, 80.0, 40.0]
+    a._floor(out, 150.0, v_lo, active, [0.02, 0.02, 0.02, 0.02], w_acc, on_decel, 3)
+    floor = cfg.low_speed_floor_frac * 70.0
+    assert out[0] == out[1] == pytest.approx(floor)  # raised to the floor
+    assert out[2] == 80.0  # above the floor: the core's command
+    assert out[3] == 40.0  # the re-anchored wheel's pressure is the reference's
+    out = [40.0] * 4
+    a._floor(out, 50.0, v_lo, active, [0.02] * 4, w_acc, on_decel, -1)
+    assert out[0] == 50.0  # never above the driver's pressure
+    # a slip heading to a lock (wheel 0) or a deceleration past -a (wheel 1) lets go of the wheel for the stop
+    out = [40.0] * 4
+    a._floor(out, 150.0, v_lo, active, [cfg.low_speed_floor_release_slip + 0.01, 0.02, 0.02, 0.02],
+             [0.0, on_decel - 1.0, 0.0, 0.0], on_decel, -1)
+    assert out[0] == out[1] == 40.0 and out[2] == pytest.approx(floor)
+    out = [40.0] * 4
+    a._floor(out, 150.0, v_lo, active, [0.02] * 4, w_acc, on_decel, -1)
+    assert out[0] == out[1] == 40.0 and out[2] == pytest.approx(floor)
+
+
+def test_the_low_speed_floor_needs_a_learned_mean_and_can_be_turned_off():
+    cfg, ctrl = FourChannelConfig(), ControllerConfig()
+    v_hi, v_lo = ctrl.adaptation_min_speed_mps + 2.0, ctrl.adaptation_min_speed_mps - 0.5
+    a = PyFourChannelAbs(cfg, ctrl)
+    for _ in range(5):  # too short a regulated phase to know its pressure
+        a._floor([70.0] * 4, 150.0, v_hi, [True] * 4, [0.2] * 4, [0.0] * 4, -16.0, -1)
+    out = [40.0] * 4
+    a._floor(out, 150.0, v_lo, [True] * 4, [0.02] * 4, [0.0] * 4, -16.0, -1)
+    assert out == [40.0] * 4
+    assert PyFourChannelAbs(FourChannelConfig(low_speed_floor_frac=0.0), ctrl)._floor_frac == 0.0

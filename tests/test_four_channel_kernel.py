@@ -30,7 +30,7 @@ _STATE = ("pressure_cmd_bar", "slip", "mu_hat", "active_model", "abs_active", "s
           "switch_events", "load_n", "_wheel_ok", "_missing", "_zero_run", "_release_run", "_core_p", "_held",
           "_handback", "_lead", "_gov", "inertial_fault", "_inertial_missing", "_ax", "_ay", "ebd_active",
           "_ebd_limit", "degraded", "abs_warning_lamp", "ebd_warning_lamp", "mode", "cycle", "_prev_anchor",
-          "_recover", "_recover_cap")
+          "_recover", "_recover_cap", "_floor_mean", "_floor_n", "_floor_off")
 _REF = ("speed_mps", "accel_mps2", "offset_mps2", "anchor_wheel", "anchors", "drift_bound_mps", "wheel_speed_mps",
         "radius_scale", "_wheel_accel")
 _CORE = ("slip", "mu_hat", "theta_hat", "theta_ls", "v_est", "active_model", "torque_cmd_nm", "mode", "slip_target")
@@ -119,6 +119,19 @@ def test_whole_four_wheel_runs_are_bit_identical(name, abs_table, faults, monkey
         assert fast.summary.get(key) == ref.summary.get(key), key
     if faults:  # the faults were there: a degraded mode or the inertial sensor's loss
         assert fast.summary["degraded_max"] > 0 or fast.trace["inertial_fault"].any()
+
+
+@compiled
+def test_a_whole_wet_stop_with_its_low_speed_floor_is_bit_identical(monkeypatch):
+    # the whole stop down to the hand-back: the low-speed floor (below the cores' adaptation speed) engages on wet
+    sc = load_scenario4w("wet_4w")
+    fast = simulate_4w(sc, "acm")
+    off = simulate_4w(dataclasses.replace(sc, abs={**dict(sc.abs), "low_speed_floor_frac": 0.0}), "acm")
+    assert not np.array_equal(fast.trace["pressure_cmd_bar_fl"], off.trace["pressure_cmd_bar_fl"])  # it engaged
+    monkeypatch.setattr(offline4w, "FourChannelAbs", PyFourChannelAbs)
+    ref = simulate_4w(sc, "acm")
+    for key in fast.trace:
+        assert np.array_equal(fast.trace[key], ref.trace[key], equal_nan=True), key
 
 
 @compiled

@@ -62,6 +62,8 @@ Per period, in this order:
    wheel's own inertia with the car (``J |a_ref| / (r gain)``: the tyre then carries no force, so the wheel reads
    the car's speed with no slip either way); its core is not updated meanwhile (its command is
    not what the wheel gets) and forgets its estimator window afterwards (``torque_unknown``).
+10. **Low-speed floor** (:mod:`ecu.core.low_speed_floor`): below the cores' adaptation speed a wheel in ABS gets
+    at least ``low_speed_floor_frac`` of its mean command above it, until its slip or deceleration heads to a lock.
 """
 
 from __future__ import annotations
@@ -74,6 +76,7 @@ from ecu.config4w import FRONT_STRATEGIES, FourChannelConfig
 from ecu.core.controller import AbsController, EcuMode
 from ecu.core.degraded import Degraded
 from ecu.core.ebd import RearEbd
+from ecu.core.low_speed_floor import LowSpeedFloor
 from ecu.core.peak_seek import PeakSeek
 from ecu.core.reference_speed import ReferenceSpeed
 
@@ -97,7 +100,7 @@ _DEGRADED = tuple(Degraded)
 _ACTIVE, _PASSIVE, _FAILSAFE = EcuMode.ACTIVE, EcuMode.PASSIVE, EcuMode.FAILSAFE
 
 
-class PyFourChannelAbs(RearEbd):
+class PyFourChannelAbs(RearEbd, LowSpeedFloor):
     """Four MMAC cores, the reference speed and the production logic (module docstring). The reference of the
     compiled ``FourChannelAbs`` (four_channel_kernel.c; bit-identical, tests/test_four_channel_kernel.py)."""
 
@@ -171,6 +174,7 @@ class PyFourChannelAbs(RearEbd):
         self._recover_lead = 1.0 + c.anchor_recover_lead_frac
         self._recover_slip = c.anchor_recover_slip_frac
         self.seek = PeakSeek(c, controller)
+        self._floor_init(c, controller)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -196,6 +200,7 @@ class PyFourChannelAbs(RearEbd):
             self._held[i] = _NOT_HELD
             self._handback[i] = -1.0
         self.seek.reset()
+        self._floor_reset()
         self.switch_events.clear()
         self._lead[0] = self._lead[1] = 0.0
         self._gov[0] = self._gov[1] = -1.0
@@ -468,6 +473,8 @@ class PyFourChannelAbs(RearEbd):
             p = self._anchor_frac * out[aw] + p_inertia
             if p < out[aw]:
                 out[aw] = p
+        if self._floor_frac > 0.0:  # 10. low-speed floor
+            self._floor(out, pedal, v_ref, active, slips, w_acc, on_decel, aw)
         held_p = self._held
         for i in range(4):
             held_p[i] = out[i] if active[i] and out[i] < core_p[i] - 1e-9 and i != aw else _NOT_HELD

@@ -1,4 +1,4 @@
-/* One period of the four-channel ABS logic in C: ecu.core.four_channel.PyFourChannelAbs.update (with _ebd),
+/* One period of the four-channel ABS logic in C: ecu.core.four_channel.PyFourChannelAbs.update (with _ebd and _floor),
  * operation for operation. What it calls stays what it is: each wheel's core (AbsController, compiled or not),
  * the reference speed (ReferenceSpeed) and the peak seeking (PeakSeek) are called through their methods and
  * attributes, in the order the Python update calls them.
@@ -37,7 +37,7 @@
 
 /* the per-wheel lists, in this order */
 enum { L_OUT, L_SLIP, L_MU, L_MODEL, L_ACTIVE, L_FAULT, L_SWITCHES, L_LOAD, L_OK, L_MISSING, L_ZERO, L_RELEASE,
-       L_CORE_P, L_HELD, L_HANDBACK, N_LISTS };
+       L_CORE_P, L_HELD, L_HANDBACK, L_FLOOR_MEAN, L_FLOOR_N, L_FLOOR_OFF, N_LISTS };
 
 typedef struct {
     PyObject_HEAD
@@ -45,7 +45,8 @@ typedef struct {
     double anchor_frac, anchor_inertia, yaw_step, lead_max, ebd_dump, ebd_rise, handback_step, held_margin;
     double split_slip, split_ratio, split_low, gov_down, gov_up, ebd_limit, ax, ay, ebd_on, ebd_diff_dump;
     int release_n, timeout_n, inertial_timeout_n, zero_n, front, inertial_missing, cycle, prev_anchor, recover;
-    double recover_lead, recover_slip, recover_cap;
+    double recover_lead, recover_slip, recover_cap, floor_v, floor_frac, floor_k, floor_slip;
+    int floor_n_min;
     char split_on, inertial_fault, ebd_active, abs_warning_lamp, ebd_warning_lamp;
     PyObject *degraded, *mode, *cores, *reference, *seek, *gain, *fz_static, *thresholds, *switch_events;
     PyObject *lead, *gov, *degraded_members, *modes;
@@ -70,7 +71,9 @@ static PyMemberDef abs_members[] = {
     I("_release_n", release_n), I("_timeout_n", timeout_n), I("_inertial_timeout_n", inertial_timeout_n),
     I("_zero_n", zero_n), I("_front", front), I("_inertial_missing", inertial_missing), I("cycle", cycle),
     I("_prev_anchor", prev_anchor), I("_recover", recover), D("_recover_lead", recover_lead),
-    D("_recover_slip", recover_slip), D("_recover_cap", recover_cap),
+    D("_recover_slip", recover_slip), D("_recover_cap", recover_cap), D("_floor_v", floor_v),
+    D("_floor_frac", floor_frac), D("_floor_k", floor_k), D("_floor_slip", floor_slip),
+    I("_floor_n_min", floor_n_min),
     B("_split_on", split_on), B("inertial_fault", inertial_fault), B("ebd_active", ebd_active),
     B("abs_warning_lamp", abs_warning_lamp), B("ebd_warning_lamp", ebd_warning_lamp),
     O("degraded", degraded), O("mode", mode), O("cores", cores), O("reference", reference), O("seek", seek),
@@ -80,6 +83,7 @@ static PyMemberDef abs_members[] = {
     LI(L_ACTIVE, "abs_active"), LI(L_FAULT, "sensor_fault"), LI(L_SWITCHES, "switches"), LI(L_LOAD, "load_n"),
     LI(L_OK, "_wheel_ok"), LI(L_MISSING, "_missing"), LI(L_ZERO, "_zero_run"), LI(L_RELEASE, "_release_run"),
     LI(L_CORE_P, "_core_p"), LI(L_HELD, "_held"), LI(L_HANDBACK, "_handback"),
+    LI(L_FLOOR_MEAN, "_floor_mean"), LI(L_FLOOR_N, "_floor_n"), LI(L_FLOOR_OFF, "_floor_off"),
     {NULL}
 };
 
@@ -273,9 +277,9 @@ static ApiGuard ref_guard = {
 
 /* what one period works on: the lists' items */
 typedef struct {
-    double out[4], slip[4], load[4], core_p[4], held[4], handback[4], lead[2], gov[2], mu[4];
-    long missing[4], zero[4], release[4], switches[4];
-    int active[4], fault[4], ok[4];
+    double out[4], slip[4], load[4], core_p[4], held[4], handback[4], lead[2], gov[2], mu[4], floor_mean[4];
+    long missing[4], zero[4], release[4], switches[4], floor_n[4];
+    int active[4], fault[4], ok[4], floor_off[4];
 } Period;
 
 static int load_period(Abs4 *self, Period *P)
@@ -289,12 +293,14 @@ static int load_period(Abs4 *self, Period *P)
                 || as_double(PyList_GET_ITEM(L[L_LOAD], i), &P->load[i]) < 0
                 || as_double(PyList_GET_ITEM(L[L_CORE_P], i), &P->core_p[i]) < 0
                 || as_double(PyList_GET_ITEM(L[L_HELD], i), &P->held[i]) < 0
-                || as_double(PyList_GET_ITEM(L[L_HANDBACK], i), &P->handback[i]) < 0)
+                || as_double(PyList_GET_ITEM(L[L_HANDBACK], i), &P->handback[i]) < 0
+                || as_double(PyList_GET_ITEM(L[L_FLOOR_MEAN], i), &P->floor_mean[i]) < 0)
             return -1;
         P->missing[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_MISSING], i));
         P->zero[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_ZERO], i));
         P->release[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_RELEASE], i));
         P->switches[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_SWITCHES], i));
+        P->floor_n[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_FLOOR_N], i));
         if (PyErr_Occurred())
             return -1;
         if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_ACTIVE], i))) < 0)
@@ -306,6 +312,9 @@ static int load_period(Abs4 *self, Period *P)
         if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_OK], i))) < 0)
             return -1;
         P->ok[i] = t;
+        if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_FLOOR_OFF], i))) < 0)
+            return -1;
+        P->floor_off[i] = t;
     }
     for (Py_ssize_t i = 0; i < 2; i++)
         if (as_double(PyList_GET_ITEM(self->lead, i), &P->lead[i]) < 0
@@ -322,11 +331,13 @@ static int store_period(Abs4 *self, Period *P)
     for (Py_ssize_t i = 0; i < 4; i++) {
         put_bool(L[L_ACTIVE], i, P->active[i]);
         put_bool(L[L_FAULT], i, P->fault[i]);
+        put_bool(L[L_FLOOR_OFF], i, P->floor_off[i]);
         if (put_double(L[L_OUT], i, P->out[i]) < 0 || put_double(L[L_LOAD], i, P->load[i]) < 0
                 || put_double(L[L_CORE_P], i, P->core_p[i]) < 0 || put_double(L[L_HELD], i, P->held[i]) < 0
                 || put_double(L[L_HANDBACK], i, P->handback[i]) < 0 || put_long(L[L_MISSING], i, P->missing[i]) < 0
                 || put_long(L[L_ZERO], i, P->zero[i]) < 0 || put_long(L[L_RELEASE], i, P->release[i]) < 0
-                || put_long(L[L_SWITCHES], i, P->switches[i]) < 0)
+                || put_long(L[L_SWITCHES], i, P->switches[i]) < 0
+                || put_double(L[L_FLOOR_MEAN], i, P->floor_mean[i]) < 0 || put_long(L[L_FLOOR_N], i, P->floor_n[i]) < 0)
             return -1;
     }
     for (Py_ssize_t i = 0; i < 2; i++)
@@ -433,6 +444,7 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
     if (inertial_valid < 0)
         return NULL;
     Period P;
+    double wacc[4] = {0.0, 0.0, 0.0, 0.0};  /* the wheels' acceleration this period, for the low-speed floor */
     if (load_period(self, &P) < 0)
         return NULL;
     double gain[4], fz_static[2], th[5];
@@ -754,6 +766,7 @@ static PyObject *abs_update(Abs4 *self, PyObject *const *args, Py_ssize_t nargs)
         double wa;
         if (as_double(PyList_GET_ITEM(w_acc, i), &wa) < 0)
             goto done;
+        wacc[i] = wa;
         if (!regulate) {
             P.active[i] = 0;
             P.release[i] = 0;
@@ -905,6 +918,31 @@ recorded:
         double p = self->anchor_frac * P.out[aw] + p_inertia;
         if (p < P.out[aw])
             P.out[aw] = p;
+    }
+    if (self->floor_frac > 0.0) {
+        /* 10. low-speed floor (ecu.core.low_speed_floor.LowSpeedFloor._floor) */
+        for (int i = 0; i < 4; i++) {
+            if (!P.active[i] || pedal <= self->idle || i == aw) {
+                P.floor_mean[i] = 0.0;
+                P.floor_n[i] = 0;
+                P.floor_off[i] = 0;
+            } else if (v_ref >= self->floor_v) {
+                P.floor_mean[i] = P.floor_n[i] == 0 ? P.out[i]
+                                                    : P.floor_mean[i] + self->floor_k * (P.out[i] - P.floor_mean[i]);
+                P.floor_n[i] += 1;
+                P.floor_off[i] = 0;
+            } else if (P.floor_n[i] >= self->floor_n_min && !P.floor_off[i]) {
+                if (P.slip[i] > self->floor_slip || wacc[i] < on_decel) {
+                    P.floor_off[i] = 1;
+                } else {
+                    double f = self->floor_frac * P.floor_mean[i];
+                    if (f > pedal)
+                        f = pedal;
+                    if (P.out[i] < f)
+                        P.out[i] = f;
+                }
+            }
+        }
     }
     for (int i = 0; i < 4; i++)
         P.held[i] = (P.active[i] && P.out[i] < P.core_p[i] - 1e-9 && i != aw) ? P.out[i] : NOT_HELD;
