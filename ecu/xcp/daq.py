@@ -7,11 +7,14 @@ of a list with timestamps carries a 2-byte timestamp after its PID, in ECU cycle
 unit 1 us, ticks = the cycle period in us). Every ODT is one DTO of at most ``max_dto`` bytes (``MAX_DTO`` on
 classic CAN, ``MAX_DTO_FD`` on CAN FD), padded to a CAN FD length (``fd_length``) when longer than 8.
 
-``sample(cycle, out)`` runs in the ECU cycle: for each running list whose event is due (and whose prescaler
-count is reached) it refreshes the measurements that list copies from the memory image (only those) and runs
-the list's sampler, compiled at START (``ecu.xcp.daq_plan``: an entry that is one whole measurement is packed
-straight from the ECU's state, any other copied from the image), which appends ``make(dlc, data)`` of each DTO
-to ``out``. The work is bounded by the allocation limits (``XcpConfig``).
+``sample(cycle, out)`` defines what a cycle sends: for each running list whose event is due (and whose
+prescaler count is reached) it refreshes the measurements that list copies from the memory image (only those)
+and runs the list's sampler, compiled at START (``ecu.xcp.daq_plan``: an entry that is one whole measurement is
+packed straight from the ECU's state, any other copied from the image), which appends ``make(dlc, data)`` of
+each DTO to ``out``. The ECU cycle runs ``cycle_sampler(cycle, out)``, the same steps of all running lists in
+one function compiled at each start and stop (no method call, loop or list attribute read per cycle: cold after
+the loop's sleep, each costs the cycle microseconds); tests/test_xcp_daq_plan.py: the same DTOs, byte for byte,
+cycle after cycle. The work is bounded by the allocation limits (``XcpConfig``).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ecu.xcp.config import XcpConfig
-from ecu.xcp.daq_plan import Copied, OdtPlan, Packed, Sampler, compile_list
+from ecu.xcp.daq_plan import Copied, Due, ListCode, OdtPlan, Packed, Sampler, compile_cycle, list_code, sampler_of
 from ecu.xcp.memory import MemoryImage
 from ecu.xcp.protocol import (
     ERR_ACCESS_DENIED,
@@ -75,6 +78,7 @@ class DaqList:
         self.count = 0  # prescaler counter
         self.every = 1  # cycles between two events of the list's event channel
         # built at start: the compiled sampler of its ODTs, the refreshers of what its copied entries read
+        self.code: ListCode | None = None
         self.sampler: Sampler | None = None
         self.refresh: tuple[Callable[[], None], ...] = ()
 
@@ -98,6 +102,10 @@ class DaqProcessor:
         #: only by an owner whose every consumer of the frames copies or reads them within the cycle (the ECU
         #: process: a python-can bus copies in ``send``); off, a fresh frame per DTO (a list a caller may keep)
         self.reuse_frames = False
+        #: what the ECU cycle runs: the DTOs of the running lists due in a cycle (``sample``), compiled into one
+        #: function at each start and stop (``ecu.xcp.daq_plan.compile_cycle``), per set of running lists once
+        self.cycle_sampler: Callable[[int, list[Any]], None] = _nothing
+        self._cycle_samplers: dict[tuple[DaqList, ...], Callable[[int, list[Any]], None]] = {}
 
     # ------------------------------------------------------------------ allocation
     def _check_idle(self) -> None:
@@ -107,6 +115,7 @@ class DaqProcessor:
     def free(self) -> None:
         self.stop_all()
         self.lists = []
+        self._cycle_samplers.clear()
         self._state = _FREED
         self._odts = self._entries = 0
         self._ptr = None
@@ -222,7 +231,11 @@ class DaqProcessor:
             plans.append(OdtPlan(first + j, fd_length(pos), entries))  # padded with 0x00 past the entries
         lst.first_pid = first
         lst.every = self.events[lst.event][1]
-        lst.sampler = compile_list(plans, bool(lst.mode & MODE_TIMESTAMP), self.make, _TS_FMT, self.reuse_frames)
+        number = self.lists.index(lst)
+        lst.code = list_code(plans, bool(lst.mode & MODE_TIMESTAMP), self.make, _TS_FMT, self.reuse_frames,
+                             prefix=f"L{number}_")
+        lst.sampler = sampler_of(lst.code)
+        self._cycle_samplers.clear()  # those of this list hold its old code
         lst.refresh = self.image.refreshers_for(ranges)
 
     def start_stop(self, mode: int, daq: int) -> int:
@@ -262,12 +275,23 @@ class DaqProcessor:
             lst.running = True
             lst.count = 0
             self.running.append(lst)
+            self._running_changed()
 
     def _stop(self, lst: DaqList) -> None:
         lst.selected = False
         if lst.running:
             lst.running = False
             self.running.remove(lst)
+            self._running_changed()
+
+    def _running_changed(self) -> None:
+        key = tuple(self.running)
+        fn = self._cycle_samplers.get(key)
+        if fn is None:
+            fn = self._cycle_samplers[key] = compile_cycle(
+                [Due(lst.code, lst.every, lst.prescaler, lst, lst.refresh) for lst in self.running
+                 if lst.code is not None], self)
+        self.cycle_sampler = fn
 
     def stop_all(self) -> None:
         for lst in list(self.running):
@@ -276,7 +300,7 @@ class DaqProcessor:
     # ------------------------------------------------------------------ the ECU cycle
     def sample(self, cycle: int, out: list[Any]) -> None:
         """Append the DTOs of the lists whose event is due in ``cycle`` to ``out`` (timestamp: the cycle,
-        mod 2^16)."""
+        mod 2^16): the definition, list by list, of what ``cycle_sampler`` does in one compiled function."""
         for lst in self.running:
             if cycle % lst.every:
                 continue
@@ -288,3 +312,7 @@ class DaqProcessor:
             for r in lst.refresh:
                 r()
             self.dtos_sent += lst.sampler(cycle, out)  # type: ignore[misc]  # set at START
+
+
+def _nothing(cycle: int, out: list[Any]) -> None:
+    """The cycle sampler while no list runs."""

@@ -61,18 +61,32 @@ class OdtPlan:
 Sampler = Callable[[int, list[Any]], int]
 
 
-def compile_list(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearray], Any],
-                 timestamp_fmt: str = "H", reuse: bool = False) -> Sampler:
-    """The sampler of a DAQ list of ``odts`` (``stamp``: the first ODT carries the cycle, mod 2^16, after its PID
-    as ``timestamp_fmt``). ``reuse``: one frame per ODT, made now, refilled in place at each event (module doc;
-    ``make`` must then return a frame whose ``data`` is the bytearray it was given)."""
-    env: dict[str, Any] = {"make": make, "copysign": math.copysign, "F32_MAX": F32_MAX, "round": round,
-                           "float": float, "bytearray": bytearray}
-    lines = ["def sample(cycle, out):", "    append = out.append"]
+@dataclasses.dataclass(frozen=True)
+class ListCode:
+    """A DAQ list's sampling code: ``lines`` (statements at no indentation over the locals ``cycle`` and
+    ``append``, the bound ``append`` of the caller's output list), the names they use (``env``, all starting with
+    the list's prefix but the shared ones) and the number of DTOs they append."""
+
+    lines: tuple[str, ...]
+    env: dict[str, Any]
+    dtos: int
+
+
+def _shared_env() -> dict[str, Any]:
+    return {"copysign": math.copysign, "F32_MAX": F32_MAX, "round": round, "float": float,
+            "bytearray": bytearray}
+
+
+def list_code(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearray], Any],
+              timestamp_fmt: str = "H", reuse: bool = False, prefix: str = "") -> ListCode:
+    """The statements that append the DTOs of a DAQ list of ``odts`` (``compile_list``), each name bound for
+    them starting with ``prefix`` (so that the code of several lists can share one function)."""
+    env: dict[str, Any] = {f"{prefix}make": make}
+    lines: list[str] = []
     n = 0
     for j, odt in enumerate(odts):
         fmt, args = ["<B"], [str(odt.pid)]
-        buf = f"d{j}" if reuse else "d"  # the DTO's bytes: its own frame's buffer, or a fresh one
+        buf = f"{prefix}d{j}" if reuse else f"{prefix}d"  # the DTO's bytes: its own frame's buffer, or a fresh one
         pos = 1
         if j == 0 and stamp:
             fmt.append(timestamp_fmt)
@@ -85,47 +99,112 @@ def compile_list(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, byte
             if e.pos > pos:
                 fmt.append(f"{e.pos - pos}x")
             if isinstance(e, Packed):
-                c, v = e.conv, f"v{n}"
+                c, v = e.conv, f"{prefix}v{n}"
                 inline = getattr(c.get, "inline", None)  # (root, expression) of an ecu.xcp.memory getter
                 if inline is not None:
-                    env[f"o{n}"], read = inline[0], inline[1].format(o=f"o{n}")
+                    env[f"{prefix}o{n}"], read = inline[0], inline[1].format(o=f"{prefix}o{n}")
                 else:
-                    env[f"g{n}"], read = c.get, f"g{n}()"
+                    env[f"{prefix}g{n}"], read = c.get, f"{prefix}g{n}()"
                 if c.is_float:
-                    lines += [f"    {v} = float({read})",
-                              f"    if not -F32_MAX < {v} < F32_MAX:",
-                              f"        {v} = 0.0 if {v} != {v} else copysign(F32_MAX, {v})"]
+                    lines += [f"{v} = float({read})",
+                              f"if not -F32_MAX < {v} < F32_MAX:",
+                              f"    {v} = 0.0 if {v} != {v} else copysign(F32_MAX, {v})"]
                 else:
                     lo, hi = c.lo, c.hi
-                    lines += [f"    x = float({read}) * {c.inv_scale!r}",
-                              "    if x != x:",
-                              "        x = 0.0",
-                              f"    {v} = {lo} if x <= {lo} else {hi} if x >= {hi} else round(x)"]
+                    lines += [f"x = float({read}) * {c.inv_scale!r}",
+                              "if x != x:",
+                              "    x = 0.0",
+                              f"{v} = {lo} if x <= {lo} else {hi} if x >= {hi} else round(x)"]
                 fmt.append(c.fmt)
                 args.append(v)
                 pos = e.pos + c.st.size
             else:
-                env[f"b{n}"] = e.buf
-                copies.append(f"    {buf}[{e.pos}:{e.pos + e.size}] = b{n}[{e.at}:{e.at + e.size}]")
+                env[f"{prefix}b{n}"] = e.buf
+                copies.append(f"{buf}[{e.pos}:{e.pos + e.size}] = {prefix}b{n}[{e.at}:{e.at + e.size}]")
                 fmt.append(f"{e.size}x")
                 pos = e.pos + e.size
             n += 1
         if pos > odt.length:
             raise ValueError(f"ODT {odt.pid}: {pos} bytes in a {odt.length}-byte frame")
-        env[f"p{j}"] = struct.Struct("".join(fmt)).pack_into  # writes 0x00 to its pad bytes, the copies' too
+        pack = f"{prefix}p{j}"
+        env[pack] = struct.Struct("".join(fmt)).pack_into  # writes 0x00 to its pad bytes, the copies' too
         if reuse:
             data = bytearray(odt.length)  # the padding past the struct stays 0x00
             frame = make(odt.length, data)
             if getattr(frame, "data", None) is not data:
                 raise ValueError(f"ODT {odt.pid}: a reused frame must hold the buffer make() was given")
-            env[f"m{j}"], env[buf] = frame, data
-            lines += [f"    p{j}({buf}, 0, {', '.join(args)})"] + copies + [f"    append(m{j})"]
+            env[f"{prefix}m{j}"], env[buf] = frame, data
+            lines += [f"{pack}({buf}, 0, {', '.join(args)})"] + copies + [f"append({prefix}m{j})"]
         else:
-            lines += [f"    d = bytearray({odt.length})",
-                      f"    p{j}(d, 0, {', '.join(args)})"] + copies + [f"    append(make({odt.length}, d))"]
-    lines.append(f"    return {len(odts)}")
-    source = "\n".join(lines) + "\n"
-    exec(compile(source, "<ecu.xcp.daq_plan>", "exec"), env)  # noqa: S102 - numbers and bound names only
-    sample: Sampler = env["sample"]
-    sample.source = source  # type: ignore[attr-defined]
+            lines += [f"{buf} = bytearray({odt.length})",
+                      f"{pack}({buf}, 0, {', '.join(args)})"] + copies + [f"append({prefix}make({odt.length}, {buf}))"]
+    return ListCode(tuple(lines), env, len(odts))
+
+
+def indented(lines: Sequence[str], depth: int) -> list[str]:
+    """``lines`` at ``depth`` levels of 4 spaces."""
+    pad = "    " * depth
+    return [pad + line for line in lines]
+
+
+def build(source: str, env: dict[str, Any], name: str) -> Any:
+    """The function ``name`` of generated ``source`` over ``env`` (and the shared names); ``source`` on it."""
+    scope = _shared_env() | env
+    exec(compile(source, "<ecu.xcp.daq_plan>", "exec"), scope)  # noqa: S102 - numbers and bound names only
+    fn = scope[name]
+    fn.source = source
+    return fn
+
+
+def compile_list(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearray], Any],
+                 timestamp_fmt: str = "H", reuse: bool = False) -> Sampler:
+    """The sampler of a DAQ list of ``odts`` (``stamp``: the first ODT carries the cycle, mod 2^16, after its PID
+    as ``timestamp_fmt``). ``reuse``: one frame per ODT, made now, refilled in place at each event (module doc;
+    ``make`` must then return a frame whose ``data`` is the bytearray it was given)."""
+    return sampler_of(list_code(odts, stamp, make, timestamp_fmt, reuse))
+
+
+def sampler_of(code: ListCode) -> Sampler:
+    """One list's sampler of its ``code``: ``sample(cycle, out) -> int``, the DTOs appended to ``out``."""
+    source = "\n".join(["def sample(cycle, out):", "    append = out.append"] + indented(code.lines, 1)
+                       + [f"    return {code.dtos}"]) + "\n"
+    sample: Sampler = build(source, code.env, "sample")
     return sample
+
+
+@dataclasses.dataclass(frozen=True)
+class Due:
+    """A running DAQ list as the cycle sampler runs it: its code, the cycles between its event channel's events,
+    its prescaler (``state.count`` counts the events towards it) and the refreshers of its copied entries."""
+
+    code: ListCode
+    every: int
+    prescaler: int
+    state: Any
+    refresh: tuple[Callable[[], None], ...]
+
+
+def compile_cycle(lists: Sequence[Due], counter: Any) -> Callable[[int, list[Any]], None]:
+    """The cycle sampler of the running ``lists``, in their order: ``sample(cycle, out)`` runs the code of each
+    list whose event is due in ``cycle`` (``cycle % every == 0``) and whose prescaler count is reached, after its
+    refreshers, and adds its DTOs to ``counter.dtos_sent``; what a loop over the lists calling each one's sampler
+    does (``ecu.xcp.daq.DaqProcessor.sample``), in one function: no call, loop or attribute read per list."""
+    env: dict[str, Any] = {"C": counter}
+    lines = ["def sample(cycle, out):", "    append = out.append"]
+    for i, due in enumerate(lists):
+        env.update(due.code.env)
+        body: list[str] = []
+        if due.refresh:
+            env[f"r{i}"] = due.refresh
+            body += [f"for r in r{i}:", "    r()"]
+        body += list(due.code.lines) + [f"C.dtos_sent += {due.code.dtos}"]
+        if due.prescaler > 1:
+            env[f"s{i}"] = due.state
+            body = [f"s{i}.count += 1", f"if s{i}.count >= {due.prescaler}:", f"    s{i}.count = 0"] + indented(body, 1)
+        if due.every > 1:
+            body = [f"if not cycle % {due.every}:"] + indented(body, 1)
+        lines += indented(body, 1)
+    if not lists:
+        lines.append("    return")
+    fn: Callable[[int, list[Any]], None] = build("\n".join(lines) + "\n", env, "sample")
+    return fn

@@ -190,7 +190,7 @@ class XcpSlave:
                 out.append(self._msg(resp))
         daq = self.daq
         if daq is not None and daq.running:
-            daq.sample(cycle, out)
+            daq.cycle_sampler(cycle, out)
 
     def _msg(self, payload: bytes) -> can.Message:
         n = fd_length(len(payload))  # the same on classic CAN (at most 8 bytes); padding 0x00 on CAN FD
