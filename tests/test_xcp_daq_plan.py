@@ -167,6 +167,80 @@ def test_compiled_lists_send_what_the_image_holds(ecu, max_dto, reuse):
         daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames = saved
 
 
+def _snapshot(frames: list, reuse: bool) -> list:
+    return [(f.n, bytes(f.data)) for f in frames] if reuse else list(frames)
+
+
+@pytest.mark.parametrize("reuse", [False, True])
+def test_the_cycle_sampler_sends_what_the_lists_send(ecu, reuse):
+    """What the ECU cycle runs (``cycle_sampler``, all running lists in one compiled function) against the
+    definition (``sample``, list by list): the same DTOs, byte for byte, and the same prescaler counts and DTO
+    count, cycle after cycle, over lists on events of every period and prescalers, started and stopped."""
+    daq = ecu.diag.xcp.daq
+    image = daq.image
+    saved = daq.make, daq.reuse_frames
+    daq.reuse_frames = reuse
+    daq.make = _Frame if reuse else _msg
+    rng = random.Random(26)
+    try:
+        for trial in range(12):
+            daq.free()
+            n_lists = rng.randrange(1, 5)
+            daq.alloc_daq(n_lists)
+            shapes = [rng.randrange(1, 4) for _ in range(n_lists)]
+            for i, n in enumerate(shapes):
+                daq.alloc_odt(i, n)
+            layout = {(i, j): _entries(image, rng, MAX_DTO - 1 - TIMESTAMP_BYTES)
+                      for i, n in enumerate(shapes) for j in range(n)}
+            for (i, j), entries in layout.items():
+                daq.alloc_entries(i, j, len(entries))
+            for (i, j), entries in layout.items():
+                daq.set_ptr(i, j, 0)
+                for address, size in entries:
+                    daq.write(0xFF, size, 0, address)
+            for i in range(n_lists):
+                daq.set_mode(MODE_TIMESTAMP if rng.random() < 0.6 else 0, i, rng.randrange(len(daq.events)),
+                             rng.randrange(1, 4), 0)
+                daq.start_stop(1, i)
+            start = rng.randrange(0, 1 << 20)
+            for cycle in range(start, start + 250):
+                if rng.random() < 0.02:  # a list stopped or started: the running set's function changes
+                    i = rng.randrange(n_lists)
+                    daq.start_stop(0 if daq.lists[i].running else 1, i)
+                _scramble(ecu, rng)
+                counts, sent = [lst.count for lst in daq.lists], daq.dtos_sent
+                got: list = []
+                daq.cycle_sampler(cycle, got)
+                got_frames = _snapshot(got, reuse)
+                got_state = [lst.count for lst in daq.lists], daq.dtos_sent - sent
+                for lst, c in zip(daq.lists, counts, strict=True):
+                    lst.count = c
+                sent = daq.dtos_sent
+                want: list = []
+                daq.sample(cycle, want)
+                assert got_frames == _snapshot(want, reuse), (trial, cycle)
+                assert got_state == ([lst.count for lst in daq.lists], daq.dtos_sent - sent), (trial, cycle)
+    finally:
+        daq.free()
+        daq.make, daq.reuse_frames = saved
+
+
+def test_the_reference_measurements_read_what_the_properties_return(ecu):
+    """``reference_speed_mps`` and ``reference_accel_mps2`` are read from the reference estimator itself (no
+    property call in a DAQ sampler): the values of FourChannelAbs's properties of those names."""
+    a = ecu.abs4
+    image = ecu.diag.xcp.daq.image
+    convs = {q.name: image.conversion_at(q.address, q.size) for q in image.measurements}
+    for v in AWKWARD:
+        a.reference.speed_mps = v
+        a.reference.accel_mps2 = -v
+        for name, prop in (("reference_speed_mps", a.reference_speed_mps), ("reference_accel_mps2",
+                                                                              a.reference_accel_mps2)):
+            got = convs[name].get()
+            assert got == prop or (math.isnan(got) and math.isnan(prop)), (name, v)
+    a.reset()
+
+
 def test_a_reused_frame_must_keep_its_buffer():
     conv = Conversion(lambda: 1.0, "H", struct.Struct("<H"), 1.0, 0, 65535, False)
     with pytest.raises(ValueError, match="buffer"):

@@ -161,9 +161,11 @@ def measurement_sources(app: Any) -> list[_Source]:
                         f"brake torque the core of {name.upper()} commands"))
             add(_Source(f"pressure_cmd_{name}_bar", "UWORD", _read(app, f"{{o}}.pressure_cmd_bar[{w}]"), 0.1, "bar",
                         f"pressure command {name.upper()} on the bus"))
-        add(_Source("reference_speed_mps", "UWORD", _read(four, "{o}.reference_speed_mps"), 0.01, "m/s",
+        # the reference estimator's own attributes, the values FourChannelAbs's properties of the same names return:
+        # a DAQ sampler reads them with no property (a Python call, microseconds cold after the loop's sleep)
+        add(_Source("reference_speed_mps", "UWORD", _read(four, "{o}.reference.speed_mps"), 0.01, "m/s",
                     "reference (vehicle) speed estimated from the wheels"))
-        add(_Source("reference_accel_mps2", "SWORD", _read(four, "{o}.reference_accel_mps2"), 0.01, "m/s^2",
+        add(_Source("reference_accel_mps2", "SWORD", _read(four, "{o}.reference.accel_mps2"), 0.01, "m/s^2",
                     "reference deceleration"))
         for w, name in enumerate(_WHEELS):
             for i in range(len(four.cores[w].v_est)):
