@@ -5,7 +5,7 @@ Each kernel's C source is in a ``_native`` subpackage beside its Python referenc
 ``optional=True``: a machine without a C compiler still installs, and runs the Python step instead (the same
 numbers, slower; ``KERNEL`` in ecu.comms.codec, ecu.comms.frame_time, ecu.core.controller,
 ecu.core.lyapunov_switching, ecu.core.reference_speed, ecu.core.four_channel,
-ecu.core.peak_seek, plant_hil.vehicle.model and plant_hil.vehicle.four_wheel says which one runs).
+ecu.core.peak_seek, ecu.xcp.daq_plan, plant_hil.vehicle.model and plant_hil.vehicle.four_wheel says which one runs).
 Contraction into fused multiply-adds is off, so each kernel stays bit-identical to its Python reference on targets
 with FMA (aarch64).
 """
@@ -42,6 +42,7 @@ KERNELS = {
     "ecu.core": ("controller_kernel", "estimator_kernel", "reference_kernel", "four_channel_kernel",
                  "peak_seek_kernel"),
     "plant_hil.vehicle": ("quarter_car_kernel", "four_wheel_kernel"),
+    "ecu.xcp": ("dto_kernel",),
 }
 
 

@@ -17,7 +17,7 @@ from ecu.diag.config import DiagConfig
 from ecu.diag.node import DiagNode
 from ecu.diag.nvm import NvmStore
 from ecu.xcp.daq import MAX_DTO, MAX_DTO_FD, TIMESTAMP_BYTES, fd_length
-from ecu.xcp.daq_plan import Copied, OdtPlan, Packed, compile_list
+from ecu.xcp.daq_plan import KERNEL, Copied, OdtPlan, Packed, compile_list
 from ecu.xcp.memory import CAL_BASE, DTYPES, ID_BASE, MEAS_BASE, Conversion
 from ecu.xcp.protocol import MODE_TIMESTAMP, XcpError
 from plant_hil.vehicle.scenario import resolve_scenario_path
@@ -28,12 +28,19 @@ AWKWARD = [math.nan, math.inf, -math.inf, 0.0, -0.0, 1e300, -1e300, 3.4e38, -3.4
            -2.5, 32767.4, 32767.5, -32768.5, 65535.5, 1e-9, 4294967295.5, -2147483648.5, 127.5, -128.5, 255.5]
 
 
+#: integers and booleans a getter may return (float() of each), the exact and the rounded
+INTEGERS = [0, 1, -1, 255, 256, 65535, 65536, 2**31, -2**31 - 1, 2**53 + 1, 10**20, True, False]
+#: the packings to prove: the generated Python (the reference) and, where it is built, dto_kernel.c
+PACKINGS = [False] + ([True] if KERNEL == "compiled" else [])
+
+
 def _msg(n: int, data: bytearray) -> tuple[int, bytes]:
     return n, bytes(data)
 
 
+@pytest.mark.parametrize("kernel", PACKINGS)
 @pytest.mark.parametrize("fmt", sorted(set(DTYPES.values())))
-def test_each_conversion_packs_as_its_definition(fmt):
+def test_each_conversion_packs_as_its_definition(fmt, kernel):
     rng = random.Random(fmt)
     for scale in (1.0, 0.1, 0.01, 1e-3, 1e-4, 3.0):
         value = [0.0]
@@ -41,8 +48,8 @@ def test_each_conversion_packs_as_its_definition(fmt):
         conv = Conversion(functools.partial(value.__getitem__, 0), fmt, struct.Struct("<" + fmt), 1.0 / scale,
                           lo, hi, fmt == "f")
         size = conv.st.size
-        sample = compile_list([OdtPlan(7, fd_length(1 + size), [Packed(1, conv)])], False, _msg)
-        for v in AWKWARD + [rng.uniform(-1e6, 1e6) for _ in range(200)] + [rng.uniform(-3, 3) for _ in range(200)]:
+        sample = compile_list([OdtPlan(7, fd_length(1 + size), [Packed(1, conv)])], False, _msg, kernel=kernel)
+        for v in AWKWARD + INTEGERS + [rng.uniform(-1e6, 1e6) for _ in range(200)] + [rng.uniform(-3, 3) for _ in range(200)]:
             value[0] = v
             out: list[tuple[int, bytes]] = []
             assert sample(0, out) == 1
@@ -70,7 +77,7 @@ def _scramble(app, rng: random.Random) -> None:
     a = app.abs4
     for seq in (a.slip, a.mu_hat, app.pressure_cmd_bar):
         for i in range(4):
-            seq[i] = rng.choice(AWKWARD + [rng.uniform(-2, 2), rng.uniform(0, 500)])
+            seq[i] = rng.choice(AWKWARD + INTEGERS + [rng.uniform(-2, 2), rng.uniform(0, 500)])
     for i in range(4):
         a.active_model[i] = rng.randrange(0, 300)
     app.cycle_count = rng.randrange(0, 1 << 33)
@@ -108,16 +115,17 @@ class _Frame:
         self.n, self.data = n, data
 
 
+@pytest.mark.parametrize("kernel", PACKINGS)
 @pytest.mark.parametrize("reuse", [False, True])
 @pytest.mark.parametrize("max_dto", [MAX_DTO, MAX_DTO_FD])
-def test_compiled_lists_send_what_the_image_holds(ecu, max_dto, reuse):
+def test_compiled_lists_send_what_the_image_holds(ecu, max_dto, reuse, kernel):
     """Random DAQ lists on the real ECU's memory image: each DTO is PID, timestamp (first ODT, if on), then the
     image's bytes at each entry's address once the image is refreshed, padded to its frame length; with frames
     reused, the same at every event, in each ODT's one frame."""
     daq = ecu.diag.xcp.daq
     image = daq.image
-    saved = daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames
-    daq.max_dto, daq.max_entry_size, daq.reuse_frames = max_dto, max_dto - 1, reuse
+    saved = daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames, daq.kernel
+    daq.max_dto, daq.max_entry_size, daq.reuse_frames, daq.kernel = max_dto, max_dto - 1, reuse, kernel
     daq.make = _Frame if reuse else _msg
     rng = random.Random(max_dto)
     try:
@@ -164,7 +172,7 @@ def test_compiled_lists_send_what_the_image_holds(ecu, max_dto, reuse):
                 assert out == want, (trial, layout)
     finally:
         daq.free()
-        daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames = saved
+        daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames, daq.kernel = saved
 
 
 def _snapshot(frames: list, reuse: bool) -> list:

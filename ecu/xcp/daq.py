@@ -105,6 +105,9 @@ class DaqProcessor:
         #: what the ECU cycle runs: the DTOs of the running lists due in a cycle (``sample``), compiled into one
         #: function at each start and stop (``ecu.xcp.daq_plan.compile_cycle``), per set of running lists once
         self.cycle_sampler: Callable[[int, list[Any]], None] = _nothing
+        #: how the lists' ODTs are packed (``ecu.xcp.daq_plan.list_code``): None where dto_kernel.c is built, by
+        #: it; False by the generated Python, its reference (tests compare the two)
+        self.kernel: bool | None = None
         self._cycle_samplers: dict[tuple[DaqList, ...], Callable[[int, list[Any]], None]] = {}
 
     # ------------------------------------------------------------------ allocation
@@ -233,7 +236,7 @@ class DaqProcessor:
         lst.every = self.events[lst.event][1]
         number = self.lists.index(lst)
         lst.code = list_code(plans, bool(lst.mode & MODE_TIMESTAMP), self.make, _TS_FMT, self.reuse_frames,
-                             prefix=f"L{number}_")
+                             prefix=f"L{number}_", kernel=self.kernel)
         lst.sampler = sampler_of(lst.code)
         self._cycle_samplers.clear()  # those of this list hold its old code
         lst.refresh = self.image.refreshers_for(ranges)

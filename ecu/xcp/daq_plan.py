@@ -13,7 +13,12 @@ buffer, because a receiver may keep the frame (an in-process bus, a cycle's list
 ``reuse=True`` each ODT's frame is made once, here, and refilled in place at every event of the list (nothing
 allocated per DTO), which is right only for a caller whose every consumer copies or has read the frame before the
 list's next event (the ECU process: a python-can bus copies the frame's bytes in ``send``).
-tests/test_xcp_daq_plan.py: byte for byte what the memory image holds at the entries' addresses, either way.
+Where ``ecu/xcp/_native/dto_kernel.c`` is built (``KERNEL``), the conversion and packing of each ODT are one call
+of its ``pack_odt`` instead (the values read by the same expressions, passed as arguments): the generated Python
+above is its reference. Cold after the ECU loop's sleep, the Python's builtins and struct calls cost the 1 ms
+list ~5 us more than the one C call (in-run A/B, bench xcp_daq_cycle's setting).
+tests/test_xcp_daq_plan.py: byte for byte what the memory image holds at the entries' addresses, either way, and
+each conversion as its definition packs it (NaN, infinities, saturation, halves, integers) with either packing.
 
 The generated source uses only numbers, names bound here and the getters' expressions of ``ecu.xcp.memory``
 (attribute names and constant indexes written there; no text from the master); ``source`` on the returned
@@ -24,11 +29,24 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import struct
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from ecu.xcp.memory import F32_MAX, Conversion
+
+try:  # one ODT's packing in C (setup.py builds it where a C compiler is found; dto_kernel.c)
+    from ecu.xcp._native import dto_kernel as _dto_kernel
+except ImportError:  # pragma: no cover - a machine without a C compiler: the generated Python, the same bytes
+    _dto_kernel = None  # type: ignore[assignment]
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # the Python packing only (A/B runs)
+    _dto_kernel = None  # type: ignore[assignment]
+
+#: how a sampler packs an ODT by default: "compiled" (dto_kernel.c, called once per ODT) or "python"
+KERNEL = "compiled" if _dto_kernel is not None else "python"
+_PLAN_HEAD = struct.Struct("<BBBB")  # dto_kernel.c's plan: PID, timestamp on, values, bytes of the struct
+_PLAN_VALUE = struct.Struct("<BB6xdqq")  # per value: position, struct format, 1 / scale, raw limits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,9 +96,14 @@ def _shared_env() -> dict[str, Any]:
 
 
 def list_code(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearray], Any],
-              timestamp_fmt: str = "H", reuse: bool = False, prefix: str = "") -> ListCode:
+              timestamp_fmt: str = "H", reuse: bool = False, prefix: str = "", kernel: bool | None = None) -> ListCode:
     """The statements that append the DTOs of a DAQ list of ``odts`` (``compile_list``), each name bound for
-    them starting with ``prefix`` (so that the code of several lists can share one function)."""
+    them starting with ``prefix`` (so that the code of several lists can share one function). ``kernel``: each
+    ODT packed by one call of dto_kernel.c's ``pack_odt`` (None: where it is built, ``KERNEL``), its values read
+    by the same expressions; else by the generated Python, the reference (module doc)."""
+    use_kernel = (KERNEL == "compiled") if kernel is None else kernel
+    if use_kernel and (_dto_kernel is None or (stamp and timestamp_fmt != "H")):
+        raise ValueError("dto_kernel: not built, or a timestamp other than 2 bytes")
     env: dict[str, Any] = {f"{prefix}make": make}
     lines: list[str] = []
     n = 0
@@ -93,6 +116,8 @@ def list_code(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearr
             args.append("cycle & 0xFFFF")
             pos += struct.calcsize("<" + timestamp_fmt)
         copies = []
+        values: list[tuple[int, Conversion]] = []  # the kernel's plan: (position, conversion) of each value
+        reads: list[str] = []  # the kernel's arguments: each value's read
         for e in sorted(odt.entries, key=lambda e: e.pos):
             if e.pos < pos:
                 raise ValueError(f"ODT {odt.pid}: entry at {e.pos} overlaps the one before")
@@ -105,7 +130,10 @@ def list_code(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearr
                     env[f"{prefix}o{n}"], read = inline[0], inline[1].format(o=f"{prefix}o{n}")
                 else:
                     env[f"{prefix}g{n}"], read = c.get, f"{prefix}g{n}()"
-                if c.is_float:
+                if use_kernel:
+                    values.append((e.pos, c))
+                    reads.append(read)
+                elif c.is_float:
                     lines += [f"{v} = float({read})",
                               f"if not -F32_MAX < {v} < F32_MAX:",
                               f"    {v} = 0.0 if {v} != {v} else copysign(F32_MAX, {v})"]
@@ -127,17 +155,24 @@ def list_code(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearr
         if pos > odt.length:
             raise ValueError(f"ODT {odt.pid}: {pos} bytes in a {odt.length}-byte frame")
         pack = f"{prefix}p{j}"
-        env[pack] = struct.Struct("".join(fmt)).pack_into  # writes 0x00 to its pad bytes, the copies' too
+        if use_kernel:
+            plan = _PLAN_HEAD.pack(odt.pid, 1 if j == 0 and stamp else 0, len(values), pos) + b"".join(
+                _PLAN_VALUE.pack(at, ord(c.fmt), 0.0 if c.is_float else c.inv_scale, c.lo, c.hi) for at, c in values)
+            env[pack], env[f"{prefix}q{j}"] = _dto_kernel.pack_odt, plan  # 0x00 where no value is: the copies' room
+            args = [f"{prefix}q{j}", "cycle"] + reads
+        else:
+            env[pack] = struct.Struct("".join(fmt)).pack_into  # writes 0x00 to its pad bytes, the copies' too
+            args = ["0"] + args
         if reuse:
             data = bytearray(odt.length)  # the padding past the struct stays 0x00
             frame = make(odt.length, data)
             if getattr(frame, "data", None) is not data:
                 raise ValueError(f"ODT {odt.pid}: a reused frame must hold the buffer make() was given")
             env[f"{prefix}m{j}"], env[buf] = frame, data
-            lines += [f"{pack}({buf}, 0, {', '.join(args)})"] + copies + [f"append({prefix}m{j})"]
+            lines += [f"{pack}({buf}, {', '.join(args)})"] + copies + [f"append({prefix}m{j})"]
         else:
             lines += [f"{buf} = bytearray({odt.length})",
-                      f"{pack}({buf}, 0, {', '.join(args)})"] + copies + [f"append({prefix}make({odt.length}, {buf}))"]
+                      f"{pack}({buf}, {', '.join(args)})"] + copies + [f"append({prefix}make({odt.length}, {buf}))"]
     return ListCode(tuple(lines), env, len(odts))
 
 
@@ -157,11 +192,11 @@ def build(source: str, env: dict[str, Any], name: str) -> Any:
 
 
 def compile_list(odts: Sequence[OdtPlan], stamp: bool, make: Callable[[int, bytearray], Any],
-                 timestamp_fmt: str = "H", reuse: bool = False) -> Sampler:
+                 timestamp_fmt: str = "H", reuse: bool = False, kernel: bool | None = None) -> Sampler:
     """The sampler of a DAQ list of ``odts`` (``stamp``: the first ODT carries the cycle, mod 2^16, after its PID
     as ``timestamp_fmt``). ``reuse``: one frame per ODT, made now, refilled in place at each event (module doc;
     ``make`` must then return a frame whose ``data`` is the bytearray it was given)."""
-    return sampler_of(list_code(odts, stamp, make, timestamp_fmt, reuse))
+    return sampler_of(list_code(odts, stamp, make, timestamp_fmt, reuse, kernel=kernel))
 
 
 def sampler_of(code: ListCode) -> Sampler:
