@@ -38,7 +38,7 @@ _FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math"]
 #: Package -> its compiled kernels: each is PACKAGE/_native/NAME.c, built as PACKAGE._native.NAME, beside the Python
 #: reference in PACKAGE it is bit-identical to (the _native package's docstring names them).
 KERNELS = {
-    "ecu.comms": ("frame_kernel", "wire_kernel"),
+    "ecu.comms": ("frame_kernel", "wire_kernel", "datagram_kernel"),
     "ecu.core": ("controller_kernel", "estimator_kernel", "reference_kernel", "four_channel_kernel",
                  "peak_seek_kernel"),
     "plant_hil.vehicle": ("quarter_car_kernel", "four_wheel_kernel"),

@@ -73,7 +73,7 @@ from ecu.comms.unixbus_wire import (
     HEADER,
     HELLO,
     SEQ_MOD,
-    flags_of,
+    frame_datagram,
     own_copy,
     to_message,
 )
@@ -194,12 +194,11 @@ class UnixDatagramBus(PeerSet, BusCounters, can.BusABC):
         to, skipped, stalled = self._routes.get(key) or filters_.cache_route(
             self._routes, key, self._peers.values(), self._stalled, arb, bool(ext))
         if to:  # else no peer takes it: nothing to build
-            data = msg.data
-            flags, dlc, n, sender = flags_of(msg), msg.dlc, len(data), self._id
+            sender = self._id
         for peer in to:
             seq = peer.seq
             peer.seq = (seq + 1) & 0xFFFFFFFF
-            datagram = HEADER.pack(FRAME, flags, dlc, n, arb, ts, sender, seq) + data  # one build per receiver
+            datagram = frame_datagram(msg, ts, sender, seq)  # one build per receiver (its sequence number)
             if peer.backlog:  # frames wait for this receiver: this one goes behind them (send order)
                 if not self._backlog.push(peer, datagram):
                     self.tx_dropped[peer.name] += 1

@@ -6,6 +6,7 @@ Header: kind (frame, or the HELLO / BYE control datagrams), flags, DLC, data len
 
 from __future__ import annotations
 
+import os
 import struct
 
 import can
@@ -28,6 +29,31 @@ def flags_of(msg: can.Message) -> int:
     return ((F_EXT if msg.is_extended_id else 0) | (F_RTR if msg.is_remote_frame else 0)
             | (F_ERR if msg.is_error_frame else 0) | (F_FD if msg.is_fd else 0)
             | (F_BRS if msg.bitrate_switch else 0) | (F_ESI if msg.error_state_indicator else 0))
+
+
+def frame_datagram_py(msg: can.Message, ts: float, sender: int, seq: int) -> bytes:
+    """The datagram of frame ``msg`` sent at ``ts`` by ``sender`` with sequence number ``seq``: the reference of
+    datagram_kernel.c's ``frame_datagram``."""
+    data = msg.data
+    return HEADER.pack(FRAME, flags_of(msg), msg.dlc, len(data), msg.arbitration_id, ts, sender, seq) + data
+
+
+def _frame_datagram_compiled(msg: can.Message, ts: float, sender: int, seq: int) -> bytes:
+    """``frame_datagram_py``'s bytes, built in C where the frame's fields fit it (else by the reference)."""
+    return _datagram_kernel.frame_datagram(msg, ts, sender, seq) or frame_datagram_py(msg, ts, sender, seq)
+
+
+try:  # the datagram in C (setup.py builds it where a C compiler is found; datagram_kernel.c)
+    from ecu.comms._native import datagram_kernel as _datagram_kernel
+except ImportError:  # pragma: no cover - a machine without a C compiler: the reference, the same bytes
+    _datagram_kernel = None  # type: ignore[assignment]
+if os.environ.get("ABS_HIL_KERNELS") == "python":  # the reference only (A/B runs)
+    _datagram_kernel = None  # type: ignore[assignment]
+
+#: which builds a frame's datagram: "compiled" (datagram_kernel.c) or "python"
+KERNEL = "compiled" if _datagram_kernel is not None else "python"
+#: a frame's datagram (``frame_datagram_py``'s bytes), by the kernel where it is built
+frame_datagram = _frame_datagram_compiled if _datagram_kernel is not None else frame_datagram_py
 
 
 def to_message(dg: bytes, flags: int, dlc: int, n: int, arb: int, ts: float, channel: str) -> can.Message:
