@@ -7,13 +7,16 @@ bisecting a difference).
 
 from __future__ import annotations
 
-from ecu.comms import codec, frame_time
+from ecu.comms import codec, frame_time, unixbus_wire
 from ecu.core import controller, four_channel, lyapunov_switching, peak_seek, reference_speed
+from ecu.xcp import daq_plan
 
 
 def kernels() -> dict[str, str]:
     """Part -> "compiled" or "python": the codec's hot frames, the controller's one-shape update, the estimator,
-    the four-channel ECU's logic, reference speed and peak seeking, the timed bus's per-frame bit count."""
+    the four-channel ECU's logic, reference speed and peak seeking, the timed bus's per-frame bit count, the
+    ``unixdgram`` datagram of a frame, the XCP DAQ lists' ODT packing."""
     return {"codec": codec.KERNEL, "controller": controller.KERNEL, "estimator": lyapunov_switching.KERNEL,
             "four_channel": four_channel.KERNEL,
-            "reference_speed": reference_speed.KERNEL, "peak_seek": peak_seek.KERNEL, "frame_time": frame_time.KERNEL}
+            "reference_speed": reference_speed.KERNEL, "peak_seek": peak_seek.KERNEL, "frame_time": frame_time.KERNEL,
+            "datagram": unixbus_wire.KERNEL, "xcp_dto": daq_plan.KERNEL}

@@ -43,8 +43,9 @@ def test_each_compiled_kernel_is_the_native_module_beside_its_reference():
     holds its Python reference (setup.py's KERNELS; the layout test checks the sources)."""
     from pathlib import Path
 
-    from ecu.comms import codec, frame_time
+    from ecu.comms import codec, frame_time, unixbus_wire
     from ecu.core import controller, four_channel, lyapunov_switching, peak_seek, reference_speed
+    from ecu.xcp import daq_plan
     from plant_hil.vehicle import four_wheel
 
     loaded = {(codec, "frame_kernel"): codec._frame_kernel, (frame_time, "wire_kernel"): frame_time._wire_kernel,
@@ -53,7 +54,8 @@ def test_each_compiled_kernel_is_the_native_module_beside_its_reference():
               (reference_speed, "reference_kernel"): reference_speed._kernel,
               (four_channel, "four_channel_kernel"): four_channel._kernel,
               (peak_seek, "peak_seek_kernel"): peak_seek._kernel, (model, "quarter_car_kernel"): model._kernel,
-              (four_wheel, "four_wheel_kernel"): four_wheel._kernel}
+              (four_wheel, "four_wheel_kernel"): four_wheel._kernel, (daq_plan, "dto_kernel"): daq_plan._dto_kernel,
+              (unixbus_wire, "datagram_kernel"): unixbus_wire._datagram_kernel}
     if any(k is None for k in loaded.values()):
         pytest.skip(f"the compiled kernels are not all built or in use here ({kernels()}, quarter car {model.KERNEL})")
     for (ref, name), kernel in loaded.items():

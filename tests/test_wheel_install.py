@@ -29,7 +29,8 @@ _IGNORE_ANYWHERE = shutil.ignore_patterns("*.egg-info", "__pycache__", ".pytest_
 KERNELS = ("ecu/comms/_native/frame_kernel", "ecu/comms/_native/wire_kernel", "ecu/core/_native/controller_kernel",
            "ecu/core/_native/estimator_kernel", "ecu/core/_native/reference_kernel",
            "ecu/core/_native/four_channel_kernel", "ecu/core/_native/peak_seek_kernel",
-           "plant_hil/vehicle/_native/quarter_car_kernel", "plant_hil/vehicle/_native/four_wheel_kernel")
+           "plant_hil/vehicle/_native/quarter_car_kernel", "plant_hil/vehicle/_native/four_wheel_kernel",
+           "ecu/xcp/_native/dto_kernel", "ecu/comms/_native/datagram_kernel")
 _IGNORE_AT_TOP = {".venv", ".git", "build", "dist", "runs", "out"}  # at the top only: plant_hil/runs is a package
 
 
