@@ -17,7 +17,7 @@ from ecu.diag.config import DiagConfig
 from ecu.diag.node import DiagNode
 from ecu.diag.nvm import NvmStore
 from ecu.xcp.daq import MAX_DTO, MAX_DTO_FD, TIMESTAMP_BYTES, fd_length
-from ecu.xcp.daq_plan import Copied, OdtPlan, Packed, compile_list
+from ecu.xcp.daq_plan import KERNEL, Copied, OdtPlan, Packed, compile_list
 from ecu.xcp.memory import CAL_BASE, DTYPES, ID_BASE, MEAS_BASE, Conversion
 from ecu.xcp.protocol import MODE_TIMESTAMP, XcpError
 from plant_hil.vehicle.scenario import resolve_scenario_path
@@ -28,12 +28,19 @@ AWKWARD = [math.nan, math.inf, -math.inf, 0.0, -0.0, 1e300, -1e300, 3.4e38, -3.4
            -2.5, 32767.4, 32767.5, -32768.5, 65535.5, 1e-9, 4294967295.5, -2147483648.5, 127.5, -128.5, 255.5]
 
 
+#: integers and booleans a getter may return (float() of each), the exact and the rounded
+INTEGERS = [0, 1, -1, 255, 256, 65535, 65536, 2**31, -2**31 - 1, 2**53 + 1, 10**20, True, False]
+#: the packings to prove: the generated Python (the reference) and, where it is built, dto_kernel.c
+PACKINGS = [False] + ([True] if KERNEL == "compiled" else [])
+
+
 def _msg(n: int, data: bytearray) -> tuple[int, bytes]:
     return n, bytes(data)
 
 
+@pytest.mark.parametrize("kernel", PACKINGS)
 @pytest.mark.parametrize("fmt", sorted(set(DTYPES.values())))
-def test_each_conversion_packs_as_its_definition(fmt):
+def test_each_conversion_packs_as_its_definition(fmt, kernel):
     rng = random.Random(fmt)
     for scale in (1.0, 0.1, 0.01, 1e-3, 1e-4, 3.0):
         value = [0.0]
@@ -41,8 +48,8 @@ def test_each_conversion_packs_as_its_definition(fmt):
         conv = Conversion(functools.partial(value.__getitem__, 0), fmt, struct.Struct("<" + fmt), 1.0 / scale,
                           lo, hi, fmt == "f")
         size = conv.st.size
-        sample = compile_list([OdtPlan(7, fd_length(1 + size), [Packed(1, conv)])], False, _msg)
-        for v in AWKWARD + [rng.uniform(-1e6, 1e6) for _ in range(200)] + [rng.uniform(-3, 3) for _ in range(200)]:
+        sample = compile_list([OdtPlan(7, fd_length(1 + size), [Packed(1, conv)])], False, _msg, kernel=kernel)
+        for v in AWKWARD + INTEGERS + [rng.uniform(-1e6, 1e6) for _ in range(200)] + [rng.uniform(-3, 3) for _ in range(200)]:
             value[0] = v
             out: list[tuple[int, bytes]] = []
             assert sample(0, out) == 1
@@ -70,7 +77,7 @@ def _scramble(app, rng: random.Random) -> None:
     a = app.abs4
     for seq in (a.slip, a.mu_hat, app.pressure_cmd_bar):
         for i in range(4):
-            seq[i] = rng.choice(AWKWARD + [rng.uniform(-2, 2), rng.uniform(0, 500)])
+            seq[i] = rng.choice(AWKWARD + INTEGERS + [rng.uniform(-2, 2), rng.uniform(0, 500)])
     for i in range(4):
         a.active_model[i] = rng.randrange(0, 300)
     app.cycle_count = rng.randrange(0, 1 << 33)
@@ -108,16 +115,17 @@ class _Frame:
         self.n, self.data = n, data
 
 
+@pytest.mark.parametrize("kernel", PACKINGS)
 @pytest.mark.parametrize("reuse", [False, True])
 @pytest.mark.parametrize("max_dto", [MAX_DTO, MAX_DTO_FD])
-def test_compiled_lists_send_what_the_image_holds(ecu, max_dto, reuse):
+def test_compiled_lists_send_what_the_image_holds(ecu, max_dto, reuse, kernel):
     """Random DAQ lists on the real ECU's memory image: each DTO is PID, timestamp (first ODT, if on), then the
     image's bytes at each entry's address once the image is refreshed, padded to its frame length; with frames
     reused, the same at every event, in each ODT's one frame."""
     daq = ecu.diag.xcp.daq
     image = daq.image
-    saved = daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames
-    daq.max_dto, daq.max_entry_size, daq.reuse_frames = max_dto, max_dto - 1, reuse
+    saved = daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames, daq.kernel
+    daq.max_dto, daq.max_entry_size, daq.reuse_frames, daq.kernel = max_dto, max_dto - 1, reuse, kernel
     daq.make = _Frame if reuse else _msg
     rng = random.Random(max_dto)
     try:
@@ -164,7 +172,81 @@ def test_compiled_lists_send_what_the_image_holds(ecu, max_dto, reuse):
                 assert out == want, (trial, layout)
     finally:
         daq.free()
-        daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames = saved
+        daq.max_dto, daq.max_entry_size, daq.make, daq.reuse_frames, daq.kernel = saved
+
+
+def _snapshot(frames: list, reuse: bool) -> list:
+    return [(f.n, bytes(f.data)) for f in frames] if reuse else list(frames)
+
+
+@pytest.mark.parametrize("reuse", [False, True])
+def test_the_cycle_sampler_sends_what_the_lists_send(ecu, reuse):
+    """What the ECU cycle runs (``cycle_sampler``, all running lists in one compiled function) against the
+    definition (``sample``, list by list): the same DTOs, byte for byte, and the same prescaler counts and DTO
+    count, cycle after cycle, over lists on events of every period and prescalers, started and stopped."""
+    daq = ecu.diag.xcp.daq
+    image = daq.image
+    saved = daq.make, daq.reuse_frames
+    daq.reuse_frames = reuse
+    daq.make = _Frame if reuse else _msg
+    rng = random.Random(26)
+    try:
+        for trial in range(12):
+            daq.free()
+            n_lists = rng.randrange(1, 5)
+            daq.alloc_daq(n_lists)
+            shapes = [rng.randrange(1, 4) for _ in range(n_lists)]
+            for i, n in enumerate(shapes):
+                daq.alloc_odt(i, n)
+            layout = {(i, j): _entries(image, rng, MAX_DTO - 1 - TIMESTAMP_BYTES)
+                      for i, n in enumerate(shapes) for j in range(n)}
+            for (i, j), entries in layout.items():
+                daq.alloc_entries(i, j, len(entries))
+            for (i, j), entries in layout.items():
+                daq.set_ptr(i, j, 0)
+                for address, size in entries:
+                    daq.write(0xFF, size, 0, address)
+            for i in range(n_lists):
+                daq.set_mode(MODE_TIMESTAMP if rng.random() < 0.6 else 0, i, rng.randrange(len(daq.events)),
+                             rng.randrange(1, 4), 0)
+                daq.start_stop(1, i)
+            start = rng.randrange(0, 1 << 20)
+            for cycle in range(start, start + 250):
+                if rng.random() < 0.02:  # a list stopped or started: the running set's function changes
+                    i = rng.randrange(n_lists)
+                    daq.start_stop(0 if daq.lists[i].running else 1, i)
+                _scramble(ecu, rng)
+                counts, sent = [lst.count for lst in daq.lists], daq.dtos_sent
+                got: list = []
+                daq.cycle_sampler(cycle, got)
+                got_frames = _snapshot(got, reuse)
+                got_state = [lst.count for lst in daq.lists], daq.dtos_sent - sent
+                for lst, c in zip(daq.lists, counts, strict=True):
+                    lst.count = c
+                sent = daq.dtos_sent
+                want: list = []
+                daq.sample(cycle, want)
+                assert got_frames == _snapshot(want, reuse), (trial, cycle)
+                assert got_state == ([lst.count for lst in daq.lists], daq.dtos_sent - sent), (trial, cycle)
+    finally:
+        daq.free()
+        daq.make, daq.reuse_frames = saved
+
+
+def test_the_reference_measurements_read_what_the_properties_return(ecu):
+    """``reference_speed_mps`` and ``reference_accel_mps2`` are read from the reference estimator itself (no
+    property call in a DAQ sampler): the values of FourChannelAbs's properties of those names."""
+    a = ecu.abs4
+    image = ecu.diag.xcp.daq.image
+    convs = {q.name: image.conversion_at(q.address, q.size) for q in image.measurements}
+    for v in AWKWARD:
+        a.reference.speed_mps = v
+        a.reference.accel_mps2 = -v
+        for name, prop in (("reference_speed_mps", a.reference_speed_mps), ("reference_accel_mps2",
+                                                                              a.reference_accel_mps2)):
+            got = convs[name].get()
+            assert got == prop or (math.isnan(got) and math.isnan(prop)), (name, v)
+    a.reset()
 
 
 def test_a_reused_frame_must_keep_its_buffer():
