@@ -4,6 +4,7 @@ every link of README and docs/ pointing at a file (and heading) that exists, and
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import re
 import shutil
@@ -170,6 +171,34 @@ def test_fast_blocks_run(block, tmp_path):
         pytest.skip("no bash")
     proc = doc_blocks.run_block(block, tmp_path, timeout_s=60)
     assert proc.returncode == 0, f"{block.where}:\n{block.text}\n{proc.stdout}\n{proc.stderr}"
+
+
+def test_a_failing_block_returns_at_once_and_its_background_jobs_are_killed(tmp_path):
+    """A block that fails while a server it started in the background still holds its output open: the run
+    reports the failure when bash ends, not at the timeout, and the server is gone with the block."""
+    import time
+
+    pid_file = tmp_path / "server.pid"
+    text = f"sleep 300 & echo $! > {pid_file}\necho started\nfalse\n"
+    block = doc_blocks.Block(Path("docs/x.md"), 1, (), text)
+    t0 = time.monotonic()
+    proc = doc_blocks.run_block(block, tmp_path, timeout_s=120)
+    assert time.monotonic() - t0 < 30 and proc.returncode == 1 and proc.stdout == "started\n"
+    stat = Path(f"/proc/{pid_file.read_text().strip()}/stat")
+    deadline = time.monotonic() + 10
+    while stat.exists() and time.monotonic() < deadline:  # killed; gone once init has reaped it
+        with contextlib.suppress(FileNotFoundError):
+            if stat.read_text().split()[2] == "Z":
+                break
+        time.sleep(0.05)
+    with contextlib.suppress(FileNotFoundError):
+        assert stat.read_text().split()[2] == "Z"
+
+
+def test_a_block_over_its_time_is_killed_and_reported(tmp_path):
+    block = doc_blocks.Block(Path("docs/x.md"), 1, (), "echo begun\nsleep 300\n")
+    proc = doc_blocks.run_block(block, tmp_path, timeout_s=1)
+    assert proc.returncode == 124 and proc.stdout == "begun\n" and "still running after 1 s" in proc.stderr
 
 
 def test_readme_first_hil_test_passes(tmp_path):

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 
+import can
 from diag_bus_util import REPO
 from pyxcp.config import create_application_from_config, set_application
 from pyxcp.daq_stim import DaqList, DaqOnlinePolicy
@@ -43,7 +44,33 @@ def master(spec: str, secret: bytes, policy=None, rx_poll_s: float = 0.0, fd: bo
         "General": {"seed_n_key_function": lambda resource, seed: compute_key(secret, resource, seed, 16)},
     }, log_level=logging.WARNING)
     set_application(app)  # pyxcp's DAQ processor asks for the application: else it parses sys.argv for one
-    return Master("can", config=app, policy=policy)
+    if interface != "socketcan":
+        return Master("can", config=app, policy=policy)
+    # python-can's SocketCAN bus binds its socket before it sets the kernel filter, so a frame of another node
+    # can enter the queue in between, and pyxcp takes whatever it reads for its slave's: a foreign frame whose
+    # first byte is below 0xFC is a DAQ packet to it, fed to the DAQ policy before setup() gave it its decoder
+    # (a segmentation fault in pyxcp 0.29). Handed a bus of ours, pyxcp filters what it reads in software too.
+    bus = can.Bus(interface="socketcan", channel=channel, fd=fd,
+                  can_filters=[{"can_id": dbc.frame_id(res), "can_mask": 0x7FF, "extended": False}])
+    return _OwnBusMaster(bus, app, policy)
+
+
+class _OwnBusMaster(Master):
+    """A pyxcp master on a python-can bus it was handed (pyxcp leaves such a bus open): shut down with it."""
+
+    def __init__(self, bus: can.BusABC, app, policy):
+        self._own_bus = bus
+        try:
+            super().__init__("can", config=app, policy=policy, transport_layer_interface=bus)
+        except BaseException:
+            bus.shutdown()
+            raise
+
+    def close(self):
+        try:
+            super().close()
+        finally:
+            self._own_bus.shutdown()
 
 
 @contextlib.contextmanager

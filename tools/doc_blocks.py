@@ -21,12 +21,16 @@ ignores) and stops at the first that fails, printing it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
+import os
 import re
 import shlex
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -185,8 +189,23 @@ def check_block(block: Block, root: Path = REPO) -> list[str]:
 
 
 def run_block(block: Block, cwd: Path, timeout_s: float) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["bash", "-e", "-c", block.text], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout_s)
+    """Run ``block`` with ``bash -e`` in a process group of its own, its output in files: when bash ends (or
+    after ``timeout_s``, exit status 124 as timeout(1) gives) whatever it left running in the background is
+    killed with the group, so a failing block's server cannot hold the result back by keeping a pipe open."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(["bash", "-e", "-c", block.text], cwd=cwd, stdout=out, stderr=err, text=True,
+                                start_new_session=True)
+        try:
+            code = proc.wait(timeout=timeout_s)
+            note = ""
+        except subprocess.TimeoutExpired:
+            code, note = 124, f"\ndoc_blocks: {block.where} still running after {timeout_s:g} s: killed\n"
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        out.seek(0)
+        err.seek(0)
+        return subprocess.CompletedProcess(proc.args, code, out.read(), err.read() + note)
 
 
 def main(argv: list[str] | None = None) -> int:
