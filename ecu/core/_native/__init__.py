@@ -15,6 +15,9 @@ calls its estimator, and the four-channel logic its cores, reference speed and p
 it, without a Python call and the float objects of its arguments; one whose method or attribute a subclass or an
 instance overrides is called through Python (the same floats, tests/test_four_channel_kernel.py,
 tests/test_controller_kernel.py). The one check of that, shared by the callers, is ``api_guard.h``.
+``four_channel_kernel.c`` is one static function per phase of the Python update, in its order; its state (the
+object's C members, a period's working copy) is in ``four_channel_state.h``, its reads and writes of Python
+objects in ``py_items.h``.
 
 setup.py builds each (``ecu.core._native.<name>``) where a C compiler is found; the ``.pyi`` beside it is its type
 stub. The Python module imports its kernel and runs its reference without it or with ``ABS_HIL_KERNELS=python``
