@@ -265,7 +265,11 @@ class FourChannelConfig:
         10.0, ge=0, unit="m/s",
         source="below it the targets freeze, the dither stops and no target is below target_slip: the slip loop's "
                "input gain r / (J v) grows as 1 / v and the paper's controller, tuned at its target_slip, rings at "
-               "a low target on a sharp peak (measured on wet below ~8 m/s); tuned here")
+               "a low target on a sharp peak (measured on wet below ~8 m/s); tuned here.  Measured again on wet_4w "
+               "(stop 1.0393 x the limit): a floor of 0.12 / 0.14 / 0.16 for the frozen centre instead of target_slip "
+               "stopped 1.0385 / 1.0406 / 1.0396 x the limit, rang from 6 to 4 m/s (slip RMS about its 50 ms mean "
+               "0.03-0.04, 0.001 at target_slip; peak slip 0.49-0.51) and lengthened wet_4w with robustness_4w's "
+               "mass +30 % (1.0401 -> 1.044-1.049); 8 and 6 m/s here put wet_4w's wheels at slip 0.53-0.57")
     low_speed_floor_frac: float = param(
         0.9, ge=0, le=1.0,
         source="below the controller's adaptation_min_speed_mps a wheel in ABS gets at least this share of its mean "
