@@ -258,8 +258,11 @@ def test_ecu_restart_brings_abs_back(tmp_path):
     after = tr["time_s"] > restart_s
     # the new ECU starts WAITING, sees the sensor, and the vehicle takes its commands again: ABS regulates
     assert np.any(tr["abs_active"][after] == 1.0) and np.any(tr["fallback_active"][after] == 0.0)
-    rep = json.loads((tmp_path / "ecu" / "ecu_report.json").read_text())  # the restarted ECU's own report
-    assert rep["counters"]["samples_used"] > 100 and rep["outcome"] in ("stopped", "duration")
+    # the restarted ECU's own report (the first, killed with -9, wrote none): it used sensor samples and ended
+    # with the run; how many depends on how long its process took to start (seconds on a loaded machine), not
+    # on the ECU, so the trace above is what shows that ABS came back
+    rep = json.loads((tmp_path / "ecu" / "ecu_report.json").read_text())
+    assert rep["counters"]["samples_used"] > 0 and rep["outcome"] in ("stopped", "duration")
     assert s["stop_distance_m"] is not None
 
 
