@@ -28,6 +28,8 @@ def _dead(what: str) -> str:
     return r"ParticipantFailure: ECU " + what + r".*\(at 0\.020 s, simulated time, lockstep\)"
 
 # build -> {example test: regular expressions its failure message must match}
+#: the slow build's worst cycle: its 3 ms busy loop, and whatever the machine adds while it is preempted
+AT_LEAST_3MS = r"(?:[3-9]\d{3}|\d{5,})"
 EXPECTED = {
     "weak_torque_limit": {
         "test_full_driver_pressure_on_dry_before_the_patch": [
@@ -129,7 +131,7 @@ EXPECTED = {
     "slow_3ms_cycle": {
         "test_ecu_cycle_fits_its_period": [
             r"EcuTiming\.ExecTimeMax_us > 1000 us \(the control period\) in 10\d of 10\d 10 ms windows: "
-            r"3\d{3} us at 0\.0\d\d s"],
+            + AT_LEAST_3MS + r" us at 0\.0\d\d s"],
     },
     "frozen_tx_counter": {
         "test_ecu_frames_e2e_protected": [
@@ -246,7 +248,8 @@ EXPECTED_RT = {
     "silent_after_20_cycles": {"test_no_activation_without_braking": [
         _RT_DEAD + r"stopped answering \(hung or silent\): no BrakeCmd for \d+ ms"]},
     "slow_3ms_cycle": {"test_ecu_cycle_fits_its_period": [
-        r"EcuTiming\.ExecTimeMax_us > 1000 us \(the control period\) in \d+ of \d+ 10 ms windows: 3\d{3} us"]},
+        r"EcuTiming\.ExecTimeMax_us > 1000 us \(the control period\) in \d+ of \d+ 10 ms windows: "
+        + AT_LEAST_3MS + " us"]},
 }
 
 

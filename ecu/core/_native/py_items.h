@@ -1,6 +1,6 @@
-/* Reading and writing the Python objects a kernel shares with its Python code (four_channel_kernel.c): floats,
- * ints and truth values of arguments, attributes and list items, and list items written back only when they
- * changed.
+/* Reading and writing the Python objects a kernel shares with its Python code (four_channel_kernel.c,
+ * reference_kernel.c): floats, ints and truth values of arguments, attributes and list items, and list items
+ * written back only when they changed.
  *
  * What must hold: each reader returns 0 with the value, or -1 with the Python exception set, and holds no
  * reference after it returns; each writer into a list is given an exact list of the index's size (the caller
@@ -12,6 +12,13 @@
 
 #include <Python.h>
 #include <string.h>
+
+/* a kernel includes these helpers whole and uses some: the others are no warning */
+#if defined(__GNUC__) || defined(__clang__)
+#define PY_ITEMS_FN static __attribute__((unused))
+#else
+#define PY_ITEMS_FN static
+#endif
 
 static int as_double(PyObject *o, double *out)
 {
@@ -119,7 +126,7 @@ static void put_bool(PyObject *list, Py_ssize_t i, int x)
     list_set(list, i, b);
 }
 
-static PyObject *call0(PyObject *obj, PyObject *name)  /* obj.name(): a new reference, or NULL */
+PY_ITEMS_FN PyObject *call0(PyObject *obj, PyObject *name)  /* obj.name(): a new reference, or NULL */
 {
     PyObject *args[1] = {obj};
     return PyObject_VectorcallMethod(name, args, 1 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);

@@ -26,6 +26,8 @@
 #pragma clang fp contract(off)
 #endif
 
+#include "py_items.h"
+
 #define SPIKE_RESYNC 5
 #define ANCHOR_MEASURE_CYCLES 10
 #define ANCHOR_DECAY_MAX 0.8 /* reference_speed._ANCHOR_DECAY_MAX */
@@ -126,7 +128,9 @@ static int load_ints(PyObject *list, long *out)
     return 0;
 }
 
-static int put_double(PyObject *list, Py_ssize_t i, double x, double was)
+/* py_items.h's put_double / put_long against the value this kernel wrote last (its C state) instead of the
+ * list's: the same item written only when it changed, without reading the Python object back */
+static int put_double_was(PyObject *list, Py_ssize_t i, double x, double was)
 {
     if (memcmp(&x, &was, sizeof x) == 0 && PyFloat_CheckExact(PyList_GET_ITEM(list, i)))
         return 0;
@@ -139,7 +143,7 @@ static int put_double(PyObject *list, Py_ssize_t i, double x, double was)
     return 0;
 }
 
-static int put_long(PyObject *list, Py_ssize_t i, long x, long was)
+static int put_long_was(PyObject *list, Py_ssize_t i, long x, long was)
 {
     if (x == was)
         return 0;
@@ -150,55 +154,6 @@ static int put_long(PyObject *list, Py_ssize_t i, long x, long was)
     PyList_SET_ITEM(list, i, o);
     Py_XDECREF(old);
     return 0;
-}
-
-static void put_bool(PyObject *list, Py_ssize_t i, int x)
-{
-    PyObject *b = x ? Py_True : Py_False;
-    PyObject *old = PyList_GET_ITEM(list, i);
-    if (old == b)
-        return;
-    Py_INCREF(b);
-    PyList_SET_ITEM(list, i, b);
-    Py_XDECREF(old);
-}
-
-static int seq_double(PyObject *seq, Py_ssize_t i, double *out)  /* item i of a list, tuple or sequence */
-{
-    PyObject *o;
-    if (PyList_CheckExact(seq))
-        o = PyList_GET_ITEM(seq, i);
-    else if (PyTuple_CheckExact(seq))
-        o = PyTuple_GET_ITEM(seq, i);
-    else {
-        o = PySequence_GetItem(seq, i);
-        if (o == NULL)
-            return -1;
-        *out = PyFloat_AsDouble(o);
-        Py_DECREF(o);
-        return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
-    }
-    *out = PyFloat_AsDouble(o);
-    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
-}
-
-static int seq_truth(PyObject *seq, Py_ssize_t i, int *out)
-{
-    PyObject *o;
-    if (PyList_CheckExact(seq))
-        o = PyList_GET_ITEM(seq, i);
-    else if (PyTuple_CheckExact(seq))
-        o = PyTuple_GET_ITEM(seq, i);
-    else {
-        o = PySequence_GetItem(seq, i);
-        if (o == NULL)
-            return -1;
-        *out = PyObject_IsTrue(o);
-        Py_DECREF(o);
-        return *out < 0 ? -1 : 0;
-    }
-    *out = PyObject_IsTrue(o);
-    return *out < 0 ? -1 : 0;
 }
 
 static int is_list(PyObject *o, Py_ssize_t n)
@@ -283,12 +238,12 @@ static double anchor(Ref *self, Period *P, double v, int inertial_ok)
     if (old == -1.0 && PyErr_Occurred())
         return -1.0;
     double closing = gap - old;
-    if (put_double(ring, slot, gap, old) < 0)
+    if (put_double_was(ring, slot, gap, old) < 0)
         return -1.0;
     double before = PyFloat_AsDouble(PyList_GET_ITEM(self->close_ring, slot));
     if (before == -1.0 && PyErr_Occurred())
         return -1.0;
-    if (put_double(self->close_ring, slot, closing, before) < 0)
+    if (put_double_was(self->close_ring, slot, closing, before) < 0)
         return -1.0;
     self->anchor_n = n = n + 1;
     if (self->anchor_measure == 0) {
@@ -347,13 +302,13 @@ static int store(Ref *self, Period *P)
 {
     for (Py_ssize_t i = 0; i < 4; i++) {
         put_bool(self->spike, i, P->spike[i]);
-        if (put_double(self->wheel_speed_mps, i, P->vw[i], P->vw0[i]) < 0
-                || put_double(self->radius_scale, i, P->scale[i], P->scale0[i]) < 0
-                || put_double(self->prev, i, P->prev[i], P->prev0[i]) < 0
-                || put_double(self->prev_v, i, P->prev_v[i], P->prev_v0[i]) < 0
-                || put_double(self->wheel_accel, i, P->wacc[i], P->wacc0[i]) < 0
-                || put_long(self->spike_run, i, P->spike_run[i], P->spike_run0[i]) < 0
-                || put_long(self->above_run, i, P->above[i], P->above0[i]) < 0)
+        if (put_double_was(self->wheel_speed_mps, i, P->vw[i], P->vw0[i]) < 0
+                || put_double_was(self->radius_scale, i, P->scale[i], P->scale0[i]) < 0
+                || put_double_was(self->prev, i, P->prev[i], P->prev0[i]) < 0
+                || put_double_was(self->prev_v, i, P->prev_v[i], P->prev_v0[i]) < 0
+                || put_double_was(self->wheel_accel, i, P->wacc[i], P->wacc0[i]) < 0
+                || put_long_was(self->spike_run, i, P->spike_run[i], P->spike_run0[i]) < 0
+                || put_long_was(self->above_run, i, P->above[i], P->above0[i]) < 0)
             return -1;
     }
     return 0;
@@ -540,7 +495,7 @@ static PyObject *ref_update(Ref *self, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     Period P;
     for (int i = 0; i < 4; i++)
-        if (seq_double(args[0], i, &P.w[i]) < 0 || seq_truth(args[1], i, &P.ok[i]) < 0)
+        if (item_double(args[0], i, &P.w[i]) < 0 || item_truth(args[1], i, &P.ok[i]) < 0)
             return NULL;
     const double ax = PyFloat_AsDouble(args[2]);
     if (ax == -1.0 && PyErr_Occurred())
