@@ -20,13 +20,13 @@
 #define PY_ITEMS_FN static
 #endif
 
-static int as_double(PyObject *o, double *out)
+PY_ITEMS_FN int as_double(PyObject *o, double *out)
 {
     *out = PyFloat_AsDouble(o);
     return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
 }
 
-static int item_double(PyObject *seq, Py_ssize_t i, double *out)  /* list, tuple or any sequence */
+PY_ITEMS_FN int item_double(PyObject *seq, Py_ssize_t i, double *out)  /* list, tuple or any sequence */
 {
     if (PyList_CheckExact(seq))
         return as_double(PyList_GET_ITEM(seq, i), out);
@@ -40,7 +40,7 @@ static int item_double(PyObject *seq, Py_ssize_t i, double *out)  /* list, tuple
     return rc;
 }
 
-static int item_truth(PyObject *seq, Py_ssize_t i, int *out)
+PY_ITEMS_FN int item_truth(PyObject *seq, Py_ssize_t i, int *out)
 {
     PyObject *o;
     if (PyList_CheckExact(seq))
@@ -59,7 +59,7 @@ static int item_truth(PyObject *seq, Py_ssize_t i, int *out)
     return *out < 0 ? -1 : 0;
 }
 
-static int attr_double(PyObject *obj, PyObject *name, double *out)
+PY_ITEMS_FN int attr_double(PyObject *obj, PyObject *name, double *out)
 {
     PyObject *o = PyObject_GetAttr(obj, name);
     if (o == NULL)
@@ -69,7 +69,7 @@ static int attr_double(PyObject *obj, PyObject *name, double *out)
     return rc;
 }
 
-static int attr_long(PyObject *obj, PyObject *name, long *out)
+PY_ITEMS_FN int attr_long(PyObject *obj, PyObject *name, long *out)
 {
     PyObject *o = PyObject_GetAttr(obj, name);
     if (o == NULL)
@@ -79,14 +79,14 @@ static int attr_long(PyObject *obj, PyObject *name, long *out)
     return (*out == -1 && PyErr_Occurred()) ? -1 : 0;
 }
 
-static void list_set(PyObject *list, Py_ssize_t i, PyObject *o)  /* steals o */
+PY_ITEMS_FN void list_set(PyObject *list, Py_ssize_t i, PyObject *o)  /* steals o */
 {
     PyObject *old = PyList_GET_ITEM(list, i);
     PyList_SET_ITEM(list, i, o);
     Py_XDECREF(old);
 }
 
-static int put_double(PyObject *list, Py_ssize_t i, double x)
+PY_ITEMS_FN int put_double(PyObject *list, Py_ssize_t i, double x)
 {
     PyObject *cur = PyList_GET_ITEM(list, i);
     if (PyFloat_CheckExact(cur)) {
@@ -101,7 +101,7 @@ static int put_double(PyObject *list, Py_ssize_t i, double x)
     return 0;
 }
 
-static int put_long(PyObject *list, Py_ssize_t i, long x)
+PY_ITEMS_FN int put_long(PyObject *list, Py_ssize_t i, long x)
 {
     PyObject *cur = PyList_GET_ITEM(list, i);
     if (PyLong_CheckExact(cur)) {
@@ -117,7 +117,7 @@ static int put_long(PyObject *list, Py_ssize_t i, long x)
     return 0;
 }
 
-static void put_bool(PyObject *list, Py_ssize_t i, int x)
+PY_ITEMS_FN void put_bool(PyObject *list, Py_ssize_t i, int x)
 {
     PyObject *b = x ? Py_True : Py_False;
     if (PyList_GET_ITEM(list, i) == b)
@@ -132,7 +132,7 @@ PY_ITEMS_FN PyObject *call0(PyObject *obj, PyObject *name)  /* obj.name(): a new
     return PyObject_VectorcallMethod(name, args, 1 | PY_VECTORCALL_ARGUMENTS_OFFSET, NULL);
 }
 
-static void set_obj(PyObject **slot, PyObject *o)  /* *slot = o: a reference to o taken, the old released */
+PY_ITEMS_FN void set_obj(PyObject **slot, PyObject *o)  /* *slot = o: a reference to o taken, the old released */
 {
     Py_INCREF(o);
     Py_XSETREF(*slot, o);
