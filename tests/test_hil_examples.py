@@ -12,6 +12,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -194,17 +195,45 @@ def run_examples(tmp_path: Path, *args: str, select: list[str] | None = None) ->
     return finish_examples(*start_examples(tmp_path, *args, select=select))
 
 
+#: example runs at once: one more than the cores, so that a core does not idle while a run starts up; not all of
+#: them at once, where a lockstep ECU waits for the CPU longer than the rig's hung-ECU bound (0.8 s of wall time)
+PARALLEL_RUNS = (os.cpu_count() or 1) + 1
+
+
+def run_examples_parallel(runs: dict[str, tuple[Path, tuple[str, ...], list[str] | None]],
+                          timeout_s: float = 900) -> dict[str, dict[str, tuple[str, str]]]:
+    """{key: run_examples(folder, *args, select=...)} for each of ``runs``, PARALLEL_RUNS at a time."""
+    deadline = time.monotonic() + timeout_s
+    todo, running, done = list(runs.items()), {}, {}
+    try:
+        while todo or running:
+            while todo and len(running) < PARALLEL_RUNS:
+                key, (folder, args, select) = todo.pop(0)
+                running[key] = start_examples(folder, *args, select=select)
+            finished = [k for k, (proc, _) in running.items() if proc.poll() is not None]
+            for key in finished:
+                done[key] = finish_examples(*running.pop(key))
+            if not finished:
+                assert time.monotonic() < deadline, f"example runs not done in {timeout_s} s: {sorted(running)}"
+                time.sleep(0.1)
+    finally:
+        for proc, _ in running.values():
+            proc.kill()
+            proc.wait(5)
+    return done
+
+
 @pytest.fixture(scope="module")
 def broken_runs(tmp_path_factory):
-    """Every broken build's examples, started at once (two at a time would leave a core idle while one waits)."""
+    """Every broken build's examples, and two whole-suite runs: the ECU as built, and one broken calibration."""
     base = tmp_path_factory.mktemp("broken")
-    started = {b: start_examples(base / b, "--abs-bus", "virtual", "--abs-ecu-override", str(BROKEN / f"{b}.toml"),
-                                 select=sorted(EXPECTED[b])) for b in sorted(EXPECTED)}
-    # and two whole-suite runs: the ECU as built, and one broken calibration
-    started["(as built)"] = start_examples(base / "as_built", "--abs-bus", "virtual")
-    started["(target_slip, all)"] = start_examples(base / "target_slip_all", "--abs-bus", "virtual",
-                                                   "--abs-ecu-override", str(BROKEN / "target_slip.toml"))
-    return {b: finish_examples(*p) for b, p in started.items()}
+    # the two longest first, so that the short ones fill the cores around them
+    runs = {"(as built)": (base / "as_built", ("--abs-bus", "virtual"), None),
+            "(target_slip, all)": (base / "target_slip_all", ("--abs-bus", "virtual", "--abs-ecu-override",
+                                                             str(BROKEN / "target_slip.toml")), None)}
+    runs.update({b: (base / b, ("--abs-bus", "virtual", "--abs-ecu-override", str(BROKEN / f"{b}.toml")),
+                     sorted(EXPECTED[b])) for b in sorted(EXPECTED)})
+    return run_examples_parallel(runs)
 
 
 def test_every_example_is_broken_by_some_build():

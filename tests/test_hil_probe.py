@@ -88,6 +88,12 @@ def test_the_probe_reports_the_time_its_cpu_was_taken_from_it():
     deadline, woke, late_s = stall[0]
     assert deadline - P <= stopped + 0.005 and woke >= stopped + 0.025
     assert woke - deadline == pytest.approx(late_s, abs=1e-6)
-    # and it says how far it has measured: progress records while on time
-    progress = [x for x in late if x[2] == 0.0 and x[1] > woke]
-    assert progress, "no progress record after the stall"
+    # and it says how far it has measured: after the stall a record at least every PROBE_PROGRESS_S (a progress
+    # record when on time, a late one otherwise), each one period of the probe and its own lateness at most later
+    after = [x for x in late if x[1] > woke]
+    assert after, "no record after the stall"
+    woken = [woke] + [x[1] for x in after]
+    gaps = [b - a - x[2] for a, b, x in zip(woken, woken[1:], after)]
+    bound = rt_link.PROBE_PROGRESS_S + P + 0.001  # + 1 ms: the wake-up's own lateness below PROBE_REPORT_S, the VM
+    assert max(gaps) <= bound, [(round(g * 1e3, 3), round(x[2] * 1e3, 3)) for g, x in zip(gaps, after)]
+    assert woken[-1] >= woke + 0.1, "the records stop within 0.1 s of the stall, in a read window of 0.2 s"
