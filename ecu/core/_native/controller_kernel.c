@@ -23,6 +23,7 @@
 #include "controller_api.h"
 #include "estimator_api.h"
 #include "api_guard.h"
+#include "py_items.h"
 
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
@@ -128,24 +129,6 @@ static int zero_division(void)
     return -1;
 }
 
-static int item_double(PyObject *seq, Py_ssize_t i, double *out)  /* list or tuple item as a double */
-{
-    PyObject *o = PyList_Check(seq) ? PyList_GET_ITEM(seq, i) : PyTuple_GET_ITEM(seq, i);
-    *out = PyFloat_AsDouble(o);
-    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
-}
-
-static int set_list_item(PyObject *list, Py_ssize_t i, double x)
-{
-    PyObject *f = PyFloat_FromDouble(x);
-    if (f == NULL)
-        return -1;
-    PyObject *old = PyList_GET_ITEM(list, i);
-    PyList_SET_ITEM(list, i, f);
-    Py_XDECREF(old);
-    return 0;
-}
-
 static int set_mode(Controller *self, PyObject *mode)
 {
     Py_INCREF(mode);
@@ -209,14 +192,14 @@ static int actuator_model(Controller *self, double *t_est)
     if (item_double(hist, 0, &h) < 0 || item_double(lag, 0, &l) < 0)
         return -1;
     double t = l + beta * (h - l);
-    if (set_list_item(lag, 0, t) < 0)
+    if (put_double(lag, 0, t) < 0)
         return -1;
     double lo = t, hi = t;
     for (Py_ssize_t d = 1; d < n; d++) {
         if (item_double(hist, d, &h) < 0 || item_double(lag, d, &l) < 0)
             return -1;
         t = l + beta * (h - l);
-        if (set_list_item(lag, d, t) < 0)
+        if (put_double(lag, d, t) < 0)
             return -1;
         if (t < lo)
             lo = t;
@@ -229,7 +212,7 @@ static int actuator_model(Controller *self, double *t_est)
             if (item_double(hist, d, &h) < 0 || item_double(lag, n + d, &l) < 0)
                 return -1;
             t = l + beta_slow * (h - l);
-            if (set_list_item(lag, n + d, t) < 0)
+            if (put_double(lag, n + d, t) < 0)
                 return -1;
             if (t < lo)
                 lo = t;
@@ -244,7 +227,7 @@ static int actuator_model(Controller *self, double *t_est)
 static int fill_nan(PyObject *list)
 {
     for (Py_ssize_t i = 0; i < PyList_GET_SIZE(list); i++)
-        if (set_list_item(list, i, Py_NAN) < 0)
+        if (put_double(list, i, Py_NAN) < 0)
             return -1;
     return 0;
 }
@@ -265,16 +248,6 @@ static PyObject *est_list_item0(PyObject *est, PyObject *name, double *out)
         return NULL;
     }
     return list;
-}
-
-static int get_double_attr(PyObject *o, PyObject *name, double *out)
-{
-    PyObject *v = PyObject_GetAttr(o, name);
-    if (v == NULL)
-        return -1;
-    *out = PyFloat_AsDouble(v);
-    Py_DECREF(v);
-    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
 }
 
 /* PyAbsController._switching (probe/dwell bookkeeping, the window test) then _switching_one_shape. */
@@ -342,7 +315,7 @@ static int switching_one_shape(Controller *self, PyObject *est, int fast, int ad
     const double vr = 0.5 * self->p * e * e + k * r;
     double d = th - self->theta_hat;
     const double v0 = vr + k * d * d;
-    if (set_list_item(v_est, 0, v0) < 0)
+    if (put_double(v_est, 0, v0) < 0)
         return -1;
     int best = 0;
     double best_v = 0.0;
@@ -353,14 +326,14 @@ static int switching_one_shape(Controller *self, PyObject *est, int fast, int ad
             return -1;
         d = th - mu;
         const double v = vr + k * d * d;
-        if (set_list_item(v_est, i, v) < 0)
+        if (put_double(v_est, i, v) < 0)
             return -1;
         if (best == 0 || v < best_v) {
             best = (int)i;
             best_v = v;
         }
     }
-    if (!fast && get_double_attr(est, s_excitation, &exc) < 0)
+    if (!fast && attr_double(est, s_excitation, &exc) < 0)
         return -1;
     const int trusted = exc >= self->exc_min && bias <= self->bias_max && self->ls_lo <= th && th <= self->ls_hi
                         && r <= self->spread2_max;
@@ -437,7 +410,7 @@ static int ctrl_step(Controller *self, double w, double v, double demand, double
         return -1;
     }
     double phi = -(self->fz / v_den) * ((1.0 - slip) / self->m + r * r / jw) * g;  /* regressor */
-    if (set_list_item(self->phis, 0, phi) < 0)
+    if (put_double(self->phis, 0, phi) < 0)
         return -1;
     self->phi = phi;
     const int fast = est != NULL ? api_guard_applies(&est_guard, est) : 0;

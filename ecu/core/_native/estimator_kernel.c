@@ -18,6 +18,7 @@
 #include <math.h>
 
 #include "estimator_api.h"
+#include "py_items.h"
 
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
@@ -40,17 +41,6 @@ typedef struct {
     PyObject *theta_all, *resid_all, *bias_all, *exc_all;  /* lists of k floats */
 } Estimator;
 
-static int set_item(PyObject *list, int i, double x)
-{
-    PyObject *f = PyFloat_FromDouble(x);
-    if (f == NULL)
-        return -1;
-    PyObject *old = PyList_GET_ITEM(list, i);
-    PyList_SET_ITEM(list, i, f);
-    Py_XDECREF(old);
-    return 0;
-}
-
 static int lists_intact(Estimator *self)
 {
     PyObject *lists[4] = {self->theta_all, self->resid_all, self->bias_all, self->exc_all};
@@ -69,8 +59,8 @@ static int do_reset(Estimator *self)
     for (int i = 0; i < 3 * k * n + n + 5 * k; i++)
         self->mem[i] = 0.0;
     for (int s = 0; s < k; s++) {
-        if (set_item(self->theta_all, s, Py_NAN) < 0 || set_item(self->resid_all, s, Py_NAN) < 0
-                || set_item(self->bias_all, s, Py_NAN) < 0 || set_item(self->exc_all, s, 0.0) < 0)
+        if (put_double(self->theta_all, s, Py_NAN) < 0 || put_double(self->resid_all, s, Py_NAN) < 0
+                || put_double(self->bias_all, s, Py_NAN) < 0 || put_double(self->exc_all, s, 0.0) < 0)
             return -1;
     }
     self->idx = self->count = self->pushes = self->has_prev = 0;
@@ -191,8 +181,8 @@ static int fit(Estimator *self)
             r = r > 0.0 ? r : 0.0;
             bias = self->sum_zu[s] / szz;
         }
-        if (set_item(self->exc_all, s, exc) < 0 || set_item(self->theta_all, s, th) < 0
-                || set_item(self->resid_all, s, r) < 0 || set_item(self->bias_all, s, bias) < 0)
+        if (put_double(self->exc_all, s, exc) < 0 || put_double(self->theta_all, s, th) < 0
+                || put_double(self->resid_all, s, r) < 0 || put_double(self->bias_all, s, bias) < 0)
             return -1;
         if (s == 0) {
             first_exc = exc;
@@ -253,12 +243,6 @@ static int push(Estimator *self, double slip, const double *phis, double bu, dou
     for (int s = 0; s < self->k; s++)
         self->phi_prev[s] = phis[s];
     return 0;
-}
-
-static int as_double(PyObject *o, double *out)
-{
-    *out = PyFloat_AsDouble(o);  /* float, int or __float__, as Python's arithmetic takes them */
-    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
 }
 
 static int check_call(Estimator *self, Py_ssize_t nargs, const char *name)

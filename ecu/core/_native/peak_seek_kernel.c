@@ -14,6 +14,7 @@
 #include <string.h>
 
 #include "peak_seek_api.h"
+#include "py_items.h"
 
 #if defined(__GNUC__) && !defined(__clang__)
 #pragma GCC optimize("fp-contract=off")
@@ -82,42 +83,22 @@ static int check_state(Seek *self)
     return 0;
 }
 
-static int get(PyObject *list, Py_ssize_t i, double *out)
+static int get(PyObject *list, Py_ssize_t i, double *out)  /* an item of a list check_state found intact */
 {
-    *out = PyFloat_AsDouble(PyList_GET_ITEM(list, i));
-    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
-}
-
-static int put(PyObject *list, Py_ssize_t i, double x)
-{
-    PyObject *f = PyFloat_FromDouble(x);
-    if (f == NULL)
-        return -1;
-    PyObject *old = PyList_GET_ITEM(list, i);
-    PyList_SET_ITEM(list, i, f);
-    Py_XDECREF(old);
-    return 0;
+    return as_double(PyList_GET_ITEM(list, i), out);
 }
 
 static int put_item(PyObject *list, Py_ssize_t i, PyObject *o)  /* borrowed o */
 {
     Py_INCREF(o);
-    PyObject *old = PyList_GET_ITEM(list, i);
-    PyList_SET_ITEM(list, i, o);
-    Py_XDECREF(old);
+    list_set(list, i, o);
     return 0;
-}
-
-static int as_double(PyObject *o, double *out)
-{
-    *out = PyFloat_AsDouble(o);
-    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
 }
 
 static int set_targets0(Seek *self)
 {
     for (Py_ssize_t i = 0; i < 4; i++)
-        if (put(self->targets, i, self->target0) < 0)
+        if (put_double(self->targets, i, self->target0) < 0)
             return -1;
     return 0;
 }
@@ -127,7 +108,7 @@ static int clear_halves(Seek *self)
     self->quiet = 0;
     self->n = self->s = self->d = self->share = 0.0;
     for (Py_ssize_t k = 0; k < 12; k++)
-        if (put(self->halves, k, 0.0) < 0)
+        if (put_double(self->halves, k, 0.0) < 0)
             return -1;
     return 0;
 }
@@ -297,7 +278,7 @@ static int record_d(PyObject *obj, double slip, double decel, double share, doub
                 }
             }
             lam = lam < self->lo ? self->lo : (lam > self->top ? self->top : lam);
-            if (put(self->targets, 0, lam) < 0 || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
+            if (put_double(self->targets, 0, lam) < 0 || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
                 return -1;
             self->seeded = 1;
             if (clear_halves(self) < 0)
@@ -333,10 +314,10 @@ static int push_half(Seek *self)
         put_item(h, k, PyList_GET_ITEM(h, k + 4));
     double n = self->n;
     if (n >= self->n_min) {
-        if (put(h, 8, 1.0) < 0 || put(h, 9, self->s / n) < 0 || put(h, 10, self->d / n) < 0
-                || put(h, 11, self->share / n) < 0)
+        if (put_double(h, 8, 1.0) < 0 || put_double(h, 9, self->s / n) < 0 || put_double(h, 10, self->d / n) < 0
+                || put_double(h, 11, self->share / n) < 0)
             return -1;
-    } else if (put(h, 8, 0.0) < 0) {
+    } else if (put_double(h, 8, 0.0) < 0) {
         return -1;
     }
     self->n = self->s = self->d = self->share = 0.0;
@@ -384,7 +365,7 @@ static int step_targets(Seek *self)
         step = -self->step;
     lam += step;
     lam = lam < self->lo ? self->lo : (lam > self->top ? self->top : lam);
-    if (put(self->targets, 0, lam) < 0 || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
+    if (put_double(self->targets, 0, lam) < 0 || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
         return -1;
     return 0;
 }

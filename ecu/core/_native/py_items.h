@@ -1,5 +1,5 @@
-/* Reading and writing the Python objects a kernel shares with its Python code (four_channel_kernel.c,
- * reference_kernel.c): floats, ints and truth values of arguments, attributes and list items, and list items
+/* Reading and writing the Python objects a kernel shares with its Python code (the kernels of ecu/core/_native):
+ * floats, ints and truth values of arguments, attributes and list items, and list items
  * written back only when they changed.
  *
  * What must hold: each reader returns 0 with the value, or -1 with the Python exception set, and holds no
