@@ -16,7 +16,8 @@ Rows (median of --repeat, min..max):
 * two processes: ``abs-hil run --lockstep`` on the default unixdgram bus, recording off and on: the vehicle's
   loop (vehicle report ``wall_s``) and the whole run (process start-up and outputs included);
 * the floor of a two-process period: a raw Unix socketpair round trip between two processes (``bench/bus_latency.py``'s
-  8-byte echo, p50), plus the offline period.
+  8-byte echo, p50) with both on the one CPU the runner gives the lockstep pair, plus the offline period; the same
+  round trip across CPUs is printed beside it (what a pair that was not pinned would pay).
 
 The last block prints the targets' figures, each the named ratio to its floor measured in this run (median of
 --repeat): the two-process period (recording off) over (socketpair round trip + offline period), the same with
@@ -60,6 +61,7 @@ from plant_hil.nodes.vehicle_runtime import run_lockstep  # noqa: E402
 from plant_hil.runs.dbc_link import DbcLink  # noqa: E402
 from plant_hil.runs.dbc_link4w import DbcLink4W  # noqa: E402
 from plant_hil.runs.inprocess import LockstepBus  # noqa: E402
+from plant_hil.runs.lockstep_affinity import lockstep_cpus  # noqa: E402
 from plant_hil.runs.offline import simulate  # noqa: E402
 from plant_hil.runs.offline4w import simulate_4w  # noqa: E402
 from plant_hil.runs.runner import RunOptions, run  # noqa: E402
@@ -68,7 +70,10 @@ from plant_hil.vehicle.scenario4w import FourWheelScenario, load_scenario4w  # n
 
 #: The targets of the lockstep paths, as ratios to their floors (both floors measured in the same run): the
 #: in-process period within 1.5x the offline period through the DBC (what the link and the nodes add to the two
-#: steps), the two-process period within 2.5x a raw socketpair round trip plus the offline period.
+#: steps), the two-process period within 2.5x a raw socketpair round trip plus the offline period. The round trip of
+#: the floor is measured where the lockstep pair runs (both ends on the one CPU the pair shares,
+#: plant_hil.runs.lockstep_affinity): across CPUs a round trip on this VM costs an inter-processor wake-up each way
+#: (20-80 us, varying by day), which the pinned pair never pays, so against it the target would say nothing.
 TARGET_INPROCESS = 1.5
 TARGET_TWO_PROCESS = 2.5
 
@@ -209,9 +214,23 @@ def _q(a: list[int], p: float) -> float:
     return a[int(p * (len(a) - 1))] / 1e3
 
 
+def raw_round_trip_us(pinned: bool) -> float:
+    """p50 of bench/bus_latency.py's socketpair echo; ``pinned``: both ends on the CPU a lockstep pair shares
+    (as the runner pins the ECU and the vehicle), else wherever the scheduler puts them."""
+    cpus = lockstep_cpus() if pinned else None
+    if cpus is None:
+        return bench_raw(2000, 200)["p50_us"]
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cpus[0])  # the echo child inherits it
+    try:
+        return bench_raw(2000, 200)["p50_us"]
+    finally:
+        os.sched_setaffinity(0, before)
+
+
 def measure(path: Path, sc, repeat: int, two_proc: bool) -> dict:
     """Every row's runs of one scenario, alternated ``repeat`` times so that all see the same machine."""
-    res: dict = {"off": [], "inp": [], "tim": [], "two_off": [], "two_on": [], "raw_us": []}
+    res: dict = {"off": [], "inp": [], "tim": [], "two_off": [], "two_on": [], "raw_us": [], "raw_cross_us": []}
     for _ in range(repeat):
         res["off"].append(offline(sc))
         with tempfile.TemporaryDirectory() as d:
@@ -222,7 +241,8 @@ def measure(path: Path, sc, repeat: int, two_proc: bool) -> dict:
             for key, record in (("two_off", False), ("two_on", True)):
                 with tempfile.TemporaryDirectory() as d:
                     res[key].append(two_process(path, Path(d), record))
-            res["raw_us"].append(bench_raw(2000, 200)["p50_us"])
+            res["raw_us"].append(raw_round_trip_us(pinned=True))
+            res["raw_cross_us"].append(raw_round_trip_us(pinned=False))
     return res
 
 
@@ -255,9 +275,10 @@ def report(name: str, dt: float, res: dict) -> dict:
             [r["simulated_s"] / r["run_s"] for r in two])
         floor2 = statistics.median(res["raw_us"]) + floor_us
         figures[key] = (statistics.median(loop_us) / floor2, floor2, statistics.median(loop_us))
-    if res["raw_us"]:
-        r = res["raw_us"]
-        print(f"  {'raw Unix socketpair round trip':<34} {statistics.median(r):7.1f} us p50 ({min(r):.1f}..{max(r):.1f})")
+    for key, label in (("raw_us", "raw socketpair round trip, one CPU"), ("raw_cross_us", "  same, across CPUs")):
+        if res[key]:
+            r = res[key]
+            print(f"  {label:<34} {statistics.median(r):7.1f} us p50 ({min(r):.1f}..{max(r):.1f})")
     print("  in-process, per period (timed run):")
     for label, key in (("ECU on_frame + cycle", "ecu_ns"), ("vehicle physics", "veh_ns")):
         v = [r[key] / r["steps"] / 1e3 for r in tim]
@@ -272,16 +293,17 @@ def report(name: str, dt: float, res: dict) -> dict:
 
 def print_targets(name: str, figures: dict) -> None:
     """The targets' figures: each a ratio to its floor measured in this run."""
-    rows = (("two_off", "2-process lockstep period, recording off / (socketpair round trip + offline period)",
+    rows = (("two_off", "2-process lockstep period, recording off / (one-CPU socketpair round trip + offline period)",
              TARGET_TWO_PROCESS),
-            ("two_on", "2-process lockstep period, recording on / (socketpair round trip + offline period)", None),
+            ("two_on", "2-process lockstep period, recording on / (one-CPU socketpair round trip + offline period)",
+             None),
             ("inprocess", "in-process lockstep period / offline period through the DBC", TARGET_INPROCESS))
     for key, label, target in rows:
         if key not in figures:
             continue
         ratio, floor, period = figures[key]
         verdict = "reported" if target is None else (f"target <= {target}: " + ("met" if ratio <= target else "NOT met"))
-        print(f"  {name:<11} {label:<84} {ratio:5.2f}  ({period:.1f} / {floor:.1f} us; {verdict})")
+        print(f"  {name:<11} {label:<88} {ratio:5.2f}  ({period:.1f} / {floor:.1f} us; {verdict})")
 
 
 def main() -> int:
