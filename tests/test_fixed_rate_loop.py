@@ -6,6 +6,7 @@ oversleep, and cycle functions advance it by their "execution time". No real tim
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 from ecu.rt.fixed_rate_loop import FixedRateLoop
+from ecu.rt.timer_slack import LOOP_TIMER_SLACK_NS, set_timer_slack
 
 PERIOD_NS = 1_000_000  # 1 kHz
 
@@ -237,3 +239,22 @@ def test_real_clock_smoke_200_cycles_at_1khz(mode):
     assert (rec.execution_ns >= 0).all()
     assert len(rec.actual_period_ns) == rec.cycles - 1
     assert 0 < rec.cpu_fraction <= 2.5
+
+
+def _slack_ns() -> int:
+    with open("/proc/self/timerslack_ns") as f:  # the main thread's, which runs the test
+        return int(f.read())
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timer slack is Linux's prctl")
+def test_the_loop_thread_sleeps_with_the_least_timer_slack_and_gets_its_own_back():
+    """A SCHED_OTHER thread's default slack (50 us) is added to each of its sleeps' wake-ups: the loop runs with
+    1 ns (ecu.rt.timer_slack) and leaves the thread's slack as it found it."""
+    set_timer_slack(37_000)
+    ft = FakeTime()
+    seen = []
+    rec = make_loop(ft, 3).run(lambda k, d: seen.append(_slack_ns()) is None)
+    assert seen == [LOOP_TIMER_SLACK_NS] * 3 and rec.timer_slack_ns == LOOP_TIMER_SLACK_NS
+    assert rec.counts()["timer_slack_ns"] == LOOP_TIMER_SLACK_NS
+    assert _slack_ns() == 37_000
+    set_timer_slack(50_000)

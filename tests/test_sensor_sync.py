@@ -6,6 +6,7 @@ a real unixdgram bus (behaviour only: every frame answered by its own command, n
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 import uuid
@@ -344,3 +345,27 @@ def test_the_pre_rolls_rehearsal_brakes_a_spare_vehicle_and_leaves_the_run_as_it
     assert plain._spare.k == 0
     assert sent == plain_sent and node.veh.k == plain.veh.k == 30
     assert node.veh.time_s == plain.veh.time_s
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timer slack is Linux's prctl")
+def test_the_synchronised_loop_waits_with_the_least_timer_slack_and_restores_the_threads():
+    """Its sleeps and its bus waits (poll timeouts) wake at the kernel's latency, not 50 us after it."""
+    from ecu.rt.timer_slack import LOOP_TIMER_SLACK_NS, set_timer_slack
+
+    def slack() -> int:
+        with open("/proc/self/timerslack_ns") as f:  # the main thread's, which runs the test
+            return int(f.read())
+
+    before = set_timer_slack(41_000)
+    bus = FakeSensorBus(first_ns=P // 2)
+    seen = []
+    cycle = bus.cycle
+
+    def watched(k, release_ns):
+        seen.append(slack())
+        return cycle(k, release_ns)
+    bus.cycle = watched
+    rec = run_fake(bus, 5)
+    assert seen == [LOOP_TIMER_SLACK_NS] * 5 and rec.timer_slack_ns == LOOP_TIMER_SLACK_NS
+    assert slack() == 41_000
+    set_timer_slack(before if before is not None else 50_000)

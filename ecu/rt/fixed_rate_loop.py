@@ -17,8 +17,8 @@ Modes:
 
 * ``"sleep"``: ``time.sleep`` of the remaining time to the deadline, computed from the clock each cycle.
   CPython 3.11 turns that into ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` on its own deadline,
-  so the wake is never early; the lateness is the kernel's wake-up latency plus timer slack (50 us for
-  SCHED_OTHER tasks).
+  so the wake is never early; the lateness is the kernel's wake-up latency plus the thread's timer slack,
+  which the loop lowers to 1 ns while it runs (a SCHED_OTHER thread's default is 50 us; ``ecu.rt.timer_slack``).
 * ``"precise"``: sleep to ``deadline - precise_margin_s``, then spin on the clock up to the deadline.
   Costs about ``margin / period`` of one CPU (about 10 % at 1 kHz with 100 us) and is what holds 5 kHz.
   Do not use a large margin under SCHED_FIFO: the kernel's RT throttling (sched_rt_runtime_us) stops a task
@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from ecu.rt.timer_slack import LOOP_TIMER_SLACK_NS, set_timer_slack
 
 __all__ = ["FixedRateLoop", "LoopRecord", "MODES"]
 
@@ -68,6 +70,7 @@ class LoopRecord:
         t0_ns: deadline of slot k = 0 on the loop's clock, ns.
         wall_ns, cpu_ns: real monotonic time and process CPU time (time.process_time_ns) spent in run(),
             ns; always the real clocks, even when a fake clock drives the loop.
+        timer_slack_ns: the loop thread's timer slack while it ran, ns (None: the system's, not set).
     """
 
     nominal_period_ns: int
@@ -88,6 +91,7 @@ class LoopRecord:
     _phase: array[int] | None = None  # sensor-synchronised loop only (ecu.rt.sensor_sync): phase error per cycle
     sync: dict[str, Any] | None = None  # sensor-synchronised loop only: window, lock and release counts
     _deadline_late: array[int] | None = None  # sensor-synchronised loop only: wake - the cycle's own deadline
+    timer_slack_ns: int | None = None
 
     def _view(self, buf: array[int]) -> np.ndarray:
         return np.frombuffer(buf, dtype=np.int64)[: self.cycles]
@@ -144,6 +148,7 @@ class LoopRecord:
             "wall_ns": self.wall_ns,
             "cpu_ns": self.cpu_ns,
             "cpu_fraction": self.cpu_fraction,
+            "timer_slack_ns": self.timer_slack_ns,
             "sync": self.sync if self.sync is not None else {"mode": "free"},
         }
 
@@ -250,6 +255,7 @@ class FixedRateLoop:
         period_a = self._period
         index_a = self._index
 
+        slack_before = set_timer_slack(LOOP_TIMER_SLACK_NS)  # restored after the loop
         wall_start = time.monotonic_ns()
         cpu_start = time.process_time_ns()
         t0 = clock() + period if t0_ns is None else int(t0_ns)
@@ -307,6 +313,8 @@ class FixedRateLoop:
 
         cpu_ns = time.process_time_ns() - cpu_start
         wall_ns = time.monotonic_ns() - wall_start
+        if slack_before is not None:
+            set_timer_slack(slack_before)
         return LoopRecord(
             nominal_period_ns=period,
             mode=self.mode,
@@ -323,4 +331,5 @@ class FixedRateLoop:
             _execution=execution_a[:i],
             _period=period_a[:i],
             _index=index_a[:i],
+            timer_slack_ns=LOOP_TIMER_SLACK_NS if slack_before is not None else None,
         )

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from ecu.rt.fixed_rate_loop import LoopRecord
+from ecu.rt.timer_slack import LOOP_TIMER_SLACK_NS, set_timer_slack
 from ecu.typed_config import param
 
 __all__ = ["SyncConfig", "SensorSyncedLoop", "PHASE_NONE", "SYNC_MODES"]
@@ -162,6 +163,7 @@ class SensorSyncedLoop:
         lateness_a, execution_a, period_a = self._lateness, self._execution, self._period
         index_a, phase_a, dlate_a = self._index, self._phase, self._dlate
 
+        slack_before = set_timer_slack(LOOP_TIMER_SLACK_NS)  # its sleeps and bus waits; restored after the loop
         wall_start, cpu_start = time.monotonic_ns(), time.process_time_ns()
         t0 = clock() + period if t0_ns is None else int(t0_ns)
         offset = 0
@@ -248,6 +250,8 @@ class SensorSyncedLoop:
                 k = k_next
 
         cpu_ns, wall_ns = time.process_time_ns() - cpu_start, time.monotonic_ns() - wall_start
+        if slack_before is not None:
+            set_timer_slack(slack_before)
         phase = np.frombuffer(phase_a, dtype=np.int64)[:i]
         measured = phase[phase != PHASE_NONE]
         tail = measured[len(measured) // 2:]  # after lock-in
@@ -262,4 +266,4 @@ class SensorSyncedLoop:
             overruns=overruns, skipped_cycles=skipped, stopped_by=stopped_by, t0_ns=t0, wall_ns=wall_ns,
             cpu_ns=cpu_ns, _lateness=lateness_a[:i], _execution=execution_a[:i], _period=period_a[:i],
             _index=index_a[:i], _phase=phase_a[:i], sync=sync,
-            _deadline_late=dlate_a[:i])
+            _deadline_late=dlate_a[:i], timer_slack_ns=LOOP_TIMER_SLACK_NS if slack_before is not None else None)
