@@ -83,8 +83,8 @@ def machine_context(rt_report: Any = None) -> dict:
 
     Keys: kernel (uname fields), virtualisation (systemd-detect-virt output, /sys/hypervisor/type,
     /proc/cpuinfo "hypervisor" flag), cpu_count, cpus_allowed, cpu_model, loadavg_1_5_15, clocksource
-    (current and available), timer_slack_ns (/proc/self/timerslack_ns: the extra sleep a SCHED_OTHER task
-    gets), sched_rt_runtime_us / sched_rt_period_us (RT throttling), python, policy.
+    (current and available), timer_slack_ns (/proc/self/timerslack_ns: the extra sleep a SCHED_OTHER thread
+    gets by default; the loops run with their own, ``LoopRecord.timer_slack_ns``), sched_rt_runtime_us / sched_rt_period_us (RT throttling), python, policy.
     """
     uname = platform.uname()
     model, hv_flag = _cpuinfo()
