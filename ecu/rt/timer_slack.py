@@ -10,7 +10,6 @@ wake-up latency instead (measured on this project's VM: sleep lateness p50 110 -
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -28,7 +27,7 @@ def _prctl() -> Callable[..., Any] | None:
     if not sys.platform.startswith("linux"):
         return None
     try:
-        prctl: Callable[..., Any] = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True).prctl
+        prctl: Callable[..., Any] = ctypes.CDLL(None, use_errno=True).prctl  # the libc loaded
         return prctl
     except (OSError, AttributeError):
         return None
