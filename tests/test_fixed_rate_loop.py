@@ -250,11 +250,11 @@ def _slack_ns() -> int:
 def test_the_loop_thread_sleeps_with_the_least_timer_slack_and_gets_its_own_back():
     """A SCHED_OTHER thread's default slack (50 us) is added to each of its sleeps' wake-ups: the loop runs with
     1 ns (ecu.rt.timer_slack) and leaves the thread's slack as it found it."""
-    set_timer_slack(37_000)
+    before = set_timer_slack(37_000)
     ft = FakeTime()
     seen = []
     rec = make_loop(ft, 3).run(lambda k, d: seen.append(_slack_ns()) is None)
     assert seen == [LOOP_TIMER_SLACK_NS] * 3 and rec.timer_slack_ns == LOOP_TIMER_SLACK_NS
     assert rec.counts()["timer_slack_ns"] == LOOP_TIMER_SLACK_NS
     assert _slack_ns() == 37_000
-    set_timer_slack(50_000)
+    set_timer_slack(before if before is not None else 50_000)

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from ecu.rt.timer_slack import LOOP_TIMER_SLACK_NS, set_timer_slack
+from ecu.rt.timer_slack import hold_loop_timer_slack
 
 __all__ = ["FixedRateLoop", "LoopRecord", "MODES"]
 
@@ -255,7 +255,7 @@ class FixedRateLoop:
         period_a = self._period
         index_a = self._index
 
-        slack_before = set_timer_slack(LOOP_TIMER_SLACK_NS)  # restored after the loop
+        release_slack = hold_loop_timer_slack()
         wall_start = time.monotonic_ns()
         cpu_start = time.process_time_ns()
         t0 = clock() + period if t0_ns is None else int(t0_ns)
@@ -313,8 +313,7 @@ class FixedRateLoop:
 
         cpu_ns = time.process_time_ns() - cpu_start
         wall_ns = time.monotonic_ns() - wall_start
-        if slack_before is not None:
-            set_timer_slack(slack_before)
+        slack_ns = release_slack()
         return LoopRecord(
             nominal_period_ns=period,
             mode=self.mode,
@@ -331,5 +330,5 @@ class FixedRateLoop:
             _execution=execution_a[:i],
             _period=period_a[:i],
             _index=index_a[:i],
-            timer_slack_ns=LOOP_TIMER_SLACK_NS if slack_before is not None else None,
+            timer_slack_ns=slack_ns,
         )

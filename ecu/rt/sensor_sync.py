@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from ecu.rt.fixed_rate_loop import LoopRecord
-from ecu.rt.timer_slack import LOOP_TIMER_SLACK_NS, set_timer_slack
+from ecu.rt.timer_slack import hold_loop_timer_slack
 from ecu.typed_config import param
 
 __all__ = ["SyncConfig", "SensorSyncedLoop", "PHASE_NONE", "SYNC_MODES"]
@@ -163,7 +163,7 @@ class SensorSyncedLoop:
         lateness_a, execution_a, period_a = self._lateness, self._execution, self._period
         index_a, phase_a, dlate_a = self._index, self._phase, self._dlate
 
-        slack_before = set_timer_slack(LOOP_TIMER_SLACK_NS)  # its sleeps and bus waits; restored after the loop
+        release_slack = hold_loop_timer_slack()  # for its sleeps and its bus waits
         wall_start, cpu_start = time.monotonic_ns(), time.process_time_ns()
         t0 = clock() + period if t0_ns is None else int(t0_ns)
         offset = 0
@@ -250,8 +250,7 @@ class SensorSyncedLoop:
                 k = k_next
 
         cpu_ns, wall_ns = time.process_time_ns() - cpu_start, time.monotonic_ns() - wall_start
-        if slack_before is not None:
-            set_timer_slack(slack_before)
+        slack_ns = release_slack()
         phase = np.frombuffer(phase_a, dtype=np.int64)[:i]
         measured = phase[phase != PHASE_NONE]
         tail = measured[len(measured) // 2:]  # after lock-in
@@ -266,4 +265,4 @@ class SensorSyncedLoop:
             overruns=overruns, skipped_cycles=skipped, stopped_by=stopped_by, t0_ns=t0, wall_ns=wall_ns,
             cpu_ns=cpu_ns, _lateness=lateness_a[:i], _execution=execution_a[:i], _period=period_a[:i],
             _index=index_a[:i], _phase=phase_a[:i], sync=sync,
-            _deadline_late=dlate_a[:i], timer_slack_ns=LOOP_TIMER_SLACK_NS if slack_before is not None else None)
+            _deadline_late=dlate_a[:i], timer_slack_ns=slack_ns)

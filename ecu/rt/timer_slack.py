@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["LOOP_TIMER_SLACK_NS", "set_timer_slack"]
+__all__ = ["LOOP_TIMER_SLACK_NS", "hold_loop_timer_slack", "set_timer_slack"]
 
 #: what a real-time loop asks for: the smallest slack the kernel takes (0 would mean "the thread's default")
 LOOP_TIMER_SLACK_NS = 1
@@ -45,3 +45,16 @@ def set_timer_slack(slack_ns: int) -> int | None:
     if before < 0 or _PRCTL(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) != 0:
         return None
     return before
+
+
+def hold_loop_timer_slack() -> Callable[[], int | None]:
+    """Lower the calling thread's slack to LOOP_TIMER_SLACK_NS for a loop; returns the call that gives the thread
+    its slack back and says what the loop ran with (LOOP_TIMER_SLACK_NS, or None: the thread's own, not set)."""
+    before = set_timer_slack(LOOP_TIMER_SLACK_NS)
+
+    def release() -> int | None:
+        if before is None:
+            return None
+        set_timer_slack(before)
+        return LOOP_TIMER_SLACK_NS
+    return release
