@@ -185,11 +185,18 @@ def _main(args: argparse.Namespace) -> int:
             node.nvm.close()
 
 
+#: The four-channel ECU's application class (None: ecu.app4w.FourWheelEcuApplication); another build's process
+#: (plant_hil.testing.ecu_build_main) sets it, as it sets ``EcuApplication`` for the quarter car's.
+FourWheelBuild: type | None = None
+
+
 def _four_wheel_app(args: argparse.Namespace, capacity: int) -> EcuApp:
     """The four-channel ECU, its calibration from the ``[abs]`` table of --config (ConfigError names the file)."""
     from ecu.build4w import four_wheel_ecu
 
-    return four_wheel_ecu(args.config, args.controller, trace_capacity=capacity)
+    if FourWheelBuild is None:
+        return four_wheel_ecu(args.config, args.controller, trace_capacity=capacity)
+    return four_wheel_ecu(args.config, args.controller, trace_capacity=capacity, build=FourWheelBuild)
 
 
 def _serve(args: argparse.Namespace, app: EcuApp, node: DiagNode | None, sync_cfg: SyncConfig,

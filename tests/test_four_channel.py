@@ -151,6 +151,30 @@ def test_release_after_the_wheel_recovered():
     assert n_release <= steps < 10 * n_release
 
 
+@pytest.mark.parametrize("cls", [FourChannelAbs, PyFourChannelAbs])
+def test_a_missing_sample_holds_the_channel_in_abs_until_the_sensor_times_out(cls):
+    """Every wheel regulated, then one period without any wheel sample (a frame lost on the bus, a cycle run at
+    its deadline without it): each channel stays in ABS on its last command and the ECU stays ACTIVE; the
+    driver's pressure returns to a wheel only when its sensor is lost (sensor_timeout_cycles)."""
+    cfg = FourChannelConfig()
+    abs4 = cls(load_four_channel_config({}), ControllerConfig(), "acm")
+    f = Feed(abs4, decel=6.0)
+    f.roll()
+    for _ in range(150):
+        last = f.step(slip=lambda k, i: 0.25, pedal=100.0)
+    assert all(abs4.abs_active) and abs4.mode == EcuMode.ACTIVE and max(last) < 95.0
+    none = [False] * 4
+    held = f.step(slip=lambda k, i: 0.25, pedal=100.0, valid=none)
+    assert all(abs4.abs_active) and abs4.mode == EcuMode.ACTIVE
+    assert held == last
+    for _ in range(cfg.sensor_timeout_cycles - 1):
+        assert f.step(slip=lambda k, i: 0.25, pedal=100.0, valid=none) == last
+    assert all(abs4.abs_active) and not any(abs4.sensor_fault)
+    for _ in range(2):
+        f.step(slip=lambda k, i: 0.25, pedal=100.0, valid=none)
+    assert all(abs4.sensor_fault) and not any(abs4.abs_active)
+
+
 def test_lost_wheel_sensor_reduced_abs_with_the_lamp():
     cfg = FourChannelConfig()
     abs4 = make()

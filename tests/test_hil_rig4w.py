@@ -57,7 +57,6 @@ def test_bad_channel_names_say_what_exists(name, match):
 
 @pytest.mark.parametrize("kw, match", [
     ({"plant": "stimulus"}, r"runs with plant='vehicle'"),
-    ({"mode": "realtime", "bus": None}, r"runs in lockstep in the rig"),
     ({"plant": "none", "link_faults": {"sensor_path": {"drop_probability": 0.1}}},
      r"link_faults: the vehicle's fault-insertion unit"),
     ({"ecu_overrides": {"abs": {"no_such_field": 1}}}, r"no_such_field"),

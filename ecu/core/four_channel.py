@@ -342,7 +342,10 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
             was = active[i]
             if not ok[i]:
                 core_p[i] = pedal
-                active[i] = False
+                # a sample missing while the sensor is not yet lost: the channel stays in ABS and holds its
+                # command (below); dropping out for one period would give the wheel the driver's pressure
+                if fault[i] or not regulate:
+                    active[i] = False
                 release_run[i] = 0
                 continue
             if i == aw:

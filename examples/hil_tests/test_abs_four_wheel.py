@@ -5,8 +5,10 @@ Scenarios (packaged): ``paper_4w``, full pedal from 36 m/s on the paper's road; 
 split adhesion, left wheels on dry tarmac (0.9), right on a wet-icy surface (0.2), full pedal from 30 m/s.
 Per-wheel values of the ECU's multiplexed AbsWheelStatus frame are named by channel: ``AbsWheelStatus.Slip[FL]``.
 
-The rig runs a four-wheel scenario in lockstep only (its real-time runs are `abs-hil run --realtime`), so these
-requirements run in lockstep also where the session runs in real time (``--abs-mode realtime``).
+The requirements judged by the rig's window checks (``assert_never``, ``wait_for``) run in the session's mode, in
+real time too (``--abs-mode realtime``), where a stall of the rig makes them inconclusive. The two that judge a
+recorded history (the reference speed against the truth, the largest steering correction) run in lockstep in
+every session: a vehicle stall in real time changes the history itself, and no window check covers it.
 """
 
 import math
@@ -14,8 +16,6 @@ import math
 import pytest
 
 from plant_hil.testing import sig
-
-pytestmark = pytest.mark.abs_mode("lockstep")
 
 WHEELS = ("FL", "FR", "RL", "RR")
 #: the reference speed within 2 % of the vehicle's: the slip error it causes is ~0.8x that (1 - slip), 0.016 at
@@ -35,6 +35,7 @@ def _braking_start_s(rig) -> float:
 
 
 @pytest.mark.requirement("REQ-4W-1")
+@pytest.mark.abs_mode("lockstep")
 def test_reference_speed_tracks_the_vehicle_within_2_percent(abs_rig):
     """REQ-4W-1: while ABS brakes (above 5 m/s) the ECU's reference speed (AbsVehicleState, estimated from the
     four wheel speeds and the accelerometer) is within 2 % of the vehicle's true speed (the rig's truth)."""
@@ -69,6 +70,7 @@ def test_no_wheel_regulated_towards_lock(abs_rig):
 
 
 @pytest.mark.requirement("REQ-4W-3")
+@pytest.mark.abs_mode("lockstep")
 def test_split_mu_steering_correction_within_r13h(abs_rig):
     """REQ-4W-3 (ECE R13-H Annex 6): on split mu the driver holds the lane with a steering correction within
     120 deg in the first 2 s of braking and 240 deg until the car is down to 1 m/s."""

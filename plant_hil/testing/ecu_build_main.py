@@ -1,6 +1,6 @@
 """``python -m plant_hil.testing.ecu_build_main BUILD [python -m ecu options]``: the ECU process with another
 application class (``BUILD``: "module:Class" or "path/to/file.py:Class", an ``ecu.app.EcuApplication``
-subclass), so that a changed or deliberately broken build runs as its own process, in real time, exactly as the
+subclass, or with ``--vehicle four_wheel`` an ``ecu.app4w.FourWheelEcuApplication`` one), so that a changed or deliberately broken build runs as its own process, in real time, exactly as the
 shipped one does (same options, same runtime, same exit codes)."""
 
 from __future__ import annotations
@@ -15,14 +15,25 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from plant_hil.testing.rig_config import RigError, load_ecu_build
 
+    rest = argv[1:]
+    four_wheel = any(a == "--vehicle=four_wheel" or a == "four_wheel" and rest[i - 1:i] == ["--vehicle"]
+                     for i, a in enumerate(rest))
     try:
-        cls = load_ecu_build(argv[0])
+        if four_wheel:
+            from ecu.app4w import FourWheelEcuApplication
+
+            cls = load_ecu_build(argv[0], FourWheelEcuApplication)
+        else:
+            cls = load_ecu_build(argv[0])
     except RigError as exc:
         print(f"ecu_build_main: error: {exc}", file=sys.stderr)
         return 2
     import ecu.__main__ as ecu_main
 
-    ecu_main.EcuApplication = cls  # type: ignore[misc] - the one name main() builds its application from
+    if four_wheel:
+        ecu_main.FourWheelBuild = cls  # the one name the four-channel ECU's process builds its application from
+    else:
+        ecu_main.EcuApplication = cls  # type: ignore[misc] - the one name main() builds its application from
     return ecu_main.main(argv[1:])
 
 

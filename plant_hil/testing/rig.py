@@ -48,6 +48,10 @@ from plant_hil.testing.rt_timing import Inconclusive
 from plant_hil.testing.signals import Condition, Sample, SignalStore, WindowStats, as_condition, channel_of, split_name
 from plant_hil.testing.watch import Coverage, ParticipantFailure, RigEvent
 
+#: by four_wheel: the frames only the other vehicle kind sends (a rewrite of one would never reach the bus)
+_OTHER_VEHICLE_FRAMES = {False: ("WheelSpeedFront", "WheelSpeedRear", "Inertial", "VehicleTruth4W"),
+                         True: ("WheelSpeed", "VehicleTruth")}
+
 
 class Rig(RigNodes):
     """See the module docstring.  Use as a context manager, or call :meth:`start` / :meth:`close`."""
@@ -323,6 +327,10 @@ class Rig(RigNodes):
         if name in self.il.frames:
             return RemoteFrame(self, self.il.frames[name]) if rt else self.il.frames[name]
         sender = dbc.message(name).senders
+        if self.config.plant == "vehicle" and name in _OTHER_VEHICLE_FRAMES[self.four_wheel]:
+            raise RigError(f"{name}: the {'quarter car' if self.four_wheel else 'four-wheel vehicle'} sends it, "
+                           f"not this rig's {'four-wheel vehicle' if self.four_wheel else 'quarter car'} (it sends "
+                           f"{', '.join(self.vehicle_frames + (self.truth_frame,))})")
         if self.config.plant == "vehicle" and "VEHICLE" in sender:
             return RemoteFrame(self, self.il.rewriter(name)) if rt else self.il.rewriter(name)
         raise RigError(f"{name} is sent by {', '.join(sender) or 'nobody'} in the DBC, not by this rig's "
@@ -350,6 +358,10 @@ class Rig(RigNodes):
         With the stimulus node: the signal of the frame it sends.
         """
         frame, signal = split_name(name)
+        if self.four_wheel and self.config.plant == "vehicle" and name == "WheelSpeed.BrakeDemand_Nm":
+            raise RigError("WheelSpeed.BrakeDemand_Nm is the quarter car's pedal; the four-wheel vehicle's pedal "
+                           "follows its scenario's [driver] (set WheelSpeedFront.MasterCylPressure_bar to change "
+                           "what the ECU reads)")
         if self.mode == "realtime" and self.config.plant == "vehicle" and name == "WheelSpeed.BrakeDemand_Nm":
             if at_s is not None:
                 raise RigError("at_s= schedules on simulated time: lockstep only (in real time set it when due)")

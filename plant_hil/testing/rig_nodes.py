@@ -107,6 +107,8 @@ class RigNodes(RealTimeSide):
         self.truth_frame = "VehicleTruth4W" if self.four_wheel else "VehicleTruth"
         self.vehicle_frames = (("WheelSpeedFront", "WheelSpeedRear", "Inertial") if self.four_wheel
                                else ("WheelSpeed",))
+        #: the sensor frame whose arrival releases the ECU's real-time cycle (its application's ``sync_frame``)
+        self.sync_frame = "WheelSpeedRear" if self.four_wheel else "WheelSpeed"
         self.period_s = self.scenario.run.control_period_s
         self._scenario_data = data
         tables = ("controller", "safety", "abs") if self.four_wheel else ("controller", "safety")
@@ -134,9 +136,6 @@ class RigNodes(RealTimeSide):
         if cfg.plant == "stimulus":
             raise RigError(f"plant {cfg.plant!r}: a four-wheel scenario runs with plant='vehicle' (the stimulus "
                            "node sends the quarter car's WheelSpeed frame)")
-        if cfg.mode != "lockstep" and cfg.plant != "none":  # "none": a replay drives the ECU, in either mode
-            raise RigError("a four-wheel scenario runs in lockstep in the rig (its real-time rig is the quarter "
-                           "car's; `abs-hil run --realtime` runs the four-wheel vehicle in real time)")
         if cfg.link_faults and cfg.plant != "vehicle":
             raise RigError(f"link_faults: the vehicle's fault-insertion unit; plant {cfg.plant!r} has none (use "
                            "plant='vehicle')")

@@ -2,7 +2,9 @@
 its own fixed-rate loop, with the real-time options `abs-hil run --rt` gives its vehicle (SCHED_FIFO below the
 ECU, CPU affinity, mlockall, gc freeze, a CPU latency request; each where the system grants it).
 
-``python -m plant_hil.testing.rt_plant --scenario FILE --plant vehicle|stimulus --bus SPEC --control-fd N``.
+``python -m plant_hil.testing.rt_plant --scenario FILE --plant vehicle|stimulus --bus SPEC --control-fd N``; a
+four-wheel scenario file (``vehicle = "four_wheel"``) runs the four-wheel vehicle (with ``--sensor-faults FILE``
+its wheel-sensor faults) on the four-wheel rig's frames.
 The test controls it over the control socket (``plant_hil.testing.rt_link``): signals set or overridden on
 the frames it sends, disturbances (counter, CRC, stop, ...), frames added beside it, the driver's demand.  A
 request is applied at the start of the first period at or after its rig time and acknowledged with the rig time
@@ -49,13 +51,18 @@ class RewritingBus:
         return getattr(self._bus, name)
 
 
-def warm_up() -> None:
+#: the frames each vehicle sends whose rewrite and disturbance paths are warmed up before the loop
+_VEHICLE_FRAMES = {False: ("WheelSpeed", "VehicleTruth"),
+                   True: ("WheelSpeedFront", "WheelSpeedRear", "Inertial", "VehicleTruth4W")}
+
+
+def warm_up(four_wheel: bool = False) -> None:
     """Run the rewrite and disturbance paths once before the loop: their first call (the codec's, the mutations')
     costs more than a period and would be the plant's first overrun; and build every DBC frame once, so that a
     frame the test adds costs its period ~50 us, not its codec's first build."""
     from plant_hil.testing.interaction import PeriodicFrame
 
-    for name in ("WheelSpeed", "VehicleTruth"):
+    for name in _VEHICLE_FRAMES[four_wheel]:
         src = PeriodicFrame(name)
         pf = PeriodicFrame(name)
         msg = src.build(0.0)
@@ -182,6 +189,9 @@ class Plant:
                 elif op == "add":
                     self.il.add(m["frame"], m.get("values"), **m.get("kw", {}))
                 elif op == "demand":
+                    if not hasattr(self.node.veh, "brake_demand_nm"):
+                        raise ValueError("the four-wheel vehicle's pedal follows its scenario's [driver]; set "
+                                         "WheelSpeedFront.MasterCylPressure_bar to change what the ECU reads")
                     self.node.veh.brake_demand_nm = float(m["value"])
                 elif op == "sent":
                     pf = self.il.frames.get(m["frame"]) or self.il.rewriter(m["frame"])
@@ -201,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--control-fd", type=int, required=True)
     p.add_argument("--stimulus", default="{}", help="stimulus node: JSON {frame: {signal: value}}")
     p.add_argument("--link-faults", type=Path, default=None)
+    p.add_argument("--sensor-faults", type=Path, default=None, help="the four-wheel vehicle's wheel-sensor faults")
     p.add_argument("--preroll-s", type=float, default=0.05)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rt", action="store_true")
@@ -212,7 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     die_with_parent()
     stop = StopFlag()
     control = socket.socket(fileno=args.control_fd)
-    scenario = load_scenario(args.scenario)
+    from plant_hil.vehicle.scenario4w import is_four_wheel_file, load_scenario4w
+
+    four_wheel = args.plant == "vehicle" and is_four_wheel_file(args.scenario)
+    scenario = load_scenario4w(args.scenario) if four_wheel else load_scenario(args.scenario)
     period = scenario.run.control_period_s
     il = InteractionLayer(seed=args.seed)
     n_pre = int(round(args.preroll_s / period)) if args.plant == "vehicle" else 0
@@ -221,17 +235,29 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.plant == "vehicle":
             from ecu.comms import dbc
-            from plant_hil.nodes.vehicle_node import VehicleNode
 
             shutdown_quietly(raw)
-            raw = open_bus(args.bus, can_filters=dbc.can_filters("BrakeCmd"))
+            raw = open_bus(args.bus, can_filters=dbc.can_filters("BrakePressureCmd" if four_wheel else "BrakeCmd"))
             link = None
             if args.link_faults is not None:
                 from plant_hil.nodes.link_faults import load_link_faults
 
                 link = load_link_faults(args.link_faults)
             plant.bus = raw
-            plant.node = VehicleNode(scenario, RewritingBus(raw, il, lambda: plant.t_s), link_faults=link)
+            bus = RewritingBus(raw, il, lambda: plant.t_s)
+            if four_wheel:
+                from plant_hil.nodes.vehicle4w_node import VehicleNode4W
+
+                faults = None
+                if args.sensor_faults is not None:
+                    from plant_hil.faults.wheel_sensor import load_sensor_faults
+
+                    faults = load_sensor_faults(args.sensor_faults, period)
+                plant.node = VehicleNode4W(scenario, bus, sensor_faults=faults, link_faults=link)
+            else:
+                from plant_hil.nodes.vehicle_node import VehicleNode
+
+                plant.node = VehicleNode(scenario, bus, link_faults=link)
         else:
             from ecu.comms import dbc
 
@@ -240,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             shutdown_quietly(raw)
             raw = open_bus(args.bus, can_filters=dbc.can_filters("LockstepTick"))  # it reads nothing
             plant.bus = raw
-        warm_up()
+        warm_up(four_wheel)
         rt = None
         if args.rt:
             from ecu.rt.rt_options import apply_rt_options
@@ -255,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
             outcome, _ = run_realtime(plant.node, stop, preroll_s=args.preroll_s, on_cycle=plant.on_cycle,
                                       after_cycle=plant.send_due)
             veh = plant.node.veh
-            send_msg(control, ev="end", outcome=outcome, sim_s=veh.time_s, stopped=bool(veh.car.stopped))
+            stopped = veh.stopped if four_wheel else veh.car.stopped
+            send_msg(control, ev="end", outcome=outcome, sim_s=veh.time_s, stopped=bool(stopped))
         else:
             n = 2 * int(round(scenario.run.max_time_s / period)) + 1000
 

@@ -15,9 +15,10 @@ check reads the frames stamped inside its window, however late the test process 
 could still reach; the plant acknowledges the rig time it took effect, and the cursor moves there (the windows
 after it count from the stimulus, as the lockstep rig's start at the period after a wait).
 
-Cycle-time monitors time a frame that answers a sensor frame (BrakeCmd: ``SensorEchoValid``,
-``SensorCounterEcho``) net of that sensor frame's lateness against its period slot: the ECU's cycle follows its
-sensor frames (``ecu.rt.sensor_sync``), so the vehicle process's send jitter would otherwise be counted as the
+Cycle-time monitors time a frame that answers a sensor frame (the command, BrakeCmd or BrakePressureCmd:
+``SensorEchoValid``, ``SensorCounterEcho``) net of that sensor frame's lateness against its period slot: the ECU's
+cycle follows its sensor frames (``ecu.rt.sensor_sync``; the four-wheel ECU's cycle is released by the period's
+WheelSpeedRear, which carries the same alive counter as the WheelSpeedFront the command echoes), so the vehicle process's send jitter would otherwise be counted as the
 ECU's; the monitor then measures what a bench with an exact sensor clock would.  A violation is placed at the
 frame's own stamp, where the rig's stalls are.  A command that repeats its predecessor's echo ran at the ECU's
 deadline without a new sensor frame: the frame that missed it is the sensor's stall (``SensorSlots.answer``).
@@ -35,6 +36,7 @@ import os
 import socket
 import threading
 import time
+from pathlib import Path
 
 import can
 
@@ -50,7 +52,7 @@ from plant_hil.testing.watch import RigEvent
 #: last sensor frame (up to the sensor-lateness tolerance, 1 ms, plus the ECU's response) is stamped after it
 MONITOR_SETTLE_S = 0.003
 
-#: an ECU that sends no BrakeCmd for this long of rig time while the WheelSpeed frames keep coming has stopped
+#: an ECU that sends no command for this long of rig time while the sensor frames keep coming has stopped
 #: answering (hung or silent); a rig stall over the same time explains it instead
 SILENT_S = 0.1
 #: a stimulus that took effect later than this after the cursor is listed as a rig event (the test process
@@ -74,11 +76,10 @@ class RealTimeSide(RealTimeVerdicts):
         self._first_wheel_s: float | None = None
         self._silence_checked = False
         self._clock_skew_s = 0.0  # largest (bus stamp - tap read): a sender's clock ahead of the tap's
-        self._wheel_id = dbc.frame_id("WheelSpeed")
-        self._brake_id = dbc.frame_id("BrakeCmd")
+        self._wheel_id = self._brake_id = -1  # the sync and command frames' ids: set at start (scenario loaded)
         self._timing_id = dbc.frame_id("EcuTiming")
         self._timing_prev_s: float | None = None  # the ECU's previous EcuTiming: the start of its next window
-        self._ws_slots: SensorSlots | None = None  # each WheelSpeed frame's lateness against its period slot
+        self._ws_slots: SensorSlots | None = None  # each sync frame's lateness against its period slot
         self._control_sock: socket.socket | None = None
         self._tap_fd: int | None = None
         self.plant_rt: dict = {}
@@ -90,6 +91,8 @@ class RealTimeSide(RealTimeVerdicts):
 
     def _start_realtime_processes(self) -> None:
         cfg = self.config
+        self._wheel_id = dbc.frame_id(self.sync_frame)
+        self._brake_id = dbc.frame_id(self.command_frame)
         procs = self._processes()
         spec = self._host.spec
         # the tap first: it must be reading before the plant's first period
@@ -117,6 +120,8 @@ class RealTimeSide(RealTimeVerdicts):
             lf = self.workdir / "link_faults.toml"
             lf.write_text(dumps(dict(cfg.link_faults)))
             argv += ["--link-faults", str(lf)]
+        if cfg.sensor_faults is not None:
+            argv += ["--sensor-faults", str(Path(cfg.sensor_faults).resolve())]
         if cfg.rt:
             n_cpu = os.cpu_count() or 1
             argv += ["--rt", "--cpu", str((n_cpu - 2) % n_cpu)]  # the ECU has the last CPU (python -m ecu --rt)
@@ -158,7 +163,7 @@ class RealTimeSide(RealTimeVerdicts):
         from ecu.comms import e2e
 
         skipped = int(late_s / self.period_s + 1e-6)
-        cfg = e2e.config("WheelSpeed")
+        cfg = e2e.config(self.sync_frame)
         if cfg is None or skipped + 1 <= cfg.max_delta_counter:
             return 0.0
         return (self.ecu_safety.resync_frames + 1) * self.period_s
@@ -269,7 +274,8 @@ class RealTimeSide(RealTimeVerdicts):
             monitor_t = None
             if fid == self._brake_id:
                 self._last_cmd_s = t
-                (vb, vs), (eb, es) = signal_bit("BrakeCmd", "SensorEchoValid"), signal_bit("BrakeCmd", "SensorCounterEcho")
+                (vb, vs), (eb, es) = (signal_bit(self.command_frame, "SensorEchoValid"),
+                                      signal_bit(self.command_frame, "SensorCounterEcho"))
                 if dlc > max(vb, eb) and (data[vb] >> vs) & 1:  # it answers the sensor frame it echoes
                     echo = (data[eb] >> es) & 0x0F
                     monitor_t = self._sensor_slots.command_time(t, echo, self._sensor_deadline_s)
@@ -280,7 +286,7 @@ class RealTimeSide(RealTimeVerdicts):
                 self._ecu_window(t, msg)
             elif fid == self._wheel_id:
                 # the sensor frame's lateness against its period slot (the plant's period k is due at k * period)
-                cb, cs = signal_bit("WheelSpeed", "AliveCounter")
+                cb, cs = signal_bit(self.sync_frame, "AliveCounter")
                 if dlc > cb:
                     over = self._sensor_slots.frame(t, (data[cb] >> cs) & 0x0F)
                     # later than the ECU waits, or (the ECU's own record) after it ran that cycle without it
@@ -317,7 +323,7 @@ class RealTimeSide(RealTimeVerdicts):
                                fit_s)
 
     def _watch_silence(self, t: float) -> None:
-        """The ECU stopped answering: WheelSpeed frames for SILENT_S without a BrakeCmd (fatal)."""
+        """The ECU stopped answering: sensor frames for SILENT_S without a command (fatal)."""
         last = self._last_cmd_s
         since = last if last is not None and last >= self._first_wheel_s else self._first_wheel_s
         if t - since <= SILENT_S or self._fatal is not None or self._rt_end_s is not None:
@@ -328,9 +334,10 @@ class RealTimeSide(RealTimeVerdicts):
         if self._fatal is not None:
             return
         pid = getattr(getattr(self, "ecu_child", None), "proc", None)
-        seen = f"last BrakeCmd at {last:.3f} s" if last is not None else "no BrakeCmd ever"
-        self._fail("ECU", f"stopped answering (hung or silent): no BrakeCmd for {(t - since) * 1e3:.0f} ms up to "
-                          f"{t:.3f} s while the {self._plant_name}'s WheelSpeed frames kept coming ({seen}; its "
+        cmd = self.command_frame
+        seen = f"last {cmd} at {last:.3f} s" if last is not None else f"no {cmd} ever"
+        self._fail("ECU", f"stopped answering (hung or silent): no {cmd} for {(t - since) * 1e3:.0f} ms up to "
+                          f"{t:.3f} s while the {self._plant_name}'s {self.sync_frame} frames kept coming ({seen}; its "
                           f"process{f' (pid {pid.pid})' if pid else ''} still running)", t)
 
     def _advance_rt(self, req, inclusive: bool = True):
@@ -371,7 +378,7 @@ class RealTimeSide(RealTimeVerdicts):
 
     def _settle_monitors_rt(self, end: float) -> None:
         """Before the monitors are judged up to ``end``: consume the record ``MONITOR_SETTLE_S`` beyond it, the
-        monitors taking only frames they judge at or before ``end``. A BrakeCmd is judged at its stamp less its
+        monitors taking only frames they judge at or before ``end``. A command is judged at its stamp less its
         sensor frame's lateness, so the answer to the last sensor frame of the window can be stamped after ``end``;
         without this its interval would be judged open (a timeout) while the record beyond ``end`` also holds the
         stall that explains it."""

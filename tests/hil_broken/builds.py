@@ -128,3 +128,12 @@ class NoFrontLeftStatusEcu4W(FourWheelEcuApplication):
             return send(msg)
 
         super().run_cycle(without_fl, *a, **kw)
+
+
+class HungEcu4W(FourWheelEcuApplication):
+    """Four channels: stops cycling at 20 ms (its cycle never returns; a bounded wait stands for forever)."""
+
+    def command(self):
+        if self.cycle_count >= HEALTHY_CYCLES:
+            _NEVER.wait(60.0)
+        return super().command()

@@ -487,7 +487,9 @@ static int per_wheel(Abs4 *self, Period *P)
         int was = P->active[i];
         if (!P->ok[i]) {
             P->core_p[i] = pedal;
-            P->active[i] = 0;
+            /* a sample missing, the sensor not yet lost: the channel stays in ABS and holds its command */
+            if (P->fault[i] || !P->regulate)
+                P->active[i] = 0;
             P->release[i] = 0;
             continue;
         }
