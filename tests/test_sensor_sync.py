@@ -109,6 +109,11 @@ def test_a_lost_frame_gives_an_on_time_cycle_at_the_ecus_own_deadline_and_the_lo
     timed_out = np.flatnonzero(ph == PHASE_NONE)
     assert len(timed_out) == 3, "one timed-out cycle per lost frame, no more"
     assert rec.sync["timed_out"] == 3 and rec.sync["released_by_frame"] == 297
+    assert rec.sync["timed_out_in_stream"] == 3
+    # the same stream 20 periods after the loop starts: those cycles at the own deadline are the start-up, not
+    # frames the stream missed
+    late = run_fake(FakeSensorBus(first_ns=20 * P, lost={150, 151, 152}), 300, cfg)
+    assert late.sync["timed_out"] >= 3 + 19 and late.sync["timed_out_in_stream"] == 3
     releases = dict(bus.releases)
     for i in timed_out:
         k = int(rec.deadline_index[i])

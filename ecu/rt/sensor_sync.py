@@ -254,9 +254,14 @@ class SensorSyncedLoop:
         phase = np.frombuffer(phase_a, dtype=np.int64)[:i]
         measured = phase[phase != PHASE_NONE]
         tail = measured[len(measured) // 2:]  # after lock-in
+        # the cycles at the own deadline between the first and the last frame-released one: the frames the sensor
+        # stream missed, without the start-up before its first frame and the run-down after its last
+        rel = np.flatnonzero(phase != PHASE_NONE)
+        in_stream = int(rel[-1] - rel[0] + 1 - rel.size) if rel.size else 0
         sync = {"mode": "sensor", "config": dataclasses.asdict(self.config),
                 "window_open_ns": w_open, "deadline_after_nominal_ns": w_close, "max_correction_ns": max_step,
-                "released_by_frame": released, "timed_out": timeouts, "frame_waiting_at_open": early,
+                "released_by_frame": released, "timed_out": timeouts, "timed_out_in_stream": in_stream,
+                "frame_waiting_at_open": early,
                 "final_offset_ns": offset, "acquisition_ns": acquisition, "max_correction_applied_ns": max_abs_corr,
                 "phase_error_second_half_p50_ns": int(np.median(tail)) if tail.size else None,
                 "phase_error_second_half_max_abs_ns": int(np.max(np.abs(tail))) if tail.size else None}

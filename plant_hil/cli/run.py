@@ -147,7 +147,8 @@ def run(args) -> int:
         print(f"timing: ECU {st['ecu_rt'] or 'SCHED_OTHER'}, vehicle {st['vehicle_rt'] or 'SCHED_OTHER'}; vehicle stalls "
               f"{st['vehicle_stalls']} (longest {st['vehicle_longest_stall_periods']} periods, "
               f"{st['vehicle_held_command_periods']} periods on a held command), ECU skipped deadlines "
-              f"{st['ecu_skipped_deadlines']}, ECU cycles without a sensor frame {st['ecu_cycles_without_sensor_frame']}")
+              f"{st['ecu_skipped_deadlines']}, ECU cycles without a sensor frame {st['ecu_cycles_without_sensor_frame']} while the vehicle "
+              f"sent ({st['ecu_cycles_without_sensor_frame_total']} with the start-up and run-down)")
     for line in bus_drop_lines(s.get("bus_drops")):
         print(line)
     w = s.get("bus_wire")

@@ -66,7 +66,9 @@ def stalls_summary(vehicle_report: dict, ecu_report: dict) -> dict | None:
             "vehicle_held_command_periods": vehicle_report.get("held_command_periods"),
             "vehicle_skipped_deadlines": vehicle_report["loop"].get("skipped_cycles"),
             "ecu_skipped_deadlines": loop.get("skipped_cycles"), "ecu_overruns": loop.get("overruns"),
-            "ecu_cycles_without_sensor_frame": sync.get("timed_out"),
+            # between the vehicle's first and last frame; the total adds the start-up and the run-down
+            "ecu_cycles_without_sensor_frame": sync.get("timed_out_in_stream"),
+            "ecu_cycles_without_sensor_frame_total": sync.get("timed_out"),
             "vehicle_rt": (vehicle_report.get("rt_options") or {}).get("policy"),
             "ecu_rt": (ecu_report.get("rt_options") or {}).get("policy")}
 
