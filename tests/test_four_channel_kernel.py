@@ -257,3 +257,61 @@ def test_a_core_that_hooks_attribute_access_is_called_through_python():
         assert out[0] == out[1], k
         v = max(v - 0.07, 2.0)
     assert _HookedCore.reads > 200  # every update read at least its method through the hook
+
+
+def _dropouts(every):
+    """A sensor-fault hook: each wheel misses one sample in every ``every`` periods (staggered), never long
+    enough to be lost: the channels hold their commands through the gaps."""
+    def fault(k, wheel_speed, wheel_valid, inertial_valid):
+        for i in range(4):
+            if (k + 7 * i) % every == 0:
+                wheel_valid[i] = False
+    return fault
+
+
+@compiled
+def test_a_whole_wet_stop_with_single_samples_missing_is_bit_identical(monkeypatch):
+    """Down to the hand-back, the low-speed floor engaged and each wheel missing a sample every 23 periods: the
+    held channels, their floor decisions on the reference's last wheel acceleration and their held pressures are
+    the Python's."""
+    sc = load_scenario4w("wet_4w")
+    fault = _dropouts(23)
+    fast = simulate_4w(sc, "acm", fault=fault)
+    assert not any(fast.summary["sensor_fault"].values())  # gaps only, no sensor lost
+    monkeypatch.setattr(offline4w, "FourChannelAbs", PyFourChannelAbs)
+    ref = simulate_4w(sc, "acm", fault=fault)
+    for key in fast.trace:
+        assert np.array_equal(fast.trace[key], ref.trace[key], equal_nan=True), key
+
+
+@compiled
+@pytest.mark.parametrize("drop", [0.03, 0.06, 0.09])
+def test_a_missing_sample_on_crossing_the_floor_speed_after_a_hard_wheel_deceleration_is_bit_identical(drop):
+    """Every wheel regulated from 12 m/s down through the floor speed (3 m/s); in the last period above it the
+    front-left wheel slows hard (its slip up by ``drop``, still below the floor's release slip), and in the first
+    period below it misses its sample: the floor judges the held channel on the reference's last wheel
+    acceleration, in C as in Python."""
+    cfg, ctrl = FourChannelConfig(), ControllerConfig()
+    fast, ref = FourChannelAbs(cfg, ctrl), PyFourChannelAbs(cfg, ctrl)
+    r, dt, floor_v = cfg.car.wheel_radius_m, cfg.period_s, ctrl.adaptation_min_speed_mps
+    decel = 7.0
+    dropped = None
+    for k in range(4000):
+        braking = k >= 1000  # before: unbraked rolling, the reference and the offset settle
+        v_k = max(0.5, 12.0 - decel * (k - 1000) * dt) if braking else 12.0
+        slip = 0.2 if braking else 0.0
+        w = [v_k * (1.0 - slip) / r] * 4
+        valid = [True] * 4
+        v_ref = fast.reference.speed_mps
+        if dropped is None and braking and floor_v + decel * dt <= v_ref < floor_v + 2.0 * decel * dt:
+            dropped = k
+            w[0] = v_k * (1.0 - slip - drop) / r  # the last period above the floor speed
+        elif dropped is not None and k == dropped + 1:
+            valid[0] = False  # the first below it
+        out = [a.update(w, valid, 120.0 if braking else 0.0, -decel if braking else 0.0, 0.0, 0.0, True)
+               for a in (fast, ref)]
+        assert repr(out[0]) == repr(out[1]), k
+        assert _state(fast) == _state(ref), k
+        if dropped is not None and k > dropped + 5:
+            break
+    assert dropped is not None and fast._floor_n[0] >= 100 and fast.abs_active[0]

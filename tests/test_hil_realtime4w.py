@@ -30,8 +30,9 @@ def test_the_four_channel_ecu_regulates_in_real_time(tmp_path):
         assert rig.four_wheel and rig.sync_frame == "WheelSpeedRear"
         start = rig.scenario.driver.brake_start_s
         rig.run_until(start)
-        hit = rig.wait_for(sig("AbsVehicleState.AbsActive") != 0, within_s=0.3)
-        assert hit.time_s > start - rig.period_s
+        rolling = rig.history("AbsVehicleState.AbsActive", 0.5, start)
+        assert len(rolling) >= 40 and all(s.value == 0 for s in rolling)  # no ABS while the car rolls unbraked
+        rig.wait_for(sig("AbsVehicleState.AbsActive") != 0, within_s=0.3)
         monitor = rig.monitor_cycle_time("BrakePressureCmd")
         rig.assert_always(sig("BrakePressureCmd.EcuMode") == EcuMode.ACTIVE, for_s=0.5)
         v = rig.value("VehicleTruth4W.VehicleSpeed_mps")

@@ -480,7 +480,8 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
             self._floor(out, pedal, v_ref, active, slips, w_acc, on_decel, aw)
         held_p = self._held
         for i in range(4):
-            held_p[i] = out[i] if active[i] and out[i] < core_p[i] - 1e-9 and i != aw else _NOT_HELD
+            # (a wheel without a sample holds its command: not a clip of its core's, which did not run)
+            held_p[i] = out[i] if ok[i] and active[i] and out[i] < core_p[i] - 1e-9 and i != aw else _NOT_HELD
         if pk.enabled:
             pk.end()
         if deg == 3:

@@ -86,7 +86,6 @@ class Rig(RigNodes):
         self._ecu_stop = threading.Event()
         self._rt_stop = threading.Event()
         self._t0 = time.monotonic()
-        self._wheel_id = dbc.frame_id("WheelSpeed")
         self.node = None
         self.ecu_app = None
         self.events: list[RigEvent] = []  # what happened to the participants (watch), in order

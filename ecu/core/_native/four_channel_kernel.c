@@ -487,10 +487,13 @@ static int per_wheel(Abs4 *self, Period *P)
         int was = P->active[i];
         if (!P->ok[i]) {
             P->core_p[i] = pedal;
-            /* a sample missing, the sensor not yet lost: the channel stays in ABS and holds its command */
+            /* a sample missing, the sensor not yet lost: the channel stays in ABS and holds its command; the
+             * low-speed floor then judges it on the reference's last wheel acceleration, as the Python does */
             if (P->fault[i] || !P->regulate)
                 P->active[i] = 0;
             P->release[i] = 0;
+            if (as_double(PyList_GET_ITEM(P->w_acc, i), &P->wacc[i]) < 0)
+                return -1;
             continue;
         }
         if (i == P->aw)
@@ -761,12 +764,13 @@ static void low_speed_floor(Abs4 *self, Period *P)
     }
 }
 
-/* update(), "held_p[i] = out[i] if active[i] and out[i] < core_p[i] - 1e-9 and i != aw else _NOT_HELD", then
+/* update(), "held_p[i] = out[i] if ok[i] and active[i] and out[i] < core_p[i] - 1e-9 and i != aw else _NOT_HELD", then
  * "if pk.enabled: pk.end()" */
 static int held_and_seek_end(Abs4 *self, Period *P)
 {
     for (int i = 0; i < 4; i++)
-        P->held[i] = (P->active[i] && P->out[i] < P->core_p[i] - 1e-9 && i != P->aw) ? P->out[i] : NOT_HELD;
+        P->held[i] = (P->ok[i] && P->active[i] && P->out[i] < P->core_p[i] - 1e-9 && i != P->aw) ? P->out[i]
+                                                                                             : NOT_HELD;
     PyObject *pk = self->seek;
     const int enabled = seek_flag(pk, P->fast_seek, 0);
     if (enabled < 0)
