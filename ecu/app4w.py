@@ -290,7 +290,7 @@ class FourWheelEcuApplication(CommandFirstCycle):
         self._front = self._rear = self._inertial = None
         # an accepted frame is unpacked whole, in its value tuple's field order (_FRONT_FIELDS, _REAR_FIELDS)
         if front is not None:
-            w[0], w[1], pedal, valid[0], valid[1], pedal_valid, self._last_echo = front
+            w[0], w[1], pedal, valid[0], valid[1], pedal_valid, _ = front
             if pedal_valid:
                 self.pedal_pressure_bar = pedal
             if not (valid[0] and valid[1]):
@@ -298,7 +298,9 @@ class FourWheelEcuApplication(CommandFirstCycle):
         else:
             valid[0] = valid[1] = False
         if rear is not None:
-            w[2], w[3], valid[2], valid[3], self.rig_period, _ = rear
+            # the echo names the frame that releases the cycle (sync_frame; the pair shares its alive counter): a
+            # command that repeats it ran at the ECU's own deadline without that frame
+            w[2], w[3], valid[2], valid[3], self.rig_period, self._last_echo = rear
             if not (valid[2] and valid[3]):
                 self.sensor_invalid += (not valid[2]) + (not valid[3])
         else:

@@ -109,3 +109,23 @@ def test_a_check_on_one_channel_needs_that_channels_frames(tmp_path):
             rig.assert_always(sig("AbsWheelStatus.Slip[FL]") < 0.5, for_s=0.3)
         assert any(s.time_s < 0.03 for s in rig.history("AbsWheelStatus.Slip[FL]", 0.0, 0.3))  # FL came, then not
         rig.assert_always(sig("AbsWheelStatus.Slip[FR]") < 0.5, for_s=0.3)
+
+
+def test_the_command_echoes_the_rear_frame_that_released_its_cycle(tmp_path):
+    """The four-channel ECU's cycle is released by the period's WheelSpeedRear, and its BrakePressureCmd echoes that
+    frame's alive counter: with the WheelSpeedFront frames stopped for 5 periods every command still names a new
+    sensor frame (its front wheels invalid meanwhile); with WheelSpeedRear stopped the echo repeats (no new
+    frame released the cycle)."""
+    with Rig(RigConfig("paper_4w", bus="virtual"), workdir=tmp_path) as rig:
+        rig.run_until(1.2)
+        for frame, fresh in (("WheelSpeedFront", True), ("WheelSpeedRear", False)):
+            start = rig.now_s
+            rig.frame(frame).stop()
+            rig.run_for(0.005)
+            rig.frame(frame).resume()
+            rig.run_for(0.01)
+            echoes = [s.value for s in rig.history("BrakePressureCmd.SensorCounterEcho", start + 0.0015,
+                                                   start + 0.005)]
+            assert len(echoes) >= 3, echoes
+            steps = {(b - a) % 16 for a, b in zip(echoes, echoes[1:])}
+            assert steps == ({1} if fresh else {0}), (frame, echoes)

@@ -8,8 +8,8 @@ of the newest valid BrakePressureCmd; VehicleTruth4W at its cycle time. Without 
 ``command_timeout_s``, or with one that says FailSafe or PressureCmdValid 0, ``veh.apply(None)``: the modulators
 pass the master-cylinder pressure through (conventional braking, counted as fallback periods).
 
-End-to-end latency is timed per WheelSpeedFront frame: BrakePressureCmd echoes its alive counter
-(``SensorCounterEcho``), matched as the quarter car's node does. Sensor faults per wheel-speed sensor and for the
+End-to-end latency is timed per WheelSpeedFront frame: BrakePressureCmd echoes the alive counter of the period's
+WheelSpeedRear, which the pair shares (``SensorCounterEcho``), matched as the quarter car's node does. Sensor faults per wheel-speed sensor and for the
 inertial sensor (``plant_hil.faults.wheel_sensor``) alter the measurements before they are encoded. In lockstep a
 fault file's injector (``plant_hil.faults.injector``, on the four-wheel rig's frames) runs in this loop on
 simulated time, as the quarter car's does: its copies follow each sensor frame and each command at once.

@@ -4,7 +4,8 @@
 writes, Vector ``.asc``, ``.blf``, ASAM MDF4 ``.mf4``, ``.csv``, ``.trc``, ...) and tells the rig from the frames it holds (DBC
 ``RigVehicle``): the quarter car's log has WheelSpeed frames answered by BrakeCmd, the four-wheel vehicle's
 WheelSpeedFront / WheelSpeedRear / Inertial frames answered by BrakePressureCmd.  A period's sensor frames start
-with its key frame (WheelSpeed, WheelSpeedFront: the frame whose alive counter the command echoes) and hold what
+with its key frame (WheelSpeed, WheelSpeedFront: the period's first frame, whose alive counter the command echoes;
+the four-wheel ECU echoes the period's WheelSpeedRear, which carries the same counter) and hold what
 the vehicle sent after it up to the next one; only the vehicle sends them, so their order in the log is its own.
 """
 

@@ -18,7 +18,7 @@ after it count from the stimulus, as the lockstep rig's start at the period afte
 Cycle-time monitors time a frame that answers a sensor frame (the command, BrakeCmd or BrakePressureCmd:
 ``SensorEchoValid``, ``SensorCounterEcho``) net of that sensor frame's lateness against its period slot: the ECU's
 cycle follows its sensor frames (``ecu.rt.sensor_sync``; the four-wheel ECU's cycle is released by the period's
-WheelSpeedRear, which carries the same alive counter as the WheelSpeedFront the command echoes), so the vehicle process's send jitter would otherwise be counted as the
+WheelSpeedRear, whose alive counter its command echoes), so the vehicle process's send jitter would otherwise be counted as the
 ECU's; the monitor then measures what a bench with an exact sensor clock would.  A violation is placed at the
 frame's own stamp, where the rig's stalls are.  A command that repeats its predecessor's echo ran at the ECU's
 deadline without a new sensor frame: the frame that missed it is the sensor's stall (``SensorSlots.answer``).
