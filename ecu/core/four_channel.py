@@ -342,9 +342,7 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
             was = active[i]
             if not ok[i]:
                 core_p[i] = pedal
-                # a sample missing while the sensor is not yet lost: the channel stays in ABS and holds its
-                # command (below); dropping out for one period would give the wheel the driver's pressure
-                if fault[i] or not regulate:
+                if fault[i] or not regulate:  # a sample missing, the sensor not lost: stays in ABS, holds (below)
                     active[i] = False
                 release_run[i] = 0
                 continue
@@ -480,7 +478,6 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
             self._floor(out, pedal, v_ref, active, slips, w_acc, on_decel, aw)
         held_p = self._held
         for i in range(4):
-            # (a wheel without a sample holds its command: not a clip of its core's, which did not run)
             held_p[i] = out[i] if ok[i] and active[i] and out[i] < core_p[i] - 1e-9 and i != aw else _NOT_HELD
         if pk.enabled:
             pk.end()

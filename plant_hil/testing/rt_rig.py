@@ -30,6 +30,7 @@ is inconclusive (``plant_hil.testing.rt_verdicts``).
 from __future__ import annotations
 
 import collections
+import functools
 import itertools
 import json
 import os
@@ -76,7 +77,6 @@ class RealTimeSide(RealTimeVerdicts):
         self._first_wheel_s: float | None = None
         self._silence_checked = False
         self._clock_skew_s = 0.0  # largest (bus stamp - tap read): a sender's clock ahead of the tap's
-        self._wheel_id = self._brake_id = -1  # the sync and command frames' ids: set at start (scenario loaded)
         self._timing_id = dbc.frame_id("EcuTiming")
         self._timing_prev_s: float | None = None  # the ECU's previous EcuTiming: the start of its next window
         self._ws_slots: SensorSlots | None = None  # each sync frame's lateness against its period slot
@@ -86,13 +86,20 @@ class RealTimeSide(RealTimeVerdicts):
         self._plant_at_s = -1e9  # rig time up to which the plant has reported its timing
 
     # ------------------------------------------------------------------ start
+    @functools.cached_property
+    def _wheel_id(self) -> int:
+        """The sync frame's ID (read once the scenario is loaded: it names the rig's frames)."""
+        return dbc.frame_id(self.sync_frame)
+
+    @functools.cached_property
+    def _brake_id(self) -> int:
+        return dbc.frame_id(self.command_frame)
+
     def _ecu_rt_args(self) -> list[str]:
         return ["--rt", "--cpu-latency-us", "0"] if self.config.rt else []
 
     def _start_realtime_processes(self) -> None:
         cfg = self.config
-        self._wheel_id = dbc.frame_id(self.sync_frame)
-        self._brake_id = dbc.frame_id(self.command_frame)
         procs = self._processes()
         spec = self._host.spec
         # the tap first: it must be reading before the plant's first period
