@@ -48,6 +48,13 @@ def vehicle_of_frames(frames: set[str]) -> VehicleFrames | None:
     return BY_VEHICLE[sets.pop()] if sets else None
 
 
+def sent_by_vehicle(frames: VehicleFrames) -> tuple[str, ...]:
+    """The frames that vehicle sends (its loop's frames the DBC has it send, then its truth frame)."""
+    from ecu.comms import dbc
+
+    return tuple(n for n in frames.e2e if "VEHICLE" in dbc.message(n).senders) + (frames.truth,)
+
+
 def frames_for(vehicle: str) -> VehicleFrames:
     try:
         return BY_VEHICLE[vehicle]
@@ -74,4 +81,4 @@ def check_plan_vehicle(source: str, frames: set[str], vehicle: str) -> None:
 
 
 __all__ = ["BY_VEHICLE", "E2E_FRAMES", "FOUR_WHEEL", "QUARTER_CAR", "VehicleFrames", "VehicleMismatch",
-           "check_plan_vehicle", "frames_for", "out_of_range_signal", "vehicle_of_frames"]
+           "check_plan_vehicle", "frames_for", "out_of_range_signal", "sent_by_vehicle", "vehicle_of_frames"]

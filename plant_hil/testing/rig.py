@@ -38,6 +38,7 @@ import can
 
 from ecu.comms import dbc
 from ecu.comms.bus import shutdown_quietly
+from plant_hil.faults.vehicle_frames import FOUR_WHEEL, QUARTER_CAR, sent_by_vehicle
 from plant_hil.testing.bus_host import BusHost, default_bus
 from plant_hil.testing.interaction import InteractionLayer, PeriodicFrame
 from plant_hil.testing.monitors import CycleTimeMonitor, E2EMonitor
@@ -47,10 +48,6 @@ from plant_hil.testing.rt_remote import RemoteFrame
 from plant_hil.testing.rt_timing import Inconclusive
 from plant_hil.testing.signals import Condition, Sample, SignalStore, WindowStats, as_condition, channel_of, split_name
 from plant_hil.testing.watch import Coverage, ParticipantFailure, RigEvent
-
-#: by four_wheel: the frames only the other vehicle kind sends (a rewrite of one would never reach the bus)
-_OTHER_VEHICLE_FRAMES = {False: ("WheelSpeedFront", "WheelSpeedRear", "Inertial", "VehicleTruth4W"),
-                         True: ("WheelSpeed", "VehicleTruth")}
 
 
 class Rig(RigNodes):
@@ -326,10 +323,12 @@ class Rig(RigNodes):
         if name in self.il.frames:
             return RemoteFrame(self, self.il.frames[name]) if rt else self.il.frames[name]
         sender = dbc.message(name).senders
-        if self.config.plant == "vehicle" and name in _OTHER_VEHICLE_FRAMES[self.four_wheel]:
-            raise RigError(f"{name}: the {'quarter car' if self.four_wheel else 'four-wheel vehicle'} sends it, "
-                           f"not this rig's {'four-wheel vehicle' if self.four_wheel else 'quarter car'} (it sends "
-                           f"{', '.join(self.vehicle_frames + (self.truth_frame,))})")
+        if self.config.plant == "vehicle":  # a frame only the other vehicle kind sends would never reach the bus
+            ours, other = (FOUR_WHEEL, QUARTER_CAR) if self.four_wheel else (QUARTER_CAR, FOUR_WHEEL)
+            if name in sent_by_vehicle(other):
+                raise RigError(f"{name}: the {'quarter car' if self.four_wheel else 'four-wheel vehicle'} sends it, "
+                               f"not this rig's {'four-wheel vehicle' if self.four_wheel else 'quarter car'} (it "
+                               f"sends {', '.join(sent_by_vehicle(ours))})")
         if self.config.plant == "vehicle" and "VEHICLE" in sender:
             return RemoteFrame(self, self.il.rewriter(name)) if rt else self.il.rewriter(name)
         raise RigError(f"{name} is sent by {', '.join(sender) or 'nobody'} in the DBC, not by this rig's "

@@ -51,18 +51,14 @@ class RewritingBus:
         return getattr(self._bus, name)
 
 
-#: the frames each vehicle sends whose rewrite and disturbance paths are warmed up before the loop
-_VEHICLE_FRAMES = {False: ("WheelSpeed", "VehicleTruth"),
-                   True: ("WheelSpeedFront", "WheelSpeedRear", "Inertial", "VehicleTruth4W")}
-
-
 def warm_up(four_wheel: bool = False) -> None:
     """Run the rewrite and disturbance paths once before the loop: their first call (the codec's, the mutations')
     costs more than a period and would be the plant's first overrun; and build every DBC frame once, so that a
     frame the test adds costs its period ~50 us, not its codec's first build."""
+    from plant_hil.faults.vehicle_frames import FOUR_WHEEL, QUARTER_CAR, sent_by_vehicle
     from plant_hil.testing.interaction import PeriodicFrame
 
-    for name in _VEHICLE_FRAMES[four_wheel]:
+    for name in sent_by_vehicle(FOUR_WHEEL if four_wheel else QUARTER_CAR):
         src = PeriodicFrame(name)
         pf = PeriodicFrame(name)
         msg = src.build(0.0)
@@ -188,10 +184,7 @@ class Plant:
                         getattr(pf, m["call"])(*m.get("args", ()), **m.get("kw", {}))
                 elif op == "add":
                     self.il.add(m["frame"], m.get("values"), **m.get("kw", {}))
-                elif op == "demand":
-                    if not hasattr(self.node.veh, "brake_demand_nm"):
-                        raise ValueError("the four-wheel vehicle's pedal follows its scenario's [driver]; set "
-                                         "WheelSpeedFront.MasterCylPressure_bar to change what the ECU reads")
+                elif op == "demand":  # the quarter car's pedal (the rig refuses it on a four-wheel scenario)
                     self.node.veh.brake_demand_nm = float(m["value"])
                 elif op == "sent":
                     pf = self.il.frames.get(m["frame"]) or self.il.rewriter(m["frame"])
