@@ -10,13 +10,16 @@ wheel per frame, rotating), EcuTiming and EcuRxDiag at their DBC cycle times, st
 
 What the core is told each cycle, per input:
 
-* wheel i: ``wheel_valid[i]`` is True only if this cycle brought an accepted frame of its axle whose
-  ``WheelValid`` bit is set; a lost, rejected (CRC, counter, range, implausible jump) or invalid frame makes it
-  False with the last accepted speed held (the core counts the cycles and latches a sensor fault after its
-  timeout: a DTC per wheel-speed sensor);
+* wheel i: ``wheel_received[i]`` is True if this cycle brought a frame of its axle that E2E accepted,
+  ``wheel_valid[i]`` if the receive check accepted it whole and its ``WheelValid`` bit is set; otherwise the last
+  accepted speed is held. A frame that came with the bit 0, or whose values the receive check refused (DBC
+  range, implausible jump, non-finite), counts towards the core's sensor timeout (a latched sensor fault: a DTC
+  per wheel-speed sensor); a lost frame, or one refused by E2E (CRC, alive counter), towards its frame timeout (a
+  comm fault that ends with the next frame: a DTC per axle frame);
 * inertial: ``inertial_valid`` is True only in the cycle an accepted Inertial frame with ``InertialStatus`` 1
   arrived (every 10 ms), with the last accepted values held in between; an out-of-range frame is a counted
-  reject (RxOutOfRange), and the core's timeout latches the inertial fault (a DTC);
+  reject (RxOutOfRange) that still came. The core's timeouts: frames without a valid sample lose the sensor
+  (latched, a DTC), no frame at all loses the frame (a DTC, until the next frame);
 * pedal: the master-cylinder pressure of the newest accepted front frame whose ``PressureValid`` is set.
 
 The ECU never reads a true speed: the rig's truth frame (VehicleTruth4W) is not addressed to it in the DBC, and
@@ -36,6 +39,7 @@ import can
 
 from ecu.command_first import CommandFirstCycle, cycles_to_next_due
 from ecu.comms import codec, dbc
+from ecu.comms.reject import RejectReason
 from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig
 from ecu.core.controller import EcuMode
@@ -61,6 +65,8 @@ _FRONT, _REAR, _INERTIAL = "WheelSpeedFront", "WheelSpeedRear", "Inertial"
 #: What the four-channel ECU receives (besides diagnostics and the lockstep tick).
 RX_FRAMES = (_FRONT, _REAR, _INERTIAL)
 _Front, _Rear, _Inertial = codec.WheelSpeedFront, codec.WheelSpeedRear, codec.Inertial
+#: rejects for the frame's values (DBC range, plausibility, non-finite): the frame came, its sensor's sample is bad
+_DATA_REJECTS = (RejectReason.OUT_OF_RANGE, RejectReason.NON_FINITE)
 #: The field order ``command`` unpacks the accepted frames in (tests/test_four_channel.py checks the codec's).
 _FRONT_FIELDS = ("wheel_speed_fl_radps", "wheel_speed_fr_radps", "master_cyl_pressure_bar", "wheel_valid_fl",
                  "wheel_valid_fr", "pressure_valid", "alive_counter")
@@ -134,8 +140,12 @@ class FourWheelEcuApplication(CommandFirstCycle):
         self._rear: codec.WheelSpeedRear | None = None
         self._inertial: codec.Inertial | None = None
         self._n_front = self._n_rear = 0
+        # came this cycle with values the receive check refused (_DATA_REJECTS): front, rear, inertial
+        self._refused_kind = {codec.frame_codec(n).frame_id: i for i, n in enumerate(RX_FRAMES)}
+        self._refused = [False, False, False]
         self.wheel_speed_radps = [0.0] * 4  # last accepted (held), rad/s
         self.wheel_valid = [False] * 4  # what the core was told this cycle
+        self.wheel_received = [False] * 4
         self.pedal_pressure_bar = 0.0
         self._accel = [0.0, 0.0, 0.0]  # last accepted ax, ay, yaw rate
         self.inertial_valid = False  # an accepted valid Inertial frame within _inertial_late cycles
@@ -174,7 +184,7 @@ class FourWheelEcuApplication(CommandFirstCycle):
         self._rest: list[can.Message] = []  # run_cycle's frames after the command (preallocated, reused)
         self._dtc_states_last: tuple[tuple[str, bool], ...] = tuple(
             (n, False) for n in ("wheel_sensor_fl", "wheel_sensor_fr", "wheel_sensor_rl", "wheel_sensor_rr",
-                                 "inertial_sensor"))  # dtc_states' last answer
+                                 "inertial_sensor", "wheel_frame_front", "wheel_frame_rear", "inertial_frame"))
 
     # ------------------------------------------------------------------ what the diagnostics ask
     @property
@@ -212,15 +222,19 @@ class FourWheelEcuApplication(CommandFirstCycle):
 
     def dtc_states(self) -> tuple[tuple[str, bool], ...]:
         """(DTC name, failed) of the four-channel monitors (dbc/abs_diag.toml): one per wheel-speed sensor and
-        one for the inertial sensor; the core latches the faults."""
-        f = self.abs4.sensor_fault
-        fl, fr, rl, rr, ine = bool(f[0]), bool(f[1]), bool(f[2]), bool(f[3]), bool(self.abs4.inertial_fault)
+        one for the inertial sensor (the core latches these faults), one per axle's wheel-speed frame and one for
+        the Inertial frame (their timeouts: failed while the frame stays away)."""
+        a = self.abs4
+        f, c = a.sensor_fault, a.comm_lost
+        fl, fr, rl, rr, ine = bool(f[0]), bool(f[1]), bool(f[2]), bool(f[3]), bool(a.inertial_fault)
+        front, rear, ine_frame = bool(c[0] or c[1]), bool(c[2] or c[3]), bool(a.inertial_comm_lost)
         last = self._dtc_states_last
         if (last[0][1] is fl and last[1][1] is fr and last[2][1] is rl and last[3][1] is rr
-                and last[4][1] is ine):
+                and last[4][1] is ine and last[5][1] is front and last[6][1] is rear and last[7][1] is ine_frame):
             return last  # unchanged (the common cycle): the same tuple, nothing built
         last = (("wheel_sensor_fl", fl), ("wheel_sensor_fr", fr), ("wheel_sensor_rl", rl), ("wheel_sensor_rr", rr),
-                ("inertial_sensor", ine))
+                ("inertial_sensor", ine), ("wheel_frame_front", front), ("wheel_frame_rear", rear),
+                ("inertial_frame", ine_frame))
         self._dtc_states_last = last
         return last
 
@@ -238,7 +252,9 @@ class FourWheelEcuApplication(CommandFirstCycle):
         if name == "wheel_pressure_cmd":
             return {f"pressure_cmd_{w[i]}_bar": self.pressure_cmd_bar[i] for i in range(4)}
         if name == "reference_speed":
-            faults = sum(1 << i for i in range(4) if a.sensor_fault[i]) | (16 if a.inertial_fault else 0)
+            faults = (sum(1 << i for i in range(4) if a.sensor_fault[i]) | (16 if a.inertial_fault else 0)
+                      | (32 if a.comm_lost[0] or a.comm_lost[1] else 0) | (64 if a.comm_lost[2] or a.comm_lost[3] else 0)
+                      | (128 if a.inertial_comm_lost else 0))
             return {"reference_speed_mps": _finite(a.reference_speed_mps),
                     "reference_accel_mps2": _finite(a.reference_accel_mps2),
                     "accel_offset_mps2": _finite(a.accel_offset_mps2), "degraded_mode": float(int(a.degraded)),
@@ -277,6 +293,8 @@ class FourWheelEcuApplication(CommandFirstCycle):
             self._n_rear += 1
         elif t is _Inertial:
             self._inertial = res
+        elif res in _DATA_REJECTS and fid in self._refused_kind:
+            self._refused[self._refused_kind[fid]] = True
 
     # ------------------------------------------------------------------ cycle
     def command(self) -> can.Message:
@@ -285,7 +303,7 @@ class FourWheelEcuApplication(CommandFirstCycle):
         diag = self.diag
         if diag is not None:
             diag.begin_cycle(self)
-        w, valid = self.wheel_speed_radps, self.wheel_valid
+        w, valid, came = self.wheel_speed_radps, self.wheel_valid, self.wheel_received
         front, rear, ine = self._front, self._rear, self._inertial
         self._front = self._rear = self._inertial = None
         # an accepted frame is unpacked whole, in its value tuple's field order (_FRONT_FIELDS, _REAR_FIELDS)
@@ -297,6 +315,8 @@ class FourWheelEcuApplication(CommandFirstCycle):
                 self.sensor_invalid += (not valid[0]) + (not valid[1])
         else:
             valid[0] = valid[1] = False
+        refused = self._refused
+        came[0] = came[1] = front is not None or refused[0]
         if rear is not None:
             # the echo names the frame that releases the cycle (sync_frame; the pair shares its alive counter): a
             # command that repeats it ran at the ECU's own deadline without that frame
@@ -305,6 +325,9 @@ class FourWheelEcuApplication(CommandFirstCycle):
                 self.sensor_invalid += (not valid[2]) + (not valid[3])
         else:
             valid[2] = valid[3] = False
+        came[2] = came[3] = rear is not None or refused[1]
+        ine_came = ine is not None or refused[2]
+        refused[0] = refused[1] = refused[2] = False
         fresh = front is not None or rear is not None
         if fresh:
             self.samples += 1
@@ -326,7 +349,8 @@ class FourWheelEcuApplication(CommandFirstCycle):
         started = sup.started
         if started:
             a = self.abs4
-            p[0], p[1], p[2], p[3] = a.update(w, valid, self.pedal_pressure_bar, acc[0], acc[1], acc[2], ine_ok)
+            p[0], p[1], p[2], p[3] = a.update(w, valid, self.pedal_pressure_bar, acc[0], acc[1], acc[2], ine_ok, came,
+                                              ine_came)
             self._mode = _FAILSAFE if failsafe else a.mode
         # else power-up, no wheel-speed frame yet: the core does not run (its sensor timeouts would latch faults
         # of sensors that have not spoken yet); Passive, and the modulator passes the driver's pressure through

@@ -297,6 +297,10 @@ class FourChannelConfig:
                "here")
     sensor_timeout_cycles: int = param(10, ge=1, le=1000,
                                        source="10 ms without a valid wheel-speed sample: the wheel-slip time constant")
+    frame_timeout_cycles: int = param(
+        10, ge=1, le=1000,
+        source="10 periods without a wheel-speed frame of an axle: a message timeout (a comm fault, not the sensor's; "
+               "recoverable), as short as the sensor timeout for the same wheel-slip time constant")
     lost_sensor_pressure_frac: float = param(
         0.9, gt=0, le=1.0,
         source="a wheel without its sensor gets this share of its axle neighbour's ABS pressure: 10 % below the "

@@ -13,8 +13,9 @@ SCALAR_COLUMNS = ("reference_speed_mps", "reference_accel_mps2", "accel_offset_m
                   "degraded", "abs_warning_lamp", "ebd_warning_lamp", "anchor_wheel", "inertial_fault")
 WHEEL_GROUPS = ("abs_active", "slip_ecu", "mu_hat", "active_model", "radius_scale", "sensor_fault",
                 "ecu_pressure_cmd_bar")
-APP_SCALAR_COLUMNS = ("ecu_time_s", "ecu_rig_period", "ecu_pedal_pressure_bar", "ecu_inertial_valid")
-APP_WHEEL_GROUPS = ("ecu_wheel_speed_radps", "ecu_wheel_valid")
+APP_SCALAR_COLUMNS = ("ecu_time_s", "ecu_rig_period", "ecu_pedal_pressure_bar", "ecu_inertial_valid",
+                      "ecu_inertial_comm_lost")
+APP_WHEEL_GROUPS = ("ecu_wheel_speed_radps", "ecu_wheel_valid", "ecu_wheel_received", "ecu_comm_lost")
 
 
 def trace_columns_4w() -> list[str]:
@@ -61,8 +62,8 @@ class Trace4W:
                        int(a.degraded), a.abs_warning_lamp, a.ebd_warning_lamp, r.anchor_wheel, a.inertial_fault,
                        *a.abs_active, *a.slip, *a.mu_hat, *a.active_model, *r.radius_scale, *a.sensor_fault,
                        *app.pressure_cmd_bar,
-                       time_s, app.rig_period, app.pedal_pressure_bar, app.inertial_valid,
-                       *app.wheel_speed_radps, *app.wheel_valid)
+                       time_s, app.rig_period, app.pedal_pressure_bar, app.inertial_valid, a.inertial_comm_lost,
+                       *app.wheel_speed_radps, *app.wheel_valid, *app.wheel_received, *a.comm_lost)
         self.n = k + 1
 
     def columns(self) -> dict[str, Any]:

@@ -30,7 +30,6 @@ from ecu.process_guard import StopFlag, die_with_parent
 from ecu.rt.rt_options import CPU_LATENCY_HELP
 from ecu.typed_config import ConfigError
 from plant_hil.nodes.link_faults import load_link_faults
-from plant_hil.nodes.vehicle_node import VehicleNode
 from plant_hil.nodes.vehicle_outputs import write_vehicle_outputs
 from plant_hil.nodes.vehicle_runtime import run_lockstep, run_realtime
 from plant_hil.vehicle.scenario import load_scenario
@@ -146,7 +145,9 @@ def _main(args: argparse.Namespace) -> int:
             print(f"abs-vehicle: error: {exc}", file=sys.stderr)
             return 2
     # a bad $ABS_DBC is bad input (exit 2), not a bus that failed
-    filters = dbc.can_filters("BrakePressureCmd" if four_wheel else "BrakeCmd")
+    from plant_hil.nodes.vehicle4w_node import vehicle_node, vehicle_node_class
+
+    filters = dbc.can_filters(vehicle_node_class(four_wheel).COMMAND_FRAME)
     try:
         bus = open_bus(args.bus, can_filters=filters)
     except Exception as exc:  # noqa: BLE001 - process boundary: any driver error opening the bus is exit 3 with its message
@@ -158,15 +159,8 @@ def _main(args: argparse.Namespace) -> int:
     # late: a listener that stopped reading holds up the first frame sent after its queue filled, before the
     # sender drops it (ecu.comms.unixbus). That is not the ECU failing to answer.
     answer_timeout_s = args.lockstep_timeout_s + sender_wait_s(resolve_bus_spec(args.bus))
-    if four_wheel:
-        from plant_hil.nodes.vehicle4w_node import VehicleNode4W
-
-        node: VehicleNode = VehicleNode4W(scenario, bus, command_timeout_s=args.command_timeout_ms * 1e-3,
-                                          lockstep_timeout_s=answer_timeout_s, sensor_faults=sensor_faults,
-                                          injector=injector, link_faults=faults)
-    else:
-        node = VehicleNode(scenario, bus, command_timeout_s=args.command_timeout_ms * 1e-3,
-                           lockstep_timeout_s=answer_timeout_s, link_faults=faults, injector=injector)
+    node = vehicle_node(scenario, bus, sensor_faults=sensor_faults, command_timeout_s=args.command_timeout_ms * 1e-3,
+                        lockstep_timeout_s=answer_timeout_s, link_faults=faults, injector=injector)
     rt_report = None
     if args.rt and args.mode == "realtime":
         from ecu.rt.rt_options import apply_rt_options

@@ -223,6 +223,30 @@ def test_bad_crc_and_implausible_jump_are_counted_rejects_and_the_wheel_invalid(
     assert f.app.receiver.reject_counts[R.COUNTER_SKIPPED] >= 1
 
 
+def test_wheel_frames_whose_values_are_refused_count_towards_the_sensor_timeout_not_the_frames():
+    """WheelSpeedFront frames that come with a speed beyond the DBC's range: each a counted reject, and the front
+    sensors lost after their timeout (latched, their DTCs), not the frame (the frame came; its sensor's values
+    did not make a sample)."""
+    f = Feeder()
+    for _ in range(50):
+        f.period()
+    cfg = dbc.message("WheelSpeedFront")
+    before = f.app.receiver.reject_counts[R.OUT_OF_RANGE]
+    n = load_four_channel_config({}).sensor_timeout_cycles + 5
+    for _ in range(n):
+        raw = bytearray(cfg.encode({"CRC": 0, "AliveCounter": f.ctr, "WheelValidFL": 1, "WheelValidFR": 1,
+                                    "PressureValid": 1, "WheelSpeedFL_radps": 110.0, "WheelSpeedFR_radps": 110.0,
+                                    "MasterCylPressure_bar": 0.0}))
+        raw[2:4] = (65_000).to_bytes(2, "little")  # 325 rad/s > the DBC's 300
+        f.app.on_frame(can.Message(arbitration_id=cfg.frame_id, data=e2e.protect(e2e.config("WheelSpeedFront"), raw),
+                                   is_extended_id=False))
+        f.period(send=("rear", "inertial"))
+    assert f.app.receiver.reject_counts[R.OUT_OF_RANGE] - before == n
+    assert f.app.abs4.sensor_fault[:2] == [True, True] and not any(f.app.abs4.comm_lost)
+    states = dict(f.app.dtc_states())
+    assert states["wheel_sensor_fl"] and states["wheel_sensor_fr"] and not states["wheel_frame_front"]
+
+
 def test_an_out_of_range_inertial_frame_is_a_counted_reject_and_the_inertial_fault_follows():
     f = Feeder()
     for _ in range(100):
@@ -255,6 +279,29 @@ def test_no_wheel_frames_at_all_is_fail_safe_pass_through():
     assert last.ecu_mode == codec.EcuMode.FAIL_SAFE and not last.pressure_cmd_valid
     first = [codec.decode(m) for m in outs[0] if m.arbitration_id == cmd_id][0]
     assert first.pressure_cmd_valid
+
+
+def test_a_vehicle_stall_is_fail_safe_while_it_lasts_and_latches_no_sensor_fault():
+    """No wheel-speed frame for 30 cycles (a stalled vehicle), then its frames again, their alive counter jumped
+    (the receive check refuses them until it follows the new sequence): fail-safe and both frame DTCs while the
+    frames are away, no sensor's fault latched, and the command valid in normal mode once the supervision's
+    recovery has passed."""
+    f = Feeder()
+    for _ in range(50):
+        f.period()
+    cmd_id = dbc.frame_id("BrakePressureCmd")
+    for _ in range(30):
+        out = f.period(send=("inertial",))
+    cmd = [codec.decode(m) for m in out if m.arbitration_id == cmd_id][0]
+    assert cmd.ecu_mode == codec.EcuMode.FAIL_SAFE and not cmd.pressure_cmd_valid
+    assert f.app.abs4.comm_lost == [True] * 4 and not any(f.app.abs4.sensor_fault)
+    assert dict(f.app.dtc_states())["wheel_frame_front"] and dict(f.app.dtc_states())["wheel_frame_rear"]
+    for _ in range(SafetyConfig().resync_frames + SafetyConfig().recovery_cycles + 1):
+        out = f.period()
+    cmd = [codec.decode(m) for m in out if m.arbitration_id == cmd_id][0]
+    assert cmd.pressure_cmd_valid and cmd.ecu_mode != codec.EcuMode.FAIL_SAFE
+    assert f.app.abs4.degraded == 0 and not any(f.app.abs4.comm_lost) and not any(f.app.abs4.sensor_fault)
+    assert not any(failed for _, failed in f.app.dtc_states())
 
 
 def test_power_up_without_sensor_frames_latches_no_fault():

@@ -485,8 +485,21 @@ def test_calibration_final_response_waits_for_the_nvm_write_and_reports_its_fail
     assert json.loads((tmp_path / "nvm" / "calibration.json").read_text())["data"]["values"] == {
         "target_slip": pytest.approx(0.15)}
     store.fail = True  # the next write fails: generalProgrammingFailure, and the ECU goes on
-    assert raw(client, _wdbi(0.18), cycles=5000) == b"\x7f\x2e\x72"
+    assert _after_the_write(client, store, _wdbi(0.18)) == b"\x7f\x2e\x72"
     assert "calibration" in store.write_errors and store.failed_writes
     store.fail = False
-    assert raw(client, _wdbi(0.17), cycles=5000) == b"\x6e" + TARGET.to_bytes(2, "big")
+    assert _after_the_write(client, store, _wdbi(0.17)) == b"\x6e" + TARGET.to_bytes(2, "big")
     assert store.close()
+
+
+def _after_the_write(client, store, payload: bytes) -> bytes | None:
+    """The final response to a write request, once the writer thread has done the block (its pace is the host's,
+    not the stepped cycles': a burst of cycles holds the GIL it needs)."""
+    conn = client.conn
+    conn.empty_rxqueue()
+    conn.send(payload)
+    conn.max_cycles = 50
+    assert conn.wait_frame(exception=False) == bytes((0x7F, payload[0], 0x78))
+    client.conn.ecu.step(5)  # the write is applied between two cycles and handed to the store
+    assert store.sync()
+    return conn.wait_frame(exception=False)

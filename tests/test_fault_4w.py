@@ -17,11 +17,13 @@ from plant_hil.cli.main import main
 from plant_hil.faults.config import load_fault_plan, plan_from_mapping
 from plant_hil.faults.injector import Injector
 from plant_hil.faults.vehicle_frames import FOUR_WHEEL, VehicleMismatch
+from plant_hil.nodes.link_faults import link_faults_from_mapping
 from plant_hil.runs.results import read_trace
 from plant_hil.runs.runner import RunOptions, run
 
 SCENARIO_4W = data.folder("scenario") / "paper_4w.toml"
 SHIPPED_4W = data.folder("faults") / "corrupt_frames_4w.toml"
+OUTAGE = data.folder("faults") / "sensor_outage.toml"
 
 
 def _genuine(frame: str, k: int):
@@ -169,6 +171,34 @@ def test_the_shipped_four_wheel_file_runs_and_every_copy_is_counted(short_4w, cl
     assert s["fallback_periods"] == 0 and abs(s["final_speed_mps"] - clean_4w["final_speed_mps"]) <= 0.05
     ours, theirs = (read_trace(d / "vehicle", "vehicle_trace.csv") for d in (tmp_path / "run", clean_4w["out"]))
     assert abs(ours["distance_m"][-1] - theirs["distance_m"][-1]) <= 0.05
+
+
+def test_a_sensor_outage_is_fail_safe_while_it_lasts_then_abs_regulates_again(short_4w, clean_4w, tmp_path):
+    """The shipped sensor_outage (every sensor frame lost for 30 ms from 2 s on): the ECU fails safe after its
+    timeout and the vehicle brakes on the driver's pressure, until the frames are back and the receive check
+    follows their counters again; then ABS regulates in normal mode. The frames' DTCs are stored, no sensor's
+    (a missing frame is a comm fault that ends, not a broken sensor)."""
+    s = _lockstep(short_4w, tmp_path / "run", OUTAGE)
+    outage = link_faults_from_mapping(dict(load_fault_plan(OUTAGE).path_tables)).sensor_path
+    start, end = outage.outage_start_s, outage.outage_start_s + outage.outage_s
+    tr = read_trace(tmp_path / "run", "trace.csv")
+    t = tr["time_s"]
+    fb = tr["fallback_active"] > 0.5
+    assert s["fallback_periods"] == int(fb.sum()) > 0 and start <= s["first_fallback_s"] < end
+    # back within the resync (3 frames) and the supervision's recovery (20 cycles), with margin
+    assert not fb[t >= end + 0.05].any()
+    after = t >= end + 0.1
+    assert (tr["degraded"][after] == 0).all() and (tr["ecu_mode"][after] == int(codec.EcuMode.ACTIVE)).all()
+    assert s["degraded_max"] == 3 and not any(s["sensor_fault"].values()) and not s["inertial_fault"]
+    dtcs = json.loads((tmp_path / "run" / "ecu_nvm" / "dtc_memory.json").read_text())["data"]["dtcs"]
+    confirmed = {int(n) for n, d in dtcs.items() if d["status"] & 0x08}
+    assert {0xD41587, 0xD41687, 0xD41787} <= confirmed  # U1415-87, U1416-87, U1417-87: the three frames missing
+    # no sensor's DTC: C0035-31 .. C0050-31, C0196-29, and the quarter car's C0031-31 / -29
+    assert not confirmed & {0x403531, 0x404031, 0x404531, 0x405031, 0x419629, 0x403131, 0x403129}
+    assert not any(d["status"] & 0x01 for d in dtcs.values())  # none failed at the end: the frames are back
+    # the stop goes on as the clean one's: 55 ms on the driver's pressure cost far less than a stop without ABS
+    ours, theirs = (read_trace(d / "vehicle", "vehicle_trace.csv") for d in (tmp_path / "run", clean_4w["out"]))
+    assert abs(ours["distance_m"][-1] - theirs["distance_m"][-1]) <= 0.01 * theirs["distance_m"][-1]
 
 
 def test_kill_9_of_the_four_channel_ecu_leaves_the_vehicle_braking_conventionally(short_4w, clean_4w, tmp_path):

@@ -104,7 +104,7 @@ def test_babble_on_the_wheel_speed_id_leaves_the_stop_as_clean(tmp_path, clean):
 # ---------------------------------------------------------------------------------- every shipped file
 REMOVES = {"kill_ecu.toml", "kill_restart_ecu.toml", "stop_bus_server.toml"}
 # Path faults that lose genuine sensor frames (no copies): the ECU fails safe by its documented rule.
-LOSES_SENSOR = {"sensor_dropout.toml"}
+LOSES_SENSOR = {"sensor_dropout.toml", "sensor_outage.toml"}
 
 
 @pytest.mark.parametrize("path", FAULT_FILES, ids=lambda p: p.name)

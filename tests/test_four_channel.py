@@ -32,7 +32,7 @@ class Feed:
     def speed(self, k):
         return max(0.0, self.v0 - self.decel * max(0, k - ROLL) * DT)
 
-    def step(self, slip=lambda k, i: 0.0, pedal=0.0, valid=None, inertial=True, wheel_override=None):
+    def step(self, slip=lambda k, i: 0.0, pedal=0.0, valid=None, inertial=True, wheel_override=None, received=None):
         k = self.k
         v = self.speed(k)
         for i in range(4):
@@ -40,7 +40,7 @@ class Feed:
         if wheel_override is not None:
             wheel_override(self.w)
         a = (self.speed(k + 1) - v) / DT
-        out = self.abs4.update(self.w, valid or self.valid, pedal, a, 0.0, 0.0, inertial)
+        out = self.abs4.update(self.w, valid or self.valid, pedal, a, 0.0, 0.0, inertial, received)
         self.k += 1
         return list(out)
 
@@ -173,6 +173,55 @@ def test_a_missing_sample_holds_the_channel_in_abs_until_the_sensor_times_out(cl
     for _ in range(2):
         f.step(slip=lambda k, i: 0.25, pedal=100.0, valid=none)
     assert all(abs4.sensor_fault) and not any(abs4.abs_active)
+
+
+@pytest.mark.parametrize("cls", [FourChannelAbs, PyFourChannelAbs])
+def test_a_lost_frame_is_a_comm_fault_that_ends_when_frames_return(cls):
+    """Every wheel regulated, then no front frame for 40 periods (a stalled sender, frames refused by E2E): the
+    front wheels hold their commands for the frame timeout, then count as lost (no axle pair: the driver's
+    pressure, FAILSAFE, the lamps) without latching a sensor fault; with the frames back, ABS regulates again."""
+    cfg = FourChannelConfig()
+    abs4 = cls(load_four_channel_config({}), ControllerConfig(), "acm")
+    f = Feed(abs4, decel=6.0)
+    f.roll()
+    slip = lambda k, i: 0.25  # noqa: E731
+    for _ in range(150):
+        last = f.step(slip=slip, pedal=100.0)
+    assert all(abs4.abs_active) and max(last) < 95.0
+    rear_only = [False, False, True, True]
+    for _ in range(cfg.frame_timeout_cycles):  # the front wheels' samples unusable too: no frame carried them
+        out = f.step(slip=slip, pedal=100.0, valid=rear_only, received=rear_only)
+        assert out[:2] == last[:2] and abs4.mode == EcuMode.ACTIVE and not any(abs4.comm_lost)
+    for _ in range(30):
+        out = f.step(slip=slip, pedal=100.0, valid=rear_only, received=rear_only)
+        assert abs4.comm_lost == [True, True, False, False] and not any(abs4.sensor_fault)
+        assert abs4.degraded == Degraded.NO_FUNCTION and abs4.mode == EcuMode.FAILSAFE and out == [100.0] * 4
+        assert abs4.abs_warning_lamp and abs4.ebd_warning_lamp
+    out = f.step(slip=slip, pedal=100.0)
+    assert not any(abs4.comm_lost) and abs4.degraded == Degraded.NORMAL and not abs4.abs_warning_lamp
+    for _ in range(100):
+        out = f.step(slip=slip, pedal=100.0)
+    assert all(abs4.abs_active) and abs4.mode == EcuMode.ACTIVE and max(out) < 95.0
+
+
+@pytest.mark.parametrize("cls", [FourChannelAbs, PyFourChannelAbs])
+def test_the_sensor_timeout_counts_the_frames_that_came_with_an_invalid_sample_only(cls):
+    """A wheel whose frames come flagged invalid is lost after sensor_timeout_cycles of them, however many periods
+    without a frame lie between them (those are the frame timeout's); the frame timeout starts again with each
+    frame that comes, valid or not."""
+    cfg = FourChannelConfig()
+    abs4 = cls(load_four_channel_config({}), ControllerConfig(), "acm")
+    f = Feed(abs4, decel=3.0)
+    f.roll()
+    bad = [True, False, True, True]
+    for _ in range(cfg.sensor_timeout_cycles):
+        f.step(valid=bad)
+        for _ in range(cfg.frame_timeout_cycles):
+            f.step(valid=bad, received=bad)  # FR's frame missing: neither timeout is reached
+        assert not any(abs4.sensor_fault) and not any(abs4.comm_lost) and abs4.degraded == Degraded.NORMAL
+    f.step(valid=bad)
+    assert abs4.sensor_fault == [False, True, False, False] and not any(abs4.comm_lost)
+    assert abs4.degraded == Degraded.REDUCED_ABS
 
 
 def test_lost_wheel_sensor_reduced_abs_with_the_lamp():
@@ -416,3 +465,56 @@ def test_the_low_speed_floor_needs_a_learned_mean_and_can_be_turned_off():
     a._floor(out, 150.0, v_lo, [True] * 4, [0.02] * 4, [0.0] * 4, -16.0, -1)
     assert out == [40.0] * 4
     assert PyFourChannelAbs(FourChannelConfig(low_speed_floor_frac=0.0), ctrl)._floor_frac == 0.0
+
+
+def _inertial_run(cls, pattern):
+    """A car rolling at 25 m/s, the wheels' frames every period, the Inertial's as ``pattern`` says per period:
+    "v" a valid frame, "i" one with InertialStatus 0, "-" none. Returns the core after the pattern."""
+    abs4 = cls(load_four_channel_config({}), ControllerConfig(), "acm")
+    w = [25.0 / R] * 4
+    for k in range(ROLL):
+        abs4.update(w, [True] * 4, 0.0, 0.0, 0.0, 0.0, k % 10 == 0, None, k % 10 == 0)
+    for c in pattern:
+        abs4.update(w, [True] * 4, 0.0, 0.0, 0.0, 0.0, c == "v", None, c != "-")
+    return abs4
+
+
+@pytest.mark.parametrize("cls", [FourChannelAbs, PyFourChannelAbs])
+def test_the_inertial_sensor_is_lost_only_by_its_frames_without_a_valid_sample(cls):
+    """As for a wheel: silence is its frame's timeout (ends with the next frame), frames without a valid sample for
+    inertial_timeout_cycles from the first of them the sensor's (latched); a frame timeout restarts that count."""
+    n = FourChannelConfig().inertial_timeout_cycles
+    # one invalid frame, then silence shorter than the timeout: neither fault
+    a = _inertial_run(cls, "i" + "-" * (n - 5))
+    assert not a.inertial_fault and not a.inertial_comm_lost
+    # ... and longer: the frame is lost, not the sensor
+    a = _inertial_run(cls, "i" + "-" * (n + 5))
+    assert a.inertial_comm_lost and not a.inertial_fault
+    # an outage, then the first frame back invalid, then valid ones: nothing latched, the frame found again
+    a = _inertial_run(cls, "-" * (n + 20) + "i" + "-" * 9 + ("v" + "-" * 9) * 3)
+    assert not a.inertial_fault and not a.inertial_comm_lost
+    # frames that come invalid after an outage: the frame is there (not lost), the sensor lost after its timeout
+    a = _inertial_run(cls, "-" * (n + 20) + ("i" + "-" * 9) * 3)
+    assert not a.inertial_comm_lost and not a.inertial_fault
+    a = _inertial_run(cls, "-" * (n + 20) + ("i" + "-" * 9) * 6)
+    assert not a.inertial_comm_lost and a.inertial_fault
+
+
+@pytest.mark.parametrize("cls", [FourChannelAbs, PyFourChannelAbs])
+@pytest.mark.parametrize("gap", [10, 40, 120])
+def test_a_wheel_back_after_missing_samples_reads_its_own_deceleration(cls, gap):
+    """A braked car at 9 m/s^2 with every wheel at the car's speed; the front frames missing for ``gap`` periods:
+    the front wheels' acceleration the reference reports when they return is the car's, not the step over the gap
+    divided by one period, and their first sample back is taken (not refused as a spike)."""
+    abs4 = cls(load_four_channel_config({}), ControllerConfig(), "acm")
+    f = Feed(abs4, v0=30.0, decel=9.0)
+    f.roll()
+    for _ in range(200):
+        f.step(pedal=30.0)
+    rear = [False, False, True, True]
+    for _ in range(gap):
+        f.step(pedal=30.0, valid=rear, received=rear)
+    f.step(pedal=30.0)
+    acc = abs4.reference.wheel_accel_mps2
+    assert abs4._wheel_ok[0] and not abs4.reference.spike[0]
+    assert acc[0] == pytest.approx(acc[2], abs=2.0) and -12.0 < acc[0] < -6.0

@@ -30,9 +30,10 @@ _STATE = ("pressure_cmd_bar", "slip", "mu_hat", "active_model", "abs_active", "s
           "switch_events", "load_n", "_wheel_ok", "_missing", "_zero_run", "_release_run", "_core_p", "_held",
           "_handback", "_lead", "_gov", "inertial_fault", "_inertial_missing", "_ax", "_ay", "ebd_active",
           "_ebd_limit", "degraded", "abs_warning_lamp", "ebd_warning_lamp", "mode", "cycle", "_prev_anchor",
-          "_recover", "_recover_cap", "_floor_mean", "_floor_n", "_floor_off")
+          "_recover", "_recover_cap", "_floor_mean", "_floor_n", "_floor_off", "comm_lost", "_lost", "_frame_missing",
+          "inertial_comm_lost", "_inertial_frame_missing", "_inertial_bad")
 _REF = ("speed_mps", "accel_mps2", "offset_mps2", "anchor_wheel", "anchors", "drift_bound_mps", "wheel_speed_mps",
-        "radius_scale", "_wheel_accel")
+        "radius_scale", "_wheel_accel", "_skipped")
 _CORE = ("slip", "mu_hat", "theta_hat", "theta_ls", "v_est", "active_model", "torque_cmd_nm", "mode", "slip_target")
 _SEEK = ("targets", "on", "high", "quiet", "_halves", "_n", "_s", "_d")
 
@@ -60,7 +61,9 @@ def test_the_kernel_is_built_where_a_compiler_is():
 _wheel = st.one_of(st.floats(0.0, 1.1), st.just(0.0), st.just(math.nan))  # x the car's speed / r
 _period = st.tuples(st.floats(0.0, 40.0), st.lists(_wheel, min_size=4, max_size=4),
                     st.lists(st.booleans(), min_size=4, max_size=4), st.sampled_from([0.0, 5.0, 60.0, 150.0, math.nan]),
-                    st.floats(-11.0, 2.0), st.floats(-3.0, 3.0), st.booleans(), st.integers(1, 30))
+                    st.floats(-11.0, 2.0), st.floats(-3.0, 3.0), st.booleans(), st.integers(1, 30),
+                    st.one_of(st.none(), st.lists(st.booleans(), min_size=4, max_size=4)),
+                    st.sampled_from([None, "frames", "none"]))
 
 
 @compiled
@@ -74,10 +77,13 @@ def test_the_compiled_update_is_bit_identical(steps, strategy, seek):
     fast, ref = FourChannelAbs(cfg, ctrl), PyFourChannelAbs(cfg, ctrl)
     r = cfg.car.wheel_radius_m
     assert _state(fast) == _state(ref)
-    for v, ratios, valid, pedal, ax, ay, inertial, repeat in steps:
+    for v, ratios, valid, pedal, ax, ay, inertial, repeat, received, inertial_frames in steps:
         w = [x * v / r for x in ratios]
         for k in range(repeat):
-            out = [a.update(w, valid, pedal, ax, ay, 0.01, inertial and k % 10 == 0) for a in (fast, ref)]
+            # the Inertial frame: every period (None), every 10th ("frames"), or none
+            came = None if inertial_frames is None else (inertial_frames == "frames" and k % 10 == 0)
+            out = [a.update(w, valid, pedal, ax, ay, 0.01, inertial and k % 10 == 0, received, came)
+                   for a in (fast, ref)]
             assert repr(out[0]) == repr(out[1])
             assert _state(fast) == _state(ref)
 
@@ -315,3 +321,16 @@ def test_a_missing_sample_on_crossing_the_floor_speed_after_a_hard_wheel_deceler
         if dropped is not None and k > dropped + 5:
             break
     assert dropped is not None and fast._floor_n[0] >= 100 and fast.abs_active[0]
+
+
+@compiled
+@pytest.mark.parametrize("short", ["wheel_speed", "wheel_valid", "wheel_received"])
+def test_a_short_input_list_is_an_index_error_in_both(short):
+    """Fewer than four items in a per-wheel argument: IndexError from the compiled update as from the Python one
+    (the compiled one must not read past the list)."""
+    args = {"wheel_speed": [90.0] * 4, "wheel_valid": [True] * 4, "wheel_received": [True] * 4}
+    args[short] = args[short][:1]
+    for a in (FourChannelAbs(FourChannelConfig(), ControllerConfig()),
+              PyFourChannelAbs(FourChannelConfig(), ControllerConfig())):
+        with pytest.raises(IndexError):
+            a.update(args["wheel_speed"], args["wheel_valid"], 0.0, 0.0, 0.0, 0.0, True, args["wheel_received"])

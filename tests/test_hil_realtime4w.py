@@ -55,9 +55,10 @@ def test_a_hung_or_silent_four_channel_ecu_fails_within_its_window_and_a_second(
         assert time.monotonic() - t0 < 0.5 + 1.0
 
 
-def test_a_stalled_four_wheel_vehicle_makes_the_check_inconclusive_never_failed(tmp_path):
+def test_a_stalled_four_wheel_vehicle_is_inconclusive_never_failed_and_abs_returns(tmp_path):
     """The vehicle stopped for 60 ms while ABS regulates: the ECU's sensor timeout puts it in fail-safe, which the
-    check blames on nobody: the rig measured its own stall."""
+    check blames on nobody: the rig measured its own stall. With the frames back the ECU regulates again, in
+    normal mode: a missing frame is a comm fault that ends, no sensor's fault latched."""
     with Rig(RigConfig("paper_4w", mode="realtime"), workdir=tmp_path) as rig:
         rig.run_until(rig.scenario.driver.brake_start_s)
         rig.wait_for(sig("BrakePressureCmd.EcuMode") == EcuMode.ACTIVE, within_s=0.5)
@@ -79,6 +80,10 @@ def test_a_stalled_four_wheel_vehicle_makes_the_check_inconclusive_never_failed(
             rig.assert_always(sig("BrakePressureCmd.EcuMode") != EcuMode.FAIL_SAFE,
                               for_s=max(0.4, until_s - rig.now_s))
         assert any(s.value == EcuMode.FAIL_SAFE for s in rig.history("BrakePressureCmd.EcuMode", start_s=0.0))
+        rig.run_until(until_s + 0.05)  # the frames back, the E2E resync and the supervision's recovery done
+        rig.assert_always(sig("BrakePressureCmd.EcuMode") == EcuMode.ACTIVE, for_s=0.2)
+        rig.wait_for(sig("AbsVehicleState.DegradedMode") == 0, within_s=0.05)
+        assert rig.value("AbsVehicleState.SensorFault") == 0
 
 
 def test_a_wheel_sensor_fault_reaches_the_ecu_in_real_time(tmp_path):

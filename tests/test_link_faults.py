@@ -113,6 +113,53 @@ def test_same_seed_same_fates_other_seed_other_fates():
     assert [x is None for x in a] == [x is None for x in d]
 
 
+@pytest.mark.parametrize("start_ns", [0, 5 * MS, 123_456_789])
+def test_an_outage_drops_exactly_its_window_and_leaves_the_other_frames_fates(start_ns):
+    """From the path's first frame on: every frame pushed in [start, start + length) is dropped, whatever the clock's
+    origin; the frames before and after it keep the fates (drops, delays) of the same seed without the outage."""
+    jitter = dict(delay_ms=1.0, jitter="uniform", jitter_ms=0.4, drop_probability=0.2, seed=9)
+    plain = PathFault(PathFaultConfig(**jitter), quantum_ns=P)
+    cut = PathFault(PathFaultConfig(**jitter, outage_start_s=0.1, outage_s=0.03), quantum_ns=P)
+    assert not cut.config.is_identity and PathFaultConfig(outage_start_s=1.0).is_identity
+    for k in range(300):
+        now = start_ns + k * P
+        d_plain, d_cut = plain.push(k, now), cut.push(k, now)
+        if 100 <= k < 130:
+            assert d_cut is None, k
+        else:
+            assert d_cut == d_plain, k
+    assert cut.dropped - plain.dropped == sum(1 for k in range(100, 130) if _fate(plain, k) is not None)
+
+
+def test_the_outage_counts_from_the_vehicles_time_0_when_the_clock_is_started():
+    """A real-time run pushes frames in its pre-roll, before the vehicle's time 0: start_clock sets the origin, so
+    the window lies where the file says in vehicle time, not a pre-roll earlier."""
+    path = PathFault(PathFaultConfig(outage_start_s=0.01, outage_s=0.005))
+    t0 = 7 * MS
+    lost = []
+    for k in range(-5, 30):  # five pre-roll frames, then the vehicle's periods
+        if k == 0:
+            path.start_clock(t0)
+        if path.push(k, t0 + k * MS) is None:
+            lost.append(k)
+    assert lost == [10, 11, 12, 13, 14]
+
+
+def _fate(path: PathFault, k: int) -> int | None:
+    """The k-th pushed frame's drawn delay (None: dropped), replayed from the path's seed."""
+    replay = PathFault(path.config, quantum_ns=path.quantum_ns)
+    for _ in range(k):
+        replay.draw_delay_ns()
+    return replay.draw_delay_ns()
+
+
+def test_outage_fields_are_checked():
+    with pytest.raises(ConfigError, match="outage_s"):
+        link_faults_from_mapping({"sensor_path": {"outage_s": -1.0}}, source="t.toml")
+    with pytest.raises(ConfigError, match="outage_start_s"):
+        link_faults_from_mapping({"sensor_path": {"outage_start_s": -0.5, "outage_s": 0.1}}, source="t.toml")
+
+
 @pytest.mark.parametrize("p", [0.0, 0.05, 0.3, 1.0])
 def test_drop_rate(p):
     fates = _draws(PathFaultConfig(drop_probability=p, seed=3), n=8000)

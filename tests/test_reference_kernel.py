@@ -27,8 +27,8 @@ compiled = pytest.mark.skipif(ref_mod.KERNEL != "compiled", reason="the compiled
 
 _STATE = ("speed_mps", "accel_mps2", "offset_mps2", "learning", "anchor_wheel", "anchors", "drift_bound_mps",
           "_started", "_a_hold", "_anchor_n", "_anchor_measure", "_since_anchor", "_v_before", "_next_anchor",
-          "wheel_speed_mps", "radius_scale", "spike", "_prev", "_spike_run", "_above_run", "_prev_v", "_wheel_accel",
-          "_gap_ring")
+          "wheel_speed_mps", "radius_scale", "spike", "_prev", "_spike_run", "_above_run", "_prev_v", "_skipped",
+          "_wheel_accel", "_gap_ring")
 _R = FourChannelConfig().car.wheel_radius_m
 
 

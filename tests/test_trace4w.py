@@ -12,7 +12,7 @@ from ecu.app4w import APP_SCALAR_COLUMNS, SCALAR_COLUMNS, Trace4W
 from ecu.build4w import build_four_wheel_ecu, load_four_wheel_ecu_config
 from ecu.core.four_channel import Degraded
 
-_APP_SCALARS = ("time_s", "rig_period", "pedal_pressure_bar", "inertial_valid")
+_APP_SCALARS = ("time_s", "rig_period", "pedal_pressure_bar", "inertial_valid", "inertial_comm_lost")
 _CORE_WHEELS = ("abs_active", "slip", "mu_hat", "active_model", "radius_scale", "sensor_fault")
 
 
@@ -28,10 +28,10 @@ def _expected_row(time_s, app) -> list[float]:
     for group in (*(getattr(a, g) for g in _CORE_WHEELS), app.pressure_cmd_bar):
         row += [float(group[i]) for i in range(4)]
     app_values = {"time_s": time_s, "rig_period": app.rig_period, "pedal_pressure_bar": app.pedal_pressure_bar,
-                  "inertial_valid": app.inertial_valid}
+                  "inertial_valid": app.inertial_valid, "inertial_comm_lost": a.inertial_comm_lost}
     assert len(APP_SCALAR_COLUMNS) == len(_APP_SCALARS)
     row += [float(app_values[n]) for n in _APP_SCALARS]
-    for group in (app.wheel_speed_radps, app.wheel_valid):
+    for group in (app.wheel_speed_radps, app.wheel_valid, app.wheel_received, a.comm_lost):
         row += [float(group[i]) for i in range(4)]
     return row
 
@@ -52,9 +52,12 @@ def test_each_column_holds_float_of_its_value_in_column_order():
             app.pressure_cmd_bar[i] = 10.5 * i + k
             app.wheel_speed_radps[i] = 100.0 / 3.0 + i + k
             app.wheel_valid[i] = i != k
+            app.wheel_received[i] = i != k + 1
+            a.comm_lost[i] = i == k + 2
         a.ebd_active = k == 0
         a.degraded = Degraded(k + 1)
         a.abs_warning_lamp, a.ebd_warning_lamp, a.inertial_fault = k == 1, k == 0, k == 1
+        a.inertial_comm_lost = k == 0
         app.pedal_pressure_bar = 55.25 + k
         t = 0.001 * (k + 7)
         trace.record(t, app)

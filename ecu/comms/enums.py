@@ -34,7 +34,8 @@ class WheelFlag(enum.IntFlag):
 
 
 class DegradedMode(enum.IntEnum):
-    """``AbsVehicleState.DegradedMode`` value table of the DBC: the braking function left after sensor faults."""
+    """``AbsVehicleState.DegradedMode`` value table of the DBC: the braking function left after lost wheels (a
+    sensor's fault or a missing frame)."""
 
     NORMAL = 0
     REDUCED_ABS = 1

@@ -4,18 +4,19 @@ clock, the bus and the files).  Wheel order 0 FL, 1 FR, 2 RL, 3 RR.
 
 Per period, in this order:
 
-1. **Sensor supervision.**  A wheel-speed sensor is lost (``sensor_fault[i]``, latched until :meth:`reset`, for a
-   DTC) after ``sensor_timeout_cycles`` periods without a valid finite sample, or when it reads ~0 for
-   ``sensor_zero_s`` while the car rolls unbraked above 5 m/s.  The inertial sensor is lost (``inertial_fault``)
-   after ``inertial_timeout_cycles`` periods without a valid sample within +-``inertial_accel_max_mps2``; until
-   then its last good sample is held, and when the next one comes the reference gets the trapezoid correction of the
-   held interval (``n dt (a_new - a_old) / 2``: a 10 ms frame's hold would otherwise lag the integrated
-   deceleration by 5 ms, 0.15 % of the speed at a 1 g onset).
-2. **Degraded mode** (ECE R13-H: a failure of the ABS is signalled by a warning lamp, and braking stays):
-   0 normal; 1 one wheel-speed sensor lost: ABS on the other channels, the wheel without a sensor takes
+1. **Input supervision** (:mod:`ecu.core.input_supervision`): a wheel-speed sensor is lost (``sensor_fault[i]``,
+   latched) when the frames that came had no usable sample for ``sensor_timeout_cycles``, or it reads ~0 while the
+   car rolls unbraked; a wheel's frame is lost (``comm_lost[i]``, ends with the next frame) after
+   ``frame_timeout_cycles`` periods without one (``wheel_received``); the inertial sensor's last valid sample is
+   held for ``inertial_timeout_cycles``, its frame lost (``inertial_comm_lost``) after as long without one
+   (``inertial_received``), the sensor (``inertial_fault``, latched) after its frames came as long without a valid
+   in-range sample.
+2. **Degraded mode** (ECE R13-H: a failure of the ABS is signalled by a warning lamp, and braking stays), a wheel
+   whose sensor or frame is lost counting as lost:
+   0 normal; 1 one wheel lost: ABS on the other channels, the lost wheel takes
    ``lost_sensor_pressure_frac`` of the pressure of the other wheel of its axle (that wheel's ABS limits both, and
-   the share keeps the blind wheel below its neighbour's lock pressure); while samples are missing but the sensor
-   is not yet declared lost, the wheel holds its last command; 2 two or more lost but one per axle left: EBD only;
+   the share keeps the blind wheel below its neighbour's lock pressure); while samples are missing but the wheel
+   is not yet lost, it holds its last command; 2 two or more lost but one per axle left: EBD only;
    3 no axle pair left: no ABS and no EBD, the driver's pressure passes (``mode`` FAILSAFE).  The ABS lamp is on
    in 1-3, the EBD lamp in 3.  Without the inertial sensor the reference comes from the wheels only.
 3. **Reference speed** (:mod:`ecu.core.reference_speed`) and the **dynamic wheel loads** from its deceleration:
@@ -76,6 +77,7 @@ from ecu.config4w import FRONT_STRATEGIES, FourChannelConfig
 from ecu.core.controller import AbsController, EcuMode
 from ecu.core.degraded import Degraded
 from ecu.core.ebd import RearEbd
+from ecu.core.input_supervision import InputSupervision
 from ecu.core.low_speed_floor import LowSpeedFloor
 from ecu.core.peak_seek import PeakSeek
 from ecu.core.reference_speed import ReferenceSpeed
@@ -90,8 +92,6 @@ if os.environ.get("ABS_HIL_KERNELS") == "python":  # run the Python reference (A
 KERNEL = "compiled" if _kernel is not None else "python"
 
 CONTROLLERS = ("acs", "acm")
-_ZERO_SPEED_MPS = 0.5
-_ZERO_REF_MPS = 5.0
 _LOAD_SCALE_MIN = 0.2
 _NOT_HELD = 1e9
 
@@ -100,7 +100,7 @@ _DEGRADED = tuple(Degraded)
 _ACTIVE, _PASSIVE, _FAILSAFE = EcuMode.ACTIVE, EcuMode.PASSIVE, EcuMode.FAILSAFE
 
 
-class PyFourChannelAbs(RearEbd, LowSpeedFloor):
+class PyFourChannelAbs(InputSupervision, RearEbd, LowSpeedFloor):
     """Four MMAC cores, the reference speed and the production logic (module docstring). The reference of the
     compiled ``FourChannelAbs`` (four_channel_kernel.c; bit-identical, tests/test_four_channel_kernel.py)."""
 
@@ -128,12 +128,8 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
         self._release_n = max(1, int(round(c.release_s / self._dt)))
         self._thresholds = (c.activate_slip, -c.activate_decel_mps2, c.activate_decel_min_slip, c.release_slip,
                             c.release_accel_mps2)
-        self._timeout_n = c.sensor_timeout_cycles
-        self._inertial_timeout_n = c.inertial_timeout_cycles
-        self._ax_max = c.inertial_accel_max_mps2
         self._abs_min_v = c.abs_min_speed_mps
         self._yaw_min_v = c.yaw_delay_min_speed_mps
-        self._zero_n = max(1, int(round(c.sensor_zero_s / self._dt)))
         self._idle = c.reference.pedal_idle_bar
         self._front = FRONT_STRATEGIES.index(c.front_strategy)
         self._lost_frac = c.lost_sensor_pressure_frac
@@ -150,13 +146,9 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
         self.mu_hat = [0.0] * 4
         self.active_model = [0] * 4
         self.abs_active = [False] * 4
-        self.sensor_fault = [False] * 4
         self.switches = [0] * 4
         self.switch_events: list[tuple[int, int, int]] = []  # (cycle, wheel, model switched to)
         self.load_n = [0.0] * 4
-        self._wheel_ok = [False] * 4
-        self._missing = [0] * 4
-        self._zero_run = [0] * 4
         self._release_run = [0] * 4
         self._core_p = [0.0] * 4
         self._held = [_NOT_HELD] * 4
@@ -174,6 +166,7 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
         self._recover_lead = 1.0 + c.anchor_recover_lead_frac
         self._recover_slip = c.anchor_recover_slip_frac
         self.seek = PeakSeek(c, controller)
+        self._supervision_init(c)
         self._floor_init(c, controller)
         self.reset()
 
@@ -189,25 +182,18 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
             self.mu_hat[i] = self.cores[i].mu_hat
             self.active_model[i] = 0
             self.abs_active[i] = False
-            self.sensor_fault[i] = False
             self.switches[i] = 0
             self.load_n[i] = self._fz_static[i // 2]
-            self._wheel_ok[i] = False
-            self._missing[i] = 0
-            self._zero_run[i] = 0
             self._release_run[i] = 0
             self._core_p[i] = 0.0
             self._held[i] = _NOT_HELD
             self._handback[i] = -1.0
         self.seek.reset()
+        self._supervision_reset()
         self._floor_reset()
         self.switch_events.clear()
         self._lead[0] = self._lead[1] = 0.0
         self._gov[0] = self._gov[1] = -1.0
-        self.inertial_fault = False
-        self._inertial_missing = 0
-        self._ax = 0.0
-        self._ay = 0.0
         self.ebd_active = False
         self._ebd_limit = 0.0
         self.degraded = Degraded.NORMAL
@@ -240,56 +226,29 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
 
     # ------------------------------------------------------------------ cycle
     def update(self, wheel_speed_radps: Sequence[float], wheel_valid: Sequence[bool], pedal_pressure_bar: float,
-               accel_x_mps2: float, accel_y_mps2: float, yaw_rate_radps: float, inertial_valid: bool) -> list[float]:
-        """One period; returns the four pressure commands in bar (a list this object owns and reuses)."""
+               accel_x_mps2: float, accel_y_mps2: float, yaw_rate_radps: float, inertial_valid: bool,
+               wheel_received: Sequence[bool] | None = None, inertial_received: bool | None = None, /) -> list[float]:
+        """One period; returns the four pressure commands in bar (a list this object owns and reuses).
+        ``wheel_received[i]`` / ``inertial_received``: the wheel's / the inertial sensor's frame came this period
+        (None: it did, as in an offline run, whose samples always come); a missing frame is judged as a comm
+        fault, not the sensor's (:mod:`ecu.core.input_supervision`)."""
         self.cycle += 1
         pedal = pedal_pressure_bar if pedal_pressure_bar == pedal_pressure_bar and pedal_pressure_bar > 0.0 else 0.0
         braking = pedal > self._idle
         ok = self._wheel_ok
         ref = self.reference
-        fault = self.sensor_fault
-        missing = self._missing
+        lost = self._lost  # a wheel whose sensor or frame is lost
         active = self.abs_active
-        # 1. sensor supervision
-        zero_check = not braking and ref.speed_mps > _ZERO_REF_MPS
-        for i in range(4):
-            w = wheel_speed_radps[i]
-            if wheel_valid[i] and w - w == 0.0 and w >= 0.0:
-                missing[i] = 0
-                if zero_check and w * self._car_r < _ZERO_SPEED_MPS:
-                    self._zero_run[i] += 1
-                    if self._zero_run[i] > self._zero_n:
-                        fault[i] = True
-                elif self._zero_run[i]:
-                    self._zero_run[i] = 0
-                ok[i] = not fault[i]
-            else:
-                missing[i] += 1
-                if missing[i] > self._timeout_n:
-                    fault[i] = True
-                ok[i] = False
-        ax, ay = accel_x_mps2, accel_y_mps2
-        if (inertial_valid and ax - ax == 0.0 and ay - ay == 0.0 and -self._ax_max <= ax <= self._ax_max
-                and yaw_rate_radps - yaw_rate_radps == 0.0):
-            n = self._inertial_missing + 1  # periods since the last sample (10 for a 10 ms frame at 1 kHz)
-            if n <= self._inertial_timeout_n and not self.inertial_fault:
-                # the last sample was held over those periods; the acceleration moved on linearly between the two
-                # samples, so the integral the reference took is off by half the change over the gap (trapezoid)
-                ref.speed_mps += 0.5 * n * self._dt * (ax - self._ax)
-            self._inertial_missing = 0
-            self._ax = ax
-            self._ay = ay
-        else:
-            self._inertial_missing += 1
-            if self._inertial_missing > self._inertial_timeout_n:
-                self.inertial_fault = True
-        inertial_ok = not self.inertial_fault
+        # 1. input supervision
+        self._supervise_wheels(wheel_speed_radps, wheel_valid, wheel_received, braking)
+        inertial_ok = self._supervise_inertial(accel_x_mps2, accel_y_mps2, yaw_rate_radps, inertial_valid,
+                                               inertial_received)
         # 2. degraded mode (0 normal .. 3 no function)
-        f0, f1, f2, f3 = fault
-        lost = f0 + f1 + f2 + f3
-        if lost == 0:
+        f0, f1, f2, f3 = lost
+        n_lost = f0 + f1 + f2 + f3
+        if n_lost == 0:
             deg = 0
-        elif lost == 1:
+        elif n_lost == 1:
             deg = 1
         elif not (f0 and f1) and not (f2 and f3):
             deg = 2
@@ -342,7 +301,8 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
             was = active[i]
             if not ok[i]:
                 core_p[i] = pedal
-                if fault[i] or not regulate:  # a sample missing, the sensor not lost: stays in ABS, holds (below)
+                self.cores[i].sample_gap()  # it does not run now: its next difference spans more than a period
+                if lost[i] or not regulate:  # a sample missing, the wheel not lost: stays in ABS, holds (below)
                     active[i] = False
                 release_run[i] = 0
                 continue
@@ -393,18 +353,18 @@ class PyFourChannelAbs(RearEbd, LowSpeedFloor):
             if hb >= 0.0:
                 hb += self._handback_step
                 handback[i] = hb if hb < pedal and braking else -1.0
-            if not ok[i] and not fault[i] and regulate:
-                # a sample missing, the sensor not yet lost: hold the last command (``out`` still holds it)
+            if not ok[i] and not lost[i] and regulate:
+                # a sample missing, the wheel not yet lost: hold the last command (``out`` still holds it)
                 if out[i] > pedal:
                     out[i] = pedal
                 continue
             p = core_p[i]
             p = p if active[i] and p < pedal else pedal
             out[i] = p if handback[i] < 0.0 or p < handback[i] else handback[i]
-        # reduced strategy: a wheel without a sensor gets a share of the other wheel of its axle
+        # reduced strategy: a lost wheel gets a share of the other wheel of its axle
         if deg == 1:
             for i in range(4):
-                if fault[i]:
+                if lost[i]:
                     out[i] = self._lost_frac * out[i ^ 1]
         # 6.-7. rear axle: select-low in ABS, else EBD
         rear_abs = active[2] or active[3]

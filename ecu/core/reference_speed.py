@@ -131,6 +131,7 @@ class PyReferenceSpeed:
         self._spike_run = [0] * 4
         self._above_run = [0] * 4
         self._prev_v = [0.0] * 4
+        self._skipped = [0] * 4  # periods since _prev / _prev_v were taken, beyond the one that just ended
         self._wheel_accel = [0.0] * 4
         self._tmp = [0.0] * 4
         self.reset()
@@ -159,6 +160,7 @@ class PyReferenceSpeed:
             self._spike_run[i] = 0
             self._above_run[i] = 0
             self._prev_v[i] = 0.0
+            self._skipped[i] = 0
             self._wheel_accel[i] = 0.0
 
     @property
@@ -177,23 +179,29 @@ class PyReferenceSpeed:
         # 1. corrected wheel speeds, spikes rejected
         n_ok = 0
         spike_run, prev, prev_v, wacc = self._spike_run, self._prev, self._prev_v, self._wheel_accel
-        started, step_max, wa_beta = self._started, self._step_max, self._wa_beta
+        started, step_max, wa_beta, skipped = self._started, self._step_max, self._wa_beta, self._skipped
         for i in range(4):
             spike[i] = False
             if not wheel_ok[i]:
                 spike_run[i] = 0
+                skipped[i] += 1
                 continue
             raw = wheel_speed_radps[i] * r
-            if started and abs(raw - prev[i]) > step_max and spike_run[i] < _SPIKE_RESYNC:
+            # the last sample taken is n periods old (a wheel back after missing samples): the step it may have
+            # made and its acceleration span n periods
+            n = skipped[i] + 1
+            if started and abs(raw - prev[i]) > step_max * n and spike_run[i] < _SPIKE_RESYNC:
                 spike_run[i] += 1
                 spike[i] = True
+                skipped[i] = n
                 continue
             spike_run[i] = 0
             prev[i] = raw
             vi = raw * scale[i]
             if started:
-                acc = (vi - prev_v[i]) / dt
+                acc = (vi - prev_v[i]) / (dt * n)
                 wacc[i] += wa_beta * (acc - wacc[i])
+            skipped[i] = 0
             prev_v[i] = vi
             v_wheel[i] = vi
             n_ok += 1

@@ -204,10 +204,11 @@ class DiagNode:
         snap = self.snapshot_values
         pass_clears = dtcmod.PASS_CLEARS
         t_rec, i_rec, c_rec, n_rec, o_rec = self._monitor_records
-        if sup.failsafe:
-            report("sensor_timeout", dtcmod.FAILED, snap)
-        elif sup.started and valid and (t_rec.fdc != -128 or t_rec.status & pass_clears):
-            report("sensor_timeout", dtcmod.PASSED)
+        if states is None:  # the four-channel ECU: its frames' and sensors' own DTCs (above) name what went silent
+            if sup.failsafe:
+                report("sensor_timeout", dtcmod.FAILED, snap)
+            elif sup.started and valid and (t_rec.fdc != -128 or t_rec.status & pass_clears):
+                report("sensor_timeout", dtcmod.PASSED)
         bad = invalid != self._prev_invalid or rc[_OOR] != prev[_OOR] or rc[_NF] != prev[_NF]
         if bad:
             report("sensor_implausible", dtcmod.FAILED, snap)

@@ -9,6 +9,9 @@ the vehicle takes it into force. Each path is configured by one frozen ``PathFau
   ``"normal"`` (N(0, j^2)), ``"exponential"`` (mean j, one-sided: queueing tails), with ``jitter_ms`` = j;
   the per-frame delay is ``max(0, delay_ms + sample)`` (netem's ``delay D J distribution ...`` reading);
 * ``drop_probability`` -- each frame independently lost with this probability (Bernoulli);
+* ``outage_start_s``, ``outage_s`` -- every frame sent in this window is lost (a connector pulled, a gateway
+  restarting), the window's start counted from the vehicle's time 0 (``start_clock``; without it, the path's
+  first frame);
 * ``reorder`` -- False (default, CAN-like FIFO): a frame is never delivered before the frame sent before it, so
   a late frame holds the ones behind it; True: each frame leaves at its own time and may overtake;
 * ``seed`` -- the random stream of this path (``random.Random(seed)``): same seed, same delays and drops.
@@ -68,6 +71,8 @@ class PathFaultConfig:
     jitter_ms: float = param(0.0, ge=0, le=10_000, unit="ms",
                              source="uniform: half-width; normal: standard deviation; exponential: mean")
     drop_probability: float = param(0.0, ge=0, le=1, source="no loss unless configured")
+    outage_start_s: float = param(0.0, ge=0, unit="s", source="vehicle time: since the run's start")
+    outage_s: float = param(0.0, ge=0, le=10_000, unit="s", source="no outage unless configured")
     reorder: bool = param(False, source="CAN: frames of one sender leave in order (FIFO)")
     seed: int = param(0, ge=0, source="fixed: a run is reproducible unless the seed is changed")
 
@@ -80,7 +85,8 @@ class PathFaultConfig:
     @property
     def is_identity(self) -> bool:
         """True when the path changes nothing (no delay, no jitter, no drop)."""
-        return self.delay_ms == 0.0 and (self.jitter == "none" or self.jitter_ms == 0.0) and self.drop_probability == 0.0
+        return (self.delay_ms == 0.0 and (self.jitter == "none" or self.jitter_ms == 0.0)
+                and self.drop_probability == 0.0 and self.outage_s == 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +150,8 @@ class PathFault:
         self._j_ms = config.jitter_ms if config.jitter != "none" else 0.0
         self._kind = config.jitter if self._j_ms > 0 else "none"
         self._p_drop = config.drop_probability
+        self._outage_ns = (round(config.outage_start_s * 1e9), round((config.outage_start_s + config.outage_s) * 1e9))
+        self._t0_ns: int | None = None  # the first push's time: the outage's origin
         self._fifo: deque = deque()
         self._heap: list = []
         self._seq = 0
@@ -185,7 +193,11 @@ class PathFault:
     # ------------------------------------------------------------------ delay line
     def push(self, item: Any, now_ns: int) -> int | None:
         """Send ``item`` at ``now_ns``; returns its delay (ns) or None if the path dropped it."""
-        d = self.draw_delay_ns()
+        d = self.draw_delay_ns()  # drawn in the outage too: the frames after it keep their fates
+        if self._t0_ns is None:
+            self._t0_ns = now_ns  # no start_clock: the first frame is the vehicle's time 0
+        if self._outage_ns[0] <= now_ns - self._t0_ns < self._outage_ns[1]:
+            d = None
         i = self.pushed
         self.pushed = i + 1
         if i < self._capacity:
@@ -203,6 +215,11 @@ class PathFault:
             self._last_release = release
             self._fifo.append((release, item, d))
         return d
+
+    def start_clock(self, origin_ns: int) -> None:
+        """The vehicle's time 0 on the clock ``push`` is given (a real-time run's first period after its pre-roll):
+        the outage window counts from it."""
+        self._t0_ns = origin_ns
 
     def pop_ready(self, now_ns: int) -> Iterator[tuple[Any, int, int]]:
         """Items whose release time is <= ``now_ns``, in delivery order, as (item, release_ns, drawn_delay_ns)."""
@@ -261,6 +278,12 @@ class LinkFaults:
                                                                             capacity=capacity)
         self.command = None if config.command_path.is_identity else PathFault(config.command_path,
                                                                               quantum_ns=quantum_ns, capacity=capacity)
+
+    def start_clock(self, origin_ns: int) -> None:
+        """``PathFault.start_clock`` of both paths."""
+        for path in (self.sensor, self.command):
+            if path is not None:
+                path.start_clock(origin_ns)
 
     def stats(self) -> dict:
         return {"source": self.config.source,

@@ -26,6 +26,7 @@ echo is resolved on arrival at the rig, before the delay, so the latency record 
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import can
 
@@ -38,6 +39,7 @@ from plant_hil.nodes.link_faults import LinkFaultsConfig
 from plant_hil.nodes.vehicle_node import NodeStats, VehicleNode
 from plant_hil.runs.dbc_link4w import inertial_every
 from plant_hil.vehicle.four_wheel import FourWheelVehicle
+from plant_hil.vehicle.scenario import Scenario
 from plant_hil.vehicle.scenario4w import FourWheelScenario
 
 FAILSAFE = int(codec.EcuMode.FAIL_SAFE)
@@ -48,6 +50,7 @@ _from_bytes = int.from_bytes
 class VehicleNode4W(VehicleNode):
     """The four-wheel vehicle on the bus. ``bus`` must deliver BrakePressureCmd frames (filters set by the caller)."""
 
+    COMMAND_FRAME = "BrakePressureCmd"
     COMMAND_TYPE = _Cmd
 
     def __init__(self, scenario: FourWheelScenario, bus: can.BusABC, *, command_timeout_s: float = 0.005,
@@ -57,7 +60,7 @@ class VehicleNode4W(VehicleNode):
         self.scenario = scenario  # type: ignore[assignment]
         self.bus = bus
         self.veh = FourWheelVehicle(scenario)  # type: ignore[assignment]
-        self.receiver = GuardedReceiver(["BrakePressureCmd"])
+        self.receiver = GuardedReceiver([self.COMMAND_FRAME])
         self.period_s = scenario.run.control_period_s
         self.period_ns = round(self.period_s * 1e9)
         self.command_timeout_s = command_timeout_s
@@ -204,3 +207,21 @@ class VehicleNode4W(VehicleNode):
         if veh.k % self._truth_every == 0:
             self._send_truth(fb)
         veh.apply(pressures)
+
+
+def vehicle_node_class(four_wheel: bool) -> type[VehicleNode]:
+    """The vehicle node class of a four-wheel or a quarter-car scenario (its ``COMMAND_FRAME``: the bus filter)."""
+    return VehicleNode4W if four_wheel else VehicleNode
+
+
+def vehicle_node(scenario: Scenario | FourWheelScenario, bus: can.BusABC, *,
+                 sensor_faults: SensorFaults | None = None, **options: Any) -> VehicleNode:
+    """The vehicle node of the scenario's kind on ``bus`` (filtered on its ``COMMAND_FRAME``); ``options`` are
+    the nodes' common keywords (command_timeout_s, lockstep_timeout_s, link_faults, injector). Sensor faults per
+    wheel exist on the four-wheel rig only."""
+    if isinstance(scenario, FourWheelScenario):
+        return VehicleNode4W(scenario, bus, sensor_faults=sensor_faults, **options)
+    if sensor_faults is not None:
+        raise ValueError("sensor faults: only with a four-wheel scenario (the quarter car has one wheel-speed "
+                         "frame and no per-wheel sensors)")
+    return VehicleNode(scenario, bus, **options)

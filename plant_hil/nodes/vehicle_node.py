@@ -88,7 +88,8 @@ class VehicleNode:
     to and from the bus).
     """
 
-    #: the decoded type of the ECU's command frame this vehicle takes
+    #: the ECU's command frame this vehicle takes (its bus filter), and its decoded type
+    COMMAND_FRAME = "BrakeCmd"
     COMMAND_TYPE: type = _BrakeCmd
 
     def __init__(self, scenario: Scenario, bus: can.BusABC, *, command_timeout_s: float = 0.005,
@@ -97,7 +98,7 @@ class VehicleNode:
         self.bus = bus
         self.veh = VehicleSim(scenario)
         # Rejected commands (an injector's copies, replays) move nothing, not even the counter check.
-        self.receiver = GuardedReceiver(["BrakeCmd"])
+        self.receiver = GuardedReceiver([self.COMMAND_FRAME])
         self.period_s = scenario.run.control_period_s
         self.period_ns = round(self.period_s * 1e9)
         self.command_timeout_s = command_timeout_s

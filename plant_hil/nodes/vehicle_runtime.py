@@ -116,6 +116,8 @@ def run_realtime(node: VehicleNode, stop: Callable[[], bool], preroll_s: float =
                 if state["pre"] - k <= REHEARSAL_PERIODS:
                     node.rehearse()
             else:
+                if node.links is not None and k - steps < state["pre"]:
+                    node.links.start_clock(deadline_ns - (k - state["pre"]) * node.period_ns)  # vehicle time 0
                 # After skipped deadlines (a stall), integrate the missed periods too, so simulated time keeps
                 # pace with the wall clock; the ECU sees the gap as lost WheelSpeed frames.
                 n_int = min(steps, max_catch_up)

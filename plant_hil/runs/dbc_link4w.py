@@ -42,9 +42,10 @@ class DbcLink4W:
 
     def to_ecu(self, wheel_speed_radps: Sequence[float], wheel_valid: Sequence[bool], pedal_pressure_bar: float,
                accel_x_mps2: float, accel_y_mps2: float, yaw_rate_radps: float, inertial_valid: bool
-               ) -> tuple[list[float], list[bool], float, float, float, float, bool]:
+               ) -> tuple[list[float], list[bool], float, float, float, float, bool, None, bool]:
         """The ECU's inputs of this period as the frames deliver them (arguments and result in
-        ``FourChannelAbs.update`` order)."""
+        ``FourChannelAbs.update`` order: both wheel-speed frames come every period, the Inertial frame in its
+        periods)."""
         k, ctr = self._k, self._counter
         w, v = wheel_speed_radps, wheel_valid
         f = self._front.decode(self._front.encode((w[0], w[1], pedal_pressure_bar, v[0], v[1], True, ctr)))
@@ -55,7 +56,8 @@ class DbcLink4W:
         ov[0], ov[1], ov[2], ov[3] = f.wheel_valid_fl, f.wheel_valid_fr, r.wheel_valid_rl, r.wheel_valid_rr
         self._pedal = f.master_cyl_pressure_bar
         fresh = False
-        if k % self._every == 0:
+        came = k % self._every == 0
+        if came:
             i = self._inertial.decode(self._inertial.encode((accel_x_mps2, accel_y_mps2, yaw_rate_radps,
                                                              inertial_valid, (k // self._every) & 0x0F)))
             if i.inertial_valid:
@@ -65,7 +67,7 @@ class DbcLink4W:
         self._k = k + 1
         self._counter = (ctr + 1) & 0x0F
         a = self._acc
-        return ow, ov, self._pedal, a[0], a[1], a[2], fresh
+        return ow, ov, self._pedal, a[0], a[1], a[2], fresh, None, came
 
     def to_plant(self, pressure_cmd_bar: Sequence[float], mode: int) -> list[float] | None:
         """The pressures the modulator receives, or None (conventional braking) when the ECU says FailSafe."""

@@ -1,7 +1,8 @@
 """``python -m plant_hil.testing.ecu_build_main BUILD [python -m ecu options]``: the ECU process with another
 application class (``BUILD``: "module:Class" or "path/to/file.py:Class", an ``ecu.app.EcuApplication``
-subclass, or with ``--vehicle four_wheel`` an ``ecu.app4w.FourWheelEcuApplication`` one), so that a changed or deliberately broken build runs as its own process, in real time, exactly as the
-shipped one does (same options, same runtime, same exit codes)."""
+subclass, or with ``--vehicle four_wheel`` an ``ecu.app4w.FourWheelEcuApplication`` one), so that a changed or
+deliberately broken build runs as its own process, in real time, exactly as the shipped one does (same options,
+same runtime, same exit codes)."""
 
 from __future__ import annotations
 
@@ -13,11 +14,12 @@ def main(argv: list[str] | None = None) -> int:
     if not argv:
         print("ecu_build_main: error: expected BUILD then the options of python -m ecu", file=sys.stderr)
         return 2
+    import ecu.__main__ as ecu_main
     from plant_hil.testing.rig_config import RigError, load_ecu_build
 
-    rest = argv[1:]
-    four_wheel = any(a == "--vehicle=four_wheel" or a == "four_wheel" and rest[i - 1:i] == ["--vehicle"]
-                     for i, a in enumerate(rest))
+    # the ECU's own parser reads --vehicle (a bad option is its error, reported by ecu_main.main below)
+    known, _ = ecu_main.build_parser().parse_known_args(argv[1:])
+    four_wheel = known.vehicle == "four_wheel"
     try:
         if four_wheel:
             from ecu.app4w import FourWheelEcuApplication
@@ -28,8 +30,6 @@ def main(argv: list[str] | None = None) -> int:
     except RigError as exc:
         print(f"ecu_build_main: error: {exc}", file=sys.stderr)
         return 2
-    import ecu.__main__ as ecu_main
-
     if four_wheel:
         ecu_main.FourWheelBuild = cls  # the one name the four-channel ECU's process builds its application from
     else:

@@ -103,7 +103,9 @@ class RigNodes(RealTimeSide):
                                f"car ({path.name}) use the vehicle's [faults] or link_faults")
             self.scenario = scenario_from_mapping(data, source=str(path))
         # the frames that tell this rig's story: the ECU's command and the vehicle's ground truth
-        self.command_frame = "BrakePressureCmd" if self.four_wheel else "BrakeCmd"
+        from plant_hil.nodes.vehicle4w_node import vehicle_node_class
+
+        self.command_frame = vehicle_node_class(self.four_wheel).COMMAND_FRAME
         self.truth_frame = "VehicleTruth4W" if self.four_wheel else "VehicleTruth"
         self.vehicle_frames = (("WheelSpeedFront", "WheelSpeedRear", "Inertial") if self.four_wheel
                                else ("WheelSpeed",))
@@ -239,23 +241,16 @@ class RigNodes(RealTimeSide):
     def _start_lockstep(self) -> None:
         bus = self._open()  # every frame (the tap sorts them)
         tap = Tap(self, bus)
-        if self.config.plant == "vehicle" and self.four_wheel:
-            from plant_hil.nodes.vehicle4w_node import VehicleNode4W
+        if self.config.plant == "vehicle":
+            from plant_hil.nodes.vehicle4w_node import vehicle_node
 
             faults = None
-            if self.config.sensor_faults is not None:
+            if self.config.sensor_faults is not None:  # refused on the quarter car when the rig was configured
                 from plant_hil.faults.wheel_sensor import load_sensor_faults
 
                 faults = load_sensor_faults(self.config.sensor_faults, self.period_s)
-            self.node = VehicleNode4W(self.scenario, tap, lockstep_timeout_s=self.config.answer_timeout_s,
-                                      sensor_faults=faults, link_faults=self._link_faults())
-            self._vehicle_tap = tap
-            target = self._vehicle_loop
-        elif self.config.plant == "vehicle":
-            from plant_hil.nodes.vehicle_node import VehicleNode
-
-            self.node = VehicleNode(self.scenario, tap, lockstep_timeout_s=self.config.answer_timeout_s,
-                                    link_faults=self._link_faults())
+            self.node = vehicle_node(self.scenario, tap, sensor_faults=faults,
+                                     lockstep_timeout_s=self.config.answer_timeout_s, link_faults=self._link_faults())
             self._vehicle_tap = tap
             target = self._vehicle_loop
         else:

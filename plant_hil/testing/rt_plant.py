@@ -230,7 +230,9 @@ def main(argv: list[str] | None = None) -> int:
             from ecu.comms import dbc
 
             shutdown_quietly(raw)
-            raw = open_bus(args.bus, can_filters=dbc.can_filters("BrakePressureCmd" if four_wheel else "BrakeCmd"))
+            from plant_hil.nodes.vehicle4w_node import vehicle_node, vehicle_node_class
+
+            raw = open_bus(args.bus, can_filters=dbc.can_filters(vehicle_node_class(four_wheel).COMMAND_FRAME))
             link = None
             if args.link_faults is not None:
                 from plant_hil.nodes.link_faults import load_link_faults
@@ -238,19 +240,12 @@ def main(argv: list[str] | None = None) -> int:
                 link = load_link_faults(args.link_faults)
             plant.bus = raw
             bus = RewritingBus(raw, il, lambda: plant.t_s)
-            if four_wheel:
-                from plant_hil.nodes.vehicle4w_node import VehicleNode4W
+            faults = None
+            if args.sensor_faults is not None:  # the rig refuses them on the quarter car before it starts this
+                from plant_hil.faults.wheel_sensor import load_sensor_faults
 
-                faults = None
-                if args.sensor_faults is not None:
-                    from plant_hil.faults.wheel_sensor import load_sensor_faults
-
-                    faults = load_sensor_faults(args.sensor_faults, period)
-                plant.node = VehicleNode4W(scenario, bus, sensor_faults=faults, link_faults=link)
-            else:
-                from plant_hil.nodes.vehicle_node import VehicleNode
-
-                plant.node = VehicleNode(scenario, bus, link_faults=link)
+                faults = load_sensor_faults(args.sensor_faults, period)
+            plant.node = vehicle_node(scenario, bus, sensor_faults=faults, link_faults=link)
         else:
             from ecu.comms import dbc
 

@@ -90,9 +90,10 @@ static ApiGuard ref_guard = {
  * update reads them where it uses them; none of them changes in between) */
 static int read_period(Abs4 *self, PyObject *const *args, Py_ssize_t nargs, Period *P)
 {
-    if (nargs != 7) {
+    if (nargs < 7 || nargs > 9) {
         PyErr_SetString(PyExc_TypeError, "update(wheel_speed_radps, wheel_valid, pedal_pressure_bar, accel_x_mps2, "
-                        "accel_y_mps2, yaw_rate_radps, inertial_valid) takes 7 arguments");
+                        "accel_y_mps2, yaw_rate_radps, inertial_valid, wheel_received=None, inertial_received=None) "
+                        "takes 7 to 9 arguments");
         return -1;
     }
     if (check_state(self) < 0)
@@ -101,10 +102,19 @@ static int read_period(Abs4 *self, PyObject *const *args, Py_ssize_t nargs, Peri
     for (int i = 0; i < 4; i++)
         if (item_double(P->wheel_speed, i, &P->w_in[i]) < 0 || item_truth(args[1], i, &P->valid[i]) < 0)
             return -1;
+    for (int i = 0; i < 4; i++)  /* None (or left out): every wheel's frame came */
+        if (nargs < 8 || args[7] == Py_None)
+            P->received[i] = 1;
+        else if (item_truth(args[7], i, &P->received[i]) < 0)
+            return -1;
     if (as_double(args[2], &P->pedal_in) < 0 || as_double(args[3], &P->ax) < 0 || as_double(args[4], &P->ay) < 0
             || as_double(args[5], &P->yaw) < 0)
         return -1;
     if ((P->inertial_valid = PyObject_IsTrue(args[6])) < 0)
+        return -1;
+    if (nargs < 9 || args[8] == Py_None)  /* None (or left out): the Inertial frame came */
+        P->inertial_received = 1;
+    else if ((P->inertial_received = PyObject_IsTrue(args[8])) < 0)
         return -1;
     if (load_period(self, P) < 0)
         return -1;
@@ -122,8 +132,8 @@ static int read_period(Abs4 *self, PyObject *const *args, Py_ssize_t nargs, Peri
 
 /* ------------------------------------------------------------------ the phases, in update()'s order */
 
-/* update(), "1. sensor supervision", the wheels: the reference's speed (read once: the inertial correction below
- * adds to this value), then each wheel's missing and zero runs */
+/* InputSupervision._supervise_wheels: the reference's speed (read once: the inertial correction below adds to this
+ * value), then each wheel's frame timeout, missing and zero runs */
 static int wheel_supervision(Abs4 *self, Period *P)
 {
     PyObject *ref = self->reference;
@@ -138,30 +148,51 @@ static int wheel_supervision(Abs4 *self, Period *P)
     const int zero_check = !P->braking && P->ref_speed > ZERO_REF_MPS;
     for (int i = 0; i < 4; i++) {
         double w = P->w_in[i];
-        if (P->valid[i] && w - w == 0.0 && w >= 0.0) {
-            P->missing[i] = 0;
-            if (zero_check && w * self->car_r < ZERO_SPEED_MPS) {
-                P->zero[i] += 1;
-                if (P->zero[i] > self->zero_n)
+        if (P->received[i]) {
+            P->frame_missing[i] = 0;
+            P->comm[i] = 0;
+            if (P->valid[i] && w - w == 0.0 && w >= 0.0) {
+                P->missing[i] = 0;
+                if (zero_check && w * self->car_r < ZERO_SPEED_MPS) {
+                    P->zero[i] += 1;
+                    if (P->zero[i] > self->zero_n)
+                        P->fault[i] = 1;
+                } else if (P->zero[i]) {
+                    P->zero[i] = 0;
+                }
+                P->ok[i] = !P->fault[i];
+            } else {
+                P->missing[i] += 1;
+                if (P->missing[i] > self->timeout_n)
                     P->fault[i] = 1;
-            } else if (P->zero[i]) {
-                P->zero[i] = 0;
+                P->ok[i] = 0;
             }
-            P->ok[i] = !P->fault[i];
         } else {
-            P->missing[i] += 1;
-            if (P->missing[i] > self->timeout_n)
-                P->fault[i] = 1;
+            P->frame_missing[i] += 1;
+            if (P->frame_missing[i] > self->frame_timeout_n)
+                P->comm[i] = 1;
             P->ok[i] = 0;
         }
+        P->lost[i] = P->fault[i] || P->comm[i];
     }
     return 0;
 }
 
-/* update(), "1. sensor supervision", the inertial sensor: its hold and the reference's trapezoid correction */
+/* InputSupervision._supervise_inertial: its hold and the reference's trapezoid correction */
 static int inertial_supervision(Abs4 *self, Period *P)
 {
     const double ax = P->ax, ay = P->ay, yaw = P->yaw;
+    const int came = P->inertial_received;
+    if (came) {
+        self->inertial_frame_missing = 0;
+        self->inertial_comm_lost = 0;
+    } else {
+        self->inertial_frame_missing += 1;
+        if (self->inertial_frame_missing > self->inertial_timeout_n) {
+            self->inertial_comm_lost = 1;
+            self->inertial_bad = 0;
+        }
+    }
     if (P->inertial_valid && ax - ax == 0.0 && ay - ay == 0.0 && -self->ax_max <= ax && ax <= self->ax_max
             && yaw - yaw == 0.0) {
         int n = self->inertial_missing + 1;
@@ -180,21 +211,25 @@ static int inertial_supervision(Abs4 *self, Period *P)
             }
         }
         self->inertial_missing = 0;
+        self->inertial_bad = 0;
         self->ax = ax;
         self->ay = ay;
     } else {
         self->inertial_missing += 1;
-        if (self->inertial_missing > self->inertial_timeout_n)
-            self->inertial_fault = 1;
+        if (self->inertial_bad || came) {
+            self->inertial_bad += 1;
+            if (came && self->inertial_bad > self->inertial_timeout_n)  /* a frame, not silence, says so */
+                self->inertial_fault = 1;
+        }
     }
-    P->inertial_ok = !self->inertial_fault;
+    P->inertial_ok = !self->inertial_fault && self->inertial_missing <= self->inertial_timeout_n;
     return 0;
 }
 
-/* update(), "2. degraded mode (0 normal .. 3 no function)" */
+/* update(), "2. degraded mode (0 normal .. 3 no function)": a wheel whose sensor or frame is lost */
 static void degraded_mode(Abs4 *self, Period *P)
 {
-    const int f0 = P->fault[0], f1 = P->fault[1], f2 = P->fault[2], f3 = P->fault[3];
+    const int f0 = P->lost[0], f1 = P->lost[1], f2 = P->lost[2], f3 = P->lost[3];
     const int lost = f0 + f1 + f2 + f3;
     int deg;
     if (lost == 0)
@@ -219,6 +254,8 @@ static int reference_speed(Abs4 *self, Period *P)
     for (Py_ssize_t i = 0; i < 4; i++) {
         put_bool(L[L_OK], i, P->ok[i]);
         put_bool(L[L_FAULT], i, P->fault[i]);
+        put_bool(L[L_COMM], i, P->comm[i]);
+        put_bool(L[L_LOST], i, P->lost[i]);
     }
     const int abs_any = P->active[0] || P->active[1] || P->active[2] || P->active[3];
     if (P->fast_ref) {
@@ -487,9 +524,13 @@ static int per_wheel(Abs4 *self, Period *P)
         int was = P->active[i];
         if (!P->ok[i]) {
             P->core_p[i] = pedal;
-            /* a sample missing, the sensor not yet lost: the channel stays in ABS and holds its command; the
+            /* a sample missing, the wheel not yet lost: the channel stays in ABS and holds its command; the
              * low-speed floor then judges it on the reference's last wheel acceleration, as the Python does */
-            if (P->fault[i] || !P->regulate)
+            PyObject *r1 = call0(PyList_GET_ITEM(self->cores, i), s_sample_gap);
+            if (r1 == NULL)
+                return -1;
+            Py_DECREF(r1);
+            if (P->lost[i] || !P->regulate)
                 P->active[i] = 0;
             P->release[i] = 0;
             if (as_double(PyList_GET_ITEM(P->w_acc, i), &P->wacc[i]) < 0)
@@ -578,7 +619,7 @@ static void wheel_commands(Abs4 *self, Period *P)
             hb += self->handback_step;
             P->handback[i] = (hb < pedal && P->braking) ? hb : -1.0;
         }
-        if (!P->ok[i] && !P->fault[i] && P->regulate) {
+        if (!P->ok[i] && !P->lost[i] && P->regulate) {
             if (P->out[i] > pedal)
                 P->out[i] = pedal;
             continue;
@@ -589,7 +630,7 @@ static void wheel_commands(Abs4 *self, Period *P)
     }
     if (P->deg == 1)
         for (int i = 0; i < 4; i++)
-            if (P->fault[i])
+            if (P->lost[i])
                 P->out[i] = self->lost_frac * P->out[i ^ 1];
 }
 
@@ -845,8 +886,9 @@ done:
 static PyMethodDef abs_methods[] = {
     {"update", (PyCFunction)(void (*)(void))abs_update, METH_FASTCALL,
      PyDoc_STR("update(wheel_speed_radps, wheel_valid, pedal_pressure_bar, accel_x_mps2, accel_y_mps2, "
-               "yaw_rate_radps, inertial_valid): one period; returns the four pressure commands in bar (see "
-               "PyFourChannelAbs.update, to which it is bit-identical).")},
+               "yaw_rate_radps, inertial_valid, wheel_received=None, inertial_received=None, /): one period; "
+               "returns the four pressure commands in bar (see PyFourChannelAbs.update, to which it is "
+               "bit-identical).")},
     {NULL}
 };
 

@@ -4,5 +4,6 @@ from collections.abc import Sequence
 
 class FourChannelCore:
     def update(self, wheel_speed_radps: Sequence[float], wheel_valid: Sequence[bool], pedal_pressure_bar: float,
-               accel_x_mps2: float, accel_y_mps2: float, yaw_rate_radps: float,
-               inertial_valid: bool) -> list[float]: ...
+               accel_x_mps2: float, accel_y_mps2: float, yaw_rate_radps: float, inertial_valid: bool,
+               wheel_received: Sequence[bool] | None = None,
+               inertial_received: bool | None = None, /) -> list[float]: ...

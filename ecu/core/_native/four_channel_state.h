@@ -18,17 +18,18 @@
 
 /* the per-wheel lists, in this order */
 enum { L_OUT, L_SLIP, L_MU, L_MODEL, L_ACTIVE, L_FAULT, L_SWITCHES, L_LOAD, L_OK, L_MISSING, L_ZERO, L_RELEASE,
-       L_CORE_P, L_HELD, L_HANDBACK, L_FLOOR_MEAN, L_FLOOR_N, L_FLOOR_OFF, N_LISTS };
+       L_CORE_P, L_HELD, L_HANDBACK, L_FLOOR_MEAN, L_FLOOR_N, L_FLOOR_OFF, L_COMM, L_LOST, L_FRAME_MISSING, N_LISTS };
 
 typedef struct {
     PyObject_HEAD
     double dt, car_r, decel_max, fz_shift, fz_nom, core_r, ax_max, abs_min_v, yaw_min_v, idle, lost_frac;
     double anchor_frac, anchor_inertia, yaw_step, lead_max, ebd_dump, ebd_rise, handback_step, held_margin;
     double split_slip, split_ratio, split_low, gov_down, gov_up, ebd_limit, ax, ay, ebd_on, ebd_diff_dump;
-    int release_n, timeout_n, inertial_timeout_n, zero_n, front, inertial_missing, cycle, prev_anchor, recover;
+    int release_n, timeout_n, frame_timeout_n, inertial_timeout_n, zero_n, front, inertial_missing,
+        inertial_frame_missing, inertial_bad, cycle, prev_anchor, recover;
     double recover_lead, recover_slip, recover_cap, floor_v, floor_frac, floor_k, floor_slip;
     int floor_n_min;
-    char split_on, inertial_fault, ebd_active, abs_warning_lamp, ebd_warning_lamp;
+    char split_on, inertial_fault, inertial_comm_lost, ebd_active, abs_warning_lamp, ebd_warning_lamp;
     PyObject *degraded, *mode, *cores, *reference, *seek, *gain, *fz_static, *thresholds, *switch_events;
     PyObject *lead, *gov, *degraded_members, *modes;
     PyObject *lists[N_LISTS];
@@ -49,13 +50,16 @@ static PyMemberDef abs_members[] = {
     D("_held_margin", held_margin), D("_split_slip", split_slip), D("_split_ratio", split_ratio),
     D("_split_low", split_low), D("_gov_down", gov_down), D("_gov_up", gov_up), D("_ebd_limit", ebd_limit),
     D("_ax", ax), D("_ay", ay), D("_ebd_on", ebd_on), D("_ebd_diff_dump", ebd_diff_dump),
-    I("_release_n", release_n), I("_timeout_n", timeout_n), I("_inertial_timeout_n", inertial_timeout_n),
-    I("_zero_n", zero_n), I("_front", front), I("_inertial_missing", inertial_missing), I("cycle", cycle),
+    I("_release_n", release_n), I("_timeout_n", timeout_n), I("_frame_timeout_n", frame_timeout_n),
+    I("_inertial_timeout_n", inertial_timeout_n),
+    I("_zero_n", zero_n), I("_front", front), I("_inertial_missing", inertial_missing),
+    I("_inertial_frame_missing", inertial_frame_missing), I("_inertial_bad", inertial_bad), I("cycle", cycle),
     I("_prev_anchor", prev_anchor), I("_recover", recover), D("_recover_lead", recover_lead),
     D("_recover_slip", recover_slip), D("_recover_cap", recover_cap), D("_floor_v", floor_v),
     D("_floor_frac", floor_frac), D("_floor_k", floor_k), D("_floor_slip", floor_slip),
     I("_floor_n_min", floor_n_min),
-    B("_split_on", split_on), B("inertial_fault", inertial_fault), B("ebd_active", ebd_active),
+    B("_split_on", split_on), B("inertial_fault", inertial_fault), B("inertial_comm_lost", inertial_comm_lost),
+    B("ebd_active", ebd_active),
     B("abs_warning_lamp", abs_warning_lamp), B("ebd_warning_lamp", ebd_warning_lamp),
     O("degraded", degraded), O("mode", mode), O("cores", cores), O("reference", reference), O("seek", seek),
     O("_gain", gain), O("_fz_static", fz_static), O("_thresholds", thresholds), O("switch_events", switch_events),
@@ -65,6 +69,7 @@ static PyMemberDef abs_members[] = {
     LI(L_OK, "_wheel_ok"), LI(L_MISSING, "_missing"), LI(L_ZERO, "_zero_run"), LI(L_RELEASE, "_release_run"),
     LI(L_CORE_P, "_core_p"), LI(L_HELD, "_held"), LI(L_HANDBACK, "_handback"),
     LI(L_FLOOR_MEAN, "_floor_mean"), LI(L_FLOOR_N, "_floor_n"), LI(L_FLOOR_OFF, "_floor_off"),
+    LI(L_COMM, "comm_lost"), LI(L_LOST, "_lost"), LI(L_FRAME_MISSING, "_frame_missing"),
     {NULL}
 };
 
@@ -111,12 +116,12 @@ static void abs_dealloc(Abs4 *self)
 typedef struct {
     /* the lists' items */
     double out[4], slip[4], load[4], core_p[4], held[4], handback[4], lead[2], gov[2], mu[4], floor_mean[4];
-    long missing[4], zero[4], release[4], switches[4], floor_n[4];
-    int active[4], fault[4], ok[4], floor_off[4];
+    long missing[4], zero[4], release[4], switches[4], floor_n[4], frame_missing[4];
+    int active[4], fault[4], ok[4], floor_off[4], comm[4], lost[4];
     /* the arguments (wheel_speed as given: the Python reference speed is called on it) and the tuples */
     PyObject *wheel_speed;
     double w_in[4], pedal_in, ax, ay, yaw;
-    int valid[4], inertial_valid;
+    int valid[4], received[4], inertial_valid, inertial_received;
     double gain[4], fz_static[2], th[5];
     /* found by the phases, in their order */
     double pedal, ref_speed, v_ref, a, shift;
@@ -146,6 +151,7 @@ static int load_period(Abs4 *self, Period *P)
         P->release[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_RELEASE], i));
         P->switches[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_SWITCHES], i));
         P->floor_n[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_FLOOR_N], i));
+        P->frame_missing[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_FRAME_MISSING], i));
         if (PyErr_Occurred())
             return -1;
         if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_ACTIVE], i))) < 0)
@@ -160,6 +166,12 @@ static int load_period(Abs4 *self, Period *P)
         if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_FLOOR_OFF], i))) < 0)
             return -1;
         P->floor_off[i] = t;
+        if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_COMM], i))) < 0)
+            return -1;
+        P->comm[i] = t;
+        if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_LOST], i))) < 0)
+            return -1;
+        P->lost[i] = t;
     }
     for (Py_ssize_t i = 0; i < 2; i++)
         if (as_double(PyList_GET_ITEM(self->lead, i), &P->lead[i]) < 0
@@ -177,12 +189,15 @@ static int store_period(Abs4 *self, Period *P)
         put_bool(L[L_ACTIVE], i, P->active[i]);
         put_bool(L[L_FAULT], i, P->fault[i]);
         put_bool(L[L_FLOOR_OFF], i, P->floor_off[i]);
+        put_bool(L[L_COMM], i, P->comm[i]);
+        put_bool(L[L_LOST], i, P->lost[i]);
         if (put_double(L[L_OUT], i, P->out[i]) < 0 || put_double(L[L_LOAD], i, P->load[i]) < 0
                 || put_double(L[L_CORE_P], i, P->core_p[i]) < 0 || put_double(L[L_HELD], i, P->held[i]) < 0
                 || put_double(L[L_HANDBACK], i, P->handback[i]) < 0 || put_long(L[L_MISSING], i, P->missing[i]) < 0
                 || put_long(L[L_ZERO], i, P->zero[i]) < 0 || put_long(L[L_RELEASE], i, P->release[i]) < 0
                 || put_long(L[L_SWITCHES], i, P->switches[i]) < 0
-                || put_double(L[L_FLOOR_MEAN], i, P->floor_mean[i]) < 0 || put_long(L[L_FLOOR_N], i, P->floor_n[i]) < 0)
+                || put_double(L[L_FLOOR_MEAN], i, P->floor_mean[i]) < 0 || put_long(L[L_FLOOR_N], i, P->floor_n[i]) < 0
+                || put_long(L[L_FRAME_MISSING], i, P->frame_missing[i]) < 0)
             return -1;
     }
     for (Py_ssize_t i = 0; i < 2; i++)

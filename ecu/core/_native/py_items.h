@@ -26,12 +26,19 @@ PY_ITEMS_FN int as_double(PyObject *o, double *out)
     return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
 }
 
+/* an index past a list's or tuple's end: IndexError, as the Python item access raises */
+PY_ITEMS_FN int item_out_of_range(void)
+{
+    PyErr_SetString(PyExc_IndexError, "index out of range");
+    return -1;
+}
+
 PY_ITEMS_FN int item_double(PyObject *seq, Py_ssize_t i, double *out)  /* list, tuple or any sequence */
 {
     if (PyList_CheckExact(seq))
-        return as_double(PyList_GET_ITEM(seq, i), out);
+        return i < PyList_GET_SIZE(seq) ? as_double(PyList_GET_ITEM(seq, i), out) : item_out_of_range();
     if (PyTuple_CheckExact(seq))
-        return as_double(PyTuple_GET_ITEM(seq, i), out);
+        return i < PyTuple_GET_SIZE(seq) ? as_double(PyTuple_GET_ITEM(seq, i), out) : item_out_of_range();
     PyObject *o = PySequence_GetItem(seq, i);
     if (o == NULL)
         return -1;
@@ -43,11 +50,15 @@ PY_ITEMS_FN int item_double(PyObject *seq, Py_ssize_t i, double *out)  /* list, 
 PY_ITEMS_FN int item_truth(PyObject *seq, Py_ssize_t i, int *out)
 {
     PyObject *o;
-    if (PyList_CheckExact(seq))
+    if (PyList_CheckExact(seq)) {
+        if (i >= PyList_GET_SIZE(seq))
+            return item_out_of_range();
         o = PyList_GET_ITEM(seq, i);
-    else if (PyTuple_CheckExact(seq))
+    } else if (PyTuple_CheckExact(seq)) {
+        if (i >= PyTuple_GET_SIZE(seq))
+            return item_out_of_range();
         o = PyTuple_GET_ITEM(seq, i);
-    else {
+    } else {
         o = PySequence_GetItem(seq, i);
         if (o == NULL)
             return -1;

@@ -50,7 +50,7 @@ typedef struct {
     int impl_n, anchor_min_n, anchor_max_n;
     /* the per-wheel lists */
     PyObject *wheel_speed_mps, *radius_scale, *spike, *prev, *spike_run, *above_run, *prev_v, *wheel_accel, *tmp;
-    PyObject *gap_ring, *close_ring;
+    PyObject *gap_ring, *close_ring, *skipped;
 } Ref;
 
 #define D(name, field) {name, T_DOUBLE, offsetof(Ref, field), 0, NULL}
@@ -73,28 +73,29 @@ static PyMemberDef ref_members[] = {
     I("_impl_n", impl_n), I("_anchor_min_n", anchor_min_n), I("_anchor_max_n", anchor_max_n),
     O("wheel_speed_mps", wheel_speed_mps), O("radius_scale", radius_scale), O("spike", spike), O("_prev", prev),
     O("_spike_run", spike_run), O("_above_run", above_run), O("_prev_v", prev_v), O("_wheel_accel", wheel_accel),
-    O("_tmp", tmp), O("_gap_ring", gap_ring), O("_close_ring", close_ring),
+    O("_tmp", tmp), O("_gap_ring", gap_ring), O("_close_ring", close_ring), O("_skipped", skipped),
     {NULL}
 };
 
+#define N_REF_LISTS 12
 static PyObject **ref_lists(Ref *self, int i)
 {
     PyObject **all[] = {&self->wheel_speed_mps, &self->radius_scale, &self->spike, &self->prev, &self->spike_run,
                         &self->above_run, &self->prev_v, &self->wheel_accel, &self->tmp, &self->gap_ring,
-                        &self->close_ring};
-    return i < 11 ? all[i] : NULL;
+                        &self->close_ring, &self->skipped};
+    return i < N_REF_LISTS ? all[i] : NULL;
 }
 
 static int ref_traverse(Ref *self, visitproc visit, void *arg)
 {
-    for (int i = 0; i < 11; i++)
+    for (int i = 0; i < N_REF_LISTS; i++)
         Py_VISIT(*ref_lists(self, i));
     return 0;
 }
 
 static int ref_clear(Ref *self)
 {
-    for (int i = 0; i < 11; i++)
+    for (int i = 0; i < N_REF_LISTS; i++)
         Py_CLEAR(*ref_lists(self, i));
     return 0;
 }
@@ -182,7 +183,7 @@ static double median(double *t, int n)
 typedef struct {
     double w[4], vw[4], scale[4], prev[4], prev_v[4], wacc[4];
     double vw0[4], scale0[4], prev0[4], prev_v0[4], wacc0[4];
-    long spike_run[4], above[4], spike_run0[4], above0[4];
+    long spike_run[4], above[4], spike_run0[4], above0[4], skipped[4], skipped0[4];
     int ok[4], spike[4];
 } Period;
 
@@ -308,7 +309,8 @@ static int store(Ref *self, Period *P)
                 || put_double_was(self->prev_v, i, P->prev_v[i], P->prev_v0[i]) < 0
                 || put_double_was(self->wheel_accel, i, P->wacc[i], P->wacc0[i]) < 0
                 || put_long_was(self->spike_run, i, P->spike_run[i], P->spike_run0[i]) < 0
-                || put_long_was(self->above_run, i, P->above[i], P->above0[i]) < 0)
+                || put_long_was(self->above_run, i, P->above[i], P->above0[i]) < 0
+                || put_long_was(self->skipped, i, P->skipped[i], P->skipped0[i]) < 0)
             return -1;
     }
     return 0;
@@ -321,7 +323,7 @@ static int check_lists(Ref *self)
     if (!is_list(self->wheel_speed_mps, 4) || !is_list(self->radius_scale, 4) || !is_list(self->spike, 4)
             || !is_list(self->prev, 4) || !is_list(self->spike_run, 4) || !is_list(self->above_run, 4)
             || !is_list(self->prev_v, 4) || !is_list(self->wheel_accel, 4) || !is_list(self->gap_ring, 2)
-            || !is_list(self->close_ring, PyList_GET_SIZE(self->gap_ring))) {
+            || !is_list(self->close_ring, PyList_GET_SIZE(self->gap_ring)) || !is_list(self->skipped, 4)) {
         PyErr_SetString(PyExc_RuntimeError, "ReferenceSpeed: its per-wheel lists are not as built");
         return -1;
     }
@@ -337,7 +339,7 @@ static int ref_step(Ref *self, Period *P_in, double ax, double ay, int inertial_
     if (load_doubles(self->wheel_speed_mps, P.vw, 4) < 0 || load_doubles(self->radius_scale, P.scale, 4) < 0
             || load_doubles(self->prev, P.prev, 4) < 0 || load_doubles(self->prev_v, P.prev_v, 4) < 0
             || load_doubles(self->wheel_accel, P.wacc, 4) < 0 || load_ints(self->spike_run, P.spike_run) < 0
-            || load_ints(self->above_run, P.above) < 0)
+            || load_ints(self->above_run, P.above) < 0 || load_ints(self->skipped, P.skipped) < 0)
         return -1;
     memcpy(P.vw0, P.vw, sizeof P.vw);
     memcpy(P.scale0, P.scale, sizeof P.scale);
@@ -346,6 +348,7 @@ static int ref_step(Ref *self, Period *P_in, double ax, double ay, int inertial_
     memcpy(P.wacc0, P.wacc, sizeof P.wacc);
     memcpy(P.spike_run0, P.spike_run, sizeof P.spike_run);
     memcpy(P.above0, P.above, sizeof P.above);
+    memcpy(P.skipped0, P.skipped, sizeof P.skipped);
 
     const double dt = self->dt, r = self->r;
     /* 1. corrected wheel speeds, spikes rejected */
@@ -355,21 +358,25 @@ static int ref_step(Ref *self, Period *P_in, double ax, double ay, int inertial_
         P.spike[i] = 0;
         if (!P.ok[i]) {
             P.spike_run[i] = 0;
+            P.skipped[i] += 1;
             continue;
         }
         double raw = P.w[i] * r;
-        if (started && fabs(raw - P.prev[i]) > self->step_max && P.spike_run[i] < SPIKE_RESYNC) {
+        const long n = P.skipped[i] + 1;  /* the last sample taken is n periods old */
+        if (started && fabs(raw - P.prev[i]) > self->step_max * (double)n && P.spike_run[i] < SPIKE_RESYNC) {
             P.spike_run[i] += 1;
             P.spike[i] = 1;
+            P.skipped[i] = n;
             continue;
         }
         P.spike_run[i] = 0;
         P.prev[i] = raw;
         double vi = raw * P.scale[i];
         if (started) {
-            double acc = (vi - P.prev_v[i]) / dt;
+            double acc = (vi - P.prev_v[i]) / (dt * (double)n);
             P.wacc[i] += self->wa_beta * (acc - P.wacc[i]);
         }
+        P.skipped[i] = 0;
         P.prev_v[i] = vi;
         P.vw[i] = vi;
         n_ok += 1;
