@@ -307,6 +307,13 @@ class FourChannelConfig:
                "neighbour's peak-slip pressure keeps it off the unstable side of the tyre curve")
     sensor_zero_s: float = param(0.5, gt=0, unit="s",
                                  source="a wheel reading ~0 while the reference is above 5 m/s unbraked this long")
+    sensor_zero_released_s: float = param(
+        0.15, gt=0, unit="s",
+        source="a wheel reading ~0 while the reference is above 5 m/s and its channel commands <= 1 bar during "
+               "braking this long: a wheel released from lock reads above 0.5 m/s within ~0.1 s (the modulator "
+               "dumps 150 bar in ~40 ms at 4000 bar/s, plus up to 40 ms lag; then mu Fz r / J ~ 90 rad/s^2 on "
+               "ice, ~20 ms to 0.5 m/s), so 0.15 s is past every real lock and before the missing wheel's "
+               "release costs the stop much")
     inertial_timeout_cycles: int = param(50, ge=1, le=10000,
                                          source="5 lost 10 ms inertial frames")
     inertial_accel_max_mps2: float = param(15.0, gt=0, unit="m/s^2",

@@ -9,6 +9,7 @@ import pytest
 from test_bus4w import lockstep_run, short_paper_4w
 
 from ecu.comms import codec, dbc
+from ecu.config4w import FourChannelConfig
 from ecu.typed_config import ConfigError
 from plant_hil.faults.wheel_sensor import load_sensor_faults
 from plant_hil.runs.dbc_link4w import DbcLink4W
@@ -71,3 +72,29 @@ def test_bad_sensor_fault_files_name_the_file_and_field(tmp_path, text, field):
     path.write_text(text)
     with pytest.raises(ConfigError, match=rf"bad.toml.*{field}"):
         load_sensor_faults(path, 1e-3)
+
+
+def test_a_sensor_reading_zero_during_the_stop_is_latched_on_the_bus(tmp_path):
+    """A wheel-speed sensor that reads 0 rad/s flagged valid (a lost tone-wheel signal) while the car brakes: its
+    first frames are refused as implausible steps, then its channel lets the wheel go, and
+    ``sensor_zero_released_s`` later the sensor is lost: DTC, lamp, reduced ABS on the bus."""
+    path = tmp_path / "zero.toml"
+    path.write_text('[[sensor]]\nsensor = "fl"\nkind = "zero"\nstart_s = 1.3\n')
+    sc = short_paper_4w(2.5)
+    dt = sc.run.control_period_s
+    app, node, bus = lockstep_run(sc, faults=load_sensor_faults(path, dt))
+    assert app.abs4.sensor_fault == [True, False, False, False] and not any(app.abs4.comm_lost)
+    assert ("wheel_sensor_fl", True) in app.dtc_states() and ("wheel_sensor_fr", False) in app.dtc_states()
+    tr = app.trace.columns()
+    latched = tr["sensor_fault_fl"] > 0.5
+    assert latched[-1] and not tr["sensor_fault_fr"].any()
+    # from the fault's start (vehicle time, as the ECU's trace): the refused frames and the channel's release take a
+    # few periods, then the released-zero time
+    t_latch = tr["ecu_time_s"][np.argmax(latched)] - 1.3
+    hold = FourChannelConfig().sensor_zero_released_s
+    assert hold < t_latch <= hold + 0.03, t_latch
+    sid = dbc.frame_id("AbsVehicleState")
+    last = [codec.decode(can.Message(arbitration_id=f, data=d, is_extended_id=False))
+            for f, d in bus.sent_by_ecu if f == sid][-1]
+    assert last.sensor_fault == codec.WheelFlag.FL
+    assert last.abs_warning_lamp and last.degraded_mode == codec.DegradedMode.REDUCED_ABS

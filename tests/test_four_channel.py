@@ -284,6 +284,45 @@ def test_a_sensor_reading_zero_while_rolling_is_a_fault():
     assert abs4.sensor_fault == [False, False, False, True]
 
 
+def test_a_sensor_reading_zero_while_braked_and_released_is_a_fault_a_wheel_under_pressure_is_not():
+    """While braking, a wheel that reads ~0 is a sensor fault only once its channel has let it go (commanding at most
+    1 bar) for ``sensor_zero_released_s``: a locked wheel spins up within ~0.1 s of its release, a dead sensor does
+    not. Before the channel releases it, the same reading is a lock the ABS is still answering."""
+    cfg = FourChannelConfig()
+    abs4 = make()
+    f = Feed(abs4, decel=6.0)
+    f.roll()
+
+    def dead(w):
+        w[0] = 0.0
+
+    outs, faulted_at = [], None
+    for n in range(int(cfg.sensor_zero_s / DT)):
+        outs.append(f.step(slip=lambda k, i: 0.05, pedal=120.0, wheel_override=dead))
+        if abs4.sensor_fault[0] and faulted_at is None:
+            faulted_at = n
+    released = next(n for n, o in enumerate(outs) if o[0] <= 1.0)
+    assert outs[0][0] > 1.0  # the first period the wheel was still braked: its zero reading is a lock to answer
+    assert faulted_at == released + int(round(cfg.sensor_zero_released_s / DT)) + 1, (released, faulted_at)
+    assert abs4.sensor_fault == [True, False, False, False] and abs4.abs_warning_lamp
+    # A wheel that really locks while its channel still commands pressure is never judged, however long: with FL
+    # and RL lost the ABS is off (EBD only) and FR gets the driver's pressure; FR locked reads 0 throughout.
+    abs4 = make()
+    g = Feed(abs4, decel=6.0)
+    g.roll()
+    lost = [False, True, False, True]
+    for _ in range(cfg.sensor_timeout_cycles + 1):
+        g.step(pedal=120.0, valid=lost)
+    assert abs4.sensor_fault == [True, False, True, False] and abs4.degraded == Degraded.EBD_ONLY
+
+    def locked(w):
+        w[1] = 0.0
+
+    for _ in range(3 * int(cfg.sensor_zero_s / DT)):
+        out = g.step(pedal=120.0, valid=lost, wheel_override=locked)
+    assert out[1] > 1.0 and abs4.sensor_fault == [True, False, True, False]
+
+
 def test_inertial_sensor_lost_reference_from_the_wheels():
     cfg = FourChannelConfig()
     abs4 = make()

@@ -89,12 +89,14 @@ def test_the_compiled_update_is_bit_identical(steps, strategy, seek):
 
 
 def _failing(schedule):
-    """A sensor-fault hook: from period k on, wheel i (or 'inertial') reads invalid."""
+    """A sensor-fault hook: from period k on, wheel i (or 'inertial') reads invalid; ("zero", i): reads 0, valid."""
     def fault(k, wheel_speed, wheel_valid, inertial_valid):
         for start, what in schedule:
             if k >= start:
                 if what == "inertial":
                     inertial_valid[0] = False
+                elif isinstance(what, tuple):
+                    wheel_speed[what[1]] = 0.0
                 else:
                     wheel_valid[what] = False
     return fault
@@ -105,6 +107,7 @@ _RUNS = [("paper_4w", {}, None), ("split_distance_4w", {}, None), ("r13h_split_m
          ("r13h_split_mu", {"front_strategy": "individual"}, None), ("wet_ice_4w", {}, None),
          ("paper_4w", {}, [(1200, 2)]), ("paper_4w", {}, [(1200, 2), (1600, 0)]),
          ("paper_4w", {}, [(1200, 0), (1300, 1)]), ("ice_4w", {}, [(1100, "inertial")]),
+         ("paper_4w", {}, [(1300, ("zero", 0))]),  # a dead sensor while braking: released, then latched
          ("ice_4w", {"reference": {"anchor_drift_frac": 0.0005}}, None)]  # re-anchors and their recovery
 
 

@@ -5,8 +5,11 @@ Two faults of a wheel's input differ in what they mean and how long they last:
 
 * **Sensor lost** (``sensor_fault[i]``, latched until ``reset``, a DTC per sensor): the wheel's frame came but its
   sample was not usable (its WheelValid bit 0, non-finite or negative) for more than ``sensor_timeout_cycles``
-  frames in a row, or the sensor reads ~0 for ``sensor_zero_s`` while the car rolls unbraked above 5 m/s.  The
-  sensor itself says it is broken, or its tone wheel is: it does not heal within a drive.
+  frames in a row, or the sensor reads ~0 while the reference is above 5 m/s and the wheel is not braked: for
+  ``sensor_zero_s`` without the pedal, for ``sensor_zero_released_s`` while braking with the wheel's channel
+  commanding at most 1 bar (a channel lets a wheel reading ~0 go, and a wheel that really locked spins up within
+  ~0.1 s of its release).  The sensor itself says it is broken, or its tone wheel is: it does not heal within a
+  drive.
 * **Frame lost** (``comm_lost[i]``, not latched, a DTC per axle frame in the ECU): no frame of the wheel's axle for
   more than ``frame_timeout_cycles`` periods (lost or rejected frames, a stalled sender; a message timeout).  It ends
   with the first frame that comes again: a bus or a sender that recovers gives the ABS back.
@@ -35,6 +38,9 @@ from ecu.core.reference_speed import ReferenceSpeed
 
 _ZERO_SPEED_MPS = 0.5  # a wheel below this reads "zero"
 _ZERO_REF_MPS = 5.0  # ... while the reference is above this, unbraked
+# ... or braked, its channel's last command at most this: a wheel released from lock spins up within ~0.1 s (the
+# modulator dumps 150 bar in ~40 ms plus its lag, then mu Fz r / J ~ 90 rad/s^2 on ice gives 0.5 m/s in ~20 ms)
+_RELEASED_BAR = 1.0
 
 
 class InputSupervision:
@@ -42,6 +48,7 @@ class InputSupervision:
     four_channel_kernel.c does the same operations)."""
 
     reference: ReferenceSpeed
+    pressure_cmd_bar: list[float]
     _dt: float
     _car_r: float
 
@@ -51,6 +58,7 @@ class InputSupervision:
         self._inertial_timeout_n = c.inertial_timeout_cycles
         self._ax_max = c.inertial_accel_max_mps2
         self._zero_n = max(1, int(round(c.sensor_zero_s / c.period_s)))
+        self._zero_released_n = max(1, int(round(c.sensor_zero_released_s / c.period_s)))
         self.sensor_fault = [False] * 4  # latched: the sensor is lost (module docstring)
         self.comm_lost = [False] * 4  # the wheel's frame timed out; ends with its next frame
         self._lost = [False] * 4  # either: the wheel counts as lost for the degraded mode
@@ -75,7 +83,8 @@ class InputSupervision:
                           wheel_received: Sequence[bool] | None, braking: bool) -> None:
         ok, fault, comm, lost = self._wheel_ok, self.sensor_fault, self.comm_lost, self._lost
         missing, frame_missing = self._missing, self._frame_missing
-        zero_check = not braking and self.reference.speed_mps > _ZERO_REF_MPS
+        zero_ref = self.reference.speed_mps > _ZERO_REF_MPS
+        cmd = self.pressure_cmd_bar  # last period's commands
         for i in range(4):
             w = wheel_speed_radps[i]
             if wheel_received is None or wheel_received[i]:
@@ -83,9 +92,10 @@ class InputSupervision:
                 comm[i] = False
                 if wheel_valid[i] and w - w == 0.0 and w >= 0.0:
                     missing[i] = 0
-                    if zero_check and w * self._car_r < _ZERO_SPEED_MPS:
+                    if (zero_ref and (not braking or cmd[i] <= _RELEASED_BAR)
+                            and w * self._car_r < _ZERO_SPEED_MPS):
                         self._zero_run[i] += 1
-                        if self._zero_run[i] > self._zero_n:
+                        if self._zero_run[i] > (self._zero_released_n if braking else self._zero_n):
                             fault[i] = True
                     elif self._zero_run[i]:
                         self._zero_run[i] = 0

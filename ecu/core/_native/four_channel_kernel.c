@@ -41,6 +41,7 @@
 
 #define ZERO_SPEED_MPS 0.5
 #define ZERO_REF_MPS 5.0
+#define RELEASED_BAR 1.0 /* input_supervision._RELEASED_BAR */
 #define LOAD_SCALE_MIN 0.2
 #define NOT_HELD 1e9
 
@@ -145,7 +146,7 @@ static int wheel_supervision(Abs4 *self, Period *P)
     } else if (attr_double(ref, s_speed_mps, &P->ref_speed) < 0) {
         return -1;
     }
-    const int zero_check = !P->braking && P->ref_speed > ZERO_REF_MPS;
+    const int zero_ref = P->ref_speed > ZERO_REF_MPS;
     for (int i = 0; i < 4; i++) {
         double w = P->w_in[i];
         if (P->received[i]) {
@@ -153,9 +154,10 @@ static int wheel_supervision(Abs4 *self, Period *P)
             P->comm[i] = 0;
             if (P->valid[i] && w - w == 0.0 && w >= 0.0) {
                 P->missing[i] = 0;
-                if (zero_check && w * self->car_r < ZERO_SPEED_MPS) {
+                /* P->out holds last period's commands until per_wheel writes this period's */
+                if (zero_ref && (!P->braking || P->out[i] <= RELEASED_BAR) && w * self->car_r < ZERO_SPEED_MPS) {
                     P->zero[i] += 1;
-                    if (P->zero[i] > self->zero_n)
+                    if (P->zero[i] > (P->braking ? self->zero_released_n : self->zero_n))
                         P->fault[i] = 1;
                 } else if (P->zero[i]) {
                     P->zero[i] = 0;
