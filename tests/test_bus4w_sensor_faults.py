@@ -63,6 +63,7 @@ def test_the_lost_sensor_is_on_the_bus(runs):
 @pytest.mark.parametrize("text, field", [
     ('[[sensor]]\nsensor = "rx"\n', "sensor"),
     ('[[sensor]]\nsensor = "inertial"\nkind = "zero"\n', "kind"),
+    ('[[sensor]]\nsensor = "inertial"\nkind = "frozen"\n', "kind"),
     ('[[sensor]]\nsensor = "fl"\nstart_s = 2.0\nstop_s = 1.0\n', "stop_s"),
     ('[[sensor]]\nsensor = "fl"\nstart_s = -1.0\n', "start_s"),
     ('[[wheel]]\nsensor = "fl"\n', "wheel"),
@@ -74,12 +75,14 @@ def test_bad_sensor_fault_files_name_the_file_and_field(tmp_path, text, field):
         load_sensor_faults(path, 1e-3)
 
 
-def test_a_sensor_reading_zero_during_the_stop_is_latched_on_the_bus(tmp_path):
-    """A wheel-speed sensor that reads 0 rad/s flagged valid (a lost tone-wheel signal) while the car brakes: its
-    first frames are refused as implausible steps, then its channel lets the wheel go, and
-    ``sensor_zero_released_s`` later the sensor is lost: DTC, lamp, reduced ABS on the bus."""
-    path = tmp_path / "zero.toml"
-    path.write_text('[[sensor]]\nsensor = "fl"\nkind = "zero"\nstart_s = 1.3\n')
+@pytest.mark.parametrize("kind, hold", [("zero", "sensor_zero_released_s"), ("frozen", "sensor_frozen_s")])
+def test_a_sensor_that_dies_during_the_stop_is_latched_on_the_bus(tmp_path, kind, hold):
+    """A wheel-speed sensor that reads 0 rad/s flagged valid (a lost tone-wheel signal), or keeps its last value (a
+    stuck sensor), while the car brakes. Zero: its first frames are refused as implausible steps, then its channel
+    lets the wheel go, and ``sensor_zero_released_s`` later the sensor is lost. Frozen: lost after
+    ``sensor_frozen_s`` of equal values while the car decelerates. Then DTC, lamp, reduced ABS on the bus."""
+    path = tmp_path / "dead.toml"
+    path.write_text(f'[[sensor]]\nsensor = "fl"\nkind = "{kind}"\nstart_s = 1.3\n')
     sc = short_paper_4w(2.5)
     dt = sc.run.control_period_s
     app, node, bus = lockstep_run(sc, faults=load_sensor_faults(path, dt))
@@ -88,11 +91,11 @@ def test_a_sensor_reading_zero_during_the_stop_is_latched_on_the_bus(tmp_path):
     tr = app.trace.columns()
     latched = tr["sensor_fault_fl"] > 0.5
     assert latched[-1] and not tr["sensor_fault_fr"].any()
-    # from the fault's start (vehicle time, as the ECU's trace): the refused frames and the channel's release take a
-    # few periods, then the released-zero time
+    # from the fault's start (vehicle time, as the ECU's trace): a few periods (the refused frames and the channel's
+    # release for zero), then the rule's time
     t_latch = tr["ecu_time_s"][np.argmax(latched)] - 1.3
-    hold = FourChannelConfig().sensor_zero_released_s
-    assert hold < t_latch <= hold + 0.03, t_latch
+    hold_s = getattr(FourChannelConfig(), hold)
+    assert hold_s < t_latch <= hold_s + 0.03, t_latch
     sid = dbc.frame_id("AbsVehicleState")
     last = [codec.decode(can.Message(arbitration_id=f, data=d, is_extended_id=False))
             for f, d in bus.sent_by_ecu if f == sid][-1]

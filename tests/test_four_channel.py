@@ -323,6 +323,44 @@ def test_a_sensor_reading_zero_while_braked_and_released_is_a_fault_a_wheel_unde
     assert out[1] > 1.0 and abs4.sensor_fault == [True, False, True, False]
 
 
+def test_a_sensor_whose_value_does_not_move_while_the_car_decelerates_is_a_fault():
+    """A frozen wheel-speed value (a stuck sensor, a sender repeating its last frame's value): lost after
+    ``sensor_frozen_s`` of equal samples while the inertial sensor reads a deceleration above 1.5 m/s^2, and left
+    out of the reference from then on. The same equal samples at a steady speed (no deceleration,
+    no way to tell a frozen value from a steady wheel) are never judged."""
+    cfg = FourChannelConfig()
+    n_frozen = int(round(cfg.sensor_frozen_s / DT))
+    abs4 = make()
+    f = Feed(abs4, decel=6.0)
+    f.roll()
+    held = f.speed(f.k) / R
+
+    def frozen(w):
+        w[2] = held
+
+    for n in range(n_frozen + 5):
+        f.step(pedal=30.0, wheel_override=frozen)
+        if n == n_frozen - 1:
+            assert not abs4.sensor_fault[2]  # one period before its time: not yet
+    assert abs4.sensor_fault == [False, False, True, False] and abs4.abs_warning_lamp
+    # From then on the reference no longer follows it: it keeps the offset the frozen wheel gave it before it was
+    # lost (the car slowed 0.6 m/s in 0.1 s; the re-anchoring of controller.md removes such drift under ABS), while
+    # the frozen value runs away from the car (10 % fast 0.3 s later)
+    errs = []
+    for _ in range(300):
+        f.step(pedal=30.0, wheel_override=frozen)
+        v = f.speed(f.k - 1)
+        errs.append((abs4.reference_speed_mps - v) / v)
+    assert max(errs) < 0.03 and held * R / v - 1.0 > 0.1, (max(errs), held * R / v)
+
+    steady = make()
+    g = Feed(steady, decel=0.0)
+    g.roll()
+    for _ in range(5 * n_frozen):
+        g.step(pedal=0.0)
+    assert not any(steady.sensor_fault)
+
+
 def test_inertial_sensor_lost_reference_from_the_wheels():
     cfg = FourChannelConfig()
     abs4 = make()

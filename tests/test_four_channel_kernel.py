@@ -31,7 +31,7 @@ _STATE = ("pressure_cmd_bar", "slip", "mu_hat", "active_model", "abs_active", "s
           "_handback", "_lead", "_gov", "inertial_fault", "_inertial_missing", "_ax", "_ay", "ebd_active",
           "_ebd_limit", "degraded", "abs_warning_lamp", "ebd_warning_lamp", "mode", "cycle", "_prev_anchor",
           "_recover", "_recover_cap", "_floor_mean", "_floor_n", "_floor_off", "comm_lost", "_lost", "_frame_missing",
-          "inertial_comm_lost", "_inertial_frame_missing", "_inertial_bad")
+          "inertial_comm_lost", "_inertial_frame_missing", "_inertial_bad", "_frozen_run", "_last_w")
 _REF = ("speed_mps", "accel_mps2", "offset_mps2", "anchor_wheel", "anchors", "drift_bound_mps", "wheel_speed_mps",
         "radius_scale", "_wheel_accel", "_skipped")
 _CORE = ("slip", "mu_hat", "theta_hat", "theta_ls", "v_est", "active_model", "torque_cmd_nm", "mode", "slip_target")
@@ -89,14 +89,19 @@ def test_the_compiled_update_is_bit_identical(steps, strategy, seek):
 
 
 def _failing(schedule):
-    """A sensor-fault hook: from period k on, wheel i (or 'inertial') reads invalid; ("zero", i): reads 0, valid."""
+    """A sensor-fault hook: from period k on, wheel i (or 'inertial') reads invalid; ("zero", i): reads 0, valid;
+    ("frozen", i): keeps its value of period k, valid."""
+    held: dict = {}
+
     def fault(k, wheel_speed, wheel_valid, inertial_valid):
         for start, what in schedule:
             if k >= start:
                 if what == "inertial":
                     inertial_valid[0] = False
-                elif isinstance(what, tuple):
+                elif isinstance(what, tuple) and what[0] == "zero":
                     wheel_speed[what[1]] = 0.0
+                elif isinstance(what, tuple):  # ("frozen", i): its value at the start, held
+                    wheel_speed[what[1]] = held.setdefault(what, wheel_speed[what[1]])
                 else:
                     wheel_valid[what] = False
     return fault
@@ -108,6 +113,7 @@ _RUNS = [("paper_4w", {}, None), ("split_distance_4w", {}, None), ("r13h_split_m
          ("paper_4w", {}, [(1200, 2)]), ("paper_4w", {}, [(1200, 2), (1600, 0)]),
          ("paper_4w", {}, [(1200, 0), (1300, 1)]), ("ice_4w", {}, [(1100, "inertial")]),
          ("paper_4w", {}, [(1300, ("zero", 0))]),  # a dead sensor while braking: released, then latched
+         ("paper_4w", {}, [(1300, ("frozen", 3))]),  # a sensor that keeps its value while the car decelerates
          ("ice_4w", {"reference": {"anchor_drift_frac": 0.0005}}, None)]  # re-anchors and their recovery
 
 

@@ -9,7 +9,9 @@ Two faults of a wheel's input differ in what they mean and how long they last:
   ``sensor_zero_s`` without the pedal, for ``sensor_zero_released_s`` while braking with the wheel's channel
   commanding at most 1 bar (a channel lets a wheel reading ~0 go, and a wheel that really locked spins up within
   ~0.1 s of its release).  The sensor itself says it is broken, or its tone wheel is: it does not heal within a
-  drive.
+  drive.  Or, while the inertial sensor reads a deceleration above 1.5 m/s^2, the sensor's value does not move for
+  ``sensor_frozen_s`` (a rolling wheel's speed then moves by about one 0.005 rad/s step of its frame a period; a
+  frozen sensor, or a sender repeating its last value, not at all).
 * **Frame lost** (``comm_lost[i]``, not latched, a DTC per axle frame in the ECU): no frame of the wheel's axle for
   more than ``frame_timeout_cycles`` periods (lost or rejected frames, a stalled sender; a message timeout).  It ends
   with the first frame that comes again: a bus or a sender that recovers gives the ABS back.
@@ -41,6 +43,9 @@ _ZERO_REF_MPS = 5.0  # ... while the reference is above this, unbraked
 # ... or braked, its channel's last command at most this: a wheel released from lock spins up within ~0.1 s (the
 # modulator dumps 150 bar in ~40 ms plus its lag, then mu Fz r / J ~ 90 rad/s^2 on ice gives 0.5 m/s in ~20 ms)
 _RELEASED_BAR = 1.0
+# a wheel whose value repeats while the car decelerates faster than this is frozen: a wheel rolling at 1.5 m/s^2
+# moves 4.8 rad/s^2 (r 0.31 m), about one 0.005 rad/s step of its frame per 1 ms period
+_FROZEN_DECEL_MPS2 = 1.5
 
 
 class InputSupervision:
@@ -59,6 +64,7 @@ class InputSupervision:
         self._ax_max = c.inertial_accel_max_mps2
         self._zero_n = max(1, int(round(c.sensor_zero_s / c.period_s)))
         self._zero_released_n = max(1, int(round(c.sensor_zero_released_s / c.period_s)))
+        self._frozen_n = max(1, int(round(c.sensor_frozen_s / c.period_s)))
         self.sensor_fault = [False] * 4  # latched: the sensor is lost (module docstring)
         self.comm_lost = [False] * 4  # the wheel's frame timed out; ends with its next frame
         self._lost = [False] * 4  # either: the wheel counts as lost for the degraded mode
@@ -66,6 +72,8 @@ class InputSupervision:
         self._missing = [0] * 4  # frames in a row whose sample was not usable
         self._frame_missing = [0] * 4  # periods in a row without the wheel's frame
         self._zero_run = [0] * 4
+        self._frozen_run = [0] * 4  # valid samples in a row equal to the one before, the car decelerating
+        self._last_w = [0.0] * 4  # the last valid sample
         self.inertial_comm_lost = False
         self._inertial_frame_missing = 0  # periods in a row without an Inertial frame
         self._inertial_bad = 0  # periods since the first frame without a valid sample (0: none since the last)
@@ -73,7 +81,8 @@ class InputSupervision:
     def _supervision_reset(self) -> None:
         for i in range(4):
             self.sensor_fault[i] = self.comm_lost[i] = self._lost[i] = self._wheel_ok[i] = False
-            self._missing[i] = self._frame_missing[i] = self._zero_run[i] = 0
+            self._missing[i] = self._frame_missing[i] = self._zero_run[i] = self._frozen_run[i] = 0
+            self._last_w[i] = 0.0
         self.inertial_fault = self.inertial_comm_lost = False
         self._inertial_missing = self._inertial_frame_missing = self._inertial_bad = 0
         self._ax = 0.0
@@ -85,6 +94,10 @@ class InputSupervision:
         missing, frame_missing = self._missing, self._frame_missing
         zero_ref = self.reference.speed_mps > _ZERO_REF_MPS
         cmd = self.pressure_cmd_bar  # last period's commands
+        # the inertial sensor's last sample (this period's comes after the wheels), while it is trusted
+        frozen_check = (zero_ref and self._ax < -_FROZEN_DECEL_MPS2 and not self.inertial_fault
+                        and self._inertial_missing <= self._inertial_timeout_n)
+        frozen, last_w = self._frozen_run, self._last_w
         for i in range(4):
             w = wheel_speed_radps[i]
             if wheel_received is None or wheel_received[i]:
@@ -99,6 +112,13 @@ class InputSupervision:
                             fault[i] = True
                     elif self._zero_run[i]:
                         self._zero_run[i] = 0
+                    if frozen_check and w == last_w[i] and w * self._car_r >= _ZERO_SPEED_MPS:
+                        frozen[i] += 1
+                        if frozen[i] > self._frozen_n:
+                            fault[i] = True
+                    elif frozen[i]:
+                        frozen[i] = 0
+                    last_w[i] = w
                     ok[i] = not fault[i]
                 else:
                     missing[i] += 1

@@ -93,7 +93,7 @@ def register(sub) -> None:
                         + ", ".join(packaged_names("faults")))
     p.add_argument("--sensor-faults", type=Path, default=None, metavar="FILE.toml",
                    help="four-wheel scenarios: [[sensor]] faults per wheel-speed sensor (fl fr rl rr) or the inertial "
-                        "sensor, kind invalid | zero, from start_s to stop_s (plant_hil.faults.wheel_sensor)")
+                        "sensor, kind invalid | zero | frozen, from start_s to stop_s (plant_hil.faults.wheel_sensor)")
     p.set_defaults(func=run)
 
 

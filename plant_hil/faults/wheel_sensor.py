@@ -6,6 +6,8 @@ A file of ``[[sensor]]`` tables (``abs-hil run SCENARIO_4W --sensor-faults FILE`
     sensor = "rl"          # fl | fr | rl | rr (a wheel-speed sensor) | inertial
     kind = "invalid"       # invalid: the sensor flags itself faulty (WheelValid / InertialStatus 0)
                            # zero: a wheel-speed sensor reads 0 rad/s, flagged valid (a lost tone-wheel signal)
+                           # frozen: a wheel-speed sensor keeps its value of start_s, flagged valid (a stuck
+                           # sensor, or a sender repeating its last value)
     start_s = 2.0          # vehicle time since the run started (the unbraked rolling included)
     stop_s = 3.0           # optional: until the end
 
@@ -24,7 +26,7 @@ from typing import Any
 from ecu.typed_config import ConfigError, from_mapping, load_toml, param
 
 SENSORS = ("fl", "fr", "rl", "rr", "inertial")
-KINDS = ("invalid", "zero")
+KINDS = ("invalid", "zero", "frozen")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,7 +34,8 @@ class SensorFault:
     """One sensor's fault over a window of simulated time."""
 
     sensor: str = param("fl", source="fl fr rl rr: a wheel-speed sensor; inertial: the inertial sensor")
-    kind: str = param("invalid", source="invalid: the sensor flags itself faulty; zero: reads 0 rad/s, flagged valid")
+    kind: str = param("invalid", source="invalid: the sensor flags itself faulty; zero: reads 0 rad/s, flagged valid; "
+                                        "frozen: keeps its value of start_s, flagged valid")
     start_s: float = param(0.0, ge=0, unit="s", source="vehicle time since the run started")
     stop_s: float | None = param(None, ge=0, unit="s", source="None: until the end")
 
@@ -41,8 +44,8 @@ class SensorFault:
             raise ValueError(f"sensor: one of {list(SENSORS)}, got {self.sensor!r}")
         if self.kind not in KINDS:
             raise ValueError(f"kind: one of {list(KINDS)}, got {self.kind!r}")
-        if self.kind == "zero" and self.sensor == "inertial":
-            raise ValueError("kind: 'zero' is a wheel-speed sensor's fault; the inertial sensor takes 'invalid'")
+        if self.kind != "invalid" and self.sensor == "inertial":
+            raise ValueError(f"kind: {self.kind!r} is a wheel-speed sensor's fault; the inertial sensor takes 'invalid'")
         if self.stop_s is not None and self.stop_s <= self.start_s:
             raise ValueError(f"stop_s: greater than start_s ({self.start_s}), got {self.stop_s}")
 
@@ -57,11 +60,12 @@ class SensorFaults:
         self._windows = [(round(f.start_s / period_s), None if f.stop_s is None else round(f.stop_s / period_s),
                           -1 if f.sensor == "inertial" else SENSORS.index(f.sensor), f.kind) for f in self.faults]
         self.applied_periods = 0
+        self._held: dict[int, float] = {}  # window -> the value a frozen sensor keeps
 
     def __call__(self, k: int, wheel_speed: list[float], wheel_valid: list[bool], inertial_valid: list[bool]) -> None:
         """Alter period ``k``'s sensor values in place."""
         hit = False
-        for first, end, i, kind in self._windows:
+        for n, (first, end, i, kind) in enumerate(self._windows):
             if k < first or (end is not None and k >= end):
                 continue
             hit = True
@@ -69,8 +73,10 @@ class SensorFaults:
                 inertial_valid[0] = False
             elif kind == "invalid":
                 wheel_valid[i] = False
-            else:
+            elif kind == "zero":
                 wheel_speed[i] = 0.0
+            else:
+                wheel_speed[i] = self._held.setdefault(n, wheel_speed[i])
         if hit:
             self.applied_periods += 1
 

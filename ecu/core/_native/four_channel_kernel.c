@@ -42,6 +42,7 @@
 #define ZERO_SPEED_MPS 0.5
 #define ZERO_REF_MPS 5.0
 #define RELEASED_BAR 1.0 /* input_supervision._RELEASED_BAR */
+#define FROZEN_DECEL_MPS2 1.5 /* input_supervision._FROZEN_DECEL_MPS2 */
 #define LOAD_SCALE_MIN 0.2
 #define NOT_HELD 1e9
 
@@ -147,6 +148,9 @@ static int wheel_supervision(Abs4 *self, Period *P)
         return -1;
     }
     const int zero_ref = P->ref_speed > ZERO_REF_MPS;
+    /* the inertial sensor's last sample (this period's comes after the wheels), while it is trusted */
+    const int frozen_check = zero_ref && self->ax < -FROZEN_DECEL_MPS2 && !self->inertial_fault
+        && self->inertial_missing <= self->inertial_timeout_n;
     for (int i = 0; i < 4; i++) {
         double w = P->w_in[i];
         if (P->received[i]) {
@@ -162,6 +166,14 @@ static int wheel_supervision(Abs4 *self, Period *P)
                 } else if (P->zero[i]) {
                     P->zero[i] = 0;
                 }
+                if (frozen_check && w == P->last_w[i] && w * self->car_r >= ZERO_SPEED_MPS) {
+                    P->frozen[i] += 1;
+                    if (P->frozen[i] > self->frozen_n)
+                        P->fault[i] = 1;
+                } else if (P->frozen[i]) {
+                    P->frozen[i] = 0;
+                }
+                P->last_w[i] = w;
                 P->ok[i] = !P->fault[i];
             } else {
                 P->missing[i] += 1;

@@ -18,14 +18,15 @@
 
 /* the per-wheel lists, in this order */
 enum { L_OUT, L_SLIP, L_MU, L_MODEL, L_ACTIVE, L_FAULT, L_SWITCHES, L_LOAD, L_OK, L_MISSING, L_ZERO, L_RELEASE,
-       L_CORE_P, L_HELD, L_HANDBACK, L_FLOOR_MEAN, L_FLOOR_N, L_FLOOR_OFF, L_COMM, L_LOST, L_FRAME_MISSING, N_LISTS };
+       L_CORE_P, L_HELD, L_HANDBACK, L_FLOOR_MEAN, L_FLOOR_N, L_FLOOR_OFF, L_COMM, L_LOST, L_FRAME_MISSING, L_FROZEN, L_LAST_W,
+       N_LISTS };
 
 typedef struct {
     PyObject_HEAD
     double dt, car_r, decel_max, fz_shift, fz_nom, core_r, ax_max, abs_min_v, yaw_min_v, idle, lost_frac;
     double anchor_frac, anchor_inertia, yaw_step, lead_max, ebd_dump, ebd_rise, handback_step, held_margin;
     double split_slip, split_ratio, split_low, gov_down, gov_up, ebd_limit, ax, ay, ebd_on, ebd_diff_dump;
-    int release_n, timeout_n, frame_timeout_n, inertial_timeout_n, zero_n, zero_released_n, front, inertial_missing,
+    int release_n, timeout_n, frame_timeout_n, inertial_timeout_n, zero_n, zero_released_n, frozen_n, front, inertial_missing,
         inertial_frame_missing, inertial_bad, cycle, prev_anchor, recover;
     double recover_lead, recover_slip, recover_cap, floor_v, floor_frac, floor_k, floor_slip;
     int floor_n_min;
@@ -52,7 +53,7 @@ static PyMemberDef abs_members[] = {
     D("_ax", ax), D("_ay", ay), D("_ebd_on", ebd_on), D("_ebd_diff_dump", ebd_diff_dump),
     I("_release_n", release_n), I("_timeout_n", timeout_n), I("_frame_timeout_n", frame_timeout_n),
     I("_inertial_timeout_n", inertial_timeout_n),
-    I("_zero_n", zero_n), I("_zero_released_n", zero_released_n), I("_front", front), I("_inertial_missing", inertial_missing),
+    I("_zero_n", zero_n), I("_zero_released_n", zero_released_n), I("_frozen_n", frozen_n), I("_front", front), I("_inertial_missing", inertial_missing),
     I("_inertial_frame_missing", inertial_frame_missing), I("_inertial_bad", inertial_bad), I("cycle", cycle),
     I("_prev_anchor", prev_anchor), I("_recover", recover), D("_recover_lead", recover_lead),
     D("_recover_slip", recover_slip), D("_recover_cap", recover_cap), D("_floor_v", floor_v),
@@ -70,6 +71,7 @@ static PyMemberDef abs_members[] = {
     LI(L_CORE_P, "_core_p"), LI(L_HELD, "_held"), LI(L_HANDBACK, "_handback"),
     LI(L_FLOOR_MEAN, "_floor_mean"), LI(L_FLOOR_N, "_floor_n"), LI(L_FLOOR_OFF, "_floor_off"),
     LI(L_COMM, "comm_lost"), LI(L_LOST, "_lost"), LI(L_FRAME_MISSING, "_frame_missing"),
+    LI(L_FROZEN, "_frozen_run"), LI(L_LAST_W, "_last_w"),
     {NULL}
 };
 
@@ -116,7 +118,8 @@ static void abs_dealloc(Abs4 *self)
 typedef struct {
     /* the lists' items */
     double out[4], slip[4], load[4], core_p[4], held[4], handback[4], lead[2], gov[2], mu[4], floor_mean[4];
-    long missing[4], zero[4], release[4], switches[4], floor_n[4], frame_missing[4];
+    double last_w[4];
+    long missing[4], zero[4], release[4], switches[4], floor_n[4], frame_missing[4], frozen[4];
     int active[4], fault[4], ok[4], floor_off[4], comm[4], lost[4];
     /* the arguments (wheel_speed as given: the Python reference speed is called on it) and the tuples */
     PyObject *wheel_speed;
@@ -144,7 +147,8 @@ static int load_period(Abs4 *self, Period *P)
                 || as_double(PyList_GET_ITEM(L[L_CORE_P], i), &P->core_p[i]) < 0
                 || as_double(PyList_GET_ITEM(L[L_HELD], i), &P->held[i]) < 0
                 || as_double(PyList_GET_ITEM(L[L_HANDBACK], i), &P->handback[i]) < 0
-                || as_double(PyList_GET_ITEM(L[L_FLOOR_MEAN], i), &P->floor_mean[i]) < 0)
+                || as_double(PyList_GET_ITEM(L[L_FLOOR_MEAN], i), &P->floor_mean[i]) < 0
+                || as_double(PyList_GET_ITEM(L[L_LAST_W], i), &P->last_w[i]) < 0)
             return -1;
         P->missing[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_MISSING], i));
         P->zero[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_ZERO], i));
@@ -152,6 +156,7 @@ static int load_period(Abs4 *self, Period *P)
         P->switches[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_SWITCHES], i));
         P->floor_n[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_FLOOR_N], i));
         P->frame_missing[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_FRAME_MISSING], i));
+        P->frozen[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_FROZEN], i));
         if (PyErr_Occurred())
             return -1;
         if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_ACTIVE], i))) < 0)
@@ -197,7 +202,8 @@ static int store_period(Abs4 *self, Period *P)
                 || put_long(L[L_ZERO], i, P->zero[i]) < 0 || put_long(L[L_RELEASE], i, P->release[i]) < 0
                 || put_long(L[L_SWITCHES], i, P->switches[i]) < 0
                 || put_double(L[L_FLOOR_MEAN], i, P->floor_mean[i]) < 0 || put_long(L[L_FLOOR_N], i, P->floor_n[i]) < 0
-                || put_long(L[L_FRAME_MISSING], i, P->frame_missing[i]) < 0)
+                || put_long(L[L_FRAME_MISSING], i, P->frame_missing[i]) < 0
+                || put_long(L[L_FROZEN], i, P->frozen[i]) < 0 || put_double(L[L_LAST_W], i, P->last_w[i]) < 0)
             return -1;
     }
     for (Py_ssize_t i = 0; i < 2; i++)
