@@ -310,15 +310,16 @@ class FourChannelConfig:
     sensor_zero_released_s: float = param(
         0.15, gt=0, unit="s",
         source="a wheel reading ~0 while the reference is above 5 m/s and its channel commands <= 1 bar during "
-               "braking this long: a wheel released from lock reads above 0.5 m/s within ~0.1 s (the modulator "
-               "dumps 150 bar in ~40 ms at 4000 bar/s, plus up to 40 ms lag; then mu Fz r / J ~ 90 rad/s^2 on "
-               "ice, ~20 ms to 0.5 m/s), so 0.15 s is past every real lock and before the missing wheel's "
-               "release costs the stop much")
+               "braking this long: a wheel released from lock reads above 0.5 m/s within 0.08-0.12 s (the "
+               "modulator dumps 150 bar in ~40 ms at 4000 bar/s, plus its 10-40 ms lag; then mu Fz r / J = "
+               "0.08 x 2.75 kN x 0.344 m / 1.7 kg m^2 ~ 45 rad/s^2 on ice, 30-40 ms to 0.5 m/s with J up to "
+               "+20 %), so 0.15 s is past a real lock and before the missing wheel's release costs the stop much")
     sensor_frozen_s: float = param(
         0.1, gt=0, unit="s",
         source="a wheel's value unchanged this long while the inertial sensor reads a deceleration above 1.5 m/s^2: "
-               "a rolling wheel then moves ~1 step of its frame (0.005 rad/s, abs.dbc) per 1 ms period, 100 steps "
-               "in 0.1 s; a frozen sensor or a sender repeating its value never moves")
+               "a rolling wheel then moves ~1 step of its frame (0.005 rad/s, abs.dbc) per 1 ms period (4.4 "
+               "rad/s^2 at r 0.344 m), ~90 steps in 0.1 s; a frozen sensor or a sender repeating its value never "
+               "moves. On the shipped four-wheel roads no run of equal values is longer than 5 ms")
     inertial_timeout_cycles: int = param(50, ge=1, le=10000,
                                          source="5 lost 10 ms inertial frames")
     inertial_accel_max_mps2: float = param(15.0, gt=0, unit="m/s^2",

@@ -286,8 +286,8 @@ def test_a_sensor_reading_zero_while_rolling_is_a_fault():
 
 def test_a_sensor_reading_zero_while_braked_and_released_is_a_fault_a_wheel_under_pressure_is_not():
     """While braking, a wheel that reads ~0 is a sensor fault only once its channel has let it go (commanding at most
-    1 bar) for ``sensor_zero_released_s``: a locked wheel spins up within ~0.1 s of its release, a dead sensor does
-    not. Before the channel releases it, the same reading is a lock the ABS is still answering."""
+    1 bar) for ``sensor_zero_released_s``: a locked wheel spins up within 0.08-0.12 s of its release, a dead
+    sensor does not. Before the channel releases it, the same reading is a lock the ABS is still answering."""
     cfg = FourChannelConfig()
     abs4 = make()
     f = Feed(abs4, decel=6.0)

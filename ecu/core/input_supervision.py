@@ -7,8 +7,8 @@ Two faults of a wheel's input differ in what they mean and how long they last:
   sample was not usable (its WheelValid bit 0, non-finite or negative) for more than ``sensor_timeout_cycles``
   frames in a row, or the sensor reads ~0 while the reference is above 5 m/s and the wheel is not braked: for
   ``sensor_zero_s`` without the pedal, for ``sensor_zero_released_s`` while braking with the wheel's channel
-  commanding at most 1 bar (a channel lets a wheel reading ~0 go, and a wheel that really locked spins up within
-  ~0.1 s of its release).  The sensor itself says it is broken, or its tone wheel is: it does not heal within a
+  commanding at most 1 bar (a channel lets a wheel reading ~0 go, and a wheel that really locked reads above
+  0.5 m/s within 0.08-0.12 s of its release).  The sensor itself says it is broken, or its tone wheel is: it does not heal within a
   drive.  Or, while the inertial sensor reads a deceleration above 1.5 m/s^2, the sensor's value does not move for
   ``sensor_frozen_s`` (a rolling wheel's speed then moves by about one 0.005 rad/s step of its frame a period; a
   frozen sensor, or a sender repeating its last value, not at all).
@@ -40,11 +40,12 @@ from ecu.core.reference_speed import ReferenceSpeed
 
 _ZERO_SPEED_MPS = 0.5  # a wheel below this reads "zero"
 _ZERO_REF_MPS = 5.0  # ... while the reference is above this, unbraked
-# ... or braked, its channel's last command at most this: a wheel released from lock spins up within ~0.1 s (the
-# modulator dumps 150 bar in ~40 ms plus its lag, then mu Fz r / J ~ 90 rad/s^2 on ice gives 0.5 m/s in ~20 ms)
+# ... or braked, its channel's last command at most this: a wheel released from lock reads above 0.5 m/s within
+# 0.08-0.12 s (the modulator dumps 150 bar in ~40 ms plus its lag; then ~45 rad/s^2 of spin-up on ice,
+# FourChannelConfig.sensor_zero_released_s)
 _RELEASED_BAR = 1.0
 # a wheel whose value repeats while the car decelerates faster than this is frozen: a wheel rolling at 1.5 m/s^2
-# moves 4.8 rad/s^2 (r 0.31 m), about one 0.005 rad/s step of its frame per 1 ms period
+# moves 4.4 rad/s^2 (r 0.344 m), about one 0.005 rad/s step of its frame per 1 ms period
 _FROZEN_DECEL_MPS2 = 1.5
 
 
