@@ -6,7 +6,8 @@ Per period, in this order:
 
 1. **Input supervision** (:mod:`ecu.core.input_supervision`): a wheel-speed sensor is lost (``sensor_fault[i]``,
    latched) when the frames that came had no usable sample for ``sensor_timeout_cycles``, or it reads ~0 while the
-   car rolls unbraked; a wheel's frame is lost (``comm_lost[i]``, ends with the next frame) after
+   wheel is not braked (no pedal, or its channel released), or its value stays frozen while the car decelerates;
+   a wheel's frame is lost (``comm_lost[i]``, ends with the next frame) after
    ``frame_timeout_cycles`` periods without one (``wheel_received``); the inertial sensor's last valid sample is
    held for ``inertial_timeout_cycles``, its frame lost (``inertial_comm_lost``) after as long without one
    (``inertial_received``), the sensor (``inertial_fault``, latched) after its frames came as long without a valid

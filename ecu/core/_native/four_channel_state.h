@@ -18,16 +18,16 @@
 
 /* the per-wheel lists, in this order */
 enum { L_OUT, L_SLIP, L_MU, L_MODEL, L_ACTIVE, L_FAULT, L_SWITCHES, L_LOAD, L_OK, L_MISSING, L_ZERO, L_RELEASE,
-       L_CORE_P, L_HELD, L_HANDBACK, L_FLOOR_MEAN, L_FLOOR_N, L_FLOOR_OFF, L_COMM, L_LOST, L_FRAME_MISSING, L_FROZEN, L_LAST_W,
-       N_LISTS };
+       L_CORE_P, L_HELD, L_HANDBACK, L_FLOOR_MEAN, L_FLOOR_N, L_FLOOR_OFF, L_COMM, L_LOST, L_FRAME_MISSING,
+       L_FROZEN, L_LAST_W, N_LISTS };
 
 typedef struct {
     PyObject_HEAD
     double dt, car_r, decel_max, fz_shift, fz_nom, core_r, ax_max, abs_min_v, yaw_min_v, idle, lost_frac;
     double anchor_frac, anchor_inertia, yaw_step, lead_max, ebd_dump, ebd_rise, handback_step, held_margin;
     double split_slip, split_ratio, split_low, gov_down, gov_up, ebd_limit, ax, ay, ebd_on, ebd_diff_dump;
-    int release_n, timeout_n, frame_timeout_n, inertial_timeout_n, zero_n, zero_released_n, frozen_n, front, inertial_missing,
-        inertial_frame_missing, inertial_bad, cycle, prev_anchor, recover;
+    int release_n, timeout_n, frame_timeout_n, inertial_timeout_n, zero_n, zero_released_n, frozen_n, front,
+        inertial_missing, inertial_frame_missing, inertial_bad, cycle, prev_anchor, recover;
     double recover_lead, recover_slip, recover_cap, floor_v, floor_frac, floor_k, floor_slip;
     int floor_n_min;
     char split_on, inertial_fault, inertial_comm_lost, ebd_active, abs_warning_lamp, ebd_warning_lamp;
@@ -53,7 +53,8 @@ static PyMemberDef abs_members[] = {
     D("_ax", ax), D("_ay", ay), D("_ebd_on", ebd_on), D("_ebd_diff_dump", ebd_diff_dump),
     I("_release_n", release_n), I("_timeout_n", timeout_n), I("_frame_timeout_n", frame_timeout_n),
     I("_inertial_timeout_n", inertial_timeout_n),
-    I("_zero_n", zero_n), I("_zero_released_n", zero_released_n), I("_frozen_n", frozen_n), I("_front", front), I("_inertial_missing", inertial_missing),
+    I("_zero_n", zero_n), I("_zero_released_n", zero_released_n), I("_frozen_n", frozen_n), I("_front", front),
+    I("_inertial_missing", inertial_missing),
     I("_inertial_frame_missing", inertial_frame_missing), I("_inertial_bad", inertial_bad), I("cycle", cycle),
     I("_prev_anchor", prev_anchor), I("_recover", recover), D("_recover_lead", recover_lead),
     D("_recover_slip", recover_slip), D("_recover_cap", recover_cap), D("_floor_v", floor_v),
