@@ -242,7 +242,10 @@ static int set_opt(PyObject *value, int *has, long long *v, const char *name)
 }
 
 static PyObject *tracker_get_last(Tracker *self, void *c) { return get_opt(self->has_last, self->last); }
-static int tracker_set_last(Tracker *self, PyObject *v, void *c) { return set_opt(v, &self->has_last, &self->last, "last"); }
+static int tracker_set_last(Tracker *self, PyObject *v, void *c)
+{
+    return set_opt(v, &self->has_last, &self->last, "last");
+}
 static PyObject *tracker_get_chain(Tracker *self, void *c) { return get_opt(self->has_chain, self->chain_last); }
 static int tracker_set_chain(Tracker *self, PyObject *v, void *c)
 {
@@ -400,10 +403,10 @@ static void read_step(PyObject *chk, PyObject *step_type, Step *out)
         out->npairs = 0;
 }
 
-/* Receiver(routes, attrs, last_values, RejectReason, (DECODE_ERROR, UNKNOWN_ID, OUT_OF_RANGE)[, StepCheck]) with routes the
- * dict frame ID -> (decode, Tracker or None, plausibility or None) of GuardedReceiver._route and attrs its
- * instance __dict__ (accepted, rejected, implausible, reject_counts are read and written there, as the Python's
- * self.accepted += 1 does). */
+/* Receiver(routes, attrs, last_values, RejectReason, (DECODE_ERROR, UNKNOWN_ID, OUT_OF_RANGE)[, StepCheck]) with
+ * routes the dict frame ID -> (decode, Tracker or None, plausibility or None) of GuardedReceiver._route and attrs
+ * its instance __dict__ (accepted, rejected, implausible, reject_counts are read and written there, as the
+ * Python's self.accepted += 1 does). */
 static int receiver_init(Receiver *self, PyObject *args, PyObject *kwds)
 {
     PyObject *routes, *rc, *lv, *rtype, *reasons, *step_type = NULL;

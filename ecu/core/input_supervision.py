@@ -96,8 +96,7 @@ class InputSupervision:
         zero_ref = self.reference.speed_mps > _ZERO_REF_MPS
         cmd = self.pressure_cmd_bar  # last period's commands
         # the inertial sensor's last sample (this period's comes after the wheels), while it is trusted
-        frozen_check = (zero_ref and self._ax < -_FROZEN_DECEL_MPS2 and not self.inertial_fault
-                        and self._inertial_missing <= self._inertial_timeout_n)
+        frozen_check = zero_ref and self._ax < -_FROZEN_DECEL_MPS2 and self._inertial_trusted()
         frozen, last_w = self._frozen_run, self._last_w
         for i in range(4):
             w = wheel_speed_radps[i]
@@ -162,4 +161,8 @@ class InputSupervision:
                 self._inertial_bad += 1
                 if came and self._inertial_bad > self._inertial_timeout_n:  # a frame, not silence, says so
                     self.inertial_fault = True
+        return self._inertial_trusted()
+
+    def _inertial_trusted(self) -> bool:
+        """The inertial sensor's last valid sample is within the timeout and the sensor is not lost."""
         return not self.inertial_fault and self._inertial_missing <= self._inertial_timeout_n

@@ -113,9 +113,9 @@ static int get_i(PyObject *t, Py_ssize_t i, int *out)
 }
 
 /* Frame(frame_id, is_extended, length, fields, data_ids or None, py_encode, py_decode, message_type, tuple_cls,
- *       reasons[, is_fd, bitrate_switch]) with fields a tuple of (kind, scaling, conv, pos, bits, is_signed, dec_check, lo, hi, scale,
- *       offset, dec_lo, dec_hi, table or None) and reasons (UNKNOWN_ID, DECODE_ERROR, BAD_DLC, BAD_CRC,
- *       OUT_OF_RANGE). */
+ *       reasons[, is_fd, bitrate_switch]) with fields a tuple of (kind, scaling, conv, pos, bits, is_signed,
+ *       dec_check, lo, hi, scale, offset, dec_lo, dec_hi, table or None) and reasons (UNKNOWN_ID, DECODE_ERROR,
+ *       BAD_DLC, BAD_CRC, OUT_OF_RANGE). */
 static int frame_init(Frame *self, PyObject *args, PyObject *kwds)
 {
     long frame_id;

@@ -2,12 +2,12 @@
  * four_channel_kernel.c into the controller's, the reference speed's and the peak seeking's; the *_api.h headers).
  *
  * The C function is called only where Python would run that very function, so the results are the same bit for bit
- * either way: the object is an instance of the API's type (or of a subclass that hooks no attribute access); each name the caller uses (methods it
- * calls, attributes it reads or writes through the API) resolves on the object's type to the descriptor the
- * compiled type defines (no subclass overrides it); and the instance's own attributes hide none of the methods. A
- * method is a non-data descriptor, which an instance attribute of its name hides in Python's attribute lookup; a
- * member or getset is a data descriptor, which wins over the instance's dict, so only the former are looked up
- * there. Any other object is called through its Python methods and attributes.
+ * either way: the object is an instance of the API's type (or of a subclass that hooks no attribute access); each
+ * name the caller uses (methods it calls, attributes it reads or writes through the API) resolves on the object's
+ * type to the descriptor the compiled type defines (no subclass overrides it); and the instance's own attributes
+ * hide none of the methods. A method is a non-data descriptor, which an instance attribute of its name hides in
+ * Python's attribute lookup; a member or getset is a data descriptor, which wins over the instance's dict, so only
+ * the former are looked up there. Any other object is called through its Python methods and attributes.
  *
  * A call site keeps what is its own: a static ApiGuard with the capsule's name and the names it guards, imported
  * once at module init (API_GUARD_IMPORT) into a pointer of its API's struct type; then api_guard_applies(guard, obj)

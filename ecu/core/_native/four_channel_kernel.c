@@ -134,6 +134,13 @@ static int read_period(Abs4 *self, PyObject *const *args, Py_ssize_t nargs, Peri
 
 /* ------------------------------------------------------------------ the phases, in update()'s order */
 
+/* InputSupervision._inertial_trusted: the inertial sensor's last valid sample is within the timeout and the sensor
+ * is not lost */
+static int inertial_trusted(const Abs4 *self)
+{
+    return !self->inertial_fault && self->inertial_missing <= self->inertial_timeout_n;
+}
+
 /* InputSupervision._supervise_wheels: the reference's speed (read once: the inertial correction below adds to this
  * value), then each wheel's frame timeout, missing and zero runs */
 static int wheel_supervision(Abs4 *self, Period *P)
@@ -149,8 +156,7 @@ static int wheel_supervision(Abs4 *self, Period *P)
     }
     const int zero_ref = P->ref_speed > ZERO_REF_MPS;
     /* the inertial sensor's last sample (this period's comes after the wheels), while it is trusted */
-    const int frozen_check = zero_ref && self->ax < -FROZEN_DECEL_MPS2 && !self->inertial_fault
-        && self->inertial_missing <= self->inertial_timeout_n;
+    const int frozen_check = zero_ref && self->ax < -FROZEN_DECEL_MPS2 && inertial_trusted(self);
     for (int i = 0; i < 4; i++) {
         double w = P->w_in[i];
         if (P->received[i]) {
@@ -236,7 +242,7 @@ static int inertial_supervision(Abs4 *self, Period *P)
                 self->inertial_fault = 1;
         }
     }
-    P->inertial_ok = !self->inertial_fault && self->inertial_missing <= self->inertial_timeout_n;
+    P->inertial_ok = inertial_trusted(self);
     return 0;
 }
 

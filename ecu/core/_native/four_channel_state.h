@@ -140,7 +140,6 @@ static int load_period(Abs4 *self, Period *P)
 {
     PyObject **L = self->lists;
     for (Py_ssize_t i = 0; i < 4; i++) {
-        int t;
         if (as_double(PyList_GET_ITEM(L[L_OUT], i), &P->out[i]) < 0
                 || as_double(PyList_GET_ITEM(L[L_SLIP], i), &P->slip[i]) < 0
                 || as_double(PyList_GET_ITEM(L[L_MU], i), &P->mu[i]) < 0
@@ -160,24 +159,10 @@ static int load_period(Abs4 *self, Period *P)
         P->frozen[i] = PyLong_AsLong(PyList_GET_ITEM(L[L_FROZEN], i));
         if (PyErr_Occurred())
             return -1;
-        if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_ACTIVE], i))) < 0)
+        if (load_bool(L[L_ACTIVE], i, &P->active[i]) < 0 || load_bool(L[L_FAULT], i, &P->fault[i]) < 0
+                || load_bool(L[L_OK], i, &P->ok[i]) < 0 || load_bool(L[L_FLOOR_OFF], i, &P->floor_off[i]) < 0
+                || load_bool(L[L_COMM], i, &P->comm[i]) < 0 || load_bool(L[L_LOST], i, &P->lost[i]) < 0)
             return -1;
-        P->active[i] = t;
-        if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_FAULT], i))) < 0)
-            return -1;
-        P->fault[i] = t;
-        if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_OK], i))) < 0)
-            return -1;
-        P->ok[i] = t;
-        if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_FLOOR_OFF], i))) < 0)
-            return -1;
-        P->floor_off[i] = t;
-        if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_COMM], i))) < 0)
-            return -1;
-        P->comm[i] = t;
-        if ((t = PyObject_IsTrue(PyList_GET_ITEM(L[L_LOST], i))) < 0)
-            return -1;
-        P->lost[i] = t;
     }
     for (Py_ssize_t i = 0; i < 2; i++)
         if (as_double(PyList_GET_ITEM(self->lead, i), &P->lead[i]) < 0

@@ -46,7 +46,8 @@ static PyMemberDef seek_members[] = {
     B("on", on), B("high", high), O("targets", targets), O("_halves", halves), D("_seed_decel", seed_decel),
     D("_seed_low", seed_low), D("_seed_high", seed_high), D("_seed_d", seed_d), I("_seed_n", seed_n),
     I("_entered", entered), B("seeded", seeded), B("_fresh", fresh), D("_k_seed", k_seed), D("_seed_drop", seed_drop),
-    D("_seed_sharp", seed_sharp), D("_seed_unpassed", seed_unpassed), D("_seed_df", seed_df), D("_seed_sf", seed_sf), D("_seed_dmax", seed_dmax),
+    D("_seed_sharp", seed_sharp), D("_seed_unpassed", seed_unpassed), D("_seed_df", seed_df), D("_seed_sf", seed_sf),
+    D("_seed_dmax", seed_dmax),
     D("_seed_smax", seed_smax), D("_seed_s0", seed_s0),
     {NULL}
 };
@@ -278,7 +279,8 @@ static int record_d(PyObject *obj, double slip, double decel, double share, doub
                 }
             }
             lam = lam < self->lo ? self->lo : (lam > self->top ? self->top : lam);
-            if (put_double(self->targets, 0, lam) < 0 || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
+            if (put_double(self->targets, 0, lam) < 0
+                    || put_item(self->targets, 1, PyList_GET_ITEM(self->targets, 0)) < 0)
                 return -1;
             self->seeded = 1;
             if (clear_halves(self) < 0)

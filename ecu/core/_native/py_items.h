@@ -128,6 +128,16 @@ PY_ITEMS_FN int put_long(PyObject *list, Py_ssize_t i, long x)
     return 0;
 }
 
+/* *out = the truth of list[i] (put_bool's reverse): 0, or -1 with the exception set */
+PY_ITEMS_FN int load_bool(PyObject *list, Py_ssize_t i, int *out)
+{
+    const int t = PyObject_IsTrue(PyList_GET_ITEM(list, i));
+    if (t < 0)
+        return -1;
+    *out = t;
+    return 0;
+}
+
 PY_ITEMS_FN void put_bool(PyObject *list, Py_ssize_t i, int x)
 {
     PyObject *b = x ? Py_True : Py_False;
