@@ -1,6 +1,6 @@
 """The shape of the code: no import cycle among the modules of ``ecu`` and ``plant_hil`` (module-level,
 function-level and ``if TYPE_CHECKING:`` imports alike, read with ``ast``: a cycle that only the type checker
-follows still ties two modules together), and no module longer than 500 lines."""
+follows still ties two modules together), no module longer than 500 lines, no C line over 120 columns."""
 
 from __future__ import annotations
 
@@ -152,6 +152,16 @@ def test_no_module_over_500_lines():
     long = {str(p.relative_to(REPO)): n for p in _modules().values()
             if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert not long, f"modules over {MAX_LINES} lines: " + ", ".join(f"{k} ({v})" for k, v in sorted(long.items()))
+
+
+def test_no_c_source_line_over_the_house_width():
+    """The C kernels keep the Python's width (pyproject's ruff line-length), which no formatter enforces on C."""
+    width = 120
+    sources = [f for pkg in PACKAGES for ext in ("*.c", "*.h") for f in sorted((REPO / pkg).rglob(ext))]
+    assert len(sources) > 10, "no C source found: the check is broken"
+    wide = [f"{f.relative_to(REPO)}:{i}" for f in sources for i, line in enumerate(f.read_text().splitlines(), 1)
+            if len(line) > width]
+    assert not wide, f"C lines over {width} columns: {wide}"
 
 
 def _tracked_files() -> list[str]:
