@@ -73,6 +73,11 @@ EXPECTED = {
             r"AbsVehicleState\.RefSpeed_mps = [\d.]+ m/s at \d+\.\d{3} s against the vehicle's [\d.]+ m/s "
             r"\(-\d+\.\d\d%, allowed \+-2%"],
     },
+    "touchy_zero_sensor": {
+        "test_a_dead_wheel_sensor_is_reported_but_not_a_short_dropout": [
+            r"AbsVehicleState\.SensorFault != 0: expected never during 1\.1\d\d\.\.1\.5\d\d s",
+            r"seen: AbsVehicleState\.SensorFault = 1 at 1\.2\d\d s"],
+    },
     "pedal_stuck": {
         "test_no_activation_without_braking": [
             r"\(BrakeCmd\.AbsActive == 1\) or \(BrakeCmd\.EcuMode != PASSIVE \(0\)\): expected never during "
@@ -151,6 +156,7 @@ EVERY_EXAMPLE = {
     "test_replayed_regression", "test_ecu_cycle_fits_its_period",
     "test_reference_speed_tracks_the_vehicle_within_2_percent", "test_no_wheel_regulated_towards_lock",
     "test_split_mu_steering_correction_within_r13h", "test_split_mu_adhesion_utilisation_within_r13h",
+    "test_a_dead_wheel_sensor_is_reported_but_not_a_short_dropout",
 }
 
 

@@ -1,6 +1,7 @@
 """The rig in real time with the four-wheel vehicle and the four-channel ECU: its cycle released by the period's
 WheelSpeedRear and its BrakePressureCmd timed against it, a dead or hung four-channel ECU failed within its window
-plus a second, a stall of the vehicle inconclusive (never a failure), wheel-sensor faults on the way to the bus.
+plus a second, a stall of the vehicle inconclusive (never a failure), wheel-sensor faults on the way to the bus,
+the stimulus node in the vehicle's place.
 
 Like tests/test_hil_realtime.py, the timed tests provoke what they time (a SIGSTOP of the vehicle, a broken ECU
 build); none asserts how well this machine keeps time. Each starts after the scenario's 1 s of unbraked rolling.
@@ -94,6 +95,21 @@ def test_a_wheel_sensor_fault_reaches_the_ecu_in_real_time(tmp_path):
         assert rig.value("WheelSpeedRear.WheelValidRL") == 1
         rig.wait_for(sig("WheelSpeedRear.WheelValidRL") == 0, within_s=0.2)
         rig.wait_for(sig("AbsWheelStatus.SensorFault[RL]") == 1, within_s=0.1)
+
+
+def test_the_stimulus_node_drives_the_four_channel_ecu_in_real_time(tmp_path):
+    """The stimulus node's process sends the four sensor frames on their cycle times (no vehicle): the ECU's
+    cycle is released by its WheelSpeedRear, and a front-left sensor that reads 0 is latched after the ECU's
+    0.5 s, as in lockstep."""
+    with Rig(RigConfig("paper_4w", mode="realtime", plant="stimulus"), workdir=tmp_path) as rig:
+        rig.run_until(0.5)
+        assert rig.value("AbsVehicleState.RefSpeed_mps") == pytest.approx(rig.scenario.run.initial_speed_mps, abs=0.01)
+        monitor = rig.monitor_cycle_time("BrakePressureCmd")
+        rig.set("WheelSpeedFront.WheelSpeedFL_radps", 0.0)
+        rig.assert_never(sig("AbsVehicleState.SensorFault") != 0, for_s=0.45)
+        rig.wait_for(sig("AbsVehicleState.SensorFault") == 1, within_s=0.1)
+        rig.wait_for(sig("AbsVehicleState.AbsWarningLamp") == 1, within_s=0.05)
+        assert monitor.frames_seen >= 0.9 * 0.45 / rig.period_s, monitor.frames_seen
 
 
 def test_the_quarter_cars_pedal_is_refused_on_the_four_wheel_rig(tmp_path):

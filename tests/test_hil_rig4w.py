@@ -1,5 +1,6 @@
 """The rig with the four-wheel vehicle and the four-channel ECU (lockstep): what a test sees of it, what the rig
-refuses with it, per-channel names of multiplexed signals, a dead four-channel ECU, sensor faults."""
+refuses with it, per-channel names of multiplexed signals, a dead four-channel ECU, sensor faults, and the
+stimulus node in the vehicle's place (open loop: a test writes the sensor frames)."""
 
 from __future__ import annotations
 
@@ -56,7 +57,6 @@ def test_bad_channel_names_say_what_exists(name, match):
 
 
 @pytest.mark.parametrize("kw, match", [
-    ({"plant": "stimulus"}, r"runs with plant='vehicle'"),
     ({"plant": "none", "link_faults": {"sensor_path": {"drop_probability": 0.1}}},
      r"link_faults: the vehicle's fault-insertion unit"),
     ({"ecu_overrides": {"abs": {"no_such_field": 1}}}, r"no_such_field"),
@@ -129,3 +129,55 @@ def test_the_command_echoes_the_rear_frame_that_released_its_cycle(tmp_path):
             assert len(echoes) >= 3, echoes
             steps = {(b - a) % 16 for a, b in zip(echoes, echoes[1:])}
             assert steps == ({1} if fresh else {0}), (frame, echoes)
+
+
+# ---------------------------------------------------------------------------------------------- stimulus node
+def _stimulus_rig(tmp_path, **kw):
+    return Rig(RigConfig("paper_4w", bus="virtual", plant="stimulus", **kw), workdir=tmp_path)
+
+
+def test_the_stimulus_node_sends_the_rolling_car_and_the_ecu_passes_the_drivers_pressure(tmp_path):
+    """Open loop: the four sensor frames as the car rolls unbraked at the scenario's 40 m/s; the ECU's reference
+    speed is that speed, no sensor faulted, no lamp, no pressure; a master-cylinder pressure set on the stimulus
+    reaches every channel (no wheel decelerates: nothing to regulate)."""
+    with _stimulus_rig(tmp_path) as rig:
+        assert rig.node is None  # no vehicle on the bus: the frames are the stimulus node's
+        rig.run_until(1.0)
+        v = rig.scenario.run.initial_speed_mps
+        assert rig.value("WheelSpeedFront.WheelSpeedFL_radps") == pytest.approx(v / 0.344, abs=0.005)
+        assert rig.value("AbsVehicleState.RefSpeed_mps") == pytest.approx(v, abs=0.01)
+        rig.assert_always((sig("AbsVehicleState.SensorFault") == 0) & (sig("AbsVehicleState.AbsWarningLamp") == 0)
+                          & (sig("BrakePressureCmd.PressureCmdFL_bar") == 0), for_s=0.2)
+        rig.set("WheelSpeedFront.MasterCylPressure_bar", 80.0)
+        for w in ("FL", "FR", "RL", "RR"):
+            rig.wait_for(sig(f"BrakePressureCmd.PressureCmd{w}_bar").between(79.9, 80.1), within_s=0.05)
+        assert rig.value("AbsVehicleState.AbsActive") == 0 and rig.value("AbsVehicleState.SensorFault") == 0
+
+
+def test_a_dead_sensor_on_the_stimulus_node_is_latched_after_its_debounce_and_no_sooner(tmp_path):
+    """FL reads 0 rad/s flagged valid while the others roll at 40 m/s unbraked: its fault bit and the ABS lamp
+    after the ECU's sensor_zero_s (0.5 s), not before it; the other three sensors stay good."""
+    with _stimulus_rig(tmp_path) as rig:
+        rig.run_until(1.0)
+        rig.set("WheelSpeedFront.WheelSpeedFL_radps", 0.0)
+        rig.assert_never(sig("AbsVehicleState.SensorFault") != 0, for_s=0.45)
+        hit = rig.wait_for(sig("AbsVehicleState.SensorFault") == 1, within_s=0.1)  # FL's bit alone
+        assert 1.5 <= hit.time_s <= 1.52, hit.time_s
+        rig.wait_for(sig("AbsVehicleState.AbsWarningLamp") == 1, within_s=0.05)
+        rig.assert_always(sig("AbsVehicleState.SensorFault") == 1, for_s=0.3)  # latched, and only FL
+
+
+def test_a_stimulus_value_is_laid_over_the_rolling_cars_signal_by_signal(tmp_path):
+    """``stimulus={"WheelSpeedFront": {"WheelValidFL": 0}}`` changes that one signal: FL is flagged invalid from
+    the start and latched after the sensor timeout, FR (same frame) keeps its valid bit and speed."""
+    with _stimulus_rig(tmp_path, stimulus={"WheelSpeedFront": {"WheelValidFL": 0}}) as rig:
+        rig.run_until(0.5)
+        assert rig.value("WheelSpeedFront.WheelValidFL") == 0 and rig.value("WheelSpeedFront.WheelValidFR") == 1
+        assert rig.value("WheelSpeedFront.WheelSpeedFR_radps") > 100.0
+        assert rig.value("AbsVehicleState.SensorFault") == 1  # FL only
+
+
+def test_the_stimulus_node_refuses_the_quarter_cars_pedal(tmp_path):
+    with _stimulus_rig(tmp_path) as rig:
+        with pytest.raises(RigError, match=r"four-channel ECU reads WheelSpeedFront\.MasterCylPressure_bar"):
+            rig.set("WheelSpeed.BrakeDemand_Nm", 100.0)

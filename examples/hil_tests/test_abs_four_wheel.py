@@ -2,7 +2,9 @@
 wheels (it is told no speed), every wheel kept off lock, and the ECE R13-H split-mu test.
 
 Scenarios (packaged): ``paper_4w``, full pedal from 36 m/s on the paper's road; ``r13h_split_mu``, R13-H Annex 6
-split adhesion, left wheels on dry tarmac (0.9), right on a wet-icy surface (0.2), full pedal from 30 m/s.
+split adhesion, left wheels on dry tarmac (0.9), right on a wet-icy surface (0.2), full pedal from 30 m/s. REQ-4W-5
+runs open loop: ``plant="stimulus"`` puts the rig's stimulus node in the vehicle's place, sending the four sensor
+frames of a car rolling unbraked at the scenario's initial speed, and the test writes their signals.
 Per-wheel values of the ECU's multiplexed AbsWheelStatus frame are named by channel: ``AbsWheelStatus.Slip[FL]``.
 
 The requirements judged by the rig's window checks (``assert_never``, ``wait_for``) run in the session's mode, in
@@ -100,3 +102,24 @@ def test_split_mu_adhesion_utilisation_within_r13h(abs_rig):
     v0 = rig.scenario.run.initial_speed_mps
     rig.run_until(start)
     rig.wait_for(sig("VehicleTruth4W.VehicleSpeed_mps") <= 5.0, within_s=(v0 - 5.0) / (Z_MALS_MIN * G_MPS2))
+
+
+#: a wheel-speed sensor that reads 0 while the car rolls is reported, but a dropout shorter than this is not
+DEAD_SENSOR_NOT_BEFORE_S = 0.4
+DEAD_SENSOR_WITHIN_S = 0.6
+
+
+@pytest.mark.requirement("REQ-4W-5")
+def test_a_dead_wheel_sensor_is_reported_but_not_a_short_dropout(abs_rig):
+    """REQ-4W-5: a wheel-speed sensor that reads 0 rad/s (flagged valid) while the car rolls unbraked above 5 m/s
+    is reported within 0.6 s (its bit in AbsVehicleState.SensorFault, the ABS warning lamp on) and not within
+    0.4 s; the other three sensors stay good. Open loop: the stimulus node sends the sensor frames."""
+    rig = abs_rig("paper_4w", plant="stimulus")
+    rig.run_until(1.0)
+    rig.assert_always((sig("AbsVehicleState.SensorFault") == 0) & (sig("AbsVehicleState.AbsWarningLamp") == 0),
+                      for_s=0.1)
+    rig.set("WheelSpeedFront.WheelSpeedFL_radps", 0.0)  # takes effect at the next period
+    rig.assert_never(sig("AbsVehicleState.SensorFault") != 0, for_s=DEAD_SENSOR_NOT_BEFORE_S)
+    rig.wait_for(sig("AbsVehicleState.SensorFault") == 1,  # FL's bit, and no other
+                 within_s=DEAD_SENSOR_WITHIN_S - DEAD_SENSOR_NOT_BEFORE_S)
+    rig.wait_for(sig("AbsVehicleState.AbsWarningLamp") == 1, within_s=0.05)

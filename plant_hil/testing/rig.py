@@ -356,10 +356,10 @@ class Rig(RigNodes):
         With the stimulus node: the signal of the frame it sends.
         """
         frame, signal = split_name(name)
-        if self.four_wheel and self.config.plant == "vehicle" and name == "WheelSpeed.BrakeDemand_Nm":
-            raise RigError("WheelSpeed.BrakeDemand_Nm is the quarter car's pedal; the four-wheel vehicle's pedal "
-                           "follows its scenario's [driver] (set WheelSpeedFront.MasterCylPressure_bar to change "
-                           "what the ECU reads)")
+        if self.four_wheel and name == "WheelSpeed.BrakeDemand_Nm":
+            raise RigError("WheelSpeed.BrakeDemand_Nm is the quarter car's pedal; the four-channel ECU reads "
+                           "WheelSpeedFront.MasterCylPressure_bar (the vehicle's follows its scenario's [driver]; "
+                           "set it to change what the ECU reads)")
         if self.mode == "realtime" and self.config.plant == "vehicle" and name == "WheelSpeed.BrakeDemand_Nm":
             if at_s is not None:
                 raise RigError("at_s= schedules on simulated time: lockstep only (in real time set it when due)")

@@ -135,9 +135,6 @@ class RigNodes(RealTimeSide):
     def _check_four_wheel(self) -> None:
         """What the rig does not offer with the four-wheel vehicle, said before anything starts."""
         cfg = self.config
-        if cfg.plant == "stimulus":
-            raise RigError(f"plant {cfg.plant!r}: a four-wheel scenario runs with plant='vehicle' (the stimulus "
-                           "node sends the quarter car's WheelSpeed frame)")
         if cfg.link_faults and cfg.plant != "vehicle":
             raise RigError(f"link_faults: the vehicle's fault-insertion unit; plant {cfg.plant!r} has none (use "
                            "plant='vehicle')")
@@ -228,7 +225,10 @@ class RigNodes(RealTimeSide):
 
     def _setup_stimulus(self) -> None:
         stim = dict(self.config.stimulus)
-        if "WheelSpeed" not in stim:
+        if self.four_wheel:  # a test's values laid over the rolling car's, signal by signal
+            base = self._stimulus_4w()
+            stim = {**base, **{n: {**base.get(n, {}), **dict(v)} for n, v in stim.items()}}
+        elif "WheelSpeed" not in stim:
             run = self.scenario.run
             v = run.initial_speed_mps
             stim = {"WheelSpeed": {"SensorStatus": 1, "VehicleSpeed_mps": v,
@@ -237,6 +237,18 @@ class RigNodes(RealTimeSide):
         for name, values in stim.items():
             if name not in self.il.frames:
                 self.il.add(name, values)
+
+    def _stimulus_4w(self) -> dict[str, dict[str, float]]:
+        """The four-wheel rig's sensor frames for the stimulus node, as the car would send them rolling unbraked at
+        the scenario's initial speed on the calibration's tyres: every wheel at v / r, no pedal, the inertial
+        sensor level and still; a test's ``stimulus`` (or ``rig.set``) changes any of it."""
+        sc = self.scenario
+        w = sc.run.initial_speed_mps / sc.chassis.wheel_radius_m
+        return {"WheelSpeedFront": {"WheelValidFL": 1, "WheelValidFR": 1, "PressureValid": 1,
+                                    "WheelSpeedFL_radps": w, "WheelSpeedFR_radps": w, "MasterCylPressure_bar": 0.0},
+                "WheelSpeedRear": {"WheelValidRL": 1, "WheelValidRR": 1, "WheelSpeedRL_radps": w,
+                                   "WheelSpeedRR_radps": w},
+                "Inertial": {"InertialStatus": 1, "AccelX_mps2": 0.0, "AccelY_mps2": 0.0, "YawRate_radps": 0.0}}
 
     def _start_lockstep(self) -> None:
         bus = self._open()  # every frame (the tap sorts them)

@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     control = socket.socket(fileno=args.control_fd)
     from plant_hil.vehicle.scenario4w import is_four_wheel_file, load_scenario4w
 
-    four_wheel = args.plant == "vehicle" and is_four_wheel_file(args.scenario)
+    four_wheel = is_four_wheel_file(args.scenario)
     scenario = load_scenario4w(args.scenario) if four_wheel else load_scenario(args.scenario)
     period = scenario.run.control_period_s
     il = InteractionLayer(seed=args.seed)
