@@ -144,6 +144,17 @@ def test_e2e_monitor_covers_the_frames_bus_stamps_not_the_cycle_times_net_ones()
     assert m.frames_seen == 20 and m.ok, m.violations
 
 
+def test_a_stimulus_value_is_laid_over_the_default_wheel_speed_frame(tmp_path):
+    """``stimulus={"WheelSpeed": {"BrakeDemand_Nm": 0.0}}`` changes the driver's demand alone: the sensor stays
+    valid at the scenario's speed, so the ECU stays PASSIVE (unbraked) rather than failing safe on a frame whose
+    other signals fell back to the DBC's initial values."""
+    with Rig(RigConfig(PANIC, bus="virtual", plant="stimulus", stimulus={"WheelSpeed": {"BrakeDemand_Nm": 0.0}}),
+             workdir=tmp_path) as rig:
+        rig.assert_always(sig("BrakeCmd.EcuMode") == EcuMode.PASSIVE, for_s=0.1)
+        assert rig.value("WheelSpeed.SensorStatus") == 1 and rig.value("WheelSpeed.BrakeDemand_Nm") == 0
+        assert rig.value("WheelSpeed.VehicleSpeed_mps") == pytest.approx(rig.scenario.run.initial_speed_mps)
+
+
 def test_e2e_monitor_counts_the_injected_bad_frames(tmp_path):
     """7 WheelSpeed frames with a wrong CRC, then a frozen counter for 4: the E2E monitor counts 7 BAD_CRC and 4
     COUNTER_REPEATED at the right times, and the ECU's own RxDiag agrees on the CRCs."""

@@ -224,24 +224,25 @@ class RigNodes(RealTimeSide):
         return link_faults_from_mapping(self.config.link_faults, source="RigConfig.link_faults")
 
     def _setup_stimulus(self) -> None:
-        stim = dict(self.config.stimulus)
-        if self.four_wheel:  # a test's values laid over the rolling car's, signal by signal
-            base = self._stimulus_4w()
-            stim = {**base, **{n: {**base.get(n, {}), **dict(v)} for n, v in stim.items()}}
-        elif "WheelSpeed" not in stim:
-            run = self.scenario.run
-            v = run.initial_speed_mps
-            stim = {"WheelSpeed": {"SensorStatus": 1, "VehicleSpeed_mps": v,
-                                   "WheelSpeed_radps": v / self.scenario.vehicle.wheel_radius_m,
-                                   "BrakeDemand_Nm": self.scenario.driver.brake_demand_nm}, **stim}
+        """The stimulus node's frames: the sensor frames of the car at the scenario's start, a test's
+        ``stimulus`` values laid over them signal by signal (a frame of its own is added whole)."""
+        base = self._stimulus_4w() if self.four_wheel else self._stimulus_quarter_car()
+        stim = {**base, **{n: {**base.get(n, {}), **dict(v)} for n, v in self.config.stimulus.items()}}
         for name, values in stim.items():
             if name not in self.il.frames:
                 self.il.add(name, values)
 
+    def _stimulus_quarter_car(self) -> dict[str, dict[str, float]]:
+        """The quarter car's WheelSpeed at the scenario's initial speed, the wheel rolling free, the driver's
+        demand applied (the run starts braking)."""
+        sc = self.scenario
+        v = sc.run.initial_speed_mps
+        return {"WheelSpeed": {"SensorStatus": 1, "VehicleSpeed_mps": v, "WheelSpeed_radps": v / sc.vehicle.wheel_radius_m,
+                               "BrakeDemand_Nm": sc.driver.brake_demand_nm}}
+
     def _stimulus_4w(self) -> dict[str, dict[str, float]]:
-        """The four-wheel rig's sensor frames for the stimulus node, as the car would send them rolling unbraked at
-        the scenario's initial speed on the calibration's tyres: every wheel at v / r, no pedal, the inertial
-        sensor level and still; a test's ``stimulus`` (or ``rig.set``) changes any of it."""
+        """The four-wheel rig's sensor frames, as the car sends them rolling unbraked at the scenario's initial
+        speed on the calibration's tyres: every wheel at v / r, no pedal, the inertial sensor level and still."""
         sc = self.scenario
         w = sc.run.initial_speed_mps / sc.chassis.wheel_radius_m
         return {"WheelSpeedFront": {"WheelValidFL": 1, "WheelValidFR": 1, "PressureValid": 1,
