@@ -55,6 +55,17 @@ def test_every_other_participant_gets_every_frame_in_send_order(channel):
         assert frames(a, 0.05) == []  # no own frames unless asked for
 
 
+def test_refresh_peers_lists_a_joiner_before_the_first_frame(channel):
+    """A participant that joined after ``a`` opened is among a's peers after ``refresh_peers()``, before a sends
+    anything (its first send would otherwise list the directory then), and gets a's first frame."""
+    with UnixDatagramBus(channel) as a, UnixDatagramBus(channel) as b:
+        assert b._name not in a._peers
+        a.refresh_peers()
+        assert b._name in a._peers
+        a.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01"))
+        assert [m.arbitration_id for m in frames(b)] == [0x123]
+
+
 def test_receive_own_messages_filters_and_send_timestamps(channel):
     with UnixDatagramBus(channel, receive_own_messages=True) as rig, \
             UnixDatagramBus(channel, can_filters=dbc.can_filters("BrakeCmd")) as plant:

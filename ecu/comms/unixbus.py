@@ -410,6 +410,13 @@ class UnixDatagramBus(PeerSet, BusCounters, can.BusABC):
                     rxq.append(m)
                     self._rx_cond.notify()
 
+    def refresh_peers(self) -> None:
+        """List the bus directory now, as a send does when the directory changed: a participant whose loop is
+        about to send its first frame calls it (once the directory has been still for a while), so that the
+        frame does not pay for listing the peers that joined since the bus opened (~1 ms in a rig)."""
+        self._next_scan = time.time() + _RESCAN_S
+        self._scan()
+
     def fileno(self) -> int:
         if self._rxq is not None or self.receive_own_messages:
             raise NotImplementedError("unixdgram: no pollable fd with rx_queue_size or receive_own_messages")

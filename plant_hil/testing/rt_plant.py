@@ -9,7 +9,7 @@ The test controls it over the control socket (``plant_hil.testing.rt_link``): si
 the frames it sends, disturbances (counter, CRC, stop, ...), frames added beside it, the driver's demand.  A
 request is applied at the start of the first period at or after its rig time and acknowledged with the rig time
 of that period.  The plant reports rig time 0 (braking starts, after the vehicle's pre-roll; the stimulus's first
-period) on the bus's clock, and every period that started late (``late``), so that the test process can tell a
+frames, after a pre-roll of silent periods) on the bus's clock, and every period that started late (``late``), so that the test process can tell a
 stall of the rig from a fault of the ECU.
 """
 
@@ -87,6 +87,13 @@ def warm_up(four_wheel: bool = False) -> None:
 _BEFORE_SENSOR = frozenset({"frame", "demand"})
 
 
+#: The stimulus node's pre-roll: periods before rig time 0 that send nothing; the bus lists its peers this many
+#: periods before 0, late enough that no participant joins after it and early enough that the ~1 ms it takes is
+#: over by 0 (the unixdgram bus looks again 20 ms after, when the first frames are out).
+STIMULUS_PREROLL_S = 0.1
+STIMULUS_REFRESH_PERIODS = 10
+
+
 class Plant:
     """Control requests and timing reports around one plant loop (see the module docstring)."""
 
@@ -145,8 +152,15 @@ class Plant:
         self.poll_control()
         if self.pending:
             self._apply(t, before_sensor=True)
-        if self.node is None:  # the stimulus node: its frames are all there is
-            self.send_due()
+        if self.node is None:  # the stimulus node: its frames are all there is, from rig time 0
+            if k >= self.n_pre:
+                self.send_due()
+            elif k == self.n_pre - STIMULUS_REFRESH_PERIODS and self.bus is not None:
+                # its pre-roll sends nothing; the unixdgram bus lists its peers here (the directory has been
+                # still since the pre-roll began), not in the period of the first frame
+                refresh = getattr(self.bus, "refresh_peers", None)
+                if refresh is not None:
+                    refresh()
 
     def send_due(self) -> None:
         """The requests that do not change this period's sensor frame, then the frames the test added (``il``)
@@ -222,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     scenario = load_scenario4w(args.scenario) if four_wheel else load_scenario(args.scenario)
     period = scenario.run.control_period_s
     il = InteractionLayer(seed=args.seed)
-    n_pre = int(round(args.preroll_s / period)) if args.plant == "vehicle" else 0
+    n_pre = int(round((args.preroll_s if args.plant == "vehicle" else STIMULUS_PREROLL_S) / period))
     plant = Plant(control, il, period, n_pre)
     raw = open_bus(args.bus)
     try:
