@@ -237,7 +237,8 @@ class RigNodes(RealTimeSide):
         demand applied (the run starts braking)."""
         sc = self.scenario
         v = sc.run.initial_speed_mps
-        return {"WheelSpeed": {"SensorStatus": 1, "VehicleSpeed_mps": v, "WheelSpeed_radps": v / sc.vehicle.wheel_radius_m,
+        return {"WheelSpeed": {"SensorStatus": 1, "VehicleSpeed_mps": v,
+                               "WheelSpeed_radps": v / sc.vehicle.wheel_radius_m,
                                "BrakeDemand_Nm": sc.driver.brake_demand_nm}}
 
     def _stimulus_4w(self) -> dict[str, dict[str, float]]:

@@ -9,8 +9,8 @@ The test controls it over the control socket (``plant_hil.testing.rt_link``): si
 the frames it sends, disturbances (counter, CRC, stop, ...), frames added beside it, the driver's demand.  A
 request is applied at the start of the first period at or after its rig time and acknowledged with the rig time
 of that period.  The plant reports rig time 0 (braking starts, after the vehicle's pre-roll; the stimulus's first
-frames, after a pre-roll of silent periods) on the bus's clock, and every period that started late (``late``), so that the test process can tell a
-stall of the rig from a fault of the ECU.
+frames, after a pre-roll of silent periods) on the bus's clock, and every period that started late (``late``), so
+that the test process can tell a stall of the rig from a fault of the ECU.
 """
 
 from __future__ import annotations
