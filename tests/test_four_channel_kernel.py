@@ -20,6 +20,7 @@ from ecu.config import ControllerConfig
 from ecu.config4w import FourChannelConfig
 from ecu.core import four_channel
 from ecu.core.four_channel import FourChannelAbs, PyFourChannelAbs
+from plant_hil.faults.wheel_sensor import SensorFault, SensorFaults
 from plant_hil.runs import offline4w
 from plant_hil.runs.offline4w import simulate_4w
 from plant_hil.vehicle.scenario4w import load_scenario4w
@@ -88,32 +89,24 @@ def test_the_compiled_update_is_bit_identical(steps, strategy, seek):
             assert _state(fast) == _state(ref)
 
 
-def _failing(schedule):
-    """A sensor-fault hook: from period k on, wheel i (or 'inertial') reads invalid; ("zero", i): reads 0, valid;
-    ("frozen", i): keeps its value of period k, valid."""
-    held: dict = {}
-
-    def fault(k, wheel_speed, wheel_valid, inertial_valid):
-        for start, what in schedule:
-            if k >= start:
-                if what == "inertial":
-                    inertial_valid[0] = False
-                elif isinstance(what, tuple) and what[0] == "zero":
-                    wheel_speed[what[1]] = 0.0
-                elif isinstance(what, tuple):  # ("frozen", i): its value at the start, held
-                    wheel_speed[what[1]] = held.setdefault(what, wheel_speed[what[1]])
-                else:
-                    wheel_valid[what] = False
-    return fault
+def _failing(schedule, period_s):
+    """The rig's sensor faults (plant_hil.faults.wheel_sensor) from (sensor, kind, first period) triples: from
+    that period on the sensor reads invalid, 0 (flagged valid) or its value of that period (frozen)."""
+    faults = SensorFaults([SensorFault(sensor=name, kind=kind, start_s=k * period_s) for name, kind, k in schedule],
+                          period_s)
+    assert [w[0] for w in faults._windows] == [k for _, _, k in schedule]  # the periods asked for, exactly
+    return faults
 
 
 _RUNS = [("paper_4w", {}, None), ("split_distance_4w", {}, None), ("r13h_split_mu", {}, None),
          ("r13h_split_mu", {"front_strategy": "select_low"}, None),
          ("r13h_split_mu", {"front_strategy": "individual"}, None), ("wet_ice_4w", {}, None),
-         ("paper_4w", {}, [(1200, 2)]), ("paper_4w", {}, [(1200, 2), (1600, 0)]),
-         ("paper_4w", {}, [(1200, 0), (1300, 1)]), ("ice_4w", {}, [(1100, "inertial")]),
-         ("paper_4w", {}, [(1300, ("zero", 0))]),  # a dead sensor while braking: released, then latched
-         ("paper_4w", {}, [(1300, ("frozen", 3))]),  # a sensor that keeps its value while the car decelerates
+         ("paper_4w", {}, [("rl", "invalid", 1200)]),
+         ("paper_4w", {}, [("rl", "invalid", 1200), ("fl", "invalid", 1600)]),
+         ("paper_4w", {}, [("fl", "invalid", 1200), ("fr", "invalid", 1300)]),
+         ("ice_4w", {}, [("inertial", "invalid", 1100)]),
+         ("paper_4w", {}, [("fl", "zero", 1300)]),  # a dead sensor while braking: released, then latched
+         ("paper_4w", {}, [("rr", "frozen", 1300)]),  # a sensor that keeps its value while the car decelerates
          ("ice_4w", {"reference": {"anchor_drift_frac": 0.0005}}, None)]  # re-anchors and their recovery
 
 
@@ -123,10 +116,10 @@ def test_whole_four_wheel_runs_are_bit_identical(name, abs_table, faults, monkey
     sc = load_scenario4w(name)
     sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, max_time_s=min(sc.run.max_time_s, 4.0)),
                              abs={**dict(sc.abs), **abs_table})
-    fault = _failing(faults) if faults else None
-    fast = simulate_4w(sc, "acm", fault=fault)
+    dt = sc.run.control_period_s
+    fast = simulate_4w(sc, "acm", fault=_failing(faults, dt) if faults else None)
     monkeypatch.setattr(offline4w, "FourChannelAbs", PyFourChannelAbs)
-    ref = simulate_4w(sc, "acm", fault=fault)
+    ref = simulate_4w(sc, "acm", fault=_failing(faults, dt) if faults else None)
     assert fast.trace.keys() == ref.trace.keys()
     for key in fast.trace:
         assert np.array_equal(fast.trace[key], ref.trace[key], equal_nan=True), key

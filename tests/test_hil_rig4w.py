@@ -144,7 +144,8 @@ def test_the_stimulus_node_sends_the_rolling_car_and_the_ecu_passes_the_drivers_
         assert rig.node is None  # no vehicle on the bus: the frames are the stimulus node's
         rig.run_until(1.0)
         v = rig.scenario.run.initial_speed_mps
-        assert rig.value("WheelSpeedFront.WheelSpeedFL_radps") == pytest.approx(v / 0.344, abs=0.005)
+        w = v / rig.scenario.chassis.wheel_radius_m
+        assert rig.value("WheelSpeedFront.WheelSpeedFL_radps") == pytest.approx(w, abs=0.005)
         assert rig.value("AbsVehicleState.RefSpeed_mps") == pytest.approx(v, abs=0.01)
         rig.assert_always((sig("AbsVehicleState.SensorFault") == 0) & (sig("AbsVehicleState.AbsWarningLamp") == 0)
                           & (sig("BrakePressureCmd.PressureCmdFL_bar") == 0), for_s=0.2)
