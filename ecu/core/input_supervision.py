@@ -8,10 +8,10 @@ Two faults of a wheel's input differ in what they mean and how long they last:
   frames in a row, or the sensor reads ~0 while the reference is above 5 m/s and the wheel is not braked: for
   ``sensor_zero_s`` without the pedal, for ``sensor_zero_released_s`` while braking with the wheel's channel
   commanding at most 1 bar (a channel lets a wheel reading ~0 go, and a wheel that really locked reads above
-  0.5 m/s within 0.08-0.12 s of its release).  The sensor itself says it is broken, or its tone wheel is: it does not heal within a
-  drive.  Or, while the inertial sensor reads a deceleration above 1.5 m/s^2, the sensor's value does not move for
-  ``sensor_frozen_s`` (a rolling wheel's speed then moves by about one 0.005 rad/s step of its frame a period; a
-  frozen sensor, or a sender repeating its last value, not at all).
+  0.5 m/s within 0.08-0.12 s of its release), or, while the inertial sensor reads a deceleration above
+  1.5 m/s^2, the sensor's value does not move for ``sensor_frozen_s`` (a rolling wheel's speed then moves by about
+  one 0.005 rad/s step of its frame a period; a frozen sensor, or a sender repeating its last value, not at all).
+  The sensor itself says it is broken, or its tone wheel is: it does not heal within a drive.
 * **Frame lost** (``comm_lost[i]``, not latched, a DTC per axle frame in the ECU): no frame of the wheel's axle for
   more than ``frame_timeout_cycles`` periods (lost or rejected frames, a stalled sender; a message timeout).  It ends
   with the first frame that comes again: a bus or a sender that recovers gives the ABS back.
