@@ -217,6 +217,11 @@ def test_a_dead_or_hung_ecu_fails_within_its_window_and_a_second(tmp_path, build
         with pytest.raises(ParticipantFailure, match=cause):
             rig.assert_always(sig("BrakeCmd.EcuMode") != EcuMode.FAIL_SAFE, for_s=0.5)
         assert time.monotonic() - t0 < 0.5 + 1.0
+        t_close = time.monotonic()
+    if build == "HungEcu":  # the rig kills the ECU it lost at once, not after the SIGTERM grace of 3 s that a hung
+        # loop would let run out (it never reads the signal's flag)
+        assert rig.ecu_child.proc.returncode == -signal.SIGKILL
+        assert time.monotonic() - t_close < 3.0
 
 
 # ---------------------------------------------------------------------------------------------- the plugin

@@ -4,8 +4,7 @@
 * :mod:`plant_hil.faults.mutate` -- faulty frames made from genuine ones (pure functions);
 * :mod:`plant_hil.faults.injector` -- the injector node (`python -m plant_hil.faults.injector`);
 * :mod:`plant_hil.faults.events` -- the scheduled events (kill/restart the ECU, stop the bus server).
+
+This package imports none of them: ``python -m plant_hil.faults.injector`` imports it first, and the injector
+imports python-can without its MF4 classes (``ecu.lean_can``) only if nothing did so before.
 """
-
-from plant_hil.faults.config import FaultPlan, load_fault_plan, plan_from_mapping
-
-__all__ = ["FaultPlan", "load_fault_plan", "plan_from_mapping"]

@@ -31,6 +31,9 @@ import time
 from collections import deque
 from pathlib import Path
 
+# isort: off
+from ecu import lean_can  # noqa: F401 - first: python-can without asammdf (its doc: ~0.5 s a start)
+# isort: on
 import can
 
 from ecu.comms import dbc, e2e

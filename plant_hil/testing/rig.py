@@ -471,6 +471,9 @@ class Rig(RigNodes):
         th = getattr(self, "_ecu_thread", None)
         if th is not None:
             th.join(0.5 if self._ecu_lost else 5.0)  # a hung ECU's thread is a daemon: not waited for
+        ecu = getattr(self, "ecu_child", None)
+        if self._ecu_lost and ecu is not None and ecu.proc.poll() is None:
+            ecu.proc.kill()  # hung or silent, the test failed on it: a hung loop never reads a SIGTERM's flag
         if self._procs is not None:
             self._procs.stop_all()
         self._rt_close()

@@ -22,6 +22,9 @@ import sys
 import time
 from pathlib import Path
 
+# isort: off
+from ecu import lean_can  # noqa: F401 - first: python-can without asammdf (its doc: ~0.5 s a start)
+# isort: on
 import can
 
 from ecu.comms.bus import open_bus, shutdown_quietly

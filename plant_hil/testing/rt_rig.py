@@ -340,6 +340,7 @@ class RealTimeSide(RealTimeVerdicts):
         self._poll_ecu()
         if self._fatal is not None:
             return
+        self._ecu_lost = True
         pid = getattr(getattr(self, "ecu_child", None), "proc", None)
         cmd = self.command_frame
         seen = f"last {cmd} at {last:.3f} s" if last is not None else f"no {cmd} ever"

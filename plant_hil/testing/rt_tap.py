@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from ecu import lean_can  # noqa: F401 - first: python-can without asammdf (its doc: ~0.5 s a start)
 from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.process_guard import StopFlag, die_with_parent
 from plant_hil.testing.rt_link import (
