@@ -267,15 +267,17 @@ def test_nodes_import_python_can_without_asammdf():
     assert done.stdout.splitlines() == ["[] None", "[b'ab']"]
 
 
-@pytest.mark.parametrize("module", ["plant_hil.testing.rt_tap", "plant_hil.testing.rt_probe",
+@pytest.mark.parametrize("module", ["ecu", "plant_hil", "plant_hil.testing.rt_tap", "plant_hil.testing.rt_probe",
                                     "plant_hil.testing.rt_plant", "plant_hil.testing.ecu_build_main",
                                     "plant_hil.faults.injector"])
 def test_a_child_process_of_the_rig_imports_neither_asammdf_nor_the_rig(module):
     """What ``python -m MODULE`` imports before its main runs (its packages first, as -m does): not asammdf
-    (pandas) and not the rig, which a real-time rig's start waits for in each of its processes."""
+    (pandas), not can_remote (until a remote bus is opened) and not the rig, which a real-time rig's start waits
+    for in each of its processes."""
     code = ("import runpy, sys\n"
             "runpy.run_module(sys.argv[1])\n"
-            "print(sorted(m for m in ('asammdf', 'pandas', 'plant_hil.testing.rig') if m in sys.modules))\n")
+            "print(sorted(m for m in ('asammdf', 'pandas', 'can_remote', 'plant_hil.testing.rig')"
+            " if m in sys.modules))\n")
     done = subprocess.run([sys.executable, "-c", code, module], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == ["[]"], done.stdout

@@ -22,36 +22,26 @@ defaults as above), then ``$ABS_REMOTE_URL`` (implies remote: whoever set it sta
 Remote URLs must point at loopback (127.0.0.0/8, ::1, localhost): nothing here sends traffic off the machine
 through the network (``udp_multicast`` is refused: it sends through the default route, not loopback).
 
-Remote-bus specifics (python-can-remote 0.3.0): each client gets its own python-can ``virtual`` bus inside the
-server, so ``receive_own_messages`` and ``can_filters`` are applied there, at connect time; ``set_filters()``
-afterwards would be silently ignored by can_remote, so this factory's remote bus raises instead. The handshake
-and ``shutdown()`` are bounded here (can_remote waits forever for both).
+The remote bus (``ecu.comms.remote_bus``, imported when one is opened) applies ``receive_own_messages`` and
+``can_filters`` in the server at connect time and raises on a later ``set_filters()``; its handshake and
+``shutdown()`` are bounded (can_remote waits forever for both).
 """
 
 from __future__ import annotations
 
-import base64
 import ipaddress
 import os
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from http.client import HTTPConnection
 from pathlib import Path
 from typing import Any, Literal
 from urllib.parse import urlparse
 
 import can
-from can.exceptions import CanInitializationError, CanOperationError
+from can.exceptions import CanInitializationError
 from can.typechecking import CanFilters
-from can_remote.client import RemoteBus as _RemoteBus
-from can_remote.client import RemoteClientProtocol as _RemoteClientProtocol
-from can_remote.protocol import RemoteError as _RemoteError
-from can_remote.websocket import WebSocket as _WebSocket
-from can_remote.websocket import WebsocketClosed as _WebsocketClosed
-from can_remote.websocket import get_accept_key as _get_accept_key
 
-from ecu.comms.errors import BusError
+from ecu.comms.errors import BusUnavailableError
 from ecu.comms.unixbus_timing import run_channel
 
 #: Interfaces with a default channel here: ``INTERFACES`` (the registry, name -> how to open it, below
@@ -75,10 +65,6 @@ SYS_CLASS_NET = Path("/sys/class/net")
 #: receiver (it stopped reading). Longer than a loaded machine's longest descheduling of a reader (~0.5 s seen
 #: on 2 shared cores), short enough that a hung logger costs the run one such wait per sender.
 LOCKSTEP_TX_BLOCK_S = 2.0
-
-
-class BusUnavailableError(BusError, CanInitializationError):
-    """The requested bus cannot be opened; the message says which one and what to do."""
 
 
 @dataclass(frozen=True)
@@ -283,8 +269,19 @@ def open_bus(spec: str | None = None, *, receive_own_messages: bool = False,
 
 def _open_remote(spec: BusSpec, receive_own_messages: bool, filters: CanFilters | None, kwargs: dict[str, Any],
                  connect_timeout_s: float) -> can.BusABC:
+    # imported here: can_remote costs every process ~50 ms at start, and most never open a remote bus
+    from ecu.comms.remote_bus import RemoteLoopbackBus
+
     return RemoteLoopbackBus(spec.channel, receive_own_messages=receive_own_messages, can_filters=filters,
-                             connect_timeout_s=connect_timeout_s)
+                             connect_timeout_s=connect_timeout_s, server_hint=server_hint(spec.channel))
+
+
+def server_hint(url: str) -> str:
+    """How to start the server a remote bus at ``url`` connects to (its errors end with this)."""
+    port = urlparse(url).port or DEFAULT_REMOTE_PORT
+    return (f"start one with `python -m plant_hil.nodes.bus_server --port {port}` (or `python -m can_remote "
+            f"--interface virtual --channel abs --host 127.0.0.1 --port {port}`), or point "
+            f"${ENV_REMOTE_URL} / the bus spec at the running server")
 
 
 def _open_virtual(spec: BusSpec, receive_own_messages: bool, filters: CanFilters | None, kwargs: dict[str, Any],
@@ -363,131 +360,6 @@ INTERFACES: dict[str, BusInterface] = {
     "socketcan": BusInterface(lambda env: DEFAULT_SOCKETCAN_CHANNEL, _open_socketcan),
     "virtual": BusInterface(lambda env: DEFAULT_VIRTUAL_CHANNEL, _open_virtual),
 }
-
-
-# ---------------------------------------------------------------------------------------------- remote
-def server_hint(url: str) -> str:
-    port = urlparse(url).port or DEFAULT_REMOTE_PORT
-    return (f"start one with `python -m plant_hil.nodes.bus_server --port {port}` (or `python -m can_remote "
-            f"--interface virtual --channel abs --host 127.0.0.1 --port {port}`), or point "
-            f"${ENV_REMOTE_URL} / the bus spec at the running server")
-
-
-_PROTOCOLS = ["can.binary+json.v1", "can.json.v1"]
-
-
-class _BoundedWebSocket(_WebSocket):  # type: ignore[misc]  # can_remote ships no type information
-    """can_remote's client websocket with a bounded connect + HTTP upgrade (the original waits forever)."""
-
-    def __init__(self, url: str, timeout_s: float) -> None:
-        self._timeout_s = timeout_s
-        super().__init__(url, _PROTOCOLS)
-
-    def connect(self, protocols: list[str], headers: Mapping[str, str] | None = None,
-                ssl_context: Any = None) -> None:  # same steps as can_remote 0.3.0
-        o = urlparse(self.url)
-        conn = HTTPConnection(o.netloc, timeout=self._timeout_s)
-        key = base64.b64encode(os.urandom(16)).decode()
-        hdrs = dict(headers or {})
-        hdrs.update({"User-Agent": f"python-can/{can.__version__} (abs ecu.comms)", "Upgrade": "WebSocket",
-                     "Connection": "Upgrade", "Sec-WebSocket-Key": key, "Sec-WebSocket-Version": "13",
-                     "Sec-WebSocket-Protocol": ",".join(protocols)})
-        try:
-            conn.request("GET", o.path or "/", headers=hdrs)
-            res = conn.getresponse()
-        except BaseException:
-            conn.close()
-            raise
-        ok = (res.status == 101 and (res.getheader("Upgrade") or "").lower() == "websocket"
-              and res.getheader("Sec-WebSocket-Accept") == _get_accept_key(key)
-              and res.getheader("Sec-WebSocket-Protocol") in protocols)
-        if not ok or conn.sock is None:
-            conn.close()
-            raise BusUnavailableError(f"{self.url} answered HTTP {res.status} {res.reason} instead of a "
-                                      f"python-can-remote websocket upgrade: is another service on that port?")
-        self.protocol = res.getheader("Sec-WebSocket-Protocol")
-        self.socket = conn.sock
-        self.socket.settimeout(None)  # frames are read after select(); blocking from here on
-
-
-class RemoteLoopbackBus(_RemoteBus):  # type: ignore[misc]  # can_remote ships no type information
-    """python-can-remote client with bounded connect/shutdown, clear errors and creation-time filters."""
-
-    def __init__(self, url: str, *, receive_own_messages: bool = False, can_filters: CanFilters | None = None,
-                 connect_timeout_s: float = 5.0, shutdown_timeout_s: float = 2.0) -> None:
-        url = normalise_remote_url(url)
-        self._shutdown_timeout_s = shutdown_timeout_s
-        self._filters_fixed = False
-        try:
-            websocket = _BoundedWebSocket(url, connect_timeout_s)
-        except ConnectionRefusedError as exc:
-            raise BusUnavailableError(f"remote CAN bus: connection to {url} refused (no server listening); "
-                                      f"{server_hint(url)}") from exc
-        except TimeoutError as exc:
-            raise BusUnavailableError(f"remote CAN bus: {url} did not complete the websocket handshake within "
-                                      f"{connect_timeout_s} s") from exc
-        except OSError as exc:
-            raise BusUnavailableError(f"remote CAN bus: cannot connect to {url}: {exc}; {server_hint(url)}") from exc
-        config = {"receive_own_messages": bool(receive_own_messages), "can_filters": can_filters}
-        try:
-            # Sends the bus request; waits at most 5 s for the server's answer (can_remote's own bound).
-            self.remote_protocol = _RemoteClientProtocol(config, websocket)
-        except BaseException as exc:
-            websocket.socket.close()
-            if isinstance(exc, (_RemoteError, _WebsocketClosed, OSError)):
-                raise BusUnavailableError(f"remote CAN bus at {url} refused the bus request: {exc}") from exc
-            raise
-        self.socket = websocket.socket
-        self.channel_info = self.remote_protocol.channel_info
-        self.channel = url
-        self.url = url
-        can.BusABC.__init__(self, url)
-        self._filters_fixed = True
-
-    def set_filters(self, filters: CanFilters | None = None) -> None:
-        if self._filters_fixed:
-            raise NotImplementedError(
-                "the remote bus applies filters in the server at connect time: pass can_filters= to open_bus()"
-            )
-        super().set_filters(filters)
-
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        try:
-            msg: can.Message | None = super().recv(timeout)
-            return msg
-        except (_WebsocketClosed, OSError) as exc:
-            raise CanOperationError(f"remote CAN bus {self.url}: connection lost ({exc})") from exc
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        try:
-            self.remote_protocol.send_msg(msg)
-        except OSError as exc:
-            raise CanOperationError(f"remote CAN bus {self.url}: send failed ({exc})") from exc
-
-    def shutdown(self) -> None:
-        if self._is_shutdown:
-            return
-        try:
-            try:
-                self.remote_protocol.close()  # websocket CLOSE + half-close; the server answers CLOSE
-            except OSError:
-                pass
-            deadline = time.monotonic() + self._shutdown_timeout_s
-            while (remaining := deadline - time.monotonic()) > 0:
-                try:
-                    self.remote_protocol.recv(min(remaining, 0.2))  # drain queued frames until CLOSE/EOF
-                except _WebsocketClosed:
-                    break
-                except _RemoteError:
-                    continue
-                except (OSError, ValueError):
-                    break
-        finally:
-            try:
-                self.socket.close()
-            except OSError:
-                pass
-            can.BusABC.shutdown(self)
 
 
 def shutdown_quietly(bus: can.BusABC) -> None:
