@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from plant_hil.testing import EcuMode, Rig, RigConfig, sig
+from plant_hil.testing import EcuMode, Rig, RigConfig, RigError, sig
 from plant_hil.testing.rt_timing import Inconclusive, RigTiming, SensorSlots
 from plant_hil.testing.watch import ParticipantFailure
 
@@ -222,6 +222,24 @@ def test_a_dead_or_hung_ecu_fails_within_its_window_and_a_second(tmp_path, build
         # loop would let run out (it never reads the signal's flag)
         assert rig.ecu_child.proc.returncode == -signal.SIGKILL
         assert time.monotonic() - t_close < 3.0
+
+
+def test_an_ecu_that_dies_while_the_rig_starts_is_named_and_nothing_is_left_running(tmp_path):
+    """Real time: the ECU process starts beside the rig's tap and stall probes; one that dies before it is ready
+    (its application's constructor raises) stops the rig's start with the ECU's own error, before the plant
+    starts, and the rig's processes are gone."""
+    build = tmp_path / "no_start.py"
+    build.write_text("from ecu.app import EcuApplication\n\n\nclass NoStart(EcuApplication):\n"
+                     "    def __init__(self, *args, **kwargs):\n"
+                     "        raise RuntimeError('calibration block unreadable')\n")
+    rig = Rig(RigConfig(PANIC, mode="realtime", ecu_build=f"{build}:NoStart"), workdir=tmp_path / "rig")
+    with pytest.raises(RigError, match=r"ECU did not start on .*calibration block unreadable"):
+        rig.start()
+    assert getattr(rig, "plant_child", None) is None
+    assert rig.pids()
+    for pid in rig.pids():
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
 
 
 # ---------------------------------------------------------------------------------------------- the plugin

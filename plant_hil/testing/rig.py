@@ -112,6 +112,7 @@ class Rig(RigNodes):
                                f"cross-process bus (the default, or socketcan:vcan0) for real time")
             self._start_ecu()
             if self.config.plant == "none":
+                self._ecu_ready()
                 self._t0, self._t0_wall = time.monotonic(), time.time()
             elif self.mode == "lockstep":
                 self._start_lockstep()

@@ -197,9 +197,20 @@ class RigNodes(RealTimeSide):
             argv += self._ecu_rt_args()
         # another build: the same ECU process with its application class (plant_hil.testing.ecu_build_main)
         argv = (["-m", "plant_hil.testing.ecu_build_main", cfg.ecu_build] if cfg.ecu_build else ["-m", "ecu"]) + argv
-        try:
-            self.ecu_child = self._processes().start("ecu", argv, ready_timeout_s=cfg.ready_timeout_s)
+        try:  # in real time the rig's tap and probes start while the ECU imports: _ecu_ready waits for it
+            self.ecu_child = self._processes().start("ecu", argv, ready_timeout_s=cfg.ready_timeout_s,
+                                                     defer_ready=self.mode == "realtime")
         except Exception as exc:  # noqa: BLE001 - process boundary: whatever the child's start raised, name the bus
+            raise RigError(f"ECU did not start on {self._host.spec}: {exc}") from exc
+
+    def _ecu_ready(self) -> None:
+        """Wait for the ECU process's ready file, where its start did not (nothing for an in-process ECU)."""
+        child = getattr(self, "ecu_child", None)
+        if child is None:
+            return
+        try:
+            self._processes().wait_ready(child)
+        except Exception as exc:  # noqa: BLE001 - process boundary, as in _start_ecu
             raise RigError(f"ECU did not start on {self._host.spec}: {exc}") from exc
 
     def _ecu_application(self):

@@ -107,13 +107,16 @@ class RealTimeSide(RealTimeVerdicts):
         self._tap_fd = r
         try:
             ecu = getattr(self, "ecu_child", None)
-            procs.start("tap", ["-m", "plant_hil.testing.rt_tap", "--bus", spec, "--fd", str(w)]
-                        + (["--rt"] if cfg.rt else [])
-                        + (["--watch-pid", str(ecu.proc.pid)] if ecu is not None else []), ready_timeout_s=cfg.ready_timeout_s, pass_fds=(w,))
+            tap = procs.start("tap", ["-m", "plant_hil.testing.rt_tap", "--bus", spec, "--fd", str(w)]
+                              + (["--rt"] if cfg.rt else [])
+                              + (["--watch-pid", str(ecu.proc.pid)] if ecu is not None else []),
+                              ready_timeout_s=cfg.ready_timeout_s, defer_ready=True, pass_fds=(w,))
             if cfg.rt:
                 self.probes.start(procs, w, cfg.ready_timeout_s)
+            procs.wait_ready(tap)
         finally:
             os.close(w)
+        self._ecu_ready()  # and the ECU, which started before them: the plant's first frames must be answered
         threading.Thread(target=self._tap_reader, name="rig-tap-reader", daemon=True).start()
         scen = self.workdir / "scenario.toml"
         scen.write_text(dumps(self._scenario_data))
