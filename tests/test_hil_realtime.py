@@ -225,9 +225,10 @@ def test_a_dead_or_hung_ecu_fails_within_its_window_and_a_second(tmp_path, build
 
 
 def test_an_ecu_that_dies_while_the_rig_starts_is_named_and_nothing_is_left_running(tmp_path):
-    """Real time: the ECU process starts beside the rig's tap and stall probes; one that dies before it is ready
-    (its application's constructor raises) stops the rig's start with the ECU's own error, before the plant
-    starts, and the rig's processes are gone."""
+    """Real time: the ECU process starts beside the rig's tap, stall probes and plant; one that dies before it is
+    ready (its application's constructor raises) stops the rig's start with the ECU's own error, the plant's loop
+    never starts (it waited for the rig's go and leaves when the rig closes its end), and the rig's processes are
+    gone."""
     build = tmp_path / "no_start.py"
     build.write_text("from ecu.app import EcuApplication\n\n\nclass NoStart(EcuApplication):\n"
                      "    def __init__(self, *args, **kwargs):\n"
@@ -235,7 +236,8 @@ def test_an_ecu_that_dies_while_the_rig_starts_is_named_and_nothing_is_left_runn
     rig = Rig(RigConfig(PANIC, mode="realtime", ecu_build=f"{build}:NoStart"), workdir=tmp_path / "rig")
     with pytest.raises(RigError, match=r"ECU did not start on .*calibration block unreadable"):
         rig.start()
-    assert getattr(rig, "plant_child", None) is None
+    assert rig._t0_wall is None  # no rig time 0: the plant never ran a period
+    assert rig.plant_child.proc.returncode == 0
     assert rig.pids()
     for pid in rig.pids():
         with pytest.raises(ProcessLookupError):

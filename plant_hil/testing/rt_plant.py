@@ -4,7 +4,8 @@ ECU, CPU affinity, mlockall, gc freeze, a CPU latency request; each where the sy
 
 ``python -m plant_hil.testing.rt_plant --scenario FILE --plant vehicle|stimulus --bus SPEC --control-fd N``; a
 four-wheel scenario file (``vehicle = "four_wheel"``) runs the four-wheel vehicle (with ``--sensor-faults FILE``
-its wheel-sensor faults) on the four-wheel rig's frames.
+its wheel-sensor faults) on the four-wheel rig's frames; with ``--wait-for-go-s S`` its loop starts on the rig's
+``{"op": "go"}`` (the rig's other processes are ready by then), not as soon as it is built.
 The test controls it over the control socket (``plant_hil.testing.rt_link``): signals set or overridden on
 the frames it sends, disturbances (counter, CRC, stop, ...), frames added beside it, the driver's demand.  A
 request is applied at the start of the first period at or after its rig time and acknowledged with the rig time
@@ -31,7 +32,7 @@ from ecu.comms.bus import open_bus, shutdown_quietly
 from ecu.process_guard import StopFlag, die_with_parent
 from ecu.rt.fixed_rate_loop import FixedRateLoop
 from plant_hil.testing.interaction import InteractionLayer
-from plant_hil.testing.rt_link import PROGRESS_PERIODS, REPORT_LATE_S, send_msg
+from plant_hil.testing.rt_link import PROGRESS_PERIODS, REPORT_LATE_S, recv_msg, send_msg
 from plant_hil.vehicle.scenario import load_scenario
 
 
@@ -213,6 +214,26 @@ class Plant:
             send_msg(self.control, **reply)
 
 
+def wait_for_go(control: socket.socket, stop, timeout_s: float) -> bool:
+    """Block until the rig's {"op": "go"} (its other processes are ready, its tap reading): True; False when the
+    rig closed its end, stopped this process or sent nothing within ``timeout_s``."""
+    end = time.monotonic() + timeout_s
+    control.settimeout(0.1)  # between waits: a SIGTERM's flag is read
+    try:
+        while not stop() and time.monotonic() < end:
+            try:
+                msg = recv_msg(control)
+            except TimeoutError:
+                continue
+            if msg is None:
+                return False
+            if msg.get("op") == "go":
+                return True
+        return False
+    finally:
+        control.settimeout(None)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="rt_plant", description="the real-time rig's vehicle or stimulus node")
     p.add_argument("--scenario", type=Path, required=True)
@@ -229,6 +250,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cpu", type=int, default=None)
     p.add_argument("--cpu-latency-us", type=int, default=0)
     p.add_argument("--ready-file", type=Path, default=None)
+    p.add_argument("--wait-for-go-s", type=float, default=0.0,
+                   help="once ready, wait up to this long for the rig's {\"op\": \"go\"} before the first period "
+                        "(0: start at once)")
     args = p.parse_args(argv)
     die_with_parent()
     stop = StopFlag()
@@ -280,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
                                   cpu_latency_us=args.cpu_latency_us if args.cpu_latency_us >= 0 else None)
         if args.ready_file:
             args.ready_file.write_text(json.dumps(rt.to_dict() if rt is not None else {}))
+        if args.wait_for_go_s > 0 and not wait_for_go(control, stop, args.wait_for_go_s):
+            return 0  # the rig closed its end or stopped this process before it let the loop start
         if args.plant == "vehicle":
             from plant_hil.nodes.vehicle_runtime import run_realtime
 

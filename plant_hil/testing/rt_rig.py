@@ -4,8 +4,9 @@ own timing.
 Participants, each a process of its own: the ECU (``python -m ecu --mode realtime``, with ``--rt``), the plant
 (``plant_hil.testing.rt_plant``: the vehicle, or the stimulus node) and the tap (``plant_hil.testing.rt_tap``),
 with the real-time options `abs-hil run --rt` uses (SCHED_FIFO where the system grants it: ECU 80, vehicle 70,
-tap 60; the ECU on the last CPU, the plant on another, the tap unpinned).  The test process only reads: the
-tap's records (every frame with its bus stamp) and the plant's reports (rig time 0, late periods, acks).
+tap 60; the ECU on the last CPU, the plant on another, the tap unpinned).  They start at once; the plant's loop
+waits for the rig's "go" until every one of them is ready.  The test process only reads: the tap's records (every
+frame with its bus stamp) and the plant's reports (rig time 0, late periods, acks).
 
 The record.  A check is judged on the stamped record, never on when the test process got to run: the rig keeps
 a cursor (``now_s``) and consumes the record in order up to it, exactly as the lockstep rig consumes simulated
@@ -99,10 +100,12 @@ class RealTimeSide(RealTimeVerdicts):
         return ["--rt", "--cpu-latency-us", "0"] if self.config.rt else []
 
     def _start_realtime_processes(self) -> None:
+        """The tap, the stall probes and the plant start while the ECU (started before them) imports; the plant
+        then waits for the rig's "go", sent once every one of them is ready (the tap reading: the plant's first
+        frames are recorded and answered)."""
         cfg = self.config
         procs = self._processes()
         spec = self._host.spec
-        # the tap first: it must be reading before the plant's first period
         r, w = os.pipe()
         self._tap_fd = r
         try:
@@ -111,19 +114,36 @@ class RealTimeSide(RealTimeVerdicts):
                               + (["--rt"] if cfg.rt else [])
                               + (["--watch-pid", str(ecu.proc.pid)] if ecu is not None else []),
                               ready_timeout_s=cfg.ready_timeout_s, defer_ready=True, pass_fds=(w,))
+            self._start_plant(procs)
             if cfg.rt:
                 self.probes.start(procs, w, cfg.ready_timeout_s)
             procs.wait_ready(tap)
         finally:
             os.close(w)
-        self._ecu_ready()  # and the ECU, which started before them: the plant's first frames must be answered
         threading.Thread(target=self._tap_reader, name="rig-tap-reader", daemon=True).start()
+        self._ecu_ready()
+        procs.wait_ready(self.plant_child)
+        rt_link.send_msg(self._control_sock, op="go")
+        threading.Thread(target=self._control_reader, name="rig-control-reader", daemon=True).start()
+        with self._cv:
+            end = time.monotonic() + cfg.ready_timeout_s
+            while self._t0_wall is None and not self._ended:
+                if time.monotonic() > end:
+                    raise RigError(f"the {self._plant_name} process did not start its loop within "
+                                   f"{cfg.ready_timeout_s} s")
+                self._cv.wait(0.05)
+                self._poll_ecu()
+
+    def _start_plant(self, procs) -> None:
+        """The vehicle (or stimulus node) process; it is ready when built, and starts its loop on the rig's "go"."""
+        cfg = self.config
         scen = self.workdir / "scenario.toml"
         scen.write_text(dumps(self._scenario_data))
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         self._control_sock = ours
-        argv = ["-m", "plant_hil.testing.rt_plant", "--scenario", str(scen), "--plant", cfg.plant, "--bus", spec,
-                "--control-fd", str(theirs.fileno()), "--seed", str(cfg.seed)]
+        argv = ["-m", "plant_hil.testing.rt_plant", "--scenario", str(scen), "--plant", cfg.plant, "--bus",
+                self._host.spec, "--control-fd", str(theirs.fileno()), "--seed", str(cfg.seed), "--wait-for-go-s",
+                str(cfg.ready_timeout_s)]
         if cfg.plant == "stimulus":
             argv += ["--stimulus", json.dumps(self._stimulus_values())]
         if cfg.link_faults:
@@ -136,19 +156,10 @@ class RealTimeSide(RealTimeVerdicts):
             n_cpu = os.cpu_count() or 1
             argv += ["--rt", "--cpu", str((n_cpu - 2) % n_cpu)]  # the ECU has the last CPU (python -m ecu --rt)
         try:
-            self.plant_child = procs.start("plant", argv, ready_timeout_s=cfg.ready_timeout_s,
+            self.plant_child = procs.start("plant", argv, ready_timeout_s=cfg.ready_timeout_s, defer_ready=True,
                                            pass_fds=(theirs.fileno(),))
         finally:
             theirs.close()
-        threading.Thread(target=self._control_reader, name="rig-control-reader", daemon=True).start()
-        with self._cv:
-            end = time.monotonic() + cfg.ready_timeout_s
-            while self._t0_wall is None and not self._ended:
-                if time.monotonic() > end:
-                    raise RigError(f"the {self._plant_name} process did not start its loop within "
-                                   f"{cfg.ready_timeout_s} s")
-                self._cv.wait(0.05)
-                self._poll_ecu()
 
     @property
     def _plant_name(self) -> str:
