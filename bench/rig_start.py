@@ -13,7 +13,6 @@ each process the rig runs, as ratios to a bare interpreter's start measured in t
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import subprocess
 import sys
@@ -31,18 +30,18 @@ CHILDREN = ("ecu", "plant_hil", "plant_hil.testing.rt_tap", "plant_hil.testing.r
 
 
 def _wall(cmd: list[str]) -> float:
-    """Wall time of ``cmd`` to its exit, waited for by a blocking waitpid (``Popen.wait(timeout)`` polls with
-    sleeps of up to 50 ms, which would quantise the figure); a timer kills it after 120 s."""
+    """Wall time of ``cmd`` to its exit, waited for by ``Popen.wait()`` without a timeout (a blocking waitpid;
+    with a timeout it polls in sleeps of up to 50 ms, which would quantise the figure); a timer kills it after
+    120 s."""
     t = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     guard = threading.Timer(120.0, proc.kill)
     guard.start()
     try:
-        os.waitpid(proc.pid, 0)
+        proc.wait()
         return time.perf_counter() - t
     finally:
         guard.cancel()
-        proc.returncode = 0  # reaped above: Popen must not wait for it again
 
 
 def _rig_times(scenario: str, mode: str) -> tuple[float, float]:
